@@ -1,0 +1,265 @@
+"""The ``augbot`` command line: ``run``, ``replay``, ``eval`` and ``bench``.
+
+Exit codes: 0 success, 1 runtime failure, 2 usage, configuration or input error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import math
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from augbot import __version__
+from augbot.errors import AugbotError, ConfigError, RecordingError
+from augbot.pacing import parse_speed
+
+log = logging.getLogger("augbot")
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_USAGE = 2
+
+DESCRIPTION = """\
+augbot locates a robot or tagged asset indoors from UWB ranges and IMU readings, and runs the
+same estimators live, in a simulator and on recordings.
+
+quick start:
+  augbot run --mode sim --duration 60 --speed max --record a.mcap   simulate a minute, record it
+  augbot eval a.mcap                                                error of every estimator
+  augbot replay a.mcap --record b.mcap                              recompute the estimates
+  augbot bench                                                      performance figures
+"""
+
+CONFIG_HELP = (
+    "TOML config file (see configs/; default: the built-in defaults, which are configs/sim.toml)"
+)
+SET_HELP = (
+    "override one config value, e.g. --set sim.uwb.noise_std=0 or --set tag.id=robot1 "
+    "(TOML syntax for the value; repeatable)"
+)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="augbot",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"augbot {__version__}")
+    parser.add_argument(
+        "--log-level",
+        default=os.environ.get("AUGBOT_LOG_LEVEL", "info"),
+        choices=["debug", "info", "warning", "error"],
+        help="how much to log on stderr (default: info, or $AUGBOT_LOG_LEVEL)",
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    run = commands.add_parser(
+        "run",
+        help="run live: on the robot, or in the simulator",
+        description="Run sources, estimators and sinks until the data ends or SIGINT/SIGTERM.",
+    )
+    run.add_argument(
+        "--mode", required=True, choices=["robot", "sim"], help="robot hardware, or the simulator"
+    )
+    _config_arguments(run)
+    run.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every topic to FILE")
+    run.add_argument(
+        "--duration",
+        type=_duration,
+        metavar="S",
+        help="stop after S seconds (simulated seconds in sim mode; default: sim runs its laps, "
+        "robot runs until stopped)",
+    )
+    run.add_argument(
+        "--speed",
+        type=_speed,
+        default=1.0,
+        metavar="X|max",
+        help="sim only: X times real time, or 'max' for as fast as the CPU allows (default: 1)",
+    )
+    run.add_argument(
+        "--seed", type=int, default=0, metavar="N", help="sim only: random seed (default: 0)"
+    )
+    _progress_argument(run)
+
+    replay = commands.add_parser(
+        "replay",
+        help="feed a recording's sensor data through the estimators again",
+        description="Replay /uwb, /imu, /sync_point (and /ground_truth) from a recording; every "
+        "estimate is recomputed, so a different --config tries different estimator settings on "
+        "exactly the same data.",
+    )
+    replay.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to replay")
+    _config_arguments(replay)
+    replay.add_argument(
+        "--speed",
+        type=_speed,
+        default=math.inf,
+        metavar="X|max",
+        help="X times the recorded pace, or 'max' (default: max)",
+    )
+    replay.add_argument(
+        "--record", type=Path, metavar="OUT.mcap", help="record the replayed and recomputed topics"
+    )
+    _progress_argument(replay)
+
+    evaluate = commands.add_parser(
+        "eval",
+        help="error statistics of every estimator in a recording",
+        description="Score each /estimate/* topic against /ground_truth interpolated at each "
+        "estimate's stamp: n, RMSE, mean, 95th percentile and maximum planar error.",
+    )
+    evaluate.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to score")
+    evaluate.add_argument("--json", action="store_true", help="print one JSON object")
+
+    bench = commands.add_parser(
+        "bench",
+        help="measure performance figures, each beside its baseline",
+        description="Measure augbot's performance figures in this process, each next to the "
+        "baseline it is compared with, measured in the same run.",
+    )
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    return parser
+
+
+def _config_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, metavar="FILE", help=CONFIG_HELP)
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help=SET_HELP,
+    )
+
+
+def _progress_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--no-progress", dest="progress", action="store_false", help="do not report progress"
+    )
+
+
+def _speed(text: str) -> float:
+    try:
+        return parse_speed(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
+def _duration(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return value
+
+
+def setup_logging(level: str) -> None:
+    """One stderr handler on the ``augbot`` logger; no timestamps under journald (it adds them)."""
+    under_journald = "JOURNAL_STREAM" in os.environ or "INVOCATION_ID" in os.environ
+    fmt = "%(levelname)s %(name)s: %(message)s"
+    if not under_journald:
+        fmt = "%(asctime)s " + fmt
+    root = logging.getLogger("augbot")
+    for handler in list(root.handlers):
+        if getattr(handler, "_augbot", False):
+            root.removeHandler(handler)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(fmt))
+    handler._augbot = True  # type: ignore[attr-defined]
+    root.addHandler(handler)
+    root.setLevel(level.upper())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``augbot`` command line; returns the exit code."""
+    parser = _parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:
+        return exit_.code if isinstance(exit_.code, int) else EXIT_USAGE
+    setup_logging(args.log_level)
+    try:
+        if args.command == "run":
+            return _run(args)
+        if args.command == "replay":
+            return _replay(args)
+        if args.command == "eval":
+            return _eval(args)
+        return _bench(args)
+    except (ConfigError, RecordingError) as exc:
+        print(f"augbot: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except AugbotError as exc:
+        print(f"augbot: error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+
+
+def _run(args: argparse.Namespace) -> int:
+    from augbot import runtime  # noqa: PLC0415 - keep `augbot --help` fast
+    from augbot.config import load_config  # noqa: PLC0415
+
+    config = load_config(args.config, args.overrides)
+    options = runtime.Options(
+        mode=args.mode,
+        record=args.record,
+        duration_s=args.duration,
+        speed=args.speed if args.mode == "sim" else 1.0,
+        seed=args.seed,
+        progress=args.progress,
+    )
+    return asyncio.run(runtime.run(config, options))
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from augbot import runtime  # noqa: PLC0415
+    from augbot.config import load_config  # noqa: PLC0415
+
+    config = load_config(args.config, args.overrides)
+    if not args.recording.is_file():
+        raise RecordingError(f"{args.recording}: no such recording")
+    if args.record is not None and args.record.resolve() == args.recording.resolve():
+        raise ConfigError(f"--record {args.record}: would overwrite the recording being replayed")
+    options = runtime.Options(
+        mode="replay",
+        record=args.record,
+        speed=args.speed,
+        replay=args.recording,
+        progress=args.progress,
+    )
+    return asyncio.run(runtime.run(config, options))
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from augbot.evaluation import evaluate  # noqa: PLC0415
+
+    result = evaluate(args.recording)
+    if args.json:
+        print(json.dumps(result.to_json(), indent=2))
+    else:
+        print(result.table())
+    if result.truncated:
+        print(f"note: {args.recording} is truncated; scored what it holds", file=sys.stderr)
+    return EXIT_OK
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from augbot.bench import run_benchmarks  # noqa: PLC0415
+
+    figures = run_benchmarks()
+    if args.json:
+        print(json.dumps(figures, indent=2))
+    else:
+        for key, value in figures.items():
+            print(f"{key:<40}{value:>16,.1f}")
+    return EXIT_OK

@@ -1,0 +1,283 @@
+"""The message set: immutable typed records, each stamped with integer nanoseconds.
+
+Records are frozen, slotted dataclasses, so building one on a hot path costs what a tuple costs.
+Validation happens at the edges (serial, MQTT, MCAP, config) through :func:`decode`, which checks
+types and rejects NaN and infinity; :func:`encode` and :func:`json_schema` come from the same
+definitions, so the JSON on the wire, in recordings and in the schemas cannot drift apart.
+
+``stamp_ns`` is always the time the measurement refers to (sensor, simulation or recorded time),
+never the time a message was handled: estimators read time only from messages.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cache
+from typing import Any, Final, TypeVar
+
+from pydantic import ConfigDict, TypeAdapter, ValidationError
+
+from augbot.errors import AugbotError
+
+# Every record refuses NaN/inf and unknown fields when decoded from outside.
+_EDGE = ConfigDict(allow_inf_nan=False, extra="forbid", strict=False)
+
+
+@dataclass(frozen=True, slots=True)
+class Point:
+    """A position in the room frame, metres (x east, y north, z up)."""
+
+    x: float
+    y: float
+    z: float = 0.0
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class Vector3:
+    """A 3-vector in the body frame (angular velocity rad/s, acceleration m/s²)."""
+
+    x: float
+    y: float
+    z: float
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class Quaternion:
+    """An orientation as a unit quaternion (x, y, z, w), as in ``sensor_msgs/Imu``."""
+
+    x: float
+    y: float
+    z: float
+    w: float
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class AnchorRange:
+    """One anchor's range to the tag, with where the tag believes that anchor is."""
+
+    anchor_id: str
+    position: Point
+    range_m: float
+    quality: int | None = None
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class FirmwareEstimate:
+    """The DWM1001 firmware's own position solution for one epoch."""
+
+    position: Point
+    quality: int
+    valid: bool
+    le_us: int | None = None
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class UwbFrame:
+    """One UWB epoch of one tag: every range it measured and the firmware's estimate, if any."""
+
+    stamp_ns: int
+    tag_id: str
+    ranges: tuple[AnchorRange, ...]
+    firmware: FirmwareEstimate | None = None
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    """One IMU sample of the unit carried with ``tag_id`` (orientation from the compass heading)."""
+
+    stamp_ns: int
+    tag_id: str
+    orientation: Quaternion
+    angular_velocity: Vector3
+    linear_acceleration: Vector3
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class SyncPoint:
+    """The tag passed a surveyed control point; ``since_previous_s`` is None for the first one."""
+
+    stamp_ns: int
+    tag_id: str
+    index: int
+    name: str
+    since_previous_s: float | None = None
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class Anchor:
+    """A UWB anchor: its id and surveyed position."""
+
+    anchor_id: str
+    position: Point
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class AnchorConfig:
+    """The complete set of anchors in the room, replacing any earlier set."""
+
+    stamp_ns: int
+    anchors: tuple[Anchor, ...]
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    """A position estimate for one tag from one estimator.
+
+    ``stamp_ns`` is the stamp of the input message the estimate answers. ``covariance`` is the
+    row-major 3×3 position covariance (m²) when the estimator has one. ``yaw_rad`` is set by
+    estimators that track heading.
+    """
+
+    stamp_ns: int
+    tag_id: str
+    estimator: str
+    position: Point
+    covariance: tuple[float, ...] | None = None
+    yaw_rad: float | None = None
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class GroundTruth:
+    """The true planar pose of the body carrying ``tag_id`` (simulation only)."""
+
+    stamp_ns: int
+    tag_id: str
+    x: float
+    y: float
+    yaw_rad: float
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class VelocityCommand:
+    """A body velocity command, as the original's ``geometry_msgs/Twist``."""
+
+    stamp_ns: int
+    linear_m_s: float
+    angular_rad_s: float
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class Counter:
+    """One named count inside a :class:`Diagnostics` record."""
+
+    name: str
+    value: int
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class Diagnostics:
+    """A component's health: its counters (rejected lines, dropped messages, ...) and a note."""
+
+    stamp_ns: int
+    component: str
+    level: str
+    message: str
+    counters: tuple[Counter, ...] = ()
+
+    __pydantic_config__ = _EDGE
+
+
+Message = (
+    UwbFrame
+    | ImuSample
+    | SyncPoint
+    | AnchorConfig
+    | Estimate
+    | GroundTruth
+    | VelocityCommand
+    | Diagnostics
+)
+
+#: Every top-level record type, in the order the schemas are documented.
+MESSAGE_TYPES: Final[tuple[type[Any], ...]] = (
+    UwbFrame,
+    ImuSample,
+    SyncPoint,
+    AnchorConfig,
+    Estimate,
+    GroundTruth,
+    VelocityCommand,
+    Diagnostics,
+)
+
+SCHEMA_PREFIX: Final = "augbot."
+
+M = TypeVar("M")
+
+
+class DecodeError(AugbotError, ValueError):
+    """A payload is not valid JSON for the message type it was read as."""
+
+
+@cache
+def _adapter(kind: type[M]) -> TypeAdapter[M]:
+    return TypeAdapter(kind)
+
+
+def encode(message: Any) -> bytes:
+    """The message as compact JSON bytes (floats written so that they read back exactly)."""
+    return _adapter(type(message)).dump_json(message)
+
+
+def decode(kind: type[M], payload: bytes | str) -> M:
+    """Parse and validate ``payload`` as a ``kind``; raise :class:`DecodeError` naming the field."""
+    try:
+        return _adapter(kind).validate_json(payload)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(part) for part in first["loc"]) or "<root>"
+        raise DecodeError(f"{kind.__name__}.{where}: {first['msg']}") from exc
+
+
+def schema_name(kind: type[Any]) -> str:
+    """The schema name a record type is stored under in recordings (``augbot.UwbFrame``)."""
+    return SCHEMA_PREFIX + kind.__name__
+
+
+def json_schema(kind: type[Any]) -> dict[str, Any]:
+    """The JSON Schema of a record type, generated from its definition."""
+    schema = _adapter(kind).json_schema()
+    schema["title"] = schema_name(kind)
+    return schema
+
+
+def json_schema_bytes(kind: type[Any]) -> bytes:
+    """:func:`json_schema` as canonical UTF-8 JSON bytes, as stored in MCAP schema records."""
+    return json.dumps(json_schema(kind), sort_keys=True, separators=(",", ":")).encode()
+
+
+def type_for_schema(name: str) -> type[Any] | None:
+    """The record type stored under schema ``name``, or None for a schema augbot does not own."""
+    for kind in MESSAGE_TYPES:
+        if schema_name(kind) == name:
+            return kind
+    return None

@@ -1,0 +1,231 @@
+"""MCAP recordings: JSON messages with JSON Schemas generated from :mod:`augbot.messages`.
+
+:class:`RecordingWriter` writes chunked, zstd-compressed files; each topic is one channel whose
+schema is its record type (``augbot.UwbFrame`` ...). :class:`RecordingReader` reads messages back
+in file order — the order they were published on the bus, which is the order replay must feed
+them to the estimators. It also reads files whose writer died before writing the summary (the
+messages up to the last complete chunk), and says that the file was truncated.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import struct
+from collections import Counter
+from collections.abc import Collection, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any, Self
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Footer, Message, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+from zstandard import ZstdError
+
+from augbot import messages
+from augbot.bus import topic_for
+from augbot.errors import RecordingError
+
+log = logging.getLogger(__name__)
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+PROFILE = ""  # no ROS profile: plain JSON channels
+CHUNK_SIZE = 512 * 1024
+
+
+class RecordingWriter:
+    """Writes bus messages to an MCAP file; :meth:`close` writes the index and summary."""
+
+    def __init__(self, path: Path | str, *, chunk_size: int = CHUNK_SIZE) -> None:
+        self.path = Path(path)
+        try:
+            self._stream: IO[bytes] = self.path.open("wb")
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: cannot create recording: {exc}") from exc
+        self._writer = Writer(
+            self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD
+        )
+        self._writer.start(profile=PROFILE, library=f"augbot {_version()}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._sequence: Counter[int] = Counter()
+        self._closed = False
+        #: Messages written so far.
+        self.count = 0
+
+    def _channel_for(self, topic: str, kind: type[Any]) -> int:
+        schema_name = messages.schema_name(kind)
+        schema_id = self._schemas.get(schema_name)
+        if schema_id is None:
+            schema_id = self._writer.register_schema(
+                name=schema_name, encoding="jsonschema", data=messages.json_schema_bytes(kind)
+            )
+            self._schemas[schema_name] = schema_id
+        channel_id: int = self._writer.register_channel(
+            topic=topic, message_encoding="json", schema_id=schema_id
+        )
+        self._channels[topic] = channel_id
+        return channel_id
+
+    def write(self, topic: str, message: Any) -> None:
+        """Append ``message`` (a record from :mod:`augbot.messages`) on ``topic``."""
+        channel_id = self._channels.get(topic)
+        if channel_id is None:
+            channel_id = self._channel_for(topic, type(message))
+        self._sequence[channel_id] += 1
+        stamp = message.stamp_ns
+        try:
+            self._writer.add_message(
+                channel_id=channel_id,
+                log_time=stamp,
+                publish_time=stamp,
+                data=messages.encode(message),
+                sequence=self._sequence[channel_id],
+            )
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: write failed: {exc}") from exc
+        self.count += 1
+
+    def flush(self) -> None:
+        """Close the open chunk and push everything written so far to the operating system."""
+        try:
+            self._writer.flush()
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: flush failed: {exc}") from exc
+
+    def close(self) -> None:
+        """Write the summary and index, and close the file. Safe to call more than once."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+            self._stream.flush()
+            os.fsync(self._stream.fileno())
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: cannot finish recording: {exc}") from exc
+        finally:
+            self._stream.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+@dataclass(frozen=True, slots=True)
+class Recorded:
+    """One message read back from a recording."""
+
+    topic: str
+    message: Any
+    log_time_ns: int
+
+
+class RecordingReader:
+    """Reads an MCAP recording in file order, decoding augbot's own channels.
+
+    Channels on schemas augbot does not own (Foxglove's, say) are skipped. A message that does not
+    validate is skipped too, counted in :attr:`bad_messages` and logged with its topic.
+    """
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+        try:
+            with self.path.open("rb") as stream:
+                magic = stream.read(len(MCAP_MAGIC))
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: cannot open recording: {exc}") from exc
+        if magic != MCAP_MAGIC:
+            raise RecordingError(f"{self.path}: not an MCAP file")
+        #: True once a read found the file cut short (no footer): the writer did not finish.
+        self.truncated = False
+        #: Messages that did not decode, by topic.
+        self.bad_messages: Counter[str] = Counter()
+
+    def messages(self, topics: Collection[str] | None = None) -> Iterator[Recorded]:
+        """Every decodable message (on ``topics``, if given), in the order it was written."""
+        kinds: dict[int, tuple[str, type[Any]] | None] = {}
+        schemas: dict[int, Schema] = {}
+        with self.path.open("rb") as stream:
+            reader = StreamReader(stream, skip_magic=False, validate_crcs=True)
+            records = reader.records
+            while True:
+                try:
+                    record = next(records)
+                except StopIteration:
+                    break
+                except (McapError, EOFError, ValueError, struct.error, ZstdError) as exc:
+                    self._cut_short(exc)
+                    return
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    kinds[record.id] = self._channel_kind(record, schemas, topics)
+                elif isinstance(record, Message):
+                    known = kinds.get(record.channel_id)
+                    if known is None:
+                        continue
+                    topic, kind = known
+                    try:
+                        decoded = messages.decode(kind, record.data)
+                    except messages.DecodeError as exc:
+                        self.bad_messages[topic] += 1
+                        if self.bad_messages[topic] <= 3:
+                            log.warning("%s: skipped a bad message on %s: %s", self.path, topic, exc)
+                        continue
+                    yield Recorded(topic, decoded, record.log_time)
+                elif isinstance(record, Footer):
+                    return
+        self._cut_short(None)
+
+    def _cut_short(self, exc: Exception | None) -> None:
+        self.truncated = True
+        reason = f" ({exc})" if exc is not None else ""
+        log.warning(
+            "%s: recording is truncated%s; read every message up to the cut", self.path, reason
+        )
+
+    @staticmethod
+    def _channel_kind(
+        channel: Channel, schemas: dict[int, Schema], topics: Collection[str] | None
+    ) -> tuple[str, type[Any]] | None:
+        if topics is not None and channel.topic not in topics:
+            return None
+        schema = schemas.get(channel.schema_id)
+        if schema is None or channel.message_encoding != "json":
+            return None
+        kind = messages.type_for_schema(schema.name)
+        topic = topic_for(channel.topic)
+        if kind is None or topic is None or topic.kind is not kind:
+            return None
+        return channel.topic, kind
+
+    def span_s(self) -> float | None:
+        """Seconds from the first to the last message, from the summary; None without one."""
+        try:
+            with self.path.open("rb") as stream:
+                summary = make_reader(stream).get_summary()
+        except (McapError, EOFError, ValueError, struct.error, ZstdError, OSError):
+            return None
+        if summary is None or summary.statistics is None:
+            return None
+        stats = summary.statistics
+        return (stats.message_end_time - stats.message_start_time) / 1e9
+
+    def topic_counts(self) -> Counter[str]:
+        """How many decodable messages each topic holds."""
+        return Counter(item.topic for item in self.messages())
+
+
+def _version() -> str:
+    from augbot import __version__  # noqa: PLC0415 - avoids a cycle at import time
+
+    return __version__

@@ -1,0 +1,347 @@
+"""The task graph of one augbot process, and the supervisor that runs it.
+
+:func:`build_graph` turns a config and a mode into named nodes — sources, estimators (through the
+generic adapter :func:`run_estimator`) and sinks — wired on one :class:`~augbot.bus.Bus`.
+:class:`Supervisor` runs every node in one :class:`asyncio.TaskGroup`:
+
+* end of data: sources finish, their publishers close, estimators drain and finish, sinks write
+  the last message and close — in that order, because each subscription ends only when every
+  publisher it listens to has gone;
+* SIGINT/SIGTERM: the sources are cancelled and the same drain follows; whatever has not drained
+  after ``grace_s`` is cancelled (sinks still close their files) and the process exits 0;
+* a node that raises: the group cancels the rest, sinks close, the failure is reported with the
+  node's name, and the exit code is 1.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import signal
+from collections.abc import Callable, Coroutine
+from contextlib import suppress
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+from typing import Any, Literal
+
+from augbot import bus as topics
+from augbot.bus import Bus, Overflow, Publisher, Subscription
+from augbot.config import Config
+from augbot.errors import AugbotError, ConfigError
+from augbot.estimators import Estimator, create_estimator, enabled_estimators
+from augbot.messages import Counter, Diagnostics
+from augbot.pacing import Pacer
+from augbot.progress import Progress
+from augbot.sources import Source
+
+log = logging.getLogger(__name__)
+
+Mode = Literal["sim", "robot", "replay"]
+
+#: The topics estimators may read: never ground truth, which only evaluation may see.
+ESTIMATOR_INPUTS = (topics.UWB, topics.IMU, topics.SYNC_POINT, topics.ANCHOR_CONFIG)
+#: Estimators report their counters on /diagnostics at most this often, in message time.
+DIAGNOSTICS_EVERY_NS = 10_000_000_000
+
+
+class Role(StrEnum):
+    """Where a node sits in the graph."""
+
+    SOURCE = "source"
+    ESTIMATOR = "estimator"
+    SINK = "sink"
+
+
+@dataclass
+class Node:
+    """One named task of the graph."""
+
+    name: str
+    role: Role
+    run: Callable[[], Coroutine[Any, Any, None]]
+
+
+@dataclass
+class Options:
+    """What the command line asked for, beyond the config."""
+
+    mode: Mode
+    record: Path | None = None
+    duration_s: float | None = None
+    speed: float = 1.0
+    seed: int = 0
+    replay: Path | None = None
+    progress: bool = True
+
+
+@dataclass
+class Graph:
+    """The bus and the nodes that use it; :meth:`close` releases whatever a node left open."""
+
+    bus: Bus
+    nodes: list[Node] = field(default_factory=list)
+    subscriptions: list[Subscription] = field(default_factory=list)
+    publishers: list[Publisher] = field(default_factory=list)
+
+    def subscribe(self, *patterns: str, maxsize: int, policy: Overflow, name: str) -> Subscription:
+        """A subscription the graph will close at the end of the run."""
+        subscription = self.bus.subscribe(*patterns, maxsize=maxsize, policy=policy, name=name)
+        self.subscriptions.append(subscription)
+        return subscription
+
+    def publisher(self, *owned: topics.Topic[Any], name: str) -> Publisher:
+        """A publisher the graph will close at the end of the run."""
+        publisher = self.bus.publisher(*owned, name=name)
+        self.publishers.append(publisher)
+        return publisher
+
+    def close(self) -> None:
+        """Close every subscription and publisher (idempotent; nodes normally close their own)."""
+        for publisher in self.publishers:
+            publisher.close()
+        for subscription in self.subscriptions:
+            subscription.close()
+
+
+async def run_source(source: Source, publisher: Publisher) -> None:
+    """Pump a source into the bus until it ends or the task is cancelled."""
+    with publisher:
+        async with source:
+            async for topic, message in source:
+                await publisher.publish(topic, message)
+
+
+async def run_estimator(
+    estimator: Estimator, subscription: Subscription, publisher: Publisher
+) -> None:
+    """The generic adapter: feed every input to ``estimator.update``, publish what it returns."""
+    out = topics.estimate_topic(estimator.name)
+    component = f"estimator:{estimator.name}"
+    rejected = getattr(estimator, "rejected", None)
+    inputs = estimates = 0
+    last_stamp = 0
+    next_report = DIAGNOSTICS_EVERY_NS
+    reported: dict[str, int] = {}
+    with subscription, publisher:
+        async for _, message in subscription:
+            inputs += 1
+            last_stamp = message.stamp_ns
+            for estimate in estimator.update(message):
+                estimates += 1
+                await publisher.publish(out, estimate)
+            if rejected is not None and last_stamp >= next_report:
+                next_report = last_stamp + DIAGNOSTICS_EVERY_NS
+                if dict(rejected) != reported:
+                    reported = dict(rejected)
+                    await publisher.publish(
+                        topics.DIAGNOSTICS, _diagnostics(component, last_stamp, reported)
+                    )
+        if rejected:
+            await publisher.publish(
+                topics.DIAGNOSTICS, _diagnostics(component, last_stamp, dict(rejected))
+            )
+    log.info(
+        "%s: %d estimates from %d inputs%s",
+        component,
+        estimates,
+        inputs,
+        f"; no estimate for {dict(rejected)}" if rejected else "",
+    )
+
+
+def _diagnostics(component: str, stamp_ns: int, counts: dict[str, int]) -> Diagnostics:
+    counters = tuple(Counter(name, value) for name, value in sorted(counts.items()))
+    return Diagnostics(stamp_ns, component, "info", "inputs without an estimate", counters)
+
+
+def _source(config: Config, options: Options) -> Source:
+    pacer = Pacer(options.speed)
+    if options.mode == "sim":
+        from augbot.sources.sim import SimSource, expected_duration_s  # noqa: PLC0415 - lazy
+
+        progress = None
+        if options.progress and math.isinf(options.speed):
+            progress = Progress("sim", expected_duration_s(config, options.duration_s))
+        return SimSource(
+            config,
+            seed=options.seed,
+            pacer=pacer,
+            duration_s=options.duration_s,
+            progress=progress,
+        )
+    if options.mode == "replay":
+        from augbot.sources.replay import ReplaySource  # noqa: PLC0415 - lazy
+
+        if options.replay is None:
+            raise ConfigError("replay needs a recording to read")
+        source = ReplaySource(options.replay, pacer=pacer)
+        span = source.reader.span_s()
+        if options.progress and span:
+            source.progress = Progress(f"replay {options.replay.name}", span)
+        return source
+    raise AugbotError(
+        "robot mode needs the DWM1001 and micro:bit serial sources, which this build does not "
+        "have yet; use --mode sim, or replay a recording"
+    )
+
+
+def build_graph(config: Config, options: Options) -> Graph:
+    """The nodes for ``options.mode``: one source, the enabled estimators, the sinks."""
+    graph = Graph(Bus())
+    # Live sensors must never wait on a slow consumer; sim and replay must never lose a message.
+    policy = Overflow.DROP_OLDEST if options.mode == "robot" else Overflow.BLOCK
+    size = config.bus.queue_size
+
+    source = _source(config, options)
+    source_publisher = graph.publisher(*source.topics, name=f"source:{options.mode}")
+    graph.nodes.append(
+        Node(f"source:{options.mode}", Role.SOURCE, lambda: run_source(source, source_publisher))
+    )
+
+    for name in enabled_estimators(config):
+        estimator = create_estimator(name, config)
+        wanted = getattr(estimator, "inputs", ESTIMATOR_INPUTS)
+        node_name = f"estimator:{name}"
+        subscription = graph.subscribe(
+            *(t.name for t in wanted), maxsize=size, policy=policy, name=node_name
+        )
+        publisher = graph.publisher(
+            topics.estimate_topic(name), topics.DIAGNOSTICS, name=node_name
+        )
+        graph.nodes.append(
+            Node(
+                node_name,
+                Role.ESTIMATOR,
+                _bind(run_estimator, estimator, subscription, publisher),
+            )
+        )
+
+    if options.record is not None:
+        from augbot.sinks.mcap_logger import McapLogger  # noqa: PLC0415 - lazy
+
+        subscription = graph.subscribe("*", maxsize=size, policy=policy, name="sink:mcap")
+        logger = McapLogger(options.record, subscription)
+        graph.nodes.append(Node("sink:mcap", Role.SINK, _bind(_run_logger, logger)))
+    return graph
+
+
+def _bind(
+    function: Callable[..., Coroutine[Any, Any, None]], *args: Any
+) -> Callable[[], Coroutine[Any, Any, None]]:
+    return lambda: function(*args)
+
+
+async def _run_logger(logger: Any) -> None:
+    async with logger:
+        await logger.run()
+
+
+class NodeFailedError(AugbotError):
+    """A node of the graph raised; carries the node's name."""
+
+    def __init__(self, node: str, cause: BaseException) -> None:
+        super().__init__(f"task {node!r} failed: {type(cause).__name__}: {cause}")
+        self.node = node
+        self.cause = cause
+
+
+class Supervisor:
+    """Runs a :class:`Graph` to completion, to a stop request, or to the first failure."""
+
+    def __init__(self, graph: Graph, *, grace_s: float = 1.5) -> None:
+        self.graph = graph
+        self.grace_s = grace_s
+        self._stop = asyncio.Event()
+        self._stop_reason = ""
+        self._sources: list[asyncio.Task[None]] = []
+
+    def request_stop(self, reason: str) -> None:
+        """Ask the graph to stop: sources end, everything else drains."""
+        if not self._stop.is_set():
+            self._stop_reason = reason
+            self._stop.set()
+
+    async def run(self) -> int:
+        """Exit code: 0 on end of data or a requested stop, 1 when a node failed."""
+        loop = asyncio.get_running_loop()
+        installed = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, self.request_stop, sig.name)
+                installed.append(sig)
+            except (NotImplementedError, RuntimeError):  # not the main thread, or not Unix
+                pass
+        group = asyncio.create_task(self._run_group(), name="augbot:graph")
+        stop = asyncio.create_task(self._stop.wait(), name="augbot:stop")
+        try:
+            await asyncio.wait({group, stop}, return_when=asyncio.FIRST_COMPLETED)
+            if not group.done():
+                log.info("stopping (%s): sources end, estimators and sinks drain", self._stop_reason)
+                for task in self._sources:
+                    task.cancel()
+                done, _ = await asyncio.wait({group}, timeout=self.grace_s)
+                if not done:
+                    log.warning("graph did not drain within %.1f s; cancelling it", self.grace_s)
+                    group.cancel()
+            return await self._outcome(group)
+        finally:
+            stop.cancel()
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+            self.graph.close()
+
+    async def _run_group(self) -> None:
+        async with asyncio.TaskGroup() as group:
+            for node in self.graph.nodes:
+                task = group.create_task(self._guard(node), name=node.name)
+                if node.role is Role.SOURCE:
+                    self._sources.append(task)
+            self.graph.bus.start()
+
+    @staticmethod
+    async def _guard(node: Node) -> None:
+        try:
+            await node.run()
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            raise NodeFailedError(node.name, exc) from exc
+
+    async def _outcome(self, group: asyncio.Task[None]) -> int:
+        try:
+            await group
+        except asyncio.CancelledError:
+            return 0  # cancelled after a stop request that did not drain in time
+        except BaseExceptionGroup as failures:
+            for failure in _leaves(failures):
+                if isinstance(failure, NodeFailedError):
+                    log.error("%s", failure, exc_info=failure.cause)
+                else:
+                    log.error("graph failed: %r", failure, exc_info=failure)
+            return 1
+        return 0
+
+
+def _leaves(group: BaseExceptionGroup[BaseException]) -> list[BaseException]:
+    leaves: list[BaseException] = []
+    for exc in group.exceptions:
+        if isinstance(exc, BaseExceptionGroup):
+            leaves.extend(_leaves(exc))
+        else:
+            leaves.append(exc)
+    return leaves
+
+
+async def run(config: Config, options: Options) -> int:
+    """Build the graph for ``options`` and supervise it; the process exit code."""
+    graph = build_graph(config, options)
+    supervisor = Supervisor(graph)
+    if options.duration_s is not None and options.mode == "robot":
+        asyncio.get_running_loop().call_later(
+            options.duration_s, supervisor.request_stop, f"--duration {options.duration_s:g} s"
+        )
+    with suppress(KeyboardInterrupt):
+        return await supervisor.run()
+    return 0

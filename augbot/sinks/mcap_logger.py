@@ -1,0 +1,63 @@
+"""The MCAP logger sink: every message on the bus, written to one recording."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Self
+
+from augbot.bus import Subscription
+from augbot.recording import RecordingWriter
+
+log = logging.getLogger(__name__)
+
+#: The longest the logger keeps messages in memory before pushing them to the file.
+FLUSH_INTERVAL_S = 1.0
+
+
+class McapLogger:
+    """Writes each delivery of ``subscription`` to ``path``; flushes at least once a second."""
+
+    def __init__(
+        self,
+        path: Path | str,
+        subscription: Subscription,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.path = Path(path)
+        self.subscription = subscription
+        self._clock = clock
+        self._writer: RecordingWriter | None = None
+
+    async def __aenter__(self) -> Self:
+        self._writer = RecordingWriter(self.path)
+        log.info("recording to %s", self.path)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Finish the file (summary and index) and unsubscribe. Idempotent."""
+        self.subscription.close()
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            writer.close()
+            log.info("recorded %d messages to %s", writer.count, self.path)
+
+    async def run(self) -> None:
+        """Write until the subscription ends."""
+        writer = self._writer
+        if writer is None:
+            raise RuntimeError("McapLogger.run() outside 'async with'")
+        clock = self._clock
+        last_flush = clock()
+        async for topic, message in self.subscription:
+            writer.write(topic, message)
+            now = clock()
+            if now - last_flush >= FLUSH_INTERVAL_S:
+                writer.flush()
+                last_flush = now

@@ -1,0 +1,71 @@
+"""Replay: a recording's sensor topics fed back in the order they were recorded.
+
+Reader plus pacer: :class:`~augbot.recording.RecordingReader` yields the messages in the order they
+were published, a :class:`~augbot.pacing.Pacer` spaces them by their stamps (``speed=inf``: as fast
+as possible). Everything derived (every ``/estimate/*``) is recomputed by the estimators.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, Self
+
+from augbot import bus
+from augbot.bus import Topic
+from augbot.pacing import Pacer
+from augbot.progress import Progress
+from augbot.recording import Recorded, RecordingReader
+
+
+class ReplaySource:
+    """Yields the sensor messages of an MCAP recording, paced by their stamps."""
+
+    topics: tuple[Topic[Any], ...] = bus.SENSOR_TOPICS
+
+    def __init__(self, path: Path | str, *, pacer: Pacer, progress: Progress | None = None) -> None:
+        self.reader = RecordingReader(path)
+        self.pacer = pacer
+        self.progress = progress
+        self._topics = {topic.name: topic for topic in self.topics}
+        self._items: Iterator[Recorded] | None = None
+        self._first_ns: int | None = None
+        self._closed = False
+        #: Messages replayed so far.
+        self.count = 0
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        """Stop replaying and close the file. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._items is not None and hasattr(self._items, "close"):
+            self._items.close()
+        if self.progress is not None:
+            self.progress.close()
+
+    def __aiter__(self) -> Self:
+        return self
+
+    async def __anext__(self) -> tuple[Topic[Any], Any]:
+        if self._closed:
+            raise StopAsyncIteration
+        if self._items is None:
+            self._items = self.reader.messages(self._topics)
+        item = next(self._items, None)
+        if item is None:
+            raise StopAsyncIteration
+        stamp = item.message.stamp_ns
+        await self.pacer.wait_until(stamp)
+        self.count += 1
+        if self.progress is not None:
+            if self._first_ns is None:
+                self._first_ns = stamp
+            self.progress.update((stamp - self._first_ns) / 1e9)
+        return self._topics[item.topic], item.message

@@ -1,0 +1,89 @@
+"""The simulator as a source: the pymunk world stepped in simulated time, paced as asked."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Any, Self
+
+from augbot import bus
+from augbot.bus import Topic
+from augbot.config import Config
+from augbot.pacing import Pacer
+from augbot.progress import Progress
+from augbot.sim.world import Output, World
+
+
+class SimSource:
+    """Steps a :class:`~augbot.sim.world.World` and yields its messages.
+
+    Ends when the scripted laps are done or after ``duration_s`` simulated seconds, whichever is
+    first. With ``speed=inf`` the world runs as fast as the CPU allows.
+    """
+
+    topics: tuple[Topic[Any], ...] = (
+        bus.ANCHOR_CONFIG,
+        bus.GROUND_TRUTH,
+        bus.IMU,
+        bus.UWB,
+        bus.SYNC_POINT,
+    )
+
+    def __init__(
+        self,
+        config: Config,
+        *,
+        seed: int,
+        pacer: Pacer,
+        duration_s: float | None = None,
+        progress: Progress | None = None,
+    ) -> None:
+        self.world = World(config, seed)
+        self.pacer = pacer
+        self.end_ns = None if duration_s is None else round(duration_s * 1e9)
+        self.progress = progress
+        self._pending: deque[Output] = deque(self.world.start())
+        self._closed = False
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        """Stop the simulation; later iteration ends at once. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._pending.clear()
+        if self.progress is not None:
+            self.progress.close()
+
+    def __aiter__(self) -> Self:
+        return self
+
+    async def __anext__(self) -> Output:
+        pending = self._pending
+        world = self.world
+        while not pending:
+            if self._closed or world.finished or (
+                self.end_ns is not None and world.time_ns >= self.end_ns
+            ):
+                raise StopAsyncIteration
+            out = world.step()
+            if out:
+                await self.pacer.wait_until(world.time_ns)
+                pending.extend(out)
+                if self.progress is not None:
+                    self.progress.update(world.time_ns / 1e9)
+        return pending.popleft()
+
+
+def expected_duration_s(config: Config, duration_s: float | None) -> float:
+    """Simulated seconds a run will last: ``duration_s``, or the scripted laps' length."""
+    sim = config.sim
+    points = [sim.start, *sim.path]
+    lap_m = sum(math.dist(a, b) for a, b in zip(points, points[1:], strict=False))
+    scripted = sim.laps * lap_m / sim.speed_m_s
+    return scripted if duration_s is None else min(duration_s, scripted)

@@ -1,0 +1,36 @@
+#!/bin/sh
+# Install augbot from this checkout into ./.venv, with what it needs from the system.
+#   ./install.sh            development install: augbot, the test tools, and Mosquitto (tests use it)
+#   ./install.sh --runtime  what a robot needs to run augbot, nothing more
+# Works on Debian 12+, Ubuntu 22.04+ and Raspberry Pi OS (bookworm); uses sudo when not root.
+set -eu
+cd "$(dirname "$0")"
+
+runtime=false
+[ "${1:-}" = "--runtime" ] && runtime=true
+
+as_root() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
+
+missing=""
+python3 -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null \
+    || { echo "install.sh: augbot needs Python >= 3.11 as python3" >&2; exit 1; }
+python3 -c 'import ensurepip, venv' 2>/dev/null || missing="$missing python3-venv"
+if [ "$runtime" = false ] && ! command -v mosquitto >/dev/null 2>&1 \
+        && [ ! -x /usr/sbin/mosquitto ]; then
+    missing="$missing mosquitto"
+fi
+if [ -n "$missing" ]; then
+    echo "install.sh: installing system packages:$missing"
+    as_root apt-get update -q
+    # shellcheck disable=SC2086 # word splitting of the package list is wanted
+    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -q $missing
+fi
+
+[ -x .venv/bin/python ] || python3 -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip
+if [ "$runtime" = true ]; then
+    .venv/bin/python -m pip install -q .
+else
+    .venv/bin/python -m pip install -q -e '.[dev]'
+fi
+echo "install.sh: done; the augbot command is .venv/bin/augbot"

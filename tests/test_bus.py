@@ -1,0 +1,193 @@
+"""The bus: ordering, both overflow policies, wildcards, end of stream, no leaks."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from augbot import bus
+from augbot.bus import Bus, Overflow, Topic
+from augbot.messages import GroundTruth, SyncPoint
+
+A = Topic("/a", GroundTruth)
+B = Topic("/b", GroundTruth)
+S = Topic("/estimate/x", SyncPoint)
+
+
+def truth(i: int) -> GroundTruth:
+    return GroundTruth(i, "t", float(i), 0.0, 0.0)
+
+
+async def drain(subscription: bus.Subscription) -> list[tuple[str, int]]:
+    with subscription:
+        return [(topic, message.stamp_ns) async for topic, message in subscription]
+
+
+def test_per_topic_and_global_order_is_preserved() -> None:
+    async def scenario() -> list[tuple[str, int]]:
+        b = Bus()
+        publisher = b.publisher(A, B, name="p")
+        subscription = b.subscribe("/a", "/b", maxsize=4, policy=Overflow.BLOCK)
+        b.start()
+        consumer = asyncio.create_task(drain(subscription))
+        with publisher:
+            for i in range(100):
+                await publisher.publish(A if i % 3 else B, truth(i))
+        return await consumer
+
+    got = asyncio.run(scenario())
+    assert [stamp for _, stamp in got] == list(range(100))
+    assert [t for t, s in got if s % 3 == 0] == ["/b"] * 34
+
+
+def test_drop_oldest_never_waits_and_counts_each_drop() -> None:
+    async def scenario() -> tuple[list[int], int, int]:
+        b = Bus()
+        publisher = b.publisher(A, name="p")
+        subscription = b.subscribe("/a", maxsize=10, policy=Overflow.DROP_OLDEST, name="slow")
+        b.start()
+        with publisher:
+            for i in range(25):  # nobody is consuming: a blocking queue would hang here
+                await publisher.publish(A, truth(i))
+        kept = [stamp for _, stamp in await drain(subscription)]
+        return kept, subscription.dropped, subscription.delivered
+
+    kept, dropped, delivered = asyncio.run(scenario())
+    assert kept == list(range(15, 25))
+    assert dropped == 15
+    assert delivered == 25
+
+
+def test_block_waits_for_the_slow_subscriber_and_loses_nothing() -> None:
+    async def scenario() -> tuple[list[int], list[int]]:
+        b = Bus()
+        publisher = b.publisher(A, name="p")
+        slow = b.subscribe("/a", maxsize=2, policy=Overflow.BLOCK, name="slow")
+        b.start()
+        high_water: list[int] = []
+
+        async def consume() -> list[int]:
+            out = []
+            with slow:
+                async for _, message in slow:
+                    high_water.append(len(slow))
+                    out.append(message.stamp_ns)
+                    await asyncio.sleep(0)
+            return out
+
+        consumer = asyncio.create_task(consume())
+        with publisher:
+            for i in range(50):
+                await publisher.publish(A, truth(i))
+        return await consumer, high_water
+
+    got, high_water = asyncio.run(scenario())
+    assert got == list(range(50))
+    assert max(high_water) <= 2
+
+
+def test_wildcard_subscription_sees_every_topic() -> None:
+    async def scenario() -> list[tuple[str, int]]:
+        b = Bus()
+        p1 = b.publisher(A, name="p1")
+        p2 = b.publisher(S, name="p2")
+        everything = b.subscribe("*", maxsize=100, policy=Overflow.BLOCK)
+        estimates = b.subscribe("/estimate/*", maxsize=100, policy=Overflow.BLOCK)
+        b.start()
+        with p1, p2:
+            await p1.publish(A, truth(1))
+            await p2.publish(S, SyncPoint(2, "t", 0, "A"))
+        got_estimates = await drain(estimates)
+        assert got_estimates == [("/estimate/x", 2)]
+        return await drain(everything)
+
+    assert asyncio.run(scenario()) == [("/a", 1), ("/estimate/x", 2)]
+
+
+def test_subscription_ends_only_when_every_matching_publisher_closed() -> None:
+    async def scenario() -> None:
+        b = Bus()
+        p1 = b.publisher(A, name="p1")
+        p2 = b.publisher(B, name="p2")
+        unrelated = b.publisher(S, name="p3")
+        subscription = b.subscribe("/a", "/b", maxsize=8, policy=Overflow.BLOCK)
+        b.start()
+        consumer = asyncio.create_task(drain(subscription))
+        await p1.publish(A, truth(1))
+        p1.close()
+        p1.close()  # idempotent
+        await asyncio.sleep(0)
+        assert not consumer.done()  # /b may still come
+        await p2.publish(B, truth(2))
+        p2.close()
+        assert await asyncio.wait_for(consumer, 5) == [("/a", 1), ("/b", 2)]
+        assert not unrelated.closed  # an unrelated publisher does not hold it open
+        unrelated.close()
+
+    asyncio.run(scenario())
+
+
+def test_subscription_before_start_does_not_end_early() -> None:
+    async def scenario() -> None:
+        b = Bus()
+        subscription = b.subscribe("/a", maxsize=8)
+        consumer = asyncio.create_task(drain(subscription))
+        await asyncio.sleep(0)
+        assert not consumer.done()
+        publisher = b.publisher(A, name="late")
+        b.start()
+        await publisher.publish(A, truth(7))
+        publisher.close()
+        assert await asyncio.wait_for(consumer, 5) == [("/a", 7)]
+
+    asyncio.run(scenario())
+
+
+def test_publishing_an_undeclared_topic_or_after_close_is_an_error() -> None:
+    async def scenario() -> None:
+        b = Bus()
+        publisher = b.publisher(A, name="p")
+        with pytest.raises(ValueError, match="did not declare topic /b"):
+            await publisher.publish(B, truth(1))
+        publisher.close()
+        with pytest.raises(RuntimeError, match="closed"):
+            await publisher.publish(A, truth(1))
+
+    asyncio.run(scenario())
+
+
+def test_close_unsubscribes_and_releases_a_blocked_publisher() -> None:
+    async def scenario() -> int:
+        b = Bus()
+        publisher = b.publisher(A, name="p")
+        subscription = b.subscribe("/a", maxsize=1, policy=Overflow.BLOCK)
+        b.start()
+        await publisher.publish(A, truth(1))
+        blocked = asyncio.create_task(publisher.publish(A, truth(2)))
+        await asyncio.sleep(0)
+        assert not blocked.done()
+        subscription.close()
+        subscription.close()
+        await asyncio.wait_for(blocked, 5)
+        assert b.subscriptions == ()
+        await publisher.publish(A, truth(3))  # no subscriber: nothing to wait for
+        publisher.close()
+        return len(bus.open_subscriptions())
+
+    assert asyncio.run(scenario()) == 0
+
+
+def test_open_subscriptions_reports_a_leak() -> None:
+    b = Bus()
+    leaked = b.subscribe("/a", name="forgotten")
+    assert leaked in bus.open_subscriptions()
+    leaked.close()
+    assert leaked not in bus.open_subscriptions()
+
+
+def test_topic_lookup() -> None:
+    assert bus.topic_for("/uwb") is bus.UWB
+    assert bus.topic_for("/estimate/ekf") == bus.estimate_topic("ekf")
+    assert bus.topic_for("/estimate/") is None
+    assert bus.topic_for("/nope") is None

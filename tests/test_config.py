@@ -1,0 +1,123 @@
+"""Config: the shipped scenarios, overrides, and errors that name the file and the key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from augbot.cli import main
+from augbot.config import Config, config_keys, load_config, parse_override
+from augbot.errors import ConfigError
+from tests.conftest import CONFIGS
+
+
+def test_sim_toml_is_the_built_in_default() -> None:
+    assert load_config(CONFIGS / "sim.toml") == Config()
+
+
+def test_sim_toml_has_the_originals_numbers() -> None:
+    config = load_config(CONFIGS / "sim.toml")
+    assert [a.position for a in config.anchors] == [
+        (-1, 2, 2), (2, -6, 2), (-2, -12, 2), (-12, -12, 2), (-12, -2, 2),
+    ]  # fmt: skip
+    assert config.sim.start == (0, 0)
+    assert config.sim.path == [(0, -10), (-10, -10), (-10, 0), (0, 0)]
+    assert (config.sim.speed_m_s, config.sim.laps) == (0.7, 5)
+    assert (config.sim.uwb.rate_hz, config.sim.imu.rate_hz, config.sim.ground_truth_hz) == (10, 50, 50)
+    assert (config.sim.uwb.noise_mean, config.sim.uwb.noise_std) == (0.0, 0.5)
+    assert config.sim.imu.heading_noise_std_deg == 4.0
+
+
+def test_robot_toml_has_the_originals_set_up() -> None:
+    config = load_config(CONFIGS / "robot.toml")
+    assert (config.uwb.port, config.uwb.baud) == ("/dev/ttyACM1", 115200)
+    assert (config.imu.port, config.imu.baud, config.imu.heading_offset_deg) == ("/dev/ttyACM0", 115200, 10.0)
+    assert (config.drive.kp, config.drive.ki, config.drive.kd, config.drive.max_power) == (0.6, 0.00005, 0.0, 35.0)
+    assert config.drive.loop_ms == 10.0
+    assert {c.name: c.position for c in config.control_points} == {
+        "A": (0, -1.5), "B": (0, -3.5), "C": (-4, -3.25), "D": (-4, -1.75),
+    }  # fmt: skip
+
+
+def test_overrides_are_typed_like_toml() -> None:
+    config = load_config(None, ["sim.uwb.noise_std=0", "tag.id=robot7", "sim.start=[1, 2]"])
+    assert config.sim.uwb.noise_std == 0.0
+    assert config.tag.id == "robot7"
+    assert config.sim.start == (1.0, 2.0)
+    assert parse_override("a.b = \"x=y\"") == (["a", "b"], "x=y")
+
+
+@pytest.mark.parametrize(
+    ("override", "expected"),
+    [
+        ("sim.uwb.noise_sd=0", "unknown key 'sim.uwb.noise_sd'"),
+        ("sim.uwb.noise_std=loud", "sim.uwb.noise_std: Input should be a valid number (got 'loud')"),
+        ("sim.laps=2.5", "sim.laps: Input should be a valid integer"),
+        ("sim.uwb.noise_std=-1", "sim.uwb.noise_std: Input should be greater than or equal to 0"),
+        ("sim.uwb.rate_hz=7", "sim.uwb.rate_hz=7 must divide sim.physics_hz=100"),
+        ("sim.uwb.noise_std=nan", "not a finite number"),
+        ("tag.id.x=1", "tag.id: Input should be a valid string"),
+        ("nonsense", "expected section.key=value"),
+    ],
+)
+def test_bad_overrides_name_the_key(override: str, expected: str) -> None:
+    with pytest.raises(ConfigError) as error:
+        load_config(None, [override])
+    assert expected in str(error.value)
+
+
+def test_bad_file_names_the_file_and_key(tmp_path: Path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text('[sim.uwb]\nnoise_std = "high"\n')
+    with pytest.raises(ConfigError, match=r"bad\.toml: sim\.uwb\.noise_std: Input should be a valid number"):
+        load_config(path)
+    path.write_text("[sim]\nlapz = 3\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml: unknown key 'sim\.lapz'"):
+        load_config(path)
+    path.write_text("[sim\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml: invalid TOML"):
+        load_config(path)
+    with pytest.raises(ConfigError, match="no such config file"):
+        load_config(tmp_path / "missing.toml")
+
+
+def test_duplicate_anchor_ids_are_rejected(tmp_path: Path) -> None:
+    path = tmp_path / "dup.toml"
+    path.write_text(
+        '[[anchors]]\nid = "X"\nposition = [0, 0, 2]\n[[anchors]]\nid = "X"\nposition = [1, 0, 2]\n'
+    )
+    with pytest.raises(ConfigError, match="anchors: ids must be unique"):
+        load_config(path)
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["--set", "sim.uwb.noise_sd=0"], "unknown key 'sim.uwb.noise_sd'"),
+        (["--set", "sim.laps=many"], "sim.laps"),
+    ],
+)
+def test_cli_exits_2_naming_the_key_and_starts_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str], expected: str
+) -> None:
+    record = tmp_path / "never.mcap"
+    code = main(["run", "--mode", "sim", "--speed", "max", "--record", str(record), *argv])
+    assert code == 2
+    assert expected in capsys.readouterr().err
+    assert not record.exists()
+
+
+def test_cli_bad_config_file_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "typo.toml"
+    path.write_text("[estimators.least_squares]\nenabeld = true\n")
+    assert main(["run", "--mode", "sim", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "typo.toml" in err
+    assert "unknown key 'estimators.least_squares.enabeld'" in err
+
+
+def test_config_keys_lists_nested_keys() -> None:
+    keys = config_keys()
+    assert "sim.uwb.noise_std" in keys
+    assert "estimators.least_squares.enabled" in keys

@@ -1,0 +1,125 @@
+"""least_squares: exact on clean data, refuses what it cannot solve, keeps tags apart."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from augbot.config import load_config
+from augbot.estimators.least_squares import LeastSquares
+from augbot.messages import AnchorRange, ImuSample, Point, Quaternion, UwbFrame, Vector3
+
+ANCHORS = [(-1.0, 2.0, 2.0), (2.0, -6.0, 2.0), (-2.0, -12.0, 2.0), (-12.0, -12.0, 2.0), (-12.0, -2.0, 2.0)]
+HEIGHT = 0.15
+
+
+def frame(x: float, y: float, anchors: list[tuple[float, float, float]] = ANCHORS, *, tag: str = "t", stamp: int = 1, noise: list[float] | None = None) -> UwbFrame:
+    ranges = []
+    for i, (ax, ay, az) in enumerate(anchors):
+        r = math.sqrt((ax - x) ** 2 + (ay - y) ** 2 + (az - HEIGHT) ** 2)
+        ranges.append(AnchorRange(f"A{i}", Point(ax, ay, az), r + (noise[i] if noise else 0.0)))
+    return UwbFrame(stamp, tag, tuple(ranges))
+
+
+def estimator(range_std: float = 0.5) -> LeastSquares:
+    return LeastSquares(
+        load_config(None, [f"tag.height_m={HEIGHT}", f"estimators.least_squares.range_std_m={range_std}"])
+    )
+
+
+def test_noise_free_fix_is_exact_with_covariance() -> None:
+    ls = estimator()
+    [estimate] = ls.update(frame(-3.2, -7.9))
+    assert estimate.position.x == pytest.approx(-3.2, abs=1e-6)
+    assert estimate.position.y == pytest.approx(-7.9, abs=1e-6)
+    assert estimate.position.z == HEIGHT
+    assert estimate.estimator == "least_squares"
+    assert estimate.stamp_ns == 1
+    cov = estimate.covariance
+    assert cov is not None and len(cov) == 9
+    assert cov[0] > 0 and cov[4] > 0 and cov[1] == cov[3]
+    assert cov[0] * cov[4] > cov[1] ** 2  # positive definite
+
+
+def test_warm_start_follows_a_moving_tag_per_tag_id() -> None:
+    ls = estimator()
+    for step in range(50):
+        a = ls.update(frame(-step * 0.1, -1.0, tag="a", stamp=step))
+        b = ls.update(frame(-9.0, -step * 0.2, tag="b", stamp=step))
+        assert a[0].tag_id == "a" and b[0].tag_id == "b"
+        assert a[0].position.x == pytest.approx(-step * 0.1, abs=1e-6)
+        assert b[0].position.y == pytest.approx(-step * 0.2, abs=1e-6)
+    assert not ls.rejected
+
+
+def test_too_few_ranges_and_bad_ranges_give_no_estimate() -> None:
+    ls = estimator()
+    assert ls.update(frame(0, 0, ANCHORS[:2])) == []
+    bad = frame(0, 0, ANCHORS[:3], noise=[0.0, math.nan, 0.0])
+    assert ls.update(bad) == []
+    zero = UwbFrame(2, "t", tuple(AnchorRange(r.anchor_id, r.position, 0.0) for r in frame(0, 0).ranges))
+    assert ls.update(zero) == []
+    assert ls.rejected["too_few_ranges"] == 3
+
+
+def test_collinear_anchors_give_no_estimate() -> None:
+    ls = estimator()
+    line = [(0.0, 0.0, 2.0), (5.0, 0.0, 2.0), (10.0, 1e-5, 2.0), (15.0, 0.0, 2.0)]
+    assert ls.update(frame(3.0, 4.0, line)) == []
+    assert ls.rejected["collinear_anchors"] == 1
+
+
+def test_ignores_other_messages() -> None:
+    imu = ImuSample(1, "t", Quaternion(0, 0, 0, 1), Vector3(0, 0, 0), Vector3(0, 0, 9.8))
+    assert estimator().update(imu) == []
+
+
+coords = st.floats(min_value=-30, max_value=30, allow_nan=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    anchors=st.lists(st.tuples(coords, coords, st.floats(0.5, 4.0)), min_size=3, max_size=8),
+    x=coords,
+    y=coords,
+)
+def test_property_noise_free_recovery_or_a_counted_refusal(
+    anchors: list[tuple[float, float, float]], x: float, y: float
+) -> None:
+    xs = [a[0] for a in anchors]
+    ys = [a[1] for a in anchors]
+    assume(max(xs) - min(xs) > 1.0 and max(ys) - min(ys) > 1.0)
+    ls = estimator()
+    out = ls.update(frame(x, y, anchors))
+    # Either an exact fix, or a refusal with a reason: never an exception, never a wild answer.
+    if out:
+        assert out[0].position.x == pytest.approx(x, abs=1e-3)
+        assert out[0].position.y == pytest.approx(y, abs=1e-3)
+    else:
+        assert sum(ls.rejected.values()) == 1
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    anchors=st.lists(st.tuples(coords, coords, st.floats(0.5, 4.0)), min_size=4, max_size=8),
+    start=st.tuples(coords, coords),
+    x=coords,
+    y=coords,
+)
+def test_property_recovers_from_a_far_warm_start(
+    anchors: list[tuple[float, float, float]], start: tuple[float, float], x: float, y: float
+) -> None:
+    xs = [a[0] for a in anchors]
+    ys = [a[1] for a in anchors]
+    assume(max(xs) - min(xs) > 5.0 and max(ys) - min(ys) > 5.0)
+    ls = estimator(range_std=0.001)  # told the ranges are exact, it must not settle for less
+    ls.update(frame(*start, anchors))
+    out = ls.update(frame(x, y, anchors, stamp=2))
+    if out:
+        assert out[0].position.x == pytest.approx(x, abs=1e-3)
+        assert out[0].position.y == pytest.approx(y, abs=1e-3)
+    else:
+        assert ls.rejected
