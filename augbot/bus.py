@@ -157,7 +157,10 @@ class Subscription:
         return self
 
     def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
     ) -> None:
         self.close()
 
@@ -214,9 +217,7 @@ class Subscription:
             return
         queue.append(item)
         self.delivered += 1
-        waiter = self._waiter
-        if waiter is not None and not waiter.done():
-            waiter.set_result(None)
+        self._wake_consumer()
 
 
 class Publisher:
@@ -269,7 +270,10 @@ class Publisher:
         return self
 
     def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
     ) -> None:
         self.close()
 
@@ -339,7 +343,9 @@ class Bus:
 
     def _has_publisher_for(self, subscription: Subscription) -> bool:
         return any(
-            subscription.matches(topic) for publisher in self._publishers for topic in publisher.topics
+            subscription.matches(topic)
+            for publisher in self._publishers
+            for topic in publisher.topics
         )
 
     def _end_orphans(self) -> None:

@@ -19,7 +19,6 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationEr
 from augbot.errors import ConfigError
 
 
-
 def _list_to_tuple(value: Any) -> Any:
     return tuple(value) if isinstance(value, list) else value
 
@@ -63,7 +62,7 @@ class TagConfig(Section):
 class SimUwbConfig(Section):
     """Simulated UWB ranging."""
 
-    rate_hz: int = Field(10, gt=0)
+    rate_hz: int = Field(default=10, gt=0)
     noise_mean: Finite = 0.0
     noise_std: NonNegative = 0.5
 
@@ -71,7 +70,7 @@ class SimUwbConfig(Section):
 class SimImuConfig(Section):
     """Simulated micro:bit IMU."""
 
-    rate_hz: int = Field(50, gt=0)
+    rate_hz: int = Field(default=50, gt=0)
     heading_noise_std_deg: NonNegative = 4.0
     accel_noise_std: NonNegative = 0.0
 
@@ -79,8 +78,8 @@ class SimImuConfig(Section):
 class SimConfig(Section):
     """The simulated world: the original's 10 m square, driven at 0.7 m/s for 5 laps."""
 
-    physics_hz: int = Field(100, gt=0)
-    ground_truth_hz: int = Field(50, gt=0)
+    physics_hz: int = Field(default=100, gt=0)
+    ground_truth_hz: int = Field(default=50, gt=0)
     speed_m_s: PositiveFloat = 0.7
     turn_rate_rad_s: PositiveFloat = 1.0
     start: XY = (0.0, 0.0)
@@ -89,7 +88,7 @@ class SimConfig(Section):
         default_factory=lambda: [(0.0, -10.0), (-10.0, -10.0), (-10.0, 0.0), (0.0, 0.0)],
         min_length=1,
     )
-    laps: int = Field(5, ge=1)
+    laps: int = Field(default=5, ge=1)
     #: Distance at which the robot's IR sensor sees a control point box (10 cm on the AlphaBot2).
     control_point_reach_m: PositiveFloat = 0.1
     uwb: SimUwbConfig = SimUwbConfig()
@@ -116,7 +115,7 @@ class LeastSquaresConfig(Section):
     enabled: bool = True
     #: Range standard deviation assumed for the published covariance.
     range_std_m: PositiveFloat = 0.5
-    max_iterations: int = Field(20, ge=1)
+    max_iterations: int = Field(default=20, ge=1)
 
 
 class EstimatorsConfig(Section):
@@ -128,14 +127,14 @@ class EstimatorsConfig(Section):
 class BusConfig(Section):
     """Bus queues. Sim and replay block when full (nothing lost); robot mode drops the oldest."""
 
-    queue_size: int = Field(4096, ge=1)
+    queue_size: int = Field(default=4096, ge=1)
 
 
 class UwbSerialConfig(Section):
     """The DWM1001 tag on USB serial (robot mode)."""
 
     port: str = "/dev/ttyACM1"
-    baud: int = Field(115200, gt=0)
+    baud: int = Field(default=115200, gt=0)
     stream: Literal["lec", "les"] = "lec"
 
 
@@ -143,7 +142,7 @@ class ImuSerialConfig(Section):
     """The micro:bit IMU on USB serial (robot mode)."""
 
     port: str = "/dev/ttyACM0"
-    baud: int = Field(115200, gt=0)
+    baud: int = Field(default=115200, gt=0)
     heading_offset_deg: Finite = 10.0
 
 
@@ -159,12 +158,23 @@ class DriveConfig(Section):
 
 
 def _square_control_points() -> list[ControlPointSpec]:
-    corners = [("P1", (0.0, -10.0)), ("P2", (-10.0, -10.0)), ("P3", (-10.0, 0.0)), ("P4", (0.0, 0.0))]
+    corners = [
+        ("P1", (0.0, -10.0)),
+        ("P2", (-10.0, -10.0)),
+        ("P3", (-10.0, 0.0)),
+        ("P4", (0.0, 0.0)),
+    ]
     return [ControlPointSpec(name=name, position=pos) for name, pos in corners]
 
 
 def _square_anchors() -> list[AnchorSpec]:
-    positions = [(-1.0, 2.0, 2.0), (2.0, -6.0, 2.0), (-2.0, -12.0, 2.0), (-12.0, -12.0, 2.0), (-12.0, -2.0, 2.0)]
+    positions = [
+        (-1.0, 2.0, 2.0),
+        (2.0, -6.0, 2.0),
+        (-2.0, -12.0, 2.0),
+        (-12.0, -12.0, 2.0),
+        (-12.0, -2.0, 2.0),
+    ]
     return [AnchorSpec(id=f"A{i}", position=pos) for i, pos in enumerate(positions)]
 
 

@@ -6,7 +6,6 @@ estimates outside the ground truth's time span are not scored. Errors are planar
 
 from __future__ import annotations
 
-import math
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -100,7 +99,8 @@ class _Track:
         inside = (t >= self.t[0]) & (t <= self.t[-1])
         gx = np.interp(t[inside], self.t, self.x)
         gy = np.interp(t[inside], self.t, self.y)
-        return np.hypot(ex[inside] - gx, ey[inside] - gy)
+        distance: np.ndarray[Any, np.dtype[np.float64]] = np.hypot(ex[inside] - gx, ey[inside] - gy)
+        return distance
 
 
 def evaluate(path: Path | str) -> Evaluation:
@@ -122,16 +122,9 @@ def evaluate(path: Path | str) -> Evaluation:
     tracks = {tag: _Track(samples) for tag, samples in truth.items()}
     results: dict[str, ErrorStats] = {}
     for name, per_tag in estimates.items():
-        errors = [
-            tracks[tag].errors(items) for tag, items in per_tag.items() if tag in tracks
-        ]
+        errors = [tracks[tag].errors(items) for tag, items in per_tag.items() if tag in tracks]
         joined = np.concatenate(errors) if errors else np.empty(0)
         joined = joined[np.isfinite(joined)]
         if joined.size:
             results[name] = ErrorStats.of(joined)
     return Evaluation("ground_truth", None, results, truncated=reader.truncated)
-
-
-def finite_or_none(value: float | None) -> float | None:
-    """``value`` when finite; JSON has no NaN."""
-    return value if value is not None and math.isfinite(value) else None

@@ -46,9 +46,7 @@ class RecordingWriter:
             self._stream: IO[bytes] = self.path.open("wb")
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot create recording: {exc}") from exc
-        self._writer = Writer(
-            self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD
-        )
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library=f"augbot {_version()}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -93,7 +91,7 @@ class RecordingWriter:
     def flush(self) -> None:
         """Close the open chunk and push everything written so far to the operating system."""
         try:
-            self._writer.flush()
+            self._writer.flush()  # type: ignore[no-untyped-call]  # mcap has no hints here
         except OSError as exc:
             raise RecordingError(f"{self.path}: flush failed: {exc}") from exc
 
@@ -103,7 +101,7 @@ class RecordingWriter:
             return
         self._closed = True
         try:
-            self._writer.finish()
+            self._writer.finish()  # type: ignore[no-untyped-call]  # mcap has no hints here
             self._stream.flush()
             os.fsync(self._stream.fileno())
         except OSError as exc:
@@ -115,7 +113,10 @@ class RecordingWriter:
         return self
 
     def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
     ) -> None:
         self.close()
 
@@ -179,7 +180,9 @@ class RecordingReader:
                     except messages.DecodeError as exc:
                         self.bad_messages[topic] += 1
                         if self.bad_messages[topic] <= 3:
-                            log.warning("%s: skipped a bad message on %s: %s", self.path, topic, exc)
+                            log.warning(
+                                "%s: skipped a bad message on %s: %s", self.path, topic, exc
+                            )
                         continue
                     yield Recorded(topic, decoded, record.log_time)
                 elif isinstance(record, Footer):

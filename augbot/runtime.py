@@ -207,9 +207,7 @@ def build_graph(config: Config, options: Options) -> Graph:
         subscription = graph.subscribe(
             *(t.name for t in wanted), maxsize=size, policy=policy, name=node_name
         )
-        publisher = graph.publisher(
-            topics.estimate_topic(name), topics.DIAGNOSTICS, name=node_name
-        )
+        publisher = graph.publisher(topics.estimate_topic(name), topics.DIAGNOSTICS, name=node_name)
         graph.nodes.append(
             Node(
                 node_name,
@@ -278,7 +276,9 @@ class Supervisor:
         try:
             await asyncio.wait({group, stop}, return_when=asyncio.FIRST_COMPLETED)
             if not group.done():
-                log.info("stopping (%s): sources end, estimators and sinks drain", self._stop_reason)
+                log.info(
+                    "stopping (%s): sources end, estimators and sinks drain", self._stop_reason
+                )
                 for task in self._sources:
                     task.cancel()
                 done, _ = await asyncio.wait({group}, timeout=self.grace_s)
@@ -317,9 +317,10 @@ class Supervisor:
         except BaseExceptionGroup as failures:
             for failure in _leaves(failures):
                 if isinstance(failure, NodeFailedError):
-                    log.error("%s", failure, exc_info=failure.cause)
+                    # the traceback worth showing is the node's, not this handler's
+                    log.error("%s", failure, exc_info=failure.cause)  # noqa: TRY400
                 else:
-                    log.error("graph failed: %r", failure, exc_info=failure)
+                    log.error("graph failed: %r", failure, exc_info=failure)  # noqa: TRY400
             return 1
         return 0
 

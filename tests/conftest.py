@@ -24,6 +24,8 @@ def _no_leaks() -> Iterator[None]:
         subscription.close()
     assert not leaked, f"subscriptions left open: {[s.name for s in leaked]}"
     stray = [
-        t for t in threading.enumerate() if t not in threads_before and t.is_alive() and not t.daemon
+        t
+        for t in threading.enumerate()
+        if t not in threads_before and t.is_alive() and not t.daemon
     ]
     assert not stray, f"threads left running: {stray}"

@@ -24,7 +24,11 @@ def test_sim_toml_has_the_originals_numbers() -> None:
     assert config.sim.start == (0, 0)
     assert config.sim.path == [(0, -10), (-10, -10), (-10, 0), (0, 0)]
     assert (config.sim.speed_m_s, config.sim.laps) == (0.7, 5)
-    assert (config.sim.uwb.rate_hz, config.sim.imu.rate_hz, config.sim.ground_truth_hz) == (10, 50, 50)
+    assert (config.sim.uwb.rate_hz, config.sim.imu.rate_hz, config.sim.ground_truth_hz) == (
+        10,
+        50,
+        50,
+    )
     assert (config.sim.uwb.noise_mean, config.sim.uwb.noise_std) == (0.0, 0.5)
     assert config.sim.imu.heading_noise_std_deg == 4.0
 
@@ -32,8 +36,17 @@ def test_sim_toml_has_the_originals_numbers() -> None:
 def test_robot_toml_has_the_originals_set_up() -> None:
     config = load_config(CONFIGS / "robot.toml")
     assert (config.uwb.port, config.uwb.baud) == ("/dev/ttyACM1", 115200)
-    assert (config.imu.port, config.imu.baud, config.imu.heading_offset_deg) == ("/dev/ttyACM0", 115200, 10.0)
-    assert (config.drive.kp, config.drive.ki, config.drive.kd, config.drive.max_power) == (0.6, 0.00005, 0.0, 35.0)
+    assert (config.imu.port, config.imu.baud, config.imu.heading_offset_deg) == (
+        "/dev/ttyACM0",
+        115200,
+        10.0,
+    )
+    assert (config.drive.kp, config.drive.ki, config.drive.kd, config.drive.max_power) == (
+        0.6,
+        0.00005,
+        0.0,
+        35.0,
+    )
     assert config.drive.loop_ms == 10.0
     assert {c.name: c.position for c in config.control_points} == {
         "A": (0, -1.5), "B": (0, -3.5), "C": (-4, -3.25), "D": (-4, -1.75),
@@ -45,14 +58,17 @@ def test_overrides_are_typed_like_toml() -> None:
     assert config.sim.uwb.noise_std == 0.0
     assert config.tag.id == "robot7"
     assert config.sim.start == (1.0, 2.0)
-    assert parse_override("a.b = \"x=y\"") == (["a", "b"], "x=y")
+    assert parse_override('a.b = "x=y"') == (["a", "b"], "x=y")
 
 
 @pytest.mark.parametrize(
     ("override", "expected"),
     [
         ("sim.uwb.noise_sd=0", "unknown key 'sim.uwb.noise_sd'"),
-        ("sim.uwb.noise_std=loud", "sim.uwb.noise_std: Input should be a valid number (got 'loud')"),
+        (
+            "sim.uwb.noise_std=loud",
+            "sim.uwb.noise_std: Input should be a valid number (got 'loud')",
+        ),
         ("sim.laps=2.5", "sim.laps: Input should be a valid integer"),
         ("sim.uwb.noise_std=-1", "sim.uwb.noise_std: Input should be greater than or equal to 0"),
         ("sim.uwb.rate_hz=7", "sim.uwb.rate_hz=7 must divide sim.physics_hz=100"),
@@ -70,7 +86,9 @@ def test_bad_overrides_name_the_key(override: str, expected: str) -> None:
 def test_bad_file_names_the_file_and_key(tmp_path: Path) -> None:
     path = tmp_path / "bad.toml"
     path.write_text('[sim.uwb]\nnoise_std = "high"\n')
-    with pytest.raises(ConfigError, match=r"bad\.toml: sim\.uwb\.noise_std: Input should be a valid number"):
+    with pytest.raises(
+        ConfigError, match=r"bad\.toml: sim\.uwb\.noise_std: Input should be a valid number"
+    ):
         load_config(path)
     path.write_text("[sim]\nlapz = 3\n")
     with pytest.raises(ConfigError, match=r"bad\.toml: unknown key 'sim\.lapz'"):

@@ -12,11 +12,25 @@ from augbot.config import load_config
 from augbot.estimators.least_squares import LeastSquares
 from augbot.messages import AnchorRange, ImuSample, Point, Quaternion, UwbFrame, Vector3
 
-ANCHORS = [(-1.0, 2.0, 2.0), (2.0, -6.0, 2.0), (-2.0, -12.0, 2.0), (-12.0, -12.0, 2.0), (-12.0, -2.0, 2.0)]
+ANCHORS = [
+    (-1.0, 2.0, 2.0),
+    (2.0, -6.0, 2.0),
+    (-2.0, -12.0, 2.0),
+    (-12.0, -12.0, 2.0),
+    (-12.0, -2.0, 2.0),
+]
 HEIGHT = 0.15
 
 
-def frame(x: float, y: float, anchors: list[tuple[float, float, float]] = ANCHORS, *, tag: str = "t", stamp: int = 1, noise: list[float] | None = None) -> UwbFrame:
+def frame(
+    x: float,
+    y: float,
+    anchors: list[tuple[float, float, float]] = ANCHORS,
+    *,
+    tag: str = "t",
+    stamp: int = 1,
+    noise: list[float] | None = None,
+) -> UwbFrame:
     ranges = []
     for i, (ax, ay, az) in enumerate(anchors):
         r = math.sqrt((ax - x) ** 2 + (ay - y) ** 2 + (az - HEIGHT) ** 2)
@@ -26,7 +40,9 @@ def frame(x: float, y: float, anchors: list[tuple[float, float, float]] = ANCHOR
 
 def estimator(range_std: float = 0.5) -> LeastSquares:
     return LeastSquares(
-        load_config(None, [f"tag.height_m={HEIGHT}", f"estimators.least_squares.range_std_m={range_std}"])
+        load_config(
+            None, [f"tag.height_m={HEIGHT}", f"estimators.least_squares.range_std_m={range_std}"]
+        )
     )
 
 
@@ -60,7 +76,9 @@ def test_too_few_ranges_and_bad_ranges_give_no_estimate() -> None:
     assert ls.update(frame(0, 0, ANCHORS[:2])) == []
     bad = frame(0, 0, ANCHORS[:3], noise=[0.0, math.nan, 0.0])
     assert ls.update(bad) == []
-    zero = UwbFrame(2, "t", tuple(AnchorRange(r.anchor_id, r.position, 0.0) for r in frame(0, 0).ranges))
+    zero = UwbFrame(
+        2, "t", tuple(AnchorRange(r.anchor_id, r.position, 0.0) for r in frame(0, 0).ranges)
+    )
     assert ls.update(zero) == []
     assert ls.rejected["too_few_ranges"] == 3
 

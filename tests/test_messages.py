@@ -38,14 +38,21 @@ ids = st.text(min_size=1, max_size=12)
 points = st.builds(Point, finite, finite, finite)
 vectors = st.builds(Vector3, finite, finite, finite)
 ranges = st.builds(AnchorRange, ids, points, finite, st.none() | st.integers(0, 100))
-firmware = st.builds(FirmwareEstimate, points, st.integers(0, 100), st.booleans(), st.none() | st.integers(0, 10**6))
+firmware = st.builds(
+    FirmwareEstimate, points, st.integers(0, 100), st.booleans(), st.none() | st.integers(0, 10**6)
+)
 
 STRATEGIES: dict[type[Any], st.SearchStrategy[Any]] = {
     UwbFrame: st.builds(
         UwbFrame, stamps, ids, st.lists(ranges, max_size=8).map(tuple), st.none() | firmware
     ),
     ImuSample: st.builds(
-        ImuSample, stamps, ids, st.builds(Quaternion, finite, finite, finite, finite), vectors, vectors
+        ImuSample,
+        stamps,
+        ids,
+        st.builds(Quaternion, finite, finite, finite, finite),
+        vectors,
+        vectors,
     ),
     SyncPoint: st.builds(SyncPoint, stamps, ids, st.integers(0, 100), ids, st.none() | finite),
     AnchorConfig: st.builds(
@@ -63,7 +70,12 @@ STRATEGIES: dict[type[Any], st.SearchStrategy[Any]] = {
     GroundTruth: st.builds(GroundTruth, stamps, ids, finite, finite, finite),
     VelocityCommand: st.builds(VelocityCommand, stamps, finite, finite),
     Diagnostics: st.builds(
-        Diagnostics, stamps, ids, ids, ids, st.lists(st.builds(Counter, ids, st.integers()), max_size=4).map(tuple)
+        Diagnostics,
+        stamps,
+        ids,
+        ids,
+        ids,
+        st.lists(st.builds(Counter, ids, st.integers()), max_size=4).map(tuple),
     ),
 }
 
@@ -115,7 +127,10 @@ def test_float_round_trip_keeps_every_bit() -> None:
     ("payload", "field"),
     [
         (b'{"stamp_ns": 1, "tag_id": "t", "x": NaN, "y": 0, "yaw_rad": 0}', "GroundTruth.x"),
-        (b'{"stamp_ns": "soon", "tag_id": "t", "x": 0, "y": 0, "yaw_rad": 0}', "GroundTruth.stamp_ns"),
+        (
+            b'{"stamp_ns": "soon", "tag_id": "t", "x": 0, "y": 0, "yaw_rad": 0}',
+            "GroundTruth.stamp_ns",
+        ),
         (b'{"stamp_ns": 1, "tag_id": "t", "x": 0, "y": 0}', "GroundTruth.yaw_rad"),
         (b'{"stamp_ns": 1, "tag_id": "t", "x": 0, "y": 0, "yaw_rad": 0, "z": 1}', "GroundTruth.z"),
         (b"not json", "GroundTruth"),

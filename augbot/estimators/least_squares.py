@@ -116,8 +116,7 @@ def solve_2d(rows: Sequence[Row], start: tuple[float, float], max_iterations: in
             dx = x - ax
             dy = y - ay
             d = math.sqrt(dx * dx + dy * dy + dz2)
-            if d < 1e-9:
-                d = 1e-9
+            d = max(d, 1e-9)
             jx = dx / d
             jy = dy / d
             e = r - d

@@ -111,9 +111,7 @@ class World:
         self._gt_every = sim.physics_hz // sim.ground_truth_hz
         self._uwb_every = sim.physics_hz // sim.uwb.rate_hz
         self._imu_every = sim.physics_hz // sim.imu.rate_hz
-        self.anchors = tuple(
-            Anchor(spec.id, Point(*spec.position)) for spec in config.anchors
-        )
+        self.anchors = tuple(Anchor(spec.id, Point(*spec.position)) for spec in config.anchors)
         self.driver = PathDriver(sim.path, sim.laps, sim.speed_m_s, sim.turn_rate_rad_s)
 
         self.space = pymunk.Space()

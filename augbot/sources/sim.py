@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 from typing import Any, Self
@@ -67,8 +68,10 @@ class SimSource:
         pending = self._pending
         world = self.world
         while not pending:
-            if self._closed or world.finished or (
-                self.end_ns is not None and world.time_ns >= self.end_ns
+            if (
+                self._closed
+                or world.finished
+                or (self.end_ns is not None and world.time_ns >= self.end_ns)
             ):
                 raise StopAsyncIteration
             out = world.step()
@@ -84,6 +87,6 @@ def expected_duration_s(config: Config, duration_s: float | None) -> float:
     """Simulated seconds a run will last: ``duration_s``, or the scripted laps' length."""
     sim = config.sim
     points = [sim.start, *sim.path]
-    lap_m = sum(math.dist(a, b) for a, b in zip(points, points[1:], strict=False))
+    lap_m = sum(math.dist(a, b) for a, b in itertools.pairwise(points))
     scripted = sim.laps * lap_m / sim.speed_m_s
     return scripted if duration_s is None else min(duration_s, scripted)

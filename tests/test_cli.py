@@ -1,0 +1,230 @@
+"""End to end through the command line: sim → record → replay → eval, stops and failures."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import pytest
+from mcap.reader import make_reader
+
+from augbot import runtime
+from augbot.cli import main
+from augbot.config import Config
+from augbot.messages import Estimate, Message
+from augbot.recording import RecordingReader
+from tests.conftest import REPO
+
+
+def estimates(path: Path) -> list[Estimate]:
+    return [
+        item.message
+        for item in RecordingReader(path).messages()
+        if item.topic.startswith("/estimate/")
+    ]
+
+
+@pytest.fixture(scope="module")
+def minute(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("sim") / "a.mcap"
+    code = main(
+        ["run", "--mode", "sim", "--duration", "60", "--speed", "max", "--seed", "1",
+         "--record", str(path), "--no-progress"]
+    )  # fmt: skip
+    assert code == 0
+    return path
+
+
+def test_help_lists_the_commands(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for command in ("run", "replay", "eval", "bench"):
+        assert f"    {command}" in out
+    assert main([]) == 2
+    assert main(["run", "--help"]) == 0
+    assert "--speed X|max" in capsys.readouterr().out
+
+
+def test_sim_run_records_every_topic(minute: Path) -> None:
+    counts = RecordingReader(minute).topic_counts()
+    assert counts["/uwb"] == 600
+    assert counts["/imu"] == 3000
+    assert counts["/ground_truth"] == 3001
+    assert counts["/sync_point"] >= 4
+    assert counts["/anchor_config"] == 1
+    assert counts["/estimate/least_squares"] == 600
+    with minute.open("rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None and summary.chunk_indexes
+
+
+def test_replay_at_max_speed_reproduces_every_estimate(minute: Path, tmp_path: Path) -> None:
+    out = tmp_path / "b.mcap"
+    assert (
+        main(["replay", str(minute), "--speed", "max", "--record", str(out), "--no-progress"]) == 0
+    )
+    live, again = estimates(minute), estimates(out)
+    assert len(live) == 600
+    assert again == live  # value for value, stamp for stamp
+    counts = RecordingReader(out).topic_counts()
+    assert counts["/uwb"] == 600 and counts["/ground_truth"] == 3001
+
+
+def test_replay_paced_reproduces_every_estimate(tmp_path: Path) -> None:
+    short = tmp_path / "short.mcap"
+    out = tmp_path / "paced.mcap"
+    assert main(["run", "--mode", "sim", "--duration", "2", "--speed", "max", "--seed", "4",
+                 "--record", str(short)]) == 0  # fmt: skip
+    assert main(["replay", str(short), "--speed", "5", "--record", str(out)]) == 0
+    assert estimates(out) == estimates(short)
+    assert len(estimates(short)) == 20
+
+
+def test_replay_with_another_config_recomputes(minute: Path, tmp_path: Path) -> None:
+    out = tmp_path / "off.mcap"
+    code = main(["replay", str(minute), "--set", "estimators.least_squares.enabled=false",
+                 "--record", str(out)])  # fmt: skip
+    assert code == 0
+    assert estimates(out) == []
+
+
+def test_eval_json_shape(minute: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["eval", str(minute), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert set(result) == {"reference", "crlb_rmse_m", "estimators"}
+    assert result["reference"] == "ground_truth"
+    assert result["crlb_rmse_m"] is None
+    stats = result["estimators"]["least_squares"]
+    assert set(stats) == {"n", "rmse_m", "mean_m", "p95_m", "max_m"}
+    assert stats["n"] == 600
+    assert 0.1 < stats["rmse_m"] < 1.0  # 0.5 m range noise
+    assert stats["mean_m"] <= stats["rmse_m"] <= stats["max_m"]
+    assert stats["p95_m"] <= stats["max_m"]
+    assert main(["eval", str(minute)]) == 0
+    assert "least_squares" in capsys.readouterr().out
+
+
+def test_eval_with_zero_noise_is_exact(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "clean.mcap"
+    assert main(["run", "--mode", "sim", "--duration", "60", "--speed", "max", "--seed", "1",
+                 "--set", "sim.uwb.noise_std=0", "--record", str(path)]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert main(["eval", str(path), "--json"]) == 0
+    stats = json.loads(capsys.readouterr().out)["estimators"]["least_squares"]
+    assert stats["n"] == 600
+    assert stats["rmse_m"] < 0.01
+
+
+def test_eval_and_replay_of_a_missing_or_foreign_file_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["eval", str(tmp_path / "none.mcap")]) == 2
+    assert "none.mcap" in capsys.readouterr().err
+    text = tmp_path / "x.mcap"
+    text.write_text("not mcap")
+    assert main(["replay", str(text)]) == 2
+    assert "not an MCAP file" in capsys.readouterr().err
+
+
+def test_robot_mode_says_what_is_missing(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "--mode", "robot", "--duration", "1"]) == 1
+    assert "robot mode needs the DWM1001" in capsys.readouterr().err
+
+
+class Exploding:
+    """An estimator that fails on its 50th input."""
+
+    name = "exploding"
+
+    def __init__(self) -> None:
+        self.seen = 0
+
+    def update(self, message: Message) -> list[Estimate]:
+        self.seen += 1
+        if self.seen == 50:
+            raise ZeroDivisionError("the 50th message")
+        return []
+
+
+def test_a_failing_task_is_named_and_the_recording_still_closes(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    record = tmp_path / "fail.mcap"
+    options = runtime.Options(mode="sim", record=record, speed=float("inf"), progress=False)
+    graph = runtime.build_graph(Config(), options)
+    estimator = Exploding()
+    sub = graph.subscribe(
+        "/uwb", "/imu", maxsize=16, policy=runtime.Overflow.BLOCK, name="estimator:exploding"
+    )
+    pub = graph.publisher(runtime.topics.estimate_topic("exploding"), name="estimator:exploding")
+    graph.nodes.append(
+        runtime.Node(
+            "estimator:exploding",
+            runtime.Role.ESTIMATOR,
+            lambda: runtime.run_estimator(estimator, sub, pub),
+        )
+    )
+    code = asyncio.run(runtime.Supervisor(graph).run())
+    assert code == 1
+    assert "task 'estimator:exploding' failed: ZeroDivisionError: the 50th message" in caplog.text
+    with record.open("rb") as stream:
+        assert make_reader(stream).get_summary() is not None
+    assert RecordingReader(record).topic_counts()["/imu"] > 0
+
+
+def test_sigterm_during_a_recorded_run_exits_0_with_an_indexed_file(tmp_path: Path) -> None:
+    record = tmp_path / "term.mcap"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "augbot",
+            "run",
+            "--mode",
+            "sim",
+            "--speed",
+            "20",
+            "--record",
+            str(record),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while not (record.exists() and record.stat().st_size > 0):
+            assert process.poll() is None, process.communicate()
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        time.sleep(0.5)  # let it record for a while
+        process.send_signal(signal.SIGTERM)
+        _, err = process.communicate(timeout=30)
+    finally:
+        process.kill()
+    assert process.returncode == 0, err
+    assert "stopping (SIGTERM)" in err
+    with record.open("rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None and summary.chunk_indexes
+    counts = Counter(item.topic for item in RecordingReader(record).messages())
+    assert counts["/uwb"] > 0
+    assert counts["/estimate/least_squares"] == counts["/uwb"]  # estimators drained
+    assert not RecordingReader(record).truncated
+
+
+def test_bench_reports_figures(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "--json"]) == 0
+    figures: dict[str, Any] = json.loads(capsys.readouterr().out)
+    assert figures["bus_msgs_per_s"] > 0
+    assert figures["bus_baseline_asyncio_queue_msgs_per_s"] > 0

@@ -1,0 +1,163 @@
+"""Recordings: write → read back → equal, for every message type; broken files read safely."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from augbot import bus, messages
+from augbot.errors import RecordingError
+from augbot.messages import Estimate, GroundTruth, Point
+from augbot.recording import RecordingReader, RecordingWriter
+from tests.test_messages import STRATEGIES
+
+TOPIC_OF = {
+    messages.UwbFrame: "/uwb",
+    messages.ImuSample: "/imu",
+    messages.SyncPoint: "/sync_point",
+    messages.AnchorConfig: "/anchor_config",
+    messages.Estimate: "/estimate/least_squares",
+    messages.GroundTruth: "/ground_truth",
+    messages.VelocityCommand: "/cmd_vel",
+    messages.Diagnostics: "/diagnostics",
+}
+
+
+@settings(
+    max_examples=25, suppress_health_check=[HealthCheck.function_scoped_fixture], deadline=None
+)
+@given(batch=st.lists(st.one_of(*STRATEGIES.values()), min_size=1, max_size=30))
+def test_round_trip_every_type_in_write_order(tmp_path: Path, batch: list[Any]) -> None:
+    path = tmp_path / "rt.mcap"
+    with RecordingWriter(path) as writer:
+        for message in batch:
+            writer.write(TOPIC_OF[type(message)], message)
+    reader = RecordingReader(path)
+    back = [(item.topic, item.message) for item in reader.messages()]
+    assert back == [(TOPIC_OF[type(m)], m) for m in batch]
+    assert not reader.truncated
+
+
+def test_file_is_indexed_with_json_schemas(tmp_path: Path) -> None:
+    path = tmp_path / "x.mcap"
+    with RecordingWriter(path) as writer:
+        for i in range(10):
+            writer.write("/ground_truth", GroundTruth(i * 1000, "t", float(i), 0.0, 0.0))
+        writer.write("/estimate/least_squares", Estimate(5000, "t", "least_squares", Point(1, 2)))
+    with path.open("rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        assert summary is not None
+        assert summary.statistics.message_count == 11
+        assert len(summary.chunk_indexes) >= 1
+        schemas = {s.name: s for s in summary.schemas.values()}
+        assert set(schemas) == {"augbot.GroundTruth", "augbot.Estimate"}
+        assert all(s.encoding == "jsonschema" for s in schemas.values())
+        assert json.loads(schemas["augbot.Estimate"].data)["title"] == "augbot.Estimate"
+        channels = {c.topic: c for c in summary.channels.values()}
+        assert channels["/ground_truth"].message_encoding == "json"
+        times = [m.log_time for _, _, m in reader.iter_messages(topics=["/ground_truth"])]
+        assert times == [i * 1000 for i in range(10)]
+    assert RecordingReader(path).span_s() == pytest.approx(9e-6)
+
+
+def test_truncated_file_yields_what_was_flushed(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "cut.mcap"
+    writer = RecordingWriter(path)
+    for i in range(100):
+        writer.write("/ground_truth", GroundTruth(i, "t", float(i), 0.0, 0.0))
+    writer.flush()
+    for i in range(100, 150):
+        writer.write("/ground_truth", GroundTruth(i, "t", float(i), 0.0, 0.0))
+    writer.flush()
+    size = path.stat().st_size
+    writer.close()
+    # as if power was lost mid-way through the next chunk
+    data = path.read_bytes()[: size + 7]
+    path.write_bytes(data)
+    reader = RecordingReader(path)
+    with caplog.at_level(logging.WARNING):
+        stamps = [item.message.stamp_ns for item in reader.messages()]
+    assert stamps == list(range(150))
+    assert reader.truncated
+    assert "truncated" in caplog.text
+    assert reader.span_s() is None
+
+
+def test_cut_inside_a_chunk_keeps_the_earlier_chunks(tmp_path: Path) -> None:
+    path = tmp_path / "cut2.mcap"
+    writer = RecordingWriter(path)
+    for i in range(40):
+        writer.write("/ground_truth", GroundTruth(i, "t", float(i), 0.0, 0.0))
+    writer.flush()
+    good = path.stat().st_size
+    for i in range(40, 80):
+        writer.write("/ground_truth", GroundTruth(i, "t", float(i), 0.0, 0.0))
+    writer.flush()
+    end = path.stat().st_size
+    writer.close()
+    assert end > good + 40
+    path.write_bytes(path.read_bytes()[: good + 40])  # inside the second chunk
+    reader = RecordingReader(path)
+    assert [item.message.stamp_ns for item in reader.messages()] == list(range(40))
+    assert reader.truncated
+
+
+def test_bad_payloads_are_skipped_counted_and_named(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "bad.mcap"
+    with path.open("wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        schema = writer.register_schema(
+            "augbot.GroundTruth", "jsonschema", messages.json_schema_bytes(GroundTruth)
+        )
+        channel = writer.register_channel("/ground_truth", "json", schema)
+        foreign = writer.register_schema("foxglove.PoseInFrame", "jsonschema", b"{}")
+        other = writer.register_channel("/pose", "json", foreign)
+        good = messages.encode(GroundTruth(1, "t", 1.0, 2.0, 0.0))
+        writer.add_message(channel, 1, good, 1)
+        writer.add_message(channel, 2, b'{"stamp_ns": 2, "x": "far"}', 2)
+        writer.add_message(other, 3, b"{}", 3)
+        writer.add_message(channel, 4, messages.encode(GroundTruth(4, "t", 4.0, 2.0, 0.0)), 4)
+        writer.finish()
+    reader = RecordingReader(path)
+    with caplog.at_level(logging.WARNING):
+        got = [item.message.stamp_ns for item in reader.messages()]
+    assert got == [1, 4]
+    assert reader.bad_messages == {"/ground_truth": 1}
+    assert "/ground_truth" in caplog.text
+
+
+def test_not_an_mcap_file_is_a_clear_error(tmp_path: Path) -> None:
+    path = tmp_path / "notes.txt"
+    path.write_text("hello")
+    with pytest.raises(RecordingError, match=r"notes\.txt: not an MCAP file"):
+        RecordingReader(path)
+    with pytest.raises(RecordingError, match="cannot open"):
+        RecordingReader(tmp_path / "missing.mcap")
+
+
+def test_unwritable_path_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(RecordingError, match="cannot create recording"):
+        RecordingWriter(tmp_path / "no" / "such" / "dir.mcap")
+
+
+def test_topics_filter(tmp_path: Path) -> None:
+    path = tmp_path / "f.mcap"
+    with RecordingWriter(path) as writer:
+        writer.write("/ground_truth", GroundTruth(1, "t", 1.0, 2.0, 0.0))
+        writer.write("/estimate/x", Estimate(2, "t", "x", Point(1, 2)))
+    only = [item.topic for item in RecordingReader(path).messages({bus.GROUND_TRUTH.name})]
+    assert only == ["/ground_truth"]
