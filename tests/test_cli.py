@@ -228,3 +228,19 @@ def test_bench_reports_figures(capsys: pytest.CaptureFixture[str]) -> None:
     figures: dict[str, Any] = json.loads(capsys.readouterr().out)
     assert figures["bus_msgs_per_s"] > 0
     assert figures["bus_baseline_asyncio_queue_msgs_per_s"] > 0
+
+
+def test_epochs_without_a_fix_are_counted_on_diagnostics(tmp_path: Path) -> None:
+    config = tmp_path / "two_anchors.toml"
+    config.write_text(
+        '[[anchors]]\nid = "A0"\nposition = [-1.0, 2.0, 2.0]\n'
+        '[[anchors]]\nid = "A1"\nposition = [2.0, -6.0, 2.0]\n'
+    )
+    record = tmp_path / "two.mcap"
+    assert main(["run", "--mode", "sim", "--config", str(config), "--duration", "30",
+                 "--speed", "max", "--record", str(record)]) == 0  # fmt: skip
+    items = list(RecordingReader(record).messages())
+    assert not [i for i in items if i.topic == "/estimate/least_squares"]
+    final = [i.message for i in items if i.topic == "/diagnostics"][-1]
+    assert final.component == "estimator:least_squares"
+    assert {c.name: c.value for c in final.counters} == {"too_few_ranges": 300}
