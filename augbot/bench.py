@@ -7,8 +7,13 @@ harness on the same machine at the same time, so a figure and its baseline share
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import logging
+import math
+import tempfile
 import time
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable, Coroutine, Iterator
+from pathlib import Path
 from typing import Any
 
 from augbot.bus import Bus, Overflow, Topic
@@ -86,9 +91,60 @@ def _best_of(runs: int, bench: Callable[[], Coroutine[Any, Any, float]]) -> floa
     return max(asyncio.run(bench()) for _ in range(runs))
 
 
+SIM_SECONDS = 120.0
+
+
+def _sim_x_realtime(seconds: float) -> float:
+    """Simulated seconds per wall second: the square, every estimator, recording to MCAP."""
+    from augbot import runtime  # noqa: PLC0415 - the simulator is heavy; import it when asked
+    from augbot.config import Config  # noqa: PLC0415
+
+    with tempfile.TemporaryDirectory() as folder, _quiet():
+        options = runtime.Options(
+            mode="sim",
+            record=Path(folder) / "bench.mcap",
+            duration_s=seconds,
+            speed=math.inf,
+            progress=False,
+        )
+        start = time.perf_counter()
+        code = asyncio.run(runtime.run(Config(), options))
+        elapsed = time.perf_counter() - start
+    if code != 0:
+        raise RuntimeError(f"sim benchmark run failed with exit code {code}")
+    return seconds / elapsed
+
+
+def _world_x_realtime(seconds: float) -> float:
+    """The baseline: the same world stepped alone, with no bus, estimators or recording."""
+    from augbot.config import Config  # noqa: PLC0415
+    from augbot.sim.world import World  # noqa: PLC0415
+
+    world = World(Config(), 0)
+    end = round(seconds * 1e9)
+    start = time.perf_counter()
+    world.start()
+    while world.time_ns < end and not world.finished:
+        world.step()
+    return seconds / (time.perf_counter() - start)
+
+
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    logger = logging.getLogger("augbot")
+    level = logger.level
+    logger.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 def run_benchmarks() -> dict[str, float]:
     """Every figure, in a stable key order."""
     return {
         "bus_msgs_per_s": _best_of(3, lambda: _bus_fanout(BUS_MESSAGES)),
         "bus_baseline_asyncio_queue_msgs_per_s": _best_of(3, lambda: _queue_fanout(BUS_MESSAGES)),
+        "sim_x_realtime": max(_sim_x_realtime(SIM_SECONDS) for _ in range(2)),
+        "sim_baseline_world_only_x_realtime": max(_world_x_realtime(SIM_SECONDS) for _ in range(2)),
     }

@@ -59,13 +59,20 @@ IMU: Final = Topic("/imu", ImuSample)
 SYNC_POINT: Final = Topic("/sync_point", SyncPoint)
 GROUND_TRUTH: Final = Topic("/ground_truth", GroundTruth)
 ANCHOR_CONFIG: Final = Topic("/anchor_config", AnchorConfig)
+#: Requests to change the anchors (from MQTT, say); a simulator answers on /anchor_config.
+ANCHOR_CONFIG_SET: Final = Topic("/anchor_config/set", AnchorConfig)
 CMD_VEL: Final = Topic("/cmd_vel", VelocityCommand)
 DIAGNOSTICS: Final = Topic("/diagnostics", Diagnostics)
 ESTIMATE_PREFIX: Final = "/estimate/"
 
 #: Topics a sensor source produces; replay feeds exactly these back.
 SENSOR_TOPICS: Final[tuple[Topic[Any], ...]] = (UWB, IMU, SYNC_POINT, GROUND_TRUTH, ANCHOR_CONFIG)
-FIXED_TOPICS: Final[tuple[Topic[Any], ...]] = (*SENSOR_TOPICS, CMD_VEL, DIAGNOSTICS)
+FIXED_TOPICS: Final[tuple[Topic[Any], ...]] = (
+    *SENSOR_TOPICS,
+    ANCHOR_CONFIG_SET,
+    CMD_VEL,
+    DIAGNOSTICS,
+)
 
 
 def estimate_topic(estimator: str) -> Topic[Estimate]:
@@ -167,6 +174,18 @@ class Subscription:
     def __aiter__(self) -> AsyncIterator[Delivery]:
         return self
 
+    def poll(self) -> Delivery | None:
+        """The next delivery if one is waiting, else None; never waits."""
+        return self._take() if self._queue else None
+
+    def _take(self) -> Delivery:
+        item = self._queue.popleft()
+        if self._space_waiters:
+            waiter = self._space_waiters.popleft()
+            if not waiter.done():
+                waiter.set_result(None)
+        return item
+
     async def __anext__(self) -> Delivery:
         queue = self._queue
         while not queue:
@@ -177,12 +196,7 @@ class Subscription:
                 await self._waiter
             finally:
                 self._waiter = None
-        item = queue.popleft()
-        if self._space_waiters:
-            waiter = self._space_waiters.popleft()
-            if not waiter.done():
-                waiter.set_result(None)
-        return item
+        return self._take()
 
     # -- called by the bus ------------------------------------------------------------------
 

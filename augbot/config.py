@@ -8,6 +8,7 @@ nothing starts on a bad configuration.
 
 from __future__ import annotations
 
+import itertools
 import math
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
@@ -59,27 +60,83 @@ class TagConfig(Section):
     height_m: Finite = 0.15
 
 
+class AnchorNoiseConfig(Section):
+    """One anchor's own range error model; unset fields take the ``sim.uwb`` values."""
+
+    noise_mean: Finite | None = None
+    noise_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    bias_m: Finite | None = None
+    dropout_probability: Annotated[float, Field(ge=0, le=1)] | None = None
+
+
+class NlosConfig(Section):
+    """Non-line-of-sight ranging: the anchor→tag segment crosses an obstacle that blocks UWB."""
+
+    enabled: bool = True
+    #: Distribution of the extra delay, as a positive range error (m).
+    distribution: Literal["exponential", "uniform", "constant"] = "exponential"
+    #: Exponential: mean; uniform: maximum (from 0); constant: the value.
+    delay_m: NonNegative = 0.3
+    #: Extra Gaussian spread on blocked ranges (m).
+    extra_std_m: NonNegative = 0.1
+    #: Firmware quality factor lost per blocked anchor.
+    quality_penalty: int = Field(default=15, ge=0, le=100)
+
+
 class SimUwbConfig(Section):
-    """Simulated UWB ranging."""
+    """Simulated DWM1001 ranging: Gaussian noise, biases, dropouts, range limit, NLoS."""
 
     rate_hz: int = Field(default=10, gt=0)
     noise_mean: Finite = 0.0
     noise_std: NonNegative = 0.5
+    bias_m: Finite = 0.0
+    dropout_probability: Annotated[float, Field(ge=0, le=1)] = 0.0
+    max_range_m: PositiveFloat = 60.0
+    #: Ranges are reported rounded to this step (the DWM1001 prints cm); 0 = no rounding.
+    resolution_m: NonNegative = 0.0
+    #: Per-anchor overrides, by anchor id.
+    anchors: dict[str, AnchorNoiseConfig] = Field(default_factory=dict)
+    nlos: NlosConfig = NlosConfig()
+    #: Produce the firmware's own position estimate (``les``/``lec`` ``POS``) in each frame.
+    firmware_estimate: bool = True
 
 
 class SimImuConfig(Section):
-    """Simulated micro:bit IMU."""
+    """Simulated micro:bit: compass heading (noise, constant offset, drift) and accelerometer."""
 
     rate_hz: int = Field(default=50, gt=0)
     heading_noise_std_deg: NonNegative = 4.0
+    #: A compass error nobody calibrated away (what ``augbot calibrate`` estimates).
+    heading_offset_deg: Finite = 0.0
+    heading_drift_deg_s: Finite = 0.0
     accel_noise_std: NonNegative = 0.0
 
 
-class SimConfig(Section):
-    """The simulated world: the original's 10 m square, driven at 0.7 m/s for 5 laps."""
+class RobotModelConfig(Section):
+    """The simulated two-wheeled robot, sized like an AlphaBot2."""
 
-    physics_hz: int = Field(default=100, gt=0)
-    ground_truth_hz: int = Field(default=50, gt=0)
+    radius_m: PositiveFloat = 0.06
+    mass_kg: PositiveFloat = 0.5
+    wheel_track_m: PositiveFloat = 0.09
+    #: Ground speed of a wheel at motor power 100. With 0.7 m/s the original's PID (max power 35,
+    #: steering by slowing one wheel) averages the 0.15 m/s the original robot was measured at.
+    max_wheel_speed_m_s: PositiveFloat = 0.7
+    #: Motor and traction lag: a wheel reaches 63 % of a new speed in this time.
+    motor_time_constant_s: PositiveFloat = 0.05
+    #: Distance of the IR reflectance array ahead of the wheel axle.
+    ir_array_forward_m: PositiveFloat = 0.05
+    ir_sensor_spacing_m: PositiveFloat = 0.015
+    #: Diameter of the floor patch one reflectance sensor sees.
+    ir_footprint_m: PositiveFloat = 0.02
+    ir_noise: NonNegative = 10.0
+    #: Where the two IR obstacle sensors sit: ahead of the axle, and to each side.
+    obstacle_sensor_forward_m: Finite = 0.05
+    obstacle_sensor_side_m: NonNegative = 0.04
+
+
+class SquareConfig(Section):
+    """The original's scripted driving: turn on the spot to face each corner, then drive to it."""
+
     speed_m_s: PositiveFloat = 0.7
     turn_rate_rad_s: PositiveFloat = 1.0
     start: XY = (0.0, 0.0)
@@ -88,9 +145,56 @@ class SimConfig(Section):
         default_factory=lambda: [(0.0, -10.0), (-10.0, -10.0), (-10.0, 0.0), (0.0, 0.0)],
         min_length=1,
     )
+
+
+class TrackConfig(Section):
+    """A closed loop of tape on the floor, as a polyline; the robot starts on its first point."""
+
+    points: list[XY] = Field(default_factory=list)
+    tape_width_m: PositiveFloat = 0.019
+    #: Where on the loop the robot starts, as a distance along it from the first point (m).
+    start_m: NonNegative = 0.0
+
+    @model_validator(mode="after")
+    def _distinct_points(self) -> Self:
+        for a, b in itertools.pairwise([*self.points, *self.points[:1]]):
+            if a == b:
+                raise ValueError(f"track.points: repeated point {a}")
+        return self
+
+
+class ObstacleConfig(Section):
+    """A wall, table or box in the room: a convex polygon (x, y in m)."""
+
+    name: str
+    points: list[XY] = Field(min_length=2)
+    #: Whether the UWB signal is blocked (metal tables, walls) or passes (cardboard).
+    blocks_uwb: bool = True
+    #: A wall given as two points is a segment of this thickness.
+    thickness_m: PositiveFloat = 0.05
+
+
+class SimConfig(Section):
+    """The simulated world: by default the original's 10 m square, 0.7 m/s, 5 laps."""
+
+    physics_hz: int = Field(default=100, gt=0)
+    ground_truth_hz: int = Field(default=50, gt=0)
+    controller: Literal["square", "line_follow"] = "square"
     laps: int = Field(default=5, ge=1)
+    #: ``proximity``: a control point is seen when the robot is within reach of it (the original
+    #: Gazebo world). ``ir``: a box beside the track is seen by an IR obstacle sensor.
+    control_point_sensor: Literal["proximity", "ir"] = "proximity"
     #: Distance at which the robot's IR sensor sees a control point box (10 cm on the AlphaBot2).
     control_point_reach_m: PositiveFloat = 0.1
+    #: After a detection, further detections are ignored this long (the original waited 5 s).
+    control_point_holdoff_s: NonNegative = 5.0
+    #: ``ir`` boxes: their centre's distance from the tape, and which side they stand on.
+    control_point_box_offset_m: PositiveFloat = 0.15
+    control_point_box_side: Literal["left", "right"] = "left"
+    robot: RobotModelConfig = RobotModelConfig()
+    square: SquareConfig = SquareConfig()
+    track: TrackConfig = TrackConfig()
+    obstacles: list[ObstacleConfig] = Field(default_factory=list)
     uwb: SimUwbConfig = SimUwbConfig()
     imu: SimImuConfig = SimImuConfig()
 
@@ -106,6 +210,8 @@ class SimConfig(Section):
                     f"sim.{key}={rate} must divide sim.physics_hz={self.physics_hz} "
                     "(sensors sample on physics steps)"
                 )
+        if self.controller == "line_follow" and len(self.track.points) < 3:
+            raise ValueError("sim.controller = 'line_follow' needs sim.track.points (>= 3 points)")
         return self
 
 
@@ -181,7 +287,7 @@ def _square_anchors() -> list[AnchorSpec]:
 class Config(Section):
     """The whole configuration of one augbot process."""
 
-    robot_id: str = Field("augbot", pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    robot_id: str = Field(default="augbot", pattern=r"^[A-Za-z0-9_-]{1,64}$")
     tag: TagConfig = TagConfig()
     anchors: list[AnchorSpec] = Field(default_factory=_square_anchors)
     control_points: list[ControlPointSpec] = Field(default_factory=_square_control_points)
@@ -200,6 +306,18 @@ class Config(Section):
         ):
             if len(set(names)) != len(names):
                 raise ValueError(f"{key}: ids must be unique, got {names}")
+        known = {a.id for a in self.anchors}
+        unknown = sorted(set(self.sim.uwb.anchors) - known)
+        if unknown:
+            raise ValueError(f"sim.uwb.anchors: no anchor with id {', '.join(unknown)}")
+        if self.sim.controller == "line_follow":
+            step_ms = 1000 / self.sim.physics_hz
+            ratio = self.drive.loop_ms / step_ms
+            if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+                raise ValueError(
+                    f"drive.loop_ms={self.drive.loop_ms} must be a multiple of the physics step "
+                    f"({step_ms:g} ms) for the simulated line follower"
+                )
         return self
 
 

@@ -19,6 +19,7 @@ import asyncio
 import logging
 import math
 import signal
+import time
 from collections.abc import Callable, Coroutine
 from contextlib import suppress
 from dataclasses import dataclass, field
@@ -156,7 +157,7 @@ def _diagnostics(component: str, stamp_ns: int, counts: dict[str, int]) -> Diagn
     return Diagnostics(stamp_ns, component, "info", "inputs without an estimate", counters)
 
 
-def _source(config: Config, options: Options) -> Source:
+def _source(config: Config, options: Options, graph: Graph) -> Source:
     pacer = Pacer(options.speed)
     if options.mode == "sim":
         from augbot.sources.sim import SimSource, expected_duration_s  # noqa: PLC0415 - lazy
@@ -164,12 +165,20 @@ def _source(config: Config, options: Options) -> Source:
         progress = None
         if options.progress and math.isinf(options.speed):
             progress = Progress("sim", expected_duration_s(config, options.duration_s))
+        # anchor change requests are few and must not hold anyone up: drop_oldest
+        requests = graph.subscribe(
+            topics.ANCHOR_CONFIG_SET.name,
+            maxsize=64,
+            policy=Overflow.DROP_OLDEST,
+            name="source:sim requests",
+        )
         return SimSource(
             config,
             seed=options.seed,
             pacer=pacer,
             duration_s=options.duration_s,
             progress=progress,
+            requests=requests,
         )
     if options.mode == "replay":
         from augbot.sources.replay import ReplaySource  # noqa: PLC0415 - lazy
@@ -194,7 +203,7 @@ def build_graph(config: Config, options: Options) -> Graph:
     policy = Overflow.DROP_OLDEST if options.mode == "robot" else Overflow.BLOCK
     size = config.bus.queue_size
 
-    source = _source(config, options)
+    source = _source(config, options, graph)
     source_publisher = graph.publisher(*source.topics, name=f"source:{options.mode}")
     graph.nodes.append(
         Node(f"source:{options.mode}", Role.SOURCE, lambda: run_source(source, source_publisher))
@@ -220,7 +229,8 @@ def build_graph(config: Config, options: Options) -> Graph:
         from augbot.sinks.mcap_logger import McapLogger  # noqa: PLC0415 - lazy
 
         subscription = graph.subscribe("*", maxsize=size, policy=policy, name="sink:mcap")
-        logger = McapLogger(options.record, subscription)
+        live = options.mode == "robot"
+        logger = McapLogger(options.record, subscription, clock=time.monotonic if live else None)
         graph.nodes.append(Node("sink:mcap", Role.SINK, _bind(_run_logger, logger)))
     return graph
 

@@ -21,9 +21,10 @@ def test_sim_toml_has_the_originals_numbers() -> None:
     assert [a.position for a in config.anchors] == [
         (-1, 2, 2), (2, -6, 2), (-2, -12, 2), (-12, -12, 2), (-12, -2, 2),
     ]  # fmt: skip
-    assert config.sim.start == (0, 0)
-    assert config.sim.path == [(0, -10), (-10, -10), (-10, 0), (0, 0)]
-    assert (config.sim.speed_m_s, config.sim.laps) == (0.7, 5)
+    assert config.sim.controller == "square"
+    assert config.sim.square.start == (0, 0)
+    assert config.sim.square.path == [(0, -10), (-10, -10), (-10, 0), (0, 0)]
+    assert (config.sim.square.speed_m_s, config.sim.laps) == (0.7, 5)
     assert (config.sim.uwb.rate_hz, config.sim.imu.rate_hz, config.sim.ground_truth_hz) == (
         10,
         50,
@@ -54,10 +55,10 @@ def test_robot_toml_has_the_originals_set_up() -> None:
 
 
 def test_overrides_are_typed_like_toml() -> None:
-    config = load_config(None, ["sim.uwb.noise_std=0", "tag.id=robot7", "sim.start=[1, 2]"])
+    config = load_config(None, ["sim.uwb.noise_std=0", "tag.id=robot7", "sim.square.start=[1, 2]"])
     assert config.sim.uwb.noise_std == 0.0
     assert config.tag.id == "robot7"
-    assert config.sim.start == (1.0, 2.0)
+    assert config.sim.square.start == (1.0, 2.0)
     assert parse_override('a.b = "x=y"') == (["a", "b"], "x=y")
 
 
@@ -98,6 +99,35 @@ def test_bad_file_names_the_file_and_key(tmp_path: Path) -> None:
         load_config(path)
     with pytest.raises(ConfigError, match="no such config file"):
         load_config(tmp_path / "missing.toml")
+
+
+def test_sim_room_toml_is_the_originals_room() -> None:
+    config = load_config(CONFIGS / "sim_room.toml")
+    assert config.sim.controller == "line_follow"
+    assert {c.name: c.position for c in config.control_points} == {
+        "A": (0, -1.5), "B": (0, -3.5), "C": (-4, -3.25), "D": (-4, -1.75),
+    }  # fmt: skip
+    assert len(config.anchors) == 5
+    assert all(a.position[2] == 2.0 for a in config.anchors)
+    assert sum("table" in o.name for o in config.sim.obstacles) == 2
+    assert (config.drive.kp, config.drive.ki, config.drive.max_power) == (0.6, 0.00005, 35.0)
+
+
+def test_cross_checks(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"sim\.uwb\.anchors: no anchor with id ZZ"):
+        load_config(None, ["sim.uwb.anchors.ZZ.bias_m=0.1"])
+    with pytest.raises(ConfigError, match=r"needs sim\.track\.points"):
+        load_config(None, ["sim.controller='line_follow'"])
+    with pytest.raises(ConfigError, match=r"drive\.loop_ms=15\.0 must be a multiple"):
+        load_config(
+            CONFIGS / "sim_room.toml",
+            [
+                "drive.loop_ms=15",
+                "sim.physics_hz=50",
+                "sim.ground_truth_hz=50",
+                "sim.imu.rate_hz=50",
+            ],
+        )
 
 
 def test_duplicate_anchor_ids_are_rejected(tmp_path: Path) -> None:

@@ -159,8 +159,9 @@ class LeastSquares:
         self.tag_height = config.tag.height_m
         self.range_var = settings.range_std_m**2
         self.max_iterations = settings.max_iterations
-        #: Mean squared residual above which a warm-started fix is checked against a cold start.
-        self.suspect_cost = 0.25 * self.range_var
+        #: Mean squared residual above which a warm-started fix is checked against a cold start:
+        #: residuals twice the range noise are unlikely at the right minimum.
+        self.suspect_cost = 4.0 * self.range_var
         self._last: dict[str, tuple[float, float]] = {}
         #: Epochs that gave no estimate, by reason.
         self.rejected: Counter[str] = Counter()

@@ -1,4 +1,4 @@
-"""The simulated world: a pymunk robot body driven around a path, and the sensors that watch it.
+"""The simulated world: a pymunk robot in a room of anchors, obstacles and control points.
 
 The world advances in fixed physics steps of integer nanoseconds, so simulated time never drifts
 and a seed plus a config reproduce every message exactly. :meth:`World.step` returns the messages
@@ -8,6 +8,7 @@ due at that step, in a fixed order (ground truth, IMU, UWB, control points).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -15,118 +16,95 @@ import pymunk
 
 from augbot import bus
 from augbot.bus import Topic
-from augbot.config import Config
-from augbot.messages import (
-    Anchor,
-    AnchorConfig,
-    AnchorRange,
-    GroundTruth,
-    ImuSample,
-    Point,
-    Quaternion,
-    SyncPoint,
-    UwbFrame,
-    Vector3,
+from augbot.config import Config, ObstacleConfig
+from augbot.control import LineFollowPid
+from augbot.messages import Anchor, AnchorConfig, GroundTruth, Point, SyncPoint
+from augbot.sim.drivers import LineFollowDriver, SquareDriver, wrap_angle
+from augbot.sim.robot import DiffDriveRobot
+from augbot.sim.sensors import (
+    CARDBOARD,
+    UWB_BLOCKER,
+    ControlPointSensor,
+    ImuModel,
+    ReflectanceArray,
+    UwbModel,
 )
-
-STANDARD_GRAVITY = 9.80665
-ROBOT_RADIUS_M = 0.11  # the AlphaBot2 chassis is about 22 cm across
-ROBOT_MASS_KG = 0.9
+from augbot.sim.track import Track
 
 Output = tuple[Topic[Any], Any]
 
-
-def wrap_angle(angle: float) -> float:
-    """``angle`` wrapped to (-pi, pi]."""
-    wrapped = math.remainder(angle, math.tau)
-    return math.pi if wrapped == -math.pi else wrapped
+__all__ = ["Output", "World", "wrap_angle"]
 
 
-def yaw_quaternion(yaw: float) -> Quaternion:
-    """The unit quaternion of a rotation by ``yaw`` about +z."""
-    return Quaternion(0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
-
-
-class PathDriver:
-    """The original's scripted driving: turn on the spot to face the next corner, drive to it.
-
-    Commands are chosen so that the body lands on each corner and heading exactly, which keeps the
-    scripted path identical lap after lap.
-    """
-
-    def __init__(self, path: list[tuple[float, float]], laps: int, speed: float, turn_rate: float):
-        self.path = path
-        self.laps = laps
-        self.speed = speed
-        self.turn_rate = turn_rate
-        self.lap = 0
-        self.target = 0
-        self.turning = True
-
-    @property
-    def finished(self) -> bool:
-        """True once every lap has been driven."""
-        return self.lap >= self.laps
-
-    def command(self, x: float, y: float, yaw: float, dt: float) -> tuple[float, float]:
-        """Linear and angular velocity for the next step of length ``dt``."""
-        if self.finished:
-            return 0.0, 0.0
-        tx, ty = self.path[self.target]
-        dx, dy = tx - x, ty - y
-        distance = math.hypot(dx, dy)
-        if distance < 1e-6:
-            self._next_corner()
-            return 0.0, 0.0
-        error = wrap_angle(math.atan2(dy, dx) - yaw)
-        if self.turning:
-            if abs(error) < 1e-9:
-                self.turning = False
-            else:
-                return 0.0, max(-self.turn_rate, min(self.turn_rate, error / dt))
-        linear = min(self.speed, distance / dt)
-        angular = max(-self.turn_rate, min(self.turn_rate, 5.0 * error))
-        return linear, angular
-
-    def _next_corner(self) -> None:
-        self.turning = True
-        self.target += 1
-        if self.target == len(self.path):
-            self.target = 0
-            self.lap += 1
+def add_obstacle(space: pymunk.Space, obstacle: ObstacleConfig) -> pymunk.Shape:
+    """A static shape for a wall (two points: a thick segment) or a convex polygon."""
+    category = UWB_BLOCKER if obstacle.blocks_uwb else CARDBOARD
+    if len(obstacle.points) == 2:
+        shape: pymunk.Shape = pymunk.Segment(
+            space.static_body, obstacle.points[0], obstacle.points[1], obstacle.thickness_m / 2
+        )
+    else:
+        shape = pymunk.Poly(space.static_body, obstacle.points)
+    shape.filter = pymunk.ShapeFilter(categories=category)
+    space.add(shape)
+    return shape
 
 
 class World:
-    """One robot with a UWB tag and an IMU in a room of anchors and control points."""
+    """One robot with a UWB tag and an IMU, driven by the configured controller."""
 
     def __init__(self, config: Config, seed: int) -> None:
         sim = config.sim
         self.config = config
         self.tag_id = config.tag.id
-        self.tag_height = config.tag.height_m
-        self.rng = np.random.default_rng(seed)
+        # one stream per sensor, so that adding draws to one never shifts another's
+        streams = np.random.SeedSequence(seed).spawn(3)
         self.step_ns = 1_000_000_000 // sim.physics_hz
         self.dt = self.step_ns / 1e9
         self.steps = 0
         self._gt_every = sim.physics_hz // sim.ground_truth_hz
         self._uwb_every = sim.physics_hz // sim.uwb.rate_hz
         self._imu_every = sim.physics_hz // sim.imu.rate_hz
-        self.anchors = tuple(Anchor(spec.id, Point(*spec.position)) for spec in config.anchors)
-        self.driver = PathDriver(sim.path, sim.laps, sim.speed_m_s, sim.turn_rate_rad_s)
 
         self.space = pymunk.Space()
-        moment = pymunk.moment_for_circle(ROBOT_MASS_KG, 0, ROBOT_RADIUS_M)
-        self.body = pymunk.Body(ROBOT_MASS_KG, moment)
-        self.body.position = sim.start
-        first = sim.path[0]
-        self.body.angle = math.atan2(first[1] - sim.start[1], first[0] - sim.start[0])
-        self.space.add(self.body, pymunk.Circle(self.body, ROBOT_RADIUS_M))
-        self._last_velocity = (0.0, 0.0)
+        self.obstacles = [add_obstacle(self.space, o) for o in sim.obstacles]
+        self.track = Track(sim.track.points) if sim.track.points else None
 
-        self._control_points = [(cp.name, cp.position) for cp in config.control_points]
-        self._reach = sim.control_point_reach_m
-        self._inside: set[int] = set()
-        self._last_sync_ns: int | None = None
+        self.square: SquareDriver | None = None
+        self.follower: LineFollowDriver | None = None
+        if sim.controller == "line_follow":
+            if self.track is None:
+                raise ValueError("line_follow needs sim.track.points")
+            x, y, yaw = self.track.point_at(sim.track.start_m)
+            drive = config.drive
+            pid = LineFollowPid(drive.kp, drive.ki, drive.kd, drive.max_power)
+            array = ReflectanceArray(
+                sim.robot, self.track, sim.track.tape_width_m, np.random.default_rng(streams[2])
+            )
+            loop_steps = round(drive.loop_ms / 1000 / self.dt)
+            self.follower = LineFollowDriver(pid, array, loop_steps)
+        else:
+            x, y = sim.square.start
+            first = sim.square.path[0]
+            yaw = math.atan2(first[1] - y, first[0] - x)
+            self.square = SquareDriver(sim.square, sim.laps)
+        self.robot = DiffDriveRobot(self.space, sim.robot, (x, y), yaw)
+
+        anchors = [Anchor(a.id, Point(*a.position)) for a in config.anchors]
+        self.uwb = UwbModel(
+            sim.uwb, anchors, self.space, np.random.default_rng(streams[0]), config.tag.height_m
+        )
+        self.imu = ImuModel(
+            sim.imu, np.random.default_rng(streams[1]), config.imu.heading_offset_deg
+        )
+        self.control_points = ControlPointSensor(config, self.space, self.track)
+
+        self._progress_m = 0.0
+        self._track_hint: int | None = None
+        self._track_s: float | None = None
+        self._laps = sim.laps
+
+    # -- state ----------------------------------------------------------------------------
 
     @property
     def time_ns(self) -> int:
@@ -134,104 +112,99 @@ class World:
         return self.steps * self.step_ns
 
     @property
+    def anchors(self) -> tuple[Anchor, ...]:
+        """The anchors as they are now."""
+        return self.uwb.anchors
+
+    @property
+    def laps_done(self) -> float:
+        """Laps completed so far (fractional along a track)."""
+        if self.square is not None:
+            return float(self.square.lap)
+        if self.track is None:
+            return 0.0
+        return self._progress_m / self.track.length
+
+    @property
     def finished(self) -> bool:
-        """True once the driver has completed its laps."""
-        return self.driver.finished
+        """True once the configured laps are done."""
+        return self.laps_done >= self._laps
+
+    def lateral_deviation(self) -> float:
+        """Distance of the robot's centre from the tape (0 without a track)."""
+        if self.track is None:
+            return 0.0
+        x, y, _ = self.robot.pose
+        return self.track.distance(x, y)
+
+    # -- inputs ---------------------------------------------------------------------------
+
+    def set_anchors(self, anchors: Sequence[Anchor]) -> AnchorConfig:
+        """Move, add or remove anchors from now on; the new layout, stamped now."""
+        self.uwb.set_anchors(anchors)
+        return AnchorConfig(self.time_ns, self.uwb.anchors)
+
+    # -- stepping -------------------------------------------------------------------------
 
     def start(self) -> list[Output]:
         """Messages describing the world at time zero (the anchor layout, the first pose)."""
         return [
-            (bus.ANCHOR_CONFIG, AnchorConfig(0, self.anchors)),
+            (bus.ANCHOR_CONFIG, AnchorConfig(0, self.uwb.anchors)),
             (bus.GROUND_TRUTH, self._ground_truth()),
         ]
 
     def step(self) -> list[Output]:
         """Advance one physics step and return the messages due at the new time."""
-        body = self.body
-        x, y = body.position
-        yaw = body.angle
-        linear, angular = self.driver.command(x, y, yaw, self.dt)
-        body.velocity = (linear * math.cos(yaw), linear * math.sin(yaw))
-        body.angular_velocity = angular
+        robot = self.robot
+        x, y, yaw = robot.pose
+        if self.square is not None:
+            linear, angular = self.square.command(x, y, yaw, robot.body.angular_velocity)
+            robot.set_velocity(linear, angular)
+        elif self.follower is not None:
+            robot.set_power(self.follower.command(self.steps, x, y, yaw))
+        robot.apply_wheel_forces()
         self.space.step(self.dt)
         self.steps += 1
+        x, y, yaw = robot.pose
+        self._track_progress(x, y)
 
         out: list[Output] = []
         n = self.steps
+        now = self.time_ns
         if n % self._gt_every == 0:
             out.append((bus.GROUND_TRUTH, self._ground_truth()))
         if n % self._imu_every == 0:
-            out.append((bus.IMU, self._imu()))
+            period = self.dt * self._imu_every
+            velocity = tuple(robot.body.velocity)
+            out.append(
+                (
+                    bus.IMU,
+                    self.imu.sample(now, self.tag_id, yaw, (velocity[0], velocity[1]), period),
+                )
+            )
         if n % self._uwb_every == 0:
-            out.append((bus.UWB, self._uwb()))
-        sync = self._control_point()
-        if sync is not None:
-            out.append((bus.SYNC_POINT, sync))
+            out.append((bus.UWB, self.uwb.frame(now, self.tag_id, x, y)))
+        seen = self.control_points.check(now, x, y, yaw)
+        if seen is not None:
+            index, name, since = seen
+            out.append((bus.SYNC_POINT, SyncPoint(now, self.tag_id, index, name, since)))
         return out
 
+    def _track_progress(self, x: float, y: float) -> None:
+        if self.track is None or self.square is not None:
+            return
+        segment, _, s = self.track.nearest(x, y, self._track_hint)
+        self._track_hint = segment
+        if self._track_s is not None:
+            delta = s - self._track_s
+            half = self.track.length / 2
+            if delta > half:
+                delta -= self.track.length
+            elif delta < -half:
+                delta += self.track.length
+            self._progress_m += delta
+        self._track_s = s
+
     def _ground_truth(self) -> GroundTruth:
-        x, y = self.body.position
-        return GroundTruth(self.time_ns, self.tag_id, x, y, wrap_angle(self.body.angle))
-
-    def _imu(self) -> ImuSample:
-        imu = self.config.sim.imu
-        body = self.body
-        yaw = body.angle
-        vx, vy = body.velocity
-        dt = self.dt * self._imu_every
-        ax = (vx - self._last_velocity[0]) / dt
-        ay = (vy - self._last_velocity[1]) / dt
-        self._last_velocity = (vx, vy)
-        cos_y, sin_y = math.cos(yaw), math.sin(yaw)
-        forward = cos_y * ax + sin_y * ay
-        left = -sin_y * ax + cos_y * ay
-        noise = self.rng.normal(0.0, 1.0, 4).tolist()
-        heading = yaw + math.radians(imu.heading_noise_std_deg) * noise[0]
-        accel = Vector3(
-            forward + imu.accel_noise_std * noise[1],
-            left + imu.accel_noise_std * noise[2],
-            STANDARD_GRAVITY + imu.accel_noise_std * noise[3],
-        )
-        return ImuSample(
-            self.time_ns,
-            self.tag_id,
-            yaw_quaternion(wrap_angle(heading)),
-            Vector3(0.0, 0.0, 0.0),  # the micro:bit has no gyroscope
-            accel,
-        )
-
-    def _uwb(self) -> UwbFrame:
-        uwb = self.config.sim.uwb
-        x, y = self.body.position
-        z = self.tag_height
-        noise = self.rng.normal(uwb.noise_mean, uwb.noise_std, len(self.anchors)).tolist()
-        ranges = tuple(
-            AnchorRange(
-                anchor.anchor_id,
-                anchor.position,
-                math.sqrt(
-                    (anchor.position.x - x) ** 2
-                    + (anchor.position.y - y) ** 2
-                    + (anchor.position.z - z) ** 2
-                )
-                + error,
-            )
-            for anchor, error in zip(self.anchors, noise, strict=True)
-        )
-        return UwbFrame(self.time_ns, self.tag_id, ranges)
-
-    def _control_point(self) -> SyncPoint | None:
-        x, y = self.body.position
-        for index, (name, (cx, cy)) in enumerate(self._control_points):
-            distance = math.hypot(cx - x, cy - y)
-            if index in self._inside:
-                if distance > 2 * self._reach:
-                    self._inside.discard(index)
-                continue
-            if distance <= self._reach:
-                self._inside.add(index)
-                now = self.time_ns
-                since = None if self._last_sync_ns is None else (now - self._last_sync_ns) / 1e9
-                self._last_sync_ns = now
-                return SyncPoint(now, self.tag_id, index, name, since)
-        return None
+        x, y, yaw = self.robot.pose
+        return GroundTruth(self.time_ns, self.tag_id, x, y, wrap_angle(yaw))

@@ -18,14 +18,19 @@ FLUSH_INTERVAL_S = 1.0
 
 
 class McapLogger:
-    """Writes each delivery of ``subscription`` to ``path``; flushes at least once a second."""
+    """Writes each delivery of ``subscription`` to ``path``, flushing every second.
+
+    ``clock`` measures that second. Live, it is the wall clock; in simulation and replay it is
+    ``None`` and the second is one of message time, so that chunk boundaries — and with them the
+    file's bytes — depend only on the data: the same seed gives the same file.
+    """
 
     def __init__(
         self,
         path: Path | str,
         subscription: Subscription,
         *,
-        clock: Callable[[], float] = time.monotonic,
+        clock: Callable[[], float] | None = time.monotonic,
     ) -> None:
         self.path = Path(path)
         self.subscription = subscription
@@ -54,10 +59,13 @@ class McapLogger:
         if writer is None:
             raise RuntimeError("McapLogger.run() outside 'async with'")
         clock = self._clock
-        last_flush = clock()
+        interval = FLUSH_INTERVAL_S if clock is not None else FLUSH_INTERVAL_S * 1e9
+        last_flush: float | None = None
         async for topic, message in self.subscription:
             writer.write(topic, message)
-            now = clock()
-            if now - last_flush >= FLUSH_INTERVAL_S:
+            now = clock() if clock is not None else message.stamp_ns
+            if last_flush is None:
+                last_flush = now
+            elif now - last_flush >= interval:
                 writer.flush()
                 last_flush = now

@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import itertools
+import logging
 import math
 from collections import deque
 from typing import Any, Self
 
 from augbot import bus
-from augbot.bus import Topic
+from augbot.bus import Subscription, Topic
 from augbot.config import Config
 from augbot.pacing import Pacer
 from augbot.progress import Progress
 from augbot.sim.world import Output, World
+
+log = logging.getLogger(__name__)
 
 
 class SimSource:
@@ -29,6 +32,8 @@ class SimSource:
         bus.UWB,
         bus.SYNC_POINT,
     )
+    #: Requests the simulator takes: anchor layout changes.
+    inputs: tuple[Topic[Any], ...] = (bus.ANCHOR_CONFIG_SET,)
 
     def __init__(
         self,
@@ -38,8 +43,10 @@ class SimSource:
         pacer: Pacer,
         duration_s: float | None = None,
         progress: Progress | None = None,
+        requests: Subscription | None = None,
     ) -> None:
         self.world = World(config, seed)
+        self.requests = requests
         self.pacer = pacer
         self.end_ns = None if duration_s is None else round(duration_s * 1e9)
         self.progress = progress
@@ -58,6 +65,8 @@ class SimSource:
             return
         self._closed = True
         self._pending.clear()
+        if self.requests is not None:
+            self.requests.close()
         if self.progress is not None:
             self.progress.close()
 
@@ -74,6 +83,8 @@ class SimSource:
                 or (self.end_ns is not None and world.time_ns >= self.end_ns)
             ):
                 raise StopAsyncIteration
+            if self.requests is not None:
+                self._apply_requests(self.requests)
             out = world.step()
             if out:
                 await self.pacer.wait_until(world.time_ns)
@@ -82,11 +93,28 @@ class SimSource:
                     self.progress.update(world.time_ns / 1e9)
         return pending.popleft()
 
+    def _apply_requests(self, requests: Subscription) -> None:
+        """Apply anchor changes that arrived since the last step, announcing each layout."""
+        while (delivery := requests.poll()) is not None:
+            _, request = delivery
+            layout = self.world.set_anchors(request.anchors)
+            log.info(
+                "anchors changed at %.2f s: %s",
+                layout.stamp_ns / 1e9,
+                ", ".join(a.anchor_id for a in layout.anchors) or "none",
+            )
+            self._pending.append((bus.ANCHOR_CONFIG, layout))
+
 
 def expected_duration_s(config: Config, duration_s: float | None) -> float:
-    """Simulated seconds a run will last: ``duration_s``, or the scripted laps' length."""
+    """Simulated seconds a run will last, roughly: ``duration_s``, or the laps' length."""
     sim = config.sim
-    points = [sim.start, *sim.path]
+    if sim.controller == "line_follow":
+        points = [*sim.track.points, sim.track.points[0]]
+        speed = sim.robot.max_wheel_speed_m_s * config.drive.max_power / 100
+    else:
+        points = [sim.square.path[-1], *sim.square.path]
+        speed = sim.square.speed_m_s
     lap_m = sum(math.dist(a, b) for a, b in itertools.pairwise(points))
-    scripted = sim.laps * lap_m / sim.speed_m_s
+    scripted = sim.laps * lap_m / speed
     return scripted if duration_s is None else min(duration_s, scripted)

@@ -1,0 +1,70 @@
+"""A taped track: a closed polyline, with distances and progress along it."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+XY = tuple[float, float]
+
+
+class Track:
+    """A closed loop through ``points`` (the last point joins the first)."""
+
+    def __init__(self, points: Sequence[XY]) -> None:
+        if len(points) < 2:
+            raise ValueError("a track needs at least 2 points")
+        self.points = [(float(x), float(y)) for x, y in points]
+        self._segments: list[tuple[float, float, float, float, float, float]] = []
+        start = 0.0
+        for (ax, ay), (bx, by) in zip(self.points, self.points[1:] + self.points[:1], strict=True):
+            length = math.hypot(bx - ax, by - ay)
+            self._segments.append((ax, ay, bx - ax, by - ay, length, start))
+            start += length
+        self.length = start
+
+    def __len__(self) -> int:
+        return len(self._segments)
+
+    def _on_segment(self, index: int, x: float, y: float) -> tuple[float, float]:
+        """Squared distance to segment ``index`` and the arc length of the nearest point."""
+        ax, ay, dx, dy, length, start = self._segments[index]
+        t = ((x - ax) * dx + (y - ay) * dy) / (length * length)
+        t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
+        px = ax + t * dx - x
+        py = ay + t * dy - y
+        return px * px + py * py, start + t * length
+
+    def nearest(self, x: float, y: float, hint: int | None = None) -> tuple[int, float, float]:
+        """(segment, distance, arc length) of the track point nearest to (x, y).
+
+        With ``hint`` (the segment found last time), only its neighbours are searched, unless
+        the point is far from all of them.
+        """
+        n = len(self._segments)
+        candidates: Sequence[int] = range(n)
+        if hint is not None and n > 8:
+            candidates = [(hint + k) % n for k in range(-2, 4)]
+        best = (0, math.inf, 0.0)
+        for index in candidates:
+            d2, s = self._on_segment(index, x, y)
+            if d2 < best[1]:
+                best = (index, d2, s)
+        index, d2, s = best
+        if hint is not None and n > 8 and d2 > 0.04:
+            return self.nearest(x, y, None)
+        return index, math.sqrt(d2), s
+
+    def distance(self, x: float, y: float) -> float:
+        """Distance from (x, y) to the tape's centre line."""
+        return self.nearest(x, y)[1]
+
+    def point_at(self, s: float) -> tuple[float, float, float]:
+        """(x, y, heading) of the track at arc length ``s`` (taken modulo the length)."""
+        s %= self.length
+        for ax, ay, dx, dy, length, start in self._segments:
+            if s <= start + length:
+                t = (s - start) / length
+                return ax + t * dx, ay + t * dy, math.atan2(dy, dx)
+        ax, ay, dx, dy, _, _ = self._segments[-1]
+        return ax + dx, ay + dy, math.atan2(dy, dx)
