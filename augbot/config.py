@@ -219,15 +219,97 @@ class LeastSquaresConfig(Section):
     """Per-epoch multilateration."""
 
     enabled: bool = True
-    #: Range standard deviation assumed for the published covariance.
-    range_std_m: PositiveFloat = 0.5
+    #: 2: solve x, y with the tag height known (``tag.height_m``); 3: solve x, y, z.
+    dimensions: Literal[2, 3] = 2
+    #: ``huber``: ranges more than ``huber_k`` range-sigmas off count linearly, not squared.
+    robust: Literal["none", "huber"] = "none"
+    huber_k: PositiveFloat = 1.5
     max_iterations: int = Field(default=20, ge=1)
 
 
-class EstimatorsConfig(Section):
-    """Which estimators run, and their settings."""
+class MovingAverageConfig(Section):
+    """``least_squares_ma``: the mean of the last ``window`` least-squares fixes."""
 
+    enabled: bool = True
+    window: int = Field(default=10, ge=1)
+
+
+class DecawaveConfig(Section):
+    """``decawave``: the DWM1001 firmware's own position, passed through."""
+
+    enabled: bool = True
+    #: Firmware fixes with a lower quality factor are not passed on.
+    min_quality: int = Field(default=0, ge=0, le=100)
+
+
+class DeadReckoningConfig(Section):
+    """``dead_reckoning``: constant speed along the IMU heading, from a known start."""
+
+    enabled: bool = True
+    #: The robot's assumed constant speed: 0.7 m/s in the simulated square, 0.15 on the robot.
+    speed_m_s: NonNegative = 0.7
+    start: XY = (0.0, 0.0)
+    #: Estimates are published at this rate (integration runs at every IMU sample).
+    publish_hz: PositiveFloat = 10.0
+
+
+class DeadReckoningSpConfig(DeadReckoningConfig):
+    """``dead_reckoning_sp``: as ``dead_reckoning``, reset on passing a control point."""
+
+    #: The control point (by name, from ``control_points``) that resets the position; by
+    #: default the first one listed.
+    reset_point: str | None = None
+    #: Where it resets to; by default the control point's surveyed position.
+    reset_position: XY | None = None
+
+
+class DeadReckoningAccConfig(Section):
+    """``dead_reckoning_acc``: double integration of the IMU's accelerations, gravity removed."""
+
+    enabled: bool = True
+    start: XY = (0.0, 0.0)
+    publish_hz: PositiveFloat = 10.0
+
+
+class EkfConfig(Section):
+    """``ekf``: tightly coupled UWB + IMU extended Kalman filter.
+
+    State x, y, heading, speed, turn rate. Predicts on each IMU sample (the forward acceleration
+    drives the speed), updates on the compass heading and on every range, one at a time, after a
+    Mahalanobis gate.
+    """
+
+    enabled: bool = True
+    #: Compass heading noise the filter assumes (deg).
+    heading_std_deg: PositiveFloat = 4.0
+    #: Ranges whose normalised innovation exceeds this many sigmas are rejected (NLoS gate).
+    gate_sigma: PositiveFloat = 3.5
+    #: Drive the speed with the IMU's forward acceleration (off: speed is a random walk).
+    use_accel: bool = True
+    #: Process noise: acceleration (m/s²) and angular acceleration (rad/s²) spectral densities.
+    accel_noise: PositiveFloat = 0.5
+    angular_accel_noise: PositiveFloat = 2.0
+    #: Frames in a row in which most ranges fail the gate, after which the filter (not the
+    #: anchors) is taken to be wrong and restarts from that frame's least-squares fix.
+    restart_after_bad_frames: int = Field(default=3, ge=1)
+
+
+class EstimatorsConfig(Section):
+    """Which estimators run, and their settings; the first keys are shared by all of them."""
+
+    #: Standard deviation of a UWB range (m): least squares' covariance, the EKF's range noise.
+    range_std_m: PositiveFloat = 0.5
+    #: Per-anchor range bias (m), subtracted from every range before it is used.
+    range_bias_m: dict[str, Finite] = Field(default_factory=dict)
+    #: Added to the IMU yaw by the heading-using estimators (a compass offset calibration).
+    heading_offset_deg: Finite = 0.0
+    decawave: DecawaveConfig = DecawaveConfig()
     least_squares: LeastSquaresConfig = LeastSquaresConfig()
+    least_squares_ma: MovingAverageConfig = MovingAverageConfig()
+    dead_reckoning: DeadReckoningConfig = DeadReckoningConfig()
+    dead_reckoning_sp: DeadReckoningSpConfig = DeadReckoningSpConfig()
+    dead_reckoning_acc: DeadReckoningAccConfig = DeadReckoningAccConfig()
+    ekf: EkfConfig = EkfConfig()
 
 
 class BusConfig(Section):
@@ -306,6 +388,13 @@ class Config(Section):
         ):
             if len(set(names)) != len(names):
                 raise ValueError(f"{key}: ids must be unique, got {names}")
+        sp = self.estimators.dead_reckoning_sp
+        points = {c.name for c in self.control_points}
+        if sp.reset_point is not None and sp.reset_point not in points:
+            raise ValueError(
+                f"estimators.dead_reckoning_sp.reset_point: no control point named "
+                f"{sp.reset_point!r} (known: {', '.join(sorted(points)) or 'none'})"
+            )
         known = {a.id for a in self.anchors}
         unknown = sorted(set(self.sim.uwb.anchors) - known)
         if unknown:

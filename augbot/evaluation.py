@@ -6,17 +6,25 @@ estimates outside the ground truth's time span are not scored. Errors are planar
 
 from __future__ import annotations
 
+import bisect
+import logging
+import math
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from augbot import bus
+from augbot.config import Config
 from augbot.errors import RecordingError
-from augbot.messages import Estimate, GroundTruth
-from augbot.recording import RecordingReader
+from augbot.messages import Estimate, GroundTruth, UwbFrame
+from augbot.recording import RUN_METADATA, RecordingReader
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,15 +111,69 @@ class _Track:
         return distance
 
 
+def range_sigmas(config: Config) -> Callable[[str], float]:
+    """The true range noise of each anchor in a simulation with ``config``."""
+    uwb = config.sim.uwb
+
+    def sigma(anchor_id: str) -> float:
+        own = uwb.anchors.get(anchor_id)
+        return uwb.noise_std if own is None or own.noise_std is None else own.noise_std
+
+    return sigma
+
+
+def crlb_rmse(
+    truth: dict[str, list[GroundTruth]],
+    frames: dict[str, list[UwbFrame]],
+    sigma: Callable[[str], float],
+    tag_height: float,
+) -> float | None:
+    """RMS over the ground-truth points of the Cramér–Rao bound on a 2D position fix.
+
+    At each point the anchors in view are those of the tag's latest UWB frame; the bound is
+    ``sqrt(trace(J⁻¹))`` with ``J = Σ gᵢgᵢᵀ/σᵢ²``, ``gᵢ`` the gradient of anchor i's range with
+    respect to (x, y). Points with fewer than 3 anchors in view, or singular geometry, are left out.
+    """
+    total = 0.0
+    count = 0
+    for tag, samples in truth.items():
+        tag_frames = frames.get(tag, [])
+        stamps = [f.stamp_ns for f in tag_frames]
+        for g in samples:
+            index = bisect.bisect_right(stamps, g.stamp_ns) - 1
+            if index < 0 or len(tag_frames[index].ranges) < 3:
+                continue
+            j11 = j12 = j22 = 0.0
+            for r in tag_frames[index].ranges:
+                p = r.position
+                dx, dy, dz = g.x - p.x, g.y - p.y, tag_height - p.z
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 <= 0:
+                    continue
+                w = 1.0 / (max(sigma(r.anchor_id), 1e-9) ** 2 * d2)
+                j11 += w * dx * dx
+                j12 += w * dx * dy
+                j22 += w * dy * dy
+            det = j11 * j22 - j12 * j12
+            if det <= 1e-12 * (j11 + j22) ** 2:
+                continue
+            total += (j11 + j22) / det
+            count += 1
+    return math.sqrt(total / count) if count else None
+
+
 def evaluate(path: Path | str) -> Evaluation:
     """Score every ``/estimate/*`` topic of the recording at ``path``."""
     reader = RecordingReader(path)
     truth: dict[str, list[GroundTruth]] = defaultdict(list)
+    frames: dict[str, list[UwbFrame]] = defaultdict(list)
     estimates: dict[str, dict[str, list[Estimate]]] = defaultdict(lambda: defaultdict(list))
     for item in reader.messages():
         message = item.message
         if item.topic == bus.GROUND_TRUTH.name:
             truth[message.tag_id].append(message)
+        elif item.topic == bus.UWB.name:
+            frames[message.tag_id].append(message)
         elif item.topic.startswith(bus.ESTIMATE_PREFIX):
             estimates[item.topic.removeprefix(bus.ESTIMATE_PREFIX)][message.tag_id].append(message)
     if not truth:
@@ -127,4 +189,20 @@ def evaluate(path: Path | str) -> Evaluation:
         joined = joined[np.isfinite(joined)]
         if joined.size:
             results[name] = ErrorStats.of(joined)
-    return Evaluation("ground_truth", None, results, truncated=reader.truncated)
+    data_config = _data_config(reader)
+    bound = None
+    if data_config is not None:
+        bound = crlb_rmse(truth, frames, range_sigmas(data_config), data_config.tag.height_m)
+    return Evaluation("ground_truth", bound, results, truncated=reader.truncated)
+
+
+def _data_config(reader: RecordingReader) -> Config | None:
+    """The config that produced the recording's sensor data, when the recording says."""
+    text = reader.metadata.get(RUN_METADATA, {}).get("data_config", "")
+    if not text:
+        return None
+    try:
+        return Config.model_validate_json(text)
+    except ValidationError:
+        log.warning("%s: the recorded config does not fit this augbot; no CRLB", reader.path)
+        return None

@@ -21,7 +21,7 @@ from typing import IO, Any, Self
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Channel, Footer, Message, Schema
+from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from zstandard import ZstdError
@@ -35,6 +35,9 @@ log = logging.getLogger(__name__)
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 PROFILE = ""  # no ROS profile: plain JSON channels
 CHUNK_SIZE = 512 * 1024
+#: Metadata record describing the run: ``mode``, ``config`` (the effective config, JSON) and
+#: ``data_config`` (the config that produced the sensor data: a replay keeps its source's).
+RUN_METADATA = "augbot.run"
 
 
 class RecordingWriter:
@@ -87,6 +90,13 @@ class RecordingWriter:
         except OSError as exc:
             raise RecordingError(f"{self.path}: write failed: {exc}") from exc
         self.count += 1
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A named key-value record in the file (run provenance: mode, config, versions)."""
+        try:
+            self._writer.add_metadata(name, data)
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: write failed: {exc}") from exc
 
     def flush(self) -> None:
         """Close the open chunk and push everything written so far to the operating system."""
@@ -150,6 +160,8 @@ class RecordingReader:
         self.truncated = False
         #: Messages that did not decode, by topic.
         self.bad_messages: Counter[str] = Counter()
+        #: Metadata records met by the last read, by name.
+        self.metadata: dict[str, dict[str, str]] = {}
 
     def messages(self, topics: Collection[str] | None = None) -> Iterator[Recorded]:
         """Every decodable message (on ``topics``, if given), in the order it was written."""
@@ -185,6 +197,8 @@ class RecordingReader:
                             )
                         continue
                     yield Recorded(topic, decoded, record.log_time)
+                elif isinstance(record, Metadata):
+                    self.metadata[record.name] = dict(record.metadata)
                 elif isinstance(record, Footer):
                     return
         self._cut_short(None)
@@ -210,6 +224,14 @@ class RecordingReader:
         if kind is None or topic is None or topic.kind is not kind:
             return None
         return channel.topic, kind
+
+    def run_metadata(self) -> dict[str, str]:
+        """The ``augbot.run`` metadata record (mode, config, data_config), or {} without one."""
+        if not self.metadata:
+            # the logger writes it before the first message: stop reading there
+            for _ in self.messages():
+                break
+        return self.metadata.get(RUN_METADATA, {})
 
     def span_s(self) -> float | None:
         """Seconds from the first to the last message, from the summary; None without one."""

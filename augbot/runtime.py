@@ -27,6 +27,7 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any, Literal
 
+from augbot import __version__
 from augbot import bus as topics
 from augbot.bus import Bus, Overflow, Publisher, Subscription
 from augbot.config import Config
@@ -35,6 +36,7 @@ from augbot.estimators import Estimator, create_estimator, enabled_estimators
 from augbot.messages import Counter, Diagnostics
 from augbot.pacing import Pacer
 from augbot.progress import Progress
+from augbot.recording import RUN_METADATA
 from augbot.sources import Source
 
 log = logging.getLogger(__name__)
@@ -230,9 +232,31 @@ def build_graph(config: Config, options: Options) -> Graph:
 
         subscription = graph.subscribe("*", maxsize=size, policy=policy, name="sink:mcap")
         live = options.mode == "robot"
-        logger = McapLogger(options.record, subscription, clock=time.monotonic if live else None)
+        logger = McapLogger(
+            options.record,
+            subscription,
+            clock=time.monotonic if live else None,
+            metadata={RUN_METADATA: _run_metadata(config, options)},
+        )
         graph.nodes.append(Node("sink:mcap", Role.SINK, _bind(_run_logger, logger)))
     return graph
+
+
+def _run_metadata(config: Config, options: Options) -> dict[str, str]:
+    """Provenance for the recording; a replay keeps the config that produced its sensor data."""
+    effective = config.model_dump_json()
+    data_config = effective
+    if options.mode == "replay" and options.replay is not None:
+        from augbot.recording import RecordingReader  # noqa: PLC0415 - lazy
+
+        data_config = RecordingReader(options.replay).run_metadata().get("data_config", "")
+    return {
+        "mode": options.mode,
+        "seed": str(options.seed) if options.mode == "sim" else "",
+        "config": effective,
+        "data_config": data_config,
+        "augbot_version": __version__,
+    }
 
 
 def _bind(

@@ -19,17 +19,25 @@ from mcap.reader import make_reader
 from augbot import runtime
 from augbot.cli import main
 from augbot.config import Config
+from augbot.estimators import ESTIMATORS
 from augbot.messages import Estimate, Message
 from augbot.recording import RecordingReader
 from tests.conftest import REPO
 
 
-def estimates(path: Path) -> list[Estimate]:
-    return [
-        item.message
-        for item in RecordingReader(path).messages()
-        if item.topic.startswith("/estimate/")
-    ]
+def estimates(path: Path, estimator: str | None = None) -> list[Estimate]:
+    """One estimator's estimates in recorded order; or every estimator's, grouped by estimator.
+
+    Each estimator's sequence is fixed by its inputs; how the estimators' outputs interleave in a
+    recording depends on task scheduling, which differs between a live run and a replay.
+    """
+    found: dict[str, list[Estimate]] = {}
+    for item in RecordingReader(path).messages():
+        if item.topic.startswith("/estimate/"):
+            found.setdefault(item.message.estimator, []).append(item.message)
+    if estimator is not None:
+        return found.get(estimator, [])
+    return [e for name in sorted(found) for e in found[name]]
 
 
 @pytest.fixture(scope="module")
@@ -72,8 +80,9 @@ def test_replay_at_max_speed_reproduces_every_estimate(minute: Path, tmp_path: P
         main(["replay", str(minute), "--speed", "max", "--record", str(out), "--no-progress"]) == 0
     )
     live, again = estimates(minute), estimates(out)
-    assert len(live) == 600
-    assert again == live  # value for value, stamp for stamp
+    assert len(estimates(minute, "least_squares")) == 600
+    assert {e.estimator for e in live} == set(ESTIMATORS)
+    assert again == live  # every estimator, value for value, stamp for stamp
     counts = RecordingReader(out).topic_counts()
     assert counts["/uwb"] == 600 and counts["/ground_truth"] == 3001
 
@@ -85,7 +94,7 @@ def test_replay_paced_reproduces_every_estimate(tmp_path: Path) -> None:
                  "--record", str(short)]) == 0  # fmt: skip
     assert main(["replay", str(short), "--speed", "5", "--record", str(out)]) == 0
     assert estimates(out) == estimates(short)
-    assert len(estimates(short)) == 20
+    assert len(estimates(short, "least_squares")) == 20
 
 
 def test_replay_with_another_config_recomputes(minute: Path, tmp_path: Path) -> None:
@@ -93,7 +102,8 @@ def test_replay_with_another_config_recomputes(minute: Path, tmp_path: Path) -> 
     code = main(["replay", str(minute), "--set", "estimators.least_squares.enabled=false",
                  "--record", str(out)])  # fmt: skip
     assert code == 0
-    assert estimates(out) == []
+    assert estimates(out, "least_squares") == []
+    assert estimates(out, "ekf") == estimates(minute, "ekf")
 
 
 def test_eval_json_shape(minute: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -101,7 +111,7 @@ def test_eval_json_shape(minute: Path, capsys: pytest.CaptureFixture[str]) -> No
     result = json.loads(capsys.readouterr().out)
     assert set(result) == {"reference", "crlb_rmse_m", "estimators"}
     assert result["reference"] == "ground_truth"
-    assert result["crlb_rmse_m"] is None
+    assert 0.3 < result["crlb_rmse_m"] < 0.7
     stats = result["estimators"]["least_squares"]
     assert set(stats) == {"n", "rmse_m", "mean_m", "p95_m", "max_m"}
     assert stats["n"] == 600
@@ -240,7 +250,10 @@ def test_epochs_without_a_fix_are_counted_on_diagnostics(tmp_path: Path) -> None
     assert main(["run", "--mode", "sim", "--config", str(config), "--duration", "30",
                  "--speed", "max", "--record", str(record)]) == 0  # fmt: skip
     items = list(RecordingReader(record).messages())
-    assert not [i for i in items if i.topic == "/estimate/least_squares"]
-    final = [i.message for i in items if i.topic == "/diagnostics"][-1]
-    assert final.component == "estimator:least_squares"
+    assert not [i for i in items if i.topic in {"/estimate/least_squares", "/estimate/ekf"}]
+    final = [
+        i.message
+        for i in items
+        if i.topic == "/diagnostics" and i.message.component == "estimator:least_squares"
+    ][-1]
     assert {c.name: c.value for c in final.counters} == {"too_few_ranges": 300}

@@ -40,9 +40,7 @@ def frame(
 
 def estimator(range_std: float = 0.5) -> LeastSquares:
     return LeastSquares(
-        load_config(
-            None, [f"tag.height_m={HEIGHT}", f"estimators.least_squares.range_std_m={range_std}"]
-        )
+        load_config(None, [f"tag.height_m={HEIGHT}", f"estimators.range_std_m={range_std}"])
     )
 
 

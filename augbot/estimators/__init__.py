@@ -31,7 +31,13 @@ class Estimator(Protocol):
 
 #: Estimator name → "module:class", imported only when enabled.
 ESTIMATORS: Final[Mapping[str, str]] = {
+    "decawave": "augbot.estimators.decawave:Decawave",
     "least_squares": "augbot.estimators.least_squares:LeastSquares",
+    "least_squares_ma": "augbot.estimators.least_squares_ma:LeastSquaresMovingAverage",
+    "dead_reckoning": "augbot.estimators.dead_reckoning:DeadReckoning",
+    "dead_reckoning_sp": "augbot.estimators.dead_reckoning:DeadReckoningSp",
+    "dead_reckoning_acc": "augbot.estimators.dead_reckoning:DeadReckoningAcc",
+    "ekf": "augbot.estimators.ekf:Ekf",
 }
 
 

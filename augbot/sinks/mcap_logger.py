@@ -31,14 +31,18 @@ class McapLogger:
         subscription: Subscription,
         *,
         clock: Callable[[], float] | None = time.monotonic,
+        metadata: dict[str, dict[str, str]] | None = None,
     ) -> None:
         self.path = Path(path)
+        self.metadata = metadata or {}
         self.subscription = subscription
         self._clock = clock
         self._writer: RecordingWriter | None = None
 
     async def __aenter__(self) -> Self:
         self._writer = RecordingWriter(self.path)
+        for name, data in self.metadata.items():
+            self._writer.add_metadata(name, data)
         log.info("recording to %s", self.path)
         return self
 

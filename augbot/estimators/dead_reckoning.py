@@ -1,0 +1,158 @@
+"""Dead reckoning from the IMU alone, as the original compared it with UWB.
+
+* ``dead_reckoning``: a constant speed along the IMU heading, integrated between IMU samples.
+* ``dead_reckoning_sp``: the same, reset to a known position each time the configured control
+  point is passed (a ``SyncPoint`` of that name).
+* ``dead_reckoning_acc``: the IMU's horizontal accelerations, turned into the room frame by the
+  heading and integrated twice (the vertical axis, which carries gravity, is left out).
+
+Integration runs at every IMU sample; estimates are published at ``publish_hz`` on a grid of
+message time, so the output depends only on the data (the original published on a wall-clock
+timer, which is why its replays drifted from its live runs).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+from augbot import bus
+from augbot.config import Config
+from augbot.messages import Estimate, ImuSample, Message, Point, Quaternion, SyncPoint
+
+
+def yaw_of(q: Quaternion) -> float:
+    """The rotation about +z of an orientation quaternion (rad)."""
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+@dataclass(slots=True)
+class _Track:
+    """One tag's dead-reckoning state."""
+
+    x: float
+    y: float
+    vx: float = 0.0
+    vy: float = 0.0
+    stamp_ns: int | None = None
+    yaw: float = 0.0
+    next_publish_ns: int | None = None
+
+
+class _DeadReckoningBase:
+    """Per-tag integration and the publishing grid shared by the three dead reckonings."""
+
+    name = ""
+    inputs: tuple[bus.Topic[ImuSample] | bus.Topic[SyncPoint], ...] = (bus.IMU,)
+
+    def __init__(self, start: tuple[float, float], publish_hz: float, config: Config) -> None:
+        self.start = start
+        self.period_ns = round(1e9 / publish_hz)
+        self.heading_offset = math.radians(config.estimators.heading_offset_deg)
+        self.height = config.tag.height_m
+        self._tracks: dict[str, _Track] = {}
+        #: Inputs that gave no estimate, by reason.
+        self.rejected: Counter[str] = Counter()
+
+    def _track(self, tag_id: str) -> _Track:
+        track = self._tracks.get(tag_id)
+        if track is None:
+            track = self._tracks[tag_id] = _Track(*self.start)
+        return track
+
+    def update(self, message: Message) -> list[Estimate]:
+        """Integrate IMU samples; publish on the grid."""
+        if isinstance(message, SyncPoint):
+            self._sync(message)
+            return []
+        if not isinstance(message, ImuSample):
+            return []
+        track = self._track(message.tag_id)
+        stamp = message.stamp_ns
+        yaw = yaw_of(message.orientation) + self.heading_offset
+        if track.stamp_ns is not None:
+            if stamp < track.stamp_ns:
+                self.rejected["out_of_order"] += 1
+                return []
+            self._integrate(track, message, (stamp - track.stamp_ns) / 1e9, yaw)
+        track.stamp_ns = stamp
+        track.yaw = yaw
+        if track.next_publish_ns is None:
+            track.next_publish_ns = stamp - stamp % self.period_ns
+        if stamp < track.next_publish_ns:
+            return []
+        track.next_publish_ns = stamp - stamp % self.period_ns + self.period_ns
+        return [
+            Estimate(
+                stamp, message.tag_id, self.name, Point(track.x, track.y, self.height), yaw_rad=yaw
+            )
+        ]
+
+    def _integrate(self, track: _Track, sample: ImuSample, dt: float, yaw: float) -> None:
+        raise NotImplementedError
+
+    def _sync(self, sync: SyncPoint) -> None:
+        """Control points mean nothing to a plain dead reckoning."""
+
+
+class DeadReckoning(_DeadReckoningBase):
+    """Constant speed along the IMU heading (the heading of the sample that starts each step)."""
+
+    name = "dead_reckoning"
+
+    def __init__(self, config: Config) -> None:
+        settings = config.estimators.dead_reckoning
+        super().__init__(settings.start, settings.publish_hz, config)
+        self.speed = settings.speed_m_s
+
+    def _integrate(self, track: _Track, sample: ImuSample, dt: float, yaw: float) -> None:
+        track.x += self.speed * math.cos(track.yaw) * dt
+        track.y += self.speed * math.sin(track.yaw) * dt
+
+
+class DeadReckoningSp(DeadReckoning):
+    """:class:`DeadReckoning`, reset to a known position at each pass of one control point."""
+
+    name = "dead_reckoning_sp"
+    inputs = (bus.IMU, bus.SYNC_POINT)
+
+    def __init__(self, config: Config) -> None:
+        settings = config.estimators.dead_reckoning_sp
+        _DeadReckoningBase.__init__(self, settings.start, settings.publish_hz, config)
+        self.speed = settings.speed_m_s
+        points = {c.name: c.position for c in config.control_points}
+        self.reset_point = settings.reset_point or next(iter(points), None)
+        position = settings.reset_position
+        if position is None and self.reset_point is not None:
+            position = points[self.reset_point]
+        self.reset_position = position
+        #: Resets done so far, over all tags.
+        self.resets = 0
+
+    def _sync(self, sync: SyncPoint) -> None:
+        if sync.name != self.reset_point or self.reset_position is None:
+            return
+        track = self._track(sync.tag_id)
+        track.x, track.y = self.reset_position
+        self.resets += 1
+
+
+class DeadReckoningAcc(_DeadReckoningBase):
+    """Double integration of the horizontal accelerations, rotated by the IMU heading."""
+
+    name = "dead_reckoning_acc"
+
+    def __init__(self, config: Config) -> None:
+        settings = config.estimators.dead_reckoning_acc
+        super().__init__(settings.start, settings.publish_hz, config)
+
+    def _integrate(self, track: _Track, sample: ImuSample, dt: float, yaw: float) -> None:
+        a = sample.linear_acceleration
+        cos_y, sin_y = math.cos(track.yaw), math.sin(track.yaw)
+        ax = cos_y * a.x - sin_y * a.y
+        ay = sin_y * a.x + cos_y * a.y
+        track.x += track.vx * dt + 0.5 * ax * dt * dt
+        track.y += track.vy * dt + 0.5 * ay * dt * dt
+        track.vx += ax * dt
+        track.vy += ay * dt

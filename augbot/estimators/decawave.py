@@ -1,0 +1,39 @@
+"""``decawave``: the DWM1001 firmware's own position estimate, passed through per tag."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+from augbot import bus
+from augbot.config import Config
+from augbot.messages import Estimate, Message, UwbFrame
+
+NAME = "decawave"
+
+
+class Decawave:
+    """Publishes each frame's firmware fix when it is valid and good enough."""
+
+    name = NAME
+    inputs = (bus.UWB,)
+
+    def __init__(self, config: Config) -> None:
+        self.min_quality = config.estimators.decawave.min_quality
+        #: Frames that gave no estimate, by reason.
+        self.rejected: Counter[str] = Counter()
+
+    def update(self, message: Message) -> list[Estimate]:
+        """The firmware's fix of a UWB frame, if it has a usable one."""
+        if not isinstance(message, UwbFrame):
+            return []
+        firmware = message.firmware
+        if firmware is None:
+            self.rejected["no_firmware_estimate"] += 1
+            return []
+        if not firmware.valid:
+            self.rejected["invalid"] += 1
+            return []
+        if firmware.quality < self.min_quality:
+            self.rejected["low_quality"] += 1
+            return []
+        return [Estimate(message.stamp_ns, message.tag_id, NAME, firmware.position)]

@@ -1,0 +1,251 @@
+"""``ekf``: a tightly coupled UWB + IMU extended Kalman filter, per tag.
+
+State ``[x, y, heading, speed, turn rate]``, a constant-speed, constant-turn-rate motion model.
+
+* Each IMU sample predicts the state to its stamp (its forward acceleration drives the speed when
+  ``use_accel`` is on) and then corrects the heading with the compass yaw.
+* Each UWB frame predicts to its stamp and applies every range as its own scalar update, after a
+  Mahalanobis gate: a range whose innovation is more than ``gate_sigma`` standard deviations off
+  is rejected (NLoS, mostly) and counted. When most ranges of a frame fail the gate, it is the
+  filter that is wrong, not the anchors; after ``restart_after_bad_frames`` such frames in a row
+  the filter restarts from that frame's least-squares fix (keeping its heading).
+* The filter starts at the first frame that gives a least-squares fix, with the heading of the
+  last compass reading.
+* Measurements older than the filter's time are dropped and counted (``out_of_order``); they are
+  never applied out of order.
+
+Plain Python on 5×5 lists: at this size that is several times faster than numpy.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+from augbot import bus
+from augbot.config import Config
+from augbot.estimators.dead_reckoning import yaw_of
+from augbot.estimators.least_squares import LeastSquares
+from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
+
+NAME = "ekf"
+N = 5
+X, Y, HEADING, SPEED, TURN = range(N)
+#: Start-up uncertainty of the states the first fix does not give.
+INITIAL_HEADING_STD = math.radians(30)
+INITIAL_SPEED_STD = 1.0
+INITIAL_TURN_STD = 1.0
+#: A filter whose position variance grows beyond this (m²) is restarted from the next fix.
+LOST_VARIANCE = 1e4
+
+Matrix = list[list[float]]
+
+
+def _wrap(angle: float) -> float:
+    return math.remainder(angle, math.tau)
+
+
+@dataclass(slots=True)
+class _Filter:
+    """One tag's filter."""
+
+    state: list[float]
+    cov: Matrix
+    stamp_ns: int
+    #: Consecutive frames in which most ranges failed the gate.
+    bad_frames: int = 0
+
+
+class Ekf:
+    """The fused estimator; see the module docstring."""
+
+    name = NAME
+    inputs = (bus.UWB, bus.IMU)
+
+    def __init__(self, config: Config) -> None:
+        estimators = config.estimators
+        settings = estimators.ekf
+        self.height = config.tag.height_m
+        self.range_var = estimators.range_std_m**2
+        self.heading_var = math.radians(settings.heading_std_deg) ** 2
+        self.gate2 = settings.gate_sigma**2
+        self.use_accel = settings.use_accel
+        self.accel_q = settings.accel_noise**2
+        self.turn_q = settings.angular_accel_noise**2
+        self.restart_after = settings.restart_after_bad_frames
+        self.heading_offset = math.radians(estimators.heading_offset_deg)
+        self.bias = dict(estimators.range_bias_m)
+        self._init = LeastSquares(config, name=NAME)
+        self._filters: dict[str, _Filter] = {}
+        self._last_yaw: dict[str, float] = {}
+        #: Inputs or ranges not used, by reason (``gated`` are the NLoS rejections).
+        self.rejected: Counter[str] = Counter()
+
+    def update(self, message: Message) -> list[Estimate]:
+        """Predict and correct with one message; an estimate after each UWB frame."""
+        if isinstance(message, ImuSample):
+            self._imu(message)
+            return []
+        if isinstance(message, UwbFrame):
+            return self._uwb(message)
+        return []
+
+    # -- measurements ---------------------------------------------------------------------
+
+    def _imu(self, sample: ImuSample) -> None:
+        yaw = _wrap(yaw_of(sample.orientation) + self.heading_offset)
+        self._last_yaw[sample.tag_id] = yaw
+        f = self._filters.get(sample.tag_id)
+        if f is None:
+            return
+        if not self._predict(f, sample.stamp_ns, sample.linear_acceleration.x):
+            return
+        self._update_heading(f, yaw)
+
+    def _uwb(self, frame: UwbFrame) -> list[Estimate]:
+        f = self._filters.get(frame.tag_id)
+        if f is None:
+            f = self._start(frame)
+            if f is None:
+                return []
+        elif not self._predict(f, frame.stamp_ns, None):
+            return []
+        else:
+            used = gated = 0
+            for r in frame.ranges:
+                measured = r.range_m - self.bias.get(r.anchor_id, 0.0)
+                if measured > 0 and math.isfinite(measured):
+                    if self._update_range(f, r.position, measured):
+                        used += 1
+                    else:
+                        gated += 1
+            f.bad_frames = f.bad_frames + 1 if gated > used else 0
+            if f.bad_frames >= self.restart_after:
+                f = self._restart(frame)
+                if f is None:
+                    return []
+        if f.cov[X][X] + f.cov[Y][Y] > LOST_VARIANCE or not all(map(math.isfinite, f.state)):
+            f = self._restart(frame)
+            if f is None:
+                return []
+        return [self._estimate(f, frame)]
+
+    def _restart(self, frame: UwbFrame) -> _Filter | None:
+        self.rejected["filter_restarted"] += 1
+        del self._filters[frame.tag_id]
+        return self._start(frame)
+
+    def _start(self, frame: UwbFrame) -> _Filter | None:
+        fix = self._init.solve(frame)
+        if fix is None:
+            self.rejected["waiting_for_first_fix"] += 1
+            return None
+        c = fix.unit_covariance
+        var = self.range_var
+        heading = self._last_yaw.get(frame.tag_id)
+        cov: Matrix = [[0.0] * N for _ in range(N)]
+        cov[X][X], cov[X][Y] = c[0] * var, c[1] * var
+        cov[Y][X], cov[Y][Y] = c[3] * var, c[4] * var
+        cov[HEADING][HEADING] = self.heading_var if heading is not None else math.pi**2
+        cov[SPEED][SPEED] = INITIAL_SPEED_STD**2
+        cov[TURN][TURN] = INITIAL_TURN_STD**2
+        f = _Filter([fix.x, fix.y, heading or 0.0, 0.0, 0.0], cov, frame.stamp_ns)
+        self._filters[frame.tag_id] = f
+        return f
+
+    def _estimate(self, f: _Filter, frame: UwbFrame) -> Estimate:
+        p = f.cov
+        covariance = (p[X][X], p[X][Y], 0.0, p[Y][X], p[Y][Y], 0.0, 0.0, 0.0, 0.0)
+        return Estimate(
+            frame.stamp_ns,
+            frame.tag_id,
+            NAME,
+            Point(f.state[X], f.state[Y], self.height),
+            covariance,
+            _wrap(f.state[HEADING]),
+        )
+
+    # -- the filter -----------------------------------------------------------------------
+
+    def _predict(self, f: _Filter, stamp_ns: int, accel: float | None) -> bool:
+        """Advance ``f`` to ``stamp_ns``; False (and counted) for a message from its past."""
+        if stamp_ns < f.stamp_ns:
+            self.rejected["out_of_order"] += 1
+            return False
+        dt = (stamp_ns - f.stamp_ns) / 1e9
+        f.stamp_ns = stamp_ns
+        if dt == 0.0:
+            return True
+        s = f.state
+        heading, speed = s[HEADING], s[SPEED]
+        c, si = math.cos(heading), math.sin(heading)
+        s[X] += speed * c * dt
+        s[Y] += speed * si * dt
+        s[HEADING] = _wrap(heading + s[TURN] * dt)
+        if self.use_accel and accel is not None:
+            s[SPEED] = speed + accel * dt
+        # P = F P Fᵀ + Q, with F = I + G and G non-zero only at (0,2) (0,3) (1,2) (1,3) (2,4)
+        g02, g03 = -speed * si * dt, c * dt
+        g12, g13 = speed * c * dt, si * dt
+        p = f.cov
+        r0 = [p[0][j] + g02 * p[2][j] + g03 * p[3][j] for j in range(N)]
+        r1 = [p[1][j] + g12 * p[2][j] + g13 * p[3][j] for j in range(N)]
+        r2 = [p[2][j] + dt * p[4][j] for j in range(N)]
+        rows = [r0, r1, r2, p[3], p[4]]
+        for row in rows:
+            a0, a1, a2, a3, a4 = row
+            row[0] = a0 + g02 * a2 + g03 * a3
+            row[1] = a1 + g12 * a2 + g13 * a3
+            row[2] = a2 + dt * a4
+        qa = self.accel_q
+        qt = self.turn_q
+        rows[0][0] += qa * dt**3 / 3
+        rows[1][1] += qa * dt**3 / 3
+        rows[SPEED][SPEED] += qa * dt
+        rows[HEADING][HEADING] += qt * dt**3 / 3
+        rows[HEADING][TURN] += qt * dt**2 / 2
+        rows[TURN][HEADING] += qt * dt**2 / 2
+        rows[TURN][TURN] += qt * dt
+        f.cov = rows  # rows 3 and 4 are p's own, updated in place; p is done with
+        return True
+
+    def _update_heading(self, f: _Filter, yaw: float) -> None:
+        p = f.cov
+        ph = [p[i][HEADING] for i in range(N)]
+        s = ph[HEADING] + self.heading_var
+        innovation = _wrap(yaw - f.state[HEADING])
+        self._apply(f, ph, s, innovation)
+        f.state[HEADING] = _wrap(f.state[HEADING])
+
+    def _update_range(self, f: _Filter, anchor: Point, measured: float) -> bool:
+        """Apply one range; False when the gate rejected it."""
+        s = f.state
+        dx, dy, dz = s[X] - anchor.x, s[Y] - anchor.y, self.height - anchor.z
+        predicted = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if predicted < 1e-6:
+            return True
+        h0, h1 = dx / predicted, dy / predicted
+        p = f.cov
+        ph = [p[i][X] * h0 + p[i][Y] * h1 for i in range(N)]
+        variance = h0 * ph[X] + h1 * ph[Y] + self.range_var
+        innovation = measured - predicted
+        if innovation * innovation > self.gate2 * variance:
+            self.rejected["gated"] += 1
+            return False
+        self._apply(f, ph, variance, innovation)
+        return True
+
+    @staticmethod
+    def _apply(f: _Filter, ph: list[float], variance: float, innovation: float) -> None:
+        """The scalar Kalman update with ``ph`` = P Hᵀ and ``variance`` = H P Hᵀ + R."""
+        gain = [v / variance for v in ph]
+        s = f.state
+        for i in range(N):
+            s[i] += gain[i] * innovation
+        p = f.cov
+        for i in range(N):
+            gi = gain[i]
+            row = p[i]
+            for j in range(N):
+                row[j] -= gi * ph[j]

@@ -1,0 +1,408 @@
+"""Every estimator on hand-made inputs, then the whole set against the Cramér–Rao bound."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from augbot.cli import main
+from augbot.config import load_config
+from augbot.estimators import ESTIMATORS, create_estimator
+from augbot.estimators.dead_reckoning import DeadReckoning, DeadReckoningAcc, DeadReckoningSp
+from augbot.estimators.decawave import Decawave
+from augbot.estimators.ekf import Ekf
+from augbot.estimators.least_squares import LeastSquares
+from augbot.estimators.least_squares_ma import LeastSquaresMovingAverage
+from augbot.evaluation import crlb_rmse
+from augbot.messages import (
+    AnchorRange,
+    FirmwareEstimate,
+    GroundTruth,
+    ImuSample,
+    Point,
+    Quaternion,
+    SyncPoint,
+    UwbFrame,
+    Vector3,
+)
+
+HEIGHT = 0.15
+ANCHORS_3D = [
+    (0.0, 0.0, 0.3),
+    (10.0, 0.0, 2.5),
+    (10.0, 10.0, 0.5),
+    (0.0, 10.0, 3.0),
+    (5.0, 5.0, 4.0),
+]
+ANCHORS_2D = [
+    (-1.0, 2.0, 2.0),
+    (2.0, -6.0, 2.0),
+    (-2.0, -12.0, 2.0),
+    (-12.0, -12.0, 2.0),
+    (-12.0, -2.0, 2.0),
+]
+
+
+def frame(
+    x: float,
+    y: float,
+    anchors: list[tuple[float, float, float]] = ANCHORS_2D,
+    *,
+    z: float = HEIGHT,
+    tag: str = "t",
+    stamp: int = 1,
+    errors: dict[int, float] | None = None,
+    firmware: FirmwareEstimate | None = None,
+) -> UwbFrame:
+    ranges = []
+    for i, (ax, ay, az) in enumerate(anchors):
+        r = math.sqrt((ax - x) ** 2 + (ay - y) ** 2 + (az - z) ** 2) + (errors or {}).get(i, 0.0)
+        ranges.append(AnchorRange(f"A{i}", Point(ax, ay, az), r))
+    return UwbFrame(stamp, tag, tuple(ranges), firmware)
+
+
+def imu(stamp: int, yaw_deg: float, *, tag: str = "t", forward: float = 0.0) -> ImuSample:
+    yaw = math.radians(yaw_deg)
+    return ImuSample(stamp, tag, Quaternion(0, 0, math.sin(yaw / 2), math.cos(yaw / 2)),
+                     Vector3(0, 0, 0), Vector3(forward, 0, 9.80665))  # fmt: skip
+
+
+def config(*overrides: str):  # type: ignore[no-untyped-def]
+    return load_config(None, [f"tag.height_m={HEIGHT}", *overrides])
+
+
+def test_every_estimator_is_registered_enabled_and_named() -> None:
+    assert set(ESTIMATORS) == {
+        "decawave", "least_squares", "least_squares_ma", "dead_reckoning", "dead_reckoning_sp",
+        "dead_reckoning_acc", "ekf",
+    }  # fmt: skip
+    for name in ESTIMATORS:
+        assert create_estimator(name, config()).name == name
+
+
+# -- decawave ---------------------------------------------------------------------------------
+
+
+def test_decawave_passes_the_firmware_fix_through() -> None:
+    deca = Decawave(config("estimators.decawave.min_quality=50"))
+    good = FirmwareEstimate(Point(2.57, 1.98, 1.68), 100, valid=True, le_us=2576)
+    [estimate] = deca.update(frame(0, 0, firmware=good, tag="x"))
+    assert (estimate.position, estimate.tag_id, estimate.estimator) == (
+        good.position,
+        "x",
+        "decawave",
+    )
+    assert deca.update(frame(0, 0)) == []
+    assert deca.update(frame(0, 0, firmware=FirmwareEstimate(Point(0, 0), 100, valid=False))) == []
+    assert deca.update(frame(0, 0, firmware=FirmwareEstimate(Point(0, 0), 40, valid=True))) == []
+    assert deca.rejected == {"no_firmware_estimate": 1, "invalid": 1, "low_quality": 1}
+
+
+# -- least squares ----------------------------------------------------------------------------
+
+
+def test_3d_recovers_height_and_needs_four_anchors_off_one_plane() -> None:
+    ls = LeastSquares(config("estimators.least_squares.dimensions=3"))
+    [estimate] = ls.update(frame(3.0, 4.0, ANCHORS_3D, z=1.2))
+    assert (estimate.position.x, estimate.position.y, estimate.position.z) == pytest.approx(
+        (3.0, 4.0, 1.2), abs=1e-5
+    )
+    assert estimate.covariance is not None and estimate.covariance[8] > 0
+    assert ls.update(frame(3.0, 4.0, ANCHORS_3D[:3], z=1.2)) == []
+    flat = [(x, y, 2.0) for x, y, _ in ANCHORS_3D]
+    assert ls.update(frame(3.0, 4.0, flat, z=1.2)) == []
+    assert ls.rejected == {"too_few_ranges": 1, "coplanar_anchors": 1}
+
+
+def test_huber_loss_resists_one_nlos_range() -> None:
+    outlier = frame(-4.0, -5.0, errors={1: 3.0})
+    plain = LeastSquares(config("estimators.range_std_m=0.1")).update(outlier)[0].position
+    robust = (
+        LeastSquares(
+            config("estimators.range_std_m=0.1", "estimators.least_squares.robust='huber'")
+        )
+        .update(outlier)[0]
+        .position
+    )
+    plain_error = math.hypot(plain.x + 4, plain.y + 5)
+    robust_error = math.hypot(robust.x + 4, robust.y + 5)
+    assert plain_error > 0.5
+    assert robust_error < plain_error / 3
+
+
+def test_range_bias_correction_from_config() -> None:
+    biased = frame(-6.0, -3.0, errors={2: 0.4, 4: -0.2})
+    raw = LeastSquares(config()).update(biased)[0].position
+    fixed = (
+        LeastSquares(config("estimators.range_bias_m={A2 = 0.4, A4 = -0.2}"))
+        .update(biased)[0]
+        .position
+    )
+    assert math.hypot(raw.x + 6, raw.y + 3) > 0.05
+    assert (fixed.x, fixed.y) == pytest.approx((-6.0, -3.0), abs=1e-5)
+
+
+coords = st.floats(min_value=-20, max_value=20, allow_nan=False)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    anchors=st.lists(st.tuples(coords, coords, st.floats(-3.0, 6.0)), min_size=4, max_size=8),
+    x=coords,
+    y=coords,
+    z=st.floats(0.0, 3.0),
+)
+def test_property_3d_noise_free_recovery_or_a_counted_refusal(
+    anchors: list[tuple[float, float, float]], x: float, y: float, z: float
+) -> None:
+    zs = [a[2] for a in anchors]
+    assume(max(zs) - min(zs) > 1.0)
+    ls = LeastSquares(
+        config("estimators.least_squares.dimensions=3", "estimators.range_std_m=0.001")
+    )
+    out = ls.update(frame(x, y, anchors, z=z))
+    if out:
+        p = out[0].position
+        # a mirror image through the anchors' best plane fits exact ranges equally well only when
+        # they are (nearly) coplanar, which the refusal catches; otherwise the fix is the point
+        assert (p.x, p.y, p.z) == pytest.approx((x, y, z), abs=1e-3)
+    else:
+        assert sum(ls.rejected.values()) == 1
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(st.tuples(coords, coords, st.floats(0.5, 4)), min_size=0, max_size=8), coords, coords
+)
+def test_property_collinear_or_too_few_never_raise(
+    anchors: list[tuple[float, float, float]], x: float, y: float
+) -> None:
+    line = [(a[0], 2.0 * a[0] + 1.0, a[2]) for a in anchors]  # all on y = 2x + 1
+    for dims in ("2", "3"):
+        ls = LeastSquares(config(f"estimators.least_squares.dimensions={dims}"))
+        assert ls.update(frame(x, y, line)) == []
+        assert sum(ls.rejected.values()) == 1
+
+
+def test_moving_average_of_the_last_ten_fixes() -> None:
+    ma = LeastSquaresMovingAverage(config())
+    outs = [ma.update(frame(-float(i), -1.0, stamp=i))[0] for i in range(15)]
+    assert outs[0].position.x == pytest.approx(0.0, abs=1e-6)
+    assert outs[4].position.x == pytest.approx(-2.0, abs=1e-6)  # mean of 0..-4
+    assert outs[14].position.x == pytest.approx(-9.5, abs=1e-6)  # mean of -5..-14
+    assert outs[14].stamp_ns == 14
+    other = ma.update(frame(-3.0, -3.0, tag="other"))[0]
+    assert other.position.x == pytest.approx(-3.0, abs=1e-6)
+
+
+# -- dead reckoning ---------------------------------------------------------------------------
+
+MS = 1_000_000
+
+
+def test_dead_reckoning_runs_at_constant_speed_along_the_heading() -> None:
+    dr = DeadReckoning(
+        config(
+            "estimators.dead_reckoning.speed_m_s=0.5",
+            "estimators.dead_reckoning.start=[1, 2]",
+            "estimators.heading_offset_deg=90",
+        )
+    )
+    published = []
+    for k in range(101):  # 2 s at 50 Hz, heading 0 + 90° offset: north
+        published += dr.update(imu(k * 20 * MS, 0.0))
+    assert [e.stamp_ns for e in published] == [k * 100 * MS for k in range(21)]  # 10 Hz
+    last = published[-1]
+    assert (last.position.x, last.position.y) == pytest.approx((1.0, 3.0), abs=1e-9)
+    assert last.yaw_rad == pytest.approx(math.pi / 2)
+    # another tag starts from the start, unaffected
+    assert dr.update(imu(2000 * MS, 0.0, tag="b"))[0].position == Point(1.0, 2.0, HEIGHT)
+    # a sample from the past is dropped and counted
+    assert dr.update(imu(10 * MS, 0.0)) == []
+    assert dr.rejected == {"out_of_order": 1}
+
+
+def test_dead_reckoning_sp_resets_at_its_control_point() -> None:
+    cfg = config(
+        "estimators.dead_reckoning_sp.speed_m_s=1.0",
+        "estimators.dead_reckoning_sp.reset_point='P2'",
+    )
+    sp = DeadReckoningSp(cfg)
+    for k in range(50):
+        sp.update(imu(k * 20 * MS, 0.0))
+    sp.update(SyncPoint(990 * MS, "t", 0, "P1", None))  # not the reset point
+    sp.update(SyncPoint(995 * MS, "t", 1, "P2", 3.0))
+    out = sp.update(imu(1000 * MS, 0.0))
+    assert sp.resets == 1
+    assert (out[0].position.x, out[0].position.y) == pytest.approx((-10.0 + 0.02, -10.0))
+    custom = DeadReckoningSp(
+        config(
+            "estimators.dead_reckoning_sp.reset_point='P2'",
+            "estimators.dead_reckoning_sp.reset_position=[5, 5]",
+        )
+    )
+    custom.update(SyncPoint(1, "t", 1, "P2", None))
+    assert custom.update(imu(2, 0.0))[0].position == Point(5.0, 5.0, HEIGHT)
+
+
+def test_dead_reckoning_acc_integrates_twice() -> None:
+    acc = DeadReckoningAcc(config("estimators.dead_reckoning_acc.start=[0, 0]"))
+    out = []
+    for k in range(101):
+        out += acc.update(imu(k * 20 * MS, 90.0, forward=0.5))  # 0.5 m/s² northwards for 2 s
+    p = out[-1].position
+    assert (p.x, p.y) == pytest.approx((0.0, 0.5 * 0.5 * 2.0**2), abs=1e-9)
+
+
+def test_unknown_reset_point_is_a_config_error() -> None:
+    with pytest.raises(ValueError, match="no control point named 'Z'"):
+        config("estimators.dead_reckoning_sp.reset_point='Z'")
+
+
+# -- ekf --------------------------------------------------------------------------------------
+
+
+def drive(
+    ekf: Ekf, seconds: float, *, errors: dict[int, float] | None = None
+) -> list[tuple[float, float, float, float]]:
+    """A tag going east at 0.5 m/s along y = -5, IMU at 50 Hz, UWB at 10 Hz; (t, error, x, y)."""
+    out = []
+    for k in range(int(seconds * 50) + 1):
+        t = k * 20 * MS
+        x = -10.0 + 0.5 * t / 1e9
+        ekf.update(imu(t, 0.0))
+        if k % 5 == 0:
+            for e in ekf.update(frame(x, -5.0, stamp=t, errors=errors)):
+                out.append(
+                    (
+                        t / 1e9,
+                        math.hypot(e.position.x - x, e.position.y + 5.0),
+                        e.position.x,
+                        e.position.y,
+                    )
+                )
+    return out
+
+
+def test_ekf_converges_on_clean_data_and_publishes_its_covariance() -> None:
+    ekf = Ekf(config("estimators.range_std_m=0.05"))
+    track = drive(ekf, 20)
+    assert len(track) == 201  # 20 s of 10 Hz frames
+    assert max(error for t, error, _, _ in track if t > 5) < 0.02
+    [estimate] = ekf.update(frame(0.0, -5.0, stamp=21_000 * MS))
+    cov = estimate.covariance
+    assert cov is not None and 0 < cov[0] < 0.05**2 and cov[0] * cov[4] > cov[1] ** 2
+    assert estimate.yaw_rad == pytest.approx(0.0, abs=0.05)
+
+
+def test_ekf_gates_an_nlos_anchor_and_counts_it() -> None:
+    ekf = Ekf(config("estimators.range_std_m=0.05"))
+    drive(ekf, 5)
+    start = 5.0  # keep going from 5 s on, with one anchor's ranges 2 m long
+    out = []
+    for k in range(1, 251):
+        t = int((start + k * 0.02) * 1e9)
+        x = -10.0 + 0.5 * t / 1e9
+        ekf.update(imu(t, 0.0))
+        if k % 5 == 0:
+            for e in ekf.update(frame(x, -5.0, stamp=t, errors={3: 2.0})):
+                out.append(math.hypot(e.position.x - x, e.position.y + 5.0))
+    assert ekf.rejected["gated"] >= 40
+    assert max(out) < 0.1
+
+
+def test_ekf_drops_measurements_from_its_past() -> None:
+    ekf = Ekf(config())
+    ekf.update(frame(0.0, -5.0, stamp=1_000 * MS))
+    assert ekf.update(frame(0.0, -5.0, stamp=500 * MS)) == []
+    ekf.update(imu(900 * MS, 0.0))
+    assert ekf.rejected["out_of_order"] == 2
+
+
+def test_ekf_keeps_tags_apart() -> None:
+    ekf = Ekf(config("estimators.range_std_m=0.05"))
+    a = ekf.update(frame(-3.0, -3.0, tag="a"))[0]
+    b = ekf.update(frame(-9.0, -9.0, tag="b"))[0]
+    assert (a.position.x, b.position.x) == pytest.approx((-3.0, -9.0), abs=1e-4)
+
+
+# -- the Cramér–Rao bound ---------------------------------------------------------------------
+
+
+def test_crlb_of_four_anchors_around_the_tag_is_sigma() -> None:
+    # anchors at the tag's height, one on each side: J = 2/σ² I, so sqrt(trace(J⁻¹)) = σ
+    anchors = [(5.0, 0.0, HEIGHT), (-5.0, 0.0, HEIGHT), (0.0, 5.0, HEIGHT), (0.0, -5.0, HEIGHT)]
+    frames = {"t": [frame(0.0, 0.0, anchors, stamp=0)]}
+    truth = {"t": [GroundTruth(0, "t", 0.0, 0.0, 0.0), GroundTruth(5, "t", 0.0, 0.0, 0.0)]}
+    assert crlb_rmse(truth, frames, lambda _: 0.3, HEIGHT) == pytest.approx(0.3)
+    assert crlb_rmse(truth, {"t": [frame(0.0, 0.0, anchors[:2])]}, lambda _: 0.3, HEIGHT) is None
+
+
+# -- the whole set, as the issue measures it --------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def square_eval(tmp_path_factory: pytest.TempPathFactory) -> dict:  # type: ignore[type-arg]
+    path = tmp_path_factory.mktemp("est") / "square.mcap"
+    assert (
+        main(
+            [
+                "run",
+                "--mode",
+                "sim",
+                "--speed",
+                "max",
+                "--seed",
+                "1",
+                "--record",
+                str(path),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    return _eval(path)
+
+
+def _eval(path: Path) -> dict:  # type: ignore[type-arg]
+    import contextlib  # noqa: PLC0415
+    import io  # noqa: PLC0415
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["eval", str(path), "--json"]) == 0
+    result: dict = json.loads(out.getvalue())  # type: ignore[type-arg]
+    return result
+
+
+def test_every_estimator_reports_on_the_square(square_eval: dict) -> None:  # type: ignore[type-arg]
+    assert set(square_eval["estimators"]) == set(ESTIMATORS)
+    assert square_eval["crlb_rmse_m"] == pytest.approx(0.48, abs=0.05)
+
+
+def test_least_squares_is_at_the_cramer_rao_bound(square_eval: dict) -> None:  # type: ignore[type-arg]
+    ls = square_eval["estimators"]["least_squares"]["rmse_m"]
+    assert ls <= 1.10 * square_eval["crlb_rmse_m"]
+
+
+def test_ekf_beats_the_per_epoch_bound_and_the_moving_average(square_eval: dict) -> None:  # type: ignore[type-arg]
+    stats = square_eval["estimators"]
+    assert stats["ekf"]["rmse_m"] <= 0.5 * square_eval["crlb_rmse_m"]
+    assert stats["ekf"]["rmse_m"] <= 0.7 * stats["least_squares_ma"]["rmse_m"]
+
+
+def test_ekf_rides_out_nlos(tmp_path: Path) -> None:
+    path = tmp_path / "nlos.mcap"
+    argv = [
+        *("run", "--mode", "sim", "--speed", "max", "--seed", "2", "--no-progress"),
+        *("--record", str(path), "--set", "sim.uwb.nlos.delay_m=1.0"),
+        *("--set", "sim.obstacles=[{name='metal cabinet', points=[[1.0, -9.0], [1.0, -3.0]]}]"),
+    ]
+    assert main(argv) == 0
+    stats = _eval(path)["estimators"]
+    assert stats["ekf"]["rmse_m"] <= 0.6 * stats["least_squares"]["rmse_m"]
