@@ -23,12 +23,12 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
 from zstandard import ZstdError
 
 from augbot import messages
 from augbot.bus import topic_for
 from augbot.errors import RecordingError
+from augbot.mcap_writer import McapWriter
 
 log = logging.getLogger(__name__)
 
@@ -49,8 +49,13 @@ class RecordingWriter:
             self._stream: IO[bytes] = self.path.open("wb")
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot create recording: {exc}") from exc
-        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile=PROFILE, library=f"augbot {_version()}")
+        try:
+            self._writer = McapWriter(
+                self._stream, profile=PROFILE, library=f"augbot {_version()}", chunk_size=chunk_size
+            )
+        except OSError as exc:
+            self._stream.close()
+            raise RecordingError(f"{self.path}: cannot write recording: {exc}") from exc
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._sequence: Counter[int] = Counter()
@@ -66,7 +71,7 @@ class RecordingWriter:
                 name=schema_name, encoding="jsonschema", data=messages.json_schema_bytes(kind)
             )
             self._schemas[schema_name] = schema_id
-        channel_id: int = self._writer.register_channel(
+        channel_id = self._writer.register_channel(
             topic=topic, message_encoding="json", schema_id=schema_id
         )
         self._channels[topic] = channel_id
@@ -101,7 +106,7 @@ class RecordingWriter:
     def flush(self) -> None:
         """Close the open chunk and push everything written so far to the operating system."""
         try:
-            self._writer.flush()  # type: ignore[no-untyped-call]  # mcap has no hints here
+            self._writer.flush()
         except OSError as exc:
             raise RecordingError(f"{self.path}: flush failed: {exc}") from exc
 
@@ -111,7 +116,7 @@ class RecordingWriter:
             return
         self._closed = True
         try:
-            self._writer.finish()  # type: ignore[no-untyped-call]  # mcap has no hints here
+            self._writer.finish()
             self._stream.flush()
             os.fsync(self._stream.fileno())
         except OSError as exc:

@@ -21,6 +21,7 @@ from augbot.estimators.least_squares_ma import LeastSquaresMovingAverage
 from augbot.evaluation import crlb_rmse
 from augbot.messages import (
     AnchorRange,
+    Estimate,
     FirmwareEstimate,
     GroundTruth,
     ImuSample,
@@ -189,15 +190,32 @@ def test_property_collinear_or_too_few_never_raise(
         assert sum(ls.rejected.values()) == 1
 
 
-def test_moving_average_of_the_last_ten_fixes() -> None:
-    ma = LeastSquaresMovingAverage(config())
-    outs = [ma.update(frame(-float(i), -1.0, stamp=i))[0] for i in range(15)]
+@pytest.mark.parametrize("least_squares_on", [True, False])
+def test_moving_average_of_the_last_ten_fixes(least_squares_on: bool) -> None:
+    cfg = config(f"estimators.least_squares.enabled={str(least_squares_on).lower()}")
+    ma = LeastSquaresMovingAverage(cfg)
+    ls = LeastSquares(cfg)
+    assert [t.name for t in ma.inputs] == (
+        ["/estimate/least_squares"] if least_squares_on else ["/uwb"]
+    )
+
+    def feed(f: UwbFrame) -> list[Estimate]:
+        # with least_squares running, its estimates are the input; otherwise the frames are
+        return (
+            [out for e in ls.update(f) for out in ma.update(e)]
+            if least_squares_on
+            else ma.update(f)
+        )
+
+    outs = [feed(frame(-float(i), -1.0, stamp=i))[0] for i in range(15)]
     assert outs[0].position.x == pytest.approx(0.0, abs=1e-6)
     assert outs[4].position.x == pytest.approx(-2.0, abs=1e-6)  # mean of 0..-4
     assert outs[14].position.x == pytest.approx(-9.5, abs=1e-6)  # mean of -5..-14
     assert outs[14].stamp_ns == 14
-    other = ma.update(frame(-3.0, -3.0, tag="other"))[0]
+    assert {o.estimator for o in outs} == {"least_squares_ma"}
+    other = feed(frame(-3.0, -3.0, tag="other"))[0]
     assert other.position.x == pytest.approx(-3.0, abs=1e-6)
+    assert ma.update(imu(1, 0.0)) == []
 
 
 # -- dead reckoning ---------------------------------------------------------------------------

@@ -11,6 +11,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
+from mcap.records import Message
+from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 from augbot import bus, messages
@@ -161,3 +163,36 @@ def test_topics_filter(tmp_path: Path) -> None:
         writer.write("/estimate/x", Estimate(2, "t", "x", Point(1, 2)))
     only = [item.topic for item in RecordingReader(path).messages({bus.GROUND_TRUTH.name})]
     assert only == ["/ground_truth"]
+
+
+def test_files_pass_the_mcap_readers_crc_and_index_checks(tmp_path: Path) -> None:
+    path = tmp_path / "crc.mcap"
+    with RecordingWriter(path, chunk_size=2048) as writer:  # many chunks
+        writer.add_metadata("augbot.run", {"mode": "sim", "seed": "3"})
+        for i in range(500):
+            writer.write("/ground_truth", GroundTruth(i * 10, "t", float(i), 0.0, 0.0))
+            if i % 5 == 0:
+                writer.write("/estimate/ekf", Estimate(i * 10, "t", "ekf", Point(i, 0)))
+    with path.open("rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None
+        assert len(summary.chunk_indexes) > 5
+        assert summary.statistics.message_count == 600
+        assert summary.statistics.channel_message_counts == {1: 500, 2: 100}
+        assert summary.statistics.metadata_count == 1
+        assert (summary.statistics.message_start_time, summary.statistics.message_end_time) == (
+            0,
+            4990,
+        )
+        ekf = [m.log_time for _, _, m in reader.iter_messages(topics=["/estimate/ekf"])]
+        assert ekf == [i * 10 for i in range(0, 500, 5)]
+        everything = [m.log_time for _, _, m in reader.iter_messages(log_time_order=True)]
+        assert everything == sorted(everything) and len(everything) == 600
+        [metadata] = list(reader.iter_metadata())
+        assert (metadata.name, metadata.metadata) == ("augbot.run", {"mode": "sim", "seed": "3"})
+    with path.open("rb") as stream:
+        records = list(StreamReader(stream, validate_crcs=True).records)
+    assert sum(isinstance(r, Message) for r in records) == 600
+    reader2 = RecordingReader(path)
+    assert reader2.run_metadata() == {"mode": "sim", "seed": "3"}

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from collections import deque
+from collections import Counter, deque
+from typing import Any
 
 from augbot import bus
 from augbot.config import Config
+from augbot.estimators.least_squares import NAME as LEAST_SQUARES
 from augbot.estimators.least_squares import LeastSquares
 from augbot.messages import Estimate, Message, Point, UwbFrame
 
@@ -13,32 +15,42 @@ NAME = "least_squares_ma"
 
 
 class LeastSquaresMovingAverage:
-    """Solves each epoch as ``least_squares`` does, and publishes the mean of the last ``window``.
+    """The mean of each tag's last ``window`` ``least_squares`` fixes.
 
-    The average lags a moving tag by about half the window; that is the original's estimator, and
-    the reason the EKF exists.
+    When ``least_squares`` runs, its estimates are the input (no epoch is solved twice); when it is
+    disabled, this estimator solves each epoch itself, the same way. The average lags a moving tag
+    by about half the window; that is the original's estimator, and the reason the EKF exists.
     """
 
     name = NAME
-    inputs = (bus.UWB,)
 
     def __init__(self, config: Config) -> None:
         self.window = config.estimators.least_squares_ma.window
-        self._solver = LeastSquares(config, name=NAME)
-        self.rejected = self._solver.rejected
+        self._solver: LeastSquares | None = None
+        if config.estimators.least_squares.enabled:
+            self.inputs: tuple[bus.Topic[Any], ...] = (bus.estimate_topic(LEAST_SQUARES),)
+            self.rejected: Counter[str] = Counter()
+        else:
+            self._solver = LeastSquares(config, name=NAME)
+            self.inputs = (bus.UWB,)
+            self.rejected = self._solver.rejected
         self._recent: dict[str, deque[Point]] = {}
 
     def update(self, message: Message) -> list[Estimate]:
-        """The average after this frame's fix; nothing when the frame gives none."""
-        if not isinstance(message, UwbFrame):
-            return []
-        fix = self._solver.solve(message)
-        if fix is None:
+        """The average after this epoch's fix; nothing when the epoch gave none."""
+        if isinstance(message, Estimate) and message.estimator == LEAST_SQUARES:
+            position = message.position
+        elif isinstance(message, UwbFrame) and self._solver is not None:
+            fix = self._solver.solve(message)
+            if fix is None:
+                return []
+            position = Point(fix.x, fix.y, fix.z)
+        else:
             return []
         recent = self._recent.get(message.tag_id)
         if recent is None:
             recent = self._recent[message.tag_id] = deque(maxlen=self.window)
-        recent.append(Point(fix.x, fix.y, fix.z))
+        recent.append(position)
         n = len(recent)
         mean = Point(
             sum(p.x for p in recent) / n, sum(p.y for p in recent) / n, sum(p.z for p in recent) / n

@@ -69,17 +69,24 @@ class DiffDriveRobot:
         self.set_velocity(twist.linear_m_s, twist.angular_rad_s)
 
     def apply_wheel_forces(self) -> None:
-        """Push the body from each wheel's contact point towards that wheel's target speed."""
+        """Push the body from each wheel's contact point towards that wheel's target speed.
+
+        The two wheel forces are summed into one force and one torque about the centre (the
+        wheels sit on the axle, so a wheel at lateral offset ``±h`` moves at ``v ∓ ω·h`` forward
+        and at the body's own sideways speed).
+        """
         body = self.body
         yaw = body.angle
         fx, fy = math.cos(yaw), math.sin(yaw)
-        lx, ly = -fy, fx
-        px, py = body.position
-        for side, target in ((1.0, self.left_target), (-1.0, self.right_target)):
-            point = (px + lx * side * self.half_track, py + ly * side * self.half_track)
-            vx, vy = body.velocity_at_world_point(point)
-            forward = self._traction * (target - (vx * fx + vy * fy))
-            sideways = -self._grip * (vx * lx + vy * ly)
-            body.apply_force_at_world_point(
-                (forward * fx + sideways * lx, forward * fy + sideways * ly), point
-            )
+        vx, vy = body.velocity
+        forward_speed = vx * fx + vy * fy
+        side_speed = -vx * fy + vy * fx
+        spin = body.angular_velocity
+        h = self.half_track
+        left = self._traction * (self.left_target - (forward_speed - spin * h))
+        right = self._traction * (self.right_target - (forward_speed + spin * h))
+        forward = left + right
+        sideways = -2.0 * self._grip * side_speed
+        body.force = (forward * fx - sideways * fy, forward * fy + sideways * fx)
+        # left wheel at +h (body left), right at -h: torque = h·(right - left)
+        body.torque = h * (right - left)

@@ -23,7 +23,7 @@ from augbot.config import (
     SimImuConfig,
     SimUwbConfig,
 )
-from augbot.estimators.least_squares import NoFix, linearised_2d, solve_2d
+from augbot.estimators.least_squares import NoFix, linearised_2d
 from augbot.messages import Anchor, AnchorRange, FirmwareEstimate, ImuSample, Point, UwbFrame
 from augbot.sim.track import Track
 from augbot.sources import microbit
@@ -60,7 +60,6 @@ class UwbModel:
         self.rng = rng
         self.tag_height = tag_height
         self._blockers = pymunk.ShapeFilter(mask=UWB_BLOCKER)
-        self._firmware_start: tuple[float, float] | None = None
         self.anchors: tuple[Anchor, ...] = ()
         self._noise: list[AnchorNoise] = []
         self.set_anchors(anchors)
@@ -121,22 +120,20 @@ class UwbModel:
         return UwbFrame(stamp_ns, tag_id, tuple(ranges), firmware)
 
     def _firmware(self, ranges: list[AnchorRange], blocked: int) -> FirmwareEstimate | None:
-        """The DWM1001's own fix: multilateration on the ranges it has, in cm, with a quality."""
+        """The DWM1001's own fix: a closed-form (linearised) multilateration on the ranges it
+        has, in cm, with a quality factor; cruder than augbot's least squares, as on the device."""
         if len(ranges) < 3:
             return None
         z = self.tag_height
         rows = [(r.position.x, r.position.y, (r.position.z - z) ** 2, r.range_m) for r in ranges]
         try:
-            start = self._firmware_start or linearised_2d(rows)
-            fix = solve_2d(rows, start, 20)
+            x, y = linearised_2d(rows)
         except NoFix:
-            self._firmware_start = None
             return None
-        self._firmware_start = (fix.x, fix.y)
         missing = len(self.anchors) - len(ranges)
         quality = max(0, 100 - self.nlos.quality_penalty * blocked - 10 * missing)
         return FirmwareEstimate(
-            Point(round(fix.x, 2), round(fix.y, 2), round(z, 2)),
+            Point(round(x, 2), round(y, 2), round(z, 2)),
             quality,
             valid=True,
             le_us=1500 + 250 * len(ranges),

@@ -98,6 +98,7 @@ class World:
             sim.imu, np.random.default_rng(streams[1]), config.imu.heading_offset_deg
         )
         self.control_points = ControlPointSensor(config, self.space, self.track)
+        self._check_points = bool(config.control_points)
 
         self._progress_m = 0.0
         self._track_hint: int | None = None
@@ -172,7 +173,7 @@ class World:
         n = self.steps
         now = self.time_ns
         if n % self._gt_every == 0:
-            out.append((bus.GROUND_TRUTH, self._ground_truth()))
+            out.append((bus.GROUND_TRUTH, GroundTruth(now, self.tag_id, x, y, wrap_angle(yaw))))
         if n % self._imu_every == 0:
             period = self.dt * self._imu_every
             velocity = tuple(robot.body.velocity)
@@ -184,7 +185,7 @@ class World:
             )
         if n % self._uwb_every == 0:
             out.append((bus.UWB, self.uwb.frame(now, self.tag_id, x, y)))
-        seen = self.control_points.check(now, x, y, yaw)
+        seen = self.control_points.check(now, x, y, yaw) if self._check_points else None
         if seen is not None:
             index, name, since = seen
             out.append((bus.SYNC_POINT, SyncPoint(now, self.tag_id, index, name, since)))
