@@ -177,7 +177,7 @@ class ObstacleConfig(Section):
 class SimConfig(Section):
     """The simulated world: by default the original's 10 m square, 0.7 m/s, 5 laps."""
 
-    physics_hz: int = Field(default=100, gt=0)
+    physics_hz: int = Field(default=50, gt=0)
     ground_truth_hz: int = Field(default=50, gt=0)
     controller: Literal["square", "line_follow"] = "square"
     laps: int = Field(default=5, ge=1)

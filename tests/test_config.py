@@ -72,7 +72,7 @@ def test_overrides_are_typed_like_toml() -> None:
         ),
         ("sim.laps=2.5", "sim.laps: Input should be a valid integer"),
         ("sim.uwb.noise_std=-1", "sim.uwb.noise_std: Input should be greater than or equal to 0"),
-        ("sim.uwb.rate_hz=7", "sim.uwb.rate_hz=7 must divide sim.physics_hz=100"),
+        ("sim.uwb.rate_hz=7", "sim.uwb.rate_hz=7 must divide sim.physics_hz=50"),
         ("sim.uwb.noise_std=nan", "not a finite number"),
         ("tag.id.x=1", "tag.id: Input should be a valid string"),
         ("nonsense", "expected section.key=value"),
