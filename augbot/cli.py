@@ -71,6 +71,13 @@ def _parser() -> argparse.ArgumentParser:
     _config_arguments(run)
     run.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every topic to FILE")
     run.add_argument(
+        "--record-sensors",
+        type=Path,
+        metavar="FILE.mcap",
+        help="also record the sensor topics alone (/uwb, /imu, /sync_point, /ground_truth, "
+        "/anchor_config) to FILE: the data a replay needs, nothing derived",
+    )
+    run.add_argument(
         "--duration",
         type=_duration,
         metavar="S",
@@ -107,6 +114,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     replay.add_argument(
         "--record", type=Path, metavar="OUT.mcap", help="record the replayed and recomputed topics"
+    )
+    replay.add_argument(
+        "--record-sensors", type=Path, metavar="OUT.mcap", help="record the sensor topics alone"
     )
     _progress_argument(replay)
 
@@ -210,9 +220,11 @@ def _run(args: argparse.Namespace) -> int:
     from augbot.config import load_config  # noqa: PLC0415
 
     config = load_config(args.config, args.overrides)
+    _check_outputs(args)
     options = runtime.Options(
         mode=args.mode,
         record=args.record,
+        record_sensors=args.record_sensors,
         duration_s=args.duration,
         speed=args.speed if args.mode == "sim" else 1.0,
         seed=args.seed,
@@ -228,16 +240,31 @@ def _replay(args: argparse.Namespace) -> int:
     config = load_config(args.config, args.overrides)
     if not args.recording.is_file():
         raise RecordingError(f"{args.recording}: no such recording")
-    if args.record is not None and args.record.resolve() == args.recording.resolve():
-        raise ConfigError(f"--record {args.record}: would overwrite the recording being replayed")
+    for flag, path in (("--record", args.record), ("--record-sensors", args.record_sensors)):
+        if path is not None and path.resolve() == args.recording.resolve():
+            raise ConfigError(f"{flag} {path}: would overwrite the recording being replayed")
+    _check_outputs(args)
     options = runtime.Options(
         mode="replay",
         record=args.record,
+        record_sensors=args.record_sensors,
         speed=args.speed,
         replay=args.recording,
         progress=args.progress,
     )
     return asyncio.run(runtime.run(config, options))
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    from augbot.runtime import check_writable  # noqa: PLC0415
+
+    outputs = [("--record", args.record), ("--record-sensors", args.record_sensors)]
+    for flag, path in outputs:
+        if path is not None:
+            check_writable(path, flag)
+    both = args.record is not None and args.record_sensors is not None
+    if both and args.record.resolve() == args.record_sensors.resolve():
+        raise ConfigError("--record and --record-sensors name the same file")
 
 
 def _eval(args: argparse.Namespace) -> int:

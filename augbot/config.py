@@ -312,6 +312,15 @@ class EstimatorsConfig(Section):
     ekf: EkfConfig = EkfConfig()
 
 
+class RecordConfig(Section):
+    """What recordings hold besides augbot's own topics."""
+
+    #: Also write Foxglove's well-known schemas (poses, anchors, frame), for its 3D panel.
+    foxglove: bool = True
+    #: Ground-truth poses for Foxglove are thinned to this rate (estimates go as they come).
+    foxglove_ground_truth_hz: PositiveFloat = 10.0
+
+
 class BusConfig(Section):
     """Bus queues. Sim and replay block when full (nothing lost); robot mode drops the oldest."""
 
@@ -376,6 +385,7 @@ class Config(Section):
     sim: SimConfig = SimConfig()
     estimators: EstimatorsConfig = EstimatorsConfig()
     bus: BusConfig = BusConfig()
+    record: RecordConfig = RecordConfig()
     uwb: UwbSerialConfig = UwbSerialConfig()
     imu: ImuSerialConfig = ImuSerialConfig()
     drive: DriveConfig = DriveConfig()

@@ -263,8 +263,12 @@ def decode(kind: type[M], payload: bytes | str) -> M:
 
 
 def schema_name(kind: type[Any]) -> str:
-    """The schema name a record type is stored under in recordings (``augbot.UwbFrame``)."""
-    return SCHEMA_PREFIX + kind.__name__
+    """The schema name a record type is stored under in recordings (``augbot.UwbFrame``).
+
+    A type with a ``SCHEMA`` class attribute (the Foxglove records) is stored under that name.
+    """
+    own: str | None = getattr(kind, "SCHEMA", None)
+    return own if own is not None else SCHEMA_PREFIX + kind.__name__
 
 
 def json_schema(kind: type[Any]) -> dict[str, Any]:

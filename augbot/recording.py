@@ -79,11 +79,14 @@ class RecordingWriter:
 
     def write(self, topic: str, message: Any) -> None:
         """Append ``message`` (a record from :mod:`augbot.messages`) on ``topic``."""
+        self.write_record(topic, message, message.stamp_ns)
+
+    def write_record(self, topic: str, message: Any, stamp: int) -> None:
+        """Append any record with a JSON Schema (a Foxglove one, say) on ``topic`` at ``stamp``."""
         channel_id = self._channels.get(topic)
         if channel_id is None:
             channel_id = self._channel_for(topic, type(message))
         self._sequence[channel_id] += 1
-        stamp = message.stamp_ns
         try:
             self._writer.add_message(
                 channel_id=channel_id,
@@ -110,6 +113,16 @@ class RecordingWriter:
         except OSError as exc:
             raise RecordingError(f"{self.path}: flush failed: {exc}") from exc
 
+    def abandon(self) -> None:
+        """Close the file without writing more (after a failed write). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._stream.close()
+        except OSError as exc:
+            log.warning("%s: closing after a failure also failed: %s", self.path, exc)
+
     def close(self) -> None:
         """Write the summary and index, and close the file. Safe to call more than once."""
         if self._closed:
@@ -122,7 +135,10 @@ class RecordingWriter:
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot finish recording: {exc}") from exc
         finally:
-            self._stream.close()
+            try:
+                self._stream.close()
+            except OSError as exc:
+                log.warning("%s: closing failed: %s", self.path, exc)
 
     def __enter__(self) -> Self:
         return self

@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import os
 import signal
 import time
 from collections.abc import Callable, Coroutine
@@ -72,6 +73,8 @@ class Options:
 
     mode: Mode
     record: Path | None = None
+    #: A second recording with the sensor topics only (the original's second bag).
+    record_sensors: Path | None = None
     duration_s: float | None = None
     speed: float = 1.0
     seed: int = 0
@@ -227,19 +230,62 @@ def build_graph(config: Config, options: Options) -> Graph:
             )
         )
 
-    if options.record is not None:
-        from augbot.sinks.mcap_logger import McapLogger  # noqa: PLC0415 - lazy
-
-        subscription = graph.subscribe("*", maxsize=size, policy=policy, name="sink:mcap")
-        live = options.mode == "robot"
-        logger = McapLogger(
-            options.record,
-            subscription,
-            clock=time.monotonic if live else None,
-            metadata={RUN_METADATA: _run_metadata(config, options)},
-        )
-        graph.nodes.append(Node("sink:mcap", Role.SINK, _bind(_run_logger, logger)))
+    sensors = tuple(t.name for t in topics.SENSOR_TOPICS)
+    targets = [
+        (options.record, "sink:mcap", ("*",)),
+        (options.record_sensors, "sink:mcap-sensors", sensors),
+    ]
+    for path, name, patterns in targets:
+        if path is not None:
+            graph.nodes.append(
+                _logger_node(config, options, graph, path, name=name, patterns=patterns)
+            )
     return graph
+
+
+def check_writable(path: Path, flag: str) -> None:
+    """Refuse, before anything starts, a recording path that cannot be created."""
+    folder = path.resolve().parent
+    if not folder.is_dir():
+        raise ConfigError(f"{flag} {path}: folder {folder} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise ConfigError(f"{flag} {path}: folder {folder} is not writable")
+    if path.is_dir():
+        raise ConfigError(f"{flag} {path}: is a folder")
+
+
+def _logger_node(
+    config: Config,
+    options: Options,
+    graph: Graph,
+    path: Path,
+    *,
+    name: str,
+    patterns: tuple[str, ...],
+) -> Node:
+    from augbot.foxglove import FoxgloveView  # noqa: PLC0415 - lazy
+    from augbot.sinks.mcap_logger import McapLogger  # noqa: PLC0415 - lazy
+
+    live = options.mode == "robot"
+    full = patterns == ("*",)
+    view = None
+    if full and config.record.foxglove:
+        view = FoxgloveView(
+            [(c.name, c.position) for c in config.control_points],
+            config.record.foxglove_ground_truth_hz,
+        )
+    policy = Overflow.DROP_OLDEST if live else Overflow.BLOCK
+    subscription = graph.subscribe(
+        *patterns, maxsize=config.bus.queue_size, policy=policy, name=name
+    )
+    logger = McapLogger(
+        path,
+        subscription,
+        clock=time.monotonic if live else None,
+        metadata={RUN_METADATA: _run_metadata(config, options)},
+        view=view,
+    )
+    return Node(name, Role.SINK, _bind(_run_logger, logger))
 
 
 def _run_metadata(config: Config, options: Options) -> dict[str, str]:

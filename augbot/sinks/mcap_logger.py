@@ -1,4 +1,8 @@
-"""The MCAP logger sink: every message on the bus, written to one recording."""
+"""The MCAP logger sink: the bus's messages, written to one recording.
+
+A logger that cannot write (disk full, device gone) says so once, with the file and the reason,
+and stops; it unsubscribes, so nothing waits on it, and the rest of augbot keeps running.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +13,8 @@ from pathlib import Path
 from typing import Self
 
 from augbot.bus import Subscription
+from augbot.errors import RecordingError
+from augbot.foxglove import FoxgloveView
 from augbot.recording import RecordingWriter
 
 log = logging.getLogger(__name__)
@@ -22,7 +28,9 @@ class McapLogger:
 
     ``clock`` measures that second. Live, it is the wall clock; in simulation and replay it is
     ``None`` and the second is one of message time, so that chunk boundaries — and with them the
-    file's bytes — depend only on the data: the same seed gives the same file.
+    file's bytes — depend only on the data: the same seed gives the same file. With a
+    :class:`~augbot.foxglove.FoxgloveView`, the Foxglove records derived from each message are
+    written beside it.
     """
 
     def __init__(
@@ -32,17 +40,24 @@ class McapLogger:
         *,
         clock: Callable[[], float] | None = time.monotonic,
         metadata: dict[str, dict[str, str]] | None = None,
+        view: FoxgloveView | None = None,
     ) -> None:
         self.path = Path(path)
-        self.metadata = metadata or {}
         self.subscription = subscription
+        self.metadata = metadata or {}
+        self.view = view
         self._clock = clock
         self._writer: RecordingWriter | None = None
+        #: The error that stopped this logger, if one did.
+        self.failure: RecordingError | None = None
 
     async def __aenter__(self) -> Self:
         self._writer = RecordingWriter(self.path)
-        for name, data in self.metadata.items():
-            self._writer.add_metadata(name, data)
+        try:
+            for name, data in self.metadata.items():
+                self._writer.add_metadata(name, data)
+        except RecordingError as exc:
+            self._fail(exc)
         log.info("recording to %s", self.path)
         return self
 
@@ -53,23 +68,44 @@ class McapLogger:
         """Finish the file (summary and index) and unsubscribe. Idempotent."""
         self.subscription.close()
         writer, self._writer = self._writer, None
-        if writer is not None:
+        if writer is None:
+            return
+        try:
             writer.close()
-            log.info("recorded %d messages to %s", writer.count, self.path)
+        except RecordingError as exc:
+            self._fail(exc)
+            return
+        log.info("recorded %d messages to %s", writer.count, self.path)
+
+    def _fail(self, exc: RecordingError) -> None:
+        if self.failure is None:
+            self.failure = exc
+            log.error("recording stopped: %s; augbot keeps running without it", exc)
+        self.subscription.close()
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            writer.abandon()
 
     async def run(self) -> None:
-        """Write until the subscription ends."""
+        """Write until the subscription ends, or until writing fails."""
         writer = self._writer
         if writer is None:
-            raise RuntimeError("McapLogger.run() outside 'async with'")
+            return  # failed before the first message
         clock = self._clock
+        view = self.view
         interval = FLUSH_INTERVAL_S if clock is not None else FLUSH_INTERVAL_S * 1e9
         last_flush: float | None = None
-        async for topic, message in self.subscription:
-            writer.write(topic, message)
-            now = clock() if clock is not None else message.stamp_ns
-            if last_flush is None:
-                last_flush = now
-            elif now - last_flush >= interval:
-                writer.flush()
-                last_flush = now
+        try:
+            async for topic, message in self.subscription:
+                writer.write(topic, message)
+                if view is not None:
+                    for extra_topic, record, stamp in view.convert(topic, message):
+                        writer.write_record(extra_topic, record, stamp)
+                now = clock() if clock is not None else message.stamp_ns
+                if last_flush is None:
+                    last_flush = now
+                elif now - last_flush >= interval:
+                    writer.flush()
+                    last_flush = now
+        except RecordingError as exc:
+            self._fail(exc)
