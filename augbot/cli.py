@@ -37,7 +37,8 @@ quick start:
 """
 
 CONFIG_HELP = (
-    "TOML config file (see configs/; default: the built-in defaults, which are configs/sim.toml)"
+    "TOML config file (see configs/; default: the built-in defaults, which are configs/sim.toml); "
+    "repeat it to lay one file over another, e.g. a scenario and then its calibration fragment"
 )
 SET_HELP = (
     "override one config value, e.g. --set sim.uwb.noise_std=0 or --set tag.id=robot1 "
@@ -124,10 +125,86 @@ def _parser() -> argparse.ArgumentParser:
         "eval",
         help="error statistics of every estimator in a recording",
         description="Score each /estimate/* topic against /ground_truth interpolated at each "
-        "estimate's stamp: n, RMSE, mean, 95th percentile and maximum planar error.",
+        "estimate's stamp, or, in a recording without ground truth (the real robot), against the "
+        "surveyed control points at each /sync_point, per lap and overall: n, RMSE, mean, 95th "
+        "percentile and maximum planar error, beside the Cramér-Rao bound.",
     )
     evaluate.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to score")
     evaluate.add_argument("--json", action="store_true", help="print one JSON object")
+    evaluate.add_argument(
+        "--config",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="take control points and noise from FILE, not from the config the recording holds",
+    )
+
+    calibrate = commands.add_parser(
+        "calibrate",
+        help="measure anchor range biases and the IMU heading offset from a recording",
+        description="From a recording with a reference (ground truth, or control points), "
+        "measure each anchor's range bias and the IMU heading offset, print them, and write a "
+        "config fragment: replay or run with --config SCENARIO --config FRAGMENT to use them.",
+    )
+    calibrate.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to use")
+    calibrate.add_argument(
+        "--config",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="take control points and the tag height from FILE instead of the recording's config",
+    )
+    calibrate.add_argument(
+        "--out",
+        type=Path,
+        metavar="FRAGMENT.toml",
+        help="where to write the fragment (default: FILE.calibration.toml beside the recording)",
+    )
+
+    export = commands.add_parser(
+        "export",
+        help="write each topic of a recording as a CSV file",
+        description="One CSV per topic, flat columns (nested fields joined with '.', ranges one "
+        "row each), units in the headers.",
+    )
+    export.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to export")
+    export.add_argument(
+        "--csv", type=Path, required=True, metavar="DIR", help="folder for the CSVs"
+    )
+
+    report = commands.add_parser(
+        "report",
+        help="figures and a summary of a recording (PNG and Markdown)",
+        description="Trajectories over the anchors and control points, error over time, error at "
+        "each control point per lap, and a Markdown summary with the evaluation table.",
+    )
+    report.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to report on")
+    report.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write to")
+    report.add_argument(
+        "--config", type=Path, action="append", default=[], metavar="FILE", help=argparse.SUPPRESS
+    )
+
+    rosbag = commands.add_parser(
+        "import-rosbag",
+        help="convert an original AugBot ROS1 bag to an augbot recording",
+        description="Convert /UWB (Augbot/tagFull), /imu (sensor_msgs/Imu), /synchPoints "
+        "(Augbot/synchPoint) and the Augbot/position estimate topics of an original AugBot ROS1 "
+        "bag into an MCAP recording that replays and evaluates like a native one.",
+    )
+    rosbag.add_argument("bag", type=Path, metavar="FILE.bag", help="ROS1 bag to read")
+    rosbag.add_argument(
+        "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
+    )
+    rosbag.add_argument(
+        "--config",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="config for the recording (control points, tag id): default the original robot's",
+    )
 
     bench = commands.add_parser(
         "bench",
@@ -140,7 +217,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _config_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", type=Path, metavar="FILE", help=CONFIG_HELP)
+    parser.add_argument(
+        "--config", type=Path, action="append", default=[], metavar="FILE", help=CONFIG_HELP
+    )
     parser.add_argument(
         "--set",
         dest="overrides",
@@ -206,6 +285,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _replay(args)
         if args.command == "eval":
             return _eval(args)
+        if args.command == "calibrate":
+            return _calibrate(args)
+        if args.command == "export":
+            return _export(args)
+        if args.command == "report":
+            return _report(args)
+        if args.command == "import-rosbag":
+            return _import_rosbag(args)
         return _bench(args)
     except (ConfigError, RecordingError) as exc:
         print(f"augbot: error: {exc}", file=sys.stderr)
@@ -268,15 +355,67 @@ def _check_outputs(args: argparse.Namespace) -> None:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    from augbot.config import load_config  # noqa: PLC0415
     from augbot.evaluation import evaluate  # noqa: PLC0415
 
-    result = evaluate(args.recording)
+    config = load_config(args.config) if args.config else None
+    result = evaluate(args.recording, config)
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
     else:
         print(result.table())
     if result.truncated:
         print(f"note: {args.recording} is truncated; scored what it holds", file=sys.stderr)
+    return EXIT_OK
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from augbot.calibration import calibrate  # noqa: PLC0415
+    from augbot.config import load_config  # noqa: PLC0415
+    from augbot.evaluation import load  # noqa: PLC0415
+
+    config = load_config(args.config) if args.config else None
+    result = calibrate(args.recording, load(args.recording, config))
+    out = args.out or args.recording.with_suffix(".calibration.toml")
+    try:
+        out.write_text(result.fragment(), encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot write: {exc}") from exc
+    print(result.table())
+    print(f"wrote {out}: use it with --config SCENARIO.toml --config {out}")
+    return EXIT_OK
+
+
+def _export(args: argparse.Namespace) -> int:
+    from augbot.export import export_csv  # noqa: PLC0415
+
+    for path, rows in export_csv(args.recording, args.csv).items():
+        print(f"{path}: {rows} rows")
+    return EXIT_OK
+
+
+def _report(args: argparse.Namespace) -> int:
+    from augbot.config import load_config  # noqa: PLC0415
+    from augbot.report import write_report  # noqa: PLC0415
+
+    config = load_config(args.config) if args.config else None
+    for path in write_report(args.recording, args.out, config):
+        print(path)
+    return EXIT_OK
+
+
+def _import_rosbag(args: argparse.Namespace) -> int:
+    from augbot.config import load_config  # noqa: PLC0415
+    from augbot.rosbag import import_bag  # noqa: PLC0415
+    from augbot.runtime import check_writable  # noqa: PLC0415
+
+    check_writable(args.out, "--out")
+    if not args.bag.is_file():
+        raise RecordingError(f"{args.bag}: no such bag")
+    config = load_config(args.config) if args.config else None
+    counts = import_bag(args.bag, args.out, config)
+    for topic, count in sorted(counts.items()):
+        print(f"{topic}: {count}")
     return EXIT_OK
 
 

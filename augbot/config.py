@@ -466,20 +466,44 @@ def _validate(data: Mapping[str, Any], origin: str) -> Config:
         raise ConfigError(f"{origin}: {problems}") from exc
 
 
-def load_config(path: Path | str | None = None, overrides: Iterable[str] = ()) -> Config:
-    """The configuration from ``path`` (built-in defaults when None) with ``overrides`` applied."""
+def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    """``extra`` laid over ``base``: tables merge key by key, anything else replaces."""
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _read(path: Path) -> dict[str, Any]:
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise ConfigError(f"{path}: no such config file") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read: {exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
+
+
+def load_config(
+    path: Path | str | Sequence[Path | str] | None = None, overrides: Iterable[str] = ()
+) -> Config:
+    """The configuration from ``path`` (built-in defaults when None) with ``overrides`` applied.
+
+    Several paths are read in order, each laid over the ones before it (a scenario, then a
+    calibration fragment); each is checked on its own first, so an error names its file.
+    """
+    paths = [] if path is None else [path] if isinstance(path, str | Path) else list(path)
     data: dict[str, Any] = {}
-    origin = "built-in defaults"
-    if path is not None:
-        origin = str(path)
-        try:
-            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-        except FileNotFoundError as exc:
-            raise ConfigError(f"{origin}: no such config file") from exc
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{origin}: cannot read: {exc}") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{origin}: invalid TOML: {exc}") from exc
+    for item in paths:
+        fragment = _read(Path(item))
+        _validate(fragment, str(item))
+        data = _merge(data, fragment)
+    origin = " + ".join(str(p) for p in paths) or "built-in defaults"
+    if len(paths) > 1:
         _validate(data, origin)
     parsed = [(text, *parse_override(text)) for text in overrides]
     for text, key_path, value in parsed:

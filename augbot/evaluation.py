@@ -11,7 +11,7 @@ import logging
 import math
 from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,10 +21,13 @@ from pydantic import ValidationError
 from augbot import bus
 from augbot.config import Config
 from augbot.errors import RecordingError
-from augbot.messages import Estimate, GroundTruth, UwbFrame
+from augbot.messages import AnchorConfig, Estimate, GroundTruth, ImuSample, SyncPoint, UwbFrame
 from augbot.recording import RUN_METADATA, RecordingReader
 
 log = logging.getLogger(__name__)
+
+#: An estimate further than this from a control point pass in time is not compared with it.
+MAX_SYNC_GAP_NS = 1_000_000_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,23 +60,23 @@ class Evaluation:
     crlb_rmse_m: float | None
     estimators: dict[str, ErrorStats]
     truncated: bool = False
+    #: Against control points: the statistics of each lap, and every pass.
+    laps: dict[int, dict[str, ErrorStats]] = field(default_factory=dict)
+    passes: list[PointError] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
-        """The documented JSON object."""
-        return {
+        """The documented JSON object (with ``laps`` when scored against control points)."""
+        out: dict[str, Any] = {
             "reference": self.reference,
             "crlb_rmse_m": self.crlb_rmse_m,
-            "estimators": {
-                name: {
-                    "n": s.n,
-                    "rmse_m": s.rmse_m,
-                    "mean_m": s.mean_m,
-                    "p95_m": s.p95_m,
-                    "max_m": s.max_m,
-                }
-                for name, s in sorted(self.estimators.items())
-            },
+            "estimators": _stats_json(self.estimators),
         }
+        if self.laps:
+            out["laps"] = [
+                {"lap": lap, "estimators": _stats_json(stats)}
+                for lap, stats in sorted(self.laps.items())
+            ]
+        return out
 
     def table(self) -> str:
         """A fixed-width table for the terminal."""
@@ -88,7 +91,17 @@ class Evaluation:
             )
         if not self.estimators:
             lines.append("(no estimates in the recording)")
+        for lap, stats in sorted(self.laps.items()):
+            summary = ", ".join(f"{name} {st.rmse_m:.3f}" for name, st in sorted(stats.items()))
+            lines.append(f"lap {lap}: rmse m: {summary}")
         return "\n".join(lines)
+
+
+def _stats_json(stats: dict[str, ErrorStats]) -> dict[str, dict[str, float | int]]:
+    return {
+        name: {"n": s.n, "rmse_m": s.rmse_m, "mean_m": s.mean_m, "p95_m": s.p95_m, "max_m": s.max_m}
+        for name, s in sorted(stats.items())
+    }
 
 
 class _Track:
@@ -162,38 +175,165 @@ def crlb_rmse(
     return math.sqrt(total / count) if count else None
 
 
-def evaluate(path: Path | str) -> Evaluation:
-    """Score every ``/estimate/*`` topic of the recording at ``path``."""
+@dataclass
+class RecordingData:
+    """What evaluation, calibration and reports need from a recording, per tag id."""
+
+    path: Path
+    truth: dict[str, list[GroundTruth]]
+    frames: dict[str, list[UwbFrame]]
+    imu: dict[str, list[ImuSample]]
+    syncs: dict[str, list[SyncPoint]]
+    #: estimator → tag → estimates, in recorded order
+    estimates: dict[str, dict[str, list[Estimate]]]
+    anchors: list[AnchorConfig]
+    #: The config that produced the sensor data (from the recording, or given), if known.
+    config: Config | None
+    truncated: bool
+
+
+def load(path: Path | str, config: Config | None = None) -> RecordingData:
+    """Read every message of a recording that evaluation may need."""
     reader = RecordingReader(path)
-    truth: dict[str, list[GroundTruth]] = defaultdict(list)
-    frames: dict[str, list[UwbFrame]] = defaultdict(list)
-    estimates: dict[str, dict[str, list[Estimate]]] = defaultdict(lambda: defaultdict(list))
+    data = RecordingData(
+        Path(path), defaultdict(list), defaultdict(list), defaultdict(list), defaultdict(list),
+        defaultdict(lambda: defaultdict(list)), [], None, False,
+    )  # fmt: skip
     for item in reader.messages():
         message = item.message
-        if item.topic == bus.GROUND_TRUTH.name:
-            truth[message.tag_id].append(message)
-        elif item.topic == bus.UWB.name:
-            frames[message.tag_id].append(message)
-        elif item.topic.startswith(bus.ESTIMATE_PREFIX):
-            estimates[item.topic.removeprefix(bus.ESTIMATE_PREFIX)][message.tag_id].append(message)
-    if not truth:
+        topic = item.topic
+        if topic == bus.GROUND_TRUTH.name:
+            data.truth[message.tag_id].append(message)
+        elif topic == bus.UWB.name:
+            data.frames[message.tag_id].append(message)
+        elif topic == bus.IMU.name:
+            data.imu[message.tag_id].append(message)
+        elif topic == bus.SYNC_POINT.name:
+            data.syncs[message.tag_id].append(message)
+        elif topic == bus.ANCHOR_CONFIG.name:
+            data.anchors.append(message)
+        elif topic.startswith(bus.ESTIMATE_PREFIX):
+            name = topic.removeprefix(bus.ESTIMATE_PREFIX)
+            data.estimates[name][message.tag_id].append(message)
+    data.truncated = reader.truncated
+    data.config = config if config is not None else _data_config(reader)
+    return data
+
+
+@dataclass(frozen=True, slots=True)
+class PointError:
+    """One estimator's error at one pass of a control point."""
+
+    lap: int
+    name: str
+    stamp_ns: int
+    errors: dict[str, float]
+
+
+def control_point_passes(data: RecordingData) -> list[PointError]:
+    """At each ``SyncPoint``, every estimator's estimate nearest in time against the surveyed
+    position of that control point. A lap starts at each pass of the first point passed."""
+    if data.config is None:
         raise RecordingError(
-            f"{path}: no /ground_truth to evaluate against (evaluation against control points "
-            "is not available yet)"
+            f"{data.path}: no /ground_truth, and no config to take the control points' surveyed "
+            "positions from; pass --config"
         )
-    tracks = {tag: _Track(samples) for tag, samples in truth.items()}
+    surveyed = {c.name: c.position for c in data.config.control_points}
+    out: list[PointError] = []
+    for tag, syncs in data.syncs.items():
+        lookup = {
+            name: ([e.stamp_ns for e in per_tag[tag]], per_tag[tag])
+            for name, per_tag in data.estimates.items()
+            if per_tag.get(tag)
+        }
+        first = syncs[0].name if syncs else None
+        lap = 0
+        for sync in syncs:
+            if sync.name == first:
+                lap += 1
+            position = surveyed.get(sync.name)
+            if position is None:
+                log.warning(
+                    "%s: control point %r is not in the config; skipped", data.path, sync.name
+                )
+                continue
+            errors = {}
+            for name, (stamps, items) in lookup.items():
+                nearest = _nearest(stamps, sync.stamp_ns)
+                if nearest is None:
+                    continue
+                estimate = items[nearest]
+                if abs(estimate.stamp_ns - sync.stamp_ns) > MAX_SYNC_GAP_NS:
+                    continue
+                errors[name] = math.hypot(
+                    estimate.position.x - position[0], estimate.position.y - position[1]
+                )
+            out.append(PointError(lap, sync.name, sync.stamp_ns, errors))
+    return out
+
+
+def _nearest(stamps: list[int], stamp: int) -> int | None:
+    if not stamps:
+        return None
+    i = bisect.bisect_left(stamps, stamp)
+    if i == 0:
+        return 0
+    if i == len(stamps):
+        return len(stamps) - 1
+    return i if stamps[i] - stamp < stamp - stamps[i - 1] else i - 1
+
+
+def _stats_by_estimator(passes: list[PointError]) -> dict[str, ErrorStats]:
+    collected: dict[str, list[float]] = defaultdict(list)
+    for p in passes:
+        for name, error in p.errors.items():
+            collected[name].append(error)
+    return {name: ErrorStats.of(np.array(values)) for name, values in collected.items() if values}
+
+
+def evaluate(path: Path | str, config: Config | None = None) -> Evaluation:
+    """Score every ``/estimate/*`` topic of a recording: against ground truth when it has some,
+    against the control points otherwise."""
+    return evaluate_data(load(path, config))
+
+
+def evaluate_data(data: RecordingData) -> Evaluation:
+    """:func:`evaluate` on loaded data."""
+    sigma = range_sigmas(data.config) if data.config is not None else None
+    height = data.config.tag.height_m if data.config is not None else 0.0
+    if not data.truth:
+        passes = control_point_passes(data)
+        if not passes:
+            raise RecordingError(
+                f"{data.path}: no /ground_truth and no /sync_point to evaluate against"
+            )
+        laps = sorted({p.lap for p in passes})
+        per_lap = {lap: _stats_by_estimator([p for p in passes if p.lap == lap]) for lap in laps}
+        bound = None
+        if sigma is not None and data.config is not None:
+            surveyed = {c.name: c.position for c in data.config.control_points}
+            points = {
+                tag: [
+                    GroundTruth(s.stamp_ns, tag, *surveyed[s.name], 0.0)
+                    for s in syncs
+                    if s.name in surveyed
+                ]
+                for tag, syncs in data.syncs.items()
+            }
+            bound = crlb_rmse(points, data.frames, sigma, height)
+        return Evaluation(
+            "control_points", bound, _stats_by_estimator(passes), data.truncated, per_lap, passes
+        )
+    tracks = {tag: _Track(samples) for tag, samples in data.truth.items()}
     results: dict[str, ErrorStats] = {}
-    for name, per_tag in estimates.items():
+    for name, per_tag in data.estimates.items():
         errors = [tracks[tag].errors(items) for tag, items in per_tag.items() if tag in tracks]
         joined = np.concatenate(errors) if errors else np.empty(0)
         joined = joined[np.isfinite(joined)]
         if joined.size:
             results[name] = ErrorStats.of(joined)
-    data_config = _data_config(reader)
-    bound = None
-    if data_config is not None:
-        bound = crlb_rmse(truth, frames, range_sigmas(data_config), data_config.tag.height_m)
-    return Evaluation("ground_truth", bound, results, truncated=reader.truncated)
+    bound = crlb_rmse(data.truth, data.frames, sigma, height) if sigma is not None else None
+    return Evaluation("ground_truth", bound, results, data.truncated)
 
 
 def _data_config(reader: RecordingReader) -> Config | None:

@@ -226,7 +226,7 @@ class RecordingReader:
 
     def _cut_short(self, exc: Exception | None) -> None:
         self.truncated = True
-        reason = f" ({exc})" if exc is not None else ""
+        reason = f" ({type(exc).__name__}: {exc})".replace(": )", ")") if exc is not None else ""
         log.warning(
             "%s: recording is truncated%s; read every message up to the cut", self.path, reason
         )

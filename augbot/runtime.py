@@ -65,6 +65,8 @@ class Node:
     name: str
     role: Role
     run: Callable[[], Coroutine[Any, Any, None]]
+    #: For nodes that can fail without stopping the graph (a recorder): what went wrong, if any.
+    failure: Callable[[], BaseException | None] | None = None
 
 
 @dataclass
@@ -168,7 +170,7 @@ def _source(config: Config, options: Options, graph: Graph) -> Source:
         from augbot.sources.sim import SimSource, expected_duration_s  # noqa: PLC0415 - lazy
 
         progress = None
-        if options.progress and math.isinf(options.speed):
+        if options.progress and (math.isinf(options.speed) or options.duration_s is not None):
             progress = Progress("sim", expected_duration_s(config, options.duration_s))
         # anchor change requests are few and must not hold anyone up: drop_oldest
         requests = graph.subscribe(
@@ -285,7 +287,7 @@ def _logger_node(
         metadata={RUN_METADATA: _run_metadata(config, options)},
         view=view,
     )
-    return Node(name, Role.SINK, _bind(_run_logger, logger))
+    return Node(name, Role.SINK, _bind(_run_logger, logger), failure=lambda: logger.failure)
 
 
 def _run_metadata(config: Config, options: Options) -> dict[str, str]:
@@ -393,7 +395,7 @@ class Supervisor:
         try:
             await group
         except asyncio.CancelledError:
-            return 0  # cancelled after a stop request that did not drain in time
+            return self._degraded()  # cancelled after a stop request that did not drain in time
         except BaseExceptionGroup as failures:
             for failure in _leaves(failures):
                 if isinstance(failure, NodeFailedError):
@@ -402,7 +404,15 @@ class Supervisor:
                 else:
                     log.error("graph failed: %r", failure, exc_info=failure)  # noqa: TRY400
             return 1
-        return 0
+        return self._degraded()
+
+    def _degraded(self) -> int:
+        """1 when a node failed on its own while the rest ran on (a recording that broke)."""
+        failed = [(n.name, n.failure()) for n in self.graph.nodes if n.failure is not None]
+        failed = [(name, exc) for name, exc in failed if exc is not None]
+        for name, exc in failed:
+            log.error("%s failed during the run: %s", name, exc)
+        return 1 if failed else 0
 
 
 def _leaves(group: BaseExceptionGroup[BaseException]) -> list[BaseException]:

@@ -53,12 +53,12 @@ class McapLogger:
 
     async def __aenter__(self) -> Self:
         self._writer = RecordingWriter(self.path)
+        log.info("recording to %s", self.path)
         try:
             for name, data in self.metadata.items():
                 self._writer.add_metadata(name, data)
         except RecordingError as exc:
             self._fail(exc)
-        log.info("recording to %s", self.path)
         return self
 
     async def __aexit__(self, *exc: object) -> None:
