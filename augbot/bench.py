@@ -140,6 +140,56 @@ def _quiet() -> Iterator[None]:
         logger.setLevel(level)
 
 
+REPLAY_SECONDS = 3600.0
+
+
+def _sim_recording(path: Path, seconds: float) -> None:
+    """A sensors-only recording of the square scenario, written straight from the world."""
+    from augbot.config import load_config  # noqa: PLC0415
+    from augbot.recording import RecordingWriter  # noqa: PLC0415
+    from augbot.sim.world import World  # noqa: PLC0415
+
+    world = World(load_config(None, ["sim.laps=1000"]), 7)
+    end = round(seconds * 1e9)
+    with RecordingWriter(path) as writer:
+        for topic, message in world.start():
+            writer.write(topic.name, message)
+        while world.time_ns < end:
+            for topic, message in world.step():
+                writer.write(topic.name, message)
+
+
+def _replay_x_realtime(recording: Path, seconds: float) -> float:
+    """Recorded seconds per wall second: replay at max speed, every estimator, recording on."""
+    from augbot import runtime  # noqa: PLC0415
+    from augbot.config import Config  # noqa: PLC0415
+
+    with tempfile.TemporaryDirectory() as folder, _quiet():
+        options = runtime.Options(
+            mode="replay",
+            record=Path(folder) / "out.mcap",
+            speed=math.inf,
+            replay=recording,
+            progress=False,
+        )
+        start = time.perf_counter()
+        code = asyncio.run(runtime.run(Config(), options))
+        elapsed = time.perf_counter() - start
+    if code != 0:
+        raise RuntimeError(f"replay benchmark failed with exit code {code}")
+    return seconds / elapsed
+
+
+def _read_x_realtime(recording: Path, seconds: float) -> float:
+    """The baseline: the same recording read and decoded, with nothing done with it."""
+    from augbot.recording import RecordingReader  # noqa: PLC0415
+
+    start = time.perf_counter()
+    for _ in RecordingReader(recording).messages():
+        pass
+    return seconds / (time.perf_counter() - start)
+
+
 def _frames(count: int, seed: int = 1, tags: int = 1) -> list[Any]:
     """UWB frames of the square scenario with the default noise, ``tags`` tags interleaved."""
     from augbot.config import Config  # noqa: PLC0415
@@ -242,16 +292,31 @@ def _multitag_epochs_per_s(tags: int, epochs_per_tag: int) -> float:
     return len(frames) / (time.perf_counter() - start)
 
 
-def run_benchmarks() -> dict[str, float]:
-    """Every figure, in a stable key order."""
-    frames = _frames(2000)
+def run_benchmarks(*, quick: bool = False) -> dict[str, float]:
+    """Every figure, in a stable key order; ``quick`` shrinks every workload (a smoke test)."""
+    scale = 0.05 if quick else 1.0
+    frames = _frames(max(int(2000 * scale), 50))
+    sim_s = SIM_SECONDS * scale
     return {
         "ls_solve_us_p50": _ls_solve_us(frames),
         "ls_baseline_us_p50": _ls_baseline_us(frames[:500]),
         "ekf_update_us_p50": _ekf_update_us(frames),
-        "multitag_epochs_per_s": _multitag_epochs_per_s(1000, 20),
-        "bus_msgs_per_s": _best_of(3, lambda: _bus_fanout(BUS_MESSAGES)),
-        "bus_baseline_asyncio_queue_msgs_per_s": _best_of(3, lambda: _queue_fanout(BUS_MESSAGES)),
-        "sim_x_realtime": max(_sim_x_realtime(SIM_SECONDS) for _ in range(2)),
-        "sim_baseline_world_only_x_realtime": max(_world_x_realtime(SIM_SECONDS) for _ in range(2)),
+        "multitag_epochs_per_s": _multitag_epochs_per_s(1000, 20 if not quick else 2),
+        "bus_msgs_per_s": _best_of(3, lambda: _bus_fanout(int(BUS_MESSAGES * scale))),
+        "bus_baseline_asyncio_queue_msgs_per_s": _best_of(
+            3, lambda: _queue_fanout(int(BUS_MESSAGES * scale))
+        ),
+        "sim_x_realtime": max(_sim_x_realtime(sim_s) for _ in range(2)),
+        "sim_baseline_world_only_x_realtime": max(_world_x_realtime(sim_s) for _ in range(2)),
+        **_replay_figures(REPLAY_SECONDS * scale),
     }
+
+
+def _replay_figures(seconds: float) -> dict[str, float]:
+    with tempfile.TemporaryDirectory() as folder:
+        recording = Path(folder) / "hour.mcap"
+        _sim_recording(recording, seconds)
+        return {
+            "replay_x_realtime": _replay_x_realtime(recording, seconds),
+            "replay_baseline_read_only_x_realtime": _read_x_realtime(recording, seconds),
+        }

@@ -213,6 +213,11 @@ def _parser() -> argparse.ArgumentParser:
         "baseline it is compared with, measured in the same run.",
     )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument(
+        "--quick",
+        action="store_true",
+        help="tiny workloads: checks that every benchmark runs; the figures mean little",
+    )
     return parser
 
 
@@ -422,7 +427,7 @@ def _import_rosbag(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from augbot.bench import run_benchmarks  # noqa: PLC0415
 
-    figures = run_benchmarks()
+    figures = run_benchmarks(quick=args.quick)
     if args.json:
         print(json.dumps(figures, indent=2))
     else:

@@ -185,6 +185,10 @@ POINT_COLOR = Color(0.2, 0.6, 1.0, 0.8)
 TEXT_COLOR = Color(1.0, 1.0, 1.0, 1.0)
 
 
+_SHOWN = frozenset({Estimate, GroundTruth, AnchorConfig})
+_NOTHING: list[tuple[str, Any, int]] = []
+
+
 class FoxgloveView:
     """Turns augbot messages into Foxglove records: ``(topic, record, stamp_ns)``."""
 
@@ -198,6 +202,9 @@ class FoxgloveView:
 
     def convert(self, topic: str, message: Any) -> list[tuple[str, Any, int]]:
         """The Foxglove records that show ``message`` (often none)."""
+        kind = type(message)
+        if self._started and kind not in _SHOWN:
+            return _NOTHING
         out: list[tuple[str, Any, int]] = []
         stamp = message.stamp_ns
         if not self._started:
@@ -206,20 +213,20 @@ class FoxgloveView:
                 Time.of(stamp), ROOT_FRAME, FRAME, Vector3(0.0, 0.0, 0.0), IDENTITY
             )
             out.append((TRANSFORM_TOPIC, transform, stamp))
-        if isinstance(message, Estimate):
-            pose = Pose(
-                Vector3(message.position.x, message.position.y, message.position.z),
-                Quaternion.yaw(message.yaw_rad) if message.yaw_rad is not None else IDENTITY,
-            )
-            out.append((POSE_PREFIX + message.estimator, _pose(stamp, pose), stamp))
-        elif isinstance(message, GroundTruth):
+        if kind is Estimate:
+            p = message.position
+            yaw = message.yaw_rad
+            encoded = pose_json(stamp, p.x, p.y, p.z, 0.0 if yaw is None else yaw)
+            if encoded is not None:
+                out.append((POSE_PREFIX + message.estimator, encoded, stamp))
+        elif kind is GroundTruth:
             due = self._next_truth_ns.get(message.tag_id, stamp)
             if stamp >= due:
-                self._next_truth_ns[message.tag_id] = (
-                    stamp - stamp % self._truth_period_ns + (self._truth_period_ns)
-                )
-                pose = Pose(Vector3(message.x, message.y, 0.0), Quaternion.yaw(message.yaw_rad))
-                out.append((POSE_PREFIX + "ground_truth", _pose(stamp, pose), stamp))
+                period = self._truth_period_ns
+                self._next_truth_ns[message.tag_id] = stamp - stamp % period + period
+                encoded = pose_json(stamp, message.x, message.y, 0.0, message.yaw_rad)
+                if encoded is not None:
+                    out.append((POSE_PREFIX + "ground_truth", encoded, stamp))
         elif isinstance(message, AnchorConfig) and topic == bus.ANCHOR_CONFIG.name:
             out.append((ANCHORS_TOPIC, self._scene(message), stamp))
         return out
@@ -260,8 +267,25 @@ class FoxgloveView:
         return SceneUpdate((SceneEntityDeletion(t, 1, ""),), tuple(entities))
 
 
-def _pose(stamp: int, pose: Pose) -> PoseInFrame:
-    return PoseInFrame(Time.of(stamp), FRAME, pose)
+class EncodedPose(bytes):
+    """A ``foxglove.PoseInFrame`` already encoded as JSON (the recorder's hot path)."""
+
+    SCHEMA: ClassVar[str] = PoseInFrame.SCHEMA
+    ENCODES: ClassVar[type[PoseInFrame]] = PoseInFrame
+
+
+def pose_json(stamp: int, x: float, y: float, z: float, yaw: float) -> EncodedPose | None:
+    """The JSON of a :class:`PoseInFrame` in the room frame, without building the records:
+    the same bytes the records would encode to. None for a pose that is not finite."""
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z) and math.isfinite(yaw)):
+        return None
+    sec, nsec = divmod(max(stamp, 0), 1_000_000_000)
+    qz, qw = math.sin(yaw / 2), math.cos(yaw / 2)
+    return EncodedPose(
+        f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"frame_id":"{FRAME}",'
+        f'"pose":{{"position":{{"x":{float(x)!r},"y":{float(y)!r},"z":{float(z)!r}}},'
+        f'"orientation":{{"x":0.0,"y":0.0,"z":{qz!r},"w":{qw!r}}}}}}}'.encode()
+    )
 
 
 def _label(x: float, y: float, z: float, text: str) -> TextPrimitive:

@@ -12,6 +12,7 @@ never the time a message was handled: estimators read time only from messages.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Final, TypeVar
 
@@ -252,6 +253,12 @@ def encode(message: Any) -> bytes:
     return _adapter(type(message)).dump_json(message)
 
 
+def encoder(kind: type[Any]) -> Callable[[Any], bytes]:
+    """:func:`encode` for one record type, with the look-ups done once (for hot loops)."""
+    to_json: Callable[[Any], bytes] = _adapter(kind).serializer.to_json
+    return to_json
+
+
 def decode(kind: type[M], payload: bytes | str) -> M:
     """Parse and validate ``payload`` as a ``kind``; raise :class:`DecodeError` naming the field."""
     try:
@@ -272,7 +279,12 @@ def schema_name(kind: type[Any]) -> str:
 
 
 def json_schema(kind: type[Any]) -> dict[str, Any]:
-    """The JSON Schema of a record type, generated from its definition."""
+    """The JSON Schema of a record type, generated from its definition.
+
+    A pre-encoded record (a ``bytes`` subclass with ``ENCODES``) has the schema of the record
+    type it encodes.
+    """
+    kind = getattr(kind, "ENCODES", kind)
     schema = _adapter(kind).json_schema()
     schema["title"] = schema_name(kind)
     return schema

@@ -21,13 +21,21 @@ from typing import IO, Any, Self
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 from zstandard import ZstdError
 
 from augbot import messages
 from augbot.bus import topic_for
 from augbot.errors import RecordingError
+from augbot.mcap_reader import (
+    ChannelRecord,
+    CorruptChunk,
+    CorruptError,
+    MessageRecord,
+    MetadataRecord,
+    SchemaRecord,
+    TruncatedError,
+    read_records,
+)
 from augbot.mcap_writer import McapWriter
 
 log = logging.getLogger(__name__)
@@ -57,13 +65,12 @@ class RecordingWriter:
             self._stream.close()
             raise RecordingError(f"{self.path}: cannot write recording: {exc}") from exc
         self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        self._sequence: Counter[int] = Counter()
+        self._channels: dict[str, list[Any]] = {}
         self._closed = False
         #: Messages written so far.
         self.count = 0
 
-    def _channel_for(self, topic: str, kind: type[Any]) -> int:
+    def _channel_for(self, topic: str, kind: type[Any]) -> list[Any]:
         schema_name = messages.schema_name(kind)
         schema_id = self._schemas.get(schema_name)
         if schema_id is None:
@@ -74,27 +81,28 @@ class RecordingWriter:
         channel_id = self._writer.register_channel(
             topic=topic, message_encoding="json", schema_id=schema_id
         )
-        self._channels[topic] = channel_id
-        return channel_id
+        # [channel id, last sequence number, the type's encoder]
+        encode = bytes if issubclass(kind, bytes) else messages.encoder(kind)
+        channel = [channel_id, 0, encode]
+        self._channels[topic] = channel
+        return channel
 
     def write(self, topic: str, message: Any) -> None:
         """Append ``message`` (a record from :mod:`augbot.messages`) on ``topic``."""
         self.write_record(topic, message, message.stamp_ns)
 
     def write_record(self, topic: str, message: Any, stamp: int) -> None:
-        """Append any record with a JSON Schema (a Foxglove one, say) on ``topic`` at ``stamp``."""
-        channel_id = self._channels.get(topic)
-        if channel_id is None:
-            channel_id = self._channel_for(topic, type(message))
-        self._sequence[channel_id] += 1
+        """Append any record with a JSON Schema (a Foxglove one, say) on ``topic`` at ``stamp``.
+
+        A ``bytes`` subclass with a ``SCHEMA`` (:class:`~augbot.foxglove.EncodedPose`) is
+        written as it is: already encoded.
+        """
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._channel_for(topic, type(message))
+        channel[1] += 1
         try:
-            self._writer.add_message(
-                channel_id=channel_id,
-                log_time=stamp,
-                publish_time=stamp,
-                data=messages.encode(message),
-                sequence=self._sequence[channel_id],
-            )
+            self._writer.add_message(channel[0], stamp, channel[2](message), stamp, channel[1])
         except OSError as exc:
             raise RecordingError(f"{self.path}: write failed: {exc}") from exc
         self.count += 1
@@ -181,35 +189,36 @@ class RecordingReader:
         self.truncated = False
         #: Messages that did not decode, by topic.
         self.bad_messages: Counter[str] = Counter()
+        #: Chunks skipped because they could not be read (bad CRC or compression).
+        self.corrupt_chunks = 0
         #: Metadata records met by the last read, by name.
         self.metadata: dict[str, dict[str, str]] = {}
 
     def messages(self, topics: Collection[str] | None = None) -> Iterator[Recorded]:
         """Every decodable message (on ``topics``, if given), in the order it was written."""
         kinds: dict[int, tuple[str, type[Any]] | None] = {}
-        schemas: dict[int, Schema] = {}
+        schemas: dict[int, SchemaRecord] = {}
+        decode = messages.decode
         with self.path.open("rb") as stream:
-            reader = StreamReader(stream, skip_magic=False, validate_crcs=True)
-            records = reader.records
+            records = read_records(stream)
             while True:
                 try:
                     record = next(records)
                 except StopIteration:
-                    break
-                except (McapError, EOFError, ValueError, struct.error, ZstdError) as exc:
+                    return
+                except TruncatedError as exc:
                     self._cut_short(exc)
                     return
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    kinds[record.id] = self._channel_kind(record, schemas, topics)
-                elif isinstance(record, Message):
+                except (CorruptError, struct.error, ValueError) as exc:
+                    self._cut_short(exc)
+                    return
+                if type(record) is MessageRecord:
                     known = kinds.get(record.channel_id)
                     if known is None:
                         continue
                     topic, kind = known
                     try:
-                        decoded = messages.decode(kind, record.data)
+                        decoded = decode(kind, record.data)
                     except messages.DecodeError as exc:
                         self.bad_messages[topic] += 1
                         if self.bad_messages[topic] <= 3:
@@ -218,11 +227,20 @@ class RecordingReader:
                             )
                         continue
                     yield Recorded(topic, decoded, record.log_time)
-                elif isinstance(record, Metadata):
+                elif isinstance(record, SchemaRecord):
+                    schemas[record.id] = record
+                elif isinstance(record, ChannelRecord):
+                    kinds[record.id] = self._channel_kind(record, schemas, topics)
+                elif isinstance(record, MetadataRecord):
                     self.metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, Footer):
-                    return
-        self._cut_short(None)
+                elif isinstance(record, CorruptChunk):
+                    self.corrupt_chunks += 1
+                    log.warning(
+                        "%s: skipped a corrupt chunk at byte %d (%s); reading on",
+                        self.path,
+                        record.offset,
+                        record.reason,
+                    )
 
     def _cut_short(self, exc: Exception | None) -> None:
         self.truncated = True
@@ -233,7 +251,7 @@ class RecordingReader:
 
     @staticmethod
     def _channel_kind(
-        channel: Channel, schemas: dict[int, Schema], topics: Collection[str] | None
+        channel: ChannelRecord, schemas: dict[int, SchemaRecord], topics: Collection[str] | None
     ) -> tuple[str, type[Any]] | None:
         if topics is not None and channel.topic not in topics:
             return None

@@ -233,11 +233,16 @@ def test_sigterm_during_a_recorded_run_exits_0_with_an_indexed_file(tmp_path: Pa
     assert not RecordingReader(record).truncated
 
 
-def test_bench_reports_figures(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", "--json"]) == 0
+def test_bench_reports_every_figure_beside_its_baseline(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "--json", "--quick"]) == 0
     figures: dict[str, Any] = json.loads(capsys.readouterr().out)
-    assert figures["bus_msgs_per_s"] > 0
-    assert figures["bus_baseline_asyncio_queue_msgs_per_s"] > 0
+    assert set(figures) == {
+        "bus_msgs_per_s", "bus_baseline_asyncio_queue_msgs_per_s",
+        "sim_x_realtime", "sim_baseline_world_only_x_realtime",
+        "ls_solve_us_p50", "ls_baseline_us_p50", "ekf_update_us_p50", "multitag_epochs_per_s",
+        "replay_x_realtime", "replay_baseline_read_only_x_realtime",
+    }  # fmt: skip
+    assert all(isinstance(v, float) and v > 0 for v in figures.values())
 
 
 def test_epochs_without_a_fix_are_counted_on_diagnostics(tmp_path: Path) -> None:

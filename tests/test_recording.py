@@ -196,3 +196,45 @@ def test_files_pass_the_mcap_readers_crc_and_index_checks(tmp_path: Path) -> Non
     assert sum(isinstance(r, Message) for r in records) == 600
     reader2 = RecordingReader(path)
     assert reader2.run_metadata() == {"mode": "sim", "seed": "3"}
+
+
+def test_a_corrupt_chunk_is_skipped_and_reading_goes_on(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "flip.mcap"
+    writer = RecordingWriter(path)
+    for i in range(30):
+        writer.write("/ground_truth", GroundTruth(i, "t", float(i), 0.0, 0.0))
+        if i % 10 == 9:
+            writer.flush()
+    writer.close()
+    data = bytearray(path.read_bytes())
+    # flip a byte inside the second chunk's compressed payload
+    second = data.find(b"\x06", data.find(b"zstd") + 100)
+    index = data.find(b"zstd", second) + 20
+    data[index] ^= 0xFF
+    path.write_bytes(bytes(data))
+    reader = RecordingReader(path)
+    with caplog.at_level(logging.WARNING):
+        stamps = [item.message.stamp_ns for item in reader.messages()]
+    assert reader.corrupt_chunks == 1
+    assert "corrupt chunk" in caplog.text
+    assert stamps == list(range(10)) + list(range(20, 30))
+
+
+def test_the_fast_reader_agrees_with_the_mcap_package(tmp_path: Path) -> None:
+    path = tmp_path / "agree.mcap"
+    with RecordingWriter(path, chunk_size=4096) as writer:
+        for i in range(400):
+            writer.write("/ground_truth", GroundTruth(i * 7, "t", i / 3, -i / 7, 0.1))
+            writer.write("/estimate/x", Estimate(i * 7, "t", "x", Point(i, 2)))
+    ours = [
+        (item.topic, item.log_time_ns, messages.encode(item.message))
+        for item in RecordingReader(path).messages()
+    ]
+    with path.open("rb") as stream:
+        theirs = [
+            (c.topic, m.log_time, m.data)
+            for _, c, m in make_reader(stream).iter_messages(log_time_order=False)
+        ]
+    assert ours == theirs

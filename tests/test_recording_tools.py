@@ -514,3 +514,24 @@ def test_schema_of_each_message_is_in_every_recording(tmp_path: Path) -> None:
     stored = {s.name: json.loads(s.data) for s in summary.schemas.values()}
     for kind in (messages.UwbFrame, messages.ImuSample, messages.Estimate, messages.GroundTruth):
         assert stored[messages.schema_name(kind)] == messages.json_schema(kind)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 1.0, -3.1, 2e-9])
+def test_the_fast_pose_encoding_is_the_records_encoding(yaw: float) -> None:
+    from augbot.foxglove import (  # noqa: PLC0415
+        FRAME,
+        Pose,
+        PoseInFrame,
+        Quaternion,
+        Time,
+        Vector3,
+        pose_json,
+    )  # fmt: skip
+
+    record = PoseInFrame(
+        Time.of(12_345_678_901), FRAME, Pose(Vector3(1.5, -2.25e-7, 0.15), Quaternion.yaw(yaw))
+    )
+    fast = pose_json(12_345_678_901, 1.5, -2.25e-7, 0.15, yaw)
+    assert fast is not None
+    assert json.loads(fast) == json.loads(messages.encode(record))
+    assert pose_json(1, float("nan"), 0.0, 0.0, 0.0) is None

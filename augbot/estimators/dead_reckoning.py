@@ -21,6 +21,8 @@ from augbot import bus
 from augbot.config import Config
 from augbot.messages import Estimate, ImuSample, Message, Point, Quaternion, SyncPoint
 
+_NOTHING: list[Estimate] = []  # shared, never appended to
+
 
 def yaw_of(q: Quaternion) -> float:
     """The rotation about +z of an orientation quaternion (rad)."""
@@ -63,12 +65,11 @@ class _DeadReckoningBase:
 
     def update(self, message: Message) -> list[Estimate]:
         """Integrate IMU samples; publish on the grid."""
-        if isinstance(message, SyncPoint):
-            self._sync(message)
+        if type(message) is not ImuSample:
+            if isinstance(message, SyncPoint):
+                self._sync(message)
             return []
-        if not isinstance(message, ImuSample):
-            return []
-        track = self._track(message.tag_id)
+        track = self._tracks.get(message.tag_id) or self._track(message.tag_id)
         stamp = message.stamp_ns
         yaw = yaw_of(message.orientation) + self.heading_offset
         if track.stamp_ns is not None:
@@ -81,7 +82,7 @@ class _DeadReckoningBase:
         if track.next_publish_ns is None:
             track.next_publish_ns = stamp - stamp % self.period_ns
         if stamp < track.next_publish_ns:
-            return []
+            return _NOTHING
         track.next_publish_ns = stamp - stamp % self.period_ns + self.period_ns
         return [
             Estimate(
