@@ -197,10 +197,20 @@ def _source(config: Config, options: Options, graph: Graph) -> Source:
         if options.progress and span:
             source.progress = Progress(f"replay {options.replay.name}", span)
         return source
-    raise AugbotError(
-        "robot mode needs the DWM1001 and micro:bit serial sources, which this build does not "
-        "have yet; use --mode sim, or replay a recording"
-    )
+    raise AugbotError(f"no single source for mode {options.mode!r}")
+
+
+def _robot_sources(config: Config) -> list[tuple[str, Source]]:
+    """The robot's sources: the DWM1001 tag and the micro:bit (serial, imported only here)."""
+    if config.drive.enabled:
+        raise ConfigError(
+            "drive.enabled: the AlphaBot2 motors, line sensors and control-point sensors are not "
+            "part of this build yet; run the sensors alone with --set drive.enabled=false"
+        )
+    from augbot.sources.dwm1001 import Dwm1001Source  # noqa: PLC0415 - lazy: pyserial
+    from augbot.sources.microbit import MicrobitSource  # noqa: PLC0415
+
+    return [("source:uwb", Dwm1001Source(config)), ("source:imu", MicrobitSource(config))]
 
 
 def build_graph(config: Config, options: Options) -> Graph:
@@ -210,11 +220,14 @@ def build_graph(config: Config, options: Options) -> Graph:
     policy = Overflow.DROP_OLDEST if options.mode == "robot" else Overflow.BLOCK
     size = config.bus.queue_size
 
-    source = _source(config, options, graph)
-    source_publisher = graph.publisher(*source.topics, name=f"source:{options.mode}")
-    graph.nodes.append(
-        Node(f"source:{options.mode}", Role.SOURCE, lambda: run_source(source, source_publisher))
+    sources = (
+        _robot_sources(config)
+        if options.mode == "robot"
+        else [(f"source:{options.mode}", _source(config, options, graph))]
     )
+    for source_name, source in sources:
+        publisher = graph.publisher(*source.topics, name=source_name)
+        graph.nodes.append(Node(source_name, Role.SOURCE, _bind(run_source, source, publisher)))
 
     for name in enabled_estimators(config):
         estimator = create_estimator(name, config)

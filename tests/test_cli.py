@@ -145,8 +145,8 @@ def test_eval_and_replay_of_a_missing_or_foreign_file_exit_2(
 
 
 def test_robot_mode_says_what_is_missing(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["run", "--mode", "robot", "--duration", "1"]) == 1
-    assert "robot mode needs the DWM1001" in capsys.readouterr().err
+    assert main(["run", "--mode", "robot", "--duration", "1"]) == 2
+    assert "--set drive.enabled=false" in capsys.readouterr().err
 
 
 class Exploding:

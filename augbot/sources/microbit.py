@@ -16,17 +16,26 @@ from __future__ import annotations
 
 import json
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
-from augbot.errors import AugbotError
+from augbot import bus
 from augbot.messages import ImuSample, Quaternion, Vector3
+from augbot.sources.serial_link import (
+    LineError,
+    Opener,
+    SerialLineSource,
+    SerialLink,
+    serial_opener,
+)
+
+if TYPE_CHECKING:
+    from augbot.config import Config
 
 MILLI_G = 0.00980665  # m/s² per milli-g
 FIELDS = ("heading", "accel_x", "accel_y", "accel_z", "timestamp")
-
-
-class LineError(AugbotError, ValueError):
-    """A line from the device is not a valid reading; the message says why."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,3 +113,37 @@ def to_sample(
             reading.accel_z_mg * MILLI_G,
         ),
     )
+
+
+class MicrobitSource(SerialLineSource):
+    """The micro:bit as a source of :class:`ImuSample` (and its counters on /diagnostics)."""
+
+    topics: tuple[bus.Topic[Any], ...] = (bus.IMU, bus.DIAGNOSTICS)
+    kind = "imu"
+
+    def __init__(
+        self,
+        config: Config,
+        *,
+        opener: Opener | None = None,
+        clock: Callable[[], int] = time.time_ns,
+        backoff_s: tuple[float, float] = (0.2, 5.0),
+    ) -> None:
+        imu = config.imu
+        link = SerialLink(
+            f"imu {imu.port}", opener or serial_opener(imu.port, imu.baud), backoff_s=backoff_s
+        )
+        super().__init__(link, clock=clock)
+        self.tag_id = config.tag.id
+        self.offset = imu.heading_offset_deg
+
+    def _parse(self, line: bytes, stamp_ns: int) -> tuple[bus.Topic[Any], Any] | None:
+        if not line.strip():
+            self.counts["skipped_empty"] += 1
+            return None
+        reading = parse_line(line)
+        self.counts["samples"] += 1
+        sample = to_sample(
+            reading, stamp_ns=stamp_ns, tag_id=self.tag_id, heading_offset_deg=self.offset
+        )
+        return bus.IMU, sample

@@ -1,0 +1,331 @@
+"""The serial sources against fake devices on real pseudo-terminals, and the line parsers."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import random
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from augbot import bus
+from augbot.config import Config, load_config
+from augbot.messages import UwbFrame
+from augbot.recording import RecordingReader
+from augbot.sources import dwm1001
+from augbot.sources.dwm1001 import Dwm1001Source, Parsed, Skipped, parse_line
+from augbot.sources.microbit import MicrobitSource
+from augbot.sources.microbit import parse_line as parse_microbit
+from augbot.sources.serial_link import LineError
+from tests.devices import FakeDwm1001, FakeMicrobit
+
+LES = ("1151[5.00,8.00,2.25]=6.48 0CA8[0.00,8.00,2.25]=6.51 111C[5.00,0.00,2.25]=3.18 "
+       "1150[0.00,0.00,2.25]=3.16 le_us=2576 est[2.57,1.98,1.68,100]")  # fmt: skip
+LEC = ("DIST,4,AN0,1151,5.00,8.00,2.25,6.44,AN1,0CA8,0.00,8.00,2.25,6.50,AN2,111C,5.00,0.00,2.25,"
+       "3.24,AN3,1150,0.00,0.00,2.25,3.19,POS,2.55,2.01,1.71,98")  # fmt: skip
+LEP = "POS,2.57,2.00,1.67,97"
+
+
+def config_for(uwb: Path | None = None, imu: Path | None = None, *extra: str) -> Config:
+    sets = ["drive.enabled=false", *extra]
+    if uwb is not None:
+        sets.append(f"uwb.port='{uwb}'")
+    if imu is not None:
+        sets.append(f"imu.port='{imu}'")
+    return load_config(None, sets)
+
+
+# -- the parsers ------------------------------------------------------------------------------
+
+
+def test_the_official_examples_parse_exactly() -> None:
+    les = parse_line(LES)
+    assert isinstance(les, Parsed)
+    got = [(r.anchor_id, r.position.x, r.position.y, r.position.z, r.range_m) for r in les.ranges]
+    assert got == [
+        ("1151", 5.0, 8.0, 2.25, 6.48), ("0CA8", 0.0, 8.0, 2.25, 6.51),
+        ("111C", 5.0, 0.0, 2.25, 3.18), ("1150", 0.0, 0.0, 2.25, 3.16),
+    ]  # fmt: skip
+    assert les.firmware is not None
+    assert (les.firmware.position.x, les.firmware.position.y, les.firmware.position.z) == (
+        2.57,
+        1.98,
+        1.68,
+    )
+    assert (les.firmware.quality, les.firmware.le_us, les.firmware.valid) == (100, 2576, True)
+    lec = parse_line(LEC)
+    assert isinstance(lec, Parsed)
+    assert [r.range_m for r in lec.ranges] == [6.44, 6.50, 3.24, 3.19]
+    assert [r.anchor_id for r in lec.ranges] == ["1151", "0CA8", "111C", "1150"]
+    assert lec.firmware is not None and lec.firmware.quality == 98
+    assert (lec.firmware.position.x, lec.firmware.position.y, lec.firmware.position.z) == (
+        2.55,
+        2.01,
+        1.71,
+    )
+    lep = parse_line(LEP)
+    assert isinstance(lep, Parsed) and lep.ranges == ()
+    assert lep.firmware is not None and (lep.firmware.position.z, lep.firmware.quality) == (
+        1.67,
+        97,
+    )
+
+
+@pytest.mark.parametrize(
+    ("line", "kind"),
+    [("dwm> ", "prompt"), ("dwm> lec", "echo"), ("lec", "echo"), ("", "empty"),
+     ("[000045.290 INF] cfg: acc", "log"), ("DWM1001 TWR Real Time Location System", "banner"),
+     ("Copyright :  2016-2019 LEAPS and Decawave", "banner")],
+)  # fmt: skip
+def test_non_data_lines_are_skipped(line: str, kind: str) -> None:
+    assert parse_line(line) == Skipped(kind)
+
+
+def test_zero_and_nan_ranges_are_dropped_the_rest_kept() -> None:
+    parsed = parse_line(
+        "DIST,3,AN0,1151,5.00,8.00,2.25,0.00,AN1,0CA8,0.00,8.00,2.25,nan,AN2,111C,5.00,0.00,2.25,3.2"
+    )
+    assert isinstance(parsed, Parsed)
+    assert [r.anchor_id for r in parsed.ranges] == ["111C"]
+    assert parsed.dropped == 2
+
+
+@pytest.mark.parametrize(
+    "line",
+    ["DIST,4,AN0,1151,5.00,8.00,2.25,6.44",
+     "DIST,2,AN0,1151,5.00,8.00,2.25,6.44,AN2,0CA8,0,8,2,6.5",
+     "DIST,1,AN0,1151,5.00,8.00,2.25,-3.0", "DIST,1,AN0,ZZZZZ,5.00,8.00,2.25,3.0",
+     "POS,2.57,2.00,1.67", "POS,2.57,2.00,inf,97", "POS,1,2,3,101",
+     "1151[5.00,8.00,2.25]=6.48 0CA8[0.00,8.0", "1151[5.00,8.00,2.25]=6.48 garbage",
+     "est[1,2,3,100] 1151[5.00,8.00,2.25]=6.48", "\x00\x01\x02", "DIST,999999"],
+)  # fmt: skip
+def test_corrupt_lines_are_rejected_whole(line: str) -> None:
+    with pytest.raises(LineError):
+        parse_line(line)
+
+
+def mutate(rng: random.Random, line: str) -> str:
+    chars = list(line)
+    for _ in range(rng.randint(1, 4)):
+        op = rng.random()
+        i = rng.randrange(len(chars) + 1)
+        if op < 0.3 and chars:
+            del chars[min(i, len(chars) - 1)]
+        elif op < 0.6:
+            chars.insert(i, rng.choice(",.[]=-0123456789eEnaNxDISTPOS \x00\xff"))
+        elif chars:
+            chars[min(i, len(chars) - 1)] = rng.choice("0123456789,.[]")
+    return "".join(chars)
+
+
+def test_100k_random_and_mutated_lines_never_escape_and_valid_ones_still_parse() -> None:
+    rng = random.Random(7)
+    valid = [LES, LEC, LEP]
+    outcomes = {"parsed": 0, "skipped": 0, "rejected": 0}
+    for n in range(100_000):
+        if n % 3 == 0:
+            line = "".join(chr(rng.randrange(0, 256)) for _ in range(rng.randrange(0, 80)))
+        else:
+            line = mutate(rng, rng.choice(valid))
+        try:
+            result = parse_line(line.encode("latin-1"))
+        except LineError:
+            outcomes["rejected"] += 1
+            continue
+        outcomes["skipped" if isinstance(result, Skipped) else "parsed"] += 1
+        if isinstance(result, Parsed):  # anything accepted is a well-formed frame
+            assert all(math.isfinite(r.range_m) and r.range_m > 0 for r in result.ranges)
+        if n % 1000 == 0:
+            for good in valid:
+                assert isinstance(parse_line(good), Parsed)
+    assert outcomes["rejected"] > 50_000 and outcomes["parsed"] > 1000
+
+
+def test_100k_random_and_mutated_microbit_lines() -> None:
+    rng = random.Random(8)
+    good = '{"heading": 93, "accel_x": -12, "accel_y": 4, "accel_z": 1021, "timestamp": 81234}'
+    accepted = 0
+    for n in range(100_000):
+        line = (
+            mutate(rng, good)
+            if n % 2
+            else "".join(chr(rng.randrange(0, 256)) for _ in range(rng.randrange(0, 60)))
+        )
+        try:
+            reading = parse_microbit(line.encode("latin-1"))
+        except LineError:
+            continue
+        accepted += 1
+        assert 0 <= reading.heading_deg <= 360 and math.isfinite(reading.accel_x_mg)
+    assert accepted > 100
+    assert parse_microbit(good).heading_deg == 93
+
+
+# -- the sources on pseudo-terminals ------------------------------------------------------------
+
+
+async def collect(source: Any, frames: int, limit_s: float = 20.0) -> list[tuple[str, Any]]:
+    out: list[tuple[str, Any]] = []
+
+    async def run() -> None:
+        async for topic, message in source:
+            out.append((topic.name, message))
+            if sum(1 for t, _ in out if t != "/diagnostics") >= frames:
+                return
+
+    await asyncio.wait_for(run(), limit_s)
+    return out
+
+
+def test_dwm1001_source_enters_shell_mode_starts_lec_and_stops_it_on_close(tmp_path: Path) -> None:
+    async def scenario() -> tuple[FakeDwm1001, list[tuple[str, Any]], Dwm1001Source]:
+        device = FakeDwm1001(tmp_path / "augbot-uwb", rate_hz=50)
+        device.plug()
+        source = Dwm1001Source(config_for(tmp_path / "augbot-uwb"), settle_s=0.2)
+        async with source:
+            out = await collect(source, 40)
+            assert device.streaming == "lec"
+        assert device.streaming is None  # left as it was found
+        device.stop()
+        return device, out, source
+
+    device, out, source = asyncio.run(scenario())
+    frames = [m for t, m in out if t == "/uwb"]
+    assert device.commands[:1] == [b"lec"]
+    assert b"\r\r" in bytes(device.received[:4])
+    # every frame is one the device sent, value for value, zero ranges dropped
+    sent = {line: (ranges, pos) for line, ranges, pos in device.sent}
+    for frame in frames:
+        assert isinstance(frame, UwbFrame)
+        assert frame.tag_id == "tag0"
+    by_ranges = {tuple(r for r in ranges if r): pos for ranges, pos in sent.values()}
+    for frame in frames:
+        key = tuple(r.range_m for r in frame.ranges)
+        assert key in by_ranges
+        pos = by_ranges[key]
+        if pos is None:
+            assert frame.firmware is None
+        else:
+            assert frame.firmware is not None and frame.firmware.quality == pos[3]
+    assert source.counts["rejected"] >= 1  # the device sends corrupt lines
+    assert (
+        source.counts["skipped_log"] >= 1
+        and source.counts["skipped_prompt"] + source.counts["skipped_echo"] >= 1
+    )
+    diagnostics = [m for t, m in out if t == "/diagnostics"]
+    assert any("rejected" in d.message for d in diagnostics)
+
+
+def test_a_module_already_streaming_is_left_streaming(tmp_path: Path) -> None:
+    async def scenario() -> FakeDwm1001:
+        device = FakeDwm1001(tmp_path / "uwb", rate_hz=50, streaming="les")
+        device.plug()
+        source = Dwm1001Source(config_for(tmp_path / "uwb", None, "uwb.stream='les'"), settle_s=0.5)
+        async with source:
+            out = await collect(source, 10)
+        assert sum(t == "/uwb" for t, _ in out) == 10
+        device.stop()
+        return device
+
+    device = asyncio.run(scenario())
+    assert device.commands == []  # never toggled it off
+    assert device.streaming == "les"
+
+
+def test_100_unplug_replug_cycles_resume_each_time(tmp_path: Path) -> None:
+    async def scenario() -> tuple[int, int]:
+        device = FakeDwm1001(tmp_path / "uwb", rate_hz=100, log_every=0, corrupt_every=0)
+        device.plug()
+        source = Dwm1001Source(
+            config_for(tmp_path / "uwb"),
+            backoff_s=(0.01, 0.05),
+            pace_s=0.0,
+            settle_s=0.05,
+            confirm_s=1.0,
+        )
+        resumed = 0
+        async with source:
+            iterator = source.__aiter__()
+            for _ in range(100):
+                # frames flow...
+                got = 0
+                while got < 3:
+                    topic, _ = await asyncio.wait_for(iterator.__anext__(), 10)
+                    got += topic is bus.UWB
+                resumed += 1
+                # ...the cable is pulled and plugged back
+                device.unplug()
+                await asyncio.sleep(0.02)
+                device.plug()
+            reconnects = source.counts["reconnects"]
+        device.stop()
+        return resumed, reconnects
+
+    resumed, reconnects = asyncio.run(scenario())
+    assert resumed == 100
+    assert reconnects >= 99
+
+
+def test_microbit_source_reads_samples_and_counts_bad_lines(tmp_path: Path) -> None:
+    async def scenario() -> tuple[FakeMicrobit, list[tuple[str, Any]], MicrobitSource]:
+        device = FakeMicrobit(tmp_path / "imu", rate_hz=100)
+        device.plug()
+        source = MicrobitSource(config_for(None, tmp_path / "imu"))
+        async with source:
+            out = await collect(source, 30)
+        device.stop()
+        return device, out, source
+
+    device, out, source = asyncio.run(scenario())
+    samples = [m for t, m in out if t == "/imu"]
+    assert len(samples) == 30
+    headings = {r["heading"] for r in device.sent}
+    for sample in samples:
+        yaw = math.degrees(2 * math.atan2(sample.orientation.z, sample.orientation.w))
+        heading = round(-yaw - 10.0) % 360  # the configured 10° offset undone
+        assert heading in headings
+        assert sample.linear_acceleration.z == pytest.approx(1.021 * 9.80665)
+    assert source.counts["rejected"] >= 2
+
+
+def test_robot_mode_without_motors_records_uwb_imu_and_estimates(tmp_path: Path) -> None:
+    from augbot.cli import main  # noqa: PLC0415
+
+    async def devices(stop: asyncio.Event) -> None:
+        uwb = FakeDwm1001(tmp_path / "uwb", rate_hz=20)
+        imu = FakeMicrobit(tmp_path / "imu", rate_hz=50)
+        uwb.plug()
+        imu.plug()
+        await stop.wait()
+        uwb.stop()
+        imu.stop()
+
+    record = tmp_path / "robot.mcap"
+
+    async def scenario() -> int:
+        stop = asyncio.Event()
+        task = asyncio.create_task(devices(stop))
+        await asyncio.sleep(0.1)
+        code = await asyncio.to_thread(
+            main,
+            ["run", "--mode", "robot", "--duration", "3", "--record", str(record),
+             "--set", "drive.enabled=false", "--set", f"uwb.port='{tmp_path / 'uwb'}'",
+             "--set", f"imu.port='{tmp_path / 'imu'}'"],
+        )  # fmt: skip
+        stop.set()
+        await task
+        return code
+
+    assert asyncio.run(scenario()) == 0
+    counts = RecordingReader(record).topic_counts()
+    assert counts["/uwb"] >= 20
+    assert counts["/imu"] >= 60
+    assert counts["/estimate/least_squares"] >= 10  # random ranges: some epochs have no fix
+    assert counts["/diagnostics"] >= 2
+    metadata = RecordingReader(record).run_metadata()
+    assert metadata["mode"] == "robot"
+    assert json.loads(metadata["config"])["drive"]["enabled"] is False
+    assert dwm1001.PROMPT == "dwm>"
