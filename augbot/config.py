@@ -352,6 +352,17 @@ class DriveConfig(Section):
     kd: Finite = 0.0
     max_power: Annotated[float, Field(ge=0, le=100)] = 35.0
     loop_ms: PositiveFloat = 10.0
+    #: Motors stop when no reflectance reading has been taken for this long.
+    watchdog_ms: PositiveFloat = 200.0
+    #: Calibrate the reflectance array at start by turning on the spot (right, left, right).
+    calibrate: bool = True
+    calibration_s: PositiveFloat = 4.0
+    calibration_power: Annotated[float, Field(gt=0, le=100)] = 20.0
+    #: Wait for the joystick button before driving (after calibration).
+    wait_for_button: bool = True
+    #: After a control point, the obstacle sensors are ignored this long (the original: 5 s).
+    control_point_holdoff_s: NonNegative = 5.0
+    beep_s: PositiveFloat = 0.1
 
 
 def _square_control_points() -> list[ControlPointSpec]:

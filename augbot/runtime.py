@@ -82,6 +82,8 @@ class Options:
     seed: int = 0
     replay: Path | None = None
     progress: bool = True
+    #: gpiozero pin factory for the AlphaBot2 (None: gpiozero's default, the real pins).
+    pin_factory: Any = None
 
 
 @dataclass
@@ -92,6 +94,8 @@ class Graph:
     nodes: list[Node] = field(default_factory=list)
     subscriptions: list[Subscription] = field(default_factory=list)
     publishers: list[Publisher] = field(default_factory=list)
+    #: Closed after every node has finished (hardware: the motors are left off).
+    resources: list[Callable[[], None]] = field(default_factory=list)
 
     def subscribe(self, *patterns: str, maxsize: int, policy: Overflow, name: str) -> Subscription:
         """A subscription the graph will close at the end of the run."""
@@ -111,6 +115,9 @@ class Graph:
             publisher.close()
         for subscription in self.subscriptions:
             subscription.close()
+        for close in self.resources:
+            close()
+        self.resources.clear()
 
 
 async def run_source(source: Source, publisher: Publisher) -> None:
@@ -200,17 +207,30 @@ def _source(config: Config, options: Options, graph: Graph) -> Source:
     raise AugbotError(f"no single source for mode {options.mode!r}")
 
 
-def _robot_sources(config: Config) -> list[tuple[str, Source]]:
-    """The robot's sources: the DWM1001 tag and the micro:bit (serial, imported only here)."""
-    if config.drive.enabled:
-        raise ConfigError(
-            "drive.enabled: the AlphaBot2 motors, line sensors and control-point sensors are not "
-            "part of this build yet; run the sensors alone with --set drive.enabled=false"
-        )
+def _robot_sources(config: Config, options: Options, graph: Graph) -> list[tuple[str, Source]]:
+    """The robot's sources: the DWM1001 tag, the micro:bit and, driving, the control points.
+
+    With ``drive.enabled`` the AlphaBot2's line follower joins as a node that is cancelled with
+    the sources, so the motors stop first.
+    """
     from augbot.sources.dwm1001 import Dwm1001Source  # noqa: PLC0415 - lazy: pyserial
     from augbot.sources.microbit import MicrobitSource  # noqa: PLC0415
 
-    return [("source:uwb", Dwm1001Source(config)), ("source:imu", MicrobitSource(config))]
+    sources: list[tuple[str, Source]] = [
+        ("source:uwb", Dwm1001Source(config)),
+        ("source:imu", MicrobitSource(config)),
+    ]
+    if config.drive.enabled:
+        from augbot.alphabot2 import AlphaBot2  # noqa: PLC0415 - lazy: gpiozero
+        from augbot.sinks.line_follow import LineFollower  # noqa: PLC0415
+        from augbot.sources.control_points import ControlPointSource  # noqa: PLC0415
+
+        robot = AlphaBot2(pin_factory=options.pin_factory)
+        graph.resources.append(robot.close)
+        follower = LineFollower(config, robot)
+        graph.nodes.append(Node("drive:line_follow", Role.SOURCE, follower.run))
+        sources.append(("source:control_points", ControlPointSource(config, robot)))
+    return sources
 
 
 def build_graph(config: Config, options: Options) -> Graph:
@@ -221,7 +241,7 @@ def build_graph(config: Config, options: Options) -> Graph:
     size = config.bus.queue_size
 
     sources = (
-        _robot_sources(config)
+        _robot_sources(config, options, graph)
         if options.mode == "robot"
         else [(f"source:{options.mode}", _source(config, options, graph))]
     )

@@ -144,9 +144,11 @@ def test_eval_and_replay_of_a_missing_or_foreign_file_exit_2(
     assert "not an MCAP file" in capsys.readouterr().err
 
 
-def test_robot_mode_says_what_is_missing(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["run", "--mode", "robot", "--duration", "1"]) == 2
-    assert "--set drive.enabled=false" in capsys.readouterr().err
+def test_robot_mode_off_the_robot_says_what_is_missing(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "--mode", "robot", "--duration", "1"]) == 1
+    err = capsys.readouterr().err
+    assert "no GPIO here" in err
+    assert "--set drive.enabled=false" in err
 
 
 class Exploding:
