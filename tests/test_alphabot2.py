@@ -295,8 +295,8 @@ def test_robot_mode_stops_the_motors_first_on_sigterm(
         imu = FakeMicrobit(tmp_path / "imu", rate_hz=50)
         uwb.plug()
         imu.plug()
-        cfg = load_config(None, ["drive.calibrate=false", "drive.wait_for_button=false",
-                                 f"uwb.port='{tmp_path / 'uwb'}'", f"imu.port='{tmp_path / 'imu'}'"])  # fmt: skip
+        ports = [f"uwb.port='{tmp_path / 'uwb'}'", f"imu.port='{tmp_path / 'imu'}'"]
+        cfg = load_config(None, ["drive.calibrate=false", "drive.wait_for_button=false", *ports])
         graph = runtime.build_graph(cfg, runtime.Options(mode="robot", pin_factory=mock))
         supervisor = runtime.Supervisor(graph)
         run = asyncio.create_task(supervisor.run())
