@@ -15,6 +15,12 @@ missing=""
 python3 -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null \
     || { echo "install.sh: augbot needs Python >= 3.11 as python3" >&2; exit 1; }
 python3 -c 'import ensurepip, venv' 2>/dev/null || missing="$missing python3-venv"
+on_pi=false
+grep -qs "Raspberry Pi" /proc/device-tree/model && on_pi=true
+# gpiozero's pin library on the Pi comes from Raspberry Pi OS (python3-lgpio), not from PyPI
+if [ "$on_pi" = true ] && ! python3 -c 'import lgpio' 2>/dev/null; then
+    missing="$missing python3-lgpio"
+fi
 if [ "$runtime" = false ] && ! command -v mosquitto >/dev/null 2>&1 \
         && [ ! -x /usr/sbin/mosquitto ]; then
     missing="$missing mosquitto"
@@ -26,7 +32,10 @@ if [ -n "$missing" ]; then
     as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -q $missing
 fi
 
-[ -x .venv/bin/python ] || python3 -m venv .venv
+venv_flags=""
+[ "$on_pi" = true ] && venv_flags="--system-site-packages"  # to see python3-lgpio
+# shellcheck disable=SC2086 # an empty flag list is wanted
+[ -x .venv/bin/python ] || python3 -m venv $venv_flags .venv
 .venv/bin/python -m pip install -q --upgrade pip
 if [ "$runtime" = true ]; then
     .venv/bin/python -m pip install -q .

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import datetime
 import json
 import logging
 import math
@@ -70,7 +71,12 @@ def _parser() -> argparse.ArgumentParser:
         "--mode", required=True, choices=["robot", "sim"], help="robot hardware, or the simulator"
     )
     _config_arguments(run)
-    run.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every topic to FILE")
+    run.add_argument(
+        "--record",
+        type=Path,
+        metavar="FILE.mcap",
+        help="record every topic to FILE ({time} in the name becomes the UTC start time)",
+    )
     run.add_argument(
         "--record-sensors",
         type=Path,
@@ -347,8 +353,19 @@ def _replay(args: argparse.Namespace) -> int:
     return asyncio.run(runtime.run(config, options))
 
 
+def expand_time(path: Path | None) -> Path | None:
+    """``{time}`` in a recording path becomes the UTC start time, ``20261213T201500Z``."""
+    if path is None or "{time}" not in str(path):
+        return path
+    now = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+    return Path(str(path).replace("{time}", now))
+
+
 def _check_outputs(args: argparse.Namespace) -> None:
     from augbot.runtime import check_writable  # noqa: PLC0415
+
+    args.record = expand_time(args.record)
+    args.record_sensors = expand_time(args.record_sensors)
 
     outputs = [("--record", args.record), ("--record-sensors", args.record_sensors)]
     for flag, path in outputs:

@@ -243,6 +243,7 @@ def test_bench_reports_every_figure_beside_its_baseline(capsys: pytest.CaptureFi
         "sim_x_realtime", "sim_baseline_world_only_x_realtime",
         "ls_solve_us_p50", "ls_baseline_us_p50", "ekf_update_us_p50", "multitag_epochs_per_s",
         "replay_x_realtime", "replay_baseline_read_only_x_realtime",
+        "uwb_line_to_estimate_ms_p99", "uwb_baseline_parse_and_solve_ms_p99",
     }  # fmt: skip
     assert all(isinstance(v, float) and v > 0 for v in figures.values())
 
