@@ -321,6 +321,37 @@ class RecordConfig(Section):
     foxglove_ground_truth_hz: PositiveFloat = 10.0
 
 
+class MqttConfig(Section):
+    """The MQTT bridge: every estimate to a broker, anchor layouts from it. Off without ``url``."""
+
+    #: ``mqtt://host:port`` or ``mqtts://host:port`` (TLS, the server's certificate verified).
+    url: str = Field(default="", pattern=r"^$|^mqtts?://[^\s/:]+(:\d{1,5})?/?$")
+    username: str = ""
+    #: A file holding the password (one line); the password itself is never in the config.
+    password_file: str = ""
+    #: CA certificate(s) to verify the broker with (default: the system's).
+    ca_file: str = ""
+    client_cert: str = ""
+    client_key: str = ""
+    #: ``auto``: MQTT v5, falling back to v3.1.1 when the broker does not speak it.
+    protocol: Literal["auto", "5", "3.1.1"] = "auto"
+    qos_estimates: int = Field(default=1, ge=0, le=2)
+    qos_sensors: int = Field(default=0, ge=0, le=2)
+    #: Also publish the raw sensor topics (/uwb, /imu, /sync_point).
+    publish_sensors: bool = True
+    #: Messages kept while the broker is unreachable (the oldest go first when full): 50,000 is
+    #: over 10 minutes of every estimator at live rates.
+    outbox_size: int = Field(default=50_000, ge=1)
+    reconnect_min_s: PositiveFloat = 0.5
+    reconnect_max_s: PositiveFloat = 30.0
+    #: Accept anchor layouts on ``augbot/<robot_id>/anchor_config/set``; default: in sim only.
+    inbound_anchor_config: bool | None = None
+    #: Inbound layouts: coordinates within ±this (m), at most this many anchors.
+    anchor_bounds_m: PositiveFloat = 1000.0
+    max_anchors: int = Field(default=64, ge=1, le=1024)
+    keepalive_s: int = Field(default=10, ge=1)
+
+
 class BusConfig(Section):
     """Bus queues. Sim and replay block when full (nothing lost); robot mode drops the oldest."""
 
@@ -397,6 +428,7 @@ class Config(Section):
     estimators: EstimatorsConfig = EstimatorsConfig()
     bus: BusConfig = BusConfig()
     record: RecordConfig = RecordConfig()
+    mqtt: MqttConfig = MqttConfig()
     uwb: UwbSerialConfig = UwbSerialConfig()
     imu: ImuSerialConfig = ImuSerialConfig()
     drive: DriveConfig = DriveConfig()

@@ -265,6 +265,11 @@ def build_graph(config: Config, options: Options) -> Graph:
             )
         )
 
+    if config.mqtt.url:
+        graph.nodes.append(_mqtt_node(config, options, graph))
+    else:
+        log.info("mqtt: off (no mqtt.url configured)")
+
     sensors = tuple(t.name for t in topics.SENSOR_TOPICS)
     targets = [
         (options.record, "sink:mcap", ("*",)),
@@ -276,6 +281,32 @@ def build_graph(config: Config, options: Options) -> Graph:
                 _logger_node(config, options, graph, path, name=name, patterns=patterns)
             )
     return graph
+
+
+def _mqtt_node(config: Config, options: Options, graph: Graph) -> Node:
+    from augbot.sinks.mqtt import MqttBridge  # noqa: PLC0415 - lazy: aiomqtt
+
+    inbound_on = config.mqtt.inbound_anchor_config
+    if inbound_on is None:
+        inbound_on = options.mode == "sim"
+    # never blocks a publisher: the bridge's own outbox is where messages wait for the network
+    subscription = graph.subscribe(
+        "/estimate/*",
+        topics.UWB.name,
+        topics.IMU.name,
+        topics.SYNC_POINT.name,
+        maxsize=config.bus.queue_size,
+        policy=Overflow.DROP_OLDEST,
+        name="sink:mqtt",
+    )
+    inbound = graph.publisher(topics.ANCHOR_CONFIG_SET, name="sink:mqtt") if inbound_on else None
+    bridge = MqttBridge(config, subscription, inbound)
+    return Node("sink:mqtt", Role.SINK, _bind(_run_bridge, bridge))
+
+
+async def _run_bridge(bridge: Any) -> None:
+    with bridge.subscription:
+        await bridge.run()
 
 
 def check_writable(path: Path, flag: str) -> None:

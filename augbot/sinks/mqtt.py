@@ -1,0 +1,343 @@
+"""The MQTT bridge: every estimate (and the raw sensors) to a broker; anchor layouts from it.
+
+* Outbound, ``augbot/<robot_id>/estimate/<estimator>``, ``.../uwb``, ``.../imu``,
+  ``.../sync_point``: the message as JSON. Messages go through an **outbox**, a bounded queue that
+  keeps them, in order, while the broker is unreachable; when it is full the oldest are dropped
+  and counted. The bridge takes messages off the bus as they come (its bus queue drops the
+  oldest, never blocks), so the estimators never wait for the network. A message leaves the
+  outbox only once the broker has acknowledged it (QoS 1), so a connection lost mid-way resends
+  it: at least once, in order.
+* ``augbot/<robot_id>/status``: ``online``, retained; the broker's last will says ``offline``.
+* Reconnection with capped exponential backoff and jitter; MQTT v5, falling back to v3.1.1.
+* Inbound, when enabled, ``augbot/<robot_id>/anchor_config/set``: a JSON layout
+  ``{"anchors": [{"id": "A0", "position": [x, y, z]}, ...]}``, validated (finite coordinates
+  within bounds, unique ids, a maximum count, a size limit); a good one goes on the bus as
+  ``/anchor_config/set``, a bad one is logged with the reason and answered on
+  ``augbot/<robot_id>/anchor_config/error``.
+* Security: ``mqtts://`` verifies the broker's certificate (``ca_file``, or the system's CAs);
+  a client certificate is optional; the password is read from ``password_file`` and never logged.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import importlib
+import json
+import logging
+import random
+import ssl
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal
+from urllib.parse import urlsplit
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from augbot import bus
+from augbot.bus import Publisher, Subscription
+from augbot.config import Config, MqttConfig
+from augbot.errors import ConfigError
+from augbot.messages import Anchor, AnchorConfig, Point, encoder
+
+log = logging.getLogger(__name__)
+
+#: Largest inbound payload looked at (bytes); anything longer is refused unread.
+MAX_PAYLOAD = 64 * 1024
+#: Messages published together, acknowledged together.
+BATCH = 200
+#: At the end of the data, how long the bridge waits for the outbox to empty.
+DRAIN_S = 10.0
+
+
+@dataclass(frozen=True, slots=True)
+class Outgoing:
+    """One message waiting in the outbox."""
+
+    topic: str
+    payload: bytes
+    qos: int
+    retain: bool = False
+
+
+def _anchor_id(value: str) -> str:
+    if not value or len(value) > 32 or not value.replace("_", "").replace("-", "").isalnum():
+        raise ValueError("anchor ids are 1-32 letters, digits, '-' or '_'")
+    return value
+
+
+class AnchorIn(BaseModel):
+    """One anchor of an inbound layout."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+    id: Annotated[str, Field(min_length=1, max_length=32)]
+    position: tuple[
+        Annotated[float, Field(allow_inf_nan=False)],
+        Annotated[float, Field(allow_inf_nan=False)],
+        Annotated[float, Field(allow_inf_nan=False)],
+    ]
+
+    _check_id = field_validator("id")(_anchor_id)
+
+
+class LayoutIn(BaseModel):
+    """An inbound anchor layout."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+    anchors: list[AnchorIn]
+
+
+def validate_layout(payload: bytes, settings: MqttConfig) -> tuple[Anchor, ...]:
+    """The anchors of an inbound layout; :class:`ValueError` with the reason when it is bad."""
+    if len(payload) > MAX_PAYLOAD:
+        raise ValueError(f"payload of {len(payload)} bytes is over the {MAX_PAYLOAD} byte limit")
+    try:
+        layout = LayoutIn.model_validate_json(payload)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "payload"
+        raise ValueError(f"{where}: {first['msg']}") from None
+    if len(layout.anchors) > settings.max_anchors:
+        raise ValueError(f"{len(layout.anchors)} anchors: at most {settings.max_anchors}")
+    ids = [a.id for a in layout.anchors]
+    if len(set(ids)) != len(ids):
+        raise ValueError("anchor ids must be unique")
+    bound = settings.anchor_bounds_m
+    for a in layout.anchors:
+        if any(abs(v) > bound for v in a.position):
+            raise ValueError(f"anchor {a.id}: a coordinate is beyond ±{bound:g} m")
+    return tuple(Anchor(a.id, Point(*a.position)) for a in layout.anchors)
+
+
+def _aiomqtt() -> Any:
+    return importlib.import_module("aiomqtt")
+
+
+class MqttBridge:
+    """Publishes bus messages to the broker, takes anchor layouts from it; see the module doc."""
+
+    def __init__(
+        self,
+        config: Config,
+        subscription: Subscription,
+        inbound: Publisher | None,
+        *,
+        clock: Callable[[], int] = time.time_ns,
+    ) -> None:
+        settings = config.mqtt
+        self.settings = settings
+        self.subscription = subscription
+        self.inbound = inbound
+        self._clock = clock
+        parts = urlsplit(settings.url)
+        self.tls = parts.scheme == "mqtts"
+        self.host = parts.hostname or "localhost"
+        self.port = parts.port or (8883 if self.tls else 1883)
+        self.prefix = f"augbot/{config.robot_id}/"
+        self.password = _read_password(settings.password_file)
+        self.outbox: deque[Outgoing] = deque()
+        self.counts: Counter[str] = Counter()
+        self._wake = asyncio.Event()
+        self._empty = asyncio.Event()
+        self._protocol: Literal["5", "3.1.1"] = "3.1.1" if settings.protocol == "3.1.1" else "5"
+        self._encoders: dict[type[Any], Callable[[Any], bytes]] = {}
+        self._topics: dict[str, tuple[str, int] | None] = {}
+        self.connected = asyncio.Event()
+
+    # -- outbound -------------------------------------------------------------------------
+
+    def _route(self, topic: str) -> tuple[str, int] | None:
+        route = self._topics.get(topic, ())
+        if route != ():
+            return route  # type: ignore[return-value]
+        s = self.settings
+        if topic.startswith(bus.ESTIMATE_PREFIX):
+            route = (self.prefix + topic.lstrip("/"), s.qos_estimates)
+        elif topic in (bus.UWB.name, bus.IMU.name, bus.SYNC_POINT.name) and s.publish_sensors:
+            route = (self.prefix + topic.lstrip("/"), s.qos_sensors)
+        else:
+            route = None
+        self._topics[topic] = route
+        return route
+
+    def offer(self, topic: str, message: Any) -> None:
+        """Put one bus message in the outbox (dropping the oldest when full)."""
+        route = self._route(topic)
+        if route is None:
+            return
+        kind = type(message)
+        encode = self._encoders.get(kind)
+        if encode is None:
+            encode = self._encoders[kind] = encoder(kind)
+        self._queue(Outgoing(route[0], encode(message), route[1]))
+
+    def _queue(self, item: Outgoing) -> None:
+        if len(self.outbox) >= self.settings.outbox_size:
+            self.outbox.popleft()
+            self.counts["dropped"] += 1
+            if self.counts["dropped"] in (1, 100) or self.counts["dropped"] % 10_000 == 0:
+                log.warning(
+                    "mqtt: outbox full; %d oldest message(s) dropped", self.counts["dropped"]
+                )
+        self.outbox.append(item)
+        self._wake.set()
+
+    async def run(self) -> None:
+        """Feed the outbox from the bus and keep a connection to the broker, until the bus ends."""
+        connection = asyncio.create_task(self._connection(), name="mqtt:connection")
+        try:
+            async for topic, message in self.subscription:
+                self.offer(topic, message)
+            # the bus has ended: let the outbox reach the broker, if there is one to reach
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._drained(), DRAIN_S)
+        finally:
+            connection.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await connection
+            if self.inbound is not None:
+                self.inbound.close()
+
+    async def _drained(self) -> None:
+        if self.outbox:
+            self._empty.clear()
+            await self._empty.wait()
+
+    async def _connection(self) -> None:
+        aiomqtt = _aiomqtt()
+        delay = self.settings.reconnect_min_s
+        while True:
+            try:
+                async with self._client(aiomqtt) as client:
+                    delay = self.settings.reconnect_min_s
+                    self.counts["connections"] += 1
+                    log.info(
+                        "mqtt: connected to %s:%d (MQTT %s)", self.host, self.port, self._protocol
+                    )
+                    await client.publish(self.prefix + "status", b"online", qos=1, retain=True)
+                    self.connected.set()
+                    tasks = [asyncio.create_task(self._send(client))]
+                    if self.inbound is not None:
+                        tasks.append(asyncio.create_task(self._receive(client)))
+                    try:
+                        done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+                        for task in done:
+                            task.result()
+                    finally:
+                        for task in tasks:
+                            task.cancel()
+                        await asyncio.gather(*tasks, return_exceptions=True)
+            except aiomqtt.MqttError as exc:
+                self.connected.clear()
+                if self._fall_back(exc):
+                    continue
+                self.counts["connection_failures"] += 1
+                if (
+                    self.counts["connection_failures"] in (1, 10)
+                    or self.counts["connection_failures"] % 100 == 0
+                ):
+                    log.warning("mqtt: %s:%d: %s; retrying", self.host, self.port, exc)
+                await asyncio.sleep(delay * random.uniform(0.5, 1.5))  # noqa: S311 - jitter
+                delay = min(delay * 2, self.settings.reconnect_max_s)
+
+    def _fall_back(self, exc: Exception) -> bool:
+        if (
+            self.settings.protocol == "auto"
+            and self._protocol == "5"
+            and "protocol" in str(exc).lower()
+        ):
+            log.info("mqtt: broker does not speak MQTT v5; using v3.1.1")
+            self._protocol = "3.1.1"
+            return True
+        return False
+
+    def _client(self, aiomqtt: Any) -> Any:
+        version = (
+            aiomqtt.ProtocolVersion.V5 if self._protocol == "5" else aiomqtt.ProtocolVersion.V311
+        )
+        will = aiomqtt.Will(self.prefix + "status", b"offline", qos=1, retain=True)
+        return aiomqtt.Client(
+            self.host,
+            self.port,
+            username=self.settings.username or None,
+            password=self.password,
+            protocol=version,
+            will=will,
+            keepalive=self.settings.keepalive_s,
+            tls_context=self._tls() if self.tls else None,
+            timeout=10,
+            logger=logging.getLogger("augbot.mqtt.client"),
+        )
+
+    def _tls(self) -> ssl.SSLContext:
+        s = self.settings
+        try:
+            context = ssl.create_default_context(cafile=s.ca_file or None)
+            if s.client_cert:
+                context.load_cert_chain(s.client_cert, s.client_key or None)
+        except (OSError, ssl.SSLError) as exc:
+            raise ConfigError(f"mqtt: cannot load the TLS files: {exc}") from exc
+        return context
+
+    async def _send(self, client: Any) -> None:
+        while True:
+            if not self.outbox:
+                self._wake.clear()
+                await self._wake.wait()
+                continue
+            batch = [self.outbox[i] for i in range(min(BATCH, len(self.outbox)))]
+            results = await asyncio.gather(
+                *(client.publish(m.topic, m.payload, qos=m.qos, retain=m.retain) for m in batch),
+                return_exceptions=True,
+            )
+            # acknowledged: only now do they leave, and only up to the first that was not (the
+            # outbox may have dropped some from its front meanwhile)
+            for m, result in zip(batch, results, strict=True):
+                if isinstance(result, BaseException):
+                    raise result
+                if self.outbox and self.outbox[0] is m:
+                    self.outbox.popleft()
+                self.counts["published"] += 1
+            if not self.outbox:
+                self._empty.set()
+
+    # -- inbound --------------------------------------------------------------------------
+
+    async def _receive(self, client: Any) -> None:
+        topic = self.prefix + "anchor_config/set"
+        await client.subscribe(topic, qos=1)
+        async for message in client.messages:
+            payload = (
+                message.payload
+                if isinstance(message.payload, bytes)
+                else str(message.payload).encode()
+            )
+            await self.handle_layout(payload, client)
+
+    async def handle_layout(self, payload: bytes, client: Any) -> None:
+        """Validate one inbound layout; pass it on, or answer on the error topic."""
+        try:
+            anchors = validate_layout(payload, self.settings)
+        except ValueError as exc:
+            self.counts["layouts_rejected"] += 1
+            log.warning("mqtt: rejected anchor layout: %s", exc)
+            answer = json.dumps({"error": str(exc), "bytes": len(payload)}).encode()
+            self._queue(Outgoing(self.prefix + "anchor_config/error", answer, 1))
+            return
+        self.counts["layouts_accepted"] += 1
+        log.info("mqtt: anchor layout received: %s", ", ".join(a.anchor_id for a in anchors))
+        if self.inbound is not None and not self.inbound.closed:
+            await self.inbound.publish(bus.ANCHOR_CONFIG_SET, AnchorConfig(self._clock(), anchors))
+
+
+def _read_password(path: str) -> str | None:
+    if not path:
+        return None
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"mqtt.password_file {path}: cannot read: {exc.strerror}") from exc
+    return text.rstrip("\r\n")

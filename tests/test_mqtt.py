@@ -1,0 +1,320 @@
+"""The MQTT bridge against real Mosquitto brokers on loopback ports."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import random
+import ssl
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import aiomqtt
+import pytest
+
+from augbot import messages, runtime
+from augbot.config import load_config
+from augbot.messages import Estimate
+from augbot.recording import RecordingReader
+from augbot.sinks.mqtt import validate_layout
+from tests.broker import Mosquitto, make_certificates
+
+PREFIX = "augbot/augbot/"
+
+
+@pytest.fixture
+def broker(tmp_path: Path) -> Iterator[Mosquitto]:
+    server = Mosquitto(tmp_path)
+    server.start()
+    yield server
+    server.stop()
+
+
+def sim(
+    url: str, record: Path, *extra: str, duration: float = 20, speed: float = float("inf")
+) -> tuple[Any, Any]:
+    config = load_config(
+        None, [f"mqtt.url='{url}'", "mqtt.reconnect_min_s=0.1", "mqtt.reconnect_max_s=0.5", *extra]
+    )
+    options = runtime.Options(
+        mode="sim", record=record, duration_s=duration, speed=speed, progress=False
+    )
+    graph = runtime.build_graph(config, options)
+    return graph, runtime.Supervisor(graph)
+
+
+def recorded_estimates(path: Path) -> dict[str, list[Estimate]]:
+    out: dict[str, list[Estimate]] = {}
+    for item in RecordingReader(path).messages():
+        if item.topic.startswith("/estimate/"):
+            out.setdefault(item.message.estimator, []).append(item.message)
+    return out
+
+
+async def subscriber(
+    url_port: int, topic: str, into: list[Any], ready: asyncio.Event, **options: Any
+) -> None:
+    async with aiomqtt.Client("127.0.0.1", url_port, **options) as client:
+        await client.subscribe(topic, qos=1)
+        ready.set()
+        async for message in client.messages:
+            into.append((str(message.topic), message.payload))
+
+
+def test_a_subscriber_receives_every_estimate_in_order(broker: Mosquitto, tmp_path: Path) -> None:
+    record = tmp_path / "run.mcap"
+
+    async def scenario() -> list[Any]:
+        got: list[Any] = []
+        ready = asyncio.Event()
+        listener = asyncio.create_task(subscriber(broker.port, PREFIX + "#", got, ready))
+        await asyncio.wait_for(ready.wait(), 10)
+        _, supervisor = sim(broker.url, record)
+        assert await supervisor.run() == 0
+        await asyncio.sleep(0.5)
+        listener.cancel()
+        return got
+
+    got = asyncio.run(scenario())
+    want = recorded_estimates(record)
+    received: dict[str, list[Estimate]] = {}
+    for topic, payload in got:
+        if "/estimate/" in topic:
+            estimate = messages.decode(Estimate, payload)
+            assert topic == PREFIX + "estimate/" + estimate.estimator
+            received.setdefault(estimate.estimator, []).append(estimate)
+    assert received == want  # every estimate, in order, value for value
+    assert sum(len(v) for v in want.values()) > 1000
+    assert (PREFIX + "status", b"online") in got
+    topics = {t for t, _ in got}
+    assert {PREFIX + "uwb", PREFIX + "imu", PREFIX + "sync_point"} <= topics
+
+
+def test_the_broker_away_for_10_s_loses_no_qos1_estimate(tmp_path: Path) -> None:
+    server = Mosquitto(tmp_path, persistence=True)
+    server.start()
+    record = tmp_path / "outage.mcap"
+
+    async def scenario() -> tuple[list[Any], int, Any]:
+        got: list[Any] = []
+        ready = asyncio.Event()
+
+        async def listen() -> None:
+            while True:  # a persistent session: queued for it while it is away
+                try:
+                    await subscriber(
+                        server.port,
+                        PREFIX + "estimate/#",
+                        got,
+                        ready,
+                        identifier="watcher",
+                        clean_session=False,
+                    )
+                except aiomqtt.MqttError:
+                    await asyncio.sleep(0.2)
+
+        listener = asyncio.create_task(listen())
+        await asyncio.wait_for(ready.wait(), 10)
+        graph, supervisor = sim(
+            server.url, record, "mqtt.publish_sensors=false", duration=90, speed=5
+        )
+        run = asyncio.create_task(supervisor.run())
+        await asyncio.sleep(3)
+        await asyncio.to_thread(server.stop)
+        await asyncio.sleep(10)
+        await asyncio.to_thread(server.start)
+        code = await run
+        await asyncio.sleep(2)
+        listener.cancel()
+        bridge_node = next(n for n in graph.nodes if n.name == "sink:mqtt")
+        return got, code, bridge_node
+
+    try:
+        got, code, _ = asyncio.run(scenario())
+    finally:
+        server.stop()
+    assert code == 0
+    want = recorded_estimates(record)
+    received: dict[str, list[Estimate]] = {}
+    for _, payload in got:
+        estimate = messages.decode(Estimate, payload)
+        received.setdefault(estimate.estimator, []).append(estimate)
+    for name, expected in want.items():
+        seen: list[Estimate] = []
+        firsts = set()
+        for e in received.get(name, []):
+            if e.stamp_ns not in firsts:  # QoS 1 is at least once: a re-sent one may repeat
+                firsts.add(e.stamp_ns)
+                seen.append(e)
+        assert seen == expected, name  # every one arrived, in order
+        assert len(received[name]) - len(seen) < 200  # repeats only from the batch in flight
+    # the estimators did not wait for the network: the run recorded every estimate
+    assert len(want["least_squares"]) == 900
+
+
+# paho-mqtt leaves the socket of a refused TLS handshake for the garbage collector to close
+@pytest.mark.filterwarnings(
+    "ignore::ResourceWarning", "ignore::pytest.PytestUnraisableExceptionWarning"
+)
+def test_tls_and_passwords_let_augbot_in_and_nobody_else(tmp_path: Path) -> None:
+    tls = make_certificates(tmp_path)
+    server = Mosquitto(tmp_path, tls=tls, users={"augbot": "s3cret-pass", "viewer": "look"})
+    server.start()
+    password_file = tmp_path / "mqtt-password"
+    password_file.write_text("s3cret-pass\n")
+    context = ssl.create_default_context(cafile=str(tls.ca))
+
+    async def refused(**options: Any) -> str:
+        try:
+            async with aiomqtt.Client(
+                "127.0.0.1", server.port, tls_context=context, timeout=5, **options
+            ):
+                return "connected"
+        except aiomqtt.MqttError as exc:
+            return str(exc)
+
+    async def scenario() -> tuple[list[str], list[Any]]:
+        answers = [
+            await refused(),
+            await refused(username="augbot", password="wrong"),
+        ]
+        try:  # and without the CA, the server is not trusted
+            async with aiomqtt.Client(
+                "127.0.0.1",
+                server.port,
+                username="viewer",
+                password="look",
+                tls_context=ssl.create_default_context(),
+                timeout=5,
+            ):
+                answers.append("connected")
+        except aiomqtt.MqttError as exc:
+            answers.append(str(exc))
+        got: list[Any] = []
+        ready = asyncio.Event()
+        listener = asyncio.create_task(
+            subscriber(
+                server.port,
+                PREFIX + "estimate/ekf",
+                got,
+                ready,
+                username="viewer",
+                password="look",
+                tls_context=context,
+            )
+        )
+        await asyncio.wait_for(ready.wait(), 10)
+        _, supervisor = sim(
+            server.url,
+            tmp_path / "tls.mcap",
+            "mqtt.username='augbot'",
+            f"mqtt.password_file='{password_file}'",
+            f"mqtt.ca_file='{tls.ca}'",
+            f"mqtt.client_cert='{tls.client_cert}'",
+            f"mqtt.client_key='{tls.client_key}'",
+            duration=5,
+        )
+        assert await supervisor.run() == 0
+        await asyncio.sleep(0.5)
+        listener.cancel()
+        return answers, got
+
+    try:
+        answers, got = asyncio.run(scenario())
+    finally:
+        server.stop()
+    assert all(answer != "connected" for answer in answers), answers
+    assert "not authori" in answers[0].lower() or "bad user" in answers[0].lower()
+    assert len(got) == 50  # ekf at 10 Hz for 5 s, over TLS with the password
+    log_text = (tmp_path / "mosquitto.log").read_text()
+    assert "s3cret-pass" not in log_text
+
+
+def hostile_payloads(n: int) -> list[bytes]:
+    rng = random.Random(3)
+    makers = [
+        lambda: b"not json at all",
+        lambda: b"",
+        lambda: b"\xff\xfe\x00garbage",
+        lambda: b"[" * 5000 + b"]" * 5000,
+        lambda: b'{"anchors": ' + b"[" * 300 + b"]" * 300 + b"}",
+        lambda: json.dumps({"anchors": "A0"}).encode(),
+        lambda: json.dumps({"anchors": [{"id": "A0", "position": [1, 2]}]}).encode(),
+        lambda: b'{"anchors": [{"id": "A0", "position": [NaN, 0, 0]}]}',
+        lambda: b'{"anchors": [{"id": "A0", "position": [Infinity, 0, 0]}]}',
+        lambda: json.dumps({"anchors": [{"id": "A0", "position": [1e9, 0, 0]}]}).encode(),
+        lambda: json.dumps(
+            {"anchors": [{"id": f"A{i}", "position": [0, 0, 0]} for i in range(5000)]}
+        ).encode(),
+        lambda: json.dumps(
+            {"anchors": [{"id": f"A{i}", "position": [0, 0, 0]} for i in range(100)]}
+        ).encode(),
+        lambda: json.dumps({"anchors": [{"id": "A0", "position": [0, 0, 0]}] * 2}).encode(),
+        lambda: json.dumps({"anchors": [{"id": "", "position": [0, 0, 0]}]}).encode(),
+        lambda: json.dumps({"anchors": [{"id": "x" * 100, "position": [0, 0, 0]}]}).encode(),
+        lambda: json.dumps({"anchors": [{"id": "A0", "position": ["1", 0, 0]}]}).encode(),
+        lambda: json.dumps({"anchors": [], "extra": 1}).encode(),
+        lambda: b"x" * 70_000,
+        lambda: bytes(rng.randrange(256) for _ in range(rng.randrange(1, 200))),
+    ]
+    return [makers[i % len(makers)]() for i in range(n)]
+
+
+def test_the_validator_refuses_each_kind_of_hostile_payload() -> None:
+    settings = load_config().mqtt
+    for payload in hostile_payloads(19):
+        with pytest.raises(ValueError, match=r"."):  # each with its reason
+            validate_layout(payload, settings)
+    good = validate_layout(
+        json.dumps({"anchors": [{"id": "A9", "position": [1.0, -2.0, 2.5]}]}).encode(), settings
+    )
+    assert [(a.anchor_id, a.position.y) for a in good] == [("A9", -2.0)]
+
+
+def test_10000_hostile_layouts_are_each_answered_and_a_good_one_applied(
+    broker: Mosquitto, tmp_path: Path
+) -> None:
+    record = tmp_path / "hostile.mcap"
+    payloads = hostile_payloads(10_000)
+
+    async def scenario() -> tuple[list[Any], int]:
+        errors: list[Any] = []
+        ready = asyncio.Event()
+        listener = asyncio.create_task(
+            subscriber(broker.port, PREFIX + "anchor_config/error", errors, ready)
+        )
+        await asyncio.wait_for(ready.wait(), 10)
+        _, supervisor = sim(broker.url, record, "mqtt.publish_sensors=false", duration=40, speed=1)
+        run = asyncio.create_task(supervisor.run())
+        await asyncio.sleep(1.5)
+        async with aiomqtt.Client("127.0.0.1", broker.port) as attacker:
+            for payload in payloads:
+                await attacker.publish(PREFIX + "anchor_config/set", payload, qos=1)
+            good = {
+                "anchors": [
+                    {"id": "N1", "position": [3.0, 3.0, 2.0]},
+                    {"id": "N2", "position": [-9.0, -9.0, 2.0]},
+                    {"id": "N3", "position": [-9.0, 3.0, 2.0]},
+                ]
+            }
+            await attacker.publish(PREFIX + "anchor_config/set", json.dumps(good).encode(), qos=1)
+        for _ in range(300):
+            if len(errors) >= len(payloads):
+                break
+            await asyncio.sleep(0.1)
+        await asyncio.sleep(1.0)
+        supervisor.request_stop("test over")
+        code = await run
+        listener.cancel()
+        return errors, code
+
+    errors, code = asyncio.run(scenario())
+    assert code == 0  # the service stayed up
+    assert len(errors) == len(payloads)  # and answered every one
+    reasons = [json.loads(payload)["error"] for _, payload in errors]
+    assert any("NaN" in r or "finite" in r for r in reasons)
+    assert any("at most 64" in r for r in reasons)
+    assert any("unique" in r for r in reasons)
+    layouts = [i.message for i in RecordingReader(record).messages() if i.topic == "/anchor_config"]
+    assert [a.anchor_id for a in layouts[-1].anchors] == ["N1", "N2", "N3"]
