@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import math
 import tempfile
@@ -292,7 +293,7 @@ def _multitag_epochs_per_s(tags: int, epochs_per_tag: int) -> float:
     return len(frames) / (time.perf_counter() - start)
 
 
-def run_benchmarks(*, quick: bool = False) -> dict[str, float]:
+def run_benchmarks(*, quick: bool = False) -> dict[str, float | None]:
     """Every figure, in a stable key order; ``quick`` shrinks every workload (a smoke test)."""
     scale = 0.05 if quick else 1.0
     frames = _frames(max(int(2000 * scale), 50))
@@ -310,6 +311,9 @@ def run_benchmarks(*, quick: bool = False) -> dict[str, float]:
         "sim_baseline_world_only_x_realtime": max(_world_x_realtime(sim_s) for _ in range(2)),
         **_replay_figures(REPLAY_SECONDS * scale),
         **_latency_figures(max(int(LATENCY_LINES * scale), 20)),
+        **_mqtt_figures(
+            max(int(MQTT_MESSAGES * scale), 200), max(int(MQTT_LATENCY_SAMPLES * scale), 20)
+        ),
     }
 
 
@@ -421,3 +425,135 @@ def _line_to_estimate_ms(lines: int) -> tuple[float, float]:
         plain.append((time.perf_counter() - start) * 1000)
     plain.sort()
     return p99, plain[int(len(plain) * 0.99) - 1]
+
+
+MQTT_MESSAGES = 20_000
+MQTT_LATENCY_SAMPLES = 500
+
+
+@contextlib.contextmanager
+def _mosquitto() -> Iterator[int | None]:
+    """A throwaway Mosquitto on a free loopback port (None when it is not installed)."""
+    import os  # noqa: PLC0415
+    import shutil  # noqa: PLC0415
+    import socket  # noqa: PLC0415
+    import subprocess  # noqa: PLC0415
+
+    binary = shutil.which("mosquitto") or (
+        "/usr/sbin/mosquitto" if os.path.exists("/usr/sbin/mosquitto") else None
+    )
+    if binary is None:
+        yield None
+        return
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    with tempfile.TemporaryDirectory() as folder:
+        conf = Path(folder) / "mosquitto.conf"
+        lines = [f"listener {port} 127.0.0.1", "allow_anonymous true", "persistence false",
+                 "set_tcp_nodelay true", "max_queued_messages 0"]  # fmt: skip
+        if os.geteuid() == 0:
+            lines.append("user root")
+        conf.write_text("\n".join(lines) + "\n")
+        process = subprocess.Popen(  # noqa: S603 - our own broker binary and config
+            [binary, "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        try:
+            for _ in range(200):
+                try:
+                    with socket.create_connection(("127.0.0.1", port), timeout=0.1):
+                        break
+                except OSError:
+                    time.sleep(0.02)
+            yield port
+        finally:
+            process.terminate()
+            process.wait(timeout=10)
+
+
+def _mqtt_figures(messages_: int, samples: int) -> dict[str, float | None]:
+    with _mosquitto() as port:
+        if port is None:
+            return {"mqtt_latency_ms_p99": None, "mqtt_msgs_per_s": None,
+                    "mqtt_baseline_sequential_qos1_msgs_per_s": None}  # fmt: skip
+        with _quiet():
+            return asyncio.run(_mqtt_bench(port, messages_, samples))
+
+
+async def _mqtt_bench(port: int, count: int, samples: int) -> dict[str, float | None]:
+    import aiomqtt  # noqa: PLC0415
+
+    from augbot.bus import Bus, estimate_topic  # noqa: PLC0415
+    from augbot.config import load_config  # noqa: PLC0415
+    from augbot.messages import Estimate, Point  # noqa: PLC0415
+    from augbot.sinks.mqtt import MqttBridge  # noqa: PLC0415
+
+    config = load_config(
+        None, [f"mqtt.url='mqtt://127.0.0.1:{port}'", "mqtt.publish_sensors=false"]
+    )
+    topic = estimate_topic("bench")
+    bus_ = Bus()
+    publisher = bus_.publisher(topic, name="bench")
+    subscription = bus_.subscribe("/estimate/*", maxsize=count + 10, name="sink:mqtt")
+    bus_.start()
+    bridge = MqttBridge(config, subscription, None)
+    sent: dict[int, float] = {}
+    latencies: list[float] = []
+    received = 0
+    done = asyncio.Event()
+    ready = asyncio.Event()
+    target = samples + count
+
+    async def listen() -> None:
+        nonlocal received
+        async with aiomqtt.Client("127.0.0.1", port) as client:
+            await client.subscribe("augbot/+/estimate/#", qos=1)
+            ready.set()
+            async for message in client.messages:
+                now = time.perf_counter()
+                stamp = int(json.loads(message.payload)["stamp_ns"])
+                if stamp in sent:
+                    latencies.append((now - sent.pop(stamp)) * 1000)
+                received += 1
+                if received >= target:
+                    done.set()
+
+    listener = asyncio.create_task(listen())
+    runner = asyncio.create_task(bridge.run())
+    await asyncio.wait_for(ready.wait(), 10)
+    await asyncio.wait_for(bridge.connected.wait(), 10)
+    for k in range(samples):  # latency: one estimate every 2 ms, as an estimator publishes them
+        sent[k] = time.perf_counter()
+        await publisher.publish(topic, Estimate(k, "t", "bench", Point(1.0, 2.0)))
+        await asyncio.sleep(0.002)
+    start = time.perf_counter()
+    for k in range(samples, samples + count):  # throughput: a burst through the outbox
+        await publisher.publish(topic, Estimate(k, "t", "bench", Point(1.0, 2.0)))
+    while bridge.outbox or bridge.counts["published"] < target:  # noqa: ASYNC110 - a counter
+        await asyncio.sleep(0.005)
+    rate = count / (time.perf_counter() - start)
+    try:
+        await asyncio.wait_for(done.wait(), 30)
+    except TimeoutError:
+        raise RuntimeError(
+            f"mqtt bench: {received} of {target} received, bridge {dict(bridge.counts)}"
+        ) from None
+    publisher.close()
+    await runner
+    listener.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await listener
+
+    async with aiomqtt.Client("127.0.0.1", port) as client:  # the baseline: await each publish
+        payload = b'{"stamp_ns": 1}'
+        n = min(count, 5000)
+        start = time.perf_counter()
+        for _ in range(n):
+            await client.publish("augbot/baseline", payload, qos=1)
+        baseline = n / (time.perf_counter() - start)
+    latencies.sort()
+    return {
+        "mqtt_latency_ms_p99": latencies[int(len(latencies) * 0.99) - 1] if latencies else None,
+        "mqtt_msgs_per_s": rate,
+        "mqtt_baseline_sequential_qos1_msgs_per_s": baseline,
+    }

@@ -449,5 +449,6 @@ def _bench(args: argparse.Namespace) -> int:
         print(json.dumps(figures, indent=2))
     else:
         for key, value in figures.items():
-            print(f"{key:<40}{value:>16,.1f}")
+            shown = "n/a (mosquitto not installed)" if value is None else f"{value:,.2f}"
+            print(f"{key:<44}{shown:>20}")
     return EXIT_OK

@@ -301,12 +301,7 @@ def _mqtt_node(config: Config, options: Options, graph: Graph) -> Node:
     )
     inbound = graph.publisher(topics.ANCHOR_CONFIG_SET, name="sink:mqtt") if inbound_on else None
     bridge = MqttBridge(config, subscription, inbound)
-    return Node("sink:mqtt", Role.SINK, _bind(_run_bridge, bridge))
-
-
-async def _run_bridge(bridge: Any) -> None:
-    with bridge.subscription:
-        await bridge.run()
+    return Node("sink:mqtt", Role.SINK, bridge.run)
 
 
 def check_writable(path: Path, flag: str) -> None:

@@ -132,7 +132,13 @@ class Mosquitto:
         self.log = folder / "mosquitto.log"
 
     def _write_config(self) -> None:
-        lines = [f"listener {self.port} 127.0.0.1", f"log_dest file {self.log}", "log_type all"]
+        lines = [
+            f"listener {self.port} 127.0.0.1",
+            f"log_dest file {self.log}",
+            "log_type all",
+            "set_tcp_nodelay true",
+            "max_queued_messages 0",
+        ]
         if os.geteuid() == 0:
             lines.append("user root")
         if self.persistence:

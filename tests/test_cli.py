@@ -244,8 +244,9 @@ def test_bench_reports_every_figure_beside_its_baseline(capsys: pytest.CaptureFi
         "ls_solve_us_p50", "ls_baseline_us_p50", "ekf_update_us_p50", "multitag_epochs_per_s",
         "replay_x_realtime", "replay_baseline_read_only_x_realtime",
         "uwb_line_to_estimate_ms_p99", "uwb_baseline_parse_and_solve_ms_p99",
+        "mqtt_latency_ms_p99", "mqtt_msgs_per_s", "mqtt_baseline_sequential_qos1_msgs_per_s",
     }  # fmt: skip
-    assert all(isinstance(v, float) and v > 0 for v in figures.values())
+    assert all(isinstance(v, float) and v > 0 for v in figures.values())  # mosquitto is installed
 
 
 def test_epochs_without_a_fix_are_counted_on_diagnostics(tmp_path: Path) -> None:

@@ -26,6 +26,7 @@ import importlib
 import json
 import logging
 import random
+import socket
 import ssl
 import time
 from collections import Counter, deque
@@ -195,6 +196,7 @@ class MqttBridge:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._drained(), DRAIN_S)
         finally:
+            self.subscription.close()
             connection.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await connection
@@ -259,7 +261,7 @@ class MqttBridge:
             aiomqtt.ProtocolVersion.V5 if self._protocol == "5" else aiomqtt.ProtocolVersion.V311
         )
         will = aiomqtt.Will(self.prefix + "status", b"offline", qos=1, retain=True)
-        return aiomqtt.Client(
+        client = aiomqtt.Client(
             self.host,
             self.port,
             username=self.settings.username or None,
@@ -270,7 +272,12 @@ class MqttBridge:
             tls_context=self._tls() if self.tls else None,
             timeout=10,
             logger=logging.getLogger("augbot.mqtt.client"),
+            # a batch in flight at once, and no Nagle delay on small messages
+            max_inflight_messages=BATCH,
+            socket_options=((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),),
         )
+        client.pending_calls_threshold = 2 * BATCH  # a batch in flight is expected, not a leak
+        return client
 
     def _tls(self) -> ssl.SSLContext:
         s = self.settings
