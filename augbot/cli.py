@@ -137,13 +137,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     evaluate.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to score")
     evaluate.add_argument("--json", action="store_true", help="print one JSON object")
-    evaluate.add_argument(
-        "--config",
-        type=Path,
-        action="append",
-        default=[],
-        metavar="FILE",
-        help="take control points and noise from FILE, not from the config the recording holds",
+    _config_option(
+        evaluate, "take control points and noise from FILE, not from the config the recording holds"
     )
 
     calibrate = commands.add_parser(
@@ -154,13 +149,9 @@ def _parser() -> argparse.ArgumentParser:
         "config fragment: replay or run with --config SCENARIO --config FRAGMENT to use them.",
     )
     calibrate.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to use")
-    calibrate.add_argument(
-        "--config",
-        type=Path,
-        action="append",
-        default=[],
-        metavar="FILE",
-        help="take control points and the tag height from FILE instead of the recording's config",
+    _config_option(
+        calibrate,
+        "take control points and the tag height from FILE instead of the recording's config",
     )
     calibrate.add_argument(
         "--out",
@@ -188,9 +179,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     report.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to report on")
     report.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write to")
-    report.add_argument(
-        "--config", type=Path, action="append", default=[], metavar="FILE", help=argparse.SUPPRESS
-    )
+    _config_option(report, "take control points and noise from FILE, not from the recording")
 
     rosbag = commands.add_parser(
         "import-rosbag",
@@ -203,13 +192,8 @@ def _parser() -> argparse.ArgumentParser:
     rosbag.add_argument(
         "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
     )
-    rosbag.add_argument(
-        "--config",
-        type=Path,
-        action="append",
-        default=[],
-        metavar="FILE",
-        help="config for the recording (control points, tag id): default the original robot's",
+    _config_option(
+        rosbag, "config for the recording (control points, tag id): default the original robot's"
     )
 
     bench = commands.add_parser(
@@ -227,10 +211,15 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _config_arguments(parser: argparse.ArgumentParser) -> None:
+def _config_option(parser: argparse.ArgumentParser, help_text: str) -> None:
+    """``--config FILE``, repeatable: later files are laid over earlier ones."""
     parser.add_argument(
-        "--config", type=Path, action="append", default=[], metavar="FILE", help=CONFIG_HELP
+        "--config", type=Path, action="append", default=[], metavar="FILE", help=help_text
     )
+
+
+def _config_arguments(parser: argparse.ArgumentParser) -> None:
+    _config_option(parser, CONFIG_HELP)
     parser.add_argument(
         "--set",
         dest="overrides",

@@ -62,6 +62,7 @@ class PtyDevice:
         self._slave: int | None = None
         self.received = bytearray()
         self.plugs = 0
+        self._task: asyncio.Task[None] | None = None
 
     def plug(self) -> None:
         master, slave = os.openpty()
@@ -84,6 +85,21 @@ class PtyDevice:
         self.master = self._slave = None
         with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
+
+    def start_streaming(self) -> None:
+        """Run :meth:`_stream` for as long as the device exists."""
+        if self._task is None:
+            self._task = asyncio.get_running_loop().create_task(self._stream())
+
+    async def _stream(self) -> None:
+        """What the device prints on its own."""
+
+    def stop(self) -> None:
+        """The device is gone for good."""
+        if self._task is not None:
+            self._task.cancel()
+            self._task = None
+        self.unplug()
 
     def send(self, data: bytes) -> None:
         if self.master is None:
@@ -130,7 +146,6 @@ class FakeDwm1001(PtyDevice):
         #: Every data line sent, in order, with what a correct parser makes of it.
         self.sent: list[tuple[str, list[float], tuple[float, float, float, int] | None]] = []
         self.commands: list[bytes] = []
-        self._task: asyncio.Task[None] | None = None
         self._count = 0
 
     def plug(self) -> None:
@@ -138,14 +153,7 @@ class FakeDwm1001(PtyDevice):
         # the first time as constructed; a re-plugged module has restarted: no shell, no stream
         if self.plugs > 1:
             self.shell, self.streaming = False, None
-        if self._task is None:
-            self._task = asyncio.get_running_loop().create_task(self._stream())
-
-    def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            self._task = None
-        self.unplug()
+        self.start_streaming()
 
     def on_input(self, data: bytes) -> None:
         loop = asyncio.get_running_loop()
@@ -202,18 +210,10 @@ class FakeMicrobit(PtyDevice):
         self.rate_hz = rate_hz
         self.bad_every = bad_every
         self.sent: list[dict[str, float]] = []
-        self._task: asyncio.Task[None] | None = None
 
     def plug(self) -> None:
         super().plug()
-        if self._task is None:
-            self._task = asyncio.get_running_loop().create_task(self._stream())
-
-    def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            self._task = None
-        self.unplug()
+        self.start_streaming()
 
     async def _stream(self) -> None:
         k = 0
