@@ -318,3 +318,36 @@ def test_10000_hostile_layouts_are_each_answered_and_a_good_one_applied(
     assert any("unique" in r for r in reasons)
     layouts = [i.message for i in RecordingReader(record).messages() if i.topic == "/anchor_config"]
     assert [a.anchor_id for a in layouts[-1].anchors] == ["N1", "N2", "N3"]
+
+
+def test_mqtt_3_1_1_and_the_v5_fallback(broker: Mosquitto, tmp_path: Path) -> None:
+    record = tmp_path / "v311.mcap"
+
+    async def scenario() -> tuple[list[Any], Any]:
+        got: list[Any] = []
+        ready = asyncio.Event()
+        listener = asyncio.create_task(subscriber(broker.port, PREFIX + "estimate/ekf", got, ready))
+        await asyncio.wait_for(ready.wait(), 10)
+        graph, supervisor = sim(broker.url, record, "mqtt.protocol='3.1.1'", duration=3)
+        assert await supervisor.run() == 0
+        await asyncio.sleep(0.3)
+        listener.cancel()
+        return got, graph
+
+    got, _ = asyncio.run(scenario())
+    assert len(got) == 30
+    # a broker that refuses v5 makes an `auto` bridge fall back to v3.1.1, once
+    from augbot.sinks.mqtt import MqttBridge  # noqa: PLC0415
+
+    async def fallback() -> tuple[bool, bool, str]:
+        bus_ = runtime.Bus()
+        subscription = bus_.subscribe("/estimate/*", name="x")
+        with subscription:
+            bridge = MqttBridge(
+                load_config(None, ["mqtt.url='mqtt://127.0.0.1:1'"]), subscription, None
+            )
+            first = bridge._fall_back(aiomqtt.MqttError("Unsupported protocol version"))
+            second = bridge._fall_back(aiomqtt.MqttError("Unsupported protocol version"))
+            return first, second, bridge._protocol
+
+    assert asyncio.run(fallback()) == (True, False, "3.1.1")
