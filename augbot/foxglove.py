@@ -277,14 +277,16 @@ class EncodedPose(bytes):
 def pose_json(stamp: int, x: float, y: float, z: float, yaw: float) -> EncodedPose | None:
     """The JSON of a :class:`PoseInFrame` in the room frame, without building the records:
     the same bytes the records would encode to. None for a pose that is not finite."""
-    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z) and math.isfinite(yaw)):
+    if not math.isfinite(x + y + z + yaw):  # any inf or nan (or an overflow: no pose to draw)
         return None
     sec, nsec = divmod(max(stamp, 0), 1_000_000_000)
-    qz, qw = math.sin(yaw / 2), math.cos(yaw / 2)
+    half = yaw / 2
     return EncodedPose(
-        f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"frame_id":"{FRAME}",'
-        f'"pose":{{"position":{{"x":{float(x)!r},"y":{float(y)!r},"z":{float(z)!r}}},'
-        f'"orientation":{{"x":0.0,"y":0.0,"z":{qz!r},"w":{qw!r}}}}}}}'.encode()
+        (
+            f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"frame_id":"{FRAME}","pose":'
+            f'{{"position":{{"x":{float(x)!r},"y":{float(y)!r},"z":{float(z)!r}}},'
+            f'"orientation":{{"x":0.0,"y":0.0,"z":{math.sin(half)!r},"w":{math.cos(half)!r}}}}}}}'
+        ).encode()
     )
 
 

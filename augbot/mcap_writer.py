@@ -179,7 +179,8 @@ class McapWriter:
         position = index_start
         for channel_id in sorted(self._chunk_index):
             entries = sorted(self._chunk_index[channel_id])
-            payload = b"".join(struct.pack("<QQ", t, o) for t, o in entries)
+            flat = [value for entry in entries for value in entry]
+            payload = struct.pack(f"<{len(flat)}Q", *flat)
             record = _record(
                 OP_MESSAGE_INDEX, _U16.pack(channel_id) + _U32.pack(len(payload)) + payload
             )

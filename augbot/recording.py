@@ -89,7 +89,17 @@ class RecordingWriter:
 
     def write(self, topic: str, message: Any) -> None:
         """Append ``message`` (a record from :mod:`augbot.messages`) on ``topic``."""
-        self.write_record(topic, message, message.stamp_ns)
+        # write_record with the stamp taken from the message, inlined: the recorder's hot path
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._channel_for(topic, type(message))
+        channel[1] += 1
+        stamp = message.stamp_ns
+        try:
+            self._writer.add_message(channel[0], stamp, channel[2](message), stamp, channel[1])
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: write failed: {exc}") from exc
+        self.count += 1
 
     def write_record(self, topic: str, message: Any, stamp: int) -> None:
         """Append any record with a JSON Schema (a Foxglove one, say) on ``topic`` at ``stamp``.
