@@ -330,8 +330,11 @@ def _replay_figures(seconds: float) -> dict[str, float]:
         recording = Path(folder) / "hour.mcap"
         _sim_recording(recording, seconds)
         return {
-            "replay_x_realtime": _replay_x_realtime(recording, seconds),
-            "replay_baseline_read_only_x_realtime": _read_x_realtime(recording, seconds),
+            # best of two, as for the simulation: this machine is shared and noisy
+            "replay_x_realtime": max(_replay_x_realtime(recording, seconds) for _ in range(2)),
+            "replay_baseline_read_only_x_realtime": max(
+                _read_x_realtime(recording, seconds) for _ in range(2)
+            ),
         }
 
 
