@@ -94,9 +94,8 @@ class Motors:
 
     def close(self) -> None:
         """Stop, then release the pins. Idempotent."""
-        for device in (*self._left, *self._right):
-            if not device.closed:
-                device.value = 0
+        if not self._left[2].closed:
+            self.stop()
         for device in (*self._left, *self._right):
             device.close()
 

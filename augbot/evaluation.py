@@ -104,7 +104,7 @@ def _stats_json(stats: dict[str, ErrorStats]) -> dict[str, dict[str, float | int
     }
 
 
-class _Track:
+class Track:
     """One tag's ground truth as arrays, for interpolation."""
 
     def __init__(self, samples: list[GroundTruth]) -> None:
@@ -324,7 +324,7 @@ def evaluate_data(data: RecordingData) -> Evaluation:
         return Evaluation(
             "control_points", bound, _stats_by_estimator(passes), data.truncated, per_lap, passes
         )
-    tracks = {tag: _Track(samples) for tag, samples in data.truth.items()}
+    tracks = {tag: Track(samples) for tag, samples in data.truth.items()}
     results: dict[str, ErrorStats] = {}
     for name, per_tag in data.estimates.items():
         errors = [tracks[tag].errors(items) for tag, items in per_tag.items() if tag in tracks]

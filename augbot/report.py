@@ -22,7 +22,7 @@ from augbot.config import Config
 from augbot.errors import AugbotError, ConfigError
 from augbot.evaluation import (
     RecordingData,
-    _Track,
+    Track,
     control_point_passes,
     evaluate_data,
     load,
@@ -144,7 +144,7 @@ def _errors_over_time(
 ) -> Path:
     figure, axes = plt.subplots(figsize=FIGSIZE)
     if reference == "ground_truth":
-        tracks = {tag: _Track(list(samples)) for tag, samples in data.truth.items()}
+        tracks = {tag: Track(list(samples)) for tag, samples in data.truth.items()}
         origin = min(g.stamp_ns for samples in data.truth.values() for g in samples)
         for name, per_tag in sorted(data.estimates.items()):
             for tag, items in per_tag.items():
