@@ -185,19 +185,18 @@ class Ekf:
         s[HEADING] = _wrap(heading + s[TURN] * dt)
         if self.use_accel and accel is not None:
             s[SPEED] = speed + accel * dt
-        # P = F P Fᵀ + Q, with F = I + G and G non-zero only at (0,2) (0,3) (1,2) (1,3) (2,4)
+        # P = F P Fᵀ + Q, with F = I + G and G non-zero only at (0,2) (0,3) (1,2) (1,3) (2,4):
+        # F P changes rows 0-2, (F P) Fᵀ then columns 0-2 of every row
         g02, g03 = -speed * si * dt, c * dt
         g12, g13 = speed * c * dt, si * dt
-        p = f.cov
-        r0 = [p[0][j] + g02 * p[2][j] + g03 * p[3][j] for j in range(N)]
-        r1 = [p[1][j] + g12 * p[2][j] + g13 * p[3][j] for j in range(N)]
-        r2 = [p[2][j] + dt * p[4][j] for j in range(N)]
-        rows = [r0, r1, r2, p[3], p[4]]
-        for row in rows:
-            a0, a1, a2, a3, a4 = row
-            row[0] = a0 + g02 * a2 + g03 * a3
-            row[1] = a1 + g12 * a2 + g13 * a3
-            row[2] = a2 + dt * a4
+        p0, p1, p2, p3, p4 = f.cov
+        a0 = [x0 + g02 * x2 + g03 * x3 for x0, x2, x3 in zip(p0, p2, p3, strict=True)]
+        a1 = [x1 + g12 * x2 + g13 * x3 for x1, x2, x3 in zip(p1, p2, p3, strict=True)]
+        a2 = [x2 + dt * x4 for x2, x4 in zip(p2, p4, strict=True)]
+        rows = [
+            [r0 + g02 * r2 + g03 * r3, r1 + g12 * r2 + g13 * r3, r2 + dt * r4, r3, r4]
+            for r0, r1, r2, r3, r4 in (a0, a1, a2, p3, p4)
+        ]
         qa = self.accel_q
         qt = self.turn_q
         rows[0][0] += qa * dt**3 / 3
@@ -207,7 +206,7 @@ class Ekf:
         rows[HEADING][TURN] += qt * dt**2 / 2
         rows[TURN][HEADING] += qt * dt**2 / 2
         rows[TURN][TURN] += qt * dt
-        f.cov = rows  # rows 3 and 4 are p's own, updated in place; p is done with
+        f.cov = rows
         return True
 
     def _update_heading(self, f: _Filter, yaw: float) -> None:
@@ -240,12 +239,9 @@ class Ekf:
     def _apply(f: _Filter, ph: list[float], variance: float, innovation: float) -> None:
         """The scalar Kalman update with ``ph`` = P Hᵀ and ``variance`` = H P Hᵀ + R."""
         gain = [v / variance for v in ph]
-        s = f.state
-        for i in range(N):
-            s[i] += gain[i] * innovation
-        p = f.cov
-        for i in range(N):
-            gi = gain[i]
-            row = p[i]
-            for j in range(N):
-                row[j] -= gi * ph[j]
+        f.state = [x + g * innovation for x, g in zip(f.state, gain, strict=True)]
+        h0, h1, h2, h3, h4 = ph
+        f.cov = [
+            [r0 - g * h0, r1 - g * h1, r2 - g * h2, r3 - g * h3, r4 - g * h4]
+            for (r0, r1, r2, r3, r4), g in zip(f.cov, gain, strict=True)
+        ]
