@@ -313,6 +313,7 @@ class LeastSquares:
         #: residuals twice the range noise are unlikely at the right minimum.
         self.suspect_cost = 4.0 * self.range_var
         self._last: dict[str, tuple[float, float, float]] = {}
+        self._geometry: dict[tuple[tuple[float, float], ...], bool] = {}
         #: Epochs that gave no estimate, by reason.
         self.rejected: Counter[str] = Counter()
 
@@ -348,7 +349,7 @@ class LeastSquares:
         last = self._last.get(frame.tag_id)
         if self.dimensions == 3:
             return self._solve_3d(ranges, last)
-        if not planar_spread_ok([(r[0], r[1]) for r in ranges]):
+        if not self._spread_ok(tuple((r[0], r[1]) for r in ranges)):
             raise NoFix("collinear_anchors")
         z = self.tag_height
         rows = [(ax, ay, (az - z) ** 2, r) for ax, ay, az, r in ranges]
@@ -359,6 +360,15 @@ class LeastSquares:
             lambda: linearised_2d(rows),
         )
         return Fix(fix.x, fix.y, z, fix.unit_covariance, fix.iterations, fix.cost)
+
+    def _spread_ok(self, anchors: tuple[tuple[float, float], ...]) -> bool:
+        """:func:`planar_spread_ok`, remembered per anchor layout (layouts rarely change)."""
+        known = self._geometry.get(anchors)
+        if known is None:
+            if len(self._geometry) > 1024:
+                self._geometry.clear()
+            known = self._geometry[anchors] = planar_spread_ok(anchors)
+        return known
 
     def _solve_3d(self, rows: list[Row], last: tuple[float, float, float] | None) -> Fix:
         if not volume_spread_ok([(r[0], r[1], r[2]) for r in rows]):
