@@ -186,6 +186,30 @@ class Subscription:
                 waiter.set_result(None)
         return item
 
+    async def next_batch(self, limit: int = 1024) -> list[Delivery]:
+        """Every delivery waiting (up to ``limit``), waiting for one if none is; [] at the end.
+
+        For consumers that handle many small messages: one wake-up, one loop. Order as with
+        ``async for``.
+        """
+        queue = self._queue
+        while not queue:
+            if self._ended or self._closed:
+                return []
+            self._waiter = asyncio.get_running_loop().create_future()
+            try:
+                await self._waiter
+            finally:
+                self._waiter = None
+        count = min(len(queue), limit)
+        batch = [queue.popleft() for _ in range(count)]
+        waiters = self._space_waiters
+        while waiters:
+            waiter = waiters.popleft()
+            if not waiter.done():
+                waiter.set_result(None)
+        return batch
+
     async def __anext__(self) -> Delivery:
         queue = self._queue
         while not queue:

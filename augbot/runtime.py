@@ -140,19 +140,20 @@ async def run_estimator(
     next_report = DIAGNOSTICS_EVERY_NS
     reported: dict[str, int] = {}
     with subscription, publisher:
-        async for _, message in subscription:
-            inputs += 1
-            last_stamp = message.stamp_ns
-            for estimate in estimator.update(message):
-                estimates += 1
-                await publisher.publish(out, estimate)
-            if rejected is not None and last_stamp >= next_report:
-                next_report = last_stamp + DIAGNOSTICS_EVERY_NS
-                if dict(rejected) != reported:
-                    reported = dict(rejected)
-                    await publisher.publish(
-                        topics.DIAGNOSTICS, _diagnostics(component, last_stamp, reported)
-                    )
+        while batch := await subscription.next_batch():
+            for _, message in batch:
+                inputs += 1
+                last_stamp = message.stamp_ns
+                for estimate in estimator.update(message):
+                    estimates += 1
+                    await publisher.publish(out, estimate)
+                if rejected is not None and last_stamp >= next_report:
+                    next_report = last_stamp + DIAGNOSTICS_EVERY_NS
+                    if dict(rejected) != reported:
+                        reported = dict(rejected)
+                        await publisher.publish(
+                            topics.DIAGNOSTICS, _diagnostics(component, last_stamp, reported)
+                        )
         if rejected:
             await publisher.publish(
                 topics.DIAGNOSTICS, _diagnostics(component, last_stamp, dict(rejected))

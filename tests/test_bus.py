@@ -191,3 +191,30 @@ def test_topic_lookup() -> None:
     assert bus.topic_for("/estimate/ekf") == bus.estimate_topic("ekf")
     assert bus.topic_for("/estimate/") is None
     assert bus.topic_for("/nope") is None
+
+
+def test_next_batch_takes_everything_waiting_in_order_and_ends_with_the_stream() -> None:
+    async def scenario() -> tuple[list[list[int]], int]:
+        b = Bus()
+        publisher = b.publisher(A, B, name="p")
+        subscription = b.subscribe("/a", "/b", maxsize=4, policy=Overflow.BLOCK)
+        b.start()
+        batches: list[list[int]] = []
+
+        async def consume() -> None:
+            with subscription:
+                while batch := await subscription.next_batch(limit=3):
+                    batches.append([m.stamp_ns for _, m in batch])
+                    await asyncio.sleep(0)
+
+        consumer = asyncio.create_task(consume())
+        with publisher:
+            for i in range(20):  # blocks whenever 4 wait: a batch frees room for all
+                await publisher.publish(A if i % 2 else B, truth(i))
+        await asyncio.wait_for(consumer, 5)
+        return batches, subscription.dropped
+
+    batches, dropped = asyncio.run(scenario())
+    assert [s for batch in batches for s in batch] == list(range(20))
+    assert max(len(batch) for batch in batches) == 3
+    assert dropped == 0

@@ -96,16 +96,17 @@ class McapLogger:
         interval = FLUSH_INTERVAL_S if clock is not None else FLUSH_INTERVAL_S * 1e9
         last_flush: float | None = None
         try:
-            async for topic, message in self.subscription:
-                writer.write(topic, message)
-                if view is not None:
-                    for extra_topic, record, stamp in view.convert(topic, message):
-                        writer.write_record(extra_topic, record, stamp)
-                now = clock() if clock is not None else message.stamp_ns
-                if last_flush is None:
-                    last_flush = now
-                elif now - last_flush >= interval:
-                    writer.flush()
-                    last_flush = now
+            while batch := await self.subscription.next_batch():
+                for topic, message in batch:
+                    writer.write(topic, message)
+                    if view is not None:
+                        for extra_topic, record, stamp in view.convert(topic, message):
+                            writer.write_record(extra_topic, record, stamp)
+                    now = clock() if clock is not None else message.stamp_ns
+                    if last_flush is None:
+                        last_flush = now
+                    elif now - last_flush >= interval:
+                        writer.flush()
+                        last_flush = now
         except RecordingError as exc:
             self._fail(exc)
