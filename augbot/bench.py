@@ -39,9 +39,10 @@ async def _bus_fanout(messages: int) -> float:
     received = [0] * BUS_SUBSCRIBERS
 
     async def consume(index: int) -> None:
-        with subscriptions[index]:
-            async for _ in subscriptions[index]:
-                received[index] += 1
+        subscription = subscriptions[index]
+        with subscription:  # as augbot's estimators and recorder consume: a batch per wake-up
+            while batch := await subscription.next_batch():
+                received[index] += len(batch)
 
     async def produce() -> None:
         message = Point(1.0, 2.0, 3.0)

@@ -190,8 +190,9 @@ class MqttBridge:
         """Feed the outbox from the bus and keep a connection to the broker, until the bus ends."""
         connection = asyncio.create_task(self._connection(), name="mqtt:connection")
         try:
-            async for topic, message in self.subscription:
-                self.offer(topic, message)
+            while batch := await self.subscription.next_batch():
+                for topic, message in batch:
+                    self.offer(topic, message)
             # the bus has ended: let the outbox reach the broker, if there is one to reach
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._drained(), DRAIN_S)
