@@ -351,3 +351,26 @@ def test_mqtt_3_1_1_and_the_v5_fallback(broker: Mosquitto, tmp_path: Path) -> No
             return first, second, bridge._protocol
 
     assert asyncio.run(fallback()) == (True, False, "3.1.1")
+
+
+def test_status_is_online_while_running_and_offline_after(
+    broker: Mosquitto, tmp_path: Path
+) -> None:
+    async def retained() -> bytes:
+        async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+            await client.subscribe(PREFIX + "status", qos=1)
+            async for message in client.messages:
+                return bytes(message.payload)  # type: ignore[arg-type]
+        return b""
+
+    async def scenario() -> tuple[bytes, bytes]:
+        _, supervisor = sim(broker.url, tmp_path / "status.mcap", duration=30, speed=1)
+        run = asyncio.create_task(supervisor.run())
+        await asyncio.sleep(1.5)
+        during = await asyncio.wait_for(retained(), 10)
+        supervisor.request_stop("test over")
+        assert await run == 0
+        after = await asyncio.wait_for(retained(), 10)
+        return during, after
+
+    assert asyncio.run(scenario()) == (b"online", b"offline")

@@ -229,6 +229,17 @@ class MqttBridge:
                         done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
                         for task in done:
                             task.result()
+                    except asyncio.CancelledError:
+                        # a clean shutdown: say so, since the broker sends the will only when a
+                        # connection is lost
+                        with contextlib.suppress(Exception):
+                            await asyncio.wait_for(
+                                client.publish(
+                                    self.prefix + "status", b"offline", qos=1, retain=True
+                                ),
+                                1.0,
+                            )
+                        raise
                     finally:
                         for task in tasks:
                             task.cancel()
