@@ -96,25 +96,26 @@ def _best_of(runs: int, bench: Callable[[], Coroutine[Any, Any, float]]) -> floa
 SIM_SECONDS = 120.0
 
 
-def _sim_x_realtime(seconds: float) -> float:
-    """Simulated seconds per wall second: the square, every estimator, recording to MCAP."""
+def _run_x_realtime(seconds: float, **options: Any) -> float:
+    """Data seconds per wall second of a whole augbot run at max speed, recording to MCAP."""
     from augbot import runtime  # noqa: PLC0415 - the simulator is heavy; import it when asked
     from augbot.config import Config  # noqa: PLC0415
 
     with tempfile.TemporaryDirectory() as folder, _quiet():
-        options = runtime.Options(
-            mode="sim",
-            record=Path(folder) / "bench.mcap",
-            duration_s=seconds,
-            speed=math.inf,
-            progress=False,
+        run = runtime.Options(
+            record=Path(folder) / "bench.mcap", speed=math.inf, progress=False, **options
         )
         start = time.perf_counter()
-        code = asyncio.run(runtime.run(Config(), options))
+        code = asyncio.run(runtime.run(Config(), run))
         elapsed = time.perf_counter() - start
     if code != 0:
-        raise RuntimeError(f"sim benchmark run failed with exit code {code}")
+        raise RuntimeError(f"{run.mode} benchmark run failed with exit code {code}")
     return seconds / elapsed
+
+
+def _sim_x_realtime(seconds: float) -> float:
+    """Simulated seconds per wall second: the square, every estimator, recording to MCAP."""
+    return _run_x_realtime(seconds, mode="sim", duration_s=seconds)
 
 
 def _world_x_realtime(seconds: float) -> float:
@@ -163,23 +164,7 @@ def _sim_recording(path: Path, seconds: float) -> None:
 
 def _replay_x_realtime(recording: Path, seconds: float) -> float:
     """Recorded seconds per wall second: replay at max speed, every estimator, recording on."""
-    from augbot import runtime  # noqa: PLC0415
-    from augbot.config import Config  # noqa: PLC0415
-
-    with tempfile.TemporaryDirectory() as folder, _quiet():
-        options = runtime.Options(
-            mode="replay",
-            record=Path(folder) / "out.mcap",
-            speed=math.inf,
-            replay=recording,
-            progress=False,
-        )
-        start = time.perf_counter()
-        code = asyncio.run(runtime.run(Config(), options))
-        elapsed = time.perf_counter() - start
-    if code != 0:
-        raise RuntimeError(f"replay benchmark failed with exit code {code}")
-    return seconds / elapsed
+    return _run_x_realtime(seconds, mode="replay", replay=recording)
 
 
 def _read_x_realtime(recording: Path, seconds: float) -> float:
