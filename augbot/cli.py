@@ -278,22 +278,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exit_:
         return exit_.code if isinstance(exit_.code, int) else EXIT_USAGE
     setup_logging(args.log_level)
+    commands = {
+        "run": _run,
+        "replay": _replay,
+        "eval": _eval,
+        "calibrate": _calibrate,
+        "export": _export,
+        "report": _report,
+        "import-rosbag": _import_rosbag,
+        "bench": _bench,
+    }
     try:
-        if args.command == "run":
-            return _run(args)
-        if args.command == "replay":
-            return _replay(args)
-        if args.command == "eval":
-            return _eval(args)
-        if args.command == "calibrate":
-            return _calibrate(args)
-        if args.command == "export":
-            return _export(args)
-        if args.command == "report":
-            return _report(args)
-        if args.command == "import-rosbag":
-            return _import_rosbag(args)
-        return _bench(args)
+        return commands[args.command](args)
     except (ConfigError, RecordingError) as exc:
         print(f"augbot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
