@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -29,3 +33,9 @@ def _no_leaks() -> Iterator[None]:
         if t not in threads_before and t.is_alive() and not t.daemon
     ]
     assert not stray, f"threads left running: {stray}"
+
+
+def augbot_process(*args: str, **popen: Any) -> subprocess.Popen[str]:
+    """``python -m augbot ARGS`` from this checkout as a real process (for signal tests)."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.Popen([sys.executable, "-m", "augbot", *args], env=env, text=True, **popen)

@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import signal
 import subprocess
-import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -22,7 +20,7 @@ from augbot.config import Config
 from augbot.estimators import ESTIMATORS
 from augbot.messages import Estimate, Message
 from augbot.recording import RecordingReader
-from tests.conftest import REPO
+from tests.conftest import augbot_process
 
 
 def estimates(path: Path, estimator: str | None = None) -> list[Estimate]:
@@ -194,24 +192,10 @@ def test_a_failing_task_is_named_and_the_recording_still_closes(
 
 def test_sigterm_during_a_recorded_run_exits_0_with_an_indexed_file(tmp_path: Path) -> None:
     record = tmp_path / "term.mcap"
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    process = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "augbot",
-            "run",
-            "--mode",
-            "sim",
-            "--speed",
-            "20",
-            "--record",
-            str(record),
-        ],
-        env=env,
+    process = augbot_process(
+        *("run", "--mode", "sim", "--speed", "20", "--record", str(record)),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
-        text=True,
     )
     try:
         deadline = time.monotonic() + 30

@@ -8,10 +8,8 @@ import csv
 import io
 import json
 import math
-import os
 import signal
 import subprocess
-import sys
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -27,7 +25,7 @@ from augbot.config import load_config
 from augbot.evaluation import evaluate
 from augbot.recording import RecordingReader, RecordingWriter
 from augbot.sim.world import World
-from tests.conftest import CONFIGS, REPO
+from tests.conftest import CONFIGS, augbot_process
 
 ROOM = str(CONFIGS / "sim_room.toml")
 
@@ -72,25 +70,9 @@ def room(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
 def test_sigkill_loses_at_most_the_last_second(tmp_path: Path) -> None:
     record = tmp_path / "killed.mcap"
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    process = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "augbot",
-            "run",
-            "--mode",
-            "sim",
-            "--speed",
-            "1",
-            "--duration",
-            "20",
-            "--record",
-            str(record),
-        ],
-        env=env,
+    process = augbot_process(
+        *("run", "--mode", "sim", "--speed", "1", "--duration", "20", "--record", str(record)),
         stderr=subprocess.PIPE,
-        text=True,
     )
     seen = 0.0
     with process:
