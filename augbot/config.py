@@ -24,11 +24,12 @@ def _list_to_tuple(value: Any) -> Any:
     return tuple(value) if isinstance(value, list) else value
 
 
-# TOML has arrays, not tuples: take an array of the right length, then check each number strictly.
-XY = Annotated[tuple[float, float], BeforeValidator(_list_to_tuple)]
-XYZ = Annotated[tuple[float, float, float], BeforeValidator(_list_to_tuple)]
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+# TOML has arrays, not tuples: take an array of the right length, then check each number strictly
+# (TOML spells nan and inf: a coordinate must be neither).
+XY = Annotated[tuple[Finite, Finite], BeforeValidator(_list_to_tuple)]
+XYZ = Annotated[tuple[Finite, Finite, Finite], BeforeValidator(_list_to_tuple)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -169,3 +170,41 @@ def test_config_keys_lists_nested_keys() -> None:
     keys = config_keys()
     assert "sim.uwb.noise_std" in keys
     assert "estimators.least_squares.enabled" in keys
+
+
+@pytest.mark.parametrize(
+    ("toml", "key"),
+    [
+        ('[[anchors]]\nid = "A"\nposition = [nan, 0, 2]\n', "anchors.0.position.0"),
+        ('[[anchors]]\nid = "A"\nposition = [0, 0, inf]\n', "anchors.0.position.2"),
+        ('[[control_points]]\nname = "P"\nposition = [1, -inf]\n', "control_points.0.position.1"),
+        (
+            '[[sim.obstacles]]\nname = "t"\npoints = [[0, 0], [nan, 1]]\n',
+            "sim.obstacles.0.points.1.0",
+        ),
+        ("[sim.square]\nstart = [inf, 0]\n", "sim.square.start.0"),
+        ("[estimators.dead_reckoning]\nstart = [0, nan]\n", "estimators.dead_reckoning.start.1"),
+    ],
+)
+def test_nan_and_inf_coordinates_are_refused_naming_the_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], toml: str, key: str
+) -> None:
+    path = tmp_path / "nan.toml"
+    path.write_text(toml)
+    with pytest.raises(ConfigError, match=rf"nan\.toml: {re.escape(key)}: .*finite"):
+        load_config(path)
+    assert main(["run", "--mode", "sim", "--speed", "max", "--config", str(path)]) == 2
+    assert key in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("anchors=[{id='A', position=[nan, 0, 2]}]", "anchors.0.position.0"),
+        ("control_points=[{name='P', position=[0, inf]}]", "control_points.0.position.1"),
+        ("sim.square.path=[[0, -10], [nan, 0]]", "sim.square.path.1.0"),
+    ],
+)
+def test_nan_coordinates_in_set_are_refused_naming_the_key(override: str, key: str) -> None:
+    with pytest.raises(ConfigError, match=rf"--set .*{re.escape(key)}: .*finite"):
+        load_config(None, [override])

@@ -235,6 +235,31 @@ def test_a_module_already_streaming_is_left_streaming(tmp_path: Path) -> None:
     assert device.streaming == "les"
 
 
+def test_one_frame_in_the_settle_window_is_enough_to_leave_a_stream_alone(tmp_path: Path) -> None:
+    """The first frame is followed by the first diagnostics report: it must still count.
+
+    At 5 Hz a 0.3 s settle window holds exactly one frame. Before the fix that frame was missed
+    (the report queued behind it hid it), so the source sent ``lec``, stopping the module's
+    stream, and started it again: a gap at start and a stream left off at close.
+    """
+
+    async def scenario() -> tuple[FakeDwm1001, int]:
+        device = FakeDwm1001(
+            tmp_path / "uwb", rate_hz=5, streaming="lec", log_every=0, corrupt_every=0
+        )
+        device.plug()
+        source = Dwm1001Source(config_for(tmp_path / "uwb"), settle_s=0.3, pace_s=0.0)
+        async with source:
+            out = await collect(source, 3)
+        device.stop()
+        return device, sum(t == "/uwb" for t, _ in out)
+
+    device, frames = asyncio.run(scenario())
+    assert frames == 3
+    assert device.commands == []  # nothing toggled
+    assert device.streaming == "lec"  # left streaming, as it was found
+
+
 def test_100_unplug_replug_cycles_resume_each_time(tmp_path: Path) -> None:
     async def scenario() -> tuple[int, int]:
         device = FakeDwm1001(tmp_path / "uwb", rate_hz=100, log_every=0, corrupt_every=0)

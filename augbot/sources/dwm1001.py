@@ -278,7 +278,7 @@ class Dwm1001Source(SerialLineSource):
         deadline = loop.time() + seconds
         while (left := deadline - loop.time()) > 0:
             line = await self.link.readline(wait_s=left)
-            if line is not None and self._take(line) and self._pending[-1][0] is bus.UWB:
+            if line is not None and self._take(line) is bus.UWB:
                 return True
         return False
 

@@ -212,8 +212,12 @@ class SerialLineSource:
         await self.link.lost()
         self.counts["reconnects"] += 1
 
-    def _take(self, line: bytes) -> bool:
-        """Parse one line into the pending queue; True when it gave a message."""
+    def _take(self, line: bytes) -> Topic[Any] | None:
+        """Parse one line into the pending queue; the topic of the message it gave, if any.
+
+        A diagnostics report may follow the message in the queue; the topic returned is the
+        message's own.
+        """
         stamp = self._clock()
         try:
             out = self._parse(line, stamp)
@@ -221,13 +225,13 @@ class SerialLineSource:
             self.counts["rejected"] += 1
             log.warning("%s: rejected line %r: %s", self.link.name, line[:120], exc)
             self._report(stamp, f"rejected {line[:80]!r}: {exc}")
-            return False
+            return None
         if out is None:
-            return False
+            return None
         self._pending.append(out)
         if stamp >= self._next_report_ns:
             self._report(stamp, "ok")
-        return True
+        return out[0]
 
     def _parse(self, line: bytes, stamp_ns: int) -> tuple[Topic[Any], Any] | None:
         raise NotImplementedError
