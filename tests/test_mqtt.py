@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import random
 import ssl
@@ -17,8 +18,9 @@ from augbot import messages, runtime
 from augbot.config import load_config
 from augbot.messages import Estimate
 from augbot.recording import RecordingReader
-from augbot.sinks.mqtt import validate_layout
+from augbot.sinks.mqtt import MqttBridge, validate_layout
 from tests.broker import Mosquitto, make_certificates
+from tests.old_broker import OldBroker, v5_connack
 
 PREFIX = "augbot/augbot/"
 
@@ -336,21 +338,84 @@ def test_mqtt_3_1_1_and_the_v5_fallback(broker: Mosquitto, tmp_path: Path) -> No
 
     got, _ = asyncio.run(scenario())
     assert len(got) == 30
-    # a broker that refuses v5 makes an `auto` bridge fall back to v3.1.1, once
-    from augbot.sinks.mqtt import MqttBridge  # noqa: PLC0415
 
-    async def fallback() -> tuple[bool, bool, str]:
+
+def bridge_against(
+    old: OldBroker, estimates: int, seconds: float
+) -> tuple[MqttBridge, list[int], list[str]]:
+    """A bridge in ``auto`` mode publishing ``estimates`` to ``old`` for at most ``seconds``."""
+
+    async def scenario() -> MqttBridge:
+        async with old:
+            config = load_config(
+                None,
+                [f"mqtt.url='mqtt://127.0.0.1:{old.port}'", "mqtt.reconnect_min_s=0.05",
+                 "mqtt.reconnect_max_s=0.1", "mqtt.publish_sensors=false"],
+            )  # fmt: skip
+            bus_ = runtime.Bus()
+            topic = runtime.topics.estimate_topic("ls")
+            publisher = bus_.publisher(topic, name="test")
+            subscription = bus_.subscribe("/estimate/*", name="sink:mqtt")
+            bus_.start()
+            bridge = MqttBridge(config, subscription, None)
+            run = asyncio.create_task(bridge.run())
+            for k in range(estimates):
+                await publisher.publish(topic, Estimate(k, "t", "ls", messages.Point(1.0, 2.0)))
+            loop = asyncio.get_running_loop()
+            deadline = loop.time() + seconds
+            while bridge.counts["published"] < estimates and loop.time() < deadline:
+                await asyncio.sleep(0.05)
+            publisher.close()
+            run.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await run
+            return bridge
+
+    bridge = asyncio.run(scenario())
+    return bridge, old.connects, old.published
+
+
+def test_a_v3_1_1_broker_refusing_v5_gets_v3_1_1_once() -> None:
+    """A v3.1.1 broker answers a v5 CONNECT with return code 0x01 in its own format."""
+    bridge, connects, published = bridge_against(OldBroker(), 20, 15)
+    assert connects[:2] == [5, 4]  # one v5 try, then v3.1.1 for good
+    assert set(connects[1:]) == {4}
+    assert bridge._protocol == "3.1.1"
+    assert published.count(PREFIX + "estimate/ls") == 20
+    assert bridge.counts["connection_failures"] == 0
+
+
+def test_a_v5_broker_saying_unsupported_protocol_version_gets_v3_1_1() -> None:
+    bridge, connects, published = bridge_against(OldBroker(v5_connack(0x84)), 5, 15)
+    assert connects[:2] == [5, 4]
+    assert published.count(PREFIX + "estimate/ls") == 5
+
+
+@pytest.mark.parametrize(
+    ("reason", "what"), [(0x82, "Protocol Error"), (0x86, "Bad User Name or Password")]
+)
+def test_other_refusals_do_not_change_the_protocol(reason: int, what: str) -> None:
+    """Only the protocol-version codes switch: "Protocol Error" mentions the protocol but is not
+    about its version, and a bad password is a bad password at any version."""
+    bridge, connects, published = bridge_against(OldBroker(v5_connack(reason)), 5, 1.5)
+    assert len(connects) >= 2, what  # it kept retrying...
+    assert set(connects) == {5}  # ...at v5
+    assert bridge._protocol == "5"
+    assert published == []
+    assert bridge.counts["connection_failures"] >= 2
+
+
+def test_a_socket_error_mentioning_protocol_does_not_change_the_protocol() -> None:
+    async def scenario() -> tuple[bool, str]:
         bus_ = runtime.Bus()
-        subscription = bus_.subscribe("/estimate/*", name="x")
-        with subscription:
+        with bus_.subscribe("/estimate/*", name="x") as subscription:
             bridge = MqttBridge(
                 load_config(None, ["mqtt.url='mqtt://127.0.0.1:1'"]), subscription, None
             )
-            first = bridge._fall_back(aiomqtt.MqttError("Unsupported protocol version"))
-            second = bridge._fall_back(aiomqtt.MqttError("Unsupported protocol version"))
-            return first, second, bridge._protocol
+            switched = bridge._fall_back(aiomqtt.MqttError("[Errno 71] Protocol error"))
+            return switched, bridge._protocol
 
-    assert asyncio.run(fallback()) == (True, False, "3.1.1")
+    assert asyncio.run(scenario()) == (False, "5")
 
 
 def test_status_is_online_while_running_and_offline_after(

@@ -113,6 +113,20 @@ def validate_layout(payload: bytes, settings: MqttConfig) -> tuple[Anchor, ...]:
     return tuple(Anchor(a.id, Point(*a.position)) for a in layout.anchors)
 
 
+#: CONNACK codes that refuse the protocol version: 0x01 from a v3.1.1 broker (which answers a v5
+#: CONNECT in its own format), 0x84 "Unsupported Protocol Version" from a v5 one.
+UNSUPPORTED_PROTOCOL = frozenset({0x01, 0x84})
+
+
+def connack_code(exc: BaseException) -> int | None:
+    """The CONNACK return or reason code of a refused connection; None for any other failure."""
+    if not isinstance(exc, importlib.import_module("aiomqtt.exceptions").MqttConnectError):
+        return None  # a socket, TLS or timeout error: nothing was said about the protocol
+    rc = getattr(exc, "rc", None)
+    value = getattr(rc, "value", rc)
+    return value if isinstance(value, int) else None
+
+
 def _aiomqtt() -> Any:
     return importlib.import_module("aiomqtt")
 
@@ -258,15 +272,14 @@ class MqttBridge:
                 delay = min(delay * 2, self.settings.reconnect_max_s)
 
     def _fall_back(self, exc: Exception) -> bool:
-        if (
-            self.settings.protocol == "auto"
-            and self._protocol == "5"
-            and "protocol" in str(exc).lower()
-        ):
-            log.info("mqtt: broker does not speak MQTT v5; using v3.1.1")
-            self._protocol = "3.1.1"
-            return True
-        return False
+        """Whether a refused v5 connection means "this broker speaks v3.1.1": switch once."""
+        if self.settings.protocol != "auto" or self._protocol != "5":
+            return False
+        if connack_code(exc) not in UNSUPPORTED_PROTOCOL:
+            return False
+        log.info("mqtt: broker does not speak MQTT v5 (%s); using v3.1.1", exc)
+        self._protocol = "3.1.1"
+        return True
 
     def _client(self, aiomqtt: Any) -> Any:
         version = (
