@@ -342,6 +342,40 @@ def test_ekf_drops_measurements_from_its_past() -> None:
     assert ekf.rejected["out_of_order"] == 2
 
 
+def test_ekf_restarts_after_frames_in_a_row_that_contradict_it() -> None:
+    """Carried 6 m away unseen (a kidnapped tag): the gate rejects every range of the new place;
+    after ``restart_after_bad_frames`` such frames the filter restarts from that frame's fix."""
+    ekf = Ekf(config("estimators.range_std_m=0.05", "estimators.ekf.restart_after_bad_frames=3"))
+    drive(ekf, 5)  # ends near (-7.5, -5)
+    assert ekf.rejected["filter_restarted"] == 0
+    out = []
+    for k in range(1, 6):
+        t = (5_000 + k * 100) * MS
+        out.append(ekf.update(frame(-7.5, -11.0, stamp=t))[0])
+    assert ekf.rejected["filter_restarted"] == 1
+    assert ekf.rejected["gated"] >= 2 * 5  # two frames of five ranges, all refused
+    # the two contradicting frames before the restart leave the filter where it was...
+    assert all(math.hypot(e.position.x + 7.5, e.position.y + 5.0) < 0.1 for e in out[:2])
+    # ...the third restarts it on the new place, which later frames confirm
+    assert all(math.hypot(e.position.x + 7.5, e.position.y + 11.0) < 0.01 for e in out[2:])
+
+
+def test_ekf_restarts_when_its_position_variance_passes_the_limit() -> None:
+    """A frame after a long silence with no range to correct it: the prediction's variance is
+    past the limit, so the filter is dropped and restarts at the next fix, never publishing a
+    position it no longer knows."""
+    ekf = Ekf(config("estimators.range_std_m=0.05"))
+    drive(ekf, 2)
+    empty = UwbFrame(1_000_000 * MS, "t", ())  # 1,000 s later, no anchor heard
+    assert ekf.update(empty) == []
+    assert ekf.rejected["filter_restarted"] == 1
+    assert ekf.rejected["waiting_for_first_fix"] == 1  # the empty frame gives no new start
+    [estimate] = ekf.update(frame(3.0, -4.0, stamp=1_000_100 * MS))
+    assert (estimate.position.x, estimate.position.y) == pytest.approx((3.0, -4.0), abs=1e-6)
+    assert estimate.covariance is not None and estimate.covariance[0] < 0.05**2
+    assert ekf.rejected["filter_restarted"] == 1
+
+
 def test_ekf_keeps_tags_apart() -> None:
     ekf = Ekf(config("estimators.range_std_m=0.05"))
     a = ekf.update(frame(-3.0, -3.0, tag="a"))[0]
