@@ -18,7 +18,7 @@ from pathlib import Path
 
 from augbot import __version__
 from augbot.errors import AugbotError, ConfigError, RecordingError
-from augbot.pacing import parse_speed
+from augbot.runtime.pacing import parse_speed
 
 log = logging.getLogger("augbot")
 
@@ -362,8 +362,8 @@ def _check_outputs(args: argparse.Namespace) -> None:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    from augbot.analysis.evaluation import evaluate  # noqa: PLC0415
     from augbot.config import load_config  # noqa: PLC0415
-    from augbot.evaluation import evaluate  # noqa: PLC0415
 
     config = load_config(args.config) if args.config else None
     result = evaluate(args.recording, config)
@@ -377,9 +377,9 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from augbot.calibration import calibrate  # noqa: PLC0415
+    from augbot.analysis.calibration import calibrate  # noqa: PLC0415
+    from augbot.analysis.evaluation import load  # noqa: PLC0415
     from augbot.config import load_config  # noqa: PLC0415
-    from augbot.evaluation import load  # noqa: PLC0415
 
     config = load_config(args.config) if args.config else None
     result = calibrate(args.recording, load(args.recording, config))
@@ -394,7 +394,7 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from augbot.export import export_csv  # noqa: PLC0415
+    from augbot.analysis.export import export_csv  # noqa: PLC0415
 
     for path, rows in export_csv(args.recording, args.csv).items():
         print(f"{path}: {rows} rows")
@@ -402,8 +402,8 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
+    from augbot.analysis.report import write_report  # noqa: PLC0415
     from augbot.config import load_config  # noqa: PLC0415
-    from augbot.report import write_report  # noqa: PLC0415
 
     config = load_config(args.config) if args.config else None
     for path in write_report(args.recording, args.out, config):
@@ -413,7 +413,7 @@ def _report(args: argparse.Namespace) -> int:
 
 def _import_rosbag(args: argparse.Namespace) -> int:
     from augbot.config import load_config  # noqa: PLC0415
-    from augbot.rosbag import import_bag  # noqa: PLC0415
+    from augbot.importers.rosbag import import_bag  # noqa: PLC0415
     from augbot.runtime import check_writable  # noqa: PLC0415
 
     check_writable(args.out, "--out")

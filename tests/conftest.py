@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from augbot import bus
+from augbot.runtime.bus import open_subscriptions
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIGS = REPO / "configs"
@@ -23,7 +23,7 @@ def _no_leaks() -> Iterator[None]:
     """After each test: no bus subscription left open, no stray thread left running."""
     threads_before = set(threading.enumerate())
     yield
-    leaked = bus.open_subscriptions()
+    leaked = open_subscriptions()
     for subscription in leaked:
         subscription.close()
     assert not leaked, f"subscriptions left open: {[s.name for s in leaked]}"

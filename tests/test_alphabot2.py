@@ -11,9 +11,9 @@ import pytest
 from gpiozero.pins.mock import MockFactory, MockPWMPin
 
 from augbot import runtime
-from augbot.alphabot2 import AlphaBot2, Pins
 from augbot.config import load_config
-from augbot.control import MotorPower
+from augbot.drive.alphabot2 import AlphaBot2, Pins
+from augbot.drive.control import MotorPower
 from augbot.sinks.line_follow import LineFollower
 from augbot.sources.control_points import ControlPointSource
 from tests.devices import FakeDwm1001, FakeMicrobit

@@ -6,9 +6,9 @@ import asyncio
 
 import pytest
 
-from augbot import bus
-from augbot.bus import Bus, Overflow, Topic
 from augbot.messages import GroundTruth, SyncPoint
+from augbot.runtime.bus import Bus, Overflow, Subscription, open_subscriptions
+from augbot.topics import UWB, Topic, estimate_topic, topic_for
 
 A = Topic("/a", GroundTruth)
 B = Topic("/b", GroundTruth)
@@ -19,7 +19,7 @@ def truth(i: int) -> GroundTruth:
     return GroundTruth(i, "t", float(i), 0.0, 0.0)
 
 
-async def drain(subscription: bus.Subscription) -> list[tuple[str, int]]:
+async def drain(subscription: Subscription) -> list[tuple[str, int]]:
     with subscription:
         return [(topic, message.stamp_ns) async for topic, message in subscription]
 
@@ -173,7 +173,7 @@ def test_close_unsubscribes_and_releases_a_blocked_publisher() -> None:
         assert b.subscriptions == ()
         await publisher.publish(A, truth(3))  # no subscriber: nothing to wait for
         publisher.close()
-        return len(bus.open_subscriptions())
+        return len(open_subscriptions())
 
     assert asyncio.run(scenario()) == 0
 
@@ -181,16 +181,16 @@ def test_close_unsubscribes_and_releases_a_blocked_publisher() -> None:
 def test_open_subscriptions_reports_a_leak() -> None:
     b = Bus()
     leaked = b.subscribe("/a", name="forgotten")
-    assert leaked in bus.open_subscriptions()
+    assert leaked in open_subscriptions()
     leaked.close()
-    assert leaked not in bus.open_subscriptions()
+    assert leaked not in open_subscriptions()
 
 
 def test_topic_lookup() -> None:
-    assert bus.topic_for("/uwb") is bus.UWB
-    assert bus.topic_for("/estimate/ekf") == bus.estimate_topic("ekf")
-    assert bus.topic_for("/estimate/") is None
-    assert bus.topic_for("/nope") is None
+    assert topic_for("/uwb") is UWB
+    assert topic_for("/estimate/ekf") == estimate_topic("ekf")
+    assert topic_for("/estimate/") is None
+    assert topic_for("/nope") is None
 
 
 def test_next_batch_takes_everything_waiting_in_order_and_ends_with_the_stream() -> None:

@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 
-from augbot import runtime
+from augbot import runtime, topics
 from augbot.cli import main
 from augbot.config import Config
 from augbot.estimators import ESTIMATORS
@@ -174,7 +174,7 @@ def test_a_failing_task_is_named_and_the_recording_still_closes(
     sub = graph.subscribe(
         "/uwb", "/imu", maxsize=16, policy=runtime.Overflow.BLOCK, name="estimator:exploding"
     )
-    pub = graph.publisher(runtime.topics.estimate_topic("exploding"), name="estimator:exploding")
+    pub = graph.publisher(topics.estimate_topic("exploding"), name="estimator:exploding")
     graph.nodes.append(
         runtime.Node(
             "estimator:exploding",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from augbot.control import STOP, LineFollowPid, MotorPower, all_dark, line_position
+from augbot.drive.control import STOP, LineFollowPid, MotorPower, all_dark, line_position
 
 
 @pytest.mark.parametrize(

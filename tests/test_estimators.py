@@ -10,6 +10,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
+from augbot.analysis.evaluation import crlb_rmse
 from augbot.cli import main
 from augbot.config import load_config
 from augbot.estimators import ESTIMATORS, create_estimator
@@ -18,7 +19,6 @@ from augbot.estimators.decawave import Decawave
 from augbot.estimators.ekf import Ekf
 from augbot.estimators.least_squares import LeastSquares
 from augbot.estimators.least_squares_ma import LeastSquaresMovingAverage
-from augbot.evaluation import crlb_rmse
 from augbot.messages import (
     AnchorRange,
     Estimate,

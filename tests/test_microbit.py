@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from augbot.sources import microbit
-from augbot.sources.microbit import LineError, parse_line, to_sample
+from augbot.codecs import LineError, microbit
+from augbot.codecs.microbit import parse_line, to_sample
 
 
 def test_parses_a_line_into_si_units() -> None:

@@ -14,7 +14,7 @@ from typing import Any
 import aiomqtt
 import pytest
 
-from augbot import messages, runtime
+from augbot import messages, runtime, topics
 from augbot.config import load_config
 from augbot.messages import Estimate
 from augbot.recording import RecordingReader
@@ -353,7 +353,7 @@ def bridge_against(
                  "mqtt.reconnect_max_s=0.1", "mqtt.publish_sensors=false"],
             )  # fmt: skip
             bus_ = runtime.Bus()
-            topic = runtime.topics.estimate_topic("ls")
+            topic = topics.estimate_topic("ls")
             publisher = bus_.publisher(topic, name="test")
             subscription = bus_.subscribe("/estimate/*", name="sink:mqtt")
             bus_.start()
@@ -363,7 +363,7 @@ def bridge_against(
                 await publisher.publish(topic, Estimate(k, "t", "ls", messages.Point(1.0, 2.0)))
             loop = asyncio.get_running_loop()
             deadline = loop.time() + seconds
-            while bridge.counts["published"] < estimates and loop.time() < deadline:
+            while bridge.counts["published"] < estimates and loop.time() < deadline:  # noqa: ASYNC110 - a counter
                 await asyncio.sleep(0.05)
             publisher.close()
             run.cancel()
@@ -386,7 +386,7 @@ def test_a_v3_1_1_broker_refusing_v5_gets_v3_1_1_once() -> None:
 
 
 def test_a_v5_broker_saying_unsupported_protocol_version_gets_v3_1_1() -> None:
-    bridge, connects, published = bridge_against(OldBroker(v5_connack(0x84)), 5, 15)
+    _, connects, published = bridge_against(OldBroker(v5_connack(0x84)), 5, 15)
     assert connects[:2] == [5, 4]
     assert published.count(PREFIX + "estimate/ls") == 5
 

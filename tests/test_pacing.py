@@ -8,7 +8,7 @@ import math
 import pytest
 
 from augbot.errors import ConfigError
-from augbot.pacing import YIELD_EVERY, Pacer, parse_speed
+from augbot.runtime.pacing import YIELD_EVERY, Pacer, parse_speed
 
 
 class FakeTime:

@@ -15,10 +15,11 @@ from mcap.records import Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
-from augbot import bus, messages
+from augbot import messages
 from augbot.errors import RecordingError
 from augbot.messages import Estimate, GroundTruth, Point
 from augbot.recording import RecordingReader, RecordingWriter
+from augbot.topics import GROUND_TRUTH
 from tests.test_messages import STRATEGIES
 
 TOPIC_OF = {
@@ -161,7 +162,7 @@ def test_topics_filter(tmp_path: Path) -> None:
     with RecordingWriter(path) as writer:
         writer.write("/ground_truth", GroundTruth(1, "t", 1.0, 2.0, 0.0))
         writer.write("/estimate/x", Estimate(2, "t", "x", Point(1, 2)))
-    only = [item.topic for item in RecordingReader(path).messages({bus.GROUND_TRUTH.name})]
+    only = [item.topic for item in RecordingReader(path).messages({GROUND_TRUTH.name})]
     assert only == ["/ground_truth"]
 
 

@@ -20,9 +20,9 @@ import pytest
 from mcap.reader import make_reader
 
 from augbot import messages
+from augbot.analysis.evaluation import evaluate
 from augbot.cli import main
 from augbot.config import load_config
-from augbot.evaluation import evaluate
 from augbot.recording import RecordingReader, RecordingWriter
 from augbot.sim.world import World
 from tests.conftest import CONFIGS, augbot_process
@@ -356,7 +356,7 @@ def write_original_bag(path: Path, seconds: float) -> list[Any]:
     """A bag in the original AugBot's format, from a simulated room run; the messages written."""
     from rosbags.rosbag1 import Writer  # noqa: PLC0415
 
-    from augbot.rosbag import typestore  # noqa: PLC0415
+    from augbot.importers.rosbag import typestore  # noqa: PLC0415
 
     store = typestore()
     types = store.types
@@ -500,7 +500,7 @@ def test_schema_of_each_message_is_in_every_recording(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("yaw", [0.0, 1.0, -3.1, 2e-9])
 def test_the_fast_pose_encoding_is_the_records_encoding(yaw: float) -> None:
-    from augbot.foxglove import (  # noqa: PLC0415
+    from augbot.recording.foxglove import (  # noqa: PLC0415
         FRAME,
         Pose,
         PoseInFrame,

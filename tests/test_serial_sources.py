@@ -11,15 +11,15 @@ from typing import Any
 
 import pytest
 
-from augbot import bus
+from augbot.codecs import LineError, dwm1001
+from augbot.codecs.dwm1001 import Parsed, Skipped, parse_line
+from augbot.codecs.microbit import parse_line as parse_microbit
 from augbot.config import Config, load_config
 from augbot.messages import UwbFrame
 from augbot.recording import RecordingReader
-from augbot.sources import dwm1001
-from augbot.sources.dwm1001 import Dwm1001Source, Parsed, Skipped, parse_line
+from augbot.sources.dwm1001 import Dwm1001Source
 from augbot.sources.microbit import MicrobitSource
-from augbot.sources.microbit import parse_line as parse_microbit
-from augbot.sources.serial_link import LineError
+from augbot.topics import UWB
 from tests.devices import FakeDwm1001, FakeMicrobit
 
 LES = ("1151[5.00,8.00,2.25]=6.48 0CA8[0.00,8.00,2.25]=6.51 111C[5.00,0.00,2.25]=3.18 "
@@ -279,7 +279,7 @@ def test_100_unplug_replug_cycles_resume_each_time(tmp_path: Path) -> None:
                 got = 0
                 while got < 3:
                     topic, _ = await asyncio.wait_for(iterator.__anext__(), 10)
-                    got += topic is bus.UWB
+                    got += topic is UWB
                 resumed += 1
                 # ...the cable is pulled and plugged back
                 device.unplug()

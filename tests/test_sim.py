@@ -11,7 +11,7 @@ import pytest
 
 from augbot import messages
 from augbot.config import Config, load_config
-from augbot.control import MotorPower
+from augbot.drive.control import MotorPower
 from augbot.messages import Anchor, ImuSample, Point, UwbFrame, VelocityCommand
 from augbot.sim.world import World, wrap_angle
 from tests.conftest import CONFIGS

@@ -8,11 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from augbot import bus, runtime
+from augbot import runtime
 from augbot.cli import main
 from augbot.config import load_config
 from augbot.messages import Anchor, AnchorConfig, Point
 from augbot.recording import RecordingReader
+from augbot.runtime.bus import Overflow
+from augbot.topics import ANCHOR_CONFIG_SET
 from tests.conftest import CONFIGS
 
 ROOM = str(CONFIGS / "sim_room.toml")
@@ -69,15 +71,15 @@ def test_anchor_changes_from_the_bus_reach_the_simulated_ranges(tmp_path: Path) 
         Anchor("A3", Point(-12.0, -12.0, 2.0)),
     )
     watch = graph.subscribe(
-        "/ground_truth", maxsize=4, policy=bus.Overflow.DROP_OLDEST, name="operator"
+        "/ground_truth", maxsize=4, policy=Overflow.DROP_OLDEST, name="operator"
     )
-    operator = graph.publisher(bus.ANCHOR_CONFIG_SET, name="operator")
+    operator = graph.publisher(ANCHOR_CONFIG_SET, name="operator")
 
     async def move_anchors_at_ten_seconds() -> None:
         with watch, operator:
             async for _, truth in watch:
                 if truth.stamp_ns >= 10_000_000_000:
-                    await operator.publish(bus.ANCHOR_CONFIG_SET, AnchorConfig(0, new_layout))
+                    await operator.publish(ANCHOR_CONFIG_SET, AnchorConfig(0, new_layout))
                     return
 
     graph.nodes.append(runtime.Node("operator", runtime.Role.SOURCE, move_anchors_at_ten_seconds))

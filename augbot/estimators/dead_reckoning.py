@@ -17,16 +17,12 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
-from augbot import bus
 from augbot.config import Config
-from augbot.messages import Estimate, ImuSample, Message, Point, Quaternion, SyncPoint
+from augbot.geometry.angles import yaw_of
+from augbot.messages import Estimate, ImuSample, Message, Point, SyncPoint
+from augbot.topics import IMU, SYNC_POINT, Topic
 
 _NOTHING: list[Estimate] = []  # shared, never appended to
-
-
-def yaw_of(q: Quaternion) -> float:
-    """The rotation about +z of an orientation quaternion (rad)."""
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
 
 
 @dataclass(slots=True)
@@ -46,7 +42,7 @@ class _DeadReckoningBase:
     """Per-tag integration and the publishing grid shared by the three dead reckonings."""
 
     name = ""
-    inputs: tuple[bus.Topic[ImuSample] | bus.Topic[SyncPoint], ...] = (bus.IMU,)
+    inputs: tuple[Topic[ImuSample] | Topic[SyncPoint], ...] = (IMU,)
 
     def __init__(self, start: tuple[float, float], publish_hz: float, config: Config) -> None:
         self.start = start
@@ -116,7 +112,7 @@ class DeadReckoningSp(DeadReckoning):
     """:class:`DeadReckoning`, reset to a known position at each pass of one control point."""
 
     name = "dead_reckoning_sp"
-    inputs = (bus.IMU, bus.SYNC_POINT)
+    inputs = (IMU, SYNC_POINT)
 
     def __init__(self, config: Config) -> None:
         settings = config.estimators.dead_reckoning_sp

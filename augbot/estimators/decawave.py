@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from collections import Counter
 
-from augbot import bus
 from augbot.config import Config
 from augbot.messages import Estimate, Message, UwbFrame
+from augbot.topics import UWB
 
 NAME = "decawave"
 
@@ -15,7 +15,7 @@ class Decawave:
     """Publishes each frame's firmware fix when it is valid and good enough."""
 
     name = NAME
-    inputs = (bus.UWB,)
+    inputs = (UWB,)
 
     def __init__(self, config: Config) -> None:
         self.min_quality = config.estimators.decawave.min_quality

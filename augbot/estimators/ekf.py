@@ -23,11 +23,12 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
-from augbot import bus
 from augbot.config import Config
-from augbot.estimators.dead_reckoning import yaw_of
 from augbot.estimators.least_squares import LeastSquares
+from augbot.geometry.angles import yaw_of
+from augbot.geometry.multilateration import corrected_range
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
+from augbot.topics import IMU, UWB
 
 NAME = "ekf"
 N = 5
@@ -61,7 +62,7 @@ class Ekf:
     """The fused estimator; see the module docstring."""
 
     name = NAME
-    inputs = (bus.UWB, bus.IMU)
+    inputs = (UWB, IMU)
 
     def __init__(self, config: Config) -> None:
         estimators = config.estimators
@@ -114,8 +115,8 @@ class Ekf:
         else:
             used = gated = 0
             for r in frame.ranges:
-                measured = r.range_m - self.bias.get(r.anchor_id, 0.0)
-                if measured > 0 and math.isfinite(measured):
+                measured = corrected_range(r, self.bias)
+                if measured is not None:
                     if self._update_range(f, r.position, measured):
                         used += 1
                     else:

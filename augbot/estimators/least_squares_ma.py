@@ -5,11 +5,11 @@ from __future__ import annotations
 from collections import Counter, deque
 from typing import Any
 
-from augbot import bus
 from augbot.config import Config
 from augbot.estimators.least_squares import NAME as LEAST_SQUARES
 from augbot.estimators.least_squares import LeastSquares
 from augbot.messages import Estimate, Message, Point, UwbFrame
+from augbot.topics import UWB, Topic, estimate_topic
 
 NAME = "least_squares_ma"
 
@@ -28,11 +28,11 @@ class LeastSquaresMovingAverage:
         self.window = config.estimators.least_squares_ma.window
         self._solver: LeastSquares | None = None
         if config.estimators.least_squares.enabled:
-            self.inputs: tuple[bus.Topic[Any], ...] = (bus.estimate_topic(LEAST_SQUARES),)
+            self.inputs: tuple[Topic[Any], ...] = (estimate_topic(LEAST_SQUARES),)
             self.rejected: Counter[str] = Counter()
         else:
             self._solver = LeastSquares(config, name=NAME)
-            self.inputs = (bus.UWB,)
+            self.inputs = (UWB,)
             self.rejected = self._solver.rejected
         self._recent: dict[str, deque[Point]] = {}
 

@@ -5,15 +5,9 @@ from __future__ import annotations
 import math
 
 from augbot.config import SquareConfig
-from augbot.control import LineFollowPid, MotorPower
+from augbot.drive.control import LineFollowPid, MotorPower
+from augbot.geometry.angles import wrap_angle
 from augbot.sim.sensors import ReflectanceArray
-
-
-def wrap_angle(angle: float) -> float:
-    """``angle`` wrapped to (-pi, pi]."""
-    wrapped = math.remainder(angle, math.tau)
-    return math.pi if wrapped == -math.pi else wrapped
-
 
 #: Within this distance of a corner the driver stops and turns (m).
 ARRIVED_M = 0.005

@@ -13,7 +13,7 @@ import math
 import pymunk
 
 from augbot.config import RobotModelConfig
-from augbot.control import MotorPower
+from augbot.drive.control import MotorPower
 from augbot.messages import VelocityCommand
 
 #: Sideways grip: a wheel's lateral slip decays with this time constant (s).

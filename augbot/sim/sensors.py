@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import pymunk
 
+from augbot.codecs import microbit
 from augbot.config import (
     AnchorNoiseConfig,
     Config,
@@ -23,10 +24,9 @@ from augbot.config import (
     SimImuConfig,
     SimUwbConfig,
 )
-from augbot.estimators.least_squares import NoFix, linearised_2d
+from augbot.geometry.multilateration import NoFix, linearised_2d
 from augbot.messages import Anchor, AnchorRange, FirmwareEstimate, ImuSample, Point, UwbFrame
 from augbot.sim.track import Track
-from augbot.sources import microbit
 
 STANDARD_GRAVITY_MG = 1000.0
 UWB_BLOCKER = 0b10
@@ -156,7 +156,7 @@ def _delay(nlos: NlosConfig, uniform: float) -> float:
 class ImuModel:
     """The micro:bit: a compass heading with noise, offset and drift; an accelerometer.
 
-    Samples go through :mod:`augbot.sources.microbit` exactly as real lines do: integer degrees,
+    Samples go through :mod:`augbot.codecs.microbit` exactly as real lines do: integer degrees,
     integer milli-g, the configured heading offset.
     """
 

@@ -14,12 +14,11 @@ from typing import Any
 import numpy as np
 import pymunk
 
-from augbot import bus
-from augbot.bus import Topic
 from augbot.config import Config, ObstacleConfig
-from augbot.control import LineFollowPid
+from augbot.drive.control import LineFollowPid
+from augbot.geometry.angles import wrap_angle
 from augbot.messages import Anchor, AnchorConfig, GroundTruth, Point, SyncPoint
-from augbot.sim.drivers import LineFollowDriver, SquareDriver, wrap_angle
+from augbot.sim.drivers import LineFollowDriver, SquareDriver
 from augbot.sim.robot import DiffDriveRobot
 from augbot.sim.sensors import (
     CARDBOARD,
@@ -30,6 +29,7 @@ from augbot.sim.sensors import (
     UwbModel,
 )
 from augbot.sim.track import Track
+from augbot.topics import ANCHOR_CONFIG, GROUND_TRUTH, IMU, SYNC_POINT, UWB, Topic
 
 Output = tuple[Topic[Any], Any]
 
@@ -150,8 +150,8 @@ class World:
     def start(self) -> list[Output]:
         """Messages describing the world at time zero (the anchor layout, the first pose)."""
         return [
-            (bus.ANCHOR_CONFIG, AnchorConfig(0, self.uwb.anchors)),
-            (bus.GROUND_TRUTH, self._ground_truth()),
+            (ANCHOR_CONFIG, AnchorConfig(0, self.uwb.anchors)),
+            (GROUND_TRUTH, self._ground_truth()),
         ]
 
     def step(self) -> list[Output]:
@@ -173,22 +173,22 @@ class World:
         n = self.steps
         now = self.time_ns
         if n % self._gt_every == 0:
-            out.append((bus.GROUND_TRUTH, GroundTruth(now, self.tag_id, x, y, wrap_angle(yaw))))
+            out.append((GROUND_TRUTH, GroundTruth(now, self.tag_id, x, y, wrap_angle(yaw))))
         if n % self._imu_every == 0:
             period = self.dt * self._imu_every
             velocity = tuple(robot.body.velocity)
             out.append(
                 (
-                    bus.IMU,
+                    IMU,
                     self.imu.sample(now, self.tag_id, yaw, (velocity[0], velocity[1]), period),
                 )
             )
         if n % self._uwb_every == 0:
-            out.append((bus.UWB, self.uwb.frame(now, self.tag_id, x, y)))
+            out.append((UWB, self.uwb.frame(now, self.tag_id, x, y)))
         seen = self.control_points.check(now, x, y, yaw) if self._check_points else None
         if seen is not None:
             index, name, since = seen
-            out.append((bus.SYNC_POINT, SyncPoint(now, self.tag_id, index, name, since)))
+            out.append((SYNC_POINT, SyncPoint(now, self.tag_id, index, name, since)))
         return out
 
     def _track_progress(self, x: float, y: float) -> None:

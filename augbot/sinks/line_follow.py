@@ -1,8 +1,8 @@
 """The line-follow PID driving the AlphaBot2's motors, and its watchdog.
 
 The loop reads the reflectance array every ``drive.loop_ms``, runs the shared
-:class:`~augbot.control.LineFollowPid` and sets the motors. The motors stop when every sensor reads
-dark (lifted, off the floor; the PID says so), when no reading was taken for
+:class:`~augbot.drive.control.LineFollowPid` and sets the motors. The motors stop when every
+sensor reads dark (lifted, off the floor; the PID says so), when no reading was taken for
 ``drive.watchdog_ms`` (the watchdog, a task of its own), on any error, and on shutdown: the
 node is cancelled first when the process stops, and stopping the motors is the first thing its
 cleanup does.
@@ -16,9 +16,9 @@ import logging
 import time
 from collections.abc import Awaitable, Callable
 
-from augbot.alphabot2 import AlphaBot2
 from augbot.config import Config
-from augbot.control import STOP, LineFollowPid, MotorPower
+from augbot.drive.alphabot2 import AlphaBot2
+from augbot.drive.control import STOP, LineFollowPid, MotorPower
 
 log = logging.getLogger(__name__)
 

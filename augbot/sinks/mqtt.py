@@ -38,11 +38,11 @@ from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from augbot import bus
-from augbot.bus import Publisher, Subscription
 from augbot.config import Config, MqttConfig
 from augbot.errors import ConfigError
 from augbot.messages import Anchor, AnchorConfig, Point, encoder
+from augbot.runtime.bus import Publisher, Subscription
+from augbot.topics import ANCHOR_CONFIG_SET, ESTIMATE_PREFIX, IMU, SYNC_POINT, UWB
 
 log = logging.getLogger(__name__)
 
@@ -169,9 +169,9 @@ class MqttBridge:
         if route != ():
             return route  # type: ignore[return-value]
         s = self.settings
-        if topic.startswith(bus.ESTIMATE_PREFIX):
+        if topic.startswith(ESTIMATE_PREFIX):
             route = (self.prefix + topic.lstrip("/"), s.qos_estimates)
-        elif topic in (bus.UWB.name, bus.IMU.name, bus.SYNC_POINT.name) and s.publish_sensors:
+        elif topic in (UWB.name, IMU.name, SYNC_POINT.name) and s.publish_sensors:
             route = (self.prefix + topic.lstrip("/"), s.qos_sensors)
         else:
             route = None
@@ -362,7 +362,7 @@ class MqttBridge:
         self.counts["layouts_accepted"] += 1
         log.info("mqtt: anchor layout received: %s", ", ".join(a.anchor_id for a in anchors))
         if self.inbound is not None and not self.inbound.closed:
-            await self.inbound.publish(bus.ANCHOR_CONFIG_SET, AnchorConfig(self._clock(), anchors))
+            await self.inbound.publish(ANCHOR_CONFIG_SET, AnchorConfig(self._clock(), anchors))
 
 
 def _read_password(path: str) -> str | None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from typing import Any, Protocol
 
-from augbot.bus import Topic
+from augbot.topics import Topic
 
 
 class Source(Protocol):

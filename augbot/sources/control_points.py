@@ -12,10 +12,10 @@ import time
 from collections.abc import Awaitable, Callable
 from typing import Any, Self
 
-from augbot import bus
-from augbot.alphabot2 import AlphaBot2
 from augbot.config import Config
+from augbot.drive.alphabot2 import AlphaBot2
 from augbot.messages import SyncPoint
+from augbot.topics import SYNC_POINT, Topic
 
 log = logging.getLogger(__name__)
 
@@ -25,7 +25,7 @@ POLL_S = 0.01
 class ControlPointSource:
     """Polls the obstacle sensors; yields a :class:`SyncPoint` per control point passed."""
 
-    topics: tuple[bus.Topic[Any], ...] = (bus.SYNC_POINT,)
+    topics: tuple[Topic[Any], ...] = (SYNC_POINT,)
 
     def __init__(
         self,
@@ -62,7 +62,7 @@ class ControlPointSource:
     def __aiter__(self) -> Self:
         return self
 
-    async def __anext__(self) -> tuple[bus.Topic[Any], Any]:
+    async def __anext__(self) -> tuple[Topic[Any], Any]:
         while not self._closed:
             seen = self.robot.obstacle
             fresh = seen and not self._seen_before
@@ -79,7 +79,7 @@ class ControlPointSource:
                 self._passes += 1
                 self._beep()
                 log.info("control point %s", self.points[index])
-                return bus.SYNC_POINT, SyncPoint(now, self.tag_id, index, self.points[index], since)
+                return SYNC_POINT, SyncPoint(now, self.tag_id, index, self.points[index], since)
             await self._sleep(POLL_S)
         raise StopAsyncIteration
 

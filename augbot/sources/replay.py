@@ -1,8 +1,9 @@
 """Replay: a recording's sensor topics fed back in the order they were recorded.
 
-Reader plus pacer: :class:`~augbot.recording.RecordingReader` yields the messages in the order they
-were published, a :class:`~augbot.pacing.Pacer` spaces them by their stamps (``speed=inf``: as fast
-as possible). Everything derived (every ``/estimate/*``) is recomputed by the estimators.
+Reader plus pacer: :class:`~augbot.recording.RecordingReader` yields the messages in the order
+they were published, a :class:`~augbot.runtime.pacing.Pacer` spaces them by their stamps
+(``speed=inf``: as fast as possible). Everything derived (every ``/estimate/*``) is recomputed
+by the estimators.
 """
 
 from __future__ import annotations
@@ -11,17 +12,16 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Self
 
-from augbot import bus
-from augbot.bus import Topic
-from augbot.pacing import Pacer
-from augbot.progress import Progress
 from augbot.recording import Recorded, RecordingReader
+from augbot.runtime.pacing import Pacer
+from augbot.runtime.progress import Progress
+from augbot.topics import SENSOR_TOPICS, Topic
 
 
 class ReplaySource:
     """Yields the sensor messages of an MCAP recording, paced by their stamps."""
 
-    topics: tuple[Topic[Any], ...] = bus.SENSOR_TOPICS
+    topics: tuple[Topic[Any], ...] = SENSOR_TOPICS
 
     def __init__(self, path: Path | str, *, pacer: Pacer, progress: Progress | None = None) -> None:
         self.reader = RecordingReader(path)

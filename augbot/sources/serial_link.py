@@ -17,10 +17,11 @@ from collections import Counter, deque
 from collections.abc import Awaitable, Callable
 from typing import Any, Self
 
-from augbot.bus import DIAGNOSTICS, Topic
-from augbot.errors import AugbotError, DeviceError
+from augbot.codecs import LineError
+from augbot.errors import DeviceError
 from augbot.messages import Counter as DiagnosticCounter
 from augbot.messages import Diagnostics
+from augbot.topics import DIAGNOSTICS, Topic
 
 log = logging.getLogger(__name__)
 
@@ -43,10 +44,6 @@ def serial_opener(port: str, baud: int) -> Opener:
         return reader, writer
 
     return open_port
-
-
-class LineError(AugbotError, ValueError):
-    """A line from a device is not a valid reading; the message says why."""
 
 
 class Disconnected(Exception):  # noqa: N818 - a state, handled by reconnecting

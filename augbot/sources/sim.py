@@ -8,12 +8,20 @@ import math
 from collections import deque
 from typing import Any, Self
 
-from augbot import bus
-from augbot.bus import Subscription, Topic
 from augbot.config import Config
-from augbot.pacing import Pacer
-from augbot.progress import Progress
+from augbot.runtime.bus import Subscription
+from augbot.runtime.pacing import Pacer
+from augbot.runtime.progress import Progress
 from augbot.sim.world import Output, World
+from augbot.topics import (
+    ANCHOR_CONFIG,
+    ANCHOR_CONFIG_SET,
+    GROUND_TRUTH,
+    IMU,
+    SYNC_POINT,
+    UWB,
+    Topic,
+)
 
 log = logging.getLogger(__name__)
 
@@ -26,14 +34,14 @@ class SimSource:
     """
 
     topics: tuple[Topic[Any], ...] = (
-        bus.ANCHOR_CONFIG,
-        bus.GROUND_TRUTH,
-        bus.IMU,
-        bus.UWB,
-        bus.SYNC_POINT,
+        ANCHOR_CONFIG,
+        GROUND_TRUTH,
+        IMU,
+        UWB,
+        SYNC_POINT,
     )
     #: Requests the simulator takes: anchor layout changes.
-    inputs: tuple[Topic[Any], ...] = (bus.ANCHOR_CONFIG_SET,)
+    inputs: tuple[Topic[Any], ...] = (ANCHOR_CONFIG_SET,)
 
     def __init__(
         self,
@@ -103,7 +111,7 @@ class SimSource:
                 layout.stamp_ns / 1e9,
                 ", ".join(a.anchor_id for a in layout.anchors) or "none",
             )
-            self._pending.append((bus.ANCHOR_CONFIG, layout))
+            self._pending.append((ANCHOR_CONFIG, layout))
 
 
 def expected_duration_s(config: Config, duration_s: float | None) -> float:

@@ -17,8 +17,9 @@ from collections.abc import Callable, Coroutine, Iterator
 from pathlib import Path
 from typing import Any
 
-from augbot.bus import Bus, Overflow, Topic
 from augbot.messages import Point
+from augbot.runtime.bus import Bus, Overflow
+from augbot.topics import Topic
 
 BUS_SUBSCRIBERS = 4
 BUS_MESSAGES = 100_000
@@ -204,7 +205,7 @@ def _p50_us(samples: list[float]) -> float:
 
 def _ls_solve_us(frames: list[Any]) -> float:
     """One warm-started 2D solve, as least_squares does it per epoch (median, µs)."""
-    from augbot.estimators.least_squares import linearised_2d, solve_2d  # noqa: PLC0415
+    from augbot.geometry.multilateration import linearised_2d, solve_2d  # noqa: PLC0415
 
     z = 0.15
     rows = [
@@ -334,10 +335,12 @@ def _line_to_estimate_ms(lines: int) -> tuple[float, float]:
     import tty  # noqa: PLC0415
 
     from augbot import runtime  # noqa: PLC0415
-    from augbot.bus import DIAGNOSTICS, UWB, Bus, estimate_topic  # noqa: PLC0415
+    from augbot.codecs.dwm1001 import parse_line  # noqa: PLC0415
     from augbot.config import load_config  # noqa: PLC0415
     from augbot.estimators.least_squares import LeastSquares  # noqa: PLC0415
-    from augbot.sources.dwm1001 import Dwm1001Source, parse_line  # noqa: PLC0415
+    from augbot.runtime.bus import Bus  # noqa: PLC0415
+    from augbot.sources.dwm1001 import Dwm1001Source  # noqa: PLC0415
+    from augbot.topics import DIAGNOSTICS, UWB, estimate_topic  # noqa: PLC0415
 
     anchors = [("1151", 5.0, 8.0, 2.25), ("0CA8", 0.0, 8.0, 2.25), ("111C", 5.0, 0.0, 2.25),
                ("1150", 0.0, 0.0, 2.25)]  # fmt: skip
@@ -472,10 +475,11 @@ def _mqtt_figures(messages_: int, samples: int) -> dict[str, float | None]:
 async def _mqtt_bench(port: int, count: int, samples: int) -> dict[str, float | None]:
     import aiomqtt  # noqa: PLC0415
 
-    from augbot.bus import Bus, estimate_topic  # noqa: PLC0415
     from augbot.config import load_config  # noqa: PLC0415
     from augbot.messages import Estimate, Point  # noqa: PLC0415
+    from augbot.runtime.bus import Bus  # noqa: PLC0415
     from augbot.sinks.mqtt import MqttBridge  # noqa: PLC0415
+    from augbot.topics import estimate_topic  # noqa: PLC0415
 
     config = load_config(
         None, [f"mqtt.url='mqtt://127.0.0.1:{port}'", "mqtt.publish_sensors=false"]

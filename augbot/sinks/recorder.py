@@ -12,10 +12,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Self
 
-from augbot.bus import Subscription
 from augbot.errors import RecordingError
-from augbot.foxglove import FoxgloveView
 from augbot.recording import RecordingWriter
+from augbot.recording.foxglove import FoxgloveView
+from augbot.runtime.bus import Subscription
 
 log = logging.getLogger(__name__)
 
@@ -29,8 +29,8 @@ class McapLogger:
     ``clock`` measures that second. Live, it is the wall clock; in simulation and replay it is
     ``None`` and the second is one of message time, so that chunk boundaries — and with them the
     file's bytes — depend only on the data: the same seed gives the same file. With a
-    :class:`~augbot.foxglove.FoxgloveView`, the Foxglove records derived from each message are
-    written beside it.
+    :class:`~augbot.recording.foxglove.FoxgloveView`, the Foxglove records derived from each
+    message are written beside it.
     """
 
     def __init__(

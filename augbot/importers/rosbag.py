@@ -27,7 +27,6 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from augbot import bus
 from augbot.config import Config, ControlPointSpec
 from augbot.errors import AugbotError, RecordingError
 from augbot.messages import (
@@ -44,6 +43,7 @@ from augbot.messages import (
     Vector3,
 )
 from augbot.recording import RUN_METADATA, RecordingWriter
+from augbot.topics import ANCHOR_CONFIG, IMU, SYNC_POINT, UWB, estimate_topic
 
 log = logging.getLogger(__name__)
 
@@ -156,15 +156,15 @@ def _convert(
             if any(anchors_seen.get(k) != v for k, v in new.items()):
                 anchors_seen.update(new)
                 writer.write(
-                    bus.ANCHOR_CONFIG.name,
+                    ANCHOR_CONFIG.name,
                     AnchorConfig(frame.stamp_ns, tuple(anchors_seen.values())),
                 )
-                counts[bus.ANCHOR_CONFIG.name] += 1
-            writer.write(bus.UWB.name, frame)
-            counts[bus.UWB.name] += 1
+                counts[ANCHOR_CONFIG.name] += 1
+            writer.write(UWB.name, frame)
+            counts[UWB.name] += 1
         elif kind == IMU_TYPE:
-            writer.write(bus.IMU.name, _imu(message, bag_ns, tag))
-            counts[bus.IMU.name] += 1
+            writer.write(IMU.name, _imu(message, bag_ns, tag))
+            counts[IMU.name] += 1
         elif kind == SYNC_TYPE:
             if not points:
                 skipped["synchPoint: no control points configured"] += 1
@@ -173,12 +173,12 @@ def _convert(
             since = message.diff / 1000.0 if passes and math.isfinite(message.diff) else None
             sync = SyncPoint(_stamp(message.timestamp, bag_ns), tag, index, points[index], since)
             passes += 1
-            writer.write(bus.SYNC_POINT.name, sync)
-            counts[bus.SYNC_POINT.name] += 1
+            writer.write(SYNC_POINT.name, sync)
+            counts[SYNC_POINT.name] += 1
         elif kind == POSITION_TYPE:
             name = connection.topic.strip("/").replace("/", "_").lower() or "unnamed"
             estimate = Estimate(bag_ns, tag, name, Point(message.x, message.y, message.z))
-            topic = bus.estimate_topic(name).name
+            topic = estimate_topic(name).name
             writer.write(topic, estimate)
             counts[topic] += 1
         else:

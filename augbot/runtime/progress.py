@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable
 from typing import TextIO
 
-log = logging.getLogger("augbot.progress")
+log = logging.getLogger("augbot.runtime.progress")
 
 
 class Progress:

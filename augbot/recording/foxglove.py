@@ -13,8 +13,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from augbot import bus
 from augbot.messages import AnchorConfig, Estimate, GroundTruth
+from augbot.topics import ANCHOR_CONFIG
 
 FRAME = "room"
 ROOT_FRAME = "world"
@@ -227,7 +227,7 @@ class FoxgloveView:
                 encoded = pose_json(stamp, message.x, message.y, 0.0, message.yaw_rad)
                 if encoded is not None:
                     out.append((POSE_PREFIX + "ground_truth", encoded, stamp))
-        elif isinstance(message, AnchorConfig) and topic == bus.ANCHOR_CONFIG.name:
+        elif isinstance(message, AnchorConfig) and topic == ANCHOR_CONFIG.name:
             out.append((ANCHORS_TOPIC, self._scene(message), stamp))
         return out
 

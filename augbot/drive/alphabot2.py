@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Self
 
-from augbot.control import SENSORS, MotorPower
+from augbot.drive.control import SENSORS, MotorPower
 from augbot.errors import DeviceError
 
 MOTOR_PWM_HZ = 500

@@ -25,69 +25,15 @@ import fnmatch
 import logging
 from collections import deque
 from collections.abc import AsyncIterator
-from dataclasses import dataclass
 from enum import StrEnum
 from types import TracebackType
-from typing import Any, Final, Generic, Self, TypeVar
+from typing import Any, Self, TypeVar
 
-from augbot.messages import (
-    AnchorConfig,
-    Diagnostics,
-    Estimate,
-    GroundTruth,
-    ImuSample,
-    SyncPoint,
-    UwbFrame,
-    VelocityCommand,
-)
+from augbot.topics import Topic
 
 log = logging.getLogger(__name__)
 
 M = TypeVar("M")
-
-
-@dataclass(frozen=True, slots=True)
-class Topic(Generic[M]):
-    """A topic name bound to the one record type published on it."""
-
-    name: str
-    kind: type[M]
-
-
-UWB: Final = Topic("/uwb", UwbFrame)
-IMU: Final = Topic("/imu", ImuSample)
-SYNC_POINT: Final = Topic("/sync_point", SyncPoint)
-GROUND_TRUTH: Final = Topic("/ground_truth", GroundTruth)
-ANCHOR_CONFIG: Final = Topic("/anchor_config", AnchorConfig)
-#: Requests to change the anchors (from MQTT, say); a simulator answers on /anchor_config.
-ANCHOR_CONFIG_SET: Final = Topic("/anchor_config/set", AnchorConfig)
-CMD_VEL: Final = Topic("/cmd_vel", VelocityCommand)
-DIAGNOSTICS: Final = Topic("/diagnostics", Diagnostics)
-ESTIMATE_PREFIX: Final = "/estimate/"
-
-#: Topics a sensor source produces; replay feeds exactly these back.
-SENSOR_TOPICS: Final[tuple[Topic[Any], ...]] = (UWB, IMU, SYNC_POINT, GROUND_TRUTH, ANCHOR_CONFIG)
-FIXED_TOPICS: Final[tuple[Topic[Any], ...]] = (
-    *SENSOR_TOPICS,
-    ANCHOR_CONFIG_SET,
-    CMD_VEL,
-    DIAGNOSTICS,
-)
-
-
-def estimate_topic(estimator: str) -> Topic[Estimate]:
-    """The topic an estimator publishes on: ``/estimate/<estimator>``."""
-    return Topic(ESTIMATE_PREFIX + estimator, Estimate)
-
-
-def topic_for(name: str) -> Topic[Any] | None:
-    """The typed topic for a name, or None when augbot defines no such topic."""
-    for topic in FIXED_TOPICS:
-        if topic.name == name:
-            return topic
-    if name.startswith(ESTIMATE_PREFIX) and len(name) > len(ESTIMATE_PREFIX):
-        return estimate_topic(name.removeprefix(ESTIMATE_PREFIX))
-    return None
 
 
 class Overflow(StrEnum):

@@ -19,7 +19,7 @@ from typing import IO
 import lz4.frame
 import zstandard
 
-from augbot.mcap_writer import (
+from augbot.recording.mcap_writer import (
     MAGIC,
     OP_CHANNEL,
     OP_CHUNK,

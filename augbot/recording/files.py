@@ -24,9 +24,8 @@ from mcap.reader import make_reader
 from zstandard import ZstdError
 
 from augbot import messages
-from augbot.bus import topic_for
 from augbot.errors import RecordingError
-from augbot.mcap_reader import (
+from augbot.recording.mcap_reader import (
     ChannelRecord,
     CorruptChunk,
     CorruptError,
@@ -36,7 +35,8 @@ from augbot.mcap_reader import (
     TruncatedError,
     read_records,
 )
-from augbot.mcap_writer import McapWriter
+from augbot.recording.mcap_writer import McapWriter
+from augbot.topics import topic_for
 
 log = logging.getLogger(__name__)
 
@@ -104,7 +104,7 @@ class RecordingWriter:
     def write_record(self, topic: str, message: Any, stamp: int) -> None:
         """Append any record with a JSON Schema (a Foxglove one, say) on ``topic`` at ``stamp``.
 
-        A ``bytes`` subclass with a ``SCHEMA`` (:class:`~augbot.foxglove.EncodedPose`) is
+        A ``bytes`` subclass with a ``SCHEMA`` (:class:`~augbot.recording.foxglove.EncodedPose`) is
         written as it is: already encoded.
         """
         channel = self._channels.get(topic)

@@ -18,15 +18,15 @@ from typing import Any
 
 import numpy as np
 
-from augbot.config import Config
-from augbot.errors import AugbotError, ConfigError
-from augbot.evaluation import (
+from augbot.analysis.evaluation import (
     RecordingData,
     Track,
     control_point_passes,
     evaluate_data,
     load,
 )
+from augbot.config import Config
+from augbot.errors import AugbotError, ConfigError
 
 FIGSIZE = (9.0, 6.0)
 

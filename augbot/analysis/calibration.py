@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
+from augbot.analysis.evaluation import RecordingData, load
 from augbot.errors import RecordingError
-from augbot.estimators.dead_reckoning import yaw_of
-from augbot.evaluation import RecordingData, load
+from augbot.geometry.angles import yaw_of
 from augbot.messages import SyncPoint
 
 TRIM = 0.05

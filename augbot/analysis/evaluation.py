@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from augbot import bus
 from augbot.config import Config
 from augbot.errors import RecordingError
 from augbot.messages import AnchorConfig, Estimate, GroundTruth, ImuSample, SyncPoint, UwbFrame
 from augbot.recording import RUN_METADATA, RecordingReader
+from augbot.topics import ANCHOR_CONFIG, ESTIMATE_PREFIX, GROUND_TRUTH, IMU, SYNC_POINT, UWB
 
 log = logging.getLogger(__name__)
 
@@ -202,18 +202,18 @@ def load(path: Path | str, config: Config | None = None) -> RecordingData:
     for item in reader.messages():
         message = item.message
         topic = item.topic
-        if topic == bus.GROUND_TRUTH.name:
+        if topic == GROUND_TRUTH.name:
             data.truth[message.tag_id].append(message)
-        elif topic == bus.UWB.name:
+        elif topic == UWB.name:
             data.frames[message.tag_id].append(message)
-        elif topic == bus.IMU.name:
+        elif topic == IMU.name:
             data.imu[message.tag_id].append(message)
-        elif topic == bus.SYNC_POINT.name:
+        elif topic == SYNC_POINT.name:
             data.syncs[message.tag_id].append(message)
-        elif topic == bus.ANCHOR_CONFIG.name:
+        elif topic == ANCHOR_CONFIG.name:
             data.anchors.append(message)
-        elif topic.startswith(bus.ESTIMATE_PREFIX):
-            name = topic.removeprefix(bus.ESTIMATE_PREFIX)
+        elif topic.startswith(ESTIMATE_PREFIX):
+            name = topic.removeprefix(ESTIMATE_PREFIX)
             data.estimates[name][message.tag_id].append(message)
     data.truncated = reader.truncated
     data.config = config if config is not None else _data_config(reader)

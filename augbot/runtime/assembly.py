@@ -28,16 +28,15 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any, Literal
 
-from augbot import __version__
-from augbot import bus as topics
-from augbot.bus import Bus, Overflow, Publisher, Subscription
+from augbot import __version__, topics
 from augbot.config import Config
 from augbot.errors import AugbotError, ConfigError
 from augbot.estimators import Estimator, create_estimator, enabled_estimators
 from augbot.messages import Counter, Diagnostics
-from augbot.pacing import Pacer
-from augbot.progress import Progress
 from augbot.recording import RUN_METADATA
+from augbot.runtime.bus import Bus, Overflow, Publisher, Subscription
+from augbot.runtime.pacing import Pacer
+from augbot.runtime.progress import Progress
 from augbot.sources import Source
 
 log = logging.getLogger(__name__)
@@ -222,7 +221,7 @@ def _robot_sources(config: Config, options: Options, graph: Graph) -> list[tuple
         ("source:imu", MicrobitSource(config)),
     ]
     if config.drive.enabled:
-        from augbot.alphabot2 import AlphaBot2  # noqa: PLC0415 - lazy: gpiozero
+        from augbot.drive.alphabot2 import AlphaBot2  # noqa: PLC0415 - lazy: gpiozero
         from augbot.sinks.line_follow import LineFollower  # noqa: PLC0415
         from augbot.sources.control_points import ControlPointSource  # noqa: PLC0415
 
@@ -325,8 +324,8 @@ def _logger_node(
     name: str,
     patterns: tuple[str, ...],
 ) -> Node:
-    from augbot.foxglove import FoxgloveView  # noqa: PLC0415 - lazy
-    from augbot.sinks.mcap_logger import McapLogger  # noqa: PLC0415 - lazy
+    from augbot.recording.foxglove import FoxgloveView  # noqa: PLC0415 - lazy
+    from augbot.sinks.recorder import McapLogger  # noqa: PLC0415 - lazy
 
     live = options.mode == "robot"
     full = patterns == ("*",)

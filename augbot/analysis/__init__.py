@@ -1,0 +1,1 @@
+"""Analysis of recordings: evaluation, calibration, reports and CSV export."""

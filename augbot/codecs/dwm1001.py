@@ -1,0 +1,193 @@
+"""The Decawave/Qorvo DWM1001 tag's UART shell-mode lines, parsed into :class:`UwbFrame` content.
+
+``lec``, ``les`` and ``lep`` stream one line per epoch (10 Hz). Lines (Firmware API guide)::
+
+    les: 1151[5.00,8.00,2.25]=6.48 0CA8[0.00,8.00,2.25]=6.51 le_us=2576 est[2.57,1.98,1.68,100]
+    lec: DIST,2,AN0,1151,5.00,8.00,2.25,6.44,AN1,0CA8,0.00,8.00,2.25,6.50,POS,2.55,2.01,1.71,98
+    lep: POS,2.57,2.00,1.67,97
+
+Prompts (``dwm>``), command echoes, ``[000045.290 INF] ...`` log lines, the reset banner and empty
+lines are skipped. Anything else is rejected whole, with a reason: a frame is never half parsed.
+A range of 0.00 or nan is dropped and the rest of the frame kept.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+from augbot.codecs import LineError
+from augbot.messages import AnchorRange, FirmwareEstimate, Point, UwbFrame
+
+PROMPT = "dwm>"
+COMMANDS = frozenset({"lec", "les", "lep", "quit", "reset", "si", "help", "?"})
+BANNER = (
+    "DWM1001",
+    "Copyright",
+    "License",
+    "Compiled",
+    "Help",
+    "dwm1001",
+    "LEAPS",
+)
+_LOG = re.compile(r"^\[\d+\.\d+ +[A-Z]{3}\]")
+_NUMBER = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)|[-+]?nan|[-+]?inf"
+_LES_RANGE = re.compile(
+    rf"^([0-9A-Fa-f]{{1,4}})\[({_NUMBER}),({_NUMBER}),({_NUMBER})\]=({_NUMBER})$", re.IGNORECASE
+)
+_LES_EST = re.compile(rf"^est\[({_NUMBER}),({_NUMBER}),({_NUMBER}),(\d{{1,3}})\]$", re.IGNORECASE)
+_LE_US = re.compile(r"^le_us=(\d{1,9})$")
+_ANCHOR_ID = re.compile(r"^[0-9A-Fa-f]{1,4}$")
+MAX_ANCHORS = 30
+
+
+@dataclass(frozen=True, slots=True)
+class Skipped:
+    """A line that is not data: ``kind`` says which (prompt, echo, log, banner, empty)."""
+
+    kind: str
+
+
+@dataclass(frozen=True, slots=True)
+class Parsed:
+    """The content of one data line: the ranges kept, the firmware fix, ranges dropped."""
+
+    ranges: tuple[AnchorRange, ...]
+    firmware: FirmwareEstimate | None
+    dropped: int
+
+    def frame(self, stamp_ns: int, tag_id: str) -> UwbFrame:
+        """The :class:`UwbFrame` of this line."""
+        return UwbFrame(stamp_ns, tag_id, self.ranges, self.firmware)
+
+
+def _float(text: str, what: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise LineError(f"{what} is not a number: {text!r}") from None
+
+
+def _finite(text: str, what: str) -> float:
+    value = _float(text, what)
+    if not math.isfinite(value):
+        raise LineError(f"{what} is not finite: {text!r}")
+    return value
+
+
+def _quality(text: str) -> int:
+    if not text.isdigit() or not 0 <= int(text) <= 100:
+        raise LineError(f"quality factor is not 0..100: {text!r}")
+    return int(text)
+
+
+def _range(anchor: str, x: str, y: str, z: str, distance: str) -> AnchorRange | None:
+    if not _ANCHOR_ID.match(anchor):
+        raise LineError(f"anchor id is not 1-4 hex digits: {anchor!r}")
+    position = Point(_finite(x, "anchor x"), _finite(y, "anchor y"), _finite(z, "anchor z"))
+    value = _float(distance, f"range of {anchor}")
+    if math.isnan(value) or value == 0.0:
+        return None  # the module's "no range this epoch"
+    if not math.isfinite(value) or value < 0:
+        raise LineError(f"range of {anchor} is not a distance: {distance!r}")
+    return AnchorRange(anchor.upper(), position, value)
+
+
+def _lec(fields: list[str]) -> Parsed:
+    if len(fields) < 2 or not fields[1].isdigit():
+        raise LineError("DIST without an anchor count")
+    count = int(fields[1])
+    if count > MAX_ANCHORS:
+        raise LineError(f"DIST claims {count} anchors")
+    end = 2 + 6 * count
+    if len(fields) < end:
+        raise LineError(f"DIST,{count} holds {(len(fields) - 2) // 6} anchors")
+    ranges: list[AnchorRange] = []
+    dropped = 0
+    for k in range(count):
+        tag, anchor, x, y, z, distance = fields[2 + 6 * k : 8 + 6 * k]
+        if tag != f"AN{k}":
+            raise LineError(f"expected AN{k}, got {tag!r}")
+        r = _range(anchor, x, y, z, distance)
+        if r is None:
+            dropped += 1
+        else:
+            ranges.append(r)
+    rest = fields[end:]
+    firmware = None
+    if rest:
+        firmware = _pos(rest)
+    return Parsed(tuple(ranges), firmware, dropped)
+
+
+def _pos(fields: list[str]) -> FirmwareEstimate:
+    if len(fields) != 5 or fields[0] != "POS":
+        raise LineError("POS needs x,y,z,quality")
+    x, y, z = (_finite(v, f"POS {axis}") for v, axis in zip(fields[1:4], "xyz", strict=True))
+    return FirmwareEstimate(Point(x, y, z), _quality(fields[4]), valid=True)
+
+
+def _les(tokens: list[str]) -> Parsed:
+    ranges: list[AnchorRange] = []
+    dropped = 0
+    le_us = None
+    firmware = None
+    for token in tokens:
+        if (m := _LES_RANGE.match(token)) is not None:
+            if firmware is not None or le_us is not None:
+                raise LineError(f"range after the estimate: {token!r}")
+            r = _range(*m.groups())
+            if r is None:
+                dropped += 1
+            else:
+                ranges.append(r)
+        elif (m := _LE_US.match(token)) is not None:
+            le_us = int(m.group(1))
+        elif (m := _LES_EST.match(token)) is not None:
+            x, y, z, q = m.groups()
+            firmware = FirmwareEstimate(
+                Point(_finite(x, "est x"), _finite(y, "est y"), _finite(z, "est z")),
+                _quality(q),
+                valid=True,
+                le_us=le_us,
+            )
+        else:
+            raise LineError(f"unexpected token {token!r}")
+    if len(ranges) + dropped > MAX_ANCHORS:
+        raise LineError("too many anchors")
+    if firmware is not None and le_us is not None and firmware.le_us is None:
+        firmware = FirmwareEstimate(firmware.position, firmware.quality, firmware.valid, le_us)
+    return Parsed(tuple(ranges), firmware, dropped)
+
+
+def parse_line(line: str | bytes) -> Parsed | Skipped:
+    """One line from the module: data, or a line to skip; :class:`LineError` when corrupt."""
+    if isinstance(line, bytes):
+        try:
+            line = line.decode("ascii")
+        except UnicodeDecodeError:
+            raise LineError("not ASCII") from None
+    text = line.strip()
+    while text.startswith(PROMPT):
+        text = text[len(PROMPT) :].strip()
+        if not text:
+            return Skipped("prompt")
+    if not text:
+        return Skipped("empty")
+    if text in COMMANDS:
+        return Skipped("echo")
+    if _LOG.match(text):
+        return Skipped("log")
+    if text.startswith(BANNER):
+        return Skipped("banner")
+    if len(text) > 2000:
+        raise LineError("line too long")
+    if text.startswith("DIST,"):
+        return _lec(text.split(","))
+    if text.startswith("POS,"):
+        return Parsed((), _pos(text.split(",")), 0)
+    tokens = text.split()
+    if tokens and (_LES_RANGE.match(tokens[0]) or tokens[0].startswith(("le_us=", "est["))):
+        return _les(tokens)
+    raise LineError("not a DWM1001 line")

@@ -1,0 +1,1 @@
+"""The AlphaBot2 robot: its hardware through gpiozero, and the line-follow control law."""

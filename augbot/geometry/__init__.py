@@ -1,0 +1,1 @@
+"""Pure geometry below the estimators and the simulator: multilateration and angles."""

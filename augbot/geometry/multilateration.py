@@ -1,0 +1,286 @@
+"""Multilateration geometry: range solvers, their closed-form start, anchor spread, bias correction.
+
+Pure functions on plain tuples, shared by the estimators (``least_squares``, the EKF's start) and
+the simulated DWM1001 firmware fix. 2D solves x, y with the tag height known (rows hold the
+squared height difference); 3D solves x, y, z. Gauss–Newton with step halving, optionally with a
+Huber loss (iteratively reweighted) so one NLoS range cannot drag the fix.
+
+Plain Python on purpose: for 3–8 anchors it beats numpy, whose per-call overhead dwarfs a 2×2 or
+3×3 solve. What cannot give a trustworthy fix raises :class:`NoFix` with a reason.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+from augbot.messages import AnchorRange, UwbFrame
+
+MIN_RANGES = {2: 3, 3: 4}
+#: Anchors whose spread is thinner than this fraction of its extent are degenerate.
+FLAT_RATIO = 1e-3
+CONVERGED_STEP_M = 1e-5
+#: A step this short that cannot lower the cost means the start was already the minimum.
+SMALL_STEP_M = 1e-3
+MAX_HALVINGS = 12
+NO_ROBUST = math.inf
+
+Row = tuple[float, float, float, float]  # anchor x, anchor y, then (2D) dz² or (3D) z, range
+
+
+@dataclass(frozen=True, slots=True)
+class Fix:
+    """A solved position and its covariance per unit range variance (row-major 3×3)."""
+
+    x: float
+    y: float
+    z: float
+    unit_covariance: tuple[float, ...]
+    iterations: int
+    #: Sum of squared (or Huber) range residuals at the fix (m²).
+    cost: float
+
+
+class NoFix(Exception):  # noqa: N818 - a reason, not an error: it is counted, never raised out
+    """Why an epoch gave no position; ``reason`` is the counter key."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+def _loss(e: float, c: float) -> float:
+    a = abs(e)
+    return e * e if a <= c else 2.0 * c * a - c * c
+
+
+def _weight(e: float, c: float) -> float:
+    a = abs(e)
+    return 1.0 if a <= c else c / a
+
+
+def planar_spread_ok(points: Sequence[tuple[float, float]]) -> bool:
+    """Whether 2D points span a plane region, not (nearly) a line."""
+    n = len(points)
+    mx = sum(p[0] for p in points) / n
+    my = sum(p[1] for p in points) / n
+    sxx = sum((p[0] - mx) ** 2 for p in points)
+    syy = sum((p[1] - my) ** 2 for p in points)
+    sxy = sum((p[0] - mx) * (p[1] - my) for p in points)
+    trace = sxx + syy
+    if trace <= 0:
+        return False
+    det = sxx * syy - sxy * sxy
+    disc = math.sqrt(max(trace * trace / 4 - det, 0.0))
+    return trace / 2 - disc > FLAT_RATIO**2 * (trace / 2 + disc)
+
+
+def volume_spread_ok(points: Sequence[tuple[float, float, float]]) -> bool:
+    """Whether 3D points span a volume, not (nearly) a plane."""
+    n = len(points)
+    m = [sum(p[k] for p in points) / n for k in range(3)]
+    s = [[sum((p[i] - m[i]) * (p[j] - m[j]) for p in points) for j in range(3)] for i in range(3)]
+    trace = s[0][0] + s[1][1] + s[2][2]
+    if trace <= 0:
+        return False
+    # det is the product of the eigenvalues and the two largest multiply to at most (trace/2)²,
+    # so 4·det/trace² is a lower bound of the smallest one: compare it with the largest's bound.
+    return 4.0 * _det3(s) / (trace * trace) > FLAT_RATIO**2 * trace
+
+
+def _det3(m: Sequence[Sequence[float]]) -> float:
+    return (
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    )
+
+
+def linearised_2d(rows: Sequence[Row]) -> tuple[float, float]:
+    """Closed-form start: subtract the first range equation from the others and solve the rest."""
+    x0, y0, dz0, r0 = rows[0]
+    h0 = r0 * r0 - dz0
+    a11 = a12 = a22 = b1 = b2 = 0.0
+    for xi, yi, dzi, ri in rows[1:]:
+        ax = 2.0 * (xi - x0)
+        ay = 2.0 * (yi - y0)
+        rhs = h0 - (ri * ri - dzi) + xi * xi - x0 * x0 + yi * yi - y0 * y0
+        a11 += ax * ax
+        a12 += ax * ay
+        a22 += ay * ay
+        b1 += ax * rhs
+        b2 += ay * rhs
+    det = a11 * a22 - a12 * a12
+    if abs(det) <= 1e-12 * (a11 + a22) ** 2:
+        raise NoFix("singular")
+    return (a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det
+
+
+def _cost_2d(rows: Sequence[Row], x: float, y: float, c: float) -> float:
+    total = 0.0
+    for ax, ay, dz2, r in rows:
+        e = r - math.sqrt((x - ax) ** 2 + (y - ay) ** 2 + dz2)
+        total += e * e if c == NO_ROBUST else _loss(e, c)
+    return total
+
+
+def solve_2d(
+    rows: Sequence[Row], start: tuple[float, float], max_iterations: int, robust: float = NO_ROBUST
+) -> Fix:
+    """Gauss–Newton on range residuals from ``start``; halves steps that would raise the cost.
+
+    ``robust`` is the Huber threshold in metres (``inf``: plain least squares). Converged when a
+    step is shorter than :data:`CONVERGED_STEP_M`, or when no fraction of a step that short lowers
+    the cost (the minimum, to within rounding).
+    """
+    x, y = start
+    cost = _cost_2d(rows, x, y, robust)
+    for iteration in range(1, max_iterations + 1):
+        a11 = a12 = a22 = b1 = b2 = 0.0
+        for ax, ay, dz2, r in rows:
+            dx = x - ax
+            dy = y - ay
+            d = math.sqrt(dx * dx + dy * dy + dz2)
+            d = max(d, 1e-9)
+            jx = dx / d
+            jy = dy / d
+            e = r - d
+            if robust != NO_ROBUST:
+                w = _weight(e, robust)
+                a11 += w * jx * jx
+                a12 += w * jx * jy
+                a22 += w * jy * jy
+                b1 += w * jx * e
+                b2 += w * jy * e
+            else:
+                a11 += jx * jx
+                a12 += jx * jy
+                a22 += jy * jy
+                b1 += jx * e
+                b2 += jy * e
+        det = a11 * a22 - a12 * a12
+        if det <= 1e-9 * (a11 + a22) ** 2:
+            raise NoFix("singular")
+        sx = (a22 * b1 - a12 * b2) / det
+        sy = (a11 * b2 - a12 * b1) / det
+        step2 = sx * sx + sy * sy
+        unit = (a22 / det, -a12 / det, 0.0, -a12 / det, a11 / det, 0.0, 0.0, 0.0, 0.0)
+        if step2 < CONVERGED_STEP_M * CONVERGED_STEP_M:
+            return Fix(x + sx, y + sy, 0.0, unit, iteration, cost)
+        for _ in range(MAX_HALVINGS):
+            nx, ny = x + sx, y + sy
+            new_cost = _cost_2d(rows, nx, ny, robust)
+            if new_cost <= cost:
+                break
+            sx *= 0.5
+            sy *= 0.5
+        else:
+            if step2 < SMALL_STEP_M * SMALL_STEP_M:
+                return Fix(x, y, 0.0, unit, iteration, cost)
+            raise NoFix("no_convergence")
+        x, y, cost = nx, ny, new_cost
+    raise NoFix("no_convergence")
+
+
+def linearised_3d(rows: Sequence[Row]) -> tuple[float, float, float]:
+    """Closed-form 3D start from range differences (needs 4 anchors not in one plane)."""
+    x0, y0, z0, r0 = rows[0]
+    n = [[0.0] * 3 for _ in range(3)]
+    b = [0.0] * 3
+    for xi, yi, zi, ri in rows[1:]:
+        a = (2.0 * (xi - x0), 2.0 * (yi - y0), 2.0 * (zi - z0))
+        rhs = r0 * r0 - ri * ri + xi * xi - x0 * x0 + yi * yi - y0 * y0 + zi * zi - z0 * z0
+        for i in range(3):
+            b[i] += a[i] * rhs
+            for j in range(3):
+                n[i][j] += a[i] * a[j]
+    inverse = _inverse3(n)
+    return (
+        inverse[0] * b[0] + inverse[1] * b[1] + inverse[2] * b[2],
+        inverse[3] * b[0] + inverse[4] * b[1] + inverse[5] * b[2],
+        inverse[6] * b[0] + inverse[7] * b[1] + inverse[8] * b[2],
+    )
+
+
+def _inverse3(m: Sequence[Sequence[float]]) -> tuple[float, ...]:
+    det = _det3(m)
+    scale = sum(m[i][i] for i in range(3))
+    if abs(det) <= 1e-12 * scale**3:
+        raise NoFix("singular")
+    (a, b, c), (d, e, f), (g, h, i) = m
+    return (
+        (e * i - f * h) / det, (c * h - b * i) / det, (b * f - c * e) / det,
+        (f * g - d * i) / det, (a * i - c * g) / det, (c * d - a * f) / det,
+        (d * h - e * g) / det, (b * g - a * h) / det, (a * e - b * d) / det,
+    )  # fmt: skip
+
+
+def _cost_3d(rows: Sequence[Row], x: float, y: float, z: float, c: float) -> float:
+    total = 0.0
+    for ax, ay, az, r in rows:
+        e = r - math.sqrt((x - ax) ** 2 + (y - ay) ** 2 + (z - az) ** 2)
+        total += e * e if c == NO_ROBUST else _loss(e, c)
+    return total
+
+
+def solve_3d(
+    rows: Sequence[Row],
+    start: tuple[float, float, float],
+    max_iterations: int,
+    robust: float = NO_ROBUST,
+) -> Fix:
+    """Gauss–Newton in 3D; as :func:`solve_2d`, with ``rows`` holding anchor z, not dz²."""
+    x, y, z = start
+    cost = _cost_3d(rows, x, y, z, robust)
+    for iteration in range(1, max_iterations + 1):
+        n = [[0.0] * 3 for _ in range(3)]
+        g = [0.0] * 3
+        for ax, ay, az, r in rows:
+            dx, dy, dz = x - ax, y - ay, z - az
+            d = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-9)
+            j = (dx / d, dy / d, dz / d)
+            e = r - d
+            w = 1.0 if robust == NO_ROBUST else _weight(e, robust)
+            for p in range(3):
+                g[p] += w * j[p] * e
+                for q in range(3):
+                    n[p][q] += w * j[p] * j[q]
+        unit = _inverse3(n)
+        sx = unit[0] * g[0] + unit[1] * g[1] + unit[2] * g[2]
+        sy = unit[3] * g[0] + unit[4] * g[1] + unit[5] * g[2]
+        sz = unit[6] * g[0] + unit[7] * g[1] + unit[8] * g[2]
+        step2 = sx * sx + sy * sy + sz * sz
+        if step2 < CONVERGED_STEP_M * CONVERGED_STEP_M:
+            return Fix(x + sx, y + sy, z + sz, unit, iteration, cost)
+        for _ in range(MAX_HALVINGS):
+            nx, ny, nz = x + sx, y + sy, z + sz
+            new_cost = _cost_3d(rows, nx, ny, nz, robust)
+            if new_cost <= cost:
+                break
+            sx, sy, sz = sx * 0.5, sy * 0.5, sz * 0.5
+        else:
+            if step2 < SMALL_STEP_M * SMALL_STEP_M:
+                return Fix(x, y, z, unit, iteration, cost)
+            raise NoFix("no_convergence")
+        x, y, z, cost = nx, ny, nz, new_cost
+    raise NoFix("no_convergence")
+
+
+def corrected_range(r: AnchorRange, bias: Mapping[str, float]) -> float | None:
+    """``r``'s range less its anchor's bias; None when that is not a usable distance."""
+    value = r.range_m - bias.get(r.anchor_id, 0.0)
+    return value if value > 0 and math.isfinite(value) else None
+
+
+def corrected_ranges(
+    frame: UwbFrame, bias: Mapping[str, float]
+) -> list[tuple[float, float, float, float]]:
+    """(anchor x, y, z, range − bias) of each usable range: finite, positive after correction."""
+    out = []
+    for r in frame.ranges:
+        value = corrected_range(r, bias)
+        if value is not None:
+            p = r.position
+            out.append((p.x, p.y, p.z, value))
+    return out

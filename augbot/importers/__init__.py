@@ -1,0 +1,1 @@
+"""Importers: other tools' logs and datasets turned into augbot recordings."""

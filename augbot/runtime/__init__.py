@@ -1,0 +1,38 @@
+"""The runtime: the bus, the generic adapters, the assembly of a run's parts and its supervisor.
+
+Nothing here knows a particular source, estimator or sink: parts describe themselves and are found
+through their registries (:mod:`augbot.sources`, :mod:`augbot.estimators`, :mod:`augbot.sinks`).
+"""
+
+from augbot.runtime.assembly import (
+    Graph,
+    Node,
+    NodeFailedError,
+    Options,
+    Role,
+    Supervisor,
+    build_graph,
+    check_writable,
+    run,
+    run_estimator,
+    run_source,
+)
+from augbot.runtime.bus import Bus, Overflow, Publisher, Subscription
+
+__all__ = [
+    "Bus",
+    "Graph",
+    "Node",
+    "NodeFailedError",
+    "Options",
+    "Overflow",
+    "Publisher",
+    "Role",
+    "Subscription",
+    "Supervisor",
+    "build_graph",
+    "check_writable",
+    "run",
+    "run_estimator",
+    "run_source",
+]
