@@ -362,6 +362,7 @@ class BusConfig(Section):
 class UwbSerialConfig(Section):
     """The DWM1001 tag on USB serial (robot mode)."""
 
+    enabled: bool = True
     port: str = "/dev/ttyACM1"
     baud: int = Field(default=115200, gt=0)
     stream: Literal["lec", "les"] = "lec"
@@ -370,6 +371,7 @@ class UwbSerialConfig(Section):
 class ImuSerialConfig(Section):
     """The micro:bit IMU on USB serial (robot mode)."""
 
+    enabled: bool = True
     port: str = "/dev/ttyACM0"
     baud: int = Field(default=115200, gt=0)
     heading_offset_deg: Finite = 10.0

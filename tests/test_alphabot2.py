@@ -150,7 +150,7 @@ def test_given_line_readings_the_motors_get_the_pid_power(
     mock, chip = factory
     chip.values[:5] = [round(v * 1023 / 1000) for v in values]
     with AlphaBot2(pin_factory=mock) as robot:
-        follower = LineFollower(config(), robot)
+        follower = LineFollower(config().drive, robot)
         pwm = []
         original = robot.motors.set
 
@@ -169,7 +169,7 @@ def test_every_sensor_dark_stops_the_motors(factory: tuple[MockFactory, Tlc1543]
     chip.values[:5] = [1000] * 5  # lifted: no reflection anywhere
     with AlphaBot2(pin_factory=mock) as robot:
         robot.motors.set(MotorPower(35, 35))
-        follower = LineFollower(config(), robot)
+        follower = LineFollower(config().drive, robot)
         seen = []
         original = robot.motors.set
 
@@ -201,7 +201,7 @@ def test_the_watchdog_stops_the_motors_when_readings_stop(
     fake = FakeTime()
     with AlphaBot2(pin_factory=mock) as robot:
         follower = LineFollower(
-            config("drive.watchdog_ms=200"), robot, clock=fake.clock, sleep=fake.sleep
+            config("drive.watchdog_ms=200").drive, robot, clock=fake.clock, sleep=fake.sleep
         )
 
         async def scenario() -> list[float]:
@@ -227,8 +227,8 @@ def test_calibration_turns_on_the_spot_and_learns_min_max(
     mock, chip = factory
     fake = FakeTime()
     with AlphaBot2(pin_factory=mock) as robot:
-        follower = LineFollower(config("drive.calibrate=true", "drive.calibration_s=0.4"), robot,
-                                clock=fake.clock, sleep=fake.sleep)  # fmt: skip
+        settings = config("drive.calibrate=true", "drive.calibration_s=0.4").drive
+        follower = LineFollower(settings, robot, clock=fake.clock, sleep=fake.sleep)
         readings = iter([[100 + 10 * k] * 5 for k in range(200)])
         original = robot.line.read_raw
         robot.line.read_raw = lambda: next(readings)  # type: ignore[method-assign]
@@ -248,8 +248,10 @@ def test_calibration_turns_on_the_spot_and_learns_min_max(
 def test_a_control_point_is_reported_once_with_a_beep(factory: tuple[MockFactory, Tlc1543]) -> None:
     mock, _ = factory
     with AlphaBot2(pin_factory=mock) as robot:
-        source = ControlPointSource(load_config(None, ["drive.control_point_holdoff_s=0.2",
-                                                       "drive.beep_s=0.1"]), robot)  # fmt: skip
+        settings = load_config(None, ["drive.control_point_holdoff_s=0.2", "drive.beep_s=0.1"])
+        source = ControlPointSource(
+            settings.drive, robot, points=[c.name for c in settings.control_points]
+        )
 
         async def scenario() -> list[Any]:
             got: list[Any] = []

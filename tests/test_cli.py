@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 from augbot import runtime, topics
 from augbot.cli import main
 from augbot.config import Config
-from augbot.estimators import ESTIMATORS
+from augbot.estimators import ESTIMATORS, Estimator
 from augbot.messages import Estimate, Message
 from augbot.recording import RecordingReader
 from tests.conftest import augbot_process
@@ -149,13 +149,14 @@ def test_robot_mode_off_the_robot_says_what_is_missing(capsys: pytest.CaptureFix
     assert "--set drive.enabled=false" in err
 
 
-class Exploding:
+class Exploding(Estimator):
     """An estimator that fails on its 50th input."""
 
     name = "exploding"
 
     def __init__(self) -> None:
         self.seen = 0
+        self.rejected = Counter()
 
     def update(self, message: Message) -> list[Estimate]:
         self.seen += 1

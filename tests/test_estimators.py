@@ -90,7 +90,7 @@ def test_every_estimator_is_registered_enabled_and_named() -> None:
 
 
 def test_decawave_passes_the_firmware_fix_through() -> None:
-    deca = Decawave(config("estimators.decawave.min_quality=50"))
+    deca = Decawave.from_config(config("estimators.decawave.min_quality=50"))
     good = FirmwareEstimate(Point(2.57, 1.98, 1.68), 100, valid=True, le_us=2576)
     [estimate] = deca.update(frame(0, 0, firmware=good, tag="x"))
     assert (estimate.position, estimate.tag_id, estimate.estimator) == (
@@ -108,7 +108,7 @@ def test_decawave_passes_the_firmware_fix_through() -> None:
 
 
 def test_3d_recovers_height_and_needs_four_anchors_off_one_plane() -> None:
-    ls = LeastSquares(config("estimators.least_squares.dimensions=3"))
+    ls = LeastSquares.from_config(config("estimators.least_squares.dimensions=3"))
     [estimate] = ls.update(frame(3.0, 4.0, ANCHORS_3D, z=1.2))
     assert (estimate.position.x, estimate.position.y, estimate.position.z) == pytest.approx(
         (3.0, 4.0, 1.2), abs=1e-5
@@ -122,9 +122,11 @@ def test_3d_recovers_height_and_needs_four_anchors_off_one_plane() -> None:
 
 def test_huber_loss_resists_one_nlos_range() -> None:
     outlier = frame(-4.0, -5.0, errors={1: 3.0})
-    plain = LeastSquares(config("estimators.range_std_m=0.1")).update(outlier)[0].position
+    plain = (
+        LeastSquares.from_config(config("estimators.range_std_m=0.1")).update(outlier)[0].position
+    )
     robust = (
-        LeastSquares(
+        LeastSquares.from_config(
             config("estimators.range_std_m=0.1", "estimators.least_squares.robust='huber'")
         )
         .update(outlier)[0]
@@ -138,9 +140,9 @@ def test_huber_loss_resists_one_nlos_range() -> None:
 
 def test_range_bias_correction_from_config() -> None:
     biased = frame(-6.0, -3.0, errors={2: 0.4, 4: -0.2})
-    raw = LeastSquares(config()).update(biased)[0].position
+    raw = LeastSquares.from_config(config()).update(biased)[0].position
     fixed = (
-        LeastSquares(config("estimators.range_bias_m={A2 = 0.4, A4 = -0.2}"))
+        LeastSquares.from_config(config("estimators.range_bias_m={A2 = 0.4, A4 = -0.2}"))
         .update(biased)[0]
         .position
     )
@@ -163,7 +165,7 @@ def test_property_3d_noise_free_recovery_or_a_counted_refusal(
 ) -> None:
     zs = [a[2] for a in anchors]
     assume(max(zs) - min(zs) > 1.0)
-    ls = LeastSquares(
+    ls = LeastSquares.from_config(
         config("estimators.least_squares.dimensions=3", "estimators.range_std_m=0.001")
     )
     out = ls.update(frame(x, y, anchors, z=z))
@@ -185,7 +187,7 @@ def test_property_collinear_or_too_few_never_raise(
 ) -> None:
     line = [(a[0], 2.0 * a[0] + 1.0, a[2]) for a in anchors]  # all on y = 2x + 1
     for dims in ("2", "3"):
-        ls = LeastSquares(config(f"estimators.least_squares.dimensions={dims}"))
+        ls = LeastSquares.from_config(config(f"estimators.least_squares.dimensions={dims}"))
         assert ls.update(frame(x, y, line)) == []
         assert sum(ls.rejected.values()) == 1
 
@@ -193,8 +195,8 @@ def test_property_collinear_or_too_few_never_raise(
 @pytest.mark.parametrize("least_squares_on", [True, False])
 def test_moving_average_of_the_last_ten_fixes(least_squares_on: bool) -> None:
     cfg = config(f"estimators.least_squares.enabled={str(least_squares_on).lower()}")
-    ma = LeastSquaresMovingAverage(cfg)
-    ls = LeastSquares(cfg)
+    ma = LeastSquaresMovingAverage.from_config(cfg)
+    ls = LeastSquares.from_config(cfg)
     assert [t.name for t in ma.inputs] == (
         ["/estimate/least_squares"] if least_squares_on else ["/uwb"]
     )
@@ -224,7 +226,7 @@ MS = 1_000_000
 
 
 def test_dead_reckoning_runs_at_constant_speed_along_the_heading() -> None:
-    dr = DeadReckoning(
+    dr = DeadReckoning.from_config(
         config(
             "estimators.dead_reckoning.speed_m_s=0.5",
             "estimators.dead_reckoning.start=[1, 2]",
@@ -250,7 +252,7 @@ def test_dead_reckoning_sp_resets_at_its_control_point() -> None:
         "estimators.dead_reckoning_sp.speed_m_s=1.0",
         "estimators.dead_reckoning_sp.reset_point='P2'",
     )
-    sp = DeadReckoningSp(cfg)
+    sp = DeadReckoningSp.from_config(cfg)
     for k in range(50):
         sp.update(imu(k * 20 * MS, 0.0))
     sp.update(SyncPoint(990 * MS, "t", 0, "P1", None))  # not the reset point
@@ -258,7 +260,7 @@ def test_dead_reckoning_sp_resets_at_its_control_point() -> None:
     out = sp.update(imu(1000 * MS, 0.0))
     assert sp.resets == 1
     assert (out[0].position.x, out[0].position.y) == pytest.approx((-10.0 + 0.02, -10.0))
-    custom = DeadReckoningSp(
+    custom = DeadReckoningSp.from_config(
         config(
             "estimators.dead_reckoning_sp.reset_point='P2'",
             "estimators.dead_reckoning_sp.reset_position=[5, 5]",
@@ -269,7 +271,7 @@ def test_dead_reckoning_sp_resets_at_its_control_point() -> None:
 
 
 def test_dead_reckoning_acc_integrates_twice() -> None:
-    acc = DeadReckoningAcc(config("estimators.dead_reckoning_acc.start=[0, 0]"))
+    acc = DeadReckoningAcc.from_config(config("estimators.dead_reckoning_acc.start=[0, 0]"))
     out = []
     for k in range(101):
         out += acc.update(imu(k * 20 * MS, 90.0, forward=0.5))  # 0.5 m/s² northwards for 2 s
@@ -308,7 +310,7 @@ def drive(
 
 
 def test_ekf_converges_on_clean_data_and_publishes_its_covariance() -> None:
-    ekf = Ekf(config("estimators.range_std_m=0.05"))
+    ekf = Ekf.from_config(config("estimators.range_std_m=0.05"))
     track = drive(ekf, 20)
     assert len(track) == 201  # 20 s of 10 Hz frames
     assert max(error for t, error, _, _ in track if t > 5) < 0.02
@@ -319,7 +321,7 @@ def test_ekf_converges_on_clean_data_and_publishes_its_covariance() -> None:
 
 
 def test_ekf_gates_an_nlos_anchor_and_counts_it() -> None:
-    ekf = Ekf(config("estimators.range_std_m=0.05"))
+    ekf = Ekf.from_config(config("estimators.range_std_m=0.05"))
     drive(ekf, 5)
     start = 5.0  # keep going from 5 s on, with one anchor's ranges 2 m long
     out = []
@@ -335,7 +337,7 @@ def test_ekf_gates_an_nlos_anchor_and_counts_it() -> None:
 
 
 def test_ekf_drops_measurements_from_its_past() -> None:
-    ekf = Ekf(config())
+    ekf = Ekf.from_config(config())
     ekf.update(frame(0.0, -5.0, stamp=1_000 * MS))
     assert ekf.update(frame(0.0, -5.0, stamp=500 * MS)) == []
     ekf.update(imu(900 * MS, 0.0))
@@ -345,7 +347,9 @@ def test_ekf_drops_measurements_from_its_past() -> None:
 def test_ekf_restarts_after_frames_in_a_row_that_contradict_it() -> None:
     """Carried 6 m away unseen (a kidnapped tag): the gate rejects every range of the new place;
     after ``restart_after_bad_frames`` such frames the filter restarts from that frame's fix."""
-    ekf = Ekf(config("estimators.range_std_m=0.05", "estimators.ekf.restart_after_bad_frames=3"))
+    ekf = Ekf.from_config(
+        config("estimators.range_std_m=0.05", "estimators.ekf.restart_after_bad_frames=3")
+    )
     drive(ekf, 5)  # ends near (-7.5, -5)
     assert ekf.rejected["filter_restarted"] == 0
     out = []
@@ -364,7 +368,7 @@ def test_ekf_restarts_when_its_position_variance_passes_the_limit() -> None:
     """A frame after a long silence with no range to correct it: the prediction's variance is
     past the limit, so the filter is dropped and restarts at the next fix, never publishing a
     position it no longer knows."""
-    ekf = Ekf(config("estimators.range_std_m=0.05"))
+    ekf = Ekf.from_config(config("estimators.range_std_m=0.05"))
     drive(ekf, 2)
     empty = UwbFrame(1_000_000 * MS, "t", ())  # 1,000 s later, no anchor heard
     assert ekf.update(empty) == []
@@ -377,7 +381,7 @@ def test_ekf_restarts_when_its_position_variance_passes_the_limit() -> None:
 
 
 def test_ekf_keeps_tags_apart() -> None:
-    ekf = Ekf(config("estimators.range_std_m=0.05"))
+    ekf = Ekf.from_config(config("estimators.range_std_m=0.05"))
     a = ekf.update(frame(-3.0, -3.0, tag="a"))[0]
     b = ekf.update(frame(-9.0, -9.0, tag="b"))[0]
     assert (a.position.x, b.position.x) == pytest.approx((-3.0, -9.0), abs=1e-4)

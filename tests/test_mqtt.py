@@ -357,8 +357,8 @@ def bridge_against(
             publisher = bus_.publisher(topic, name="test")
             subscription = bus_.subscribe("/estimate/*", name="sink:mqtt")
             bus_.start()
-            bridge = MqttBridge(config, subscription, None)
-            run = asyncio.create_task(bridge.run())
+            bridge = MqttBridge(config.mqtt, robot_id=config.robot_id)
+            run = asyncio.create_task(bridge.run(subscription))
             for k in range(estimates):
                 await publisher.publish(topic, Estimate(k, "t", "ls", messages.Point(1.0, 2.0)))
             loop = asyncio.get_running_loop()
@@ -406,16 +406,9 @@ def test_other_refusals_do_not_change_the_protocol(reason: int, what: str) -> No
 
 
 def test_a_socket_error_mentioning_protocol_does_not_change_the_protocol() -> None:
-    async def scenario() -> tuple[bool, str]:
-        bus_ = runtime.Bus()
-        with bus_.subscribe("/estimate/*", name="x") as subscription:
-            bridge = MqttBridge(
-                load_config(None, ["mqtt.url='mqtt://127.0.0.1:1'"]), subscription, None
-            )
-            switched = bridge._fall_back(aiomqtt.MqttError("[Errno 71] Protocol error"))
-            return switched, bridge._protocol
-
-    assert asyncio.run(scenario()) == (False, "5")
+    bridge = MqttBridge(load_config(None, ["mqtt.url='mqtt://127.0.0.1:1'"]).mqtt)
+    switched = bridge._fall_back(aiomqtt.MqttError("[Errno 71] Protocol error"))
+    assert (switched, bridge._protocol) == (False, "5")
 
 
 def test_status_is_online_while_running_and_offline_after(

@@ -184,7 +184,7 @@ def test_dwm1001_source_enters_shell_mode_starts_lec_and_stops_it_on_close(tmp_p
     async def scenario() -> tuple[FakeDwm1001, list[tuple[str, Any]], Dwm1001Source]:
         device = FakeDwm1001(tmp_path / "augbot-uwb", rate_hz=50)
         device.plug()
-        source = Dwm1001Source(config_for(tmp_path / "augbot-uwb"), settle_s=0.2)
+        source = Dwm1001Source(config_for(tmp_path / "augbot-uwb").uwb, settle_s=0.2)
         async with source:
             out = await collect(source, 40)
             assert device.streaming == "lec"
@@ -223,7 +223,9 @@ def test_a_module_already_streaming_is_left_streaming(tmp_path: Path) -> None:
     async def scenario() -> FakeDwm1001:
         device = FakeDwm1001(tmp_path / "uwb", rate_hz=50, streaming="les")
         device.plug()
-        source = Dwm1001Source(config_for(tmp_path / "uwb", None, "uwb.stream='les'"), settle_s=0.5)
+        source = Dwm1001Source(
+            config_for(tmp_path / "uwb", None, "uwb.stream='les'").uwb, settle_s=0.5
+        )
         async with source:
             out = await collect(source, 10)
         assert sum(t == "/uwb" for t, _ in out) == 10
@@ -248,7 +250,7 @@ def test_one_frame_in_the_settle_window_is_enough_to_leave_a_stream_alone(tmp_pa
             tmp_path / "uwb", rate_hz=5, streaming="lec", log_every=0, corrupt_every=0
         )
         device.plug()
-        source = Dwm1001Source(config_for(tmp_path / "uwb"), settle_s=0.3, pace_s=0.0)
+        source = Dwm1001Source(config_for(tmp_path / "uwb").uwb, settle_s=0.3, pace_s=0.0)
         async with source:
             out = await collect(source, 3)
         device.stop()
@@ -265,7 +267,7 @@ def test_100_unplug_replug_cycles_resume_each_time(tmp_path: Path) -> None:
         device = FakeDwm1001(tmp_path / "uwb", rate_hz=100, log_every=0, corrupt_every=0)
         device.plug()
         source = Dwm1001Source(
-            config_for(tmp_path / "uwb"),
+            config_for(tmp_path / "uwb").uwb,
             backoff_s=(0.01, 0.05),
             pace_s=0.0,
             settle_s=0.05,
@@ -298,7 +300,7 @@ def test_microbit_source_reads_samples_and_counts_bad_lines(tmp_path: Path) -> N
     async def scenario() -> tuple[FakeMicrobit, list[tuple[str, Any]], MicrobitSource]:
         device = FakeMicrobit(tmp_path / "imu", rate_hz=100)
         device.plug()
-        source = MicrobitSource(config_for(None, tmp_path / "imu"))
+        source = MicrobitSource(config_for(None, tmp_path / "imu").imu)
         async with source:
             out = await collect(source, 30)
         device.stop()

@@ -13,10 +13,13 @@ import importlib
 import warnings
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Self
+from typing import TYPE_CHECKING, Any, Self
 
 from augbot.drive.control import SENSORS, MotorPower
 from augbot.errors import DeviceError
+
+if TYPE_CHECKING:
+    from augbot.runtime.parts import RunContext
 
 MOTOR_PWM_HZ = 500
 
@@ -218,3 +221,11 @@ class AlphaBot2:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def robot_of(run: RunContext) -> AlphaBot2:
+    """The run's one AlphaBot2, made on first use (its pins from ``run.options.pin_factory``) and
+    closed, motors off, after every node has finished."""
+    return run.shared(
+        "alphabot2", lambda: AlphaBot2(pin_factory=run.options.pin_factory), AlphaBot2.close
+    )

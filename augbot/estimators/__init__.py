@@ -1,59 +1,113 @@
 """Position estimators: plain synchronous objects, state per tag id, no I/O and no asyncio.
 
-Each estimator has a ``name`` (its topic ``/estimate/<name>`` and its config table) and an
-``update(message) -> list[Estimate]`` method fed every input message in order. The runtime's
-adapter connects them to the bus; batch evaluation and benchmarks call them directly.
+Each estimator has a ``name`` (its topic ``/estimate/<name>`` and its config table ``[estimators.
+<name>]``), the topics it reads (:attr:`Estimator.inputs`), its counters of inputs that gave no
+estimate (:attr:`Estimator.rejected`), and an ``update(message) -> list[Estimate]`` method fed
+every input message in order. The runtime's adapter connects them to the bus; batch evaluation and
+benchmarks call them directly.
 
-Estimators are looked up lazily by name (:data:`ESTIMATORS`), so a run imports only the ones its
-config enables.
+To add one: subclass :class:`Estimator` in a module of its own, give it a config section under
+``estimators`` in :mod:`augbot.config`, and add its line to :data:`ESTIMATORS`. Estimators are
+imported lazily by name, so a run imports only the ones its config enables.
 """
 
 from __future__ import annotations
 
-import importlib
+from abc import ABC, abstractmethod
+from collections import Counter
 from collections.abc import Mapping
-from typing import Final, Protocol
+from dataclasses import dataclass, field
+from typing import Any, Final, Self
 
-from augbot.config import Config
-from augbot.errors import ConfigError
+from augbot.config import Config, LeastSquaresConfig
 from augbot.messages import Estimate, Message
+from augbot.runtime.parts import Entry, lookup
+from augbot.topics import Topic
 
 
-class Estimator(Protocol):
-    """What the runtime needs of an estimator."""
+@dataclass(frozen=True, slots=True)
+class Common:
+    """What estimators share beside their own section: ``[estimators]``'s first keys, the tag."""
 
-    name: str
+    #: Standard deviation of a UWB range (m).
+    range_std_m: float = 0.5
+    #: Per-anchor range bias (m), subtracted from every range before it is used.
+    range_bias_m: Mapping[str, float] = field(default_factory=dict)
+    #: Added to the IMU yaw by the heading-using estimators.
+    heading_offset_deg: float = 0.0
+    #: The tag antenna's height; 2D estimators take it as known.
+    tag_height_m: float = 0.15
+    #: Surveyed control points by name (x, y), in their configured order.
+    control_points: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    #: The multilateration settings, which the EKF's start and the moving average's own solver
+    #: share with ``least_squares``.
+    least_squares: LeastSquaresConfig = field(default_factory=LeastSquaresConfig)
 
+    @classmethod
+    def of(cls, config: Config) -> Common:
+        """The shared values of ``config``."""
+        estimators = config.estimators
+        return cls(
+            estimators.range_std_m,
+            dict(estimators.range_bias_m),
+            estimators.heading_offset_deg,
+            config.tag.height_m,
+            {c.name: c.position for c in config.control_points},
+            estimators.least_squares,
+        )
+
+
+class Estimator(ABC):
+    """What the runtime needs of an estimator; see the module docstring."""
+
+    #: Its name: topic ``/estimate/<name>``, config table, registry key.
+    name: str = ""
+    #: The topics it reads (never ground truth, which only evaluation may see).
+    inputs: tuple[Topic[Any], ...] = ()
+    #: Inputs that gave no estimate, or ranges it did not use, by reason.
+    rejected: Counter[str]
+
+    @abstractmethod
+    def __init__(self, settings: Any, common: Common) -> None:
+        """Built from its own config section and the shared values."""
+
+    @abstractmethod
     def update(self, message: Message) -> list[Estimate]:
         """The estimates this message produces (often none)."""
-        ...
+
+    @property
+    def counters(self) -> Mapping[str, int]:
+        """:attr:`rejected`, for the runtime's diagnostics."""
+        return self.rejected
+
+    @classmethod
+    def from_config(cls, config: Config) -> Self:
+        """This estimator configured from a whole configuration (tests, analysis, benchmarks)."""
+        return cls(lookup(ESTIMATORS, cls.name, "estimator").settings(config), Common.of(config))
 
 
-#: Estimator name → "module:class", imported only when enabled.
-ESTIMATORS: Final[Mapping[str, str]] = {
-    "decawave": "augbot.estimators.decawave:Decawave",
-    "least_squares": "augbot.estimators.least_squares:LeastSquares",
-    "least_squares_ma": "augbot.estimators.least_squares_ma:LeastSquaresMovingAverage",
-    "dead_reckoning": "augbot.estimators.dead_reckoning:DeadReckoning",
-    "dead_reckoning_sp": "augbot.estimators.dead_reckoning:DeadReckoningSp",
-    "dead_reckoning_acc": "augbot.estimators.dead_reckoning:DeadReckoningAcc",
-    "ekf": "augbot.estimators.ekf:Ekf",
+#: Estimator name → registry line (section ``estimators.<name>``), imported only when enabled.
+ESTIMATORS: Final[Mapping[str, Entry]] = {
+    name: Entry(target, f"estimators.{name}")
+    for name, target in {
+        "decawave": "augbot.estimators.decawave:Decawave",
+        "least_squares": "augbot.estimators.least_squares:LeastSquares",
+        "least_squares_ma": "augbot.estimators.least_squares_ma:LeastSquaresMovingAverage",
+        "dead_reckoning": "augbot.estimators.dead_reckoning:DeadReckoning",
+        "dead_reckoning_sp": "augbot.estimators.dead_reckoning:DeadReckoningSp",
+        "dead_reckoning_acc": "augbot.estimators.dead_reckoning:DeadReckoningAcc",
+        "ekf": "augbot.estimators.ekf:Ekf",
+    }.items()
 }
 
 
 def enabled_estimators(config: Config) -> list[str]:
     """Names of the estimators the config enables, in :data:`ESTIMATORS` order."""
-    return [name for name in ESTIMATORS if getattr(config.estimators, name).enabled]
+    return [name for name, entry in ESTIMATORS.items() if entry.settings(config).enabled]
 
 
 def create_estimator(name: str, config: Config) -> Estimator:
     """A new estimator ``name`` configured from ``config``."""
-    try:
-        module_name, _, class_name = ESTIMATORS[name].partition(":")
-    except KeyError:
-        known = ", ".join(ESTIMATORS)
-        raise ConfigError(f"unknown estimator {name!r}; known: {known}") from None
-    module = importlib.import_module(module_name)
-    factory = getattr(module, class_name)
-    estimator: Estimator = factory(config)
+    entry = lookup(ESTIMATORS, name, "estimator")
+    estimator: Estimator = entry.load()(entry.settings(config), Common.of(config))
     return estimator

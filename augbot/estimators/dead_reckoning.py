@@ -17,7 +17,8 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
-from augbot.config import Config
+from augbot.config import DeadReckoningAccConfig, DeadReckoningConfig, DeadReckoningSpConfig
+from augbot.estimators import Common, Estimator
 from augbot.geometry.angles import yaw_of
 from augbot.messages import Estimate, ImuSample, Message, Point, SyncPoint
 from augbot.topics import IMU, SYNC_POINT, Topic
@@ -38,17 +39,21 @@ class _Track:
     next_publish_ns: int | None = None
 
 
-class _DeadReckoningBase:
+class _DeadReckoningBase(Estimator):
     """Per-tag integration and the publishing grid shared by the three dead reckonings."""
 
     name = ""
     inputs: tuple[Topic[ImuSample] | Topic[SyncPoint], ...] = (IMU,)
 
-    def __init__(self, start: tuple[float, float], publish_hz: float, config: Config) -> None:
-        self.start = start
-        self.period_ns = round(1e9 / publish_hz)
-        self.heading_offset = math.radians(config.estimators.heading_offset_deg)
-        self.height = config.tag.height_m
+    def __init__(
+        self,
+        settings: DeadReckoningConfig | DeadReckoningAccConfig,
+        common: Common,
+    ) -> None:
+        self.start = settings.start
+        self.period_ns = round(1e9 / settings.publish_hz)
+        self.heading_offset = math.radians(common.heading_offset_deg)
+        self.height = common.tag_height_m
         self._tracks: dict[str, _Track] = {}
         #: Inputs that gave no estimate, by reason.
         self.rejected: Counter[str] = Counter()
@@ -98,9 +103,8 @@ class DeadReckoning(_DeadReckoningBase):
 
     name = "dead_reckoning"
 
-    def __init__(self, config: Config) -> None:
-        settings = config.estimators.dead_reckoning
-        super().__init__(settings.start, settings.publish_hz, config)
+    def __init__(self, settings: DeadReckoningConfig, common: Common) -> None:
+        super().__init__(settings, common)
         self.speed = settings.speed_m_s
 
     def _integrate(self, track: _Track, sample: ImuSample, dt: float, yaw: float) -> None:
@@ -114,11 +118,9 @@ class DeadReckoningSp(DeadReckoning):
     name = "dead_reckoning_sp"
     inputs = (IMU, SYNC_POINT)
 
-    def __init__(self, config: Config) -> None:
-        settings = config.estimators.dead_reckoning_sp
-        _DeadReckoningBase.__init__(self, settings.start, settings.publish_hz, config)
-        self.speed = settings.speed_m_s
-        points = {c.name: c.position for c in config.control_points}
+    def __init__(self, settings: DeadReckoningSpConfig, common: Common) -> None:
+        super().__init__(settings, common)
+        points = common.control_points
         self.reset_point = settings.reset_point or next(iter(points), None)
         position = settings.reset_position
         if position is None and self.reset_point is not None:
@@ -139,10 +141,6 @@ class DeadReckoningAcc(_DeadReckoningBase):
     """Double integration of the horizontal accelerations, rotated by the IMU heading."""
 
     name = "dead_reckoning_acc"
-
-    def __init__(self, config: Config) -> None:
-        settings = config.estimators.dead_reckoning_acc
-        super().__init__(settings.start, settings.publish_hz, config)
 
     def _integrate(self, track: _Track, sample: ImuSample, dt: float, yaw: float) -> None:
         a = sample.linear_acceleration

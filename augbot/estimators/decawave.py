@@ -4,21 +4,22 @@ from __future__ import annotations
 
 from collections import Counter
 
-from augbot.config import Config
+from augbot.config import DecawaveConfig
+from augbot.estimators import Common, Estimator
 from augbot.messages import Estimate, Message, UwbFrame
 from augbot.topics import UWB
 
 NAME = "decawave"
 
 
-class Decawave:
+class Decawave(Estimator):
     """Publishes each frame's firmware fix when it is valid and good enough."""
 
     name = NAME
     inputs = (UWB,)
 
-    def __init__(self, config: Config) -> None:
-        self.min_quality = config.estimators.decawave.min_quality
+    def __init__(self, settings: DecawaveConfig, common: Common) -> None:
+        self.min_quality = settings.min_quality
         #: Frames that gave no estimate, by reason.
         self.rejected: Counter[str] = Counter()
 

@@ -23,7 +23,8 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
-from augbot.config import Config
+from augbot.config import EkfConfig
+from augbot.estimators import Common, Estimator
 from augbot.estimators.least_squares import LeastSquares
 from augbot.geometry.angles import yaw_of
 from augbot.geometry.multilateration import corrected_range
@@ -58,26 +59,24 @@ class _Filter:
     bad_frames: int = 0
 
 
-class Ekf:
+class Ekf(Estimator):
     """The fused estimator; see the module docstring."""
 
     name = NAME
     inputs = (UWB, IMU)
 
-    def __init__(self, config: Config) -> None:
-        estimators = config.estimators
-        settings = estimators.ekf
-        self.height = config.tag.height_m
-        self.range_var = estimators.range_std_m**2
+    def __init__(self, settings: EkfConfig, common: Common) -> None:
+        self.height = common.tag_height_m
+        self.range_var = common.range_std_m**2
         self.heading_var = math.radians(settings.heading_std_deg) ** 2
         self.gate2 = settings.gate_sigma**2
         self.use_accel = settings.use_accel
         self.accel_q = settings.accel_noise**2
         self.turn_q = settings.angular_accel_noise**2
         self.restart_after = settings.restart_after_bad_frames
-        self.heading_offset = math.radians(estimators.heading_offset_deg)
-        self.bias = dict(estimators.range_bias_m)
-        self._init = LeastSquares(config, name=NAME)
+        self.heading_offset = math.radians(common.heading_offset_deg)
+        self.bias = dict(common.range_bias_m)
+        self._init = LeastSquares(common.least_squares, common, name=NAME)
         self._filters: dict[str, _Filter] = {}
         self._last_yaw: dict[str, float] = {}
         #: Inputs or ranges not used, by reason (``gated`` are the NLoS rejections).

@@ -17,7 +17,8 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 from typing import TypeVar
 
-from augbot.config import Config
+from augbot.config import LeastSquaresConfig
+from augbot.estimators import Common, Estimator
 from augbot.geometry.multilateration import (
     MIN_RANGES,
     NO_ROBUST,
@@ -39,24 +40,22 @@ NAME = "least_squares"
 S = TypeVar("S", tuple[float, float], tuple[float, float, float])
 
 
-class LeastSquares:
+class LeastSquares(Estimator):
     """Multilateration per UWB epoch, per tag, warm-started from the tag's previous fix."""
 
     name = NAME
     inputs = (UWB,)
 
-    def __init__(self, config: Config, *, name: str = NAME) -> None:
-        estimators = config.estimators
-        settings = estimators.least_squares
+    def __init__(self, settings: LeastSquaresConfig, common: Common, *, name: str = NAME) -> None:
         self.name = name
-        self.tag_height = config.tag.height_m
+        self.tag_height = common.tag_height_m
         self.dimensions = settings.dimensions
-        self.range_var = estimators.range_std_m**2
+        self.range_var = common.range_std_m**2
         self.max_iterations = settings.max_iterations
         self.robust = (
-            settings.huber_k * estimators.range_std_m if settings.robust == "huber" else NO_ROBUST
+            settings.huber_k * common.range_std_m if settings.robust == "huber" else NO_ROBUST
         )
-        self.bias = dict(estimators.range_bias_m)
+        self.bias = dict(common.range_bias_m)
         #: Mean squared residual above which a warm-started fix is checked against a cold start:
         #: residuals twice the range noise are unlikely at the right minimum.
         self.suspect_cost = 4.0 * self.range_var

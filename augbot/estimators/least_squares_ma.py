@@ -5,7 +5,8 @@ from __future__ import annotations
 from collections import Counter, deque
 from typing import Any
 
-from augbot.config import Config
+from augbot.config import MovingAverageConfig
+from augbot.estimators import Common, Estimator
 from augbot.estimators.least_squares import NAME as LEAST_SQUARES
 from augbot.estimators.least_squares import LeastSquares
 from augbot.messages import Estimate, Message, Point, UwbFrame
@@ -14,7 +15,7 @@ from augbot.topics import UWB, Topic, estimate_topic
 NAME = "least_squares_ma"
 
 
-class LeastSquaresMovingAverage:
+class LeastSquaresMovingAverage(Estimator):
     """The mean of each tag's last ``window`` ``least_squares`` fixes.
 
     When ``least_squares`` runs, its estimates are the input (no epoch is solved twice); when it is
@@ -24,14 +25,14 @@ class LeastSquaresMovingAverage:
 
     name = NAME
 
-    def __init__(self, config: Config) -> None:
-        self.window = config.estimators.least_squares_ma.window
+    def __init__(self, settings: MovingAverageConfig, common: Common) -> None:
+        self.window = settings.window
         self._solver: LeastSquares | None = None
-        if config.estimators.least_squares.enabled:
+        if common.least_squares.enabled:
             self.inputs: tuple[Topic[Any], ...] = (estimate_topic(LEAST_SQUARES),)
             self.rejected: Counter[str] = Counter()
         else:
-            self._solver = LeastSquares(config, name=NAME)
+            self._solver = LeastSquares(common.least_squares, common, name=NAME)
             self.inputs = (UWB,)
             self.rejected = self._solver.rejected
         self._recent: dict[str, deque[Point]] = {}

@@ -4,20 +4,11 @@ Nothing here knows a particular source, estimator or sink: parts describe themse
 through their registries (:mod:`augbot.sources`, :mod:`augbot.estimators`, :mod:`augbot.sinks`).
 """
 
-from augbot.runtime.assembly import (
-    Graph,
-    Node,
-    NodeFailedError,
-    Options,
-    Role,
-    Supervisor,
-    build_graph,
-    check_writable,
-    run,
-    run_estimator,
-    run_source,
-)
+from augbot.runtime.adapters import run_estimator, run_sink, run_source
+from augbot.runtime.assembly import build_graph, check_writable, run
 from augbot.runtime.bus import Bus, Overflow, Publisher, Subscription
+from augbot.runtime.parts import Options, RunContext
+from augbot.runtime.supervisor import Graph, Node, NodeFailedError, Role, Supervisor
 
 __all__ = [
     "Bus",
@@ -28,11 +19,13 @@ __all__ = [
     "Overflow",
     "Publisher",
     "Role",
+    "RunContext",
     "Subscription",
     "Supervisor",
     "build_graph",
     "check_writable",
     "run",
     "run_estimator",
+    "run_sink",
     "run_source",
 ]

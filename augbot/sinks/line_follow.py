@@ -15,26 +15,41 @@ import contextlib
 import logging
 import time
 from collections.abc import Awaitable, Callable
+from typing import Self
 
-from augbot.config import Config
-from augbot.drive.alphabot2 import AlphaBot2
+from augbot.config import DriveConfig
+from augbot.drive.alphabot2 import AlphaBot2, robot_of
 from augbot.drive.control import STOP, LineFollowPid, MotorPower
+from augbot.runtime.bus import Publisher, Subscription
+from augbot.runtime.parts import RunContext
+from augbot.sinks import Sink
 
 log = logging.getLogger(__name__)
 
 
-class LineFollower:
-    """Calibrate, wait for the button, then follow the line until cancelled."""
+class LineFollower(Sink):
+    """Calibrate, wait for the button, then follow the line until cancelled.
+
+    A sink of no topic: it drives hardware from hardware, and it is cancelled with the sources
+    when the run stops, so the motors stop before anything else.
+    """
+
+    stops_with_sources = True
+
+    @classmethod
+    def for_run(cls, settings: DriveConfig, run: RunContext) -> list[Self]:
+        """The AlphaBot2's drive, when ``drive.enabled`` (robot mode)."""
+        return [cls(settings, robot_of(run))] if settings.enabled else []
 
     def __init__(
         self,
-        config: Config,
+        settings: DriveConfig,
         robot: AlphaBot2,
         *,
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
     ) -> None:
-        drive = config.drive
+        drive = settings
         self.drive = drive
         self.robot = robot
         self.pid = LineFollowPid(drive.kp, drive.ki, drive.kd, drive.max_power)
@@ -47,7 +62,13 @@ class LineFollower:
         self.watchdog_stops = 0
         self.loops = 0
 
-    async def run(self) -> None:
+    async def aclose(self) -> None:
+        """Nothing to release: :meth:`run` stops the motors however it ends, and the robot is
+        closed (motors off, pins released) once the whole run is over."""
+
+    async def run(
+        self, subscription: Subscription | None = None, publisher: Publisher | None = None
+    ) -> None:
         """The whole drive: calibration, the button, the loop; motors off however it ends."""
         watchdog = asyncio.create_task(self._watchdog(), name="drive:watchdog")
         try:

@@ -30,18 +30,20 @@ import socket
 import ssl
 import time
 from collections import Counter, deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Final, Literal, Self
 from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from augbot.config import Config, MqttConfig
+from augbot.config import MqttConfig
 from augbot.errors import ConfigError
 from augbot.messages import Anchor, AnchorConfig, Point, encoder
-from augbot.runtime.bus import Publisher, Subscription
+from augbot.runtime.bus import Overflow, Publisher, Subscription
+from augbot.runtime.parts import RunContext
+from augbot.sinks import Sink
 from augbot.topics import ANCHOR_CONFIG_SET, ESTIMATE_PREFIX, IMU, SYNC_POINT, UWB
 
 log = logging.getLogger(__name__)
@@ -131,27 +133,46 @@ def _aiomqtt() -> Any:
     return importlib.import_module("aiomqtt")
 
 
-class MqttBridge:
+#: The sensor topics the bridge publishes when ``mqtt.publish_sensors`` is on.
+SENSORS: Final = (UWB.name, IMU.name, SYNC_POINT.name)
+
+
+class MqttBridge(Sink):
     """Publishes bus messages to the broker, takes anchor layouts from it; see the module doc."""
+
+    #: Never blocks a publisher: the bridge's own outbox is where messages wait for the network.
+    overflow = Overflow.DROP_OLDEST
+
+    @classmethod
+    def for_run(cls, settings: MqttConfig, run: RunContext) -> list[Self]:
+        """The bridge, when ``mqtt.url`` is set; inbound layouts by default in sim only."""
+        if not settings.url:
+            log.info("mqtt: off (no mqtt.url configured)")
+            return []
+        inbound = settings.inbound_anchor_config
+        if inbound is None:
+            inbound = run.mode == "sim"
+        return [cls(settings, robot_id=run.robot_id, inbound=inbound)]
 
     def __init__(
         self,
-        config: Config,
-        subscription: Subscription,
-        inbound: Publisher | None,
+        settings: MqttConfig,
         *,
+        robot_id: str = "augbot",
+        inbound: bool = False,
         clock: Callable[[], int] = time.time_ns,
     ) -> None:
-        settings = config.mqtt
         self.settings = settings
-        self.subscription = subscription
-        self.inbound = inbound
+        self.subscribes = (ESTIMATE_PREFIX + "*", *(SENSORS if settings.publish_sensors else ()))
+        self.publishes = (ANCHOR_CONFIG_SET,) if inbound else ()
+        self.subscription: Subscription | None = None
+        self.inbound: Publisher | None = None
         self._clock = clock
         parts = urlsplit(settings.url)
         self.tls = parts.scheme == "mqtts"
         self.host = parts.hostname or "localhost"
         self.port = parts.port or (8883 if self.tls else 1883)
-        self.prefix = f"augbot/{config.robot_id}/"
+        self.prefix = f"augbot/{robot_id}/"
         self.password = _read_password(settings.password_file)
         self.outbox: deque[Outgoing] = deque()
         self.counts: Counter[str] = Counter()
@@ -162,6 +183,14 @@ class MqttBridge:
         self._topics: dict[str, tuple[str, int] | None] = {}
         self.connected = asyncio.Event()
 
+    @property
+    def counters(self) -> Mapping[str, int]:
+        """published, dropped, connections, connection_failures, layouts_accepted/_rejected."""
+        return self.counts
+
+    async def aclose(self) -> None:
+        """Nothing left to release: :meth:`run` closes its connection however it ends."""
+
     # -- outbound -------------------------------------------------------------------------
 
     def _route(self, topic: str) -> tuple[str, int] | None:
@@ -171,7 +200,7 @@ class MqttBridge:
         s = self.settings
         if topic.startswith(ESTIMATE_PREFIX):
             route = (self.prefix + topic.lstrip("/"), s.qos_estimates)
-        elif topic in (UWB.name, IMU.name, SYNC_POINT.name) and s.publish_sensors:
+        elif topic in SENSORS and s.publish_sensors:
             route = (self.prefix + topic.lstrip("/"), s.qos_sensors)
         else:
             route = None
@@ -200,18 +229,27 @@ class MqttBridge:
         self.outbox.append(item)
         self._wake.set()
 
-    async def run(self) -> None:
-        """Feed the outbox from the bus and keep a connection to the broker, until the bus ends."""
+    async def run(
+        self, subscription: Subscription | None = None, publisher: Publisher | None = None
+    ) -> None:
+        """Feed the outbox from the bus and keep a connection to the broker, until the bus ends.
+
+        ``publisher`` (owning ``/anchor_config/set``) takes the inbound layouts, if any.
+        """
+        if subscription is None:
+            raise ConfigError("the MQTT bridge needs a subscription to publish from")
+        self.subscription = subscription
+        self.inbound = publisher if self.publishes else None
         connection = asyncio.create_task(self._connection(), name="mqtt:connection")
         try:
-            while batch := await self.subscription.next_batch():
+            while batch := await subscription.next_batch():
                 for topic, message in batch:
                     self.offer(topic, message)
             # the bus has ended: let the outbox reach the broker, if there is one to reach
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._drained(), DRAIN_S)
         finally:
-            self.subscription.close()
+            subscription.close()
             connection.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await connection

@@ -1,30 +1,36 @@
-"""The MCAP logger sink: the bus's messages, written to one recording.
+"""The recorder sink: the bus's messages, written to one MCAP recording.
 
-A logger that cannot write (disk full, device gone) says so once, with the file and the reason,
-and stops; it unsubscribes, so nothing waits on it, and the rest of augbot keeps running.
+A recorder that cannot write (disk full, device gone) says so once, with the file and the
+reason, and stops; it unsubscribes, so nothing waits on it, and the rest of augbot keeps running
+(the run then exits 1, naming it).
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Self
 
+from augbot import __version__
+from augbot.config import Config, RecordConfig
 from augbot.errors import RecordingError
-from augbot.recording import RecordingWriter
+from augbot.recording import RUN_METADATA, RecordingReader, RecordingWriter
 from augbot.recording.foxglove import FoxgloveView
-from augbot.runtime.bus import Subscription
+from augbot.runtime.bus import Publisher, Subscription
+from augbot.runtime.parts import Options, RunContext
+from augbot.sinks import Sink
+from augbot.topics import SENSOR_TOPICS
 
 log = logging.getLogger(__name__)
 
-#: The longest the logger keeps messages in memory before pushing them to the file.
+#: The longest the recorder keeps messages in memory before pushing them to the file.
 FLUSH_INTERVAL_S = 1.0
 
 
-class McapLogger:
-    """Writes each delivery of ``subscription`` to ``path``, flushing every second.
+class Recorder(Sink):
+    """Writes every message of its subscription to ``path``, flushing every second.
 
     ``clock`` measures that second. Live, it is the wall clock; in simulation and replay it is
     ``None`` and the second is one of message time, so that chunk boundaries — and with them the
@@ -33,22 +39,54 @@ class McapLogger:
     message are written beside it.
     """
 
+    @classmethod
+    def for_run(cls, settings: RecordConfig, run: RunContext) -> list[Self]:
+        """``--record`` (every topic, Foxglove's too) and ``--record-sensors`` (sensors only)."""
+        options = run.options
+        clock = time.monotonic if run.live else None
+        metadata = {RUN_METADATA: run_metadata(run.config, options)}
+        recorders = []
+        if options.record is not None:
+            view = None
+            if settings.foxglove:
+                view = FoxgloveView(
+                    list(run.control_points.items()), settings.foxglove_ground_truth_hz
+                )
+            recorders.append(
+                cls(options.record, ("*",), clock=clock, metadata=metadata, view=view, label="mcap")
+            )
+        if options.record_sensors is not None:
+            sensors = tuple(t.name for t in SENSOR_TOPICS)
+            recorders.append(
+                cls(
+                    options.record_sensors,
+                    sensors,
+                    clock=clock,
+                    metadata=metadata,
+                    label="mcap-sensors",
+                )
+            )
+        return recorders
+
     def __init__(
         self,
         path: Path | str,
-        subscription: Subscription,
+        patterns: tuple[str, ...] = ("*",),
         *,
         clock: Callable[[], float] | None = time.monotonic,
-        metadata: dict[str, dict[str, str]] | None = None,
+        metadata: Mapping[str, dict[str, str]] | None = None,
         view: FoxgloveView | None = None,
+        label: str = "mcap",
     ) -> None:
         self.path = Path(path)
-        self.subscription = subscription
-        self.metadata = metadata or {}
+        self.subscribes = patterns
+        self.label = label
+        self.metadata = dict(metadata or {})
         self.view = view
         self._clock = clock
         self._writer: RecordingWriter | None = None
-        #: The error that stopped this logger, if one did.
+        self._subscription: Subscription | None = None
+        #: The error that stopped this recorder, if one did.
         self.failure: RecordingError | None = None
 
     async def __aenter__(self) -> Self:
@@ -61,12 +99,14 @@ class McapLogger:
             self._fail(exc)
         return self
 
-    async def __aexit__(self, *exc: object) -> None:
+    async def aclose(self) -> None:
+        """Finish the file (summary and index). Idempotent."""
         self.close()
 
     def close(self) -> None:
         """Finish the file (summary and index) and unsubscribe. Idempotent."""
-        self.subscription.close()
+        if self._subscription is not None:
+            self._subscription.close()
         writer, self._writer = self._writer, None
         if writer is None:
             return
@@ -81,22 +121,29 @@ class McapLogger:
         if self.failure is None:
             self.failure = exc
             log.error("recording stopped: %s; augbot keeps running without it", exc)
-        self.subscription.close()
+        if self._subscription is not None:
+            self._subscription.close()
         writer, self._writer = self._writer, None
         if writer is not None:
             writer.abandon()
 
-    async def run(self) -> None:
+    async def run(
+        self, subscription: Subscription | None = None, publisher: Publisher | None = None
+    ) -> None:
         """Write until the subscription ends, or until writing fails."""
         writer = self._writer
+        if subscription is None:
+            raise RecordingError(f"{self.path}: a recorder needs a subscription")
+        self._subscription = subscription
         if writer is None:
-            return  # failed before the first message
+            subscription.close()  # failed before the first message: hold no one up
+            return
         clock = self._clock
         view = self.view
         interval = FLUSH_INTERVAL_S if clock is not None else FLUSH_INTERVAL_S * 1e9
         last_flush: float | None = None
         try:
-            while batch := await self.subscription.next_batch():
+            while batch := await subscription.next_batch():
                 for topic, message in batch:
                     writer.write(topic, message)
                     if view is not None:
@@ -110,3 +157,18 @@ class McapLogger:
                         last_flush = now
         except RecordingError as exc:
             self._fail(exc)
+
+
+def run_metadata(config: Config, options: Options) -> dict[str, str]:
+    """Provenance for the recording; a replay keeps the config that produced its sensor data."""
+    effective = config.model_dump_json()
+    data_config = effective
+    if options.mode == "replay" and options.replay is not None:
+        data_config = RecordingReader(options.replay).run_metadata().get("data_config", "")
+    return {
+        "mode": options.mode,
+        "seed": str(options.seed) if options.mode == "sim" else "",
+        "config": effective,
+        "data_config": data_config,
+        "augbot_version": __version__,
+    }

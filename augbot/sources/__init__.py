@@ -1,25 +1,76 @@
 """Sources: async iterators of ``(topic, message)`` that end at end of data or on stop.
 
-Every source is an async context manager whose close is idempotent. Sources are looked up
-lazily (:data:`SOURCES`), so ``--mode sim`` never imports pyserial or gpiozero.
+To add one: subclass :class:`Source` in a module of its own (declare :attr:`Source.topics`,
+implement ``__anext__``, :meth:`Source.aclose` and :meth:`Source.for_run`), give it a config
+section in :mod:`augbot.config`, and add its line to :data:`SOURCES`. The runtime does the rest:
+it declares the topics to the bus, runs the iteration and closes the source.
 """
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
-from typing import Any, Protocol
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any, ClassVar, Final, Self
 
+from augbot.runtime.parts import ROBOT, Entry
 from augbot.topics import Topic
 
+if TYPE_CHECKING:
+    from augbot.runtime.bus import Subscription
+    from augbot.runtime.parts import RunContext
 
-class Source(Protocol):
-    """What the runtime needs of a source."""
+
+class Source(ABC):
+    """A producer of bus messages: an async iterator and an async context manager.
+
+    Iteration ends at the end of the data or after :meth:`aclose`, which is idempotent.
+    """
 
     #: Every topic the source may publish on (declared to the bus before the run starts).
-    topics: tuple[Topic[Any], ...]
+    topics: ClassVar[tuple[Topic[Any], ...]] = ()
+    #: Topics it takes requests from while it runs (the simulator: anchor changes). Requests are
+    #: few and must hold no one up: their queue is small and drops the oldest.
+    inputs: ClassVar[tuple[Topic[Any], ...]] = ()
+    #: The node's name after ``source:`` (default: its registry name).
+    label: str = ""
 
-    def __aiter__(self) -> AsyncIterator[tuple[Topic[Any], Any]]: ...
+    @classmethod
+    @abstractmethod
+    def for_run(cls, settings: Any, run: RunContext) -> list[Self]:
+        """The sources of this kind a run needs (often one, none when it has nothing to read)."""
 
-    async def __aenter__(self) -> Any: ...
+    def take_inputs(self, requests: Subscription) -> None:
+        """The subscription to :attr:`inputs`, made for it by the runtime."""
+        raise NotImplementedError(f"{type(self).__name__} declares inputs but takes none")
 
-    async def __aexit__(self, *exc: object) -> None: ...
+    @property
+    def counters(self) -> Mapping[str, int]:
+        """What became of its input so far, by name (lines, frames, rejections...)."""
+        return {}
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    def __aiter__(self) -> Self:
+        return self
+
+    @abstractmethod
+    async def __anext__(self) -> tuple[Topic[Any], Any]:
+        """The next ``(topic, message)``; :class:`StopAsyncIteration` at the end."""
+
+    @abstractmethod
+    async def aclose(self) -> None:
+        """Stop and release what it holds. Idempotent."""
+
+
+#: Source name → registry line; the node is called ``source:<name>``.
+SOURCES: Final[Mapping[str, Entry]] = {
+    "sim": Entry("augbot.sources.sim:SimSource", "sim", frozenset({"sim"})),
+    "replay": Entry("augbot.sources.replay:ReplaySource", None, frozenset({"replay"})),
+    "uwb": Entry("augbot.sources.dwm1001:Dwm1001Source", "uwb", ROBOT),
+    "imu": Entry("augbot.sources.microbit:MicrobitSource", "imu", ROBOT),
+    "control_points": Entry("augbot.sources.control_points:ControlPointSource", "drive", ROBOT),
+}

@@ -9,12 +9,14 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from typing import Any, Self
 
-from augbot.config import Config
-from augbot.drive.alphabot2 import AlphaBot2
+from augbot.config import DriveConfig
+from augbot.drive.alphabot2 import AlphaBot2, robot_of
 from augbot.messages import SyncPoint
+from augbot.runtime.parts import RunContext
+from augbot.sources import Source
 from augbot.topics import SYNC_POINT, Topic
 
 log = logging.getLogger(__name__)
@@ -22,24 +24,33 @@ log = logging.getLogger(__name__)
 POLL_S = 0.01
 
 
-class ControlPointSource:
+class ControlPointSource(Source):
     """Polls the obstacle sensors; yields a :class:`SyncPoint` per control point passed."""
 
-    topics: tuple[Topic[Any], ...] = (SYNC_POINT,)
+    topics = (SYNC_POINT,)
+
+    @classmethod
+    def for_run(cls, settings: DriveConfig, run: RunContext) -> list[Self]:
+        """The robot's obstacle sensors, when it drives (``drive.enabled``)."""
+        if not settings.enabled:
+            return []
+        return [cls(settings, robot_of(run), points=list(run.control_points), tag_id=run.tag_id)]
 
     def __init__(
         self,
-        config: Config,
+        settings: DriveConfig,
         robot: AlphaBot2,
         *,
+        points: Sequence[str],
+        tag_id: str = "tag0",
         clock: Callable[[], int] = time.time_ns,
         sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
     ) -> None:
         self.robot = robot
-        self.tag_id = config.tag.id
-        self.points = [c.name for c in config.control_points]
-        self.holdoff_ns = round(config.drive.control_point_holdoff_s * 1e9)
-        self.beep_s = config.drive.beep_s
+        self.tag_id = tag_id
+        self.points = list(points)
+        self.holdoff_ns = round(settings.control_point_holdoff_s * 1e9)
+        self.beep_s = settings.beep_s
         self._clock = clock
         self._sleep = sleep
         self._seen_before = False
@@ -47,20 +58,11 @@ class ControlPointSource:
         self._passes = 0
         self._closed = False
 
-    async def __aenter__(self) -> Self:
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.aclose()
-
     async def aclose(self) -> None:
         """Stop polling; the buzzer is left off. Idempotent."""
         self._closed = True
         if not self.robot.buzzer.closed:
             self.robot.buzzer.off()
-
-    def __aiter__(self) -> Self:
-        return self
 
     async def __anext__(self) -> tuple[Topic[Any], Any]:
         while not self._closed:

@@ -12,10 +12,11 @@ import asyncio
 import logging
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Self
 
 from augbot.codecs.dwm1001 import Skipped, parse_line
-from augbot.config import Config
+from augbot.config import UwbSerialConfig
+from augbot.runtime.parts import RunContext
 from augbot.sources.serial_link import Opener, SerialLineSource, SerialLink, serial_opener
 from augbot.topics import DIAGNOSTICS, UWB, Topic
 
@@ -30,13 +31,19 @@ class Dwm1001Source(SerialLineSource):
     and frames must follow. On close, a stream this source started is stopped again.
     """
 
-    topics: tuple[Topic[Any], ...] = (UWB, DIAGNOSTICS)
+    topics = (UWB, DIAGNOSTICS)
     kind = "uwb"
+
+    @classmethod
+    def for_run(cls, settings: UwbSerialConfig, run: RunContext) -> list[Self]:
+        """The tag, unless ``uwb.enabled`` is off."""
+        return [cls(settings, tag_id=run.tag_id)] if settings.enabled else []
 
     def __init__(
         self,
-        config: Config,
+        settings: UwbSerialConfig,
         *,
+        tag_id: str = "tag0",
         opener: Opener | None = None,
         clock: Callable[[], int] = time.time_ns,
         backoff_s: tuple[float, float] = (0.2, 5.0),
@@ -44,14 +51,14 @@ class Dwm1001Source(SerialLineSource):
         settle_s: float = 0.5,
         confirm_s: float = 2.0,
     ) -> None:
-        uwb = config.uwb
+        uwb = settings
         link = SerialLink(
             f"uwb {uwb.port}", opener or serial_opener(uwb.port, uwb.baud), backoff_s=backoff_s
         )
         super().__init__(link, clock=clock)
         self.port = uwb.port
         self.command = uwb.stream.encode()
-        self.tag_id = config.tag.id
+        self.tag_id = tag_id
         self._pace = pace_s
         self._settle = settle_s
         self._confirm = confirm_s

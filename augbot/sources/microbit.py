@@ -4,36 +4,41 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any, Self
 
 from augbot.codecs.microbit import parse_line, to_sample
+from augbot.config import ImuSerialConfig
+from augbot.runtime.parts import RunContext
 from augbot.sources.serial_link import Opener, SerialLineSource, SerialLink, serial_opener
 from augbot.topics import DIAGNOSTICS, IMU, Topic
-
-if TYPE_CHECKING:
-    from augbot.config import Config
 
 
 class MicrobitSource(SerialLineSource):
     """The micro:bit as a source of :class:`ImuSample` (and its counters on /diagnostics)."""
 
-    topics: tuple[Topic[Any], ...] = (IMU, DIAGNOSTICS)
+    topics = (IMU, DIAGNOSTICS)
     kind = "imu"
+
+    @classmethod
+    def for_run(cls, settings: ImuSerialConfig, run: RunContext) -> list[Self]:
+        """The micro:bit, unless ``imu.enabled`` is off."""
+        return [cls(settings, tag_id=run.tag_id)] if settings.enabled else []
 
     def __init__(
         self,
-        config: Config,
+        settings: ImuSerialConfig,
         *,
+        tag_id: str = "tag0",
         opener: Opener | None = None,
         clock: Callable[[], int] = time.time_ns,
         backoff_s: tuple[float, float] = (0.2, 5.0),
     ) -> None:
-        imu = config.imu
+        imu = settings
         link = SerialLink(
             f"imu {imu.port}", opener or serial_opener(imu.port, imu.baud), backoff_s=backoff_s
         )
         super().__init__(link, clock=clock)
-        self.tag_id = config.tag.id
+        self.tag_id = tag_id
         self.offset = imu.heading_offset_deg
 
     def _parse(self, line: bytes, stamp_ns: int) -> tuple[Topic[Any], Any] | None:

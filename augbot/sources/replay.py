@@ -12,16 +12,31 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Self
 
+from augbot.errors import ConfigError
 from augbot.recording import Recorded, RecordingReader
 from augbot.runtime.pacing import Pacer
+from augbot.runtime.parts import RunContext
 from augbot.runtime.progress import Progress
+from augbot.sources import Source
 from augbot.topics import SENSOR_TOPICS, Topic
 
 
-class ReplaySource:
+class ReplaySource(Source):
     """Yields the sensor messages of an MCAP recording, paced by their stamps."""
 
-    topics: tuple[Topic[Any], ...] = SENSOR_TOPICS
+    topics = SENSOR_TOPICS
+
+    @classmethod
+    def for_run(cls, settings: None, run: RunContext) -> list[Self]:
+        """The recording the command line names, paced as asked, with progress by its span."""
+        path = run.options.replay
+        if path is None:
+            raise ConfigError("replay needs a recording to read")
+        source = cls(path, pacer=Pacer(run.options.speed))
+        span = source.reader.span_s()
+        if run.options.progress and span:
+            source.progress = Progress(f"replay {path.name}", span)
+        return [source]
 
     def __init__(self, path: Path | str, *, pacer: Pacer, progress: Progress | None = None) -> None:
         self.reader = RecordingReader(path)
@@ -34,12 +49,6 @@ class ReplaySource:
         #: Messages replayed so far.
         self.count = 0
 
-    async def __aenter__(self) -> Self:
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.aclose()
-
     async def aclose(self) -> None:
         """Stop replaying and close the file. Idempotent."""
         if self._closed:
@@ -49,9 +58,6 @@ class ReplaySource:
             self._items.close()
         if self.progress is not None:
             self.progress.close()
-
-    def __aiter__(self) -> Self:
-        return self
 
     async def __anext__(self) -> tuple[Topic[Any], Any]:
         if self._closed:

@@ -14,13 +14,14 @@ import importlib
 import logging
 import time
 from collections import Counter, deque
-from collections.abc import Awaitable, Callable
-from typing import Any, Self
+from collections.abc import Awaitable, Callable, Mapping
+from typing import Any
 
 from augbot.codecs import LineError
 from augbot.errors import DeviceError
 from augbot.messages import Counter as DiagnosticCounter
 from augbot.messages import Diagnostics
+from augbot.sources import Source
 from augbot.topics import DIAGNOSTICS, Topic
 
 log = logging.getLogger(__name__)
@@ -156,7 +157,7 @@ class SerialLink:
 DIAGNOSTICS_EVERY_NS = 10_000_000_000
 
 
-class SerialLineSource:
+class SerialLineSource(Source):
     """A source that reads lines from a :class:`SerialLink` and turns them into messages.
 
     Subclasses set :attr:`topics` and implement :meth:`_parse` (and, if the device needs it,
@@ -165,7 +166,6 @@ class SerialLineSource:
     a line is rejected.
     """
 
-    topics: tuple[Topic[Any], ...] = ()
     kind = "serial"
 
     def __init__(self, link: SerialLink, *, clock: Callable[[], int] = time.time_ns) -> None:
@@ -178,14 +178,10 @@ class SerialLineSource:
         #: Lines by what became of them, and reconnections.
         self.counts: Counter[str] = Counter()
 
-    async def __aenter__(self) -> Self:
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.aclose()
-
-    def __aiter__(self) -> Self:
-        return self
+    @property
+    def counters(self) -> Mapping[str, int]:
+        """Lines by what became of them (frames, skipped_*, rejected), and reconnections."""
+        return self.counts
 
     async def __anext__(self) -> tuple[Topic[Any], Any]:
         while not self._pending:

@@ -6,13 +6,15 @@ import itertools
 import logging
 import math
 from collections import deque
-from typing import Any, Self
+from typing import Self
 
-from augbot.config import Config
+from augbot.config import Config, SimConfig
 from augbot.runtime.bus import Subscription
 from augbot.runtime.pacing import Pacer
+from augbot.runtime.parts import RunContext
 from augbot.runtime.progress import Progress
 from augbot.sim.world import Output, World
+from augbot.sources import Source
 from augbot.topics import (
     ANCHOR_CONFIG,
     ANCHOR_CONFIG_SET,
@@ -20,28 +22,42 @@ from augbot.topics import (
     IMU,
     SYNC_POINT,
     UWB,
-    Topic,
 )
 
 log = logging.getLogger(__name__)
 
 
-class SimSource:
+class SimSource(Source):
     """Steps a :class:`~augbot.sim.world.World` and yields its messages.
 
     Ends when the scripted laps are done or after ``duration_s`` simulated seconds, whichever is
     first. With ``speed=inf`` the world runs as fast as the CPU allows.
     """
 
-    topics: tuple[Topic[Any], ...] = (
-        ANCHOR_CONFIG,
-        GROUND_TRUTH,
-        IMU,
-        UWB,
-        SYNC_POINT,
-    )
+    topics = (ANCHOR_CONFIG, GROUND_TRUTH, IMU, UWB, SYNC_POINT)
     #: Requests the simulator takes: anchor layout changes.
-    inputs: tuple[Topic[Any], ...] = (ANCHOR_CONFIG_SET,)
+    inputs = (ANCHOR_CONFIG_SET,)
+    requests: Subscription | None
+
+    @classmethod
+    def for_run(cls, settings: SimConfig, run: RunContext) -> list[Self]:
+        """The world of the run's whole configuration (the scenario), paced and seeded as asked."""
+        options = run.options
+        progress = None
+        if options.progress and (math.isinf(options.speed) or options.duration_s is not None):
+            progress = Progress("sim", expected_duration_s(run.config, options.duration_s))
+        source = cls(
+            run.config,
+            seed=options.seed,
+            pacer=Pacer(options.speed),
+            duration_s=options.duration_s,
+            progress=progress,
+        )
+        return [source]
+
+    def take_inputs(self, requests: Subscription) -> None:
+        """Anchor change requests, applied between physics steps."""
+        self.requests = requests
 
     def __init__(
         self,
@@ -61,12 +77,6 @@ class SimSource:
         self._pending: deque[Output] = deque(self.world.start())
         self._closed = False
 
-    async def __aenter__(self) -> Self:
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.aclose()
-
     async def aclose(self) -> None:
         """Stop the simulation; later iteration ends at once. Idempotent."""
         if self._closed:
@@ -77,9 +87,6 @@ class SimSource:
             self.requests.close()
         if self.progress is not None:
             self.progress.close()
-
-    def __aiter__(self) -> Self:
-        return self
 
     async def __anext__(self) -> Output:
         pending = self._pending

@@ -1,0 +1,105 @@
+"""Estimators: solve and update times per epoch, and multi-tag throughput."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from augbot.bench.harness import p50_us
+
+
+def uwb_frames(count: int, seed: int = 1, tags: int = 1) -> list[Any]:
+    """UWB frames of the square scenario with the default noise, ``tags`` tags interleaved."""
+    from augbot.config import Config  # noqa: PLC0415
+    from augbot.messages import UwbFrame  # noqa: PLC0415
+    from augbot.sim.world import World  # noqa: PLC0415
+
+    world = World(Config(), seed)
+    frames: list[UwbFrame] = []
+    world.start()
+    while len(frames) < max(count // tags, 1) and not world.finished:
+        for topic, message in world.step():
+            if topic.name == "/uwb":
+                frames.append(message)
+    if tags == 1:
+        return frames[:count]
+    return [
+        UwbFrame(f.stamp_ns, f"tag{t}", f.ranges, f.firmware) for f in frames for t in range(tags)
+    ]
+
+
+def ls_solve_us(frames: list[Any]) -> float:
+    """One warm-started 2D solve, as least_squares does it per epoch (median, µs)."""
+    from augbot.geometry.multilateration import linearised_2d, solve_2d  # noqa: PLC0415
+
+    z = 0.15
+    rows = [
+        [(r.position.x, r.position.y, (r.position.z - z) ** 2, r.range_m) for r in f.ranges]
+        for f in frames
+    ]
+    last = linearised_2d(rows[0])
+    clock = time.perf_counter
+    times = []
+    for epoch in rows:
+        start = clock()
+        fix = solve_2d(epoch, last, 20)
+        times.append(clock() - start)
+        last = (fix.x, fix.y)
+    return p50_us(times)
+
+
+def ls_baseline_us(frames: list[Any]) -> float:
+    """The original's method: scipy.optimize.least_squares on squared-range residuals, warm."""
+    import numpy as np  # noqa: PLC0415
+    from scipy.optimize import least_squares  # noqa: PLC0415
+
+    z = 0.15
+    clock = time.perf_counter
+    times = []
+    last = np.zeros(2)
+    for frame in frames:
+        anchors = np.array([(r.position.x, r.position.y, r.position.z) for r in frame.ranges])
+        ranges = np.array([r.range_m for r in frame.ranges])
+
+        def residuals(p: Any, anchors: Any = anchors, ranges: Any = ranges) -> Any:
+            d2 = (
+                (anchors[:, 0] - p[0]) ** 2 + (anchors[:, 1] - p[1]) ** 2 + (anchors[:, 2] - z) ** 2
+            )
+            return d2 - ranges**2
+
+        start = clock()
+        last = least_squares(residuals, last).x
+        times.append(clock() - start)
+    return p50_us(times)
+
+
+def ekf_update_us(frames: list[Any]) -> float:
+    """One EKF step on a frame of 5 ranges: predict to its stamp, gate and apply each range."""
+    from augbot.config import Config  # noqa: PLC0415
+    from augbot.estimators.ekf import Ekf  # noqa: PLC0415
+
+    ekf = Ekf.from_config(Config())
+    ekf.update(frames[0])
+    clock = time.perf_counter
+    times = []
+    for frame in frames[1:]:
+        start = clock()
+        ekf.update(frame)
+        times.append(clock() - start)
+    return p50_us(times)
+
+
+def multitag_epochs_per_s(tags: int, epochs_per_tag: int) -> float:
+    """Frames of ``tags`` tags, interleaved, through least_squares and ekf on one core."""
+    from augbot.config import Config  # noqa: PLC0415
+    from augbot.estimators.ekf import Ekf  # noqa: PLC0415
+    from augbot.estimators.least_squares import LeastSquares  # noqa: PLC0415
+
+    epochs = uwb_frames(tags * epochs_per_tag, seed=2, tags=tags)
+    config = Config()
+    ls, ekf = LeastSquares.from_config(config), Ekf.from_config(config)
+    start = time.perf_counter()
+    for frame in epochs:
+        ls.update(frame)
+        ekf.update(frame)
+    return len(epochs) / (time.perf_counter() - start)

@@ -1,0 +1,133 @@
+"""What the runtime knows of a part: a registry line, and the run it is built for.
+
+Every source, estimator and sink is found through a registry of :class:`Entry` lines (python-can's
+``BACKENDS``): a name, the ``module:Class`` that implements it, the config section it is given and
+the modes it runs in. A class is imported only when its entry is used, so ``--mode sim`` never
+imports pyserial or gpiozero; an import that fails names the extra to install.
+
+A part is built from its own config section and a :class:`RunContext`: the few values a run shares
+(mode, robot and tag, control points, the command line's options) and the hardware parts share.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final, Literal, TypeVar
+
+from augbot.config import Config
+from augbot.errors import ConfigError
+
+Mode = Literal["sim", "robot", "replay"]
+ALL_MODES: Final = frozenset({"sim", "robot", "replay"})
+ROBOT: Final = frozenset({"robot"})
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True, slots=True)
+class Entry:
+    """One registry line."""
+
+    #: ``module:Class``, imported on first use.
+    target: str
+    #: Dotted path of the part's own config section (``uwb``, ``estimators.ekf``); None: none.
+    section: str | None = None
+    #: The modes whose runs include it.
+    modes: frozenset[str] = ALL_MODES
+    #: The pip extra that brings what the module imports, named when the import fails.
+    extra: str | None = None
+
+    def load(self) -> type[Any]:
+        """The class, imported now; a missing dependency is a :class:`ConfigError`."""
+        module_name, _, class_name = self.target.partition(":")
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as exc:
+            hint = f"pip install 'augbot[{self.extra}]'" if self.extra else "pip install augbot"
+            raise ConfigError(f"{self.target} cannot be imported ({exc}); {hint}") from exc
+        kind: type[Any] = getattr(module, class_name)
+        return kind
+
+    def settings(self, config: Config) -> Any:
+        """The part's config section (None for a part without one)."""
+        node: Any = config
+        for key in self.section.split(".") if self.section else ():
+            node = getattr(node, key)
+        return node if self.section else None
+
+
+def lookup(registry: Mapping[str, Entry], name: str, role: str) -> Entry:
+    """The entry called ``name``; a :class:`ConfigError` listing the known ones otherwise."""
+    try:
+        return registry[name]
+    except KeyError:
+        known = ", ".join(registry)
+        raise ConfigError(f"unknown {role} {name!r}; known: {known}") from None
+
+
+@dataclass
+class Options:
+    """What the command line asked for, beyond the config."""
+
+    mode: Mode
+    record: Path | None = None
+    #: A second recording with the sensor topics only (the original's second bag).
+    record_sensors: Path | None = None
+    duration_s: float | None = None
+    speed: float = 1.0
+    seed: int = 0
+    replay: Path | None = None
+    progress: bool = True
+    #: gpiozero pin factory for the AlphaBot2 (None: gpiozero's default, the real pins).
+    pin_factory: Any = None
+
+
+@dataclass
+class RunContext:
+    """What one run gives its parts besides their own config section."""
+
+    options: Options
+    robot_id: str
+    tag_id: str
+    tag_height_m: float
+    #: Control points by name, in their configured order (x, y).
+    control_points: Mapping[str, tuple[float, float]]
+    #: The whole configuration: only the simulator (its world is the whole scenario) and the
+    #: recorder (which stores it as provenance) read it.
+    config: Config
+    #: Closed after every node has finished, last first (hardware left safe).
+    closers: list[Callable[[], None]] = field(default_factory=list)
+    _shared: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def mode(self) -> Mode:
+        """``sim``, ``robot`` or ``replay``."""
+        return self.options.mode
+
+    @property
+    def live(self) -> bool:
+        """True on real devices: queues drop the oldest rather than stall a sensor."""
+        return self.options.mode == "robot"
+
+    @classmethod
+    def of(cls, config: Config, options: Options) -> RunContext:
+        """The context of a run of ``config`` as ``options`` ask."""
+        return cls(
+            options,
+            config.robot_id,
+            config.tag.id,
+            config.tag.height_m,
+            {c.name: c.position for c in config.control_points},
+            config,
+        )
+
+    def shared(self, key: str, factory: Callable[[], T], close: Callable[[T], None]) -> T:
+        """One object for every part that asks for ``key`` (the robot's hardware, say)."""
+        if key not in self._shared:
+            made = self._shared[key] = factory()
+            self.closers.append(lambda: close(made))
+        result: T = self._shared[key]
+        return result
