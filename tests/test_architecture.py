@@ -1,0 +1,94 @@
+"""The architecture holds: parts join a run through the registries alone; layers import down."""
+
+from __future__ import annotations
+
+import ast
+import asyncio
+from pathlib import Path
+
+import pytest
+
+from augbot import runtime, sinks, sources
+from augbot.config import load_config
+from augbot.errors import ConfigError
+from augbot.runtime.parts import Entry
+from tests.toy_parts import TOY_MESSAGES, ToySink
+
+PACKAGE = Path(__file__).resolve().parent.parent / "augbot"
+
+
+def test_a_toy_source_and_sink_run_through_the_registries_alone(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setitem(sources.SOURCES, "toy", Entry("tests.toy_parts:ToySource", None))
+    monkeypatch.setitem(sinks.SINKS, "toy", Entry("tests.toy_parts:ToySink", None))
+    ToySink.instances.clear()
+    options = runtime.Options(mode="sim", duration_s=3, speed=float("inf"), progress=False)
+    graph = runtime.build_graph(load_config(None, ["sim.uwb.noise_std=0"]), options)
+    names = [node.name for node in graph.nodes]
+    assert "source:toy" in names and "sink:toy" in names
+    assert asyncio.run(runtime.Supervisor(graph).run()) == 0
+
+    [sink] = ToySink.instances
+    toy = [m for t, m in sink.got if t == "/diagnostics" and m.component == "toy"]
+    assert [m.message for m in toy] == [f"toy {k}" for k in range(1, TOY_MESSAGES + 1)]
+    frames = [m for t, m in sink.got if t == "/uwb"]
+    estimates = [m for t, m in sink.got if t == "/estimate/least_squares"]
+    assert len(frames) == 30  # 3 s of 10 Hz frames, the first at 0.1 s
+    assert [e.stamp_ns for e in estimates] == [f.stamp_ns for f in frames]
+    assert sink.closes == 1
+    assert sink.counters == {"messages": len(sink.got)}
+
+
+def test_a_registry_line_for_a_missing_module_names_it() -> None:
+    with pytest.raises(ConfigError, match=r"no_such_module.*cannot be imported.*augbot\[toy\]"):
+        Entry("augbot.no_such_module:Thing", extra="toy").load()
+
+
+def imports_of(path: Path) -> set[str]:
+    """Every module ``path`` imports (absolute names), wherever in the file."""
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            found.add(node.module)
+            found.update(f"{node.module}.{alias.name}" for alias in node.names)
+    return found
+
+
+def test_the_simulator_imports_no_source_and_no_estimator() -> None:
+    files = sorted((PACKAGE / "sim").glob("*.py"))
+    assert len(files) >= 5
+    for path in files:
+        wrong = {
+            name
+            for name in imports_of(path)
+            if name.startswith(("augbot.sources", "augbot.estimators"))
+        }
+        assert not wrong, f"{path.name} imports {sorted(wrong)}"
+
+
+@pytest.mark.parametrize("layer", ["codecs", "geometry"])
+def test_pure_layers_import_no_io(layer: str) -> None:
+    """Codecs and geometry: the standard library's pure parts and augbot's records, nothing else."""
+    allowed_stdlib = {"__future__", "dataclasses", "json", "math", "re", "collections", "typing"}
+    allowed_augbot = ("augbot.messages", "augbot.errors", "augbot.codecs", "augbot.geometry")
+    for path in sorted((PACKAGE / layer).glob("*.py")):
+        for name in imports_of(path):
+            top = name.split(".")[0]
+            ok = top in allowed_stdlib or name.startswith(allowed_augbot)
+            assert ok or name.startswith(("collections.", "typing.")), f"{path.name}: {name}"
+
+
+def test_estimators_import_no_runtime_io() -> None:
+    """Estimators are plain objects: no asyncio, no bus, no serial, no files."""
+    for path in sorted((PACKAGE / "estimators").glob("*.py")):
+        names = imports_of(path)
+        wrong = {
+            n
+            for n in names
+            if n.split(".")[0] in {"asyncio", "serial", "serial_asyncio", "aiomqtt", "gpiozero"}
+            or n.startswith(("augbot.runtime.bus", "augbot.sources", "augbot.sinks"))
+        }
+        assert not wrong, f"{path.name} imports {sorted(wrong)}"

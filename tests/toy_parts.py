@@ -1,0 +1,70 @@
+"""A toy source and a toy sink, added to a run through the registries alone (test_architecture)."""
+
+from __future__ import annotations
+
+from typing import Any, Self
+
+from augbot.messages import Diagnostics
+from augbot.runtime.bus import Publisher, Subscription
+from augbot.runtime.parts import RunContext
+from augbot.sinks import Sink
+from augbot.sources import Source
+from augbot.topics import DIAGNOSTICS, Topic
+
+TOY_MESSAGES = 5
+
+
+class ToySource(Source):
+    """Five diagnostics, one per simulated second, then the end."""
+
+    topics = (DIAGNOSTICS,)
+
+    @classmethod
+    def for_run(cls, settings: None, run: RunContext) -> list[Self]:
+        return [cls()]
+
+    def __init__(self) -> None:
+        self.sent = 0
+        self.closes = 0
+
+    async def __anext__(self) -> tuple[Topic[Any], Any]:
+        if self.sent >= TOY_MESSAGES:
+            raise StopAsyncIteration
+        self.sent += 1
+        stamp = self.sent * 1_000_000_000
+        return DIAGNOSTICS, Diagnostics(stamp, "toy", "info", f"toy {self.sent}", ())
+
+    async def aclose(self) -> None:
+        self.closes += 1
+
+
+class ToySink(Sink):
+    """Keeps what it is given: the toy's diagnostics, every UWB frame and LS estimate."""
+
+    subscribes = ("/diagnostics", "/uwb", "/estimate/least_squares")
+    instances: list[ToySink] = []  # noqa: RUF012 - the test reads the run's instance here
+
+    @classmethod
+    def for_run(cls, settings: None, run: RunContext) -> list[Self]:
+        sink = cls()
+        ToySink.instances.append(sink)
+        return [sink]
+
+    def __init__(self) -> None:
+        self.got: list[tuple[str, Any]] = []
+        self.closes = 0
+        self.label = "toy"
+
+    async def run(
+        self, subscription: Subscription | None = None, publisher: Publisher | None = None
+    ) -> None:
+        assert subscription is not None
+        while batch := await subscription.next_batch():
+            self.got.extend(batch)
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return {"messages": len(self.got)}
+
+    async def aclose(self) -> None:
+        self.closes += 1
