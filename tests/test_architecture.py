@@ -92,3 +92,29 @@ def test_estimators_import_no_runtime_io() -> None:
             or n.startswith(("augbot.runtime.bus", "augbot.sources", "augbot.sinks"))
         }
         assert not wrong, f"{path.name} imports {sorted(wrong)}"
+
+
+def test_every_library_the_package_imports_is_declared() -> None:
+    """A module augbot imports comes from a distribution pyproject.toml names (zstandard and lz4
+    were imported by the MCAP code without being declared)."""
+    import importlib.metadata  # noqa: PLC0415
+    import re  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+    import tomllib  # noqa: PLC0415
+
+    project = tomllib.loads((PACKAGE.parent / "pyproject.toml").read_text())["project"]
+    wanted = [*project["dependencies"]]
+    for extra in project["optional-dependencies"].values():
+        wanted.extend(extra)
+    declared = {re.split(r"[<>=\[ ;]", w, maxsplit=1)[0].lower().replace("_", "-") for w in wanted}
+    providers = importlib.metadata.packages_distributions()
+    missing = {}
+    for path in PACKAGE.rglob("*.py"):
+        for name in imports_of(path):
+            top = name.split(".")[0]
+            if top == "augbot" or top in sys.stdlib_module_names:
+                continue
+            dists = {d.lower().replace("_", "-") for d in providers.get(top, [top])}
+            if not dists & declared:
+                missing[top] = path.relative_to(PACKAGE.parent).as_posix()
+    assert not missing, f"imported but not declared in pyproject.toml: {missing}"

@@ -34,16 +34,25 @@ TOPIC_OF = {
 }
 
 
+#: (writer, reader) storage backends: augbot's own MCAP code against the ``mcap`` package's, both
+#: ways, and each against itself.
+STORAGES = [("augbot", "augbot"), ("augbot", "mcap"), ("mcap", "augbot"), ("mcap", "mcap")]
+BACKENDS = pytest.mark.parametrize(("write_with", "read_with"), STORAGES)
+
+
+@BACKENDS
 @settings(
     max_examples=25, suppress_health_check=[HealthCheck.function_scoped_fixture], deadline=None
 )
 @given(batch=st.lists(st.one_of(*STRATEGIES.values()), min_size=1, max_size=30))
-def test_round_trip_every_type_in_write_order(tmp_path: Path, batch: list[Any]) -> None:
+def test_round_trip_every_type_in_write_order(
+    tmp_path: Path, batch: list[Any], write_with: str, read_with: str
+) -> None:
     path = tmp_path / "rt.mcap"
-    with RecordingWriter(path) as writer:
+    with RecordingWriter(path, storage=write_with) as writer:
         for message in batch:
             writer.write(TOPIC_OF[type(message)], message)
-    reader = RecordingReader(path)
+    reader = RecordingReader(path, storage=read_with)
     back = [(item.topic, item.message) for item in reader.messages()]
     assert back == [(TOPIC_OF[type(m)], m) for m in batch]
     assert not reader.truncated
@@ -72,11 +81,12 @@ def test_file_is_indexed_with_json_schemas(tmp_path: Path) -> None:
     assert RecordingReader(path).span_s() == pytest.approx(9e-6)
 
 
+@BACKENDS
 def test_truncated_file_yields_what_was_flushed(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, write_with: str, read_with: str
 ) -> None:
     path = tmp_path / "cut.mcap"
-    writer = RecordingWriter(path)
+    writer = RecordingWriter(path, storage=write_with)
     for i in range(100):
         writer.write("/ground_truth", GroundTruth(i, "t", float(i), 0.0, 0.0))
     writer.flush()
@@ -88,7 +98,7 @@ def test_truncated_file_yields_what_was_flushed(
     # as if power was lost mid-way through the next chunk
     data = path.read_bytes()[: size + 7]
     path.write_bytes(data)
-    reader = RecordingReader(path)
+    reader = RecordingReader(path, storage=read_with)
     with caplog.at_level(logging.WARNING):
         stamps = [item.message.stamp_ns for item in reader.messages()]
     assert stamps == list(range(150))
@@ -97,9 +107,12 @@ def test_truncated_file_yields_what_was_flushed(
     assert reader.span_s() is None
 
 
-def test_cut_inside_a_chunk_keeps_the_earlier_chunks(tmp_path: Path) -> None:
+@BACKENDS
+def test_cut_inside_a_chunk_keeps_the_earlier_chunks(
+    tmp_path: Path, write_with: str, read_with: str
+) -> None:
     path = tmp_path / "cut2.mcap"
-    writer = RecordingWriter(path)
+    writer = RecordingWriter(path, storage=write_with)
     for i in range(40):
         writer.write("/ground_truth", GroundTruth(i, "t", float(i), 0.0, 0.0))
     writer.flush()
@@ -111,7 +124,7 @@ def test_cut_inside_a_chunk_keeps_the_earlier_chunks(tmp_path: Path) -> None:
     writer.close()
     assert end > good + 40
     path.write_bytes(path.read_bytes()[: good + 40])  # inside the second chunk
-    reader = RecordingReader(path)
+    reader = RecordingReader(path, storage=read_with)
     assert [item.message.stamp_ns for item in reader.messages()] == list(range(40))
     assert reader.truncated
 

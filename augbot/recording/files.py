@@ -14,17 +14,13 @@ import os
 import struct
 from collections import Counter
 from collections.abc import Collection, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Self
-
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-from zstandard import ZstdError
+from typing import IO, Any, NamedTuple, Self
 
 from augbot import messages
 from augbot.errors import RecordingError
+from augbot.recording.mcap_format import MAGIC
 from augbot.recording.mcap_reader import (
     ChannelRecord,
     CorruptChunk,
@@ -33,14 +29,12 @@ from augbot.recording.mcap_reader import (
     MetadataRecord,
     SchemaRecord,
     TruncatedError,
-    read_records,
 )
-from augbot.recording.mcap_writer import McapWriter
+from augbot.recording.storage import DEFAULT_BACKEND, StorageWriter, backend, summary_span_ns
 from augbot.topics import topic_for
 
 log = logging.getLogger(__name__)
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 PROFILE = ""  # no ROS profile: plain JSON channels
 CHUNK_SIZE = 512 * 1024
 #: Metadata record describing the run: ``mode``, ``config`` (the effective config, JSON) and
@@ -51,15 +45,18 @@ RUN_METADATA = "augbot.run"
 class RecordingWriter:
     """Writes bus messages to an MCAP file; :meth:`close` writes the index and summary."""
 
-    def __init__(self, path: Path | str, *, chunk_size: int = CHUNK_SIZE) -> None:
+    def __init__(
+        self, path: Path | str, *, chunk_size: int = CHUNK_SIZE, storage: str = DEFAULT_BACKEND
+    ) -> None:
         self.path = Path(path)
+        make_writer = backend(storage).writer
         try:
             self._stream: IO[bytes] = self.path.open("wb")
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot create recording: {exc}") from exc
         try:
-            self._writer = McapWriter(
-                self._stream, profile=PROFILE, library=f"augbot {_version()}", chunk_size=chunk_size
+            self._writer: StorageWriter = make_writer(
+                self._stream, PROFILE, f"augbot {_version()}", chunk_size
             )
         except OSError as exc:
             self._stream.close()
@@ -170,8 +167,7 @@ class RecordingWriter:
         self.close()
 
 
-@dataclass(frozen=True, slots=True)
-class Recorded:
+class Recorded(NamedTuple):
     """One message read back from a recording."""
 
     topic: str
@@ -186,14 +182,15 @@ class RecordingReader:
     validate is skipped too, counted in :attr:`bad_messages` and logged with its topic.
     """
 
-    def __init__(self, path: Path | str) -> None:
+    def __init__(self, path: Path | str, *, storage: str = DEFAULT_BACKEND) -> None:
         self.path = Path(path)
+        self._records = backend(storage).records
         try:
             with self.path.open("rb") as stream:
-                magic = stream.read(len(MCAP_MAGIC))
+                magic = stream.read(len(MAGIC))
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot open recording: {exc}") from exc
-        if magic != MCAP_MAGIC:
+        if magic != MAGIC:
             raise RecordingError(f"{self.path}: not an MCAP file")
         #: True once a read found the file cut short (no footer): the writer did not finish.
         self.truncated = False
@@ -210,7 +207,7 @@ class RecordingReader:
         schemas: dict[int, SchemaRecord] = {}
         decode = messages.decode
         with self.path.open("rb") as stream:
-            records = read_records(stream)
+            records = self._records(stream)
             while True:
                 try:
                     record = next(records)
@@ -286,13 +283,10 @@ class RecordingReader:
         """Seconds from the first to the last message, from the summary; None without one."""
         try:
             with self.path.open("rb") as stream:
-                summary = make_reader(stream).get_summary()
-        except (McapError, EOFError, ValueError, struct.error, ZstdError, OSError):
+                span = summary_span_ns(stream)
+        except OSError:
             return None
-        if summary is None or summary.statistics is None:
-            return None
-        stats = summary.statistics
-        return (stats.message_end_time - stats.message_start_time) / 1e9
+        return None if span is None else (span[1] - span[0]) / 1e9
 
     def topic_counts(self) -> Counter[str]:
         """How many decodable messages each topic holds."""

@@ -1,5 +1,8 @@
 """A small, fast MCAP stream reader: records in file order, chunks decompressed and CRC-checked.
 
+Records are NamedTuples: replay builds one per message, and a NamedTuple costs well under half
+what a frozen dataclass does.
+
 The ``mcap`` package's stream reader builds each field through a Python data stream; replay reads
 every message of hours of data, so this reader unpacks records straight from each decompressed
 chunk with ``struct``. It reads files cut short (a crash, a pulled plug) up to the last complete
@@ -13,13 +16,12 @@ import os
 import struct
 import zlib
 from collections.abc import Iterator
-from dataclasses import dataclass
-from typing import IO
+from typing import IO, NamedTuple
 
 import lz4.frame
 import zstandard
 
-from augbot.recording.mcap_writer import (
+from augbot.recording.mcap_format import (
     MAGIC,
     OP_CHANNEL,
     OP_CHUNK,
@@ -45,8 +47,7 @@ class CorruptError(Exception):
     """A record does not hold what its header promises (bad CRC, bad compression, bad length)."""
 
 
-@dataclass(frozen=True, slots=True)
-class SchemaRecord:
+class SchemaRecord(NamedTuple):
     """An MCAP schema."""
 
     id: int
@@ -55,8 +56,7 @@ class SchemaRecord:
     data: bytes
 
 
-@dataclass(frozen=True, slots=True)
-class ChannelRecord:
+class ChannelRecord(NamedTuple):
     """An MCAP channel."""
 
     id: int
@@ -65,8 +65,7 @@ class ChannelRecord:
     message_encoding: str
 
 
-@dataclass(frozen=True, slots=True)
-class MessageRecord:
+class MessageRecord(NamedTuple):
     """An MCAP message."""
 
     channel_id: int
@@ -76,16 +75,14 @@ class MessageRecord:
     data: bytes
 
 
-@dataclass(frozen=True, slots=True)
-class MetadataRecord:
+class MetadataRecord(NamedTuple):
     """An MCAP metadata record."""
 
     name: str
     metadata: dict[str, str]
 
 
-@dataclass(frozen=True, slots=True)
-class CorruptChunk:
+class CorruptChunk(NamedTuple):
     """A chunk that could not be read (bad CRC, bad compression); reading goes on after it."""
 
     offset: int

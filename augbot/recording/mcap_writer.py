@@ -8,8 +8,6 @@ It writes the same file layout the ``mcap`` package does (schemas and channels i
 that first use them, message indexes after each chunk, a summary with schemas, channels,
 statistics, chunk and metadata indexes, and summary offsets), and the test suite reads its files
 back with the ``mcap`` package's own readers, CRCs checked.
-
-Format: https://mcap.dev/spec (records are ``opcode u8, length u64, body``, little-endian).
 """
 
 from __future__ import annotations
@@ -21,21 +19,22 @@ from typing import IO
 
 import zstandard
 
-MAGIC = b"\x89MCAP0\r\n"
-
-OP_HEADER = 0x01
-OP_FOOTER = 0x02
-OP_SCHEMA = 0x03
-OP_CHANNEL = 0x04
-OP_MESSAGE = 0x05
-OP_CHUNK = 0x06
-OP_MESSAGE_INDEX = 0x07
-OP_CHUNK_INDEX = 0x08
-OP_STATISTICS = 0x0B
-OP_METADATA = 0x0C
-OP_METADATA_INDEX = 0x0D
-OP_SUMMARY_OFFSET = 0x0E
-OP_DATA_END = 0x0F
+from augbot.recording.mcap_format import (
+    MAGIC,
+    OP_CHANNEL,
+    OP_CHUNK,
+    OP_CHUNK_INDEX,
+    OP_DATA_END,
+    OP_FOOTER,
+    OP_HEADER,
+    OP_MESSAGE,
+    OP_MESSAGE_INDEX,
+    OP_METADATA,
+    OP_METADATA_INDEX,
+    OP_SCHEMA,
+    OP_STATISTICS,
+    OP_SUMMARY_OFFSET,
+)
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 _U16 = struct.Struct("<H")
