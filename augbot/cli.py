@@ -13,8 +13,9 @@ import logging
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 from augbot import __version__
 from augbot.errors import AugbotError, ConfigError, RecordingError
@@ -61,154 +62,122 @@ def _parser() -> argparse.ArgumentParser:
         help="how much to log on stderr (default: info, or $AUGBOT_LOG_LEVEL)",
     )
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, command in COMMANDS.items():
+        command.arguments(
+            commands.add_parser(name, help=command.help, description=command.description)
+        )
+    return parser
 
-    run = commands.add_parser(
-        "run",
-        help="run live: on the robot, or in the simulator",
-        description="Run sources, estimators and sinks until the data ends or SIGINT/SIGTERM.",
-    )
-    run.add_argument(
+
+def _run_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
         "--mode", required=True, choices=["robot", "sim"], help="robot hardware, or the simulator"
     )
-    _config_arguments(run)
-    run.add_argument(
+    _config_arguments(parser)
+    parser.add_argument(
         "--record",
         type=Path,
         metavar="FILE.mcap",
         help="record every topic to FILE ({time} in the name becomes the UTC start time)",
     )
-    run.add_argument(
+    parser.add_argument(
         "--record-sensors",
         type=Path,
         metavar="FILE.mcap",
         help="also record the sensor topics alone (/uwb, /imu, /sync_point, /ground_truth, "
         "/anchor_config) to FILE: the data a replay needs, nothing derived",
     )
-    run.add_argument(
+    parser.add_argument(
         "--duration",
         type=_duration,
         metavar="S",
         help="stop after S seconds (simulated seconds in sim mode; default: sim runs its laps, "
         "robot runs until stopped)",
     )
-    run.add_argument(
+    parser.add_argument(
         "--speed",
         type=_speed,
         default=1.0,
         metavar="X|max",
         help="sim only: X times real time, or 'max' for as fast as the CPU allows (default: 1)",
     )
-    run.add_argument(
+    parser.add_argument(
         "--seed", type=int, default=0, metavar="N", help="sim only: random seed (default: 0)"
     )
-    _progress_argument(run)
+    _progress_argument(parser)
 
-    replay = commands.add_parser(
-        "replay",
-        help="feed a recording's sensor data through the estimators again",
-        description="Replay /uwb, /imu, /sync_point (and /ground_truth) from a recording; every "
-        "estimate is recomputed, so a different --config tries different estimator settings on "
-        "exactly the same data.",
-    )
-    replay.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to replay")
-    _config_arguments(replay)
-    replay.add_argument(
+
+def _replay_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to replay")
+    _config_arguments(parser)
+    parser.add_argument(
         "--speed",
         type=_speed,
         default=math.inf,
         metavar="X|max",
         help="X times the recorded pace, or 'max' (default: max)",
     )
-    replay.add_argument(
+    parser.add_argument(
         "--record", type=Path, metavar="OUT.mcap", help="record the replayed and recomputed topics"
     )
-    replay.add_argument(
+    parser.add_argument(
         "--record-sensors", type=Path, metavar="OUT.mcap", help="record the sensor topics alone"
     )
-    _progress_argument(replay)
+    _progress_argument(parser)
 
-    evaluate = commands.add_parser(
-        "eval",
-        help="error statistics of every estimator in a recording",
-        description="Score each /estimate/* topic against /ground_truth interpolated at each "
-        "estimate's stamp, or, in a recording without ground truth (the real robot), against the "
-        "surveyed control points at each /sync_point, per lap and overall: n, RMSE, mean, 95th "
-        "percentile and maximum planar error, beside the Cramér-Rao bound.",
-    )
-    evaluate.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to score")
-    evaluate.add_argument("--json", action="store_true", help="print one JSON object")
+
+def _eval_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to score")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
     _config_option(
-        evaluate, "take control points and noise from FILE, not from the config the recording holds"
+        parser, "take control points and noise from FILE, not from the config the recording holds"
     )
 
-    calibrate = commands.add_parser(
-        "calibrate",
-        help="measure anchor range biases and the IMU heading offset from a recording",
-        description="From a recording with a reference (ground truth, or control points), "
-        "measure each anchor's range bias and the IMU heading offset, print them, and write a "
-        "config fragment: replay or run with --config SCENARIO --config FRAGMENT to use them.",
-    )
-    calibrate.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to use")
+
+def _calibrate_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to use")
     _config_option(
-        calibrate,
+        parser,
         "take control points and the tag height from FILE instead of the recording's config",
     )
-    calibrate.add_argument(
+    parser.add_argument(
         "--out",
         type=Path,
         metavar="FRAGMENT.toml",
         help="where to write the fragment (default: FILE.calibration.toml beside the recording)",
     )
 
-    export = commands.add_parser(
-        "export",
-        help="write each topic of a recording as a CSV file",
-        description="One CSV per topic, flat columns (nested fields joined with '.', ranges one "
-        "row each), units in the headers.",
-    )
-    export.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to export")
-    export.add_argument(
+
+def _export_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to export")
+    parser.add_argument(
         "--csv", type=Path, required=True, metavar="DIR", help="folder for the CSVs"
     )
 
-    report = commands.add_parser(
-        "report",
-        help="figures and a summary of a recording (PNG and Markdown)",
-        description="Trajectories over the anchors and control points, error over time, error at "
-        "each control point per lap, and a Markdown summary with the evaluation table.",
-    )
-    report.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to report on")
-    report.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write to")
-    _config_option(report, "take control points and noise from FILE, not from the recording")
 
-    rosbag = commands.add_parser(
-        "import-rosbag",
-        help="convert an original AugBot ROS1 bag to an augbot recording",
-        description="Convert /UWB (Augbot/tagFull), /imu (sensor_msgs/Imu), /synchPoints "
-        "(Augbot/synchPoint) and the Augbot/position estimate topics of an original AugBot ROS1 "
-        "bag into an MCAP recording that replays and evaluates like a native one.",
-    )
-    rosbag.add_argument("bag", type=Path, metavar="FILE.bag", help="ROS1 bag to read")
-    rosbag.add_argument(
+def _report_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to report on")
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write to")
+    _config_option(parser, "take control points and noise from FILE, not from the recording")
+
+
+def _import_rosbag_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("bag", type=Path, metavar="FILE.bag", help="ROS1 bag to read")
+    parser.add_argument(
         "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
     )
     _config_option(
-        rosbag, "config for the recording (control points, tag id): default the original robot's"
+        parser, "config for the recording (control points, tag id): default the original robot's"
     )
 
-    bench = commands.add_parser(
-        "bench",
-        help="measure performance figures, each beside its baseline",
-        description="Measure augbot's performance figures in this process, each next to the "
-        "baseline it is compared with, measured in the same run.",
-    )
-    bench.add_argument("--json", action="store_true", help="print one JSON object")
-    bench.add_argument(
+
+def _bench_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
         "--quick",
         action="store_true",
         help="tiny workloads: checks that every benchmark runs; the figures mean little",
     )
-    return parser
 
 
 def _config_option(parser: argparse.ArgumentParser, help_text: str) -> None:
@@ -278,18 +247,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exit_:
         return exit_.code if isinstance(exit_.code, int) else EXIT_USAGE
     setup_logging(args.log_level)
-    commands = {
-        "run": _run,
-        "replay": _replay,
-        "eval": _eval,
-        "calibrate": _calibrate,
-        "export": _export,
-        "report": _report,
-        "import-rosbag": _import_rosbag,
-        "bench": _bench,
-    }
     try:
-        return commands[args.command](args)
+        return COMMANDS[args.command].handler(args)
     except (ConfigError, RecordingError) as exc:
         print(f"augbot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -437,3 +396,77 @@ def _bench(args: argparse.Namespace) -> int:
             shown = "n/a (mosquitto not installed)" if value is None else f"{value:,.2f}"
             print(f"{key:<44}{shown:>20}")
     return EXIT_OK
+
+
+class Command(NamedTuple):
+    """One subcommand: its help line, its description, its arguments, what it does."""
+
+    help: str
+    description: str
+    arguments: Callable[[argparse.ArgumentParser], None]
+    handler: Callable[[argparse.Namespace], int]
+
+
+#: Every subcommand, in the order ``augbot --help`` lists them.
+COMMANDS: dict[str, Command] = {
+    "run": Command(
+        "run live: on the robot, or in the simulator",
+        "Run sources, estimators and sinks until the data ends or SIGINT/SIGTERM.",
+        _run_arguments,
+        _run,
+    ),
+    "replay": Command(
+        "feed a recording's sensor data through the estimators again",
+        "Replay /uwb, /imu, /sync_point (and /ground_truth) from a recording; every "
+        "estimate is recomputed, so a different --config tries different estimator settings on "
+        "exactly the same data.",
+        _replay_arguments,
+        _replay,
+    ),
+    "eval": Command(
+        "error statistics of every estimator in a recording",
+        "Score each /estimate/* topic against /ground_truth interpolated at each "
+        "estimate's stamp, or, in a recording without ground truth (the real robot), against the "
+        "surveyed control points at each /sync_point, per lap and overall: n, RMSE, mean, 95th "
+        "percentile and maximum planar error, beside the Cramér-Rao bound.",
+        _eval_arguments,
+        _eval,
+    ),
+    "calibrate": Command(
+        "measure anchor range biases and the IMU heading offset from a recording",
+        "From a recording with a reference (ground truth, or control points), "
+        "measure each anchor's range bias and the IMU heading offset, print them, and write a "
+        "config fragment: replay or run with --config SCENARIO --config FRAGMENT to use them.",
+        _calibrate_arguments,
+        _calibrate,
+    ),
+    "export": Command(
+        "write each topic of a recording as a CSV file",
+        "One CSV per topic, flat columns (nested fields joined with '.', ranges one "
+        "row each), units in the headers.",
+        _export_arguments,
+        _export,
+    ),
+    "report": Command(
+        "figures and a summary of a recording (PNG and Markdown)",
+        "Trajectories over the anchors and control points, error over time, error at "
+        "each control point per lap, and a Markdown summary with the evaluation table.",
+        _report_arguments,
+        _report,
+    ),
+    "import-rosbag": Command(
+        "convert an original AugBot ROS1 bag to an augbot recording",
+        "Convert /UWB (Augbot/tagFull), /imu (sensor_msgs/Imu), /synchPoints "
+        "(Augbot/synchPoint) and the Augbot/position estimate topics of an original AugBot ROS1 "
+        "bag into an MCAP recording that replays and evaluates like a native one.",
+        _import_rosbag_arguments,
+        _import_rosbag,
+    ),
+    "bench": Command(
+        "measure performance figures, each beside its baseline",
+        "Measure augbot's performance figures in this process, each next to the "
+        "baseline it is compared with, measured in the same run.",
+        _bench_arguments,
+        _bench,
+    ),
+}
