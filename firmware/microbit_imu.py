@@ -4,7 +4,7 @@
 # prints one JSON object per line on the USB serial port (115200 baud), 50 times a second:
 #   {"heading": 93, "accel_x": -12, "accel_y": 4, "accel_z": 1021, "timestamp": 81234}
 # heading: compass degrees 0-360 clockwise; accel_*: milli-g; timestamp: ms since boot.
-# augbot.sources.microbit reads exactly this; keep the two in step.
+# augbot.codecs.microbit reads exactly this; keep the two in step.
 from microbit import Image, accelerometer, compass, display, running_time, sleep
 
 PERIOD_MS = 20  # 50 Hz

@@ -98,7 +98,7 @@ class RunContext:
     #: The whole configuration: only the simulator (its world is the whole scenario) and the
     #: recorder (which stores it as provenance) read it.
     config: Config
-    #: Closed after every node has finished, last first (hardware left safe).
+    #: Closed after every node has finished (hardware left safe: the motors off).
     closers: list[Callable[[], None]] = field(default_factory=list)
     _shared: dict[str, Any] = field(default_factory=dict)
 
