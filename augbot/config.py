@@ -436,6 +436,10 @@ class Config(Section):
     imu: ImuSerialConfig = ImuSerialConfig()
     drive: DriveConfig = DriveConfig()
 
+    def control_point_positions(self) -> dict[str, tuple[float, float]]:
+        """Each control point's surveyed (x, y), by name, in the configured order."""
+        return {c.name: c.position for c in self.control_points}
+
     @model_validator(mode="after")
     def _unique_names(self) -> Self:
         for key, names in (

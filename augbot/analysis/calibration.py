@@ -122,7 +122,7 @@ def calibrate(path: Path | str, data: RecordingData | None = None) -> Calibratio
                     heading.append(math.remainder(yaw_of(sample.orientation) - truth_yaw, math.tau))
     else:
         reference = "control_points"
-        surveyed = {c.name: c.position for c in data.config.control_points}
+        surveyed = data.config.control_point_positions()
         for tag, syncs in data.syncs.items():
             frames = data.frames.get(tag, [])
             stamps = [f.stamp_ns for f in frames]

@@ -238,7 +238,7 @@ def control_point_passes(data: RecordingData) -> list[PointError]:
             f"{data.path}: no /ground_truth, and no config to take the control points' surveyed "
             "positions from; pass --config"
         )
-    surveyed = {c.name: c.position for c in data.config.control_points}
+    surveyed = data.config.control_point_positions()
     out: list[PointError] = []
     for tag, syncs in data.syncs.items():
         lookup = {
@@ -311,7 +311,7 @@ def evaluate_data(data: RecordingData) -> Evaluation:
         per_lap = {lap: _stats_by_estimator([p for p in passes if p.lap == lap]) for lap in laps}
         bound = None
         if sigma is not None and data.config is not None:
-            surveyed = {c.name: c.position for c in data.config.control_points}
+            surveyed = data.config.control_point_positions()
             points = {
                 tag: [
                     GroundTruth(s.stamp_ns, tag, *surveyed[s.name], 0.0)

@@ -52,7 +52,7 @@ class Common:
             dict(estimators.range_bias_m),
             estimators.heading_offset_deg,
             config.tag.height_m,
-            {c.name: c.position for c in config.control_points},
+            config.control_point_positions(),
             estimators.least_squares,
         )
 

@@ -12,10 +12,11 @@ A part is built from its own config section and a :class:`RunContext`: the few v
 from __future__ import annotations
 
 import importlib
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final, Literal, TypeVar
+from typing import Any, Final, Literal, Self, TypeVar
 
 from augbot.config import Config
 from augbot.errors import ConfigError
@@ -25,6 +26,29 @@ ALL_MODES: Final = frozenset({"sim", "robot", "replay"})
 ROBOT: Final = frozenset({"robot"})
 
 T = TypeVar("T")
+
+
+class Part(ABC):
+    """What sources and sinks share: an async context manager whose close is idempotent, a node
+    label, and counters for diagnostics."""
+
+    #: The node's name after its role (default: its registry name).
+    label: str = ""
+
+    @property
+    def counters(self) -> Mapping[str, int]:
+        """What it did so far, by name (lines, frames, published, dropped...)."""
+        return {}
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    @abstractmethod
+    async def aclose(self) -> None:
+        """Stop, flush and release what it holds. Idempotent."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,7 +144,7 @@ class RunContext:
             config.robot_id,
             config.tag.id,
             config.tag.height_m,
-            {c.name: c.position for c in config.control_points},
+            config.control_point_positions(),
             config,
         )
 

@@ -8,11 +8,11 @@ closes it last, after every message meant for it has been handed over.
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, ClassVar, Final, Self
 
-from augbot.runtime.parts import ROBOT, Entry
+from augbot.runtime.parts import ROBOT, Entry, Part
 
 if TYPE_CHECKING:
     from augbot.runtime.bus import Overflow, Publisher, Subscription
@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from augbot.topics import Topic
 
 
-class Sink(ABC):
+class Sink(Part):
     """A consumer of bus messages; an async context manager whose close is idempotent."""
 
     #: Topic patterns it takes off the bus (``*``, ``/estimate/*``, ``/uwb``); none: it takes
@@ -34,8 +34,6 @@ class Sink(ABC):
     #: Cancelled with the sources when the run stops, before anything drains (the drive: the
     #: motors stop first).
     stops_with_sources: ClassVar[bool] = False
-    #: The node's name after ``sink:`` (default: its registry name).
-    label: str = ""
     #: What stopped it while the rest of the run went on (a recorder on a full disk), if anything.
     failure: BaseException | None = None
 
@@ -49,21 +47,6 @@ class Sink(ABC):
         self, subscription: Subscription | None = None, publisher: Publisher | None = None
     ) -> None:
         """Consume ``subscription`` until it ends (or run until cancelled, taking nothing)."""
-
-    @property
-    def counters(self) -> Mapping[str, int]:
-        """What it did so far, by name (published, dropped...)."""
-        return {}
-
-    async def __aenter__(self) -> Self:
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.aclose()
-
-    @abstractmethod
-    async def aclose(self) -> None:
-        """Flush and release what it holds. Idempotent."""
 
 
 #: Sink name → registry line; the node is called ``sink:<label>``.

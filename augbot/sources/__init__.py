@@ -8,11 +8,11 @@ it declares the topics to the bus, runs the iteration and closes the source.
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, ClassVar, Final, Self
 
-from augbot.runtime.parts import ROBOT, Entry
+from augbot.runtime.parts import ROBOT, Entry, Part
 from augbot.topics import Topic
 
 if TYPE_CHECKING:
@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from augbot.runtime.parts import RunContext
 
 
-class Source(ABC):
+class Source(Part):
     """A producer of bus messages: an async iterator and an async context manager.
 
     Iteration ends at the end of the data or after :meth:`aclose`, which is idempotent.
@@ -31,8 +31,6 @@ class Source(ABC):
     #: Topics it takes requests from while it runs (the simulator: anchor changes). Requests are
     #: few and must hold no one up: their queue is small and drops the oldest.
     inputs: ClassVar[tuple[Topic[Any], ...]] = ()
-    #: The node's name after ``source:`` (default: its registry name).
-    label: str = ""
 
     @classmethod
     @abstractmethod
@@ -43,27 +41,12 @@ class Source(ABC):
         """The subscription to :attr:`inputs`, made for it by the runtime."""
         raise NotImplementedError(f"{type(self).__name__} declares inputs but takes none")
 
-    @property
-    def counters(self) -> Mapping[str, int]:
-        """What became of its input so far, by name (lines, frames, rejections...)."""
-        return {}
-
-    async def __aenter__(self) -> Self:
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.aclose()
-
     def __aiter__(self) -> Self:
         return self
 
     @abstractmethod
     async def __anext__(self) -> tuple[Topic[Any], Any]:
         """The next ``(topic, message)``; :class:`StopAsyncIteration` at the end."""
-
-    @abstractmethod
-    async def aclose(self) -> None:
-        """Stop and release what it holds. Idempotent."""
 
 
 #: Source name → registry line; the node is called ``source:<name>``.
