@@ -15,3 +15,7 @@ class DeviceError(AugbotError, OSError):
 
 class RecordingError(AugbotError, ValueError):
     """An MCAP recording cannot be read or written as expected."""
+
+
+class UnwritableMessageError(RecordingError):
+    """One message cannot be written (a stamp out of range): the file itself is intact."""

@@ -72,10 +72,14 @@ class AnchorRange:
 
 @dataclass(frozen=True, slots=True)
 class FirmwareEstimate:
-    """The DWM1001 firmware's own position solution for one epoch."""
+    """The DWM1001 firmware's own position solution for one epoch.
+
+    ``quality`` is the firmware's quality factor, 0..100; None when the line carried none (some
+    firmware versions print ``POS,x,y,z`` alone).
+    """
 
     position: Point
-    quality: int
+    quality: int | None
     valid: bool
     le_us: int | None = None
 

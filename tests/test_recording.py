@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 from pathlib import Path
@@ -16,9 +17,9 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 from augbot import messages
-from augbot.errors import RecordingError
+from augbot.errors import RecordingError, UnwritableMessageError
 from augbot.messages import Estimate, GroundTruth, Point
-from augbot.recording import RecordingReader, RecordingWriter
+from augbot.recording import RecordingReader, RecordingWriter, recording_to
 from augbot.topics import GROUND_TRUTH
 from tests.test_messages import STRATEGIES
 
@@ -252,3 +253,69 @@ def test_the_fast_reader_agrees_with_the_mcap_package(tmp_path: Path) -> None:
             for _, c, m in make_reader(stream).iter_messages(log_time_order=False)
         ]
     assert ours == theirs
+
+
+@pytest.mark.parametrize("storage", ["augbot", "mcap"])
+@pytest.mark.parametrize("stamp", [2**64, -1])
+def test_a_stamp_out_of_range_is_a_clear_error_and_the_file_stays_good(
+    tmp_path: Path, storage: str, stamp: int
+) -> None:
+    """Before: a raw struct.error, with the chunk index already holding the message."""
+    path = tmp_path / "range.mcap"
+    with RecordingWriter(path, storage=storage) as writer:
+        writer.write(GROUND_TRUTH.name, GroundTruth(1, "t", 0.0, 0.0, 0.0))
+        with pytest.raises(UnwritableMessageError, match=rf"/ground_truth: .*{stamp} ns"):
+            writer.write(GROUND_TRUTH.name, GroundTruth(stamp, "t", 1.0, 0.0, 0.0))
+        writer.write(GROUND_TRUTH.name, GroundTruth(3, "t", 2.0, 0.0, 0.0))
+    reader = RecordingReader(path)
+    assert [i.message.stamp_ns for i in reader.messages()] == [1, 3]
+    assert not reader.truncated
+    with path.open("rb") as stream:  # the mcap package agrees: indexed, CRCs good
+        summary = make_reader(stream, validate_crcs=True).get_summary()
+        assert summary is not None and summary.statistics.message_count == 2
+
+
+def test_a_failed_import_leaves_no_file_that_looks_valid(tmp_path: Path) -> None:
+    path = tmp_path / "import.mcap"
+
+    def failing_import() -> None:
+        with recording_to(path) as writer:
+            writer.write(GROUND_TRUTH.name, GroundTruth(1, "t", 0.0, 0.0, 0.0))
+            writer.write(GROUND_TRUTH.name, GroundTruth(2**70, "t", 0.0, 0.0, 0.0))
+
+    with pytest.raises(UnwritableMessageError):
+        failing_import()
+    assert list(tmp_path.iterdir()) == []  # neither the file nor its .partial
+    with recording_to(path) as writer:
+        writer.write(GROUND_TRUTH.name, GroundTruth(1, "t", 0.0, 0.0, 0.0))
+    assert [p.name for p in tmp_path.iterdir()] == ["import.mcap"]
+    assert RecordingReader(path).topic_counts() == {GROUND_TRUTH.name: 1}
+
+
+def test_the_recorder_counts_an_unwritable_message_and_records_on(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    from augbot.runtime.bus import Bus, Overflow  # noqa: PLC0415
+    from augbot.sinks.recorder import Recorder  # noqa: PLC0415
+
+    path = tmp_path / "live.mcap"
+
+    async def scenario() -> Recorder:
+        bus = Bus()
+        publisher = bus.publisher(GROUND_TRUTH, name="test")
+        subscription = bus.subscribe("*", policy=Overflow.BLOCK, name="sink:mcap")
+        bus.start()
+        recorder = Recorder(path, clock=None)
+        async with recorder:
+            task = asyncio.create_task(recorder.run(subscription))
+            with publisher:
+                for stamp in (1, 2**64 + 5, 3, 4):
+                    await publisher.publish(GROUND_TRUTH, GroundTruth(stamp, "t", 0.0, 0.0, 0.0))
+            await task
+        return recorder
+
+    recorder = asyncio.run(scenario())
+    assert recorder.failure is None
+    assert recorder.counters == {"written": 3, "rejected:/ground_truth": 1}
+    assert "recording goes on" in caplog.text and str(2**64 + 5) in caplog.text
+    assert [i.message.stamp_ns for i in RecordingReader(path).messages()] == [1, 3, 4]

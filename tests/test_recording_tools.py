@@ -383,10 +383,11 @@ def write_original_bag(path: Path, seconds: float) -> list[Any]:
             for topic, m in world.step():
                 t = 1_700_000_000 + m.stamp_ns / 1e9  # the original stamped with the wall clock
                 ns = round(t * 1e9)
+                whole_s = float(int(t))  # tagFull, anchor, estimate: std::time(nullptr)
                 if topic.name == "/uwb":
                     anchors = [
                         Anchor(
-                            t,
+                            whole_s,
                             r.anchor_id,
                             Position(r.position.x, r.position.y, r.position.z),
                             r.range_m,
@@ -395,7 +396,7 @@ def write_original_bag(path: Path, seconds: float) -> list[Any]:
                     ]
                     fw = m.firmware
                     e = Estimate(
-                        t,
+                        whole_s,
                         fw.le_us,
                         fw.quality,
                         fw.valid,
@@ -405,7 +406,7 @@ def write_original_bag(path: Path, seconds: float) -> list[Any]:
                         uwb,
                         ns,
                         store.serialize_ros1(
-                            TagFull(t, anchors, len(anchors), e), "Augbot/msg/tagFull"
+                            TagFull(whole_s, anchors, len(anchors), e), "Augbot/msg/tagFull"
                         ),
                     )
                     p = m.ranges[0]
@@ -431,9 +432,11 @@ def write_original_bag(path: Path, seconds: float) -> list[Any]:
                     )
                     writer.write(imu, ns, store.serialize_ros1(msg, "sensor_msgs/msg/Imu"))
                 elif topic.name == "/sync_point":
+                    # AlphaBot2_Control.py: t = round(time.time() * 1000), diff in ms too
+                    ms = float(round(t * 1000))
                     diff = 0.0 if m.since_previous_s is None else m.since_previous_s * 1000
                     writer.write(
-                        sync, ns, store.serialize_ros1(Synch(t, diff), "Augbot/msg/synchPoint")
+                        sync, ns, store.serialize_ros1(Synch(ms, diff), "Augbot/msg/synchPoint")
                     )
                 else:
                     continue
@@ -461,6 +464,8 @@ def test_an_original_bag_imports_replays_and_evaluates(tmp_path: Path) -> None:
     assert imus[10].orientation == [m for t, m in written if t == "/imu"][10].orientation
     syncs = [i.message for i in items if i.topic == "/sync_point"]
     assert [s.name for s in syncs] == [m.name for t, m in written if t == "/sync_point"]
+    for got, want in zip(syncs, [m for t, m in written if t == "/sync_point"], strict=True):
+        assert abs(got.stamp_ns - (offset + want.stamp_ns)) <= 1_000_000  # milliseconds
     assert [s.name for s in syncs][:5] == ["A", "B", "C", "D", "A"]
     assert syncs[1].since_previous_s == pytest.approx(
         [m for t, m in written if t == "/sync_point"][1].since_previous_s

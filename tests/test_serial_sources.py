@@ -98,13 +98,42 @@ def test_zero_and_nan_ranges_are_dropped_the_rest_kept() -> None:
     ["DIST,4,AN0,1151,5.00,8.00,2.25,6.44",
      "DIST,2,AN0,1151,5.00,8.00,2.25,6.44,AN2,0CA8,0,8,2,6.5",
      "DIST,1,AN0,1151,5.00,8.00,2.25,-3.0", "DIST,1,AN0,ZZZZZ,5.00,8.00,2.25,3.0",
-     "POS,2.57,2.00,1.67", "POS,2.57,2.00,inf,97", "POS,1,2,3,101",
+     "POS,2.57,2.00", "POS,2.57,2.00,inf,97", "POS,1,2,3,101",
      "1151[5.00,8.00,2.25]=6.48 0CA8[0.00,8.0", "1151[5.00,8.00,2.25]=6.48 garbage",
      "est[1,2,3,100] 1151[5.00,8.00,2.25]=6.48", "\x00\x01\x02", "DIST,999999"],
 )  # fmt: skip
 def test_corrupt_lines_are_rejected_whole(line: str) -> None:
     with pytest.raises(LineError):
         parse_line(line)
+
+
+def test_pos_without_a_quality_factor_keeps_the_ranges_and_the_fix() -> None:
+    """Firmware that prints ``POS,x,y,z`` without a quality factor: before, the whole line was
+    rejected and its three valid ranges lost."""
+    line = ("DIST,3,AN0,8182,7.18,0.30,0.00,0.83,AN1,1C13,0.00,3.80,0.00,3.41,"
+            "AN2,CA14,6.87,4.18,0.00,6.10,POS,0.83,0.52,0.00")  # fmt: skip
+    parsed = parse_line(line)
+    assert isinstance(parsed, Parsed)
+    assert [(r.anchor_id, r.range_m) for r in parsed.ranges] == [
+        ("8182", 0.83), ("1C13", 3.41), ("CA14", 6.10)
+    ]  # fmt: skip
+    assert parsed.firmware is not None
+    assert (parsed.firmware.position.x, parsed.firmware.position.y) == (0.83, 0.52)
+    assert parsed.firmware.quality is None  # unknown, not made up
+    lep = parse_line("POS,0.83,0.52,0.00")
+    assert isinstance(lep, Parsed) and lep.firmware is not None and lep.firmware.quality is None
+
+
+def test_decawave_passes_a_fix_of_unknown_quality_unless_a_minimum_is_set() -> None:
+    from augbot.estimators.decawave import Decawave  # noqa: PLC0415
+
+    parsed = parse_line("POS,0.83,0.52,0.00")
+    assert isinstance(parsed, Parsed)
+    frame = parsed.frame(1, "t")
+    assert len(Decawave.from_config(load_config(None)).update(frame)) == 1
+    strict = Decawave.from_config(load_config(None, ["estimators.decawave.min_quality=50"]))
+    assert strict.update(frame) == []
+    assert strict.rejected["quality_unknown"] == 1
 
 
 def mutate(rng: random.Random, line: str) -> str:

@@ -122,10 +122,12 @@ def _lec(fields: list[str]) -> Parsed:
 
 
 def _pos(fields: list[str]) -> FirmwareEstimate:
-    if len(fields) != 5 or fields[0] != "POS":
-        raise LineError("POS needs x,y,z,quality")
+    """``POS,x,y,z,qf``; ``POS,x,y,z`` (firmware that prints no quality): quality unknown."""
+    if len(fields) not in (4, 5) or fields[0] != "POS":
+        raise LineError("POS needs x,y,z[,quality]")
     x, y, z = (_finite(v, f"POS {axis}") for v, axis in zip(fields[1:4], "xyz", strict=True))
-    return FirmwareEstimate(Point(x, y, z), _quality(fields[4]), valid=True)
+    quality = _quality(fields[4]) if len(fields) == 5 else None
+    return FirmwareEstimate(Point(x, y, z), quality, valid=True)
 
 
 def _les(tokens: list[str]) -> Parsed:

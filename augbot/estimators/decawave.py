@@ -34,7 +34,11 @@ class Decawave(Estimator):
         if not firmware.valid:
             self.rejected["invalid"] += 1
             return []
-        if firmware.quality < self.min_quality:
+        if firmware.quality is None:
+            if self.min_quality > 0:
+                self.rejected["quality_unknown"] += 1
+                return []
+        elif firmware.quality < self.min_quality:
             self.rejected["low_quality"] += 1
             return []
         return [Estimate(message.stamp_ns, message.tag_id, NAME, firmware.position)]

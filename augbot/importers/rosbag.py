@@ -8,6 +8,13 @@ The original's topics and message definitions (package ``Augbot``)::
     tagFull:    float64 timestamp, anchor[] anchors, uint8 nAnchors, estimate estimate
     synchPoint: float64 timestamp, float64 diff   (diff: milliseconds since the previous point)
 
+Stamps, as the original's code writes them: ``tagFull``, ``anchor`` and ``estimate`` carry
+``std::time(nullptr)``, whole seconds (``src/localization_improved_publisher.cpp``), so a frame
+takes the time the bag received it, which is as close and finer; ``synchPoint.timestamp`` and
+``diff`` are milliseconds (``round(time.time() * 1000)`` in ``scripts/AlphaBot2_Control.py``);
+``sensor_msgs/Imu`` has its header stamp. A stamp that is missing, zero or more than a day from
+the bag's own time is replaced by the bag's time and counted.
+
 ``/UWB`` (tagFull) becomes ``/uwb``, ``/imu`` (``sensor_msgs/Imu``) ``/imu``, ``/synchPoints``
 ``/sync_point``, and every ``Augbot/position`` topic ``/estimate/<topic name>``. A synchPoint
 does not say which control point it was: passes are taken to follow the configured control
@@ -42,7 +49,7 @@ from augbot.messages import (
     UwbFrame,
     Vector3,
 )
-from augbot.recording import RUN_METADATA, RecordingWriter
+from augbot.recording import RUN_METADATA, RecordingWriter, recording_to
 from augbot.topics import ANCHOR_CONFIG, IMU, SYNC_POINT, UWB, estimate_topic
 
 log = logging.getLogger(__name__)
@@ -100,8 +107,19 @@ def default_config() -> Config:
     return Config(control_points=points, anchors=[])
 
 
-def _stamp(seconds: float, fallback_ns: int) -> int:
-    return round(seconds * 1e9) if seconds > 0 and math.isfinite(seconds) else fallback_ns
+#: A message stamp this far from the bag's receive time is not trusted (a unit or clock error).
+PLAUSIBLE_NS = 86_400 * 10**9
+NS_PER_MS = 1_000_000
+
+
+def _stamp(value: float, unit_ns: int, bag_ns: int, skipped: Counter[str], what: str) -> int:
+    """``value`` in units of ``unit_ns`` as nanoseconds; the bag's time when it is implausible."""
+    if math.isfinite(value) and value > 0:
+        ns = round(value * unit_ns)
+        if abs(ns - bag_ns) <= PLAUSIBLE_NS:
+            return ns
+    skipped[f"{what}: stamp {value!r} unusable, the bag's receive time used"] += 1
+    return bag_ns
 
 
 def import_bag(bag: Path | str, out: Path | str, config: Config | None = None) -> Counter[str]:
@@ -112,7 +130,7 @@ def import_bag(bag: Path | str, out: Path | str, config: Config | None = None) -
     counts: Counter[str] = Counter()
     skipped: Counter[str] = Counter()
     try:
-        with rosbag1.Reader(Path(bag)) as reader, RecordingWriter(out) as writer:
+        with rosbag1.Reader(Path(bag)) as reader, recording_to(out) as writer:
             _convert(
                 reader, writer, store=store, config=config, bag=bag, counts=counts, skipped=skipped
             )
@@ -151,7 +169,7 @@ def _convert(
             skipped[f"{connection.topic}: {type(exc).__name__}"] += 1
             continue
         if kind == UWB_TYPE:
-            frame = _frame(message, bag_ns, tag)
+            frame = _frame(message, bag_ns, tag)  # whole-second stamps: the bag's time
             new = {r.anchor_id: Anchor(r.anchor_id, r.position) for r in frame.ranges}
             if any(anchors_seen.get(k) != v for k, v in new.items()):
                 anchors_seen.update(new)
@@ -163,7 +181,7 @@ def _convert(
             writer.write(UWB.name, frame)
             counts[UWB.name] += 1
         elif kind == IMU_TYPE:
-            writer.write(IMU.name, _imu(message, bag_ns, tag))
+            writer.write(IMU.name, _imu(message, bag_ns, tag, skipped))
             counts[IMU.name] += 1
         elif kind == SYNC_TYPE:
             if not points:
@@ -171,7 +189,8 @@ def _convert(
                 continue
             index = passes % len(points)
             since = message.diff / 1000.0 if passes and math.isfinite(message.diff) else None
-            sync = SyncPoint(_stamp(message.timestamp, bag_ns), tag, index, points[index], since)
+            stamp = _stamp(message.timestamp, NS_PER_MS, bag_ns, skipped, "synchPoint")
+            sync = SyncPoint(stamp, tag, index, points[index], since)
             passes += 1
             writer.write(SYNC_POINT.name, sync)
             counts[SYNC_POINT.name] += 1
@@ -198,15 +217,15 @@ def _frame(message: Any, bag_ns: int, tag: str) -> UwbFrame:
         firmware = FirmwareEstimate(
             Point(p.x, p.y, p.z), int(e.accuracy), bool(e.valid), int(e.le_us)
         )
-    return UwbFrame(_stamp(message.timestamp, bag_ns), tag, tuple(ranges), firmware)
+    return UwbFrame(bag_ns, tag, tuple(ranges), firmware)
 
 
-def _imu(message: Any, bag_ns: int, tag: str) -> ImuSample:
+def _imu(message: Any, bag_ns: int, tag: str, skipped: Counter[str]) -> ImuSample:
     stamp = message.header.stamp
     ns = stamp.sec * 1_000_000_000 + stamp.nanosec
     q, w, a = message.orientation, message.angular_velocity, message.linear_acceleration
     return ImuSample(
-        ns if ns > 0 else bag_ns,
+        _stamp(ns, 1, bag_ns, skipped, "imu header"),
         tag,
         Quaternion(q.x, q.y, q.z, q.w),
         Vector3(w.x, w.y, w.z),

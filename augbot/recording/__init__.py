@@ -7,6 +7,12 @@ them, with augbot's own MCAP writer and reader (:mod:`.mcap_writer`, :mod:`.mcap
 schemas for its 3D panel.
 """
 
-from augbot.recording.files import RUN_METADATA, Recorded, RecordingReader, RecordingWriter
+from augbot.recording.files import (
+    RUN_METADATA,
+    Recorded,
+    RecordingReader,
+    RecordingWriter,
+    recording_to,
+)
 
-__all__ = ["RUN_METADATA", "Recorded", "RecordingReader", "RecordingWriter"]
+__all__ = ["RUN_METADATA", "Recorded", "RecordingReader", "RecordingWriter", "recording_to"]

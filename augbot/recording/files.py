@@ -9,6 +9,7 @@ messages up to the last complete chunk), and says that the file was truncated.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import struct
@@ -19,7 +20,7 @@ from types import TracebackType
 from typing import IO, Any, NamedTuple, Self
 
 from augbot import messages
-from augbot.errors import RecordingError
+from augbot.errors import RecordingError, UnwritableMessageError
 from augbot.recording.mcap_format import MAGIC
 from augbot.recording.mcap_reader import (
     ChannelRecord,
@@ -90,12 +91,14 @@ class RecordingWriter:
         channel = self._channels.get(topic)
         if channel is None:
             channel = self._channel_for(topic, type(message))
-        channel[1] += 1
         stamp = message.stamp_ns
         try:
-            self._writer.add_message(channel[0], stamp, channel[2](message), stamp, channel[1])
+            self._writer.add_message(channel[0], stamp, channel[2](message), stamp, channel[1] + 1)
         except OSError as exc:
             raise RecordingError(f"{self.path}: write failed: {exc}") from exc
+        except (struct.error, OverflowError, TypeError) as exc:
+            raise _unwritable(self.path, topic, stamp) from exc
+        channel[1] += 1
         self.count += 1
 
     def write_record(self, topic: str, message: Any, stamp: int) -> None:
@@ -107,11 +110,13 @@ class RecordingWriter:
         channel = self._channels.get(topic)
         if channel is None:
             channel = self._channel_for(topic, type(message))
-        channel[1] += 1
         try:
-            self._writer.add_message(channel[0], stamp, channel[2](message), stamp, channel[1])
+            self._writer.add_message(channel[0], stamp, channel[2](message), stamp, channel[1] + 1)
         except OSError as exc:
             raise RecordingError(f"{self.path}: write failed: {exc}") from exc
+        except (struct.error, OverflowError, TypeError) as exc:
+            raise _unwritable(self.path, topic, stamp) from exc
+        channel[1] += 1
         self.count += 1
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
@@ -293,7 +298,35 @@ class RecordingReader:
         return Counter(item.topic for item in self.messages())
 
 
+def _unwritable(path: Path, topic: str, stamp: Any) -> UnwritableMessageError:
+    return UnwritableMessageError(
+        f"{path}: cannot write a message on {topic}: its stamp {stamp!r} ns is outside "
+        f"0..{2**64 - 1} ns (a time in the wrong unit?)"
+    )
+
+
 def _version() -> str:
     from augbot import __version__  # noqa: PLC0415 - avoids a cycle at import time
 
     return __version__
+
+
+@contextlib.contextmanager
+def recording_to(path: Path | str, **options: Any) -> Iterator[RecordingWriter]:
+    """A :class:`RecordingWriter` whose file appears at ``path`` only when it is complete.
+
+    It writes ``path`` + ``.partial`` and renames it once the index and summary are written; if
+    anything raises on the way, the partial file is removed, so a failed import never leaves a
+    file that looks like a valid recording.
+    """
+    final = Path(path)
+    partial = final.with_name(final.name + ".partial")
+    writer = RecordingWriter(partial, **options)
+    try:
+        yield writer
+        writer.close()
+    except BaseException:
+        writer.abandon()
+        partial.unlink(missing_ok=True)
+        raise
+    os.replace(partial, final)

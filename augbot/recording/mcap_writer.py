@@ -123,16 +123,21 @@ class McapWriter:
     def add_message(
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
     ) -> None:
-        """Append one message to the open chunk (closing the chunk when it is full)."""
+        """Append one message to the open chunk (closing the chunk when it is full).
+
+        A field out of its range (a time outside 0..2^64-1 ns) raises :class:`struct.error`
+        before anything is written: the file stays as it was.
+        """
+        head = _MESSAGE_HEAD.pack(
+            OP_MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time
+        )
         chunk = self._chunk
         if self._pending_definitions:
             for definition in self._pending_definitions:
                 chunk += definition
             self._pending_definitions.clear()
         self._chunk_index[channel_id].append((log_time, len(chunk)))
-        chunk += _MESSAGE_HEAD.pack(
-            OP_MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time
-        )
+        chunk += head
         chunk += data
         if self._chunk_start < 0 or log_time < self._chunk_start:
             self._chunk_start = log_time

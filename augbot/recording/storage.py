@@ -105,6 +105,9 @@ class _PackageWriter:
     def add_message(
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
     ) -> None:
+        for value in (log_time, publish_time):
+            if not 0 <= value < 2**64:  # checked first, as the own writer does: file untouched
+                raise struct.error(f"time {value} is outside 0..2^64-1")
         self._writer.add_message(channel_id, log_time, data, publish_time, sequence)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:

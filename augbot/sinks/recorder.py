@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Self
 
 from augbot import __version__
 from augbot.config import Config, RecordConfig
-from augbot.errors import RecordingError
+from augbot.errors import RecordingError, UnwritableMessageError
 from augbot.recording import RUN_METADATA, RecordingReader, RecordingWriter
 from augbot.recording.foxglove import FoxgloveView
 from augbot.runtime.bus import Publisher, Subscription
@@ -88,6 +89,9 @@ class Recorder(Sink):
         self._subscription: Subscription | None = None
         #: The error that stopped this recorder, if one did.
         self.failure: RecordingError | None = None
+        #: Messages that could not be written (a stamp out of range), by topic.
+        self.rejected: Counter[str] = Counter()
+        self._written = 0
 
     async def __aenter__(self) -> Self:
         self._writer = RecordingWriter(self.path)
@@ -110,6 +114,7 @@ class Recorder(Sink):
         writer, self._writer = self._writer, None
         if writer is None:
             return
+        self._written = writer.count
         try:
             writer.close()
         except RecordingError as exc:
@@ -125,7 +130,20 @@ class Recorder(Sink):
             self._subscription.close()
         writer, self._writer = self._writer, None
         if writer is not None:
+            self._written = writer.count
             writer.abandon()
+
+    @property
+    def counters(self) -> Mapping[str, int]:
+        """``written``, and ``rejected:<topic>`` for messages that could not be written."""
+        written = self._written if self._writer is None else self._writer.count
+        return {"written": written, **{f"rejected:{t}": n for t, n in self.rejected.items()}}
+
+    def _reject(self, topic: str, exc: UnwritableMessageError) -> None:
+        self.rejected[topic] += 1
+        count = self.rejected[topic]
+        if count in (1, 10, 100) or count % 10_000 == 0:
+            log.warning("%s (%d on %s so far; the recording goes on)", exc, count, topic)
 
     async def run(
         self, subscription: Subscription | None = None, publisher: Publisher | None = None
@@ -145,10 +163,14 @@ class Recorder(Sink):
         try:
             while batch := await subscription.next_batch():
                 for topic, message in batch:
-                    writer.write(topic, message)
-                    if view is not None:
-                        for extra_topic, record, stamp in view.convert(topic, message):
-                            writer.write_record(extra_topic, record, stamp)
+                    try:
+                        writer.write(topic, message)
+                        if view is not None:
+                            for extra_topic, record, stamp in view.convert(topic, message):
+                                writer.write_record(extra_topic, record, stamp)
+                    except UnwritableMessageError as exc:
+                        self._reject(topic, exc)
+                        continue
                     now = clock() if clock is not None else message.stamp_ns
                     if last_flush is None:
                         last_flush = now
