@@ -121,6 +121,13 @@ def _replay_arguments(parser: argparse.ArgumentParser) -> None:
         "--record", type=Path, metavar="OUT.mcap", help="record the replayed and recomputed topics"
     )
     parser.add_argument(
+        "--no-stored-config",
+        dest="stored_config",
+        action="store_false",
+        help="ignore the config the recording holds (by default --config and --set are laid "
+        "over it)",
+    )
+    parser.add_argument(
         "--record-sensors", type=Path, metavar="OUT.mcap", help="record the sensor topics alone"
     )
     _progress_argument(parser)
@@ -168,6 +175,29 @@ def _import_rosbag_arguments(parser: argparse.ArgumentParser) -> None:
     )
     _config_option(
         parser, "config for the recording (control points, tag id): default the original robot's"
+    )
+
+
+def _import_csv_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("spec", type=Path, metavar="SPEC.toml", help="the import spec")
+    parser.add_argument(
+        "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
+    )
+    parser.add_argument(
+        "--data",
+        type=Path,
+        metavar="DIR",
+        help="where the spec's files are (default: the spec's own folder)",
+    )
+    parser.add_argument(
+        "--from",
+        dest="start",
+        type=_seconds,
+        metavar="S",
+        help="keep from S s after the first range",
+    )
+    parser.add_argument(
+        "--to", dest="end", type=_seconds, metavar="S", help="keep until S s after the first range"
     )
 
 
@@ -219,6 +249,16 @@ def _duration(text: str) -> float:
         value = math.nan
     if not math.isfinite(value) or value <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"expected seconds >= 0, got {text!r}")
     return value
 
 
@@ -278,10 +318,24 @@ def _run(args: argparse.Namespace) -> int:
 def _replay(args: argparse.Namespace) -> int:
     from augbot import runtime  # noqa: PLC0415
     from augbot.config import load_config  # noqa: PLC0415
+    from augbot.recording import RecordingReader  # noqa: PLC0415
 
-    config = load_config(args.config, args.overrides)
     if not args.recording.is_file():
         raise RecordingError(f"{args.recording}: no such recording")
+    base = None
+    origin = f"{args.recording}'s stored config"
+    if args.stored_config:
+        stored = RecordingReader(args.recording).run_metadata().get("config", "")
+        if stored:
+            base = json.loads(stored)
+            base.pop("mqtt", None)  # a replay publishes only where this command says
+        else:
+            log.warning("%s holds no config; replaying with %s", args.recording,
+                        " + ".join(map(str, args.config)) or "the built-in defaults")  # fmt: skip
+    config = load_config(args.config, args.overrides, base=base, base_origin=origin)
+    used = [origin] if base is not None else []
+    used += [str(p) for p in args.config] + [f"--set {o}" for o in args.overrides]
+    log.info("replay: config from %s", " + ".join(used) or "the built-in defaults")
     for flag, path in (("--record", args.record), ("--record-sensors", args.record_sensors)):
         if path is not None and path.resolve() == args.recording.resolve():
             raise ConfigError(f"{flag} {path}: would overwrite the recording being replayed")
@@ -385,6 +439,22 @@ def _import_rosbag(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _import_csv(args: argparse.Namespace) -> int:
+    from augbot.importers.tabular import import_csv  # noqa: PLC0415
+    from augbot.runtime import check_writable  # noqa: PLC0415
+
+    check_writable(args.out, "--out")
+    if args.start is not None and args.end is not None and args.end <= args.start:
+        raise ConfigError(f"--to {args.end:g} must come after --from {args.start:g}")
+    report = import_csv(args.spec, args.out, data_dir=args.data, start_s=args.start, end_s=args.end)
+    for topic, count in sorted(report.written.items()):
+        print(f"{topic}: {count}")
+    print(f"tags: {', '.join(report.tags)}; {report.span_s:.1f} s")
+    for reason, count in sorted(report.dropped.items()):
+        print(f"left out: {count} {reason}")
+    return EXIT_OK
+
+
 def _bench(args: argparse.Namespace) -> int:
     from augbot.bench import run_benchmarks  # noqa: PLC0415
 
@@ -461,6 +531,15 @@ COMMANDS: dict[str, Command] = {
         "bag into an MCAP recording that replays and evaluates like a native one.",
         _import_rosbag_arguments,
         _import_rosbag,
+    ),
+    "import-csv": Command(
+        "convert a tabular UWB log (CSV) and its ground truth to an augbot recording",
+        "Read the range log, anchors and ground truth that SPEC.toml describes (wide or long "
+        "layout, time formats and offsets, lever arms, frame transform; see "
+        "configs/import/lias_planar.toml) into a recording that replays and evaluates like a "
+        "native one, one tag_id per tag.",
+        _import_csv_arguments,
+        _import_csv,
     ),
     "bench": Command(
         "measure performance figures, each beside its baseline",

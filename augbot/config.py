@@ -539,21 +539,31 @@ def _read(path: Path) -> dict[str, Any]:
 
 
 def load_config(
-    path: Path | str | Sequence[Path | str] | None = None, overrides: Iterable[str] = ()
+    path: Path | str | Sequence[Path | str] | None = None,
+    overrides: Iterable[str] = (),
+    *,
+    base: Mapping[str, Any] | None = None,
+    base_origin: str = "",
 ) -> Config:
     """The configuration from ``path`` (built-in defaults when None) with ``overrides`` applied.
 
     Several paths are read in order, each laid over the ones before it (a scenario, then a
-    calibration fragment); each is checked on its own first, so an error names its file.
+    calibration fragment); each is checked on its own first, so an error names its file. ``base``
+    (a recording's stored config, say; named ``base_origin`` in errors) lies under them all.
     """
     paths = [] if path is None else [path] if isinstance(path, str | Path) else list(path)
     data: dict[str, Any] = {}
+    origins = []
+    if base is not None:
+        _validate(base, base_origin or "the base config")
+        data = dict(base)
+        origins.append(base_origin or "the base config")
     for item in paths:
         fragment = _read(Path(item))
         _validate(fragment, str(item))
         data = _merge(data, fragment)
-    origin = " + ".join(str(p) for p in paths) or "built-in defaults"
-    if len(paths) > 1:
+    origin = " + ".join([*origins, *(str(p) for p in paths)]) or "built-in defaults"
+    if len(paths) + len(origins) > 1:
         _validate(data, origin)
     parsed = [(text, *parse_override(text)) for text in overrides]
     for text, key_path, value in parsed:

@@ -165,13 +165,18 @@ class Estimate:
 
 @dataclass(frozen=True, slots=True)
 class GroundTruth:
-    """The true planar pose of the body carrying ``tag_id`` (simulation only)."""
+    """The true planar pose of ``tag_id`` (the simulator's, or an imported motion capture's).
+
+    ``valid`` is False for a sample the reference could not give (a motion-capture dropout): it
+    is kept, so that nothing is interpolated across it, and nothing is scored against it.
+    """
 
     stamp_ns: int
     tag_id: str
     x: float
     y: float
     yaw_rad: float
+    valid: bool = True
 
     __pydantic_config__ = _EDGE
 

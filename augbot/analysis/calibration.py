@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from augbot.analysis.evaluation import RecordingData, load
+from augbot.analysis.evaluation import RecordingData, Track, load
 from augbot.errors import RecordingError
 from augbot.geometry.angles import yaw_of
 from augbot.messages import SyncPoint
@@ -103,22 +103,20 @@ def calibrate(path: Path | str, data: RecordingData | None = None) -> Calibratio
     if data.truth:
         reference = "ground_truth"
         for tag, truth in data.truth.items():
-            t = np.array([g.stamp_ns for g in truth], dtype=np.float64)
-            xs = np.array([g.x for g in truth])
-            ys = np.array([g.y for g in truth])
-            yaws = np.unwrap(np.array([g.yaw_rad for g in truth]))
-            for frame in data.frames.get(tag, []):
-                if not t[0] <= frame.stamp_ns <= t[-1]:
+            track = Track(truth)
+            frames = data.frames.get(tag, [])
+            xs, ys, _, covered = track.at(np.array([f.stamp_ns for f in frames], dtype=np.float64))
+            for frame, x, y, ok in zip(frames, xs, ys, covered, strict=True):
+                if not ok:
                     continue
-                x = float(np.interp(frame.stamp_ns, t, xs))
-                y = float(np.interp(frame.stamp_ns, t, ys))
                 for r in frame.ranges:
                     p = r.position
                     true = math.sqrt((p.x - x) ** 2 + (p.y - y) ** 2 + (p.z - height) ** 2)
                     residuals[r.anchor_id].append(r.range_m - true)
-            for sample in data.imu.get(tag, []):
-                if t[0] <= sample.stamp_ns <= t[-1]:
-                    truth_yaw = float(np.interp(sample.stamp_ns, t, yaws))
+            samples = data.imu.get(tag, [])
+            _, _, yaws, covered = track.at(np.array([s.stamp_ns for s in samples], dtype=float))
+            for sample, truth_yaw, ok in zip(samples, yaws, covered, strict=True):
+                if ok:
                     heading.append(math.remainder(yaw_of(sample.orientation) - truth_yaw, math.tau))
     else:
         reference = "control_points"

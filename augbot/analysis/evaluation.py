@@ -63,6 +63,10 @@ class Evaluation:
     #: Against control points: the statistics of each lap, and every pass.
     laps: dict[int, dict[str, ErrorStats]] = field(default_factory=dict)
     passes: list[PointError] = field(default_factory=list)
+    #: With several tags: each tag's statistics, against its own true position.
+    tags: dict[str, dict[str, ErrorStats]] = field(default_factory=dict)
+    #: Why there is no Cramér–Rao bound, when there is none.
+    crlb_note: str = ""
 
     def to_json(self) -> dict[str, Any]:
         """The documented JSON object (with ``laps`` when scored against control points)."""
@@ -76,13 +80,21 @@ class Evaluation:
                 {"lap": lap, "estimators": _stats_json(stats)}
                 for lap, stats in sorted(self.laps.items())
             ]
+        if self.tags:
+            out["tags"] = {tag: _stats_json(stats) for tag, stats in sorted(self.tags.items())}
         return out
 
     def table(self) -> str:
         """A fixed-width table for the terminal."""
+        bound = (
+            f"   CRLB RMSE: {self.crlb_rmse_m:.3f} m"
+            if self.crlb_rmse_m is not None
+            else f"   CRLB: n/a ({self.crlb_note})"
+            if self.crlb_note
+            else ""
+        )
         lines = [
-            f"reference: {self.reference}"
-            + ("" if self.crlb_rmse_m is None else f"   CRLB RMSE: {self.crlb_rmse_m:.3f} m"),
+            f"reference: {self.reference}{bound}",
             f"{'estimator':<22}{'n':>8}{'rmse m':>10}{'mean m':>10}{'p95 m':>10}{'max m':>10}",
         ]
         for name, s in sorted(self.estimators.items()):
@@ -94,6 +106,9 @@ class Evaluation:
         for lap, stats in sorted(self.laps.items()):
             summary = ", ".join(f"{name} {st.rmse_m:.3f}" for name, st in sorted(stats.items()))
             lines.append(f"lap {lap}: rmse m: {summary}")
+        for tag, stats in sorted(self.tags.items()):
+            summary = ", ".join(f"{name} {st.rmse_m:.3f}" for name, st in sorted(stats.items()))
+            lines.append(f"tag {tag}: rmse m: {summary}")
         return "\n".join(lines)
 
 
@@ -104,23 +119,55 @@ def _stats_json(stats: dict[str, ErrorStats]) -> dict[str, dict[str, float | int
     }
 
 
+#: Ground truth is interpolated between two valid samples at most this far apart; an estimate in
+#: a longer gap (a motion-capture dropout) is not scored.
+MAX_TRUTH_GAP_NS = 500_000_000
+
+FloatArray = np.ndarray[Any, np.dtype[np.float64]]
+BoolArray = np.ndarray[Any, np.dtype[np.bool_]]
+
+
 class Track:
-    """One tag's ground truth as arrays, for interpolation."""
+    """One tag's ground truth as arrays, for interpolation between valid samples."""
 
     def __init__(self, samples: list[GroundTruth]) -> None:
         samples.sort(key=lambda g: g.stamp_ns)
         self.t = np.array([g.stamp_ns for g in samples], dtype=np.float64)
         self.x = np.array([g.x for g in samples])
         self.y = np.array([g.y for g in samples])
+        self.yaw = np.unwrap(np.array([g.yaw_rad for g in samples])) if samples else self.x
+        self.valid = np.array([g.valid for g in samples], dtype=bool)
 
-    def errors(self, estimates: list[Estimate]) -> np.ndarray[Any, np.dtype[np.float64]]:
+    def at(self, stamps: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, BoolArray]:
+        """x, y, yaw interpolated at ``stamps``, and which of them the truth covers: inside its
+        span, between two valid samples no more than :data:`MAX_TRUTH_GAP_NS` apart."""
+        t = self.t
+        if t.size == 0:
+            empty = np.zeros(stamps.size)
+            return empty, empty, empty, np.zeros(stamps.size, dtype=bool)
+        after = np.clip(np.searchsorted(t, stamps, side="left"), 0, t.size - 1)
+        before = np.clip(after - 1, 0, t.size - 1)
+        exact = t[after] == stamps
+        before = np.where(exact, after, before)
+        covered = (
+            (stamps >= t[0])
+            & (stamps <= t[-1])
+            & self.valid[before]
+            & self.valid[after]
+            & (t[after] - t[before] <= MAX_TRUTH_GAP_NS)
+        )
+        x = np.interp(stamps, t, self.x)
+        y = np.interp(stamps, t, self.y)
+        yaw = np.interp(stamps, t, self.yaw)
+        return x, y, yaw, covered
+
+    def errors(self, estimates: list[Estimate]) -> FloatArray:
+        """Planar error of each estimate the truth covers (the others are left out)."""
         t = np.array([e.stamp_ns for e in estimates], dtype=np.float64)
         ex = np.array([e.position.x for e in estimates])
         ey = np.array([e.position.y for e in estimates])
-        inside = (t >= self.t[0]) & (t <= self.t[-1])
-        gx = np.interp(t[inside], self.t, self.x)
-        gy = np.interp(t[inside], self.t, self.y)
-        distance: np.ndarray[Any, np.dtype[np.float64]] = np.hypot(ex[inside] - gx, ey[inside] - gy)
+        gx, gy, _, covered = self.at(t)
+        distance: FloatArray = np.hypot(ex[covered] - gx[covered], ey[covered] - gy[covered])
         return distance
 
 
@@ -153,6 +200,8 @@ def crlb_rmse(
         tag_frames = frames.get(tag, [])
         stamps = [f.stamp_ns for f in tag_frames]
         for g in samples:
+            if not g.valid:
+                continue
             index = bisect.bisect_right(stamps, g.stamp_ns) - 1
             if index < 0 or len(tag_frames[index].ranges) < 3:
                 continue
@@ -190,6 +239,8 @@ class RecordingData:
     #: The config that produced the sensor data (from the recording, or given), if known.
     config: Config | None
     truncated: bool
+    #: Where the sensor data came from: ``sim``, ``robot``, ``import``; "" when not recorded.
+    data_mode: str = ""
 
 
 def load(path: Path | str, config: Config | None = None) -> RecordingData:
@@ -217,6 +268,10 @@ def load(path: Path | str, config: Config | None = None) -> RecordingData:
             data.estimates[name][message.tag_id].append(message)
     data.truncated = reader.truncated
     data.config = config if config is not None else _data_config(reader)
+    run = reader.metadata.get(RUN_METADATA, {})
+    data.data_mode = run.get("data_mode", "") or (
+        run.get("mode", "") if run.get("mode") in ("sim", "robot", "import") else ""
+    )
     return data
 
 
@@ -300,6 +355,11 @@ def evaluate(path: Path | str, config: Config | None = None) -> Evaluation:
 def evaluate_data(data: RecordingData) -> Evaluation:
     """:func:`evaluate` on loaded data."""
     sigma = range_sigmas(data.config) if data.config is not None else None
+    note = ""
+    if data.data_mode not in ("sim", ""):
+        # the bound needs the true range noise, which only a simulation knows
+        sigma = None
+        note = f"{data.data_mode} data: its true range noise is not known"
     height = data.config.tag.height_m if data.config is not None else 0.0
     if not data.truth:
         passes = control_point_passes(data)
@@ -322,18 +382,30 @@ def evaluate_data(data: RecordingData) -> Evaluation:
             }
             bound = crlb_rmse(points, data.frames, sigma, height)
         return Evaluation(
-            "control_points", bound, _stats_by_estimator(passes), data.truncated, per_lap, passes
+            "control_points",
+            bound,
+            _stats_by_estimator(passes),
+            data.truncated,
+            per_lap,
+            passes,
+            crlb_note=note,
         )
     tracks = {tag: Track(samples) for tag, samples in data.truth.items()}
     results: dict[str, ErrorStats] = {}
+    by_tag: dict[str, dict[str, ErrorStats]] = defaultdict(dict)
     for name, per_tag in data.estimates.items():
-        errors = [tracks[tag].errors(items) for tag, items in per_tag.items() if tag in tracks]
-        joined = np.concatenate(errors) if errors else np.empty(0)
+        errors = {tag: tracks[tag].errors(items) for tag, items in per_tag.items() if tag in tracks}
+        for tag, tag_errors in errors.items():
+            finite = tag_errors[np.isfinite(tag_errors)]
+            if finite.size:
+                by_tag[tag][name] = ErrorStats.of(finite)
+        joined = np.concatenate(list(errors.values())) if errors else np.empty(0)
         joined = joined[np.isfinite(joined)]
         if joined.size:
             results[name] = ErrorStats.of(joined)
     bound = crlb_rmse(data.truth, data.frames, sigma, height) if sigma is not None else None
-    return Evaluation("ground_truth", bound, results, data.truncated)
+    tags = dict(by_tag) if len(by_tag) > 1 else {}
+    return Evaluation("ground_truth", bound, results, data.truncated, tags=tags, crlb_note=note)
 
 
 def _data_config(reader: RecordingReader) -> Config | None:

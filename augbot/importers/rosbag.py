@@ -159,7 +159,13 @@ def _convert(
     described = config.model_dump_json()
     writer.add_metadata(
         RUN_METADATA,
-        {"mode": "import", "config": described, "data_config": described, "source": str(bag)},
+        {
+            "mode": "import",
+            "data_mode": "robot",
+            "config": described,
+            "data_config": described,
+            "source": str(bag),
+        },
     )
     for connection, bag_ns, raw in reader.messages():
         kind = connection.msgtype

@@ -185,10 +185,15 @@ def run_metadata(config: Config, options: Options) -> dict[str, str]:
     """Provenance for the recording; a replay keeps the config that produced its sensor data."""
     effective = config.model_dump_json()
     data_config = effective
+    data_mode: str = options.mode
     if options.mode == "replay" and options.replay is not None:
-        data_config = RecordingReader(options.replay).run_metadata().get("data_config", "")
+        source = RecordingReader(options.replay).run_metadata()
+        data_config = source.get("data_config", "")
+        data_mode = source.get("data_mode", "") or source.get("mode", "")
     return {
         "mode": options.mode,
+        #: where the sensor data came from: sim, robot or import (a replay keeps its source's)
+        "data_mode": data_mode,
         "seed": str(options.seed) if options.mode == "sim" else "",
         "config": effective,
         "data_config": data_config,
