@@ -201,6 +201,28 @@ def _import_csv_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _import_uart_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("capture", type=Path, metavar="CAPTURE.log", help="the terminal capture")
+    parser.add_argument(
+        "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
+    )
+    _config_arguments(parser)
+    parser.add_argument(
+        "--rate-hz",
+        type=_rate,
+        default=10.0,
+        metavar="HZ",
+        help="spacing of the frames of a capture without times (default: 10, the module's)",
+    )
+    parser.add_argument(
+        "--utc-offset",
+        type=float,
+        default=0.0,
+        metavar="H",
+        help="the clock of date-time prefixes without a zone, in hours from UTC (default: 0)",
+    )
+
+
 def _bench_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument(
@@ -249,6 +271,16 @@ def _duration(text: str) -> float:
         value = math.nan
     if not math.isfinite(value) or value <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return value
+
+
+def _rate(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive rate in Hz, got {text!r}")
     return value
 
 
@@ -455,6 +487,26 @@ def _import_csv(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _import_uart(args: argparse.Namespace) -> int:
+    from augbot.config import load_config  # noqa: PLC0415
+    from augbot.importers.uart import import_uart  # noqa: PLC0415
+    from augbot.runtime import check_writable  # noqa: PLC0415
+
+    config = load_config(args.config, args.overrides)
+    check_writable(args.out, "--out")
+    if not args.capture.is_file():
+        raise RecordingError(f"{args.capture}: no such capture")
+    report = import_uart(
+        args.capture, args.out, config, rate_hz=args.rate_hz, utc_offset_h=args.utc_offset
+    )
+    print(f"timed by: {report.timed or f'nothing (frames spaced at {args.rate_hz:g} Hz)'}")
+    for tag, frames in sorted(report.tags.items()):
+        print(f"tag {tag}: {frames} frames")
+    for key, count in sorted(report.counts.items()):
+        print(f"{key}: {count}")
+    return EXIT_OK
+
+
 def _bench(args: argparse.Namespace) -> int:
     from augbot.bench import run_benchmarks  # noqa: PLC0415
 
@@ -540,6 +592,14 @@ COMMANDS: dict[str, Command] = {
         "native one, one tag_id per tag.",
         _import_csv_arguments,
         _import_csv,
+    ),
+    "import-uart": Command(
+        "convert a terminal capture of a DWM1001's UART (lec, les, lep, listener) to a recording",
+        "Run the live DWM1001 parser over a text capture (screen, minicom -C, grabserial -t, ts): "
+        "every valid range kept, prompts, echoes and log lines skipped, corrupt lines rejected and "
+        "counted, as a live run counts them; a listener's lines give one tag each.",
+        _import_uart_arguments,
+        _import_uart,
     ),
     "bench": Command(
         "measure performance figures, each beside its baseline",

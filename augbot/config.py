@@ -366,6 +366,10 @@ class UwbSerialConfig(Section):
     port: str = "/dev/ttyACM1"
     baud: int = Field(default=115200, gt=0)
     stream: Literal["lec", "les"] = "lec"
+    #: Plausibility: longer ranges are dropped and counted (``implausible``), never passed on.
+    max_range_m: PositiveFloat = 100.0
+    #: Plausibility: a line placing an anchor beyond ±this (m) is refused; a fix beyond, dropped.
+    max_coordinate_m: PositiveFloat = 1000.0
 
 
 class ImuSerialConfig(Section):

@@ -6,6 +6,9 @@
     lec: DIST,2,AN0,1151,5.00,8.00,2.25,6.44,AN1,0CA8,0.00,8.00,2.25,6.50,POS,2.55,2.01,1.71,98
     lep: POS,2.57,2.00,1.67,97
 
+A listener (a node that hears every tag) prints ``POS,<index>,<tag id>,x,y,z,qf,xNN`` per tag:
+each becomes a fix of the tag it names. Lines are checked against :class:`Limits`.
+
 Prompts (``dwm>``), command echoes, ``[000045.290 INF] ...`` log lines, the reset banner and empty
 lines are skipped. Anything else is rejected whole, with a reason: a frame is never half parsed.
 A range of 0.00 or nan is dropped and the rest of the frame kept.
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections import Counter
 from dataclasses import dataclass
 
 from augbot.codecs import LineError
@@ -39,6 +43,7 @@ _LES_RANGE = re.compile(
 _LES_EST = re.compile(rf"^est\[({_NUMBER}),({_NUMBER}),({_NUMBER}),(\d{{1,3}})\]$", re.IGNORECASE)
 _LE_US = re.compile(r"^le_us=(\d{1,9})$")
 _ANCHOR_ID = re.compile(r"^[0-9A-Fa-f]{1,4}$")
+_CHECKSUM = re.compile(r"^x[0-9A-Fa-f]{2}$")
 MAX_ANCHORS = 30
 
 
@@ -50,16 +55,65 @@ class Skipped:
 
 
 @dataclass(frozen=True, slots=True)
+class Limits:
+    """What a plausible line holds; anything beyond is refused and counted, never passed on."""
+
+    #: Ranges longer than this are dropped (the DWM1001 reaches some 60 m at best).
+    max_range_m: float = 100.0
+    #: Anchor and position coordinates beyond ±this (m) are a corrupt line or a wrong set-up.
+    max_coordinate_m: float = 1000.0
+
+
+LIMITS = Limits()
+
+
+@dataclass(frozen=True, slots=True)
 class Parsed:
-    """The content of one data line: the ranges kept, the firmware fix, ranges dropped."""
+    """The content of one data line: the ranges kept, the firmware fix, ranges dropped.
+
+    ``dropped`` counts the module's own "no range" (0 or nan); ``implausible`` the ranges (and a
+    firmware fix) refused by :class:`Limits`. ``tag_id`` is set by a listener's line, which
+    names the tag; a tag's own lines do not.
+    """
 
     ranges: tuple[AnchorRange, ...]
     firmware: FirmwareEstimate | None
     dropped: int
+    implausible: int = 0
+    tag_id: str | None = None
 
     def frame(self, stamp_ns: int, tag_id: str) -> UwbFrame:
-        """The :class:`UwbFrame` of this line."""
-        return UwbFrame(stamp_ns, tag_id, self.ranges, self.firmware)
+        """The :class:`UwbFrame` of this line (for ``tag_id``, unless the line names its tag)."""
+        return UwbFrame(stamp_ns, self.tag_id or tag_id, self.ranges, self.firmware)
+
+
+def _checked(parsed: Parsed, limits: Limits) -> Parsed:
+    """``parsed`` within ``limits``: a line naming an anchor twice or placing one out of any room
+    is refused whole; too long a range, or a fix out of the room, is dropped and counted."""
+    seen: set[str] = set()
+    bound = limits.max_coordinate_m
+    kept = []
+    implausible = 0
+    for r in parsed.ranges:
+        if r.anchor_id in seen:
+            raise LineError(f"anchor {r.anchor_id} appears twice")
+        seen.add(r.anchor_id)
+        p = r.position
+        if max(abs(p.x), abs(p.y), abs(p.z)) > bound:
+            raise LineError(f"anchor {r.anchor_id} at ({p.x}, {p.y}, {p.z}) is beyond ±{bound:g} m")
+        if r.range_m > limits.max_range_m:
+            implausible += 1
+        else:
+            kept.append(r)
+    firmware = parsed.firmware
+    if firmware is not None:
+        f = firmware.position
+        if max(abs(f.x), abs(f.y), abs(f.z)) > bound:
+            firmware = None
+            implausible += 1
+    if not implausible:
+        return parsed
+    return Parsed(tuple(kept), firmware, parsed.dropped, implausible, parsed.tag_id)
 
 
 def _float(text: str, what: str) -> float:
@@ -130,6 +184,17 @@ def _pos(fields: list[str]) -> FirmwareEstimate:
     return FirmwareEstimate(Point(x, y, z), quality, valid=True)
 
 
+def _listener(fields: list[str]) -> Parsed:
+    """A listener's ``POS,<index>,<tag id>,x,y,z,qf[,xNN]``: one tag's fix, naming the tag."""
+    if len(fields) > 8 or (len(fields) == 8 and not _CHECKSUM.match(fields[7])):
+        raise LineError("listener POS needs index,tag id,x,y,z,quality")
+    tag = fields[2]
+    if not _ANCHOR_ID.match(tag):
+        raise LineError(f"tag id is not 1-4 hex digits: {tag!r}")
+    firmware = _pos(["POS", *fields[3:7]])
+    return Parsed((), firmware, 0, tag_id=tag.upper())
+
+
 def _les(tokens: list[str]) -> Parsed:
     ranges: list[AnchorRange] = []
     dropped = 0
@@ -163,8 +228,13 @@ def _les(tokens: list[str]) -> Parsed:
     return Parsed(tuple(ranges), firmware, dropped)
 
 
-def parse_line(line: str | bytes) -> Parsed | Skipped:
+def parse_line(line: str | bytes, limits: Limits = LIMITS) -> Parsed | Skipped:
     """One line from the module: data, or a line to skip; :class:`LineError` when corrupt."""
+    parsed = _parse(line)
+    return parsed if isinstance(parsed, Skipped) else _checked(parsed, limits)
+
+
+def _parse(line: str | bytes) -> Parsed | Skipped:
     if isinstance(line, bytes):
         try:
             line = line.decode("ascii")
@@ -188,8 +258,29 @@ def parse_line(line: str | bytes) -> Parsed | Skipped:
     if text.startswith("DIST,"):
         return _lec(text.split(","))
     if text.startswith("POS,"):
-        return Parsed((), _pos(text.split(",")), 0)
+        fields = text.split(",")
+        if len(fields) >= 7 and fields[1].isdigit():
+            return _listener(fields)
+        return Parsed((), _pos(fields), 0)
     tokens = text.split()
     if tokens and (_LES_RANGE.match(tokens[0]) or tokens[0].startswith(("le_us=", "est["))):
         return _les(tokens)
     raise LineError("not a DWM1001 line")
+
+
+def decode(
+    line: str | bytes, stamp_ns: int, tag_id: str, counts: Counter[str], limits: Limits = LIMITS
+) -> UwbFrame | None:
+    """The frame of one line, counting what became of it as a live source does: ``frames``,
+    ``skipped_<kind>``, ``ranges_dropped`` (the module's own "no range") and ``implausible``
+    (refused by ``limits``). A corrupt line raises :class:`LineError` (the caller counts it)."""
+    parsed = parse_line(line, limits)
+    if isinstance(parsed, Skipped):
+        counts[f"skipped_{parsed.kind}"] += 1
+        return None
+    counts["frames"] += 1
+    if parsed.dropped:
+        counts["ranges_dropped"] += parsed.dropped
+    if parsed.implausible:
+        counts["implausible"] += parsed.implausible
+    return parsed.frame(stamp_ns, tag_id)

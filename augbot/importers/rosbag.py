@@ -36,9 +36,8 @@ from typing import Any
 
 from augbot.config import Config, ControlPointSpec
 from augbot.errors import AugbotError, RecordingError
+from augbot.importers import AnchorLayout
 from augbot.messages import (
-    Anchor,
-    AnchorConfig,
     AnchorRange,
     Estimate,
     FirmwareEstimate,
@@ -155,7 +154,7 @@ def _convert(
     points = [c.name for c in config.control_points]
     tag = config.tag.id
     passes = 0
-    anchors_seen: dict[str, Anchor] = {}
+    anchors = AnchorLayout()
     described = config.model_dump_json()
     writer.add_metadata(
         RUN_METADATA,
@@ -176,13 +175,9 @@ def _convert(
             continue
         if kind == UWB_TYPE:
             frame = _frame(message, bag_ns, tag)  # whole-second stamps: the bag's time
-            new = {r.anchor_id: Anchor(r.anchor_id, r.position) for r in frame.ranges}
-            if any(anchors_seen.get(k) != v for k, v in new.items()):
-                anchors_seen.update(new)
-                writer.write(
-                    ANCHOR_CONFIG.name,
-                    AnchorConfig(frame.stamp_ns, tuple(anchors_seen.values())),
-                )
+            layout = anchors.update(frame)
+            if layout is not None:
+                writer.write(ANCHOR_CONFIG.name, layout)
                 counts[ANCHOR_CONFIG.name] += 1
             writer.write(UWB.name, frame)
             counts[UWB.name] += 1

@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from typing import Any, Self
 
-from augbot.codecs.dwm1001 import Skipped, parse_line
+from augbot.codecs.dwm1001 import Limits, decode
 from augbot.config import UwbSerialConfig
 from augbot.runtime.parts import RunContext
 from augbot.sources.serial_link import Opener, SerialLineSource, SerialLink, serial_opener
@@ -59,20 +59,15 @@ class Dwm1001Source(SerialLineSource):
         self.port = uwb.port
         self.command = uwb.stream.encode()
         self.tag_id = tag_id
+        self.limits = Limits(settings.max_range_m, settings.max_coordinate_m)
         self._pace = pace_s
         self._settle = settle_s
         self._confirm = confirm_s
         self._started_stream = False
 
     def _parse(self, line: bytes, stamp_ns: int) -> tuple[Topic[Any], Any] | None:
-        parsed = parse_line(line)
-        if isinstance(parsed, Skipped):
-            self.counts[f"skipped_{parsed.kind}"] += 1
-            return None
-        self.counts["frames"] += 1
-        if parsed.dropped:
-            self.counts["ranges_dropped"] += parsed.dropped
-        return UWB, parsed.frame(stamp_ns, self.tag_id)
+        frame = decode(line, stamp_ns, self.tag_id, self.counts, self.limits)
+        return None if frame is None else (UWB, frame)
 
     async def _start(self) -> None:
         """Shell mode, then the stream, unless it is already running."""
