@@ -223,6 +223,11 @@ def _import_uart_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _info_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to describe")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
 def _bench_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument(
@@ -507,6 +512,14 @@ def _import_uart(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _info(args: argparse.Namespace) -> int:
+    from augbot.analysis.info import info  # noqa: PLC0415
+
+    result = info(args.recording)
+    print(json.dumps(result.to_json(), indent=2) if args.json else result.table())
+    return EXIT_OK
+
+
 def _bench(args: argparse.Namespace) -> int:
     from augbot.bench import run_benchmarks  # noqa: PLC0415
 
@@ -553,6 +566,14 @@ COMMANDS: dict[str, Command] = {
         "percentile and maximum planar error, beside the Cramér-Rao bound.",
         _eval_arguments,
         _eval,
+    ),
+    "info": Command(
+        "what a recording holds: topics, rates, tags, gaps, cut short or not, its config",
+        "Topics with counts and rates, the tags, the duration, gaps in each tag's UWB stream, "
+        "whether the file was cut short or had unreadable chunks, and the stored config's "
+        "summary (where the data came from, anchors, estimators).",
+        _info_arguments,
+        _info,
     ),
     "calibrate": Command(
         "measure anchor range biases and the IMU heading offset from a recording",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -171,3 +172,29 @@ def test_bad_input_exits_2_naming_file_row_and_field_and_writes_nothing(
     assert expected in err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not out.exists() and not (tmp_path / "out.mcap.partial").exists()
+
+
+def test_info_says_what_a_recording_holds(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = import_cut(tmp_path)
+    capsys.readouterr()
+    assert main(["info", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    truth = Counter(
+        i.message.tag_id for i in RecordingReader(out).messages() if i.topic == "/ground_truth"
+    )
+    assert truth["t0"] > 3700
+    assert summary["tags"] == {tag: 3000 + truth[tag] for tag in ("t0", "t1", "t2")}
+    assert summary["topics"]["/uwb"]["count"] == 9000
+    assert summary["topics"]["/uwb"]["rate_hz"] == pytest.approx(300, rel=0.01)
+    assert summary["duration_s"] == pytest.approx(31.0, abs=0.1)  # the truth runs 1 s past
+    assert summary["data_mode"] == "import" and not summary["truncated"]
+    assert summary["config"]["tag"]["height_m"] == 0.97
+    assert sorted(summary["config"]["anchors"]) == [f"a{i}" for i in range(8)]
+    # cut short: info says so, and still counts what was read
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(out.read_bytes()[: out.stat().st_size // 2])
+    assert main(["info", str(cut)]) == 0
+    text = capsys.readouterr().out
+    assert "TRUNCATED" in text and "/uwb" in text
