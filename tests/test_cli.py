@@ -20,7 +20,7 @@ from augbot.config import Config
 from augbot.estimators import ESTIMATORS, Estimator
 from augbot.messages import Estimate, Message
 from augbot.recording import RecordingReader
-from tests.conftest import augbot_process
+from tests.conftest import CONFIGS, augbot_process
 
 
 def estimates(path: Path, estimator: str | None = None) -> list[Estimate]:
@@ -102,6 +102,26 @@ def test_replay_with_another_config_recomputes(minute: Path, tmp_path: Path) -> 
     assert code == 0
     assert estimates(out, "least_squares") == []
     assert estimates(out, "ekf") == estimates(minute, "ekf")
+
+
+def test_replay_uses_the_recordings_own_config(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Before: replay took the built-in sim.toml, and a sim_room.toml recording's EKF and reset
+    dead reckoning came out different, without a word."""
+    room = tmp_path / "room.mcap"
+    assert main(["run", "--mode", "sim", "--config", str(CONFIGS / "sim_room.toml"),
+                 "--duration", "30", "--speed", "max", "--record", str(room),
+                 "--no-progress"]) == 0  # fmt: skip
+    again = tmp_path / "again.mcap"
+    assert main(["replay", str(room), "--record", str(again), "--no-progress"]) == 0
+    assert "config from " + str(room) + "'s stored config" in caplog.text
+    for name in ("ekf", "dead_reckoning_sp", "least_squares"):
+        assert estimates(again, name) == estimates(room, name)
+    defaults = tmp_path / "defaults.mcap"
+    assert main(["replay", str(room), "--no-stored-config", "--record", str(defaults),
+                 "--no-progress"]) == 0  # fmt: skip
+    assert estimates(defaults, "dead_reckoning_sp") != estimates(room, "dead_reckoning_sp")
 
 
 def test_eval_json_shape(minute: Path, capsys: pytest.CaptureFixture[str]) -> None:
