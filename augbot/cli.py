@@ -269,34 +269,24 @@ def _speed(text: str) -> float:
         raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
-def _duration(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
-    return value
+def _number(*, zero_allowed: bool, expected: str) -> Callable[[str], float]:
+    """An argparse type: a finite number, positive (or, with ``zero_allowed``, not negative)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not math.isfinite(value) or value < 0 or (value == 0 and not zero_allowed):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+
+    return parse
 
 
-def _rate(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive rate in Hz, got {text!r}")
-    return value
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"expected seconds >= 0, got {text!r}")
-    return value
+_duration = _number(zero_allowed=False, expected="a positive number of seconds")
+_rate = _number(zero_allowed=False, expected="a positive rate in Hz")
+_seconds = _number(zero_allowed=True, expected="seconds >= 0")
 
 
 def setup_logging(level: str) -> None:

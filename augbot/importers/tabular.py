@@ -96,13 +96,22 @@ class LongSpec(Section):
     epoch_window_ms: PositiveFloat = 50.0
 
 
-class RangesSpec(Section):
-    """The range log."""
+class FileSpec(Section):
+    """A CSV file of the import and its time column."""
 
     file: str
     header: bool = True
     delimiter: str = Field(default=",", min_length=1, max_length=1)
     time: TimeSpec
+
+    def table(self, folder: Path) -> Table:
+        """The file, found in ``folder``."""
+        return Table(folder / self.file, header=self.header, delimiter=self.delimiter)
+
+
+class RangesSpec(FileSpec):
+    """The range log."""
+
     layout: Literal["wide", "long"]
     wide: WideSpec | None = None
     long: LongSpec | None = None
@@ -133,13 +142,9 @@ class TransformSpec(Section):
     yaw_deg: Finite = 0.0
 
 
-class GroundTruthSpec(Section):
+class GroundTruthSpec(FileSpec):
     """The reference trajectory (motion capture, a total station...)."""
 
-    file: str
-    header: bool = True
-    delimiter: str = Field(default=",", min_length=1, max_length=1)
-    time: TimeSpec
     position: (
         Annotated[tuple[Column, Column], BeforeValidator(_list_to_tuple)]
         | Annotated[tuple[Column, Column, Column], BeforeValidator(_list_to_tuple)]
@@ -496,8 +501,7 @@ def read(
     anchors = _anchors(spec, data_dir)
     anchor_ids = list(anchors)
     ranges = _Ranges(spec.ranges, anchors, report)
-    table = Table(data_dir / spec.ranges.file, header=spec.ranges.header,
-                  delimiter=spec.ranges.delimiter)  # fmt: skip
+    table = spec.ranges.table(data_dir)
     clock = Clock(spec.ranges.time)
     frames = (
         list(_wide_frames(spec.ranges, table, anchor_ids, ranges, clock))
@@ -510,7 +514,7 @@ def read(
     items: list[tuple[str, Message]] = [(UWB.name, f) for f in frames]
     if spec.ground_truth is not None:
         gt = spec.ground_truth
-        truth_table = Table(data_dir / gt.file, header=gt.header, delimiter=gt.delimiter)
+        truth_table = gt.table(data_dir)
         items += [
             (GROUND_TRUTH.name, g) for g in _truth(gt, truth_table, tags, Clock(gt.time), report)
         ]
