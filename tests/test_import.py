@@ -198,3 +198,41 @@ def test_info_says_what_a_recording_holds(
     assert main(["info", str(cut)]) == 0
     text = capsys.readouterr().out
     assert "TRUNCATED" in text and "/uwb" in text
+
+
+def test_imu_columns_import_in_si_units_beside_one_tags_wide_ranges(tmp_path: Path) -> None:
+    anchors = {"A": (0.0, 0.0, 2.0), "B": (10.0, 0.0, 2.0), "C": (0.0, 10.0, 2.0)}
+    (tmp_path / "ranges.csv").write_text(
+        "t,rA,rB,rC\n" + "".join(f"{k * 0.1:.1f},5.0,6.0,7.0\n" for k in range(10))
+    )
+    (tmp_path / "imu.csv").write_text(
+        "t_ms,ax,ay,az,gx,gy,gz,qx,qy,qz,qw\n"
+        + "".join(f"{k * 20},0.1,0.0,1.0,0,0,90,0,0,0.7071068,0.7071068\n" for k in range(50))
+        + "1000,nan,0,1,0,0,0,0,0,0,1\n"
+    )
+    spec = tmp_path / "imu.toml"
+    spec.write_text(
+        '[ranges]\nfile = "ranges.csv"\nlayout = "wide"\ntags = ["cart"]\n'
+        'time = { column = "t", format = "s" }\n'
+        'wide = { columns = { A = "rA", B = "rB", C = "rC" } }\n'
+        + "".join(f'[[anchors]]\nid = "{a}"\nposition = {list(p)}\n' for a, p in anchors.items())
+        + '[imu]\nfile = "imu.csv"\ntime = { column = "t_ms", format = "ms" }\n'
+        'accel = ["ax", "ay", "az"]\naccel_unit = "g"\ngyro = ["gx", "gy", "gz"]\n'
+        'gyro_unit = "deg/s"\n'
+        'orientation = { columns = ["qx", "qy", "qz", "qw"], order = "xyzw" }\n'
+    )
+    out = tmp_path / "imu.mcap"
+    assert main(["import-csv", str(spec), "--out", str(out)]) == 0
+    items = list(RecordingReader(out).messages())
+    frames = [i.message for i in items if i.topic == "/uwb"]
+    samples = [i.message for i in items if i.topic == "/imu"]
+    assert len(frames) == 10 and {f.tag_id for f in frames} == {"cart"}
+    assert [r.range_m for r in frames[0].ranges] == [5.0, 6.0, 7.0]
+    assert len(samples) == 50  # the row with a nan is left out (and counted)
+    first = samples[0]
+    assert first.tag_id == "cart"
+    assert first.linear_acceleration.x == pytest.approx(0.980665)
+    assert first.linear_acceleration.z == pytest.approx(9.80665)
+    assert first.angular_velocity.z == pytest.approx(math.pi / 2)
+    assert (first.orientation.z, first.orientation.w) == pytest.approx((0.7071068, 0.7071068))
+    assert samples[1].stamp_ns - samples[0].stamp_ns == 20_000_000

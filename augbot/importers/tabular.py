@@ -15,6 +15,8 @@ A TOML *spec* says where everything is (see ``configs/import/lias_planar.toml`` 
   its frame to the anchors'; a validity column. Rows with a non-finite or all-zero position, or
   flagged invalid, are kept as invalid samples: nothing is interpolated across them or scored
   against them.
+* ``[imu]``: optional; its file and time, the tag it rides with, ``accel`` (m/s², g or mg),
+  ``gyro`` (rad/s or deg/s) and ``orientation`` columns, on the body's axes.
 * ``[config]``: a config fragment recorded with the data (tag height, range noise...), which
   replay and evaluation use.
 
@@ -41,9 +43,20 @@ from pydantic import BeforeValidator, Field, ValidationError, model_validator
 
 from augbot.config import XY, AnchorSpec, Config, Finite, PositiveFloat, Section
 from augbot.errors import ConfigError, RecordingError
-from augbot.messages import Anchor, AnchorConfig, AnchorRange, GroundTruth, Message, Point, UwbFrame
+from augbot.messages import (
+    Anchor,
+    AnchorConfig,
+    AnchorRange,
+    GroundTruth,
+    ImuSample,
+    Message,
+    Point,
+    Quaternion,
+    UwbFrame,
+    Vector3,
+)
 from augbot.recording import RUN_METADATA, recording_to
-from augbot.topics import ANCHOR_CONFIG, GROUND_TRUTH, UWB
+from augbot.topics import ANCHOR_CONFIG, GROUND_TRUTH, IMU, UWB
 
 log = logging.getLogger(__name__)
 
@@ -162,6 +175,27 @@ class GroundTruthSpec(FileSpec):
     valid_column: Column | None = None
 
 
+Triple = Annotated[tuple[Column, Column, Column], BeforeValidator(_list_to_tuple)]
+
+
+class ImuSpec(FileSpec):
+    """IMU columns: acceleration and turn rate on the body's axes, an optional orientation."""
+
+    #: The tag whose body carries the IMU (default: the first of ``ranges.tags``).
+    tag: str = ""
+    accel: Triple | None = None
+    accel_unit: Literal["m/s2", "g", "mg"] = "m/s2"
+    gyro: Triple | None = None
+    gyro_unit: Literal["rad/s", "deg/s"] = "rad/s"
+    orientation: QuaternionSpec | None = None
+
+    @model_validator(mode="after")
+    def _something(self) -> Self:
+        if self.accel is None and self.gyro is None and self.orientation is None:
+            raise ValueError("give accel, gyro or orientation columns")
+        return self
+
+
 class ImportSpec(Section):
     """A whole ``import-csv`` spec."""
 
@@ -171,6 +205,7 @@ class ImportSpec(Section):
     anchors: list[AnchorSpec] = Field(default_factory=list)
     anchors_file: str = ""
     ground_truth: GroundTruthSpec | None = None
+    imu: ImuSpec | None = None
     #: Laid over the built-in defaults as the recording's config (``tag.height_m``, ...).
     config: dict[str, Any] = Field(default_factory=dict)
 
@@ -452,6 +487,38 @@ def _number(row: list[str], index: int) -> float:
         return math.nan
 
 
+# -- IMU --------------------------------------------------------------------------------------
+
+ACCEL_UNITS = {"m/s2": 1.0, "g": 9.80665, "mg": 0.00980665}
+GYRO_UNITS = {"rad/s": 1.0, "deg/s": math.pi / 180}
+
+
+def _imu(
+    spec: ImuSpec, table: Table, tag: str, clock: Clock, report: ImportReport
+) -> Iterator[ImuSample]:
+    time_index = table.index(spec.time.column, "imu.time.column")
+    accel = [table.index(c, "imu.accel") for c in spec.accel or ()]
+    gyro = [table.index(c, "imu.gyro") for c in spec.gyro or ()]
+    quaternion = (
+        [table.index(c, "imu.orientation") for c in spec.orientation.columns]
+        if (spec.orientation is not None)
+        else []
+    )
+    a_scale, g_scale = ACCEL_UNITS[spec.accel_unit], GYRO_UNITS[spec.gyro_unit]
+    for line, row in table.rows():
+        stamp = _time_of(clock, table, line, row, time_index)
+        a = [_number(row, i) * a_scale for i in accel] or [0.0, 0.0, 0.0]
+        g = [_number(row, i) * g_scale for i in gyro] or [0.0, 0.0, 0.0]
+        q = [_number(row, i) for i in quaternion] or [1.0, 0.0, 0.0, 0.0]
+        if spec.orientation is not None and spec.orientation.order == "xyzw":
+            q = [q[3], q[0], q[1], q[2]]
+        if not all(math.isfinite(v) for v in (*a, *g, *q)):
+            report.dropped["IMU rows with a missing or non-finite value"] += 1
+            continue
+        w, x, y, z = q
+        yield ImuSample(stamp, tag, Quaternion(x, y, z, w), Vector3(*g), Vector3(*a))
+
+
 # -- the import -------------------------------------------------------------------------------
 
 
@@ -517,6 +584,12 @@ def read(
         truth_table = gt.table(data_dir)
         items += [
             (GROUND_TRUTH.name, g) for g in _truth(gt, truth_table, tags, Clock(gt.time), report)
+        ]
+    if spec.imu is not None:
+        imu_tag = spec.imu.tag or spec.ranges.tags[0]
+        imu_table = spec.imu.table(data_dir)
+        items += [
+            (IMU.name, s) for s in _imu(spec.imu, imu_table, imu_tag, Clock(spec.imu.time), report)
         ]
     items.sort(key=lambda item: item[1].stamp_ns)
     first = min(f.stamp_ns for f in frames)
