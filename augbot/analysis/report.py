@@ -13,6 +13,7 @@ matplotlib is the ``report`` extra (``pip install 'augbot[report]'``, part of th
 from __future__ import annotations
 
 import importlib
+import math
 from pathlib import Path
 from typing import Any
 
@@ -75,8 +76,8 @@ def _room_limits(data: RecordingData) -> tuple[tuple[float, float], tuple[float,
         xs += [c.position[0] for c in data.config.control_points]
         ys += [c.position[1] for c in data.config.control_points]
     for truth in data.truth.values():
-        xs += [g.x for g in truth]
-        ys += [g.y for g in truth]
+        xs += [g.x for g in truth if g.valid]
+        ys += [g.y for g in truth if g.valid]
     if not xs:
         for per_tag in data.estimates.values():
             for items in per_tag.values():
@@ -97,9 +98,10 @@ def _trajectory(plt: Any, data: RecordingData, path: Path) -> Path:
                 [e.position.x for e in items], [e.position.y for e in items], lw=0.8, label=label
             )
     for tag, truth in data.truth.items():
-        axes.plot(
-            [g.x for g in truth], [g.y for g in truth], "k-", lw=1.5, label=f"ground truth ({tag})"
-        )
+        # an invalid sample (a motion-capture dropout) breaks the line instead of drawing to 0, 0
+        xs_t = [g.x if g.valid else math.nan for g in truth]
+        ys_t = [g.y if g.valid else math.nan for g in truth]
+        axes.plot(xs_t, ys_t, "k-", lw=1.5, label=f"ground truth ({tag})")
     if data.anchors:
         anchors = data.anchors[0].anchors
         axes.plot(
