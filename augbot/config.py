@@ -293,6 +293,14 @@ class EkfConfig(Section):
     #: Frames in a row in which most ranges fail the gate, after which the filter (not the
     #: anchors) is taken to be wrong and restarts from that frame's least-squares fix.
     restart_after_bad_frames: int = Field(default=3, ge=1)
+    #: ``differential_drive``: heading = direction of travel, compass fused (the AlphaBot2, any
+    #: robot on two wheels). ``holonomic``: constant velocity in x, y, heading left out (a pushed
+    #: trolley, a person carrying the tag, a drone): see augbot.estimators.holonomic.
+    motion_model: Literal["differential_drive", "holonomic"] = "differential_drive"
+    #: Holonomic model: ``huber`` down-weights ranges past ``huber_k`` sigmas instead of only
+    #: gating them at ``gate_sigma``.
+    robust: Literal["none", "huber"] = "none"
+    huber_k: PositiveFloat = 1.5
 
 
 class EstimatorsConfig(Section):

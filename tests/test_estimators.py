@@ -380,6 +380,80 @@ def test_ekf_restarts_when_its_position_variance_passes_the_limit() -> None:
     assert ekf.rejected["filter_restarted"] == 1
 
 
+def sideways(ekf: Ekf, seconds: float, seed: int = 3) -> list[float]:
+    """A tag carried sideways along y = -5 + 0.5 t while the compass says it faces +x; errors."""
+    import random  # noqa: PLC0415
+
+    rng = random.Random(seed)
+    out = []
+    for k in range(int(seconds * 50) + 1):
+        t = k * 20 * MS
+        y = -8.0 + 0.5 * t / 1e9
+        ekf.update(imu(t, 0.0))
+        if k % 5 == 0:
+            noise = {i: rng.gauss(0.0, 0.05) for i in range(5)}
+            for e in ekf.update(frame(-6.0, y, stamp=t, errors=noise)):
+                out.append(math.hypot(e.position.x + 6.0, e.position.y - y))
+    return out
+
+
+def test_the_holonomic_model_follows_a_tag_moving_sideways() -> None:
+    """The differential-drive model takes the compass heading as the direction of travel: a tag
+    carried sideways drags it off; the holonomic model does not care where the tag faces."""
+    base = ("estimators.range_std_m=0.05",)
+    drive = sideways(Ekf.from_config(config(*base)), 20)
+    holonomic = sideways(
+        Ekf.from_config(config(*base, "estimators.ekf.motion_model='holonomic'")), 20
+    )
+    ls = LeastSquares.from_config(config(*base))
+    import random  # noqa: PLC0415
+
+    rng = random.Random(3)
+    ls_errors = []
+    for k in range(0, 1001, 5):
+        t = k * 20 * MS
+        y = -8.0 + 0.5 * t / 1e9
+        noise = {i: rng.gauss(0.0, 0.05) for i in range(5)}
+        [e] = ls.update(frame(-6.0, y, stamp=t, errors=noise))
+        ls_errors.append(math.hypot(e.position.x + 6.0, e.position.y - y))
+
+    def rms(values: list[float]) -> float:
+        return math.sqrt(sum(v * v for v in values) / len(values))
+
+    settled = slice(20, None)  # after 2 s
+    assert rms(holonomic[settled]) < 0.8 * rms(ls_errors[settled])
+    assert rms(holonomic[settled]) < rms(drive[settled])
+
+
+def test_huber_down_weights_a_biased_range_instead_of_dropping_it() -> None:
+    robust = Ekf.from_config(
+        config(
+            "estimators.range_std_m=0.05",
+            "estimators.ekf.motion_model='holonomic'",
+            "estimators.ekf.robust='huber'",
+            "estimators.ekf.gate_sigma=10",
+        )
+    )
+    plain = Ekf.from_config(
+        config(
+            "estimators.range_std_m=0.05",
+            "estimators.ekf.motion_model='holonomic'",
+            "estimators.ekf.gate_sigma=10",
+        )
+    )
+    for ekf in (robust, plain):
+        for k in range(20):
+            ekf.update(frame(-4.0, -5.0, stamp=k * 100 * MS))
+    biased = frame(-4.0, -5.0, stamp=2_000 * MS, errors={2: 0.4})  # 8 sigmas long
+    [r] = robust.update(biased)
+    [p] = plain.update(biased)
+    assert robust.rejected["downweighted"] == 1 and robust.rejected["gated"] == 0
+    assert plain.rejected["downweighted"] == 0
+    pulled_robust = math.hypot(r.position.x + 4.0, r.position.y + 5.0)
+    pulled_plain = math.hypot(p.position.x + 4.0, p.position.y + 5.0)
+    assert 0 < pulled_robust < 0.5 * pulled_plain  # it still counts, a good deal less
+
+
 def test_ekf_keeps_tags_apart() -> None:
     ekf = Ekf.from_config(config("estimators.range_std_m=0.05"))
     a = ekf.update(frame(-3.0, -3.0, tag="a"))[0]

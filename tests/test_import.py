@@ -69,6 +69,8 @@ def test_least_squares_scores_each_tag_within_a_quarter_metre_and_calibration_he
     assert set(result["tags"]) == {"t0", "t1", "t2"}
     for tag, stats in result["tags"].items():
         assert 0.05 < stats["least_squares"]["rmse_m"] < 0.25, tag
+        # the spec's holonomic EKF is no worse than least squares on a trolley pushed sideways
+        assert stats["ekf"]["rmse_m"] <= stats["least_squares"]["rmse_m"], tag
     # calibrated on the first half, replayed on the second
     first, second = tmp_path / "h1.mcap", tmp_path / "h2.mcap"
     for flags, path in ((["--to", "15"], first), (["--from", "15"], second)):

@@ -15,6 +15,10 @@ State ``[x, y, heading, speed, turn rate]``, a constant-speed, constant-turn-rat
   never applied out of order.
 
 Plain Python on 5×5 lists: at this size that is several times faster than numpy.
+
+``estimators.ekf.motion_model = "holonomic"`` replaces this model with
+:mod:`augbot.estimators.holonomic` (constant velocity, no heading) for platforms that move
+sideways.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from dataclasses import dataclass
 
 from augbot.config import EkfConfig
 from augbot.estimators import Common, Estimator
+from augbot.estimators.holonomic import HolonomicFilters
 from augbot.estimators.least_squares import LeastSquares
 from augbot.geometry.angles import yaw_of
 from augbot.geometry.multilateration import corrected_range
@@ -81,9 +86,16 @@ class Ekf(Estimator):
         self._last_yaw: dict[str, float] = {}
         #: Inputs or ranges not used, by reason (``gated`` are the NLoS rejections).
         self.rejected: Counter[str] = Counter()
+        self._holonomic = (
+            HolonomicFilters(settings, common, NAME, self.rejected)
+            if settings.motion_model == "holonomic"
+            else None
+        )
 
     def update(self, message: Message) -> list[Estimate]:
         """Predict and correct with one message; an estimate after each UWB frame."""
+        if self._holonomic is not None:
+            return self._holonomic.update(message)
         if isinstance(message, ImuSample):
             self._imu(message)
             return []

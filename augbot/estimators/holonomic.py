@@ -1,0 +1,176 @@
+"""The EKF's holonomic motion model: constant velocity in x and y, heading left out.
+
+For a platform whose heading and direction of travel are independent — a pushed trolley, a tag
+carried by a person, a drone at one height — the differential-drive model (heading = direction
+of travel, compass fused) is false, and fusing the compass makes the filter worse than least
+squares. State ``[x, y, vx, vy]``, white-acceleration process noise
+(``estimators.ekf.accel_noise``),
+one scalar update per range. The IMU is not used (counted ``imu_unused``).
+
+Range updates are robust when ``estimators.ekf.robust = "huber"``: a range whose normalised
+innovation exceeds ``huber_k`` is down-weighted (its variance inflated by the ratio, one Huber
+IRLS step), not thrown away; only beyond ``gate_sigma`` is it rejected (``gated``). So biased
+ranges still inform the fix instead of being discarded one by one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+from augbot.config import EkfConfig
+from augbot.estimators import Common
+from augbot.estimators.least_squares import LeastSquares
+from augbot.geometry.multilateration import corrected_range
+from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
+
+N = 4
+X, Y, VX, VY = range(N)
+INITIAL_SPEED_STD = 1.0
+#: A filter whose position variance grows beyond this (m²) is restarted from the next fix.
+LOST_VARIANCE = 1e4
+
+Matrix = list[list[float]]
+
+
+@dataclass(slots=True)
+class _Filter:
+    state: list[float]
+    cov: Matrix
+    stamp_ns: int
+    bad_frames: int = 0
+
+
+class HolonomicFilters:
+    """One constant-velocity filter per tag; :meth:`update` as an estimator's."""
+
+    def __init__(
+        self, settings: EkfConfig, common: Common, name: str, rejected: Counter[str]
+    ) -> None:
+        self.name = name
+        self.height = common.tag_height_m
+        self.range_var = common.range_std_m**2
+        self.gate2 = settings.gate_sigma**2
+        self.huber_k = settings.huber_k if settings.robust == "huber" else math.inf
+        self.accel_q = settings.accel_noise**2
+        self.restart_after = settings.restart_after_bad_frames
+        self.bias = dict(common.range_bias_m)
+        self._init = LeastSquares(common.least_squares, common, name=name)
+        self._filters: dict[str, _Filter] = {}
+        self.rejected = rejected
+
+    def update(self, message: Message) -> list[Estimate]:
+        """A prediction and a correction per UWB frame; the IMU is counted and left out."""
+        if isinstance(message, UwbFrame):
+            return self._uwb(message)
+        if isinstance(message, ImuSample):
+            self.rejected["imu_unused"] += 1
+        return []
+
+    def _uwb(self, frame: UwbFrame) -> list[Estimate]:
+        f = self._filters.get(frame.tag_id)
+        if f is None:
+            f = self._start(frame)
+            if f is None:
+                return []
+        else:
+            if frame.stamp_ns < f.stamp_ns:
+                self.rejected["out_of_order"] += 1
+                return []
+            self._predict(f, frame.stamp_ns)
+            used = gated = 0
+            for r in frame.ranges:
+                measured = corrected_range(r, self.bias)
+                if measured is None:
+                    continue
+                p = r.position
+                if self._update_range(f, p.x, p.y, p.z, measured):
+                    used += 1
+                else:
+                    gated += 1
+            f.bad_frames = f.bad_frames + 1 if gated > used else 0
+            if f.bad_frames >= self.restart_after:
+                f = self._restart(frame)
+                if f is None:
+                    return []
+        if f.cov[X][X] + f.cov[Y][Y] > LOST_VARIANCE or not all(map(math.isfinite, f.state)):
+            f = self._restart(frame)
+            if f is None:
+                return []
+        c = f.cov
+        covariance = (c[X][X], c[X][Y], 0.0, c[Y][X], c[Y][Y], 0.0, 0.0, 0.0, 0.0)
+        position = Point(f.state[X], f.state[Y], self.height)
+        return [Estimate(frame.stamp_ns, frame.tag_id, self.name, position, covariance)]
+
+    def _restart(self, frame: UwbFrame) -> _Filter | None:
+        self.rejected["filter_restarted"] += 1
+        del self._filters[frame.tag_id]
+        return self._start(frame)
+
+    def _start(self, frame: UwbFrame) -> _Filter | None:
+        fix = self._init.solve(frame)
+        if fix is None:
+            self.rejected["waiting_for_first_fix"] += 1
+            return None
+        c, var = fix.unit_covariance, self.range_var
+        cov: Matrix = [[0.0] * N for _ in range(N)]
+        cov[X][X], cov[X][Y] = c[0] * var, c[1] * var
+        cov[Y][X], cov[Y][Y] = c[3] * var, c[4] * var
+        cov[VX][VX] = cov[VY][VY] = INITIAL_SPEED_STD**2
+        f = _Filter([fix.x, fix.y, 0.0, 0.0], cov, frame.stamp_ns)
+        self._filters[frame.tag_id] = f
+        return f
+
+    def _predict(self, f: _Filter, stamp_ns: int) -> None:
+        dt = (stamp_ns - f.stamp_ns) / 1e9
+        f.stamp_ns = stamp_ns
+        if dt == 0.0:
+            return
+        s = f.state
+        s[X] += s[VX] * dt
+        s[Y] += s[VY] * dt
+        # P = F P Fᵀ + Q with F = I + dt·(e_x e_vxᵀ + e_y e_vyᵀ)
+        p0, p1, p2, p3 = f.cov
+        a0 = [u + dt * w for u, w in zip(p0, p2, strict=True)]
+        a1 = [u + dt * w for u, w in zip(p1, p3, strict=True)]
+        rows = [[r0 + dt * r2, r1 + dt * r3, r2, r3] for r0, r1, r2, r3 in (a0, a1, p2, p3)]
+        q = self.accel_q
+        q3, q2, q1 = q * dt**3 / 3, q * dt**2 / 2, q * dt
+        for pos, vel in ((X, VX), (Y, VY)):
+            rows[pos][pos] += q3
+            rows[pos][vel] += q2
+            rows[vel][pos] += q2
+            rows[vel][vel] += q1
+        f.cov = rows
+
+    def _update_range(self, f: _Filter, ax: float, ay: float, az: float, measured: float) -> bool:
+        """Apply one range, down-weighted past ``huber_k``; False when the gate rejected it."""
+        s = f.state
+        dx, dy, dz = s[X] - ax, s[Y] - ay, self.height - az
+        predicted = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if predicted < 1e-6:
+            return True
+        h0, h1 = dx / predicted, dy / predicted
+        p = f.cov
+        ph = [p[i][X] * h0 + p[i][Y] * h1 for i in range(N)]
+        spread = h0 * ph[X] + h1 * ph[Y]
+        innovation = measured - predicted
+        z2 = innovation * innovation / (spread + self.range_var)
+        if z2 > self.gate2:
+            self.rejected["gated"] += 1
+            return False
+        noise = self.range_var
+        k = self.huber_k
+        if z2 > k * k:
+            noise *= math.sqrt(z2) / k  # Huber's weight k/|z|, as an inflated variance
+            self.rejected["downweighted"] += 1
+        variance = spread + noise
+        gain = [v / variance for v in ph]
+        f.state = [x + g * innovation for x, g in zip(s, gain, strict=True)]
+        g0, g1, g2, g3 = ph
+        f.cov = [
+            [r0 - g * g0, r1 - g * g1, r2 - g * g2, r3 - g * g3]
+            for (r0, r1, r2, r3), g in zip(p, gain, strict=True)
+        ]
+        return True
