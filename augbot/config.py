@@ -229,10 +229,14 @@ class LeastSquaresConfig(Section):
 
 
 class MovingAverageConfig(Section):
-    """``least_squares_ma``: the mean of the last ``window`` least-squares fixes."""
+    """``least_squares_ma``: the mean of the last ``window`` least-squares fixes, within the last
+    ``window_s`` seconds of message time."""
 
     enabled: bool = True
     window: int = Field(default=10, ge=1)
+    #: Fixes older than this (s, before the newest) leave the average, however few remain: at the
+    #: original's 10 Hz this is its 10 fixes; at 2 Hz it is 2 fixes, not a 5 s lag.
+    window_s: PositiveFloat = 1.0
 
 
 class DecawaveConfig(Section):

@@ -220,6 +220,22 @@ def test_moving_average_of_the_last_ten_fixes(least_squares_on: bool) -> None:
     assert ma.update(imu(1, 0.0)) == []
 
 
+def test_the_moving_average_window_is_in_seconds_too() -> None:
+    """At 2 Hz, ten fixes are five seconds of lag; the 1 s window keeps two."""
+    ma = LeastSquaresMovingAverage.from_config(config())
+    ls = LeastSquares.from_config(config())
+    outs = []
+    for i in range(12):  # a tag stepping 1 m every 0.5 s
+        [fix] = ls.update(frame(-float(i), -1.0, stamp=i * 500 * MS))
+        outs.extend(ma.update(fix))
+    assert outs[11].position.x == pytest.approx(-10.5, abs=1e-6)  # mean of -10 and -11
+    ten_hz = LeastSquaresMovingAverage.from_config(config())
+    for i in range(30):
+        [fix] = ls.update(frame(-float(i), -1.0, tag="fast", stamp=i * 100 * MS))
+        [last] = ten_hz.update(fix)
+    assert last.position.x == pytest.approx(-24.5, abs=1e-6)  # the last ten, as the original
+
+
 # -- dead reckoning ---------------------------------------------------------------------------
 
 MS = 1_000_000

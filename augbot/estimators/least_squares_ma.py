@@ -16,7 +16,7 @@ NAME = "least_squares_ma"
 
 
 class LeastSquaresMovingAverage(Estimator):
-    """The mean of each tag's last ``window`` ``least_squares`` fixes.
+    """The mean of each tag's last ``window`` ``least_squares`` fixes within ``window_s``.
 
     When ``least_squares`` runs, its estimates are the input (no epoch is solved twice); when it is
     disabled, this estimator solves each epoch itself, the same way. The average lags a moving tag
@@ -27,6 +27,7 @@ class LeastSquaresMovingAverage(Estimator):
 
     def __init__(self, settings: MovingAverageConfig, common: Common) -> None:
         self.window = settings.window
+        self.window_ns = round(settings.window_s * 1e9)
         self._solver: LeastSquares | None = None
         if common.least_squares.enabled:
             self.inputs: tuple[Topic[Any], ...] = (estimate_topic(LEAST_SQUARES),)
@@ -35,7 +36,7 @@ class LeastSquaresMovingAverage(Estimator):
             self._solver = LeastSquares(common.least_squares, common, name=NAME)
             self.inputs = (UWB,)
             self.rejected = self._solver.rejected
-        self._recent: dict[str, deque[Point]] = {}
+        self._recent: dict[str, deque[tuple[int, Point]]] = {}
 
     def update(self, message: Message) -> list[Estimate]:
         """The average after this epoch's fix; nothing when the epoch gave none."""
@@ -51,9 +52,14 @@ class LeastSquaresMovingAverage(Estimator):
         recent = self._recent.get(message.tag_id)
         if recent is None:
             recent = self._recent[message.tag_id] = deque(maxlen=self.window)
-        recent.append(position)
+        stamp = message.stamp_ns
+        recent.append((stamp, position))
+        while stamp - recent[0][0] >= self.window_ns:  # the newest itself always stays
+            recent.popleft()
         n = len(recent)
         mean = Point(
-            sum(p.x for p in recent) / n, sum(p.y for p in recent) / n, sum(p.z for p in recent) / n
+            sum(p.x for _, p in recent) / n,
+            sum(p.y for _, p in recent) / n,
+            sum(p.z for _, p in recent) / n,
         )
         return [Estimate(message.stamp_ns, message.tag_id, NAME, mean)]
