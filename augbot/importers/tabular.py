@@ -595,7 +595,12 @@ def read(
     first = min(f.stamp_ns for f in frames)
     lo = first + round((start_s or 0.0) * 1e9)
     hi = None if end_s is None else first + round(end_s * 1e9)
-    items = [i for i in items if i[1].stamp_ns >= lo and (hi is None or i[1].stamp_ns < hi)]
+    kept = [i for i in items if i[1].stamp_ns >= lo and (hi is None or i[1].stamp_ns < hi)]
+    outside = Counter(topic for topic, _ in items) - Counter(topic for topic, _ in kept)
+    for topic, count in outside.items():
+        where = "outside --from/--to" if start_s or end_s is not None else "before the first range"
+        report.dropped[f"{topic} messages {where}"] += count
+    items = kept
     if not items:
         raise RecordingError(f"{table.path}: nothing between --from and --to")
     layout = AnchorConfig(items[0][1].stamp_ns, tuple(Anchor(a, p) for a, p in anchors.items()))
