@@ -118,3 +118,32 @@ def test_every_library_the_package_imports_is_declared() -> None:
             if not dists & declared:
                 missing[top] = path.relative_to(PACKAGE.parent).as_posix()
     assert not missing, f"imported but not declared in pyproject.toml: {missing}"
+
+
+def test_every_module_imports_on_its_own() -> None:
+    """Each module first in a fresh interpreter: an import cycle shows only in some orders
+    (``from augbot.estimators.ekf import Ekf`` alone used to fail through the runtime package)."""
+    import subprocess  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+    from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+
+    names = sorted(
+        ".".join(path.relative_to(PACKAGE.parent).with_suffix("").parts).removesuffix(".__init__")
+        for path in PACKAGE.rglob("*.py")
+        if path.name != "__main__.py"
+    )
+    assert len(names) > 60
+
+    def failure(name: str) -> str | None:
+        done = subprocess.run(
+            [sys.executable, "-c", f"import {name}"],
+            capture_output=True,
+            text=True,
+            cwd=PACKAGE.parent,
+            check=False,
+        )
+        return None if done.returncode == 0 else f"{name}: {done.stderr.strip().splitlines()[-1]}"
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        failures = [f for f in pool.map(failure, names) if f is not None]
+    assert not failures, failures
