@@ -139,3 +139,61 @@ def test_property_recovers_from_a_far_warm_start(
         assert out[0].position.y == pytest.approx(y, abs=1e-3)
     else:
         assert ls.rejected
+
+
+NEAR_LINE = [(0.0, 0.0, 2.0), (5.0, 0.05, 2.0), (10.0, -0.03, 2.0), (15.0, 0.07, 2.0)]
+
+
+def noisy_frames(x: float, y: float, anchors: list[tuple[float, float, float]], n: int) -> list:  # type: ignore[type-arg]
+    import math  # noqa: PLC0415
+    import random  # noqa: PLC0415
+
+    rng = random.Random(1)
+    return [
+        UwbFrame(k, "t", tuple(
+            AnchorRange(f"A{i}", Point(*a), math.dist(a, (x, y, 0.15)) + rng.gauss(0, 0.05))
+            for i, a in enumerate(anchors)
+        ))
+        for k in range(n)
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize("truth", [(3.0, 1.0), (7.0, 4.0), (7.0, -4.0), (7.0, 0.5)])
+def test_near_collinear_anchors_never_give_a_fix_on_the_wrong_side(
+    truth: tuple[float, float],
+) -> None:
+    """Anchors within 7 cm of one line: a fix and its mirror image fit almost equally well.
+    Before, a tag at (3, 1) was placed at its mirror (3, -1) in 50 frames of 50, with a 0.1 m
+    covariance; now a fix is given only when the mirror fits clearly worse, and the rest are
+    counted as ambiguous."""
+    import math  # noqa: PLC0415
+
+    from augbot.estimators.ekf import Ekf  # noqa: PLC0415
+
+    cfg = load_config(None, ["tag.height_m=0.15", "estimators.range_std_m=0.05"])
+    holonomic = load_config(
+        None,
+        ["tag.height_m=0.15", "estimators.range_std_m=0.05",
+         "estimators.ekf.motion_model='holonomic'"],
+    )  # fmt: skip
+    ls, ekf, ekf_h = (
+        LeastSquares.from_config(cfg),
+        Ekf.from_config(cfg),
+        Ekf.from_config(holonomic),
+    )
+    frames = noisy_frames(*truth, NEAR_LINE, 50)
+    for estimator in (ls, ekf, ekf_h):
+        out = [e for f in frames for e in estimator.update(f)]
+        wrong = [e for e in out if math.hypot(e.position.x - truth[0], e.position.y - truth[1]) > 1]
+        assert wrong == [], type(estimator).__name__
+    assert ls.rejected["ambiguous_geometry"] >= 1
+
+
+def test_coincident_and_two_anchor_layouts_give_no_estimate() -> None:
+    cfg = load_config(None, ["tag.height_m=0.15"])
+    same = [(1.0, 1.0, 2.0)] * 4
+    two = [(0.0, 0.0, 2.0), (10.0, 0.0, 2.0)]
+    ls = LeastSquares.from_config(cfg)
+    assert [e for f in noisy_frames(3.0, 1.0, same, 5) for e in ls.update(f)] == []
+    assert [e for f in noisy_frames(3.0, 1.0, two, 5) for e in ls.update(f)] == []
+    assert ls.rejected == {"collinear_anchors": 5, "too_few_ranges": 5}

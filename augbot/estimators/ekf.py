@@ -141,6 +141,16 @@ class Ekf(Estimator):
             f = self._restart(frame)
             if f is None:
                 return []
+        # anchors near one line: publish only when the frame tells the line's sides apart, and
+        # restart where least squares puts the tag when the filter drifted onto the mirror side
+        side = self._init.side_of(frame, f.state[X], f.state[Y])
+        if side == "ambiguous":
+            self.rejected["ambiguous_geometry"] += 1
+            return []
+        if side == "other_side":
+            f = self._restart(frame)
+            if f is None:
+                return []
         return [self._estimate(f, frame)]
 
     def _restart(self, frame: UwbFrame) -> _Filter | None:

@@ -98,6 +98,14 @@ class HolonomicFilters:
             f = self._restart(frame)
             if f is None:
                 return []
+        side = self._init.side_of(frame, f.state[X], f.state[Y])  # as the EKF's other model
+        if side == "ambiguous":
+            self.rejected["ambiguous_geometry"] += 1
+            return []
+        if side == "other_side":
+            f = self._restart(frame)
+            if f is None:
+                return []
         c = f.cov
         covariance = (c[X][X], c[X][Y], 0.0, c[Y][X], c[Y][Y], 0.0, 0.0, 0.0, 0.0)
         position = Point(f.state[X], f.state[Y], self.height)

@@ -13,6 +13,7 @@ a singular normal matrix, or no convergence.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Callable, Sequence
 from typing import TypeVar
@@ -22,6 +23,7 @@ from augbot.estimators import Common, Estimator
 from augbot.geometry.multilateration import (
     MIN_RANGES,
     NO_ROBUST,
+    Axis,
     Fix,
     NoFix,
     Row,
@@ -29,6 +31,7 @@ from augbot.geometry.multilateration import (
     linearised_2d,
     linearised_3d,
     planar_spread_ok,
+    principal_axis,
     solve_2d,
     solve_3d,
     volume_spread_ok,
@@ -37,6 +40,15 @@ from augbot.messages import Estimate, Message, Point, UwbFrame
 from augbot.topics import UWB
 
 NAME = "least_squares"
+#: Anchors whose spread across their principal line is under this share of the spread along it
+#: are near one line: a fix and its mirror image across the line may fit about equally well.
+THIN = 0.15
+#: The mirror must fit worse by this many range variances (χ², one degree of freedom: 3 σ) for
+#: the fix to be kept.
+AMBIGUITY_CHI2 = 9.0
+#: With anchors near one line, a filter this far from the frame's least-squares fix is taken to
+#: be on the mirror side.
+SIDE_JUMP_M = 0.5
 S = TypeVar("S", tuple[float, float], tuple[float, float, float])
 
 
@@ -61,6 +73,7 @@ class LeastSquares(Estimator):
         self.suspect_cost = 4.0 * self.range_var
         self._last: dict[str, tuple[float, float, float]] = {}
         self._geometry: dict[tuple[tuple[float, float], ...], bool] = {}
+        self._axes: dict[tuple[tuple[float, float], ...], Axis] = {}
         #: Epochs that gave no estimate, by reason.
         self.rejected: Counter[str] = Counter()
 
@@ -106,7 +119,53 @@ class LeastSquares(Estimator):
             lambda start: solve_2d(rows, start, self.max_iterations, self.robust),
             lambda: linearised_2d(rows),
         )
+        axis = self._axis(tuple((r[0], r[1]) for r in ranges))
+        if axis.thinness < THIN:
+            fix = self._unambiguous(rows, fix, axis)
         return Fix(fix.x, fix.y, z, fix.unit_covariance, fix.iterations, fix.cost)
+
+    def _unambiguous(self, rows: Sequence[Row], fix: Fix, axis: Axis) -> Fix:
+        """With anchors near one line, the fix's mirror image across it fits almost as well: keep
+        the fix only when its mirror fits clearly worse (the better of the two if that is the
+        mirror), refuse it otherwise: a confident fix on the wrong side is worse than none."""
+        try:
+            mirror = solve_2d(rows, axis.mirror(fix.x, fix.y), self.max_iterations, self.robust)
+        except NoFix:
+            return fix
+        if math.hypot(mirror.x - fix.x, mirror.y - fix.y) < 3 * math.sqrt(self.range_var):
+            return fix  # the same solution: on the line, there is no other side
+        best, other = (fix, mirror) if fix.cost <= mirror.cost else (mirror, fix)
+        if other.cost - best.cost < AMBIGUITY_CHI2 * self.range_var:
+            raise NoFix("ambiguous_geometry")
+        return best
+
+    def side_of(self, frame: UwbFrame, x: float, y: float) -> str:
+        """For a filter at ``(x, y)``: ``ok`` (the anchors are spread, or least squares agrees),
+        ``ambiguous`` (anchors near one line, and the frame cannot tell its two sides apart), or
+        ``other_side`` (least squares puts the tag more than :data:`SIDE_JUMP_M` away: the
+        filter drifted onto the mirror side)."""
+        if not self.thin(frame):
+            return "ok"
+        fix = self.solve(frame)
+        if fix is None:
+            return "ambiguous"
+        return "other_side" if math.hypot(fix.x - x, fix.y - y) > SIDE_JUMP_M else "ok"
+
+    def thin(self, frame: UwbFrame) -> bool:
+        """Whether the frame's anchors lie near one line (2D): see :meth:`_unambiguous`."""
+        if self.dimensions == 3 or len(frame.ranges) < 2:
+            return False
+        axis = self._axis(tuple((r.position.x, r.position.y) for r in frame.ranges))
+        return axis.thinness < THIN
+
+    def _axis(self, anchors: tuple[tuple[float, float], ...]) -> Axis:
+        """:func:`principal_axis`, remembered per anchor layout."""
+        known = self._axes.get(anchors)
+        if known is None:
+            if len(self._axes) > 1024:
+                self._axes.clear()
+            known = self._axes[anchors] = principal_axis(anchors)
+        return known
 
     def _spread_ok(self, anchors: tuple[tuple[float, float], ...]) -> bool:
         """:func:`planar_spread_ok`, remembered per anchor layout (layouts rarely change)."""

@@ -76,6 +76,40 @@ def planar_spread_ok(points: Sequence[tuple[float, float]]) -> bool:
     return trace / 2 - disc > FLAT_RATIO**2 * (trace / 2 + disc)
 
 
+@dataclass(frozen=True, slots=True)
+class Axis:
+    """The principal line of a set of 2D points: through ``(mx, my)``, along ``(ux, uy)``; and
+    how thin the set is across it (std across / std along, 0 for collinear points)."""
+
+    mx: float
+    my: float
+    ux: float
+    uy: float
+    thinness: float
+
+    def mirror(self, x: float, y: float) -> tuple[float, float]:
+        """``(x, y)`` reflected across the line."""
+        dx, dy = x - self.mx, y - self.my
+        along = dx * self.ux + dy * self.uy
+        return self.mx + 2 * along * self.ux - dx, self.my + 2 * along * self.uy - dy
+
+
+def principal_axis(points: Sequence[tuple[float, float]]) -> Axis:
+    """The :class:`Axis` of ``points`` (at least one)."""
+    n = len(points)
+    mx = sum(p[0] for p in points) / n
+    my = sum(p[1] for p in points) / n
+    sxx = sum((p[0] - mx) ** 2 for p in points)
+    syy = sum((p[1] - my) ** 2 for p in points)
+    sxy = sum((p[0] - mx) * (p[1] - my) for p in points)
+    half = (sxx + syy) / 2
+    disc = math.sqrt(max(half * half - (sxx * syy - sxy * sxy), 0.0))
+    big, small = half + disc, max(half - disc, 0.0)
+    angle = 0.5 * math.atan2(2 * sxy, sxx - syy)
+    thinness = math.sqrt(small / big) if big > 0 else 0.0
+    return Axis(mx, my, math.cos(angle), math.sin(angle), thinness)
+
+
 def volume_spread_ok(points: Sequence[tuple[float, float, float]]) -> bool:
     """Whether 3D points span a volume, not (nearly) a plane."""
     n = len(points)
