@@ -318,3 +318,22 @@ def test_motor_power_and_velocity_commands_move_the_body() -> None:
     robot.apply_wheel_forces()
     world.space.step(world.dt)
     assert 0 < math.hypot(*robot.body.velocity) < 0.25
+
+
+def test_the_simulated_firmware_does_not_claim_quality_for_near_collinear_anchors() -> None:
+    """Before: anchors within 7 cm of one line gave quality 100 to a fix hundreds of metres off."""
+    line = [
+        {"id": f"L{i}", "position": [5.0 * i, y, 2.0]}
+        for i, y in enumerate((0.0, 0.05, -0.03, 0.07))
+    ]
+    config = Config.model_validate(
+        {"anchors": line, "sim": {"uwb": {"noise_std": 0.05, "max_range_m": 100.0}}}
+    )
+    world = World(config, 1)
+    world.start()
+    qualities = []
+    while len(qualities) < 50:
+        for topic, message in world.step():
+            if topic.name == "/uwb" and message.firmware is not None:
+                qualities.append(message.firmware.quality)
+    assert max(qualities) <= 40

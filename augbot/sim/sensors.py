@@ -24,13 +24,16 @@ from augbot.config import (
     SimImuConfig,
     SimUwbConfig,
 )
-from augbot.geometry.multilateration import NoFix, linearised_2d
+from augbot.geometry.multilateration import NoFix, linearised_2d, principal_axis
 from augbot.messages import Anchor, AnchorRange, FirmwareEstimate, ImuSample, Point, UwbFrame
 from augbot.sim.track import Track
 
 STANDARD_GRAVITY_MG = 1000.0
 UWB_BLOCKER = 0b10
 CARDBOARD = 0b100
+#: The simulated firmware's quality falls in proportion below this anchor thinness (std across
+#: the anchors' line over std along it).
+THIN_FIRMWARE = 0.15
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,6 +135,11 @@ class UwbModel:
             return None
         missing = len(self.anchors) - len(ranges)
         quality = max(0, 100 - self.nlos.quality_penalty * blocked - 10 * missing)
+        # anchors near one line make the closed form ill-conditioned: its fix can be metres (or
+        # hundreds of metres) off, and a quality of 100 would say otherwise
+        thinness = principal_axis([(r.position.x, r.position.y) for r in ranges]).thinness
+        if thinness < THIN_FIRMWARE:
+            quality = round(quality * thinness / THIN_FIRMWARE)
         return FirmwareEstimate(
             Point(round(x, 2), round(y, 2), round(z, 2)),
             quality,
