@@ -21,6 +21,7 @@ from typing import TypeVar
 from augbot.config import LeastSquaresConfig
 from augbot.estimators import Common, Estimator
 from augbot.geometry.multilateration import (
+    FLAT_RATIO,
     MIN_RANGES,
     NO_ROBUST,
     Axis,
@@ -30,7 +31,6 @@ from augbot.geometry.multilateration import (
     corrected_ranges,
     linearised_2d,
     linearised_3d,
-    planar_spread_ok,
     principal_axis,
     solve_2d,
     solve_3d,
@@ -72,7 +72,6 @@ class LeastSquares(Estimator):
         #: residuals twice the range noise are unlikely at the right minimum.
         self.suspect_cost = 4.0 * self.range_var
         self._last: dict[str, tuple[float, float, float]] = {}
-        self._geometry: dict[tuple[tuple[float, float], ...], bool] = {}
         self._axes: dict[tuple[tuple[float, float], ...], Axis] = {}
         #: Epochs that gave no estimate, by reason.
         self.rejected: Counter[str] = Counter()
@@ -109,7 +108,8 @@ class LeastSquares(Estimator):
         last = self._last.get(frame.tag_id)
         if self.dimensions == 3:
             return self._solve_3d(ranges, last)
-        if not self._spread_ok(tuple((r[0], r[1]) for r in ranges)):
+        axis = self._axis(tuple((r[0], r[1]) for r in ranges))
+        if axis.thinness <= FLAT_RATIO:  # a line, or one point: no plane to fix a position in
             raise NoFix("collinear_anchors")
         z = self.tag_height
         rows = [(ax, ay, (az - z) ** 2, r) for ax, ay, az, r in ranges]
@@ -119,7 +119,6 @@ class LeastSquares(Estimator):
             lambda start: solve_2d(rows, start, self.max_iterations, self.robust),
             lambda: linearised_2d(rows),
         )
-        axis = self._axis(tuple((r[0], r[1]) for r in ranges))
         if axis.thinness < THIN:
             fix = self._unambiguous(rows, fix, axis)
         return Fix(fix.x, fix.y, z, fix.unit_covariance, fix.iterations, fix.cost)
@@ -159,21 +158,12 @@ class LeastSquares(Estimator):
         return axis.thinness < THIN
 
     def _axis(self, anchors: tuple[tuple[float, float], ...]) -> Axis:
-        """:func:`principal_axis`, remembered per anchor layout."""
+        """:func:`principal_axis`, remembered per anchor layout (layouts rarely change)."""
         known = self._axes.get(anchors)
         if known is None:
             if len(self._axes) > 1024:
                 self._axes.clear()
             known = self._axes[anchors] = principal_axis(anchors)
-        return known
-
-    def _spread_ok(self, anchors: tuple[tuple[float, float], ...]) -> bool:
-        """:func:`planar_spread_ok`, remembered per anchor layout (layouts rarely change)."""
-        known = self._geometry.get(anchors)
-        if known is None:
-            if len(self._geometry) > 1024:
-                self._geometry.clear()
-            known = self._geometry[anchors] = planar_spread_ok(anchors)
         return known
 
     def _solve_3d(self, rows: list[Row], last: tuple[float, float, float] | None) -> Fix:

@@ -60,22 +60,6 @@ def _weight(e: float, c: float) -> float:
     return 1.0 if a <= c else c / a
 
 
-def planar_spread_ok(points: Sequence[tuple[float, float]]) -> bool:
-    """Whether 2D points span a plane region, not (nearly) a line."""
-    n = len(points)
-    mx = sum(p[0] for p in points) / n
-    my = sum(p[1] for p in points) / n
-    sxx = sum((p[0] - mx) ** 2 for p in points)
-    syy = sum((p[1] - my) ** 2 for p in points)
-    sxy = sum((p[0] - mx) * (p[1] - my) for p in points)
-    trace = sxx + syy
-    if trace <= 0:
-        return False
-    det = sxx * syy - sxy * sxy
-    disc = math.sqrt(max(trace * trace / 4 - det, 0.0))
-    return trace / 2 - disc > FLAT_RATIO**2 * (trace / 2 + disc)
-
-
 @dataclass(frozen=True, slots=True)
 class Axis:
     """The principal line of a set of 2D points: through ``(mx, my)``, along ``(ux, uy)``; and
