@@ -25,14 +25,14 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
 
 from augbot.config import EkfConfig
 from augbot.estimators import Common, Estimator
+from augbot.estimators.filter_bank import Filter, FilterBank, start_covariance
 from augbot.estimators.holonomic import HolonomicFilters
 from augbot.estimators.least_squares import LeastSquares
 from augbot.geometry.angles import yaw_of
-from augbot.geometry.multilateration import corrected_range
+from augbot.geometry.multilateration import Fix
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
 from augbot.topics import IMU, UWB
 
@@ -43,9 +43,6 @@ X, Y, HEADING, SPEED, TURN = range(N)
 INITIAL_HEADING_STD = math.radians(30)
 INITIAL_SPEED_STD = 1.0
 INITIAL_TURN_STD = 1.0
-#: A filter whose position variance grows beyond this (m²) is restarted from the next fix.
-LOST_VARIANCE = 1e4
-
 Matrix = list[list[float]]
 
 
@@ -53,18 +50,7 @@ def _wrap(angle: float) -> float:
     return math.remainder(angle, math.tau)
 
 
-@dataclass(slots=True)
-class _Filter:
-    """One tag's filter."""
-
-    state: list[float]
-    cov: Matrix
-    stamp_ns: int
-    #: Consecutive frames in which most ranges failed the gate.
-    bad_frames: int = 0
-
-
-class Ekf(Estimator):
+class Ekf(Estimator, FilterBank):
     """The fused estimator; see the module docstring."""
 
     name = NAME
@@ -78,14 +64,17 @@ class Ekf(Estimator):
         self.use_accel = settings.use_accel
         self.accel_q = settings.accel_noise**2
         self.turn_q = settings.angular_accel_noise**2
-        self.restart_after = settings.restart_after_bad_frames
         self.heading_offset = math.radians(common.heading_offset_deg)
-        self.bias = dict(common.range_bias_m)
-        self._init = LeastSquares(common.least_squares, common, name=NAME)
-        self._filters: dict[str, _Filter] = {}
         self._last_yaw: dict[str, float] = {}
         #: Inputs or ranges not used, by reason (``gated`` are the NLoS rejections).
         self.rejected: Counter[str] = Counter()
+        FilterBank.__init__(
+            self,
+            LeastSquares(common.least_squares, common, name=NAME),
+            common.range_bias_m,
+            settings.restart_after_bad_frames,
+            self.rejected,
+        )
         self._holonomic = (
             HolonomicFilters(settings, common, NAME, self.rejected)
             if settings.motion_model == "holonomic"
@@ -116,67 +105,21 @@ class Ekf(Estimator):
         self._update_heading(f, yaw)
 
     def _uwb(self, frame: UwbFrame) -> list[Estimate]:
-        f = self._filters.get(frame.tag_id)
-        if f is None:
-            f = self._start(frame)
-            if f is None:
-                return []
-        elif not self._predict(f, frame.stamp_ns, None):
-            return []
-        else:
-            used = gated = 0
-            for r in frame.ranges:
-                measured = corrected_range(r, self.bias)
-                if measured is not None:
-                    if self._update_range(f, r.position, measured):
-                        used += 1
-                    else:
-                        gated += 1
-            f.bad_frames = f.bad_frames + 1 if gated > used else 0
-            if f.bad_frames >= self.restart_after:
-                f = self._restart(frame)
-                if f is None:
-                    return []
-        if f.cov[X][X] + f.cov[Y][Y] > LOST_VARIANCE or not all(map(math.isfinite, f.state)):
-            f = self._restart(frame)
-            if f is None:
-                return []
-        # anchors near one line: publish only when the frame tells the line's sides apart, and
-        # restart where least squares puts the tag when the filter drifted onto the mirror side
-        side = self._init.side_of(frame, f.state[X], f.state[Y])
-        if side == "ambiguous":
-            self.rejected["ambiguous_geometry"] += 1
-            return []
-        if side == "other_side":
-            f = self._restart(frame)
-            if f is None:
-                return []
-        return [self._estimate(f, frame)]
+        f = self._frame(frame)
+        return [] if f is None else [self._estimate(f, frame)]
 
-    def _restart(self, frame: UwbFrame) -> _Filter | None:
-        self.rejected["filter_restarted"] += 1
-        del self._filters[frame.tag_id]
-        return self._start(frame)
-
-    def _start(self, frame: UwbFrame) -> _Filter | None:
-        fix = self._init.solve(frame)
-        if fix is None:
-            self.rejected["waiting_for_first_fix"] += 1
-            return None
-        c = fix.unit_covariance
-        var = self.range_var
+    def _initial(self, fix: Fix, frame: UwbFrame) -> Filter:
         heading = self._last_yaw.get(frame.tag_id)
-        cov: Matrix = [[0.0] * N for _ in range(N)]
-        cov[X][X], cov[X][Y] = c[0] * var, c[1] * var
-        cov[Y][X], cov[Y][Y] = c[3] * var, c[4] * var
+        cov = start_covariance(fix, self.range_var, N)
         cov[HEADING][HEADING] = self.heading_var if heading is not None else math.pi**2
         cov[SPEED][SPEED] = INITIAL_SPEED_STD**2
         cov[TURN][TURN] = INITIAL_TURN_STD**2
-        f = _Filter([fix.x, fix.y, heading or 0.0, 0.0, 0.0], cov, frame.stamp_ns)
-        self._filters[frame.tag_id] = f
-        return f
+        return Filter([fix.x, fix.y, heading or 0.0, 0.0, 0.0], cov, frame.stamp_ns)
 
-    def _estimate(self, f: _Filter, frame: UwbFrame) -> Estimate:
+    def _predict_to(self, f: Filter, stamp_ns: int) -> bool:
+        return self._predict(f, stamp_ns, None)
+
+    def _estimate(self, f: Filter, frame: UwbFrame) -> Estimate:
         p = f.cov
         covariance = (p[X][X], p[X][Y], 0.0, p[Y][X], p[Y][Y], 0.0, 0.0, 0.0, 0.0)
         return Estimate(
@@ -190,7 +133,7 @@ class Ekf(Estimator):
 
     # -- the filter -----------------------------------------------------------------------
 
-    def _predict(self, f: _Filter, stamp_ns: int, accel: float | None) -> bool:
+    def _predict(self, f: Filter, stamp_ns: int, accel: float | None) -> bool:
         """Advance ``f`` to ``stamp_ns``; False (and counted) for a message from its past."""
         if stamp_ns < f.stamp_ns:
             self.rejected["out_of_order"] += 1
@@ -231,7 +174,7 @@ class Ekf(Estimator):
         f.cov = rows
         return True
 
-    def _update_heading(self, f: _Filter, yaw: float) -> None:
+    def _update_heading(self, f: Filter, yaw: float) -> None:
         p = f.cov
         ph = [p[i][HEADING] for i in range(N)]
         s = ph[HEADING] + self.heading_var
@@ -239,10 +182,10 @@ class Ekf(Estimator):
         self._apply(f, ph, s, innovation)
         f.state[HEADING] = _wrap(f.state[HEADING])
 
-    def _update_range(self, f: _Filter, anchor: Point, measured: float) -> bool:
+    def _update_range(self, f: Filter, ax: float, ay: float, az: float, measured: float) -> bool:
         """Apply one range; False when the gate rejected it."""
         s = f.state
-        dx, dy, dz = s[X] - anchor.x, s[Y] - anchor.y, self.height - anchor.z
+        dx, dy, dz = s[X] - ax, s[Y] - ay, self.height - az
         predicted = math.sqrt(dx * dx + dy * dy + dz * dz)
         if predicted < 1e-6:
             return True
@@ -258,7 +201,7 @@ class Ekf(Estimator):
         return True
 
     @staticmethod
-    def _apply(f: _Filter, ph: list[float], variance: float, innovation: float) -> None:
+    def _apply(f: Filter, ph: list[float], variance: float, innovation: float) -> None:
         """The scalar Kalman update with ``ph`` = P Hᵀ and ``variance`` = H P Hᵀ + R."""
         gain = [v / variance for v in ph]
         f.state = [x + g * innovation for x, g in zip(f.state, gain, strict=True)]

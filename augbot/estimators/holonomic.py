@@ -17,120 +17,61 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
 
 from augbot.config import EkfConfig
 from augbot.estimators import Common
+from augbot.estimators.filter_bank import Filter, FilterBank, start_covariance
 from augbot.estimators.least_squares import LeastSquares
-from augbot.geometry.multilateration import corrected_range
+from augbot.geometry.multilateration import Fix
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
 
 N = 4
 X, Y, VX, VY = range(N)
 INITIAL_SPEED_STD = 1.0
-#: A filter whose position variance grows beyond this (m²) is restarted from the next fix.
-LOST_VARIANCE = 1e4
-
-Matrix = list[list[float]]
 
 
-@dataclass(slots=True)
-class _Filter:
-    state: list[float]
-    cov: Matrix
-    stamp_ns: int
-    bad_frames: int = 0
-
-
-class HolonomicFilters:
+class HolonomicFilters(FilterBank):
     """One constant-velocity filter per tag; :meth:`update` as an estimator's."""
 
     def __init__(
         self, settings: EkfConfig, common: Common, name: str, rejected: Counter[str]
     ) -> None:
+        init = LeastSquares(common.least_squares, common, name=name)
+        super().__init__(init, common.range_bias_m, settings.restart_after_bad_frames, rejected)
         self.name = name
         self.height = common.tag_height_m
         self.range_var = common.range_std_m**2
         self.gate2 = settings.gate_sigma**2
         self.huber_k = settings.huber_k if settings.robust == "huber" else math.inf
         self.accel_q = settings.accel_noise**2
-        self.restart_after = settings.restart_after_bad_frames
-        self.bias = dict(common.range_bias_m)
-        self._init = LeastSquares(common.least_squares, common, name=name)
-        self._filters: dict[str, _Filter] = {}
-        self.rejected = rejected
 
     def update(self, message: Message) -> list[Estimate]:
         """A prediction and a correction per UWB frame; the IMU is counted and left out."""
         if isinstance(message, UwbFrame):
-            return self._uwb(message)
+            f = self._frame(message)
+            if f is None:
+                return []
+            c = f.cov
+            covariance = (c[X][X], c[X][Y], 0.0, c[Y][X], c[Y][Y], 0.0, 0.0, 0.0, 0.0)
+            position = Point(f.state[X], f.state[Y], self.height)
+            return [Estimate(message.stamp_ns, message.tag_id, self.name, position, covariance)]
         if isinstance(message, ImuSample):
             self.rejected["imu_unused"] += 1
         return []
 
-    def _uwb(self, frame: UwbFrame) -> list[Estimate]:
-        f = self._filters.get(frame.tag_id)
-        if f is None:
-            f = self._start(frame)
-            if f is None:
-                return []
-        else:
-            if frame.stamp_ns < f.stamp_ns:
-                self.rejected["out_of_order"] += 1
-                return []
-            self._predict(f, frame.stamp_ns)
-            used = gated = 0
-            for r in frame.ranges:
-                measured = corrected_range(r, self.bias)
-                if measured is None:
-                    continue
-                p = r.position
-                if self._update_range(f, p.x, p.y, p.z, measured):
-                    used += 1
-                else:
-                    gated += 1
-            f.bad_frames = f.bad_frames + 1 if gated > used else 0
-            if f.bad_frames >= self.restart_after:
-                f = self._restart(frame)
-                if f is None:
-                    return []
-        if f.cov[X][X] + f.cov[Y][Y] > LOST_VARIANCE or not all(map(math.isfinite, f.state)):
-            f = self._restart(frame)
-            if f is None:
-                return []
-        side = self._init.side_of(frame, f.state[X], f.state[Y])  # as the EKF's other model
-        if side == "ambiguous":
-            self.rejected["ambiguous_geometry"] += 1
-            return []
-        if side == "other_side":
-            f = self._restart(frame)
-            if f is None:
-                return []
-        c = f.cov
-        covariance = (c[X][X], c[X][Y], 0.0, c[Y][X], c[Y][Y], 0.0, 0.0, 0.0, 0.0)
-        position = Point(f.state[X], f.state[Y], self.height)
-        return [Estimate(frame.stamp_ns, frame.tag_id, self.name, position, covariance)]
-
-    def _restart(self, frame: UwbFrame) -> _Filter | None:
-        self.rejected["filter_restarted"] += 1
-        del self._filters[frame.tag_id]
-        return self._start(frame)
-
-    def _start(self, frame: UwbFrame) -> _Filter | None:
-        fix = self._init.solve(frame)
-        if fix is None:
-            self.rejected["waiting_for_first_fix"] += 1
-            return None
-        c, var = fix.unit_covariance, self.range_var
-        cov: Matrix = [[0.0] * N for _ in range(N)]
-        cov[X][X], cov[X][Y] = c[0] * var, c[1] * var
-        cov[Y][X], cov[Y][Y] = c[3] * var, c[4] * var
+    def _initial(self, fix: Fix, frame: UwbFrame) -> Filter:
+        cov = start_covariance(fix, self.range_var, N)
         cov[VX][VX] = cov[VY][VY] = INITIAL_SPEED_STD**2
-        f = _Filter([fix.x, fix.y, 0.0, 0.0], cov, frame.stamp_ns)
-        self._filters[frame.tag_id] = f
-        return f
+        return Filter([fix.x, fix.y, 0.0, 0.0], cov, frame.stamp_ns)
 
-    def _predict(self, f: _Filter, stamp_ns: int) -> None:
+    def _predict_to(self, f: Filter, stamp_ns: int) -> bool:
+        if stamp_ns < f.stamp_ns:
+            self.rejected["out_of_order"] += 1
+            return False
+        self._predict(f, stamp_ns)
+        return True
+
+    def _predict(self, f: Filter, stamp_ns: int) -> None:
         dt = (stamp_ns - f.stamp_ns) / 1e9
         f.stamp_ns = stamp_ns
         if dt == 0.0:
@@ -152,7 +93,7 @@ class HolonomicFilters:
             rows[vel][vel] += q1
         f.cov = rows
 
-    def _update_range(self, f: _Filter, ax: float, ay: float, az: float, measured: float) -> bool:
+    def _update_range(self, f: Filter, ax: float, ay: float, az: float, measured: float) -> bool:
         """Apply one range, down-weighted past ``huber_k``; False when the gate rejected it."""
         s = f.state
         dx, dy, dz = s[X] - ax, s[Y] - ay, self.height - az

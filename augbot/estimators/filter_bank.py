@@ -1,0 +1,130 @@
+"""What the EKF's motion models share: one filter per tag, started, checked and restarted alike.
+
+A tag's filter starts at the first frame that gives a least-squares fix. Each later frame
+predicts it to the frame's stamp and applies every usable range on its own (the model's
+:meth:`FilterBank._update_range`, which may reject a range at its gate). The filter restarts from
+that frame's fix when most of a frame's ranges failed the gate ``restart_after`` times in a row,
+when its position variance passes :data:`LOST_VARIANCE` or its state is not finite, and, with
+anchors near one line, when least squares puts the tag on the line's other side; while a frame
+cannot tell the two sides apart, nothing is published (``ambiguous_geometry``). Every case is
+counted in ``rejected``.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections import Counter
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from augbot.estimators.least_squares import LeastSquares
+from augbot.geometry.multilateration import Fix, corrected_range
+from augbot.messages import UwbFrame
+
+#: A filter whose position variance grows beyond this (m²) is restarted from the next fix.
+LOST_VARIANCE = 1e4
+#: Position is the first two states of every model.
+X, Y = 0, 1
+
+Matrix = list[list[float]]
+
+
+@dataclass(slots=True)
+class Filter:
+    """One tag's filter: its state, covariance and time."""
+
+    state: list[float]
+    cov: Matrix
+    stamp_ns: int
+    #: Consecutive frames in which most ranges failed the gate.
+    bad_frames: int = 0
+
+
+def start_covariance(fix: Fix, range_var: float, size: int) -> Matrix:
+    """A ``size``×``size`` covariance holding ``fix``'s position block, zero elsewhere."""
+    c = fix.unit_covariance
+    cov: Matrix = [[0.0] * size for _ in range(size)]
+    cov[X][X], cov[X][Y] = c[0] * range_var, c[1] * range_var
+    cov[Y][X], cov[Y][Y] = c[3] * range_var, c[4] * range_var
+    return cov
+
+
+class FilterBank(ABC):
+    """The per-tag filters of one motion model; see the module docstring."""
+
+    def __init__(
+        self,
+        init: LeastSquares,
+        bias: Mapping[str, float],
+        restart_after: int,
+        rejected: Counter[str],
+    ) -> None:
+        self._init = init
+        self.bias = dict(bias)
+        self.restart_after = restart_after
+        self.rejected = rejected
+        self._filters: dict[str, Filter] = {}
+
+    @abstractmethod
+    def _initial(self, fix: Fix, frame: UwbFrame) -> Filter:
+        """The model's filter at ``fix``, the first fix of ``frame``'s tag."""
+
+    @abstractmethod
+    def _predict_to(self, f: Filter, stamp_ns: int) -> bool:
+        """Advance ``f`` to ``stamp_ns``; False (and counted) for a frame from its past."""
+
+    @abstractmethod
+    def _update_range(self, f: Filter, ax: float, ay: float, az: float, measured: float) -> bool:
+        """Apply one range from the anchor at (ax, ay, az); False when the gate rejected it."""
+
+    def _frame(self, frame: UwbFrame) -> Filter | None:
+        """The tag's filter after ``frame``, or None when there is nothing to publish."""
+        f = self._filters.get(frame.tag_id)
+        if f is None:
+            f = self._start(frame)
+            if f is None:
+                return None
+        elif not self._predict_to(f, frame.stamp_ns):
+            return None
+        else:
+            used = gated = 0
+            for r in frame.ranges:
+                measured = corrected_range(r, self.bias)
+                if measured is not None:
+                    p = r.position
+                    if self._update_range(f, p.x, p.y, p.z, measured):
+                        used += 1
+                    else:
+                        gated += 1
+            f.bad_frames = f.bad_frames + 1 if gated > used else 0
+            if f.bad_frames >= self.restart_after:
+                f = self._restart(frame)
+                if f is None:
+                    return None
+        if f.cov[X][X] + f.cov[Y][Y] > LOST_VARIANCE or not all(map(math.isfinite, f.state)):
+            f = self._restart(frame)
+            if f is None:
+                return None
+        # anchors near one line: publish only when the frame tells the line's sides apart, and
+        # restart where least squares puts the tag when the filter drifted onto the mirror side
+        side = self._init.side_of(frame, f.state[X], f.state[Y])
+        if side == "ambiguous":
+            self.rejected["ambiguous_geometry"] += 1
+            return None
+        if side == "other_side":
+            f = self._restart(frame)
+        return f
+
+    def _restart(self, frame: UwbFrame) -> Filter | None:
+        self.rejected["filter_restarted"] += 1
+        del self._filters[frame.tag_id]
+        return self._start(frame)
+
+    def _start(self, frame: UwbFrame) -> Filter | None:
+        fix = self._init.solve(frame)
+        if fix is None:
+            self.rejected["waiting_for_first_fix"] += 1
+            return None
+        f = self._filters[frame.tag_id] = self._initial(fix, frame)
+        return f
