@@ -153,6 +153,11 @@ def _calibrate_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FRAGMENT.toml",
         help="where to write the fragment (default: FILE.calibration.toml beside the recording)",
     )
+    parser.add_argument(
+        "--json",
+        action="store_true",
+        help="print everything found (written or not, sample counts, uncertainties) as JSON",
+    )
 
 
 def _export_arguments(parser: argparse.ArgumentParser) -> None:
@@ -428,8 +433,11 @@ def _calibrate(args: argparse.Namespace) -> int:
         out.write_text(result.fragment(), encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"--out {out}: cannot write: {exc}") from exc
-    print(result.table())
-    print(f"wrote {out}: use it with --config SCENARIO.toml --config {out}")
+    if args.json:
+        print(json.dumps({**result.to_json(), "fragment": str(out)}, indent=2))
+    else:
+        print(result.table())
+        print(f"wrote {out}: use it with --config SCENARIO.toml --config {out}")
     return EXIT_OK
 
 

@@ -314,6 +314,9 @@ class EstimatorsConfig(Section):
     range_std_m: PositiveFloat = 0.5
     #: Per-anchor range bias (m), subtracted from every range before it is used.
     range_bias_m: dict[str, Finite] = Field(default_factory=dict)
+    #: Per tag–anchor link range bias (m), ``[estimators.link_bias_m.<tag>] <anchor> = bias``;
+    #: for that tag it replaces the anchor's ``range_bias_m`` (``augbot calibrate`` writes both).
+    link_bias_m: dict[str, dict[str, Finite]] = Field(default_factory=dict)
     #: Added to the IMU yaw by the heading-using estimators (a compass offset calibration).
     heading_offset_deg: Finite = 0.0
     decawave: DecawaveConfig = DecawaveConfig()

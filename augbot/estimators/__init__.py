@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any, Final, Self
 
 from augbot.config import Config, LeastSquaresConfig
+from augbot.geometry.multilateration import RangeBias
 from augbot.messages import Estimate, Message
 from augbot.runtime.parts import Entry, lookup
 from augbot.topics import Topic
@@ -33,6 +34,8 @@ class Common:
     range_std_m: float = 0.5
     #: Per-anchor range bias (m), subtracted from every range before it is used.
     range_bias_m: Mapping[str, float] = field(default_factory=dict)
+    #: Per tag–anchor link range bias (m): tag id → anchor id → bias, before ``range_bias_m``.
+    link_bias_m: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
     #: Added to the IMU yaw by the heading-using estimators.
     heading_offset_deg: float = 0.0
     #: The tag antenna's height; 2D estimators take it as known.
@@ -43,6 +46,10 @@ class Common:
     #: share with ``least_squares``.
     least_squares: LeastSquaresConfig = field(default_factory=LeastSquaresConfig)
 
+    def range_bias(self) -> RangeBias:
+        """The biases to subtract from each tag's ranges."""
+        return RangeBias(self.range_bias_m, self.link_bias_m)
+
     @classmethod
     def of(cls, config: Config) -> Common:
         """The shared values of ``config``."""
@@ -50,6 +57,7 @@ class Common:
         return cls(
             estimators.range_std_m,
             dict(estimators.range_bias_m),
+            {tag: dict(table) for tag, table in estimators.link_bias_m.items()},
             estimators.heading_offset_deg,
             config.tag.height_m,
             config.control_point_positions(),

@@ -71,7 +71,7 @@ class Ekf(Estimator, FilterBank):
         FilterBank.__init__(
             self,
             LeastSquares(common.least_squares, common, name=NAME),
-            common.range_bias_m,
+            common.range_bias(),
             settings.restart_after_bad_frames,
             self.rejected,
         )

@@ -15,11 +15,10 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from collections import Counter
-from collections.abc import Mapping
 from dataclasses import dataclass
 
 from augbot.estimators.least_squares import LeastSquares
-from augbot.geometry.multilateration import Fix, corrected_range
+from augbot.geometry.multilateration import Fix, RangeBias, corrected_range
 from augbot.messages import UwbFrame
 
 #: A filter whose position variance grows beyond this (m²) is restarted from the next fix.
@@ -56,12 +55,12 @@ class FilterBank(ABC):
     def __init__(
         self,
         init: LeastSquares,
-        bias: Mapping[str, float],
+        bias: RangeBias,
         restart_after: int,
         rejected: Counter[str],
     ) -> None:
         self._init = init
-        self.bias = dict(bias)
+        self.bias = bias
         self.restart_after = restart_after
         self.rejected = rejected
         self._filters: dict[str, Filter] = {}
@@ -89,8 +88,9 @@ class FilterBank(ABC):
             return None
         else:
             used = gated = 0
+            bias = self.bias.of(frame.tag_id)
             for r in frame.ranges:
-                measured = corrected_range(r, self.bias)
+                measured = corrected_range(r, bias)
                 if measured is not None:
                     p = r.position
                     if self._update_range(f, p.x, p.y, p.z, measured):

@@ -37,7 +37,7 @@ class HolonomicFilters(FilterBank):
         self, settings: EkfConfig, common: Common, name: str, rejected: Counter[str]
     ) -> None:
         init = LeastSquares(common.least_squares, common, name=name)
-        super().__init__(init, common.range_bias_m, settings.restart_after_bad_frames, rejected)
+        super().__init__(init, common.range_bias(), settings.restart_after_bad_frames, rejected)
         self.name = name
         self.height = common.tag_height_m
         self.range_var = common.range_std_m**2

@@ -4,7 +4,8 @@
 halving (:mod:`augbot.geometry.multilateration`), warm-started from the tag's previous fix (a
 closed-form linearised solution when there is none, or when the warm-started answer's residuals
 are implausibly large for the configured range noise). An optional Huber loss keeps one NLoS
-range from dragging the fix. Per-anchor range biases from config are subtracted first.
+range from dragging the fix. Range biases from config (per tag–anchor link, else per anchor)
+are subtracted first.
 
 Epochs that cannot give a trustworthy fix give none, and the reason is counted in
 :attr:`LeastSquares.rejected`: too few ranges, anchors (near-)collinear in 2D or coplanar in 3D,
@@ -67,7 +68,7 @@ class LeastSquares(Estimator):
         self.robust = (
             settings.huber_k * common.range_std_m if settings.robust == "huber" else NO_ROBUST
         )
-        self.bias = dict(common.range_bias_m)
+        self.bias = common.range_bias()
         #: Mean squared residual above which a warm-started fix is checked against a cold start:
         #: residuals twice the range noise are unlikely at the right minimum.
         self.suspect_cost = 4.0 * self.range_var
@@ -102,7 +103,7 @@ class LeastSquares(Estimator):
         return fix
 
     def _solve(self, frame: UwbFrame) -> Fix:
-        ranges = corrected_ranges(frame, self.bias)
+        ranges = corrected_ranges(frame, self.bias.of(frame.tag_id))
         if len(ranges) < MIN_RANGES[self.dimensions]:
             raise NoFix("too_few_ranges")
         last = self._last.get(frame.tag_id)

@@ -285,6 +285,32 @@ def solve_3d(
     raise NoFix("no_convergence")
 
 
+class RangeBias:
+    """Range biases (m) to subtract: per tag–anchor link where calibrated, else per anchor.
+
+    ``anchors`` maps an anchor id to its bias for every tag; ``links`` maps a tag id to its own
+    anchor → bias table, which takes precedence for that tag (``estimators.link_bias_m``).
+    """
+
+    __slots__ = ("_by_tag", "anchors", "links")
+
+    def __init__(
+        self,
+        anchors: Mapping[str, float] | None = None,
+        links: Mapping[str, Mapping[str, float]] | None = None,
+    ) -> None:
+        self.anchors = dict(anchors or {})
+        self.links = {tag: dict(table) for tag, table in (links or {}).items()}
+        self._by_tag: dict[str, dict[str, float]] = {}
+
+    def of(self, tag_id: str) -> Mapping[str, float]:
+        """Anchor id → bias for ``tag_id``."""
+        table = self._by_tag.get(tag_id)
+        if table is None:
+            table = self._by_tag[tag_id] = {**self.anchors, **self.links.get(tag_id, {})}
+        return table
+
+
 def corrected_range(r: AnchorRange, bias: Mapping[str, float]) -> float | None:
     """``r``'s range less its anchor's bias; None when that is not a usable distance."""
     value = r.range_m - bias.get(r.anchor_id, 0.0)
