@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import signal
 import subprocess
 import time
@@ -127,9 +128,13 @@ def test_replay_uses_the_recordings_own_config(
 def test_eval_json_shape(minute: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["eval", str(minute), "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert set(result) == {"reference", "crlb_rmse_m", "estimators"}
+    assert set(result) == {"reference", "crlb_rmse_m", "crlb_noise", "estimators", "refused"}
     assert result["reference"] == "ground_truth"
     assert 0.3 < result["crlb_rmse_m"] < 0.7
+    assert result["crlb_noise"] == "sim.uwb.noise_std"  # a simulation knows its true noise
+    # every UWB frame of the minute is accounted for; least squares answered each one
+    assert result["refused"]["least_squares"] == {"frames_in": 600, "frames_without_estimate": 0}
+    assert result["refused"]["ekf"]["frames_in"] == 600
     stats = result["estimators"]["least_squares"]
     assert set(stats) == {"n", "rmse_m", "mean_m", "p95_m", "max_m"}
     assert stats["n"] == 600
@@ -138,6 +143,32 @@ def test_eval_json_shape(minute: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert stats["p95_m"] <= stats["max_m"]
     assert main(["eval", str(minute)]) == 0
     assert "least_squares" in capsys.readouterr().out
+
+
+def test_an_estimator_that_refuses_most_frames_says_so_once_and_eval_counts_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "picky.mcap"
+    with caplog.at_level(logging.WARNING):
+        assert main(["run", "--mode", "sim", "--duration", "60", "--speed", "max", "--seed", "1",
+                     "--set", "sim.uwb.firmware_estimate=false", "--record", str(path),
+                     "--no-progress"]) == 0  # fmt: skip
+    warnings = [r.getMessage() for r in caplog.records if "gave no estimate" in r.getMessage()]
+    assert len(warnings) == 1, warnings
+    assert warnings[0].startswith("estimator:decawave: ")
+    assert "{'no_firmware_estimate': 200}" in warnings[0]  # judged after 200 frames
+    capsys.readouterr()
+    assert main(["eval", str(path), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    refused = result["refused"]["decawave"]
+    published = result["estimators"].get("decawave", {}).get("n", 0)
+    assert refused["frames_in"] == 600
+    assert published == 0
+    assert refused["frames_without_estimate"] == refused["no_firmware_estimate"] == 600
+    assert main(["eval", str(path)]) == 0
+    assert (
+        f"decawave: no estimate for {600 - published} of 600 UWB frames" in capsys.readouterr().out
+    )
 
 
 def test_eval_with_zero_noise_is_exact(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -270,4 +301,8 @@ def test_epochs_without_a_fix_are_counted_on_diagnostics(tmp_path: Path) -> None
         for i in items
         if i.topic == "/diagnostics" and i.message.component == "estimator:least_squares"
     ][-1]
-    assert {c.name: c.value for c in final.counters} == {"too_few_ranges": 300}
+    assert {c.name: c.value for c in final.counters} == {
+        "too_few_ranges": 300,
+        "frames_in": 300,
+        "frames_without_estimate": 300,
+    }

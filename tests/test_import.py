@@ -65,7 +65,13 @@ def test_least_squares_scores_each_tag_within_a_quarter_metre_and_calibration_he
     replayed = tmp_path / "replayed.mcap"
     assert main(["replay", str(out), "--record", str(replayed), "--no-progress"]) == 0
     result = eval_json(replayed, capsys)
-    assert result["crlb_rmse_m"] is None  # real data: no bound from a guessed noise
+    # real data: the bound takes each anchor's noise from its measured spread about its per-link
+    # bias, never from the simulator's section (0.5 m there would give about 0.48 m)
+    assert result["crlb_noise"] == "measured_residuals"
+    assert 0.01 < result["crlb_rmse_m"] < 0.06
+    assert set(result["refused"]) == {"least_squares", "ekf"}  # decawave is off in the spec
+    assert all(r["frames_without_estimate"] <= 0.01 * r["frames_in"]
+               for r in result["refused"].values())  # fmt: skip
     assert set(result["tags"]) == {"t0", "t1", "t2"}
     for tag, stats in result["tags"].items():
         assert 0.05 < stats["least_squares"]["rmse_m"] < 0.25, tag

@@ -22,7 +22,15 @@ from augbot.config import Config
 from augbot.errors import RecordingError
 from augbot.messages import AnchorConfig, Estimate, GroundTruth, ImuSample, SyncPoint, UwbFrame
 from augbot.recording import RUN_METADATA, RecordingReader
-from augbot.topics import ANCHOR_CONFIG, ESTIMATE_PREFIX, GROUND_TRUTH, IMU, SYNC_POINT, UWB
+from augbot.topics import (
+    ANCHOR_CONFIG,
+    DIAGNOSTICS,
+    ESTIMATE_PREFIX,
+    GROUND_TRUTH,
+    IMU,
+    SYNC_POINT,
+    UWB,
+)
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +75,11 @@ class Evaluation:
     tags: dict[str, dict[str, ErrorStats]] = field(default_factory=dict)
     #: Why there is no Cramér–Rao bound, when there is none.
     crlb_note: str = ""
+    #: Where the bound's range noise came from (:data:`CRLB_NOISE`), "" without a bound.
+    crlb_noise: str = ""
+    #: Estimator → what it refused: ``frames_in``, ``frames_without_estimate`` and its reasons,
+    #: from its last /diagnostics record.
+    refused: dict[str, dict[str, int]] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """The documented JSON object (with ``laps`` when scored against control points)."""
@@ -75,6 +88,12 @@ class Evaluation:
             "crlb_rmse_m": self.crlb_rmse_m,
             "estimators": _stats_json(self.estimators),
         }
+        if self.crlb_noise:
+            out["crlb_noise"] = self.crlb_noise
+        if self.refused:
+            out["refused"] = {
+                name: dict(sorted(counts.items())) for name, counts in sorted(self.refused.items())
+            }
         if self.laps:
             out["laps"] = [
                 {"lap": lap, "estimators": _stats_json(stats)}
@@ -87,7 +106,7 @@ class Evaluation:
     def table(self) -> str:
         """A fixed-width table for the terminal."""
         bound = (
-            f"   CRLB RMSE: {self.crlb_rmse_m:.3f} m"
+            f"   CRLB RMSE: {self.crlb_rmse_m:.3f} m (range noise: {self.crlb_noise})"
             if self.crlb_rmse_m is not None
             else f"   CRLB: n/a ({self.crlb_note})"
             if self.crlb_note
@@ -109,6 +128,16 @@ class Evaluation:
         for tag, stats in sorted(self.tags.items()):
             summary = ", ".join(f"{name} {st.rmse_m:.3f}" for name, st in sorted(stats.items()))
             lines.append(f"tag {tag}: rmse m: {summary}")
+        for name, counts in sorted(self.refused.items()):
+            frames, refused = counts.get("frames_in", 0), counts.get("frames_without_estimate", 0)
+            if frames and refused:
+                reasons = ", ".join(
+                    f"{k} {v}" for k, v in sorted(counts.items()) if not k.startswith("frames_")
+                )
+                lines.append(
+                    f"{name}: no estimate for {refused} of {frames} UWB frames "
+                    f"({100 * refused / frames:.1f}%): {reasons or 'no reason counted'}"
+                )
         return "\n".join(lines)
 
 
@@ -118,6 +147,11 @@ def _stats_json(stats: dict[str, ErrorStats]) -> dict[str, dict[str, float | int
         for name, s in sorted(stats.items())
     }
 
+
+#: Where the Cramér–Rao bound takes its range noise from: the simulator's true noise for simulated
+#: data; for real data, the spread of each anchor's ranges about their per-link mean error against
+#: the ground truth; without ground truth, the configured ``estimators.range_std_m``.
+CRLB_NOISE = ("sim.uwb.noise_std", "measured_residuals", "estimators.range_std_m")
 
 #: Ground truth is interpolated between two valid samples at most this far apart; an estimate in
 #: a longer gap (a motion-capture dropout) is not scored.
@@ -241,6 +275,8 @@ class RecordingData:
     truncated: bool
     #: Where the sensor data came from: ``sim``, ``robot``, ``import``; "" when not recorded.
     data_mode: str = ""
+    #: Component → its last /diagnostics counters (estimators: ``estimator:<name>``).
+    diagnostics: dict[str, dict[str, int]] = field(default_factory=dict)
 
 
 def load(path: Path | str, config: Config | None = None) -> RecordingData:
@@ -266,6 +302,8 @@ def load(path: Path | str, config: Config | None = None) -> RecordingData:
         elif topic.startswith(ESTIMATE_PREFIX):
             name = topic.removeprefix(ESTIMATE_PREFIX)
             data.estimates[name][message.tag_id].append(message)
+        elif topic == DIAGNOSTICS.name:
+            data.diagnostics[message.component] = {c.name: c.value for c in message.counters}
     data.truncated = reader.truncated
     data.config = config if config is not None else _data_config(reader)
     run = reader.metadata.get(RUN_METADATA, {})
@@ -354,13 +392,13 @@ def evaluate(path: Path | str, config: Config | None = None) -> Evaluation:
 
 def evaluate_data(data: RecordingData) -> Evaluation:
     """:func:`evaluate` on loaded data."""
-    sigma = range_sigmas(data.config) if data.config is not None else None
-    note = ""
-    if data.data_mode not in ("sim", ""):
-        # the bound needs the true range noise, which only a simulation knows
-        sigma = None
-        note = f"{data.data_mode} data: its true range noise is not known"
+    sigma, noise, note = _range_noise(data)
     height = data.config.tag.height_m if data.config is not None else 0.0
+    refused = {
+        component.removeprefix("estimator:"): counts
+        for component, counts in data.diagnostics.items()
+        if component.startswith("estimator:")
+    }
     if not data.truth:
         passes = control_point_passes(data)
         if not passes:
@@ -389,6 +427,8 @@ def evaluate_data(data: RecordingData) -> Evaluation:
             per_lap,
             passes,
             crlb_note=note,
+            crlb_noise=noise if bound is not None else "",
+            refused=refused,
         )
     tracks = {tag: Track(samples) for tag, samples in data.truth.items()}
     results: dict[str, ErrorStats] = {}
@@ -405,7 +445,64 @@ def evaluate_data(data: RecordingData) -> Evaluation:
             results[name] = ErrorStats.of(joined)
     bound = crlb_rmse(data.truth, data.frames, sigma, height) if sigma is not None else None
     tags = dict(by_tag) if len(by_tag) > 1 else {}
-    return Evaluation("ground_truth", bound, results, data.truncated, tags=tags, crlb_note=note)
+    return Evaluation(
+        "ground_truth",
+        bound,
+        results,
+        data.truncated,
+        tags=tags,
+        crlb_note=note,
+        crlb_noise=noise if bound is not None else "",
+        refused=refused,
+    )
+
+
+def _range_noise(data: RecordingData) -> tuple[Callable[[str], float] | None, str, str]:
+    """The range noise for the bound: (anchor → sigma, its :data:`CRLB_NOISE` name, a note)."""
+    config = data.config
+    if config is None:
+        return None, "", "no config recorded"
+    if data.data_mode in ("sim", ""):
+        return range_sigmas(config), CRLB_NOISE[0], ""
+    if data.truth:
+        measured = measured_range_spread(data)
+        if measured:
+            fallback = config.estimators.range_std_m
+            return (lambda anchor: measured.get(anchor, fallback)), CRLB_NOISE[1], ""
+    std = config.estimators.range_std_m
+    return (lambda _anchor: std), CRLB_NOISE[2], ""
+
+
+def measured_range_spread(data: RecordingData) -> dict[str, float]:
+    """Each anchor's range noise in ``data``: the RMS over tags of the standard deviation of
+    ``measured - true range`` about its per-link mean (the bias a calibration removes), with the
+    5 % tails at each end cut (NLoS outliers)."""
+    if data.config is None:
+        return {}
+    height = data.config.tag.height_m
+    residuals: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for tag, samples in data.truth.items():
+        frames = data.frames.get(tag, [])
+        if not frames:
+            continue
+        xs, ys, _, covered = Track(samples).at(np.array([f.stamp_ns for f in frames], dtype=float))
+        for frame, x, y, ok in zip(frames, xs, ys, covered, strict=True):
+            if ok:
+                for r in frame.ranges:
+                    p = r.position
+                    true = math.sqrt((p.x - x) ** 2 + (p.y - y) ** 2 + (p.z - height) ** 2)
+                    residuals[r.anchor_id][tag].append(r.range_m - true)
+    out = {}
+    for anchor, by_tag in residuals.items():
+        variances = []
+        for values in by_tag.values():
+            if len(values) >= 10:
+                v = np.sort(np.asarray(values))
+                cut = len(v) // 20
+                variances.append(float(np.var(v[cut : len(v) - cut])))
+        if variances:
+            out[anchor] = math.sqrt(sum(variances) / len(variances))
+    return out
 
 
 def _data_config(reader: RecordingReader) -> Config | None:
