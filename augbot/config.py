@@ -13,7 +13,7 @@ import math
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Annotated, Any, Literal, Self
+from typing import Annotated, Any, ClassVar, Literal, Self
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
@@ -247,15 +247,45 @@ class DecawaveConfig(Section):
     min_quality: int = Field(default=0, ge=0, le=100)
 
 
-class DeadReckoningConfig(Section):
-    """``dead_reckoning``: constant speed along the IMU heading, from a known start."""
+class DeadReckoningBaseConfig(Section):
+    """A dead reckoning: it knows where it starts only when told, so it runs only when told.
 
-    enabled: bool = True
-    #: The robot's assumed constant speed: 0.7 m/s in the simulated square, 0.15 on the robot.
-    speed_m_s: NonNegative = 0.7
-    start: XY = (0.0, 0.0)
+    ``enabled`` left unset means "on when ``start`` (and ``speed_m_s``, where the estimator has
+    one) is configured"; ``enabled = true`` without them is a config error. A simulation of the
+    square (``sim.controller = "square"``) configures them from its own ``sim.square`` (its speed
+    and start), as the original's simulation did; anywhere else (the robot, a replay of real or
+    imported data) nobody knows them, and 0.7 m/s from (0, 0) would be a made-up track.
+    """
+
+    enabled: bool | None = None
+    start: XY | None = None
     #: Estimates are published at this rate (integration runs at every IMU sample).
     publish_hz: PositiveFloat = 10.0
+    #: The keys it cannot run without.
+    needs: ClassVar[tuple[str, ...]] = ("start",)
+
+    @model_validator(mode="after")
+    def _complete_when_enabled(self) -> Self:
+        if self.enabled and self.missing():
+            raise ValueError(f"enabled = true needs {' and '.join(self.missing())}")
+        return self
+
+    def missing(self) -> list[str]:
+        """The keys in :attr:`needs` not configured."""
+        return [key for key in self.needs if getattr(self, key) is None]
+
+    @property
+    def active(self) -> bool:
+        """Whether it runs: enabled, or not disabled and fully configured."""
+        return self.enabled is True or (self.enabled is None and not self.missing())
+
+
+class DeadReckoningConfig(DeadReckoningBaseConfig):
+    """``dead_reckoning``: constant speed along the IMU heading, from a known start."""
+
+    #: The robot's assumed constant speed: 0.7 m/s in the simulated square, 0.15 on the robot.
+    speed_m_s: NonNegative | None = None
+    needs: ClassVar[tuple[str, ...]] = ("start", "speed_m_s")
 
 
 class DeadReckoningSpConfig(DeadReckoningConfig):
@@ -268,12 +298,8 @@ class DeadReckoningSpConfig(DeadReckoningConfig):
     reset_position: XY | None = None
 
 
-class DeadReckoningAccConfig(Section):
+class DeadReckoningAccConfig(DeadReckoningBaseConfig):
     """``dead_reckoning_acc``: double integration of the IMU's accelerations, gravity removed."""
-
-    enabled: bool = True
-    start: XY = (0.0, 0.0)
-    publish_hz: PositiveFloat = 10.0
 
 
 class EkfConfig(Section):
@@ -458,6 +484,24 @@ class Config(Section):
     def control_point_positions(self) -> dict[str, tuple[float, float]]:
         """Each control point's surveyed (x, y), by name, in the configured order."""
         return {c.name: c.position for c in self.control_points}
+
+    def simulated(self) -> Config:
+        """This config as a simulation runs it: a dead reckoning left unconfigured (``enabled``
+        and its keys unset) takes the simulated square's speed and start (``sim.square``), which
+        the simulation knows; with the line follower nothing is known, and it stays off."""
+        if self.sim.controller != "square":
+            return self
+        square = self.sim.square
+        known = {"start": square.start, "speed_m_s": square.speed_m_s}
+        estimators = {}
+        for name in ("dead_reckoning", "dead_reckoning_sp", "dead_reckoning_acc"):
+            section: DeadReckoningBaseConfig = getattr(self.estimators, name)
+            if section.enabled is None and section.missing():
+                filled = {k: known[k] for k in section.needs if getattr(section, k) is None}
+                estimators[name] = section.model_copy(update=filled)
+        if not estimators:
+            return self
+        return self.model_copy(update={"estimators": self.estimators.model_copy(update=estimators)})
 
     @model_validator(mode="after")
     def _unique_names(self) -> Self:

@@ -6,15 +6,42 @@ import re
 from pathlib import Path
 
 import pytest
+from pydantic import ValidationError
 
 from augbot.cli import main
 from augbot.config import Config, config_keys, load_config, parse_override
 from augbot.errors import ConfigError
+from augbot.estimators import enabled_estimators
 from tests.conftest import CONFIGS
 
 
-def test_sim_toml_is_the_built_in_default() -> None:
-    assert load_config(CONFIGS / "sim.toml") == Config()
+def test_sim_toml_is_the_built_in_default_as_a_simulation_runs_it() -> None:
+    assert load_config(CONFIGS / "sim.toml") == Config().simulated()
+
+
+def test_dead_reckoning_runs_only_where_its_start_and_speed_are_configured() -> None:
+    """Before, 0.7 m/s from (0, 0) ran everywhere: on the robot, on imported trolley data."""
+    off = Config().estimators
+    assert not off.dead_reckoning.active and not off.dead_reckoning_acc.active
+    assert off.dead_reckoning.speed_m_s is None and off.dead_reckoning.start is None
+    assert "dead_reckoning" not in enabled_estimators(Config())
+    # the simulated square knows both, from its own section
+    on = Config.model_validate({"sim": {"square": {"speed_m_s": 0.4, "start": [1, 2]}}})
+    simulated = on.simulated().estimators
+    assert simulated.dead_reckoning.speed_m_s == 0.4
+    assert simulated.dead_reckoning_sp.start == (1.0, 2.0)
+    assert simulated.dead_reckoning_acc.start == (1.0, 2.0) and simulated.dead_reckoning_acc.active
+    # a line follower's speed nobody knows: off
+    track = {"controller": "line_follow", "track": {"points": [[0, 0], [1, 0], [1, 1]]}}
+    follower = Config.model_validate({"sim": track, "drive": {"loop_ms": 20}})
+    assert not follower.simulated().estimators.dead_reckoning.active
+    # configured by hand, on anywhere; disabled by hand, off even in the square
+    given = {"estimators": {"dead_reckoning": {"speed_m_s": 0.15, "start": [0, -1.5]}}}
+    assert Config.model_validate(given).estimators.dead_reckoning.active
+    disabled = Config.model_validate({"estimators": {"dead_reckoning": {"enabled": False}}})
+    assert not disabled.simulated().estimators.dead_reckoning.active
+    with pytest.raises(ValidationError, match="enabled = true needs start and speed_m_s"):
+        Config.model_validate({"estimators": {"dead_reckoning": {"enabled": True}}})
 
 
 def test_sim_toml_has_the_originals_numbers() -> None:

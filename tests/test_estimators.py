@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from augbot.analysis.evaluation import crlb_rmse
 from augbot.cli import main
 from augbot.config import load_config
-from augbot.estimators import ESTIMATORS, create_estimator
+from augbot.estimators import ESTIMATORS, create_estimator, enabled_estimators
 from augbot.estimators.dead_reckoning import DeadReckoning, DeadReckoningAcc, DeadReckoningSp
 from augbot.estimators.decawave import Decawave
 from augbot.estimators.ekf import Ekf
@@ -82,8 +82,10 @@ def test_every_estimator_is_registered_enabled_and_named() -> None:
         "decawave", "least_squares", "least_squares_ma", "dead_reckoning", "dead_reckoning_sp",
         "dead_reckoning_acc", "ekf",
     }  # fmt: skip
+    simulated = config().simulated()  # the dead reckonings need the square's start and speed
+    assert enabled_estimators(simulated) == list(ESTIMATORS)
     for name in ESTIMATORS:
-        assert create_estimator(name, config()).name == name
+        assert create_estimator(name, simulated).name == name
 
 
 # -- decawave ---------------------------------------------------------------------------------
@@ -266,6 +268,7 @@ def test_dead_reckoning_runs_at_constant_speed_along_the_heading() -> None:
 def test_dead_reckoning_sp_resets_at_its_control_point() -> None:
     cfg = config(
         "estimators.dead_reckoning_sp.speed_m_s=1.0",
+        "estimators.dead_reckoning_sp.start=[0, 0]",
         "estimators.dead_reckoning_sp.reset_point='P2'",
     )
     sp = DeadReckoningSp.from_config(cfg)
@@ -280,7 +283,7 @@ def test_dead_reckoning_sp_resets_at_its_control_point() -> None:
         config(
             "estimators.dead_reckoning_sp.reset_point='P2'",
             "estimators.dead_reckoning_sp.reset_position=[5, 5]",
-        )
+        ).simulated()
     )
     custom.update(SyncPoint(1, "t", 1, "P2", None))
     assert custom.update(imu(2, 0.0))[0].position == Point(5.0, 5.0, HEIGHT)

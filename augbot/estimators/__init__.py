@@ -111,7 +111,12 @@ ESTIMATORS: Final[Mapping[str, Entry]] = {
 
 def enabled_estimators(config: Config) -> list[str]:
     """Names of the estimators the config enables, in :data:`ESTIMATORS` order."""
-    return [name for name, entry in ESTIMATORS.items() if entry.settings(config).enabled]
+    return [name for name, entry in ESTIMATORS.items() if _on(entry.settings(config))]
+
+
+def _on(settings: Any) -> bool:
+    """A section's ``active`` (on when fully configured), else its ``enabled``."""
+    return bool(getattr(settings, "active", settings.enabled))
 
 
 def create_estimator(name: str, config: Config) -> Estimator:

@@ -18,6 +18,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 from augbot.config import DeadReckoningAccConfig, DeadReckoningConfig, DeadReckoningSpConfig
+from augbot.errors import ConfigError
 from augbot.estimators import Common, Estimator
 from augbot.geometry.angles import yaw_of
 from augbot.messages import Estimate, ImuSample, Message, Point, SyncPoint
@@ -50,6 +51,8 @@ class _DeadReckoningBase(Estimator):
         settings: DeadReckoningConfig | DeadReckoningAccConfig,
         common: Common,
     ) -> None:
+        if settings.start is None:
+            raise ConfigError(f"estimators.{self.name}: no start configured")
         self.start = settings.start
         self.period_ns = round(1e9 / settings.publish_hz)
         self.heading_offset = math.radians(common.heading_offset_deg)
@@ -105,6 +108,8 @@ class DeadReckoning(_DeadReckoningBase):
 
     def __init__(self, settings: DeadReckoningConfig, common: Common) -> None:
         super().__init__(settings, common)
+        if settings.speed_m_s is None:
+            raise ConfigError(f"estimators.{self.name}: no speed_m_s configured")
         self.speed = settings.speed_m_s
 
     def _integrate(self, track: _Track, sample: ImuSample, dt: float, yaw: float) -> None:

@@ -39,7 +39,10 @@ REQUEST_QUEUE = 64
 
 
 def build_graph(config: Config, options: Options) -> Graph:
-    """The nodes for ``options.mode``: its sources, the enabled estimators, its sinks."""
+    """The nodes for ``options.mode``: its sources, the enabled estimators, its sinks. A
+    simulation runs (and records) its config as :meth:`Config.simulated` completes it."""
+    if options.mode == "sim":
+        config = config.simulated()
     graph = Graph(Bus())
     run = RunContext.of(config, options)
     graph.resources = run.closers  # hardware made by the parts, closed after every node
