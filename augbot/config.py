@@ -333,6 +333,13 @@ class EkfConfig(Section):
     huber_k: PositiveFloat = 1.5
 
 
+class SmootherConfig(Section):
+    """``ekf_smoothed``: the ``ekf`` (its own settings) smoothed backwards, Rauch–Tung–Striebel,
+    once the input ends: sim and replay only, never the robot."""
+
+    enabled: bool = True
+
+
 class EstimatorsConfig(Section):
     """Which estimators run, and their settings; the first keys are shared by all of them."""
 
@@ -352,6 +359,7 @@ class EstimatorsConfig(Section):
     dead_reckoning_sp: DeadReckoningSpConfig = DeadReckoningSpConfig()
     dead_reckoning_acc: DeadReckoningAccConfig = DeadReckoningAccConfig()
     ekf: EkfConfig = EkfConfig()
+    ekf_smoothed: SmootherConfig = SmootherConfig()
 
 
 class RecordConfig(Section):

@@ -80,7 +80,7 @@ def config(*overrides: str):  # type: ignore[no-untyped-def]
 def test_every_estimator_is_registered_enabled_and_named() -> None:
     assert set(ESTIMATORS) == {
         "decawave", "least_squares", "least_squares_ma", "dead_reckoning", "dead_reckoning_sp",
-        "dead_reckoning_acc", "ekf",
+        "dead_reckoning_acc", "ekf", "ekf_smoothed",
     }  # fmt: skip
     simulated = config().simulated()  # the dead reckonings need the square's start and speed
     assert enabled_estimators(simulated) == list(ESTIMATORS)

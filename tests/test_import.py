@@ -69,9 +69,10 @@ def test_least_squares_scores_each_tag_within_a_quarter_metre_and_calibration_he
     # bias, never from the simulator's section (0.5 m there would give about 0.48 m)
     assert result["crlb_noise"] == "measured_residuals"
     assert 0.01 < result["crlb_rmse_m"] < 0.06
-    assert set(result["refused"]) == {"least_squares", "ekf"}  # decawave is off in the spec
+    assert set(result["refused"]) == {"least_squares", "ekf", "ekf_smoothed"}  # no decawave here
     assert all(r["frames_without_estimate"] <= 0.01 * r["frames_in"]
-               for r in result["refused"].values())  # fmt: skip
+               for name, r in result["refused"].items() if name != "ekf_smoothed")  # fmt: skip
+    assert "frames_in" not in result["refused"]["ekf_smoothed"]  # it answers at the end
     assert set(result["tags"]) == {"t0", "t1", "t2"}
     for tag, stats in result["tags"].items():
         assert 0.05 < stats["least_squares"]["rmse_m"] < 0.25, tag

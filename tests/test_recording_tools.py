@@ -187,7 +187,8 @@ def test_replay_reproduces_every_estimator_at_any_speed(tmp_path: Path, speed: s
 
     got, want = grouped(out), grouped(live)
     assert set(want) == {f"/estimate/{n}" for n in ("decawave", "least_squares", "least_squares_ma",
-        "dead_reckoning", "dead_reckoning_sp", "dead_reckoning_acc", "ekf")}  # fmt: skip
+        "dead_reckoning", "dead_reckoning_sp", "dead_reckoning_acc", "ekf",
+        "ekf_smoothed")}  # fmt: skip
     assert got == want
 
 

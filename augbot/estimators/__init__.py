@@ -19,10 +19,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final, Self
 
-from augbot.config import Config, LeastSquaresConfig
+from augbot.config import Config, EkfConfig, LeastSquaresConfig
 from augbot.geometry.multilateration import RangeBias
 from augbot.messages import Estimate, Message
-from augbot.runtime.parts import Entry, lookup
+from augbot.runtime.parts import ALL_MODES, Entry, lookup
 from augbot.topics import Topic
 
 
@@ -45,6 +45,8 @@ class Common:
     #: The multilateration settings, which the EKF's start and the moving average's own solver
     #: share with ``least_squares``.
     least_squares: LeastSquaresConfig = field(default_factory=LeastSquaresConfig)
+    #: The EKF's settings, which its smoother (``ekf_smoothed``) runs with.
+    ekf: EkfConfig = field(default_factory=EkfConfig)
 
     def range_bias(self) -> RangeBias:
         """The biases to subtract from each tag's ranges."""
@@ -62,6 +64,7 @@ class Common:
             config.tag.height_m,
             config.control_point_positions(),
             estimators.least_squares,
+            estimators.ekf,
         )
 
 
@@ -74,6 +77,8 @@ class Estimator(ABC):
     inputs: tuple[Topic[Any], ...] = ()
     #: Inputs that gave no estimate, or ranges it did not use, by reason.
     rejected: Counter[str]
+    #: True for an offline smoother: it publishes everything from :meth:`finish`.
+    holds_back: bool = False
 
     @abstractmethod
     def __init__(self, settings: Any, common: Common) -> None:
@@ -82,6 +87,10 @@ class Estimator(ABC):
     @abstractmethod
     def update(self, message: Message) -> list[Estimate]:
         """The estimates this message produces (often none)."""
+
+    def finish(self) -> list[Estimate]:
+        """The estimates it holds back until its input ends (an offline smoother's); none."""
+        return []
 
     @property
     def counters(self) -> Mapping[str, int]:
@@ -94,9 +103,12 @@ class Estimator(ABC):
         return cls(lookup(ESTIMATORS, cls.name, "estimator").settings(config), Common.of(config))
 
 
+#: Estimators that need the whole input before they publish: sim and replay only.
+OFFLINE = frozenset({"sim", "replay"})
+
 #: Estimator name → registry line (section ``estimators.<name>``), imported only when enabled.
 ESTIMATORS: Final[Mapping[str, Entry]] = {
-    name: Entry(target, f"estimators.{name}")
+    name: Entry(target, f"estimators.{name}", OFFLINE if name == "ekf_smoothed" else ALL_MODES)
     for name, target in {
         "decawave": "augbot.estimators.decawave:Decawave",
         "least_squares": "augbot.estimators.least_squares:LeastSquares",
@@ -105,13 +117,19 @@ ESTIMATORS: Final[Mapping[str, Entry]] = {
         "dead_reckoning_sp": "augbot.estimators.dead_reckoning:DeadReckoningSp",
         "dead_reckoning_acc": "augbot.estimators.dead_reckoning:DeadReckoningAcc",
         "ekf": "augbot.estimators.ekf:Ekf",
+        "ekf_smoothed": "augbot.estimators.smoother:EkfSmoothed",
     }.items()
 }
 
 
-def enabled_estimators(config: Config) -> list[str]:
-    """Names of the estimators the config enables, in :data:`ESTIMATORS` order."""
-    return [name for name, entry in ESTIMATORS.items() if _on(entry.settings(config))]
+def enabled_estimators(config: Config, mode: str | None = None) -> list[str]:
+    """Names of the estimators the config enables (for ``mode``'s runs, when given), in
+    :data:`ESTIMATORS` order."""
+    return [
+        name
+        for name, entry in ESTIMATORS.items()
+        if _on(entry.settings(config)) and (mode is None or mode in entry.modes)
+    ]
 
 
 def _on(settings: Any) -> bool:

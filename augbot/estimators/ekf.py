@@ -28,7 +28,13 @@ from collections import Counter
 
 from augbot.config import EkfConfig
 from augbot.estimators import Common, Estimator
-from augbot.estimators.filter_bank import Filter, FilterBank, start_covariance
+from augbot.estimators.filter_bank import (
+    Filter,
+    FilterBank,
+    start_covariance,
+    trace_predict,
+    trace_predicted,
+)
 from augbot.estimators.holonomic import HolonomicFilters
 from augbot.estimators.least_squares import LeastSquares
 from augbot.geometry.angles import yaw_of
@@ -48,6 +54,17 @@ Matrix = list[list[float]]
 
 def _wrap(angle: float) -> float:
     return math.remainder(angle, math.tau)
+
+
+def _jacobian(c: float, s: float, speed: float, dt: float) -> Matrix:
+    """The motion model's transition Jacobian at heading (cos c, sin s) and ``speed``."""
+    return [
+        [1, 0, -speed * s * dt, c * dt, 0],
+        [0, 1, speed * c * dt, s * dt, 0],
+        [0, 0, 1, 0, dt],
+        [0, 0, 0, 1, 0],
+        [0, 0, 0, 0, 1],
+    ]
 
 
 class Ekf(Estimator, FilterBank):
@@ -75,11 +92,17 @@ class Ekf(Estimator, FilterBank):
             settings.restart_after_bad_frames,
             self.rejected,
         )
+        self.angles = (HEADING,)
         self._holonomic = (
             HolonomicFilters(settings, common, NAME, self.rejected)
             if settings.motion_model == "holonomic"
             else None
         )
+
+    @property
+    def bank(self) -> FilterBank:
+        """The per-tag filters of the configured motion model."""
+        return self if self._holonomic is None else self._holonomic
 
     def update(self, message: Message) -> list[Estimate]:
         """Predict and correct with one message; an estimate after each UWB frame."""
@@ -145,6 +168,8 @@ class Ekf(Estimator, FilterBank):
         s = f.state
         heading, speed = s[HEADING], s[SPEED]
         c, si = math.cos(heading), math.sin(heading)
+        if f.trace is not None:
+            trace_predict(f, _jacobian(c, si, speed, dt))
         s[X] += speed * c * dt
         s[Y] += speed * si * dt
         s[HEADING] = _wrap(heading + s[TURN] * dt)
@@ -172,6 +197,8 @@ class Ekf(Estimator, FilterBank):
         rows[TURN][HEADING] += qt * dt**2 / 2
         rows[TURN][TURN] += qt * dt
         f.cov = rows
+        if f.trace is not None:
+            trace_predicted(f)
         return True
 
     def _update_heading(self, f: Filter, yaw: float) -> None:

@@ -38,6 +38,23 @@ class Filter:
     stamp_ns: int
     #: Consecutive frames in which most ranges failed the gate.
     bad_frames: int = 0
+    #: When traced for smoothing: its steps, oldest first (:class:`Step`); None otherwise.
+    trace: list[Step] | None = None
+
+
+@dataclass(slots=True)
+class Step:
+    """One prediction of a traced filter, for the Rauch–Tung–Striebel smoother: the transition
+    Jacobian from the previous step, the predicted state and covariance, and (once the filter
+    moves on) the filtered ones after every update at this time."""
+
+    transition: Matrix | None
+    predicted_state: list[float]
+    predicted_cov: Matrix
+    state: list[float] | None = None
+    cov: Matrix | None = None
+    #: (stamp, tag) of each estimate the forward filter published at this step.
+    published: list[tuple[int, str]] | None = None
 
 
 def start_covariance(fix: Fix, range_var: float, size: int) -> Matrix:
@@ -64,6 +81,10 @@ class FilterBank(ABC):
         self.restart_after = restart_after
         self.rejected = rejected
         self._filters: dict[str, Filter] = {}
+        #: Traced filters (every filter started once :attr:`tracing` is set), by tag, in order.
+        self.traces: dict[str, list[list[Step]]] | None = None
+        #: State indices that are angles (wrapped when the smoother differences them).
+        self.angles: tuple[int, ...] = ()
 
     @abstractmethod
     def _initial(self, fix: Fix, frame: UwbFrame) -> Filter:
@@ -118,7 +139,7 @@ class FilterBank(ABC):
 
     def _restart(self, frame: UwbFrame) -> Filter | None:
         self.rejected["filter_restarted"] += 1
-        del self._filters[frame.tag_id]
+        close_step(self._filters.pop(frame.tag_id))
         return self._start(frame)
 
     def _start(self, frame: UwbFrame) -> Filter | None:
@@ -127,4 +148,40 @@ class FilterBank(ABC):
             self.rejected["waiting_for_first_fix"] += 1
             return None
         f = self._filters[frame.tag_id] = self._initial(fix, frame)
+        if self.traces is not None:
+            f.trace = [Step(None, list(f.state), [list(r) for r in f.cov])]
+            self.traces.setdefault(frame.tag_id, []).append(f.trace)
         return f
+
+    def current(self, tag_id: str) -> Filter | None:
+        """The tag's filter now, if it has one."""
+        return self._filters.get(tag_id)
+
+    def close_all(self) -> None:
+        """Record every traced filter's present state as its last step's filtered one."""
+        for f in self._filters.values():
+            close_step(f)
+
+
+def trace_predict(f: Filter, transition: Matrix) -> None:
+    """Before ``f`` is predicted with ``transition``: close its step; open the next one (its
+    predicted values are filled in by :func:`trace_predicted`)."""
+    assert f.trace is not None
+    close_step(f)
+    f.trace.append(Step(transition, [], []))
+
+
+def trace_predicted(f: Filter) -> None:
+    """After ``f`` was predicted: its new step's predicted state and covariance."""
+    assert f.trace is not None
+    step = f.trace[-1]
+    step.predicted_state = list(f.state)
+    step.predicted_cov = [list(r) for r in f.cov]
+
+
+def close_step(f: Filter) -> None:
+    """``f``'s present state and covariance as the filtered values of its latest step."""
+    if f.trace:
+        step = f.trace[-1]
+        step.state = list(f.state)
+        step.cov = [list(r) for r in f.cov]

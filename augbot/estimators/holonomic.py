@@ -20,7 +20,13 @@ from collections import Counter
 
 from augbot.config import EkfConfig
 from augbot.estimators import Common
-from augbot.estimators.filter_bank import Filter, FilterBank, start_covariance
+from augbot.estimators.filter_bank import (
+    Filter,
+    FilterBank,
+    start_covariance,
+    trace_predict,
+    trace_predicted,
+)
 from augbot.estimators.least_squares import LeastSquares
 from augbot.geometry.multilateration import Fix
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
@@ -76,6 +82,8 @@ class HolonomicFilters(FilterBank):
         f.stamp_ns = stamp_ns
         if dt == 0.0:
             return
+        if f.trace is not None:
+            trace_predict(f, [[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]])
         s = f.state
         s[X] += s[VX] * dt
         s[Y] += s[VY] * dt
@@ -92,6 +100,8 @@ class HolonomicFilters(FilterBank):
             rows[vel][pos] += q2
             rows[vel][vel] += q1
         f.cov = rows
+        if f.trace is not None:
+            trace_predicted(f)
 
     def _update_range(self, f: Filter, ax: float, ay: float, az: float, measured: float) -> bool:
         """Apply one range, down-weighted past ``huber_k``; False when the gate rejected it."""

@@ -57,7 +57,7 @@ async def run_estimator(
                 inputs += 1
                 last_stamp = message.stamp_ns
                 produced = estimator.update(message)
-                if isinstance(message, UwbFrame):
+                if isinstance(message, UwbFrame) and not estimator.holds_back:
                     refusals.frame(answered=bool(produced))
                 for estimate in produced:
                     estimates += 1
@@ -69,6 +69,9 @@ async def run_estimator(
                         await publisher.publish(
                             DIAGNOSTICS, _diagnostics(component, last_stamp, reported)
                         )
+        for estimate in estimator.finish():
+            estimates += 1
+            await publisher.publish(out, estimate)
         refusals.finish()
         if refusals.counts():
             await publisher.publish(

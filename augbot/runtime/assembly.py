@@ -56,7 +56,7 @@ def build_graph(config: Config, options: Options) -> Graph:
                 _add_source(graph, source, name)
 
     common = Common.of(config)
-    for name in enabled_estimators(config):
+    for name in enabled_estimators(config, options.mode):
         entry = ESTIMATORS[name]
         estimator: Estimator = entry.load()(entry.settings(config), common)
         node_name = f"estimator:{name}"

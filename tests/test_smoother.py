@@ -1,0 +1,108 @@
+"""``ekf_smoothed``: the Rauch–Tung–Striebel smoother over the EKF, offline only."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import random
+from pathlib import Path
+
+import pytest
+
+from augbot.cli import main
+from augbot.config import load_config
+from augbot.estimators import enabled_estimators
+from augbot.estimators.ekf import Ekf
+from augbot.estimators.smoother import EkfSmoothed
+from augbot.messages import Estimate
+from tests.conftest import CONFIGS
+from tests.test_estimators import ANCHORS_2D, frame
+
+MS = 1_000_000
+
+
+def walk(seed: int, *, restart_at: int | None = None) -> list:  # type: ignore[type-arg]
+    """A tag walking a slow arc at 10 Hz, ranges with 0.3 m noise; optionally one frame far off."""
+    rng = random.Random(seed)
+    frames = []
+    for k in range(300):
+        t = k / 10
+        x, y = -5 + 3 * math.cos(0.1 * t), -5 + 3 * math.sin(0.1 * t)
+        errors = {i: rng.gauss(0, 0.3) for i in range(len(ANCHORS_2D))}
+        if restart_at is not None and restart_at <= k < restart_at + 3:
+            errors = dict.fromkeys(range(len(ANCHORS_2D)), 8.0)  # lost: the filter restarts
+        frames.append((frame(x, y, stamp=k * 100 * MS, errors=errors), (x, y)))
+    return frames
+
+
+def holonomic():  # type: ignore[no-untyped-def]
+    return load_config(
+        None,
+        ["tag.height_m=0.15", "estimators.range_std_m=0.3",
+         "estimators.ekf.motion_model='holonomic'", "estimators.ekf.accel_noise=0.2"],
+    )  # fmt: skip
+
+
+def rmse(estimates: list[Estimate], truth: dict[int, tuple[float, float]]) -> float:
+    errors = [math.dist((e.position.x, e.position.y), truth[e.stamp_ns]) ** 2 for e in estimates]
+    return math.sqrt(sum(errors) / len(errors))
+
+
+def test_smoothing_beats_filtering_and_ends_where_the_filter_ends() -> None:
+    config = holonomic()
+    forward, smoother = Ekf.from_config(config), EkfSmoothed.from_config(config)
+    frames = walk(1)
+    truth = {f.stamp_ns: xy for f, xy in frames}
+    filtered = [e for f, _ in frames for e in forward.update(f)]
+    assert all(smoother.update(f) == [] for f, _ in frames)  # nothing until the input ends
+    smoothed = smoother.finish()
+    assert [e.stamp_ns for e in smoothed] == [e.stamp_ns for e in filtered]
+    assert {e.estimator for e in smoothed} == {"ekf_smoothed"}
+    assert rmse(smoothed, truth) < 0.8 * rmse(filtered, truth)
+    # at the last step there is nothing after it: the smoothed estimate is the filtered one
+    assert smoothed[-1].position.x == pytest.approx(filtered[-1].position.x, abs=1e-9)
+    assert smoothed[-1].covariance == pytest.approx(filtered[-1].covariance, abs=1e-12)
+    # and everywhere else it is more certain
+    assert smoothed[100].covariance[0] < filtered[100].covariance[0]
+    assert smoother.finish() == []  # the traces went with the first call
+
+
+def test_a_restarted_filter_is_smoothed_on_its_own() -> None:
+    config = holonomic()
+    forward, smoother = Ekf.from_config(config), EkfSmoothed.from_config(config)
+    frames = walk(2, restart_at=150)
+    filtered = [e for f, _ in frames for e in forward.update(f)]
+    for f, _ in frames:
+        smoother.update(f)
+    smoothed = smoother.finish()
+    assert forward.rejected["filter_restarted"] >= 1
+    assert len(smoother.bank.traces or {}) == 0
+    assert [e.stamp_ns for e in smoothed] == [e.stamp_ns for e in filtered]
+    truth = {f.stamp_ns: xy for f, xy in frames}
+    late = [e for e in smoothed if e.stamp_ns >= 170 * 100 * MS]
+    late_filtered = [e for e in filtered if e.stamp_ns >= 170 * 100 * MS]
+    assert rmse(late, truth) < rmse(late_filtered, truth)
+
+
+def test_the_smoother_runs_in_sim_and_replay_never_on_the_robot() -> None:
+    config = load_config(CONFIGS / "sim.toml")
+    assert "ekf_smoothed" in enabled_estimators(config, "sim")
+    assert "ekf_smoothed" in enabled_estimators(config, "replay")
+    assert "ekf_smoothed" not in enabled_estimators(config, "robot")
+    off = load_config(CONFIGS / "sim.toml", ["estimators.ekf_smoothed.enabled=false"])
+    assert "ekf_smoothed" not in enabled_estimators(off, "replay")
+
+
+def test_on_the_simulated_square_the_smoother_halves_the_ekf_error(tmp_path: Path) -> None:
+    path = tmp_path / "square.mcap"
+    assert main(["run", "--mode", "sim", "--config", str(CONFIGS / "sim.toml"), "--seed", "1",
+                 "--duration", "240", "--speed", "max", "--record", str(path),
+                 "--no-progress"]) == 0  # fmt: skip
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["eval", str(path), "--json"]) == 0
+    stats = json.loads(out.getvalue())["estimators"]
+    assert stats["ekf_smoothed"]["n"] == stats["ekf"]["n"] > 2000
+    assert stats["ekf_smoothed"]["rmse_m"] <= 0.8 * stats["ekf"]["rmse_m"]
