@@ -59,6 +59,10 @@ class TagConfig(Section):
     id: str = "tag0"
     #: Height of the tag's antenna above the floor; 2D estimators take it as known.
     height_m: Finite = 0.15
+    #: How well that height is known (m): with anchors at about one height (a plane, where a
+    #: range cannot tell above from below), 3D estimators hold z to ``height_m`` with this
+    #: standard deviation (a prior) instead of giving nothing.
+    height_std_m: PositiveFloat = 0.5
 
 
 class AnchorNoiseConfig(Section):
@@ -148,6 +152,34 @@ class SquareConfig(Section):
     )
 
 
+class HolonomicConfig(Section):
+    """A body that moves any way it likes (a person carrying the tag, a drone): it walks or flies
+    ``path`` (a closed loop from ``start``) at ``speed_m_s``, its heading independent of its
+    direction of travel, its tag's height following ``height``."""
+
+    speed_m_s: PositiveFloat = 1.0
+    #: Corners walked in order from ``start``; the last one closes the lap.
+    start: XY = (0.0, 0.0)
+    path: list[XY] = Field(
+        default_factory=lambda: [(6.0, 0.0), (6.0, 4.0), (0.0, 4.0), (0.0, 0.0)], min_length=1
+    )
+    #: Within this of a corner, it heads for the next one (so corners are cut, as a walker does).
+    corner_m: NonNegative = 0.5
+    #: ``travel``: heading = direction of travel; ``look_around``: travel plus a sway of
+    #: ``look_deg`` amplitude over ``look_period_s`` (someone looking about as they walk);
+    #: ``spin``: turning at ``spin_rad_s`` whatever the travel (a drone's yaw).
+    heading: Literal["travel", "look_around", "spin"] = "look_around"
+    look_deg: NonNegative = 70.0
+    look_period_s: PositiveFloat = 6.0
+    spin_rad_s: Finite = 0.5
+    #: The tag's height: ``tag.height_m`` when None; else (low, high, period s), a sine between.
+    height: (
+        Annotated[tuple[Finite, Finite, PositiveFloat], BeforeValidator(_list_to_tuple)] | None
+    ) = None
+    #: Velocity response: the body reaches 63 % of a new velocity in this time.
+    response_s: PositiveFloat = 0.4
+
+
 class TrackConfig(Section):
     """A closed loop of tape on the floor, as a polyline; the robot starts on its first point."""
 
@@ -180,7 +212,9 @@ class SimConfig(Section):
 
     physics_hz: int = Field(default=50, gt=0)
     ground_truth_hz: int = Field(default=50, gt=0)
-    controller: Literal["square", "line_follow"] = "square"
+    #: ``square``: the scripted AlphaBot2 square; ``line_follow``: the PID on a taped track;
+    #: ``holonomic``: a walker or a drone (``sim.holonomic``), heading apart from travel.
+    controller: Literal["square", "line_follow", "holonomic"] = "square"
     laps: int = Field(default=5, ge=1)
     #: ``proximity``: a control point is seen when the robot is within reach of it (the original
     #: Gazebo world). ``ir``: a box beside the track is seen by an IR obstacle sensor.
@@ -194,6 +228,7 @@ class SimConfig(Section):
     control_point_box_side: Literal["left", "right"] = "left"
     robot: RobotModelConfig = RobotModelConfig()
     square: SquareConfig = SquareConfig()
+    holonomic: HolonomicConfig = HolonomicConfig()
     track: TrackConfig = TrackConfig()
     obstacles: list[ObstacleConfig] = Field(default_factory=list)
     uwb: SimUwbConfig = SimUwbConfig()
@@ -327,10 +362,22 @@ class EkfConfig(Section):
     #: robot on two wheels). ``holonomic``: constant velocity in x, y, heading left out (a pushed
     #: trolley, a person carrying the tag, a drone): see augbot.estimators.holonomic.
     motion_model: Literal["differential_drive", "holonomic"] = "differential_drive"
+    #: Holonomic model: 3 adds z and its velocity to the state (a drone, a tag that changes
+    #: height), started from a 3D least-squares fix; 2 takes ``tag.height_m`` as known.
+    dimensions: Literal[2, 3] = 2
     #: Holonomic model: ``huber`` down-weights ranges past ``huber_k`` sigmas instead of only
     #: gating them at ``gate_sigma``.
     robust: Literal["none", "huber"] = "none"
     huber_k: PositiveFloat = 1.5
+
+    @model_validator(mode="after")
+    def _three_d_is_holonomic(self) -> Self:
+        if self.dimensions == 3 and self.motion_model != "holonomic":
+            raise ValueError(
+                "dimensions = 3 needs motion_model = 'holonomic' (the differential-drive model "
+                "is planar)"
+            )
+        return self
 
 
 class SmootherConfig(Section):

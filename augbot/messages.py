@@ -177,6 +177,8 @@ class GroundTruth:
     y: float
     yaw_rad: float
     valid: bool = True
+    #: The tag's height (m) when the reference knows it (a simulated drone); None: not given.
+    z: float | None = None
 
     __pydantic_config__ = _EDGE
 

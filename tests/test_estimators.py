@@ -17,8 +17,9 @@ from augbot.estimators import ESTIMATORS, create_estimator, enabled_estimators
 from augbot.estimators.dead_reckoning import DeadReckoning, DeadReckoningAcc, DeadReckoningSp
 from augbot.estimators.decawave import Decawave
 from augbot.estimators.ekf import Ekf
-from augbot.estimators.least_squares import LeastSquares
+from augbot.estimators.least_squares import THIN, LeastSquares
 from augbot.estimators.least_squares_ma import LeastSquaresMovingAverage
+from augbot.geometry.multilateration import level_thinness
 from augbot.messages import (
     AnchorRange,
     Estimate,
@@ -117,9 +118,27 @@ def test_3d_recovers_height_and_needs_four_anchors_off_one_plane() -> None:
     )
     assert estimate.covariance is not None and estimate.covariance[8] > 0
     assert ls.update(frame(3.0, 4.0, ANCHORS_3D[:3], z=1.2)) == []
+    assert ls.rejected == {"too_few_ranges": 1}
+
+
+def test_3d_with_anchors_in_one_plane_holds_z_by_the_height_prior() -> None:
+    """Before: coplanar anchors gave no 3D fix at all (868 of 1,011 frames refused, silently)."""
     flat = [(x, y, 2.0) for x, y, _ in ANCHORS_3D]
-    assert ls.update(frame(3.0, 4.0, flat, z=1.2)) == []
-    assert ls.rejected == {"too_few_ranges": 1, "coplanar_anchors": 1}
+    precise = config("estimators.least_squares.dimensions=3", "estimators.range_std_m=0.05")
+    ls = LeastSquares.from_config(precise)
+    [fix] = ls.update(frame(3.0, 4.0, flat, z=1.2))
+    # the plane cannot tell 1.2 m from its mirror 2.8 m: the prior (0.15 m ± 0.5) picks below,
+    # and precise ranges then carry z most of the way
+    assert (fix.position.x, fix.position.y) == pytest.approx((3.0, 4.0), abs=0.02)
+    assert fix.position.z == pytest.approx(1.2, abs=0.1)
+    assert ls.counters == {"z_prior": 1} and not ls.rejected
+    # noisy ranges say little about z: the prior dominates, and the covariance says so
+    noisy = LeastSquares.from_config(config("estimators.least_squares.dimensions=3"))
+    [vague] = noisy.update(frame(3.0, 4.0, flat, z=1.2))
+    assert vague.covariance is not None and fix.covariance is not None
+    assert 0.15 < vague.position.z < 1.2
+    assert vague.covariance[8] > 10 * fix.covariance[8]
+    assert vague.covariance[8] < 0.5**2  # never less certain than the prior alone
 
 
 def test_huber_loss_resists_one_nlos_range() -> None:
@@ -170,14 +189,24 @@ def test_property_3d_noise_free_recovery_or_a_counted_refusal(
     ls = LeastSquares.from_config(
         config("estimators.least_squares.dimensions=3", "estimators.range_std_m=0.001")
     )
-    out = ls.update(frame(x, y, anchors, z=z))
-    if out:
-        p = out[0].position
+    given = frame(x, y, anchors, z=z)
+    out = ls.update(given)
+    if not out:
+        assert sum(ls.rejected.values()) == 1
+        return
+    p = out[0].position
+    used = [(r.position.x, r.position.y, r.position.z) for r in given.ranges if r.range_m > 0]
+    if level_thinness(used) < THIN:
+        # anchors in a level plane: above and below it fit exact ranges equally, and the height
+        # prior picks the side; the fix reproduces every range, wherever the prior put it
+        assert ls.counters["z_prior"] == 1
+        for r in given.ranges:
+            a = r.position
+            assert math.dist((a.x, a.y, a.z), (p.x, p.y, p.z)) == pytest.approx(r.range_m, abs=0.02)
+    else:
         # a mirror image through the anchors' best plane fits exact ranges equally well only when
         # they are (nearly) coplanar, which the refusal catches; otherwise the fix is the point
         assert (p.x, p.y, p.z) == pytest.approx((x, y, z), abs=1e-3)
-    else:
-        assert sum(ls.rejected.values()) == 1
 
 
 @settings(max_examples=100, deadline=None)

@@ -132,7 +132,7 @@ def test_float_round_trip_keeps_every_bit() -> None:
             "GroundTruth.stamp_ns",
         ),
         (b'{"stamp_ns": 1, "tag_id": "t", "x": 0, "y": 0}', "GroundTruth.yaw_rad"),
-        (b'{"stamp_ns": 1, "tag_id": "t", "x": 0, "y": 0, "yaw_rad": 0, "z": 1}', "GroundTruth.z"),
+        (b'{"stamp_ns": 1, "tag_id": "t", "x": 0, "y": 0, "yaw_rad": 0, "w": 1}', "GroundTruth.w"),
         (b"not json", "GroundTruth"),
     ],
 )

@@ -77,6 +77,8 @@ class Evaluation:
     crlb_note: str = ""
     #: Where the bound's range noise came from (:data:`CRLB_NOISE`), "" without a bound.
     crlb_noise: str = ""
+    #: When the reference gives the tag's height: each estimator's 3D error (z included).
+    estimators_3d: dict[str, ErrorStats] = field(default_factory=dict)
     #: Estimator → what it refused: ``frames_in``, ``frames_without_estimate`` and its reasons,
     #: from its last /diagnostics record.
     refused: dict[str, dict[str, int]] = field(default_factory=dict)
@@ -88,6 +90,8 @@ class Evaluation:
             "crlb_rmse_m": self.crlb_rmse_m,
             "estimators": _stats_json(self.estimators),
         }
+        if self.estimators_3d:
+            out["estimators_3d"] = _stats_json(self.estimators_3d)
         if self.crlb_noise:
             out["crlb_noise"] = self.crlb_noise
         if self.refused:
@@ -128,6 +132,11 @@ class Evaluation:
         for tag, stats in sorted(self.tags.items()):
             summary = ", ".join(f"{name} {st.rmse_m:.3f}" for name, st in sorted(stats.items()))
             lines.append(f"tag {tag}: rmse m: {summary}")
+        for name, s in sorted(self.estimators_3d.items()):
+            lines.append(
+                f"{name + ' (3D)':<22}{s.n:>8}{s.rmse_m:>10.3f}{s.mean_m:>10.3f}{s.p95_m:>10.3f}"
+                f"{s.max_m:>10.3f}"
+            )
         for name, counts in sorted(self.refused.items()):
             frames, refused = counts.get("frames_in", 0), counts.get("frames_without_estimate", 0)
             if frames and refused:
@@ -171,6 +180,9 @@ class Track:
         self.y = np.array([g.y for g in samples])
         self.yaw = np.unwrap(np.array([g.yaw_rad for g in samples])) if samples else self.x
         self.valid = np.array([g.valid for g in samples], dtype=bool)
+        #: The tag's true height where the reference gives it (NaN elsewhere).
+        self.z = np.array([np.nan if g.z is None else g.z for g in samples], dtype=np.float64)
+        self.has_z = bool(samples) and not np.isnan(self.z).all()
 
     def at(self, stamps: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, BoolArray]:
         """x, y, yaw interpolated at ``stamps``, and which of them the truth covers: inside its
@@ -194,6 +206,20 @@ class Track:
         y = np.interp(stamps, t, self.y)
         yaw = np.interp(stamps, t, self.yaw)
         return x, y, yaw, covered
+
+    def errors_3d(self, estimates: list[Estimate]) -> FloatArray:
+        """3D error of each estimate the truth covers, its z against the true height."""
+        t = np.array([e.stamp_ns for e in estimates], dtype=np.float64)
+        gx, gy, _, covered = self.at(t)
+        gz = np.interp(t, self.t, self.z)
+        e = np.array([(p.x, p.y, p.z) for p in (e.position for e in estimates)]).reshape(-1, 3)
+        keep = covered & np.isfinite(gz)
+        d: FloatArray = np.sqrt(
+            (e[keep, 0] - gx[keep]) ** 2
+            + (e[keep, 1] - gy[keep]) ** 2
+            + (e[keep, 2] - gz[keep]) ** 2
+        )
+        return d
 
     def errors(self, estimates: list[Estimate]) -> FloatArray:
         """Planar error of each estimate the truth covers (the others are left out)."""
@@ -445,6 +471,18 @@ def evaluate_data(data: RecordingData) -> Evaluation:
             results[name] = ErrorStats.of(joined)
     bound = crlb_rmse(data.truth, data.frames, sigma, height) if sigma is not None else None
     tags = dict(by_tag) if len(by_tag) > 1 else {}
+    in_3d: dict[str, ErrorStats] = {}
+    if any(track.has_z for track in tracks.values()):
+        for name, per_tag in data.estimates.items():
+            parts = [
+                tracks[tag].errors_3d(items)
+                for tag, items in per_tag.items()
+                if tag in tracks and tracks[tag].has_z
+            ]
+            joined = np.concatenate(parts) if parts else np.empty(0)
+            joined = joined[np.isfinite(joined)]
+            if joined.size:
+                in_3d[name] = ErrorStats.of(joined)
     return Evaluation(
         "ground_truth",
         bound,
@@ -453,6 +491,7 @@ def evaluate_data(data: RecordingData) -> Evaluation:
         tags=tags,
         crlb_note=note,
         crlb_noise=noise if bound is not None else "",
+        estimators_3d=in_3d,
         refused=refused,
     )
 

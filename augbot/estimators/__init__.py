@@ -40,6 +40,8 @@ class Common:
     heading_offset_deg: float = 0.0
     #: The tag antenna's height; 2D estimators take it as known.
     tag_height_m: float = 0.15
+    #: How well it is known: the 3D estimators' z prior with anchors near one plane.
+    tag_height_std_m: float = 0.5
     #: Surveyed control points by name (x, y), in their configured order.
     control_points: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     #: The multilateration settings, which the EKF's start and the moving average's own solver
@@ -62,6 +64,7 @@ class Common:
             {tag: dict(table) for tag, table in estimators.link_bias_m.items()},
             estimators.heading_offset_deg,
             config.tag.height_m,
+            config.tag.height_std_m,
             config.control_point_positions(),
             estimators.least_squares,
             estimators.ekf,

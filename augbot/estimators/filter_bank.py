@@ -85,6 +85,8 @@ class FilterBank(ABC):
         self.traces: dict[str, list[list[Step]]] | None = None
         #: State indices that are angles (wrapped when the smoother differences them).
         self.angles: tuple[int, ...] = ()
+        #: State indices of x, y (and z, for a 3D model).
+        self.position_index: tuple[int, ...] = (X, Y)
 
     @abstractmethod
     def _initial(self, fix: Fix, frame: UwbFrame) -> Filter:

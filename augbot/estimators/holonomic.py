@@ -1,11 +1,18 @@
-"""The EKF's holonomic motion model: constant velocity in x and y, heading left out.
+"""The EKF's holonomic motion model: constant velocity in x, y (and z), heading left out.
 
 For a platform whose heading and direction of travel are independent — a pushed trolley, a tag
-carried by a person, a drone at one height — the differential-drive model (heading = direction
-of travel, compass fused) is false, and fusing the compass makes the filter worse than least
-squares. State ``[x, y, vx, vy]``, white-acceleration process noise
-(``estimators.ekf.accel_noise``),
-one scalar update per range. The IMU is not used (counted ``imu_unused``).
+carried by a person, a drone — the differential-drive model (heading = direction of travel,
+compass fused) is false, and fusing the compass makes the filter worse than least squares.
+State ``[x, y, vx, vy]``, or with ``estimators.ekf.dimensions = 3`` ``[x, y, vx, vy, z, vz]``;
+white-acceleration process noise (``estimators.ekf.accel_noise``), one scalar update per range.
+The IMU is not used (counted ``imu_unused``).
+
+In 3D the filter starts from a 3D least-squares fix (with the tag-height prior when the anchors
+lie near one plane, see :mod:`augbot.estimators.least_squares`). Ranges then carry z; when they
+stop doing so, so that z grows more uncertain than the prior (``tag.height_std_m``) says, the
+prior is applied once more (counted ``z_prior``), so z never wanders further than the prior
+allows. With anchors in a level plane a range cannot tell above it from below: the filter is kept
+on the prior's side, reflected back when it drifts across (counted ``mirror_side``).
 
 Range updates are robust when ``estimators.ekf.robust = "huber"``: a range whose normalised
 innovation exceeds ``huber_k`` is down-weighted (its variance inflated by the ratio, one Huber
@@ -23,16 +30,16 @@ from augbot.estimators import Common
 from augbot.estimators.filter_bank import (
     Filter,
     FilterBank,
+    Matrix,
     start_covariance,
     trace_predict,
     trace_predicted,
 )
-from augbot.estimators.least_squares import LeastSquares
-from augbot.geometry.multilateration import Fix
+from augbot.estimators.least_squares import THIN, LeastSquares
+from augbot.geometry.multilateration import Fix, level_thinness
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
 
-N = 4
-X, Y, VX, VY = range(N)
+X, Y, VX, VY, Z, VZ = range(6)
 INITIAL_SPEED_STD = 1.0
 
 
@@ -42,14 +49,25 @@ class HolonomicFilters(FilterBank):
     def __init__(
         self, settings: EkfConfig, common: Common, name: str, rejected: Counter[str]
     ) -> None:
-        init = LeastSquares(common.least_squares, common, name=name)
+        self.dimensions = settings.dimensions
+        solver = common.least_squares
+        if self.dimensions == 3:
+            solver = solver.model_copy(update={"dimensions": 3})
+        init = LeastSquares(solver, common, name=name)
         super().__init__(init, common.range_bias(), settings.restart_after_bad_frames, rejected)
         self.name = name
+        self.n = 6 if self.dimensions == 3 else 4
+        #: (position, velocity) index pairs.
+        self.pairs = ((X, VX), (Y, VY), (Z, VZ))[: self.dimensions]
+        self.position_index = (X, Y, Z)[: self.dimensions]
         self.height = common.tag_height_m
+        self.height_var = common.tag_height_std_m**2
         self.range_var = common.range_std_m**2
         self.gate2 = settings.gate_sigma**2
         self.huber_k = settings.huber_k if settings.robust == "huber" else math.inf
         self.accel_q = settings.accel_noise**2
+        #: Anchor layout → the height of its plane when level (NaN when not).
+        self._planes: dict[tuple[tuple[float, float, float], ...], float] = {}
 
     def update(self, message: Message) -> list[Estimate]:
         """A prediction and a correction per UWB frame; the IMU is counted and left out."""
@@ -57,24 +75,41 @@ class HolonomicFilters(FilterBank):
             f = self._frame(message)
             if f is None:
                 return []
+            if self.dimensions == 3:
+                self._prior_side(f, message)
             c = f.cov
-            covariance = (c[X][X], c[X][Y], 0.0, c[Y][X], c[Y][Y], 0.0, 0.0, 0.0, 0.0)
-            position = Point(f.state[X], f.state[Y], self.height)
+            s = f.state
+            if self.dimensions == 3:
+                covariance = tuple(c[i][j] for i in (X, Y, Z) for j in (X, Y, Z))
+                position = Point(s[X], s[Y], s[Z])
+            else:
+                covariance = (c[X][X], c[X][Y], 0.0, c[Y][X], c[Y][Y], 0.0, 0.0, 0.0, 0.0)
+                position = Point(s[X], s[Y], self.height)
             return [Estimate(message.stamp_ns, message.tag_id, self.name, position, covariance)]
         if isinstance(message, ImuSample):
             self.rejected["imu_unused"] += 1
         return []
 
     def _initial(self, fix: Fix, frame: UwbFrame) -> Filter:
-        cov = start_covariance(fix, self.range_var, N)
+        cov = start_covariance(fix, self.range_var, self.n)
         cov[VX][VX] = cov[VY][VY] = INITIAL_SPEED_STD**2
-        return Filter([fix.x, fix.y, 0.0, 0.0], cov, frame.stamp_ns)
+        state = [fix.x, fix.y, 0.0, 0.0]
+        if self.dimensions == 3:
+            u = fix.unit_covariance
+            cov[Z][Z] = u[8] * self.range_var
+            cov[X][Z] = cov[Z][X] = u[2] * self.range_var
+            cov[Y][Z] = cov[Z][Y] = u[5] * self.range_var
+            cov[VZ][VZ] = INITIAL_SPEED_STD**2
+            state += [fix.z, 0.0]
+        return Filter(state, cov, frame.stamp_ns)
 
     def _predict_to(self, f: Filter, stamp_ns: int) -> bool:
         if stamp_ns < f.stamp_ns:
             self.rejected["out_of_order"] += 1
             return False
         self._predict(f, stamp_ns)
+        if self.dimensions == 3 and f.cov[Z][Z] > self.height_var:
+            self._update_z(f)
         return True
 
     def _predict(self, f: Filter, stamp_ns: int) -> None:
@@ -83,18 +118,20 @@ class HolonomicFilters(FilterBank):
         if dt == 0.0:
             return
         if f.trace is not None:
-            trace_predict(f, [[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]])
+            trace_predict(f, self._transition(dt))
         s = f.state
-        s[X] += s[VX] * dt
-        s[Y] += s[VY] * dt
-        # P = F P Fᵀ + Q with F = I + dt·(e_x e_vxᵀ + e_y e_vyᵀ)
-        p0, p1, p2, p3 = f.cov
-        a0 = [u + dt * w for u, w in zip(p0, p2, strict=True)]
-        a1 = [u + dt * w for u, w in zip(p1, p3, strict=True)]
-        rows = [[r0 + dt * r2, r1 + dt * r3, r2, r3] for r0, r1, r2, r3 in (a0, a1, p2, p3)]
+        rows = [list(r) for r in f.cov]
+        for pos, vel in self.pairs:
+            s[pos] += s[vel] * dt
+            # P = F P Fᵀ with F = I + dt·e_pos e_velᵀ: the row, then the column
+            rp, rv = rows[pos], rows[vel]
+            for j in range(self.n):
+                rp[j] += dt * rv[j]
+            for r in rows:
+                r[pos] += dt * r[vel]
         q = self.accel_q
         q3, q2, q1 = q * dt**3 / 3, q * dt**2 / 2, q * dt
-        for pos, vel in ((X, VX), (Y, VY)):
+        for pos, vel in self.pairs:
             rows[pos][pos] += q3
             rows[pos][vel] += q2
             rows[vel][pos] += q2
@@ -103,17 +140,28 @@ class HolonomicFilters(FilterBank):
         if f.trace is not None:
             trace_predicted(f)
 
+    def _transition(self, dt: float) -> Matrix:
+        f = [[1.0 if i == j else 0.0 for j in range(self.n)] for i in range(self.n)]
+        for pos, vel in self.pairs:
+            f[pos][vel] = dt
+        return f
+
     def _update_range(self, f: Filter, ax: float, ay: float, az: float, measured: float) -> bool:
         """Apply one range, down-weighted past ``huber_k``; False when the gate rejected it."""
         s = f.state
-        dx, dy, dz = s[X] - ax, s[Y] - ay, self.height - az
+        three = self.dimensions == 3
+        dx, dy, dz = s[X] - ax, s[Y] - ay, (s[Z] if three else self.height) - az
         predicted = math.sqrt(dx * dx + dy * dy + dz * dz)
         if predicted < 1e-6:
             return True
-        h0, h1 = dx / predicted, dy / predicted
+        h0, h1, h2 = dx / predicted, dy / predicted, dz / predicted
         p = f.cov
-        ph = [p[i][X] * h0 + p[i][Y] * h1 for i in range(N)]
-        spread = h0 * ph[X] + h1 * ph[Y]
+        if three:
+            ph = [r[X] * h0 + r[Y] * h1 + r[Z] * h2 for r in p]
+            spread = h0 * ph[X] + h1 * ph[Y] + h2 * ph[Z]
+        else:
+            ph = [r[X] * h0 + r[Y] * h1 for r in p]
+            spread = h0 * ph[X] + h1 * ph[Y]
         innovation = measured - predicted
         z2 = innovation * innovation / (spread + self.range_var)
         if z2 > self.gate2:
@@ -124,12 +172,41 @@ class HolonomicFilters(FilterBank):
         if z2 > k * k:
             noise *= math.sqrt(z2) / k  # Huber's weight k/|z|, as an inflated variance
             self.rejected["downweighted"] += 1
-        variance = spread + noise
-        gain = [v / variance for v in ph]
-        f.state = [x + g * innovation for x, g in zip(s, gain, strict=True)]
-        g0, g1, g2, g3 = ph
-        f.cov = [
-            [r0 - g * g0, r1 - g * g1, r2 - g * g2, r3 - g * g3]
-            for (r0, r1, r2, r3), g in zip(p, gain, strict=True)
-        ]
+        self._apply(f, ph, spread + noise, innovation)
         return True
+
+    def _prior_side(self, f: Filter, frame: UwbFrame) -> None:
+        """With anchors in a level plane, ranges fit a tag above it exactly as well as its mirror
+        image below: keep the filter on the side the height prior is on, reflecting it (z and vz)
+        back when it drifts across (counted ``mirror_side``)."""
+        anchors = tuple((r.position.x, r.position.y, r.position.z) for r in frame.ranges)
+        plane = self._planes.get(anchors)
+        if plane is None:
+            if len(self._planes) > 1024:
+                self._planes.clear()
+            level = bool(anchors) and level_thinness(anchors) < THIN
+            plane = sum(a[2] for a in anchors) / len(anchors) if level else math.nan
+            self._planes[anchors] = plane
+        if math.isnan(plane) or (f.state[Z] - plane) * (self.height - plane) >= 0:
+            return
+        self.rejected["mirror_side"] += 1
+        f.state[Z] = 2 * plane - f.state[Z]
+        f.state[VZ] = -f.state[VZ]
+        flip = [-1.0 if i in (Z, VZ) else 1.0 for i in range(self.n)]
+        f.cov = [[v * flip[i] * flip[j] for j, v in enumerate(row)] for i, row in enumerate(f.cov)]
+
+    def _update_z(self, f: Filter) -> None:
+        """The tag-height prior as one measurement of z."""
+        self.rejected["z_prior"] += 1
+        ph = [r[Z] for r in f.cov]
+        self._apply(f, ph, ph[Z] + self.height_var, self.height - f.state[Z])
+
+    @staticmethod
+    def _apply(f: Filter, ph: list[float], variance: float, innovation: float) -> None:
+        """The scalar Kalman update with ``ph`` = P Hᵀ and ``variance`` = H P Hᵀ + R."""
+        gain = [v / variance for v in ph]
+        f.state = [x + g * innovation for x, g in zip(f.state, gain, strict=True)]
+        f.cov = [
+            [v - g * w for v, w in zip(row, ph, strict=True)]
+            for row, g in zip(f.cov, gain, strict=True)
+        ]

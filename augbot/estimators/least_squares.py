@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import TypeVar
 
 from augbot.config import LeastSquaresConfig
@@ -30,6 +30,7 @@ from augbot.geometry.multilateration import (
     NoFix,
     Row,
     corrected_ranges,
+    level_thinness,
     linearised_2d,
     linearised_3d,
     principal_axis,
@@ -74,8 +75,19 @@ class LeastSquares(Estimator):
         self.suspect_cost = 4.0 * self.range_var
         self._last: dict[str, tuple[float, float, float]] = {}
         self._axes: dict[tuple[tuple[float, float], ...], Axis] = {}
+        #: Anchor layout → the height of its plane when level, NaN when not.
+        self._level: dict[tuple[tuple[float, float, float], ...], float] = {}
+        #: 3D: the tag-height prior (height, weight per unit range variance), used with anchors
+        #: at about one height; and how many fixes needed it.
+        self.z_prior = (common.tag_height_m, self.range_var / common.tag_height_std_m**2)
+        self.used_prior = 0
         #: Epochs that gave no estimate, by reason.
         self.rejected: Counter[str] = Counter()
+
+    @property
+    def counters(self) -> Mapping[str, int]:
+        """:attr:`rejected`, and ``z_prior``: the 3D fixes whose z the tag-height prior held."""
+        return {**self.rejected, "z_prior": self.used_prior} if self.used_prior else self.rejected
 
     def update(self, message: Message) -> list[Estimate]:
         """A fix for each UWB frame that allows one; nothing for any other message."""
@@ -168,14 +180,45 @@ class LeastSquares(Estimator):
         return known
 
     def _solve_3d(self, rows: list[Row], last: tuple[float, float, float] | None) -> Fix:
-        if not volume_spread_ok([(r[0], r[1], r[2]) for r in rows]):
-            raise NoFix("coplanar_anchors")
-        return self._best(
-            rows,
-            last,
-            lambda start: solve_3d(rows, start, self.max_iterations, self.robust),
-            lambda: linearised_3d(rows),
-        )
+        """A 3D fix; with anchors near one level plane, z also held by the tag-height prior
+        (counted ``z_prior``): solved from both sides of the plane, the better fit (the prior
+        included) kept, so the ranges decide where they can and the prior where they cannot."""
+        anchors = tuple((r[0], r[1], r[2]) for r in rows)
+        plane = self._level.get(anchors)
+        if plane is None:
+            if len(self._level) > 1024:
+                self._level.clear()
+            level = level_thinness(anchors) < THIN
+            plane = self._level[anchors] = (
+                sum(a[2] for a in anchors) / len(anchors) if level else math.nan
+            )
+        if math.isnan(plane):
+            if not volume_spread_ok(anchors):
+                raise NoFix("coplanar_anchors")  # a tilted plane: no prior tells its sides apart
+            return self._best(
+                rows,
+                last,
+                lambda start: solve_3d(rows, start, self.max_iterations, self.robust),
+                lambda: linearised_3d(rows),
+            )
+        self.used_prior += 1
+        prior = self.z_prior
+        level_rows = [(ax, ay, (az - prior[0]) ** 2, r) for ax, ay, az, r in rows]
+        # near the plane z is flat in the cost: Gauss-Newton needs more steps there
+        iterations = 3 * self.max_iterations
+
+        def solve(start: tuple[float, float, float]) -> Fix:
+            return solve_3d(rows, start, iterations, self.robust, prior)
+
+        def cold() -> tuple[float, float, float]:
+            return (*linearised_2d(level_rows), prior[0])
+
+        fix = self._best(rows, last, solve, cold)
+        try:
+            mirror = solve((fix.x, fix.y, 2 * plane - fix.z))
+        except NoFix:
+            return fix
+        return mirror if mirror.cost < fix.cost else fix
 
     def _best(
         self,

@@ -97,9 +97,17 @@ class EkfSmoothed(Estimator):
         for step, (state, cov) in zip(steps, smoothed, strict=True):
             if not step.published or not np.all(np.isfinite(state)):
                 continue
-            covariance = (cov[0, 0], cov[0, 1], 0.0, cov[1, 0], cov[1, 1], 0.0, 0.0, 0.0, 0.0)
+            index = self.bank.position_index
+            block = [[float(cov[i, j]) for j in index] for i in index]
+            covariance: tuple[float, ...]
+            if len(index) == 3:
+                position = Point(float(state[0]), float(state[1]), float(state[index[2]]))
+                covariance = tuple(v for row in block for v in row)
+            else:
+                position = Point(float(state[0]), float(state[1]), self.height)
+                (a, b), (c, d) = block
+                covariance = (a, b, 0.0, c, d, 0.0, 0.0, 0.0, 0.0)
             yaw = float(state[angles[0]]) if self.has_heading else None
             for stamp, tag in step.published:
-                position = Point(float(state[0]), float(state[1]), self.height)
-                out.append(Estimate(stamp, tag, NAME, position, tuple(map(float, covariance)), yaw))
+                out.append(Estimate(stamp, tag, NAME, position, covariance, yaw))
         return out

@@ -94,6 +94,65 @@ def principal_axis(points: Sequence[tuple[float, float]]) -> Axis:
     return Axis(mx, my, math.cos(angle), math.sin(angle), thinness)
 
 
+#: A plane of anchors counts as level when its normal is within this of the vertical (rad).
+LEVEL_TILT = math.radians(25.0)
+
+
+def level_thinness(points: Sequence[tuple[float, float, float]]) -> float:
+    """How nearly points lie in one *level* plane: their smallest principal spread over the
+    largest when the direction of the smallest is within :data:`LEVEL_TILT` of the vertical,
+    infinity otherwise (a tilted plane, or no plane). With anchors this thin a range cannot tell
+    above their plane from below it; only a prior on the tag's height can, and only for a level
+    plane."""
+    n = len(points)
+    if n < 3:
+        return 0.0
+    m = [sum(p[k] for p in points) / n for k in range(3)]
+    c = [
+        [sum((p[i] - m[i]) * (p[j] - m[j]) for p in points) / n for j in range(3)] for i in range(3)
+    ]
+    low, _, high = _symmetric_eigenvalues(c)
+    if high <= 0:
+        return 0.0
+    normal = _null_direction(
+        [[c[i][j] - (low if i == j else 0.0) for j in range(3)] for i in range(3)]
+    )
+    if normal is not None and abs(normal[2]) < math.cos(LEVEL_TILT):
+        return math.inf
+    return math.sqrt(max(low, 0.0) / high)
+
+
+def _symmetric_eigenvalues(m: Sequence[Sequence[float]]) -> tuple[float, float, float]:
+    """The eigenvalues of a symmetric 3×3 matrix, ascending (the trigonometric closed form)."""
+    p1 = m[0][1] ** 2 + m[0][2] ** 2 + m[1][2] ** 2
+    q = (m[0][0] + m[1][1] + m[2][2]) / 3
+    if p1 == 0:
+        low, mid, high = sorted((m[0][0], m[1][1], m[2][2]))
+        return low, mid, high
+    p = math.sqrt(((m[0][0] - q) ** 2 + (m[1][1] - q) ** 2 + (m[2][2] - q) ** 2 + 2 * p1) / 6)
+    b = [[(m[i][j] - (q if i == j else 0.0)) / p for j in range(3)] for i in range(3)]
+    phi = math.acos(max(-1.0, min(1.0, _det3(b) / 2))) / 3
+    high = q + 2 * p * math.cos(phi)
+    low = q + 2 * p * math.cos(phi + 2 * math.pi / 3)
+    return low, 3 * q - high - low, high
+
+
+def _null_direction(m: Sequence[Sequence[float]]) -> tuple[float, float, float] | None:
+    """A unit vector ``v`` with ``m v ≈ 0`` for a singular symmetric 3×3 ``m``: the longest cross
+    product of two of its rows; None when ``m`` is (nearly) zero."""
+    best: tuple[float, float, float] | None = None
+    length = 0.0
+    for a, b in ((0, 1), (0, 2), (1, 2)):
+        u, w = m[a], m[b]
+        v = (u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0])
+        size = math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)
+        if size > length:
+            best, length = v, size
+    if best is None or length <= 1e-18:
+        return None
+    return best[0] / length, best[1] / length, best[2] / length
+
+
 def volume_spread_ok(points: Sequence[tuple[float, float, float]]) -> bool:
     """Whether 3D points span a volume, not (nearly) a plane."""
     n = len(points)
@@ -234,11 +293,19 @@ def _inverse3(m: Sequence[Sequence[float]]) -> tuple[float, ...]:
     )  # fmt: skip
 
 
-def _cost_3d(rows: Sequence[Row], x: float, y: float, z: float, c: float) -> float:
+#: A z prior: (height, weight), the weight being range variance / height variance.
+ZPrior = tuple[float, float]
+
+
+def _cost_3d(
+    rows: Sequence[Row], x: float, y: float, z: float, c: float, *, prior: ZPrior | None = None
+) -> float:
     total = 0.0
     for ax, ay, az, r in rows:
         e = r - math.sqrt((x - ax) ** 2 + (y - ay) ** 2 + (z - az) ** 2)
         total += e * e if c == NO_ROBUST else _loss(e, c)
+    if prior is not None:
+        total += prior[1] * (prior[0] - z) ** 2
     return total
 
 
@@ -247,13 +314,20 @@ def solve_3d(
     start: tuple[float, float, float],
     max_iterations: int,
     robust: float = NO_ROBUST,
+    prior: ZPrior | None = None,
 ) -> Fix:
-    """Gauss–Newton in 3D; as :func:`solve_2d`, with ``rows`` holding anchor z, not dz²."""
+    """Gauss–Newton in 3D; as :func:`solve_2d`, with ``rows`` holding anchor z, not dz². With a
+    ``prior`` (height, weight) z is also pulled to that height, as one more (pseudo-)range of
+    that weight: anchors in one plane then still give a fix, and its covariance says how little
+    the ranges told about z."""
     x, y, z = start
-    cost = _cost_3d(rows, x, y, z, robust)
+    cost = _cost_3d(rows, x, y, z, robust, prior=prior)
     for iteration in range(1, max_iterations + 1):
         n = [[0.0] * 3 for _ in range(3)]
         g = [0.0] * 3
+        if prior is not None:
+            n[2][2] = prior[1]
+            g[2] = prior[1] * (prior[0] - z)
         for ax, ay, az, r in rows:
             dx, dy, dz = x - ax, y - ay, z - az
             d = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-9)
@@ -273,7 +347,7 @@ def solve_3d(
             return Fix(x + sx, y + sy, z + sz, unit, iteration, cost)
         for _ in range(MAX_HALVINGS):
             nx, ny, nz = x + sx, y + sy, z + sz
-            new_cost = _cost_3d(rows, nx, ny, nz, robust)
+            new_cost = _cost_3d(rows, nx, ny, nz, robust, prior=prior)
             if new_cost <= cost:
                 break
             sx, sy, sz = sx * 0.5, sy * 0.5, sz * 0.5

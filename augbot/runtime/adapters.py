@@ -46,7 +46,7 @@ async def run_estimator(
     """
     out = estimate_topic(estimator.name)
     component = f"estimator:{estimator.name}"
-    refusals = Refusals(component, estimator.counters)
+    refusals = Refusals(component, estimator)
     inputs = estimates = 0
     last_stamp = 0
     next_report = DIAGNOSTICS_EVERY_NS
@@ -82,7 +82,7 @@ async def run_estimator(
         component,
         estimates,
         inputs,
-        f"; no estimate for {dict(estimator.counters)}" if estimator.counters else "",
+        f"; counters {dict(estimator.counters)}" if estimator.counters else "",
     )
 
 
@@ -90,9 +90,9 @@ class Refusals:
     """An estimator's UWB frames in and frames that gave no estimate; warns once when too many
     gave none, naming the estimator's reasons."""
 
-    def __init__(self, component: str, reasons: Mapping[str, int]) -> None:
+    def __init__(self, component: str, estimator: Estimator) -> None:
         self.component = component
-        self.reasons = reasons
+        self.estimator = estimator
         self.frames = self.refused = 0
         self.warned = False
 
@@ -118,12 +118,12 @@ class Refusals:
                 self.refused,
                 self.frames,
                 100.0 * self.refused / self.frames,
-                dict(self.reasons) or "(no reason counted)",
+                dict(self.estimator.counters) or "(no reason counted)",
             )
 
     def counts(self) -> dict[str, int]:
         """The estimator's counters with ``frames_in`` and ``frames_without_estimate``."""
-        counts = dict(self.reasons)
+        counts = dict(self.estimator.counters)
         if self.frames:
             counts["frames_in"] = self.frames
             counts["frames_without_estimate"] = self.refused

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from augbot.config import SquareConfig
+from augbot.config import HolonomicConfig, SquareConfig
 from augbot.drive.control import LineFollowPid, MotorPower
 from augbot.geometry.angles import wrap_angle
 from augbot.sim.sensors import ReflectanceArray
@@ -80,3 +80,56 @@ class LineFollowDriver:
             self.last_values = self.array.read(x, y, yaw)
             self.power = self.pid.update(self.last_values)
         return self.power
+
+
+class HolonomicDriver:
+    """A walker or a drone going round ``path``: a velocity towards the next corner (slowing into
+    the last one of a lap), a heading of its own, a tag height of its own."""
+
+    def __init__(self, config: HolonomicConfig, laps: int) -> None:
+        self.config = config
+        self.path = config.path
+        self.laps = laps
+        self.lap = 0
+        self.target = 0
+
+    @property
+    def finished(self) -> bool:
+        """True once every lap has been walked."""
+        return self.lap >= self.laps
+
+    def velocity(self, x: float, y: float) -> tuple[float, float]:
+        """The wanted world velocity (m/s) at (x, y)."""
+        if self.finished:
+            return 0.0, 0.0
+        tx, ty = self.path[self.target]
+        dx, dy = tx - x, ty - y
+        distance = math.hypot(dx, dy)
+        closing = self.target == len(self.path) - 1
+        if distance < (ARRIVED_M * 20 if closing else self.config.corner_m):
+            self.target += 1
+            if self.target == len(self.path):
+                self.target = 0
+                self.lap += 1
+            return self.velocity(x, y)
+        speed = min(self.config.speed_m_s, 2.0 * distance) if closing else self.config.speed_m_s
+        return speed * dx / distance, speed * dy / distance
+
+    def heading(self, t: float, vx: float, vy: float, last: float) -> float:
+        """The body's heading at time ``t`` s moving at (vx, vy); ``last`` when standing still."""
+        c = self.config
+        if c.heading == "spin":
+            return wrap_angle(c.spin_rad_s * t)
+        travel = math.atan2(vy, vx) if math.hypot(vx, vy) > 0.05 else last
+        if c.heading == "travel":
+            return travel
+        sway = math.radians(c.look_deg) * math.sin(math.tau * t / c.look_period_s)
+        return wrap_angle(travel + sway)
+
+    def height(self, t: float) -> float | None:
+        """The tag's height at time ``t`` s; None when it is the fixed ``tag.height_m``."""
+        profile = self.config.height
+        if profile is None:
+            return None
+        low, high, period = profile
+        return low + (high - low) * (0.5 - 0.5 * math.cos(math.tau * t / period))

@@ -90,3 +90,42 @@ class DiffDriveRobot:
         body.force = (forward * fx - sideways * fy, forward * fy + sideways * fx)
         # left wheel at +h (body left), right at -h: torque = h·(right - left)
         body.torque = h * (right - left)
+
+
+class HolonomicBody:
+    """A body pushed towards a wanted world velocity (a walker's legs, a drone's rotors); its
+    heading is set, not steered."""
+
+    def __init__(
+        self,
+        space: pymunk.Space,
+        model: RobotModelConfig,
+        position: tuple[float, float],
+        heading: float,
+        response_s: float,
+    ) -> None:
+        moment = pymunk.moment_for_circle(model.mass_kg, 0, model.radius_m)
+        self.body = pymunk.Body(model.mass_kg, moment)
+        self.body.position = position
+        self.body.angle = heading
+        shape = pymunk.Circle(self.body, model.radius_m)
+        shape.filter = pymunk.ShapeFilter(categories=ROBOT_CATEGORY)
+        space.add(self.body, shape)
+        self.shape = shape
+        self._gain = model.mass_kg / response_s
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """(x, y, heading)."""
+        x, y = self.body.position
+        return x, y, self.body.angle
+
+    def push(self, vx: float, vy: float) -> None:
+        """Force towards the wanted velocity for the next step."""
+        bx, by = self.body.velocity
+        self.body.force = (self._gain * (vx - bx), self._gain * (vy - by))
+
+    def face(self, heading: float) -> None:
+        """Turn the body to ``heading`` (its angular velocity is not simulated)."""
+        self.body.angle = heading
+        self.body.angular_velocity = 0.0

@@ -90,8 +90,10 @@ class UwbModel:
         a = anchor.position
         return self.space.segment_query_first((a.x, a.y), (x, y), 0.0, self._blockers) is not None
 
-    def frame(self, stamp_ns: int, tag_id: str, x: float, y: float) -> UwbFrame:
-        """One UWB epoch at tag position (x, y, tag height)."""
+    def frame(
+        self, stamp_ns: int, tag_id: str, x: float, y: float, z: float | None = None
+    ) -> UwbFrame:
+        """One UWB epoch at tag position (x, y, z), z the tag height when not given."""
         n = len(self.anchors)
         rng = self.rng
         gauss = rng.standard_normal(n).tolist()
@@ -101,7 +103,7 @@ class UwbModel:
         config = self.config
         nlos = self.nlos
         resolution = config.resolution_m
-        z = self.tag_height
+        z = self.tag_height if z is None else z
         ranges: list[AnchorRange] = []
         blocked_ids: list[str] = []
         for i, anchor in enumerate(self.anchors):

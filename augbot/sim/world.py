@@ -18,8 +18,8 @@ from augbot.config import Config, ObstacleConfig
 from augbot.drive.control import LineFollowPid
 from augbot.geometry.angles import wrap_angle
 from augbot.messages import Anchor, AnchorConfig, GroundTruth, Point, SyncPoint
-from augbot.sim.drivers import LineFollowDriver, SquareDriver
-from augbot.sim.robot import DiffDriveRobot
+from augbot.sim.drivers import HolonomicDriver, LineFollowDriver, SquareDriver
+from augbot.sim.robot import DiffDriveRobot, HolonomicBody
 from augbot.sim.sensors import (
     CARDBOARD,
     UWB_BLOCKER,
@@ -72,7 +72,13 @@ class World:
 
         self.square: SquareDriver | None = None
         self.follower: LineFollowDriver | None = None
-        if sim.controller == "line_follow":
+        self.walker: HolonomicDriver | None = None
+        if sim.controller == "holonomic":
+            x, y = sim.holonomic.start
+            first = sim.holonomic.path[0]
+            yaw = math.atan2(first[1] - y, first[0] - x)
+            self.walker = HolonomicDriver(sim.holonomic, sim.laps)
+        elif sim.controller == "line_follow":
             if self.track is None:
                 raise ValueError("line_follow needs sim.track.points")
             x, y, yaw = self.track.point_at(sim.track.start_m)
@@ -88,7 +94,7 @@ class World:
             first = sim.square.path[0]
             yaw = math.atan2(first[1] - y, first[0] - x)
             self.square = SquareDriver(sim.square, sim.laps)
-        self.robot = DiffDriveRobot(self.space, sim.robot, (x, y), yaw)
+        self._place_body(x, y, yaw)
 
         anchors = [Anchor(a.id, Point(*a.position)) for a in config.anchors]
         self.uwb = UwbModel(
@@ -104,6 +110,17 @@ class World:
         self._track_hint: int | None = None
         self._track_s: float | None = None
         self._laps = sim.laps
+
+    def _place_body(self, x: float, y: float, yaw: float) -> None:
+        sim = self.config.sim
+        self.robot: DiffDriveRobot | HolonomicBody
+        if self.walker is not None:
+            yaw = self.walker.heading(0.0, 0.0, 0.0, yaw)
+            self.body = HolonomicBody(self.space, sim.robot, (x, y), yaw, sim.holonomic.response_s)
+            self.robot = self.body
+        else:
+            self.wheels = DiffDriveRobot(self.space, sim.robot, (x, y), yaw)
+            self.robot = self.wheels
 
     # -- state ----------------------------------------------------------------------------
 
@@ -122,6 +139,8 @@ class World:
         """Laps completed so far (fractional along a track)."""
         if self.square is not None:
             return float(self.square.lap)
+        if self.walker is not None:
+            return float(self.walker.lap)
         if self.track is None:
             return 0.0
         return self._progress_m / self.track.length
@@ -158,14 +177,24 @@ class World:
         """Advance one physics step and return the messages due at the new time."""
         robot = self.robot
         x, y, yaw = robot.pose
-        if self.square is not None:
-            linear, angular = self.square.command(x, y, yaw, robot.body.angular_velocity)
-            robot.set_velocity(linear, angular)
-        elif self.follower is not None:
-            robot.set_power(self.follower.command(self.steps, x, y, yaw))
-        robot.apply_wheel_forces()
+        z: float | None = None
+        if self.walker is not None:
+            self.body.push(*self.walker.velocity(x, y))
+        else:
+            wheels = self.wheels
+            if self.square is not None:
+                linear, angular = self.square.command(x, y, yaw, wheels.body.angular_velocity)
+                wheels.set_velocity(linear, angular)
+            elif self.follower is not None:
+                wheels.set_power(self.follower.command(self.steps, x, y, yaw))
+            wheels.apply_wheel_forces()
         self.space.step(self.dt)
         self.steps += 1
+        if self.walker is not None:
+            t = self.steps * self.dt
+            vx, vy = self.body.body.velocity
+            self.body.face(self.walker.heading(t, vx, vy, yaw))
+            z = self.walker.height(t)
         x, y, yaw = robot.pose
         self._track_progress(x, y)
 
@@ -173,7 +202,8 @@ class World:
         n = self.steps
         now = self.time_ns
         if n % self._gt_every == 0:
-            out.append((GROUND_TRUTH, GroundTruth(now, self.tag_id, x, y, wrap_angle(yaw))))
+            truth = GroundTruth(now, self.tag_id, x, y, wrap_angle(yaw), z=z)
+            out.append((GROUND_TRUTH, truth))
         if n % self._imu_every == 0:
             period = self.dt * self._imu_every
             velocity = tuple(robot.body.velocity)
@@ -184,7 +214,7 @@ class World:
                 )
             )
         if n % self._uwb_every == 0:
-            out.append((UWB, self.uwb.frame(now, self.tag_id, x, y)))
+            out.append((UWB, self.uwb.frame(now, self.tag_id, x, y, z)))
         seen = self.control_points.check(now, x, y, yaw) if self._check_points else None
         if seen is not None:
             index, name, since = seen
@@ -208,4 +238,5 @@ class World:
 
     def _ground_truth(self) -> GroundTruth:
         x, y, yaw = self.robot.pose
-        return GroundTruth(self.time_ns, self.tag_id, x, y, wrap_angle(yaw))
+        z = None if self.walker is None else self.walker.height(0.0)
+        return GroundTruth(self.time_ns, self.tag_id, x, y, wrap_angle(yaw), z=z)

@@ -127,6 +127,9 @@ def expected_duration_s(config: Config, duration_s: float | None) -> float:
     if sim.controller == "line_follow":
         points = [*sim.track.points, sim.track.points[0]]
         speed = sim.robot.max_wheel_speed_m_s * config.drive.max_power / 100
+    elif sim.controller == "holonomic":
+        points = [sim.holonomic.path[-1], *sim.holonomic.path]
+        speed = sim.holonomic.speed_m_s
     else:
         points = [sim.square.path[-1], *sim.square.path]
         speed = sim.square.speed_m_s

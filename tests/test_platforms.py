@@ -1,0 +1,127 @@
+"""Estimators right on platforms other than the AlphaBot2: a tag carried by a person looking about
+as they walk (``sim_handheld.toml``), a drone climbing and spinning under anchors at one height
+(``sim_drone.toml``); the simulator's holonomic body behind both."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import itertools
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from augbot.cli import main
+from augbot.config import load_config
+from augbot.estimators.ekf import Ekf
+from augbot.messages import AnchorRange, Point, UwbFrame
+from augbot.sim.world import World
+from augbot.topics import GROUND_TRUTH, IMU
+from tests.conftest import CONFIGS
+
+HANDHELD = CONFIGS / "sim_handheld.toml"
+DRONE = CONFIGS / "sim_drone.toml"
+
+
+def simulate_and_eval(config: Path, seed: int, folder: Path, *extra: str) -> dict[str, Any]:
+    path = folder / f"{config.stem}_{seed}.mcap"
+    assert main(["run", "--mode", "sim", "--config", str(config), "--seed", str(seed), "--speed",
+                 "max", "--record", str(path), "--no-progress", *extra]) == 0  # fmt: skip
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["eval", str(path), "--json"]) == 0
+    result: dict[str, Any] = json.loads(out.getvalue())
+    return result
+
+
+def test_the_walker_looks_about_and_the_drone_spins_and_climbs() -> None:
+    walker = World(load_config(HANDHELD), 1)
+    truths, headings, travels = [], [], []
+    last = None
+    for _ in range(30 * walker.config.sim.physics_hz):
+        for topic, message in walker.step():
+            if topic is GROUND_TRUTH:
+                if last is not None and math.dist((message.x, message.y), last) > 0.01:
+                    travel = math.atan2(message.y - last[1], message.x - last[0])
+                    headings.append(message.yaw_rad)
+                    travels.append(travel)
+                last = (message.x, message.y)
+                truths.append(message)
+    off = [abs(math.remainder(h - t, math.tau)) for h, t in zip(headings, travels, strict=True)]
+    assert max(off) > math.radians(60)  # it looks 70° away from where it walks
+    assert np.mean(off) > math.radians(30)
+    speeds = [math.dist((a.x, a.y), (b.x, b.y)) * 50 for a, b in itertools.pairwise(truths)]
+    assert max(speeds) == pytest.approx(1.2, abs=0.1)
+    assert all(t.z is None for t in truths)  # a fixed tag height: not given
+
+    drone = World(load_config(DRONE), 1)
+    yaws, heights, compass = [], [], []
+    for _ in range(40 * drone.config.sim.physics_hz):
+        for topic, message in drone.step():
+            if topic is GROUND_TRUTH:
+                yaws.append(message.yaw_rad)
+                heights.append(message.z)
+            elif topic is IMU:
+                compass.append(message)
+    assert np.unwrap(yaws)[-1] - yaws[0] > 2 * math.tau  # full circles, 0.5 rad/s for 40 s
+    assert min(heights) == pytest.approx(0.3, abs=0.01)
+    assert max(heights) == pytest.approx(2.0, abs=0.01)
+    assert len(compass) == 40 * 50
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_handheld_the_holonomic_ekf_beats_least_squares(seed: int, tmp_path: Path) -> None:
+    result = simulate_and_eval(HANDHELD, seed, tmp_path)
+    stats = result["estimators"]
+    assert stats["ekf"]["n"] == stats["least_squares"]["n"] > 1000
+    assert stats["ekf"]["rmse_m"] <= 0.6 * stats["least_squares"]["rmse_m"]
+    assert stats["ekf_smoothed"]["rmse_m"] <= 0.8 * stats["ekf"]["rmse_m"]
+    assert "dead_reckoning" not in stats  # nobody configured its speed and start here
+
+
+def test_handheld_the_differential_drive_model_is_the_wrong_one(tmp_path: Path) -> None:
+    result = simulate_and_eval(
+        HANDHELD, 1, tmp_path, "--set", "estimators.ekf.motion_model='differential_drive'"
+    )
+    stats = result["estimators"]
+    assert stats["ekf"]["rmse_m"] > stats["least_squares"]["rmse_m"]
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_drone_a_fused_3d_estimate_beats_3d_least_squares(seed: int, tmp_path: Path) -> None:
+    result = simulate_and_eval(DRONE, seed, tmp_path)
+    in_3d = result["estimators_3d"]
+    assert in_3d["ekf"]["n"] > 1500
+    assert in_3d["ekf"]["rmse_m"] <= 0.8 * in_3d["least_squares"]["rmse_m"]
+    assert in_3d["ekf_smoothed"]["rmse_m"] < in_3d["ekf"]["rmse_m"]
+    # anchors at one height: least squares holds z by the prior, and says so
+    refused = result["refused"]
+    assert refused["least_squares"]["z_prior"] == refused["least_squares"]["frames_in"]
+    for name, counts in refused.items():
+        if "frames_in" in counts:
+            assert counts["frames_without_estimate"] <= 0.01 * counts["frames_in"], name
+    assert "estimators_3d" in result and "crlb_noise" in result
+
+
+def test_a_3d_filter_that_drifts_above_level_anchors_is_reflected_back() -> None:
+    config = load_config(DRONE)
+    ekf = Ekf.from_config(config)
+    anchors = [(a.id, a.position) for a in config.anchors]
+
+    def frame(stamp: int, z: float) -> UwbFrame:
+        x, y = 4.0, 3.0
+        ranges = tuple(AnchorRange(i, Point(*p), math.dist(p, (x, y, z))) for i, p in anchors)
+        return UwbFrame(stamp, "d", ranges)
+
+    [first] = ekf.update(frame(1, 1.0))
+    assert first.position.z == pytest.approx(1.0, abs=0.15)
+    filters = ekf.bank.current("d")
+    assert filters is not None
+    filters.state[4] = 4.2  # the mirror of 1.0 across the anchors' plane (about 2.6 m)
+    [after] = ekf.update(frame(100_000_000, 1.0))
+    assert ekf.rejected["mirror_side"] == 1
+    assert after.position.z < 2.0
