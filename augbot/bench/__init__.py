@@ -22,6 +22,7 @@ def run_benchmarks(*, quick: bool = False) -> dict[str, float | None]:
         "ls_solve_us_p50": estimators.ls_solve_us(frames),
         "ls_baseline_us_p50": estimators.ls_baseline_us(frames[:500]),
         "ekf_update_us_p50": estimators.ekf_update_us(frames),
+        "ekf3d_update_us_p50": estimators.ekf3d_update_us(max(int(2000 * scale), 50)),
         "multitag_epochs_per_s": estimators.multitag_epochs_per_s(1000, 20 if not quick else 2),
         "bus_msgs_per_s": best_of(3, lambda: bus.bus_fanout(messages)),
         "bus_baseline_asyncio_queue_msgs_per_s": best_of(3, lambda: bus.queue_fanout(messages)),

@@ -89,6 +89,65 @@ def ekf_update_us(frames: list[Any]) -> float:
     return p50_us(times)
 
 
+#: The drone of ``configs/sim_drone.toml``: 8 anchors near one height, z between 0.3 and 2 m.
+DRONE: dict[str, Any] = {
+    "tag": {"height_m": 1.15, "height_std_m": 0.6},
+    "anchors": [
+        {"id": f"A{i}", "position": p}
+        for i, p in enumerate(
+            [
+                (-1.0, -1.0, 2.6),
+                (4.5, -1.2, 2.4),
+                (10.0, -1.0, 2.8),
+                (10.2, 3.5, 2.5),
+                (10.0, 8.0, 2.7),
+                (4.5, 8.2, 2.4),
+                (-1.0, 8.0, 2.6),
+                (-1.2, 3.5, 2.8),
+            ]
+        )
+    ],
+    "sim": {
+        "controller": "holonomic",
+        "holonomic": {
+            "heading": "spin",
+            "height": [0.3, 2.0, 20.0],
+            "start": [0.5, 0.5],
+            "path": [[8.5, 0.5], [8.5, 6.5], [0.5, 6.5], [0.5, 0.5]],
+        },
+        "uwb": {"noise_std": 0.1},
+    },
+    "estimators": {
+        "range_std_m": 0.1,
+        "least_squares": {"dimensions": 3},
+        "ekf": {"motion_model": "holonomic", "dimensions": 3, "accel_noise": 0.8},
+    },
+}
+
+
+def ekf3d_update_us(count: int) -> float:
+    """One 3D holonomic EKF step on a drone frame of 8 ranges (z in the state)."""
+    from augbot.config import Config  # noqa: PLC0415
+    from augbot.estimators.ekf import Ekf  # noqa: PLC0415
+    from augbot.messages import UwbFrame  # noqa: PLC0415
+    from augbot.sim.world import World  # noqa: PLC0415
+
+    config = Config.model_validate(DRONE)
+    world = World(config, 1)
+    frames: list[UwbFrame] = []
+    while len(frames) < count and not world.finished:
+        frames += [m for topic, m in world.step() if topic.name == "/uwb"]
+    ekf = Ekf.from_config(config)
+    ekf.update(frames[0])
+    clock = time.perf_counter
+    times = []
+    for frame in frames[1:]:
+        start = clock()
+        ekf.update(frame)
+        times.append(clock() - start)
+    return p50_us(times)
+
+
 def multitag_epochs_per_s(tags: int, epochs_per_tag: int) -> float:
     """Frames of ``tags`` tags, interleaved, through least_squares and ekf on one core."""
     from augbot.config import Config  # noqa: PLC0415
