@@ -8,6 +8,7 @@ import contextlib
 import io
 import itertools
 import json
+import logging
 import math
 from pathlib import Path
 from typing import Any
@@ -83,12 +84,24 @@ def test_handheld_the_holonomic_ekf_beats_least_squares(seed: int, tmp_path: Pat
     assert "dead_reckoning" not in stats  # nobody configured its speed and start here
 
 
-def test_handheld_the_differential_drive_model_is_the_wrong_one(tmp_path: Path) -> None:
-    result = simulate_and_eval(
-        HANDHELD, 1, tmp_path, "--set", "estimators.ekf.motion_model='differential_drive'"
-    )
+def test_handheld_the_differential_drive_model_stops_trusting_the_compass(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Before: heading = compass = direction of travel, fused throughout: 0.71 m against least
+    squares' 0.26 m. The compass looks about; the walker does not walk where it looks."""
+    with caplog.at_level(logging.WARNING):
+        result = simulate_and_eval(
+            HANDHELD, 1, tmp_path, "--set", "estimators.ekf.motion_model='differential_drive'"
+        )
+    warned = [r.getMessage() for r in caplog.records if "the compass disagrees" in r.getMessage()]
+    assert len(warned) == 2  # once for the ekf, once for its smoother's own forward filter
+    assert warned[0].startswith(("ekf: tag person0", "ekf_smoothed: tag person0"))
+    counts = result["refused"]["ekf"]
+    assert counts["compass_disagrees"] == 1
+    assert counts["compass_unused"] > 0.9 * 50 * 147  # nearly all of the run's compass samples
+    # the wrong model without its wrong compass: about least squares, not 2.7 times worse
     stats = result["estimators"]
-    assert stats["ekf"]["rmse_m"] > stats["least_squares"]["rmse_m"]
+    assert stats["ekf"]["rmse_m"] < 1.1 * stats["least_squares"]["rmse_m"]
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])

@@ -103,6 +103,9 @@ def test_on_the_simulated_square_the_smoother_halves_the_ekf_error(tmp_path: Pat
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         assert main(["eval", str(path), "--json"]) == 0
-    stats = json.loads(out.getvalue())["estimators"]
+    result = json.loads(out.getvalue())
+    stats = result["estimators"]
     assert stats["ekf_smoothed"]["n"] == stats["ekf"]["n"] > 2000
+    # the AlphaBot2 goes where its compass points: the compass stays trusted
+    assert "compass_disagrees" not in result["refused"]["ekf"]
     assert stats["ekf_smoothed"]["rmse_m"] <= 0.8 * stats["ekf"]["rmse_m"]

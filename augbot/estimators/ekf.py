@@ -13,6 +13,14 @@ State ``[x, y, heading, speed, turn rate]``, a constant-speed, constant-turn-rat
   last compass reading.
 * Measurements older than the filter's time are dropped and counted (``out_of_order``); they are
   never applied out of order.
+* The compass is checked against the direction of travel: over each stretch the filter travels
+  (at least 1 m, and 8 times least squares' position sigma, so that the stretch's direction is
+  known to a few degrees), the compass's mean against that stretch's direction between the
+  least-squares fixes at its ends (never the filter's own track, which follows the compass). When
+  4 of the last 5 stretches disagree by more than 30°, the platform is not what this model
+  assumes (it moves sideways, or the compass is turned against the body); the compass stops
+  being fused for that tag (counted ``compass_disagrees`` once, then ``compass_unused``; logged
+  once at WARNING), and the heading is carried by the ranges through the motion alone.
 
 Plain Python on 5×5 lists: at this size that is several times faster than numpy.
 
@@ -23,8 +31,9 @@ sideways.
 
 from __future__ import annotations
 
+import logging
 import math
-from collections import Counter
+from collections import Counter, deque
 
 from augbot.config import EkfConfig
 from augbot.estimators import Common, Estimator
@@ -42,6 +51,8 @@ from augbot.geometry.multilateration import Fix
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
 from augbot.topics import IMU, UWB
 
+log = logging.getLogger(__name__)
+
 NAME = "ekf"
 N = 5
 X, Y, HEADING, SPEED, TURN = range(N)
@@ -54,6 +65,65 @@ Matrix = list[list[float]]
 
 def _wrap(angle: float) -> float:
     return math.remainder(angle, math.tau)
+
+
+#: The compass is checked against the direction of each stretch the filter travels: at least this
+#: long, and this many times least squares' position sigma.
+STRETCH_M = 1.0
+STRETCH_SIGMAS = 8.0
+#: A stretch disagrees when the compass's mean over it is this far from the stretch's direction;
+DISAGREE_RAD = math.radians(30.0)
+#: ... and the compass is no longer fused when this many of the last :data:`STRETCHES` disagree.
+DISAGREE_OF = 4
+STRETCHES = 5
+
+
+class CompassCheck:
+    """One tag's compass against its direction of travel: the differential-drive model says they
+    are one; on a platform where they are not (a trolley pushed sideways, a tag carried by a
+    person, a drone), fusing the compass makes the filter worse than least squares."""
+
+    __slots__ = ("cos", "fix", "length", "recent", "sin", "start", "trusted")
+
+    def __init__(self) -> None:
+        self.trusted = True
+        #: Where the filter was, and least squares' fix there, when the stretch began.
+        self.start: tuple[float, float] | None = None
+        self.fix: Fix | None = None
+        self.length = STRETCH_M
+        self.sin = self.cos = 0.0
+        self.recent: deque[bool] = deque(maxlen=STRETCHES)
+
+    def reading(self, yaw: float) -> None:
+        """A compass reading during the current stretch."""
+        self.sin += math.sin(yaw)
+        self.cos += math.cos(yaw)
+
+    def moved(
+        self, x: float, y: float, frame: UwbFrame, bank: FilterBank, range_var: float
+    ) -> bool:
+        """The filter is at (x, y) after ``frame``: True when this ends the compass's trust.
+
+        The filter's own track follows the compass it fuses, so the stretch's direction is taken
+        from least squares (which never sees the compass) at its two ends."""
+        if self.start is not None and math.dist((x, y), self.start) < self.length:
+            return False
+        fix = bank.least_squares_fix(frame)
+        if self.fix is not None and fix is not None and (self.sin or self.cos):
+            dx, dy = fix.x - self.fix.x, fix.y - self.fix.y
+            if math.hypot(dx, dy) > self.length / 2:
+                compass = math.atan2(self.sin, self.cos)
+                self.recent.append(abs(_wrap(compass - math.atan2(dy, dx))) > DISAGREE_RAD)
+        self.start, self.fix = (x, y), fix
+        self.sin = self.cos = 0.0
+        if fix is not None:
+            # long enough that the ends' own noise turns the direction by a few degrees only
+            u = fix.unit_covariance
+            self.length = max(STRETCH_M, STRETCH_SIGMAS * math.sqrt((u[0] + u[4]) * range_var))
+        if sum(self.recent) >= DISAGREE_OF:
+            self.trusted = False
+            return True
+        return False
 
 
 def _jacobian(c: float, s: float, speed: float, dt: float) -> Matrix:
@@ -83,6 +153,7 @@ class Ekf(Estimator, FilterBank):
         self.turn_q = settings.angular_accel_noise**2
         self.heading_offset = math.radians(common.heading_offset_deg)
         self._last_yaw: dict[str, float] = {}
+        self._compass: dict[str, CompassCheck] = {}
         #: Inputs or ranges not used, by reason (``gated`` are the NLoS rejections).
         self.rejected: Counter[str] = Counter()
         FilterBank.__init__(
@@ -119,17 +190,45 @@ class Ekf(Estimator, FilterBank):
 
     def _imu(self, sample: ImuSample) -> None:
         yaw = _wrap(yaw_of(sample.orientation) + self.heading_offset)
-        self._last_yaw[sample.tag_id] = yaw
+        check = self._compass.get(sample.tag_id)
+        if check is None:
+            check = self._compass[sample.tag_id] = CompassCheck()
+        check.reading(yaw)
+        if check.trusted:
+            self._last_yaw[sample.tag_id] = yaw
         f = self._filters.get(sample.tag_id)
         if f is None:
             return
         if not self._predict(f, sample.stamp_ns, sample.linear_acceleration.x):
             return
-        self._update_heading(f, yaw)
+        if check.trusted:
+            self._update_heading(f, yaw)
+        else:
+            self.rejected["compass_unused"] += 1
 
     def _uwb(self, frame: UwbFrame) -> list[Estimate]:
         f = self._frame(frame)
-        return [] if f is None else [self._estimate(f, frame)]
+        if f is None:
+            return []
+        check = self._compass.get(frame.tag_id)
+        if (
+            check is not None
+            and check.trusted
+            and check.moved(f.state[X], f.state[Y], frame, self, self.range_var)
+        ):
+            self.rejected["compass_disagrees"] += 1
+            log.warning(
+                "%s: tag %s: the compass disagrees with the direction of travel (by %.0f° or "
+                "more on %d of the last %d stretches of %.1f m): it is no longer fused; is the "
+                "platform holonomic (estimators.ekf.motion_model = 'holonomic')?",
+                self.name,
+                frame.tag_id,
+                math.degrees(DISAGREE_RAD),
+                DISAGREE_OF,
+                len(check.recent),
+                check.length,
+            )
+        return [self._estimate(f, frame)]
 
     def _initial(self, fix: Fix, frame: UwbFrame) -> Filter:
         heading = self._last_yaw.get(frame.tag_id)

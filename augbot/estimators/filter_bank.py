@@ -34,6 +34,8 @@ class Filter:
     """One tag's filter: its state, covariance and time."""
 
     state: list[float]
+    #: Replaced, never changed in place, by every prediction and update (the smoother's trace
+    #: keeps references to the old ones).
     cov: Matrix
     stamp_ns: int
     #: Consecutive frames in which most ranges failed the gate.
@@ -155,6 +157,10 @@ class FilterBank(ABC):
             self.traces.setdefault(frame.tag_id, []).append(f.trace)
         return f
 
+    def least_squares_fix(self, frame: UwbFrame) -> Fix | None:
+        """The frame's own least-squares fix (None when it gives none), apart from the filter."""
+        return self._init.solve(frame)
+
     def current(self, tag_id: str) -> Filter | None:
         """The tag's filter now, if it has one."""
         return self._filters.get(tag_id)
@@ -178,7 +184,7 @@ def trace_predicted(f: Filter) -> None:
     assert f.trace is not None
     step = f.trace[-1]
     step.predicted_state = list(f.state)
-    step.predicted_cov = [list(r) for r in f.cov]
+    step.predicted_cov = f.cov  # never changed in place: every step builds a new one
 
 
 def close_step(f: Filter) -> None:
@@ -186,4 +192,4 @@ def close_step(f: Filter) -> None:
     if f.trace:
         step = f.trace[-1]
         step.state = list(f.state)
-        step.cov = [list(r) for r in f.cov]
+        step.cov = f.cov

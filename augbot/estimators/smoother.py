@@ -40,6 +40,7 @@ class EkfSmoothed(Estimator):
 
     def __init__(self, settings: SmootherConfig, common: Common) -> None:
         self.forward = Ekf(common.ekf, common)
+        self.forward.name = NAME  # its log lines (its estimates stay its own, unpublished)
         self.bank = self.forward.bank
         self.bank.traces = {}
         self.height = common.tag_height_m
@@ -72,26 +73,29 @@ class EkfSmoothed(Estimator):
         if len(steps) != len(trace) or not trace:
             return []
         angles = list(self.bank.angles)
-        x = [np.array(s.state) for s in steps]
-        p = [np.array(s.cov) for s in steps]
-        xs, ps = x[-1], p[-1]
-        smoothed: list[tuple[np.ndarray, np.ndarray]] = [(xs, ps)]
-        for k in range(len(steps) - 2, -1, -1):
-            nxt = steps[k + 1]
-            f = np.array(nxt.transition)
-            pred_p = np.array(nxt.predicted_cov)
+        x = np.array([s.state for s in steps])
+        p = np.array([s.cov for s in steps])
+        smoothed: list[tuple[np.ndarray, np.ndarray]] = [(x[-1], p[-1])]
+        if len(steps) > 1:
+            # the gains C_k = P_k|k F_k+1ᵀ P_k+1|k⁻¹ need no smoothed value: all at once
+            f = np.array([s.transition for s in steps[1:]])
+            pred_x = np.array([s.predicted_state for s in steps[1:]])
+            pred_p = np.array([s.predicted_cov for s in steps[1:]])
             try:
-                c = p[k] @ f.T @ np.linalg.inv(pred_p)
+                gains = p[:-1] @ np.transpose(f, (0, 2, 1)) @ np.linalg.inv(pred_p)
             except np.linalg.LinAlgError:
-                c = np.zeros_like(p[k])
-            dx = xs - np.array(nxt.predicted_state)
-            for i in angles:
-                dx[i] = math.remainder(dx[i], math.tau)
-            xs = x[k] + c @ dx
-            for i in angles:
-                xs[i] = math.remainder(xs[i], math.tau)
-            ps = p[k] + c @ (ps - pred_p) @ c.T
-            smoothed.append((xs, ps))
+                return []
+            xs, ps = x[-1], p[-1]
+            for k in range(len(steps) - 2, -1, -1):
+                c = gains[k]
+                dx = xs - pred_x[k]
+                for i in angles:
+                    dx[i] = math.remainder(dx[i], math.tau)
+                xs = x[k] + c @ dx
+                for i in angles:
+                    xs[i] = math.remainder(xs[i], math.tau)
+                ps = p[k] + c @ (ps - pred_p[k]) @ c.T
+                smoothed.append((xs, ps))
         smoothed.reverse()
         out = []
         for step, (state, cov) in zip(steps, smoothed, strict=True):
