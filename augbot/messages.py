@@ -150,7 +150,7 @@ class Estimate:
 
     ``stamp_ns`` is the stamp of the input message the estimate answers. ``covariance`` is the
     row-major 3×3 position covariance (m²) when the estimator has one. ``yaw_rad`` is set by
-    estimators that track heading.
+    estimators that track heading. ``anchors`` and ``gdop`` say what the estimate rests on.
     """
 
     stamp_ns: int
@@ -159,6 +159,12 @@ class Estimate:
     position: Point
     covariance: tuple[float, ...] | None = None
     yaw_rad: float | None = None
+    #: The anchors whose ranges the estimate used (after gates and checks); () when it used none
+    #: or cannot say.
+    anchors: tuple[str, ...] = ()
+    #: Their geometry at the estimate: the dilution of precision ``sqrt(trace((HᵀH)⁻¹))`` (HDOP
+    #: in 2D, PDOP in 3D; 1 is ideal, above about 5 poor); None when not computed.
+    gdop: float | None = None
 
     __pydantic_config__ = _EDGE
 

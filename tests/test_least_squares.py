@@ -197,3 +197,65 @@ def test_coincident_and_two_anchor_layouts_give_no_estimate() -> None:
     assert [e for f in noisy_frames(3.0, 1.0, same, 5) for e in ls.update(f)] == []
     assert [e for f in noisy_frames(3.0, 1.0, two, 5) for e in ls.update(f)] == []
     assert ls.rejected == {"collinear_anchors": 5, "too_few_ranges": 5}
+
+
+LINE = [(0.0, 0.0, 2.0), (5.0, 0.0, 2.0), (10.0, 0.0, 2.0), (15.0, 0.0, 2.0)]
+DEGENERATE = {
+    "collinear": LINE,
+    "near_collinear": NEAR_LINE,
+    "coincident": [(1.0, 1.0, 2.0)] * 4,
+    "two_anchors": [(0.0, 0.0, 2.0), (10.0, 0.0, 2.0)],
+}
+SETUPS = {
+    "least_squares_2d": ("least_squares", []),
+    "least_squares_3d": ("least_squares", ["estimators.least_squares.dimensions=3"]),
+    "ekf": ("ekf", []),
+    "ekf_holonomic": ("ekf", ["estimators.ekf.motion_model='holonomic'"]),
+    "ekf_3d": ("ekf", ["estimators.ekf.motion_model='holonomic'", "estimators.ekf.dimensions=3"]),
+    "ekf_smoothed": ("ekf_smoothed", ["estimators.ekf.motion_model='holonomic'"]),
+}
+
+
+@pytest.mark.parametrize("layout", sorted(DEGENERATE))
+@pytest.mark.parametrize("setup", sorted(SETUPS))
+def test_degenerate_layouts_give_no_estimate_with_a_confident_covariance(
+    layout: str, setup: str
+) -> None:
+    """Every estimator on anchors in a line, near one, at one point, or only two: it gives no
+    estimate, or one whose covariance covers its error (3 sigma), never a confident wrong one;
+    each estimate names its anchors and their dilution of precision."""
+    from augbot.estimators import create_estimator  # noqa: PLC0415
+
+    name, overrides = SETUPS[setup]
+    cfg = load_config(None, ["tag.height_m=0.15", "estimators.range_std_m=0.05", *overrides])
+    est = create_estimator(name, cfg)
+    truth = (3.0, 1.0)
+    frames = noisy_frames(*truth, DEGENERATE[layout], 40)
+    out = [e for f in frames for e in est.update(f)] + est.finish()
+    for e in out:
+        assert e.covariance is not None
+        sigma = math.sqrt(e.covariance[0] + e.covariance[4])
+        error = math.hypot(e.position.x - truth[0], e.position.y - truth[1])
+        assert error <= 3 * sigma + 0.05, (e, error, sigma)
+        assert e.anchors and e.gdop is not None
+    if layout != "near_collinear":
+        assert out == []  # nothing at all can be fixed from these
+        assert sum(est.counters.values()) >= len(frames)
+
+
+def test_every_fix_names_its_anchors_and_their_dilution() -> None:
+    ls = estimator(0.1)
+    anchors = [(0.0, 0.0, 2.0), (10.0, 0.0, 2.0), (10.0, 10.0, 2.0), (0.0, 10.0, 2.0)]
+    good = frame(5.0, 5.0, anchors)
+    bad = UwbFrame(
+        2, "t", (*good.ranges[:3], AnchorRange("A3", good.ranges[3].position, float("nan")))
+    )
+    [centre] = ls.update(good)
+    assert centre.anchors == ("A0", "A1", "A2", "A3")
+    assert centre.gdop == pytest.approx(1.0, abs=0.1)  # four anchors round the tag: ideal
+    [three] = ls.update(bad)
+    assert three.anchors == ("A0", "A1", "A2")  # the unusable range is not claimed
+    assert three.gdop is not None and three.gdop > centre.gdop
+    # far outside the anchors, their directions nearly coincide: a poor figure, or a refusal
+    far = ls.update(frame(400.0, 5.0, anchors))
+    assert far == [] and ls.rejected["poor_geometry"] == 1

@@ -88,6 +88,11 @@ def test_a_subscriber_receives_every_estimate_in_order(broker: Mosquitto, tmp_pa
             received.setdefault(estimate.estimator, []).append(estimate)
     assert received == want  # every estimate, in order, value for value
     assert sum(len(v) for v in want.values()) > 1000
+    # each fix says what it rests on, over MQTT as in the recording
+    ls_payload = next(json.loads(p) for t, p in got if t == PREFIX + "estimate/least_squares")
+    assert ls_payload["anchors"] == ["A0", "A1", "A2", "A3", "A4"]
+    assert 0.5 < ls_payload["gdop"] < 5
+    assert len(ls_payload["covariance"]) == 9
     assert (PREFIX + "status", b"online") in got
     topics = {t for t, _ in got}
     assert {PREFIX + "uwb", PREFIX + "imu", PREFIX + "sync_point"} <= topics

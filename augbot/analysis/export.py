@@ -49,6 +49,8 @@ def _flatten(value: Any, prefix: str, unit: str, out: dict[str, Any]) -> None:
         for label, item in zip(COVARIANCE, items, strict=True):
             out[_header(f"{prefix}.{label}", "m²")] = item
         return
+    if isinstance(value, tuple):  # anchor ids
+        value = " ".join(map(str, value))
     out[_header(prefix, unit)] = value
 
 

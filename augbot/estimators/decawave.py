@@ -41,4 +41,8 @@ class Decawave(Estimator):
         elif firmware.quality < self.min_quality:
             self.rejected["low_quality"] += 1
             return []
-        return [Estimate(message.stamp_ns, message.tag_id, NAME, firmware.position)]
+        # the anchors the firmware ranged to; its own geometry figure is the quality factor
+        anchors = tuple(r.anchor_id for r in message.ranges)
+        return [
+            Estimate(message.stamp_ns, message.tag_id, NAME, firmware.position, anchors=anchors)
+        ]

@@ -244,6 +244,7 @@ class Ekf(Estimator, FilterBank):
     def _estimate(self, f: Filter, frame: UwbFrame) -> Estimate:
         p = f.cov
         covariance = (p[X][X], p[X][Y], 0.0, p[Y][X], p[Y][Y], 0.0, 0.0, 0.0, 0.0)
+        anchors, gdop = self.quality(f, self.height)
         return Estimate(
             frame.stamp_ns,
             frame.tag_id,
@@ -251,6 +252,8 @@ class Ekf(Estimator, FilterBank):
             Point(f.state[X], f.state[Y], self.height),
             covariance,
             _wrap(f.state[HEADING]),
+            anchors,
+            gdop,
         )
 
     # -- the filter -----------------------------------------------------------------------

@@ -18,8 +18,8 @@ from collections import Counter
 from dataclasses import dataclass
 
 from augbot.estimators.least_squares import LeastSquares
-from augbot.geometry.multilateration import Fix, RangeBias, corrected_range
-from augbot.messages import UwbFrame
+from augbot.geometry.multilateration import Fix, RangeBias, corrected_range, dilution
+from augbot.messages import Estimate, UwbFrame
 
 #: A filter whose position variance grows beyond this (m²) is restarted from the next fix.
 LOST_VARIANCE = 1e4
@@ -42,6 +42,9 @@ class Filter:
     bad_frames: int = 0
     #: When traced for smoothing: its steps, oldest first (:class:`Step`); None otherwise.
     trace: list[Step] | None = None
+    #: The anchors whose ranges the last frame applied, and where they were.
+    used: tuple[str, ...] = ()
+    used_at: tuple[tuple[float, float, float], ...] = ()
 
 
 @dataclass(slots=True)
@@ -55,8 +58,8 @@ class Step:
     predicted_cov: Matrix
     state: list[float] | None = None
     cov: Matrix | None = None
-    #: (stamp, tag) of each estimate the forward filter published at this step.
-    published: list[tuple[int, str]] | None = None
+    #: The estimates the forward filter published at this step.
+    published: list[Estimate] | None = None
 
 
 def start_covariance(fix: Fix, range_var: float, size: int) -> Matrix:
@@ -112,17 +115,21 @@ class FilterBank(ABC):
         elif not self._predict_to(f, frame.stamp_ns):
             return None
         else:
-            used = gated = 0
+            gated = 0
+            ids: list[str] = []
+            at: list[tuple[float, float, float]] = []
             bias = self.bias.of(frame.tag_id)
             for r in frame.ranges:
                 measured = corrected_range(r, bias)
                 if measured is not None:
                     p = r.position
                     if self._update_range(f, p.x, p.y, p.z, measured):
-                        used += 1
+                        ids.append(r.anchor_id)
+                        at.append((p.x, p.y, p.z))
                     else:
                         gated += 1
-            f.bad_frames = f.bad_frames + 1 if gated > used else 0
+            f.used, f.used_at = tuple(ids), tuple(at)
+            f.bad_frames = f.bad_frames + 1 if gated > len(ids) else 0
             if f.bad_frames >= self.restart_after:
                 f = self._restart(frame)
                 if f is None:
@@ -152,10 +159,22 @@ class FilterBank(ABC):
             self.rejected["waiting_for_first_fix"] += 1
             return None
         f = self._filters[frame.tag_id] = self._initial(fix, frame)
+        bias = self.bias.of(frame.tag_id)
+        usable = [r for r in frame.ranges if corrected_range(r, bias) is not None]
+        f.used = tuple(r.anchor_id for r in usable)
+        f.used_at = tuple((r.position.x, r.position.y, r.position.z) for r in usable)
         if self.traces is not None:
             f.trace = [Step(None, list(f.state), [list(r) for r in f.cov])]
             self.traces.setdefault(frame.tag_id, []).append(f.trace)
         return f
+
+    def quality(self, f: Filter, z: float) -> tuple[tuple[str, ...], float | None]:
+        """The anchors the filter's last frame applied, and their dilution of precision at the
+        filter's position (None when it applied none)."""
+        if not f.used:
+            return (), None
+        gdop = dilution(f.used_at, (f.state[X], f.state[Y], z))
+        return f.used, gdop if math.isfinite(gdop) else None
 
     def least_squares_fix(self, frame: UwbFrame) -> Fix | None:
         """The frame's own least-squares fix (None when it gives none), apart from the filter."""

@@ -36,7 +36,7 @@ from augbot.estimators.filter_bank import (
     trace_predicted,
 )
 from augbot.estimators.least_squares import THIN, LeastSquares
-from augbot.geometry.multilateration import Fix, level_thinness
+from augbot.geometry.multilateration import Fix, Plane, best_plane
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
 
 X, Y, VX, VY, Z, VZ = range(6)
@@ -66,8 +66,8 @@ class HolonomicFilters(FilterBank):
         self.gate2 = settings.gate_sigma**2
         self.huber_k = settings.huber_k if settings.robust == "huber" else math.inf
         self.accel_q = settings.accel_noise**2
-        #: Anchor layout → the height of its plane when level (NaN when not).
-        self._planes: dict[tuple[tuple[float, float, float], ...], float] = {}
+        #: Anchor layout → the plane they lie in when level and thin (None when not).
+        self._planes: dict[tuple[tuple[float, float, float], ...], Plane | None] = {}
 
     def update(self, message: Message) -> list[Estimate]:
         """A prediction and a correction per UWB frame; the IMU is counted and left out."""
@@ -85,7 +85,11 @@ class HolonomicFilters(FilterBank):
             else:
                 covariance = (c[X][X], c[X][Y], 0.0, c[Y][X], c[Y][Y], 0.0, 0.0, 0.0, 0.0)
                 position = Point(s[X], s[Y], self.height)
-            return [Estimate(message.stamp_ns, message.tag_id, self.name, position, covariance)]
+            anchors, gdop = self.quality(f, position.z)
+            return [
+                Estimate(message.stamp_ns, message.tag_id, self.name, position, covariance,
+                         anchors=anchors, gdop=gdop)
+            ]  # fmt: skip
         if isinstance(message, ImuSample):
             self.rejected["imu_unused"] += 1
         return []
@@ -180,20 +184,42 @@ class HolonomicFilters(FilterBank):
         image below: keep the filter on the side the height prior is on, reflecting it (z and vz)
         back when it drifts across (counted ``mirror_side``)."""
         anchors = tuple((r.position.x, r.position.y, r.position.z) for r in frame.ranges)
-        plane = self._planes.get(anchors)
-        if plane is None:
+        if anchors in self._planes:
+            plane = self._planes[anchors]
+        else:
             if len(self._planes) > 1024:
                 self._planes.clear()
-            level = bool(anchors) and level_thinness(anchors) < THIN
-            plane = sum(a[2] for a in anchors) / len(anchors) if level else math.nan
-            self._planes[anchors] = plane
-        if math.isnan(plane) or (f.state[Z] - plane) * (self.height - plane) >= 0:
+            best = best_plane(anchors)
+            level = best is not None and best.level and best.thinness < THIN
+            plane = self._planes[anchors] = best if level else None
+        if plane is None:
+            return
+        x, y, z = f.state[X], f.state[Y], f.state[Z]
+        surface = plane.height_at(x, y)
+        if (z - surface) * (self.height - surface) >= 0:
             return
         self.rejected["mirror_side"] += 1
-        f.state[Z] = 2 * plane - f.state[Z]
-        f.state[VZ] = -f.state[VZ]
-        flip = [-1.0 if i in (Z, VZ) else 1.0 for i in range(self.n)]
-        f.cov = [[v * flip[i] * flip[j] for j, v in enumerate(row)] for i, row in enumerate(f.cov)]
+        # the reflection R = I - 2 n nᵀ, on the position and on the velocity: J P Jᵀ
+        n = plane.normal
+        r = [[(1.0 if i == j else 0.0) - 2 * n[i] * n[j] for j in range(3)] for i in range(3)]
+        j = [[1.0 if a == b else 0.0 for b in range(self.n)] for a in range(self.n)]
+        for block in ((X, Y, Z), (VX, VY, VZ)):
+            for bi, a in enumerate(block):
+                for bj, b in enumerate(block):
+                    j[a][b] = r[bi][bj]
+        v = [f.state[VX], f.state[VY], f.state[VZ]]
+        f.state[X], f.state[Y], f.state[Z] = plane.mirror(x, y, z)
+        f.state[VX], f.state[VY], f.state[VZ] = (
+            sum(r[i][k] * v[k] for k in range(3)) for i in range(3)
+        )
+        jp = [
+            [sum(j[a][k] * f.cov[k][b] for k in range(self.n)) for b in range(self.n)]
+            for a in range(self.n)
+        ]
+        f.cov = [
+            [sum(jp[a][k] * j[b][k] for k in range(self.n)) for b in range(self.n)]
+            for a in range(self.n)
+        ]
 
     def _update_z(self, f: Filter) -> None:
         """The tag-height prior as one measurement of z."""

@@ -9,7 +9,8 @@ are subtracted first.
 
 Epochs that cannot give a trustworthy fix give none, and the reason is counted in
 :attr:`LeastSquares.rejected`: too few ranges, anchors (near-)collinear in 2D or coplanar in 3D,
-a singular normal matrix, or no convergence.
+a singular normal matrix, no convergence, or a dilution of precision above :data:`MAX_GDOP`. Each
+estimate carries the anchors it used and its dilution of precision (``gdop``).
 """
 
 from __future__ import annotations
@@ -28,14 +29,17 @@ from augbot.geometry.multilateration import (
     Axis,
     Fix,
     NoFix,
+    Plane,
     Row,
+    best_plane,
+    corrected_range,
     corrected_ranges,
-    level_thinness,
     linearised_2d,
     linearised_3d,
     principal_axis,
     solve_2d,
     solve_3d,
+    unit_dilution,
     volume_spread_ok,
 )
 from augbot.messages import Estimate, Message, Point, UwbFrame
@@ -51,6 +55,9 @@ AMBIGUITY_CHI2 = 9.0
 #: With anchors near one line, a filter this far from the frame's least-squares fix is taken to
 #: be on the mirror side.
 SIDE_JUMP_M = 0.5
+#: A fix whose anchors dilute the range noise more than this (``gdop``) is refused
+#: (``poor_geometry``): its covariance would say metres for centimetres of range noise.
+MAX_GDOP = 30.0
 S = TypeVar("S", tuple[float, float], tuple[float, float, float])
 
 
@@ -75,8 +82,8 @@ class LeastSquares(Estimator):
         self.suspect_cost = 4.0 * self.range_var
         self._last: dict[str, tuple[float, float, float]] = {}
         self._axes: dict[tuple[tuple[float, float], ...], Axis] = {}
-        #: Anchor layout → the height of its plane when level, NaN when not.
-        self._level: dict[tuple[tuple[float, float, float], ...], float] = {}
+        #: Anchor layout → the plane they lie in when it is level and thin, None when not.
+        self._level: dict[tuple[tuple[float, float, float], ...], Plane | None] = {}
         #: 3D: the tag-height prior (height, weight per unit range variance), used with anchors
         #: at about one height; and how many fixes needed it.
         self.z_prior = (common.tag_height_m, self.range_var / common.tag_height_std_m**2)
@@ -98,11 +105,17 @@ class LeastSquares(Estimator):
             return []
         var = self.range_var
         covariance = tuple(v * var for v in fix.unit_covariance)
+        bias = self.bias.of(message.tag_id)
+        used = tuple(r.anchor_id for r in message.ranges if corrected_range(r, bias) is not None)
+        position = Point(fix.x, fix.y, fix.z)
+        gdop = unit_dilution(fix.unit_covariance)
+        if gdop > MAX_GDOP:
+            self.rejected["poor_geometry"] += 1
+            return []
         return [
-            Estimate(
-                message.stamp_ns, message.tag_id, self.name, Point(fix.x, fix.y, fix.z), covariance
-            )
-        ]
+            Estimate(message.stamp_ns, message.tag_id, self.name, position, covariance,
+                     anchors=used, gdop=gdop)
+        ]  # fmt: skip
 
     def solve(self, frame: UwbFrame) -> Fix | None:
         """The fix for one frame (and remember it as the tag's next warm start), or None."""
@@ -164,8 +177,9 @@ class LeastSquares(Estimator):
         return "other_side" if math.hypot(fix.x - x, fix.y - y) > SIDE_JUMP_M else "ok"
 
     def thin(self, frame: UwbFrame) -> bool:
-        """Whether the frame's anchors lie near one line (2D): see :meth:`_unambiguous`."""
-        if self.dimensions == 3 or len(frame.ranges) < 2:
+        """Whether the frame's anchors lie near one line seen from above: see
+        :meth:`_unambiguous` (in 3D too, where their heights cannot tell its sides apart)."""
+        if len(frame.ranges) < 2:
             return False
         axis = self._axis(tuple((r.position.x, r.position.y) for r in frame.ranges))
         return axis.thinness < THIN
@@ -184,15 +198,15 @@ class LeastSquares(Estimator):
         (counted ``z_prior``): solved from both sides of the plane, the better fit (the prior
         included) kept, so the ranges decide where they can and the prior where they cannot."""
         anchors = tuple((r[0], r[1], r[2]) for r in rows)
-        plane = self._level.get(anchors)
-        if plane is None:
+        if anchors in self._level:
+            plane = self._level[anchors]
+        else:
             if len(self._level) > 1024:
                 self._level.clear()
-            level = level_thinness(anchors) < THIN
-            plane = self._level[anchors] = (
-                sum(a[2] for a in anchors) / len(anchors) if level else math.nan
-            )
-        if math.isnan(plane):
+            best = best_plane(anchors)
+            level = best is not None and best.level and best.thinness < THIN
+            plane = self._level[anchors] = best if level else None
+        if plane is None:
             if not volume_spread_ok(anchors):
                 raise NoFix("coplanar_anchors")  # a tilted plane: no prior tells its sides apart
             return self._best(
@@ -213,9 +227,16 @@ class LeastSquares(Estimator):
         def cold() -> tuple[float, float, float]:
             return (*linearised_2d(level_rows), prior[0])
 
+        axis = self._axis(tuple((r[0], r[1]) for r in rows))
+        if axis.thinness <= FLAT_RATIO:
+            raise NoFix("collinear_anchors")
+        if axis.thinness < THIN:
+            # level anchors near one line: in 3D every point of a circle round the line fits
+            # their ranges about equally, and a height prior picks no point of it
+            raise NoFix("ambiguous_geometry")
         fix = self._best(rows, last, solve, cold)
         try:
-            mirror = solve((fix.x, fix.y, 2 * plane - fix.z))
+            mirror = solve(plane.mirror(fix.x, fix.y, fix.z))
         except NoFix:
             return fix
         return mirror if mirror.cost < fix.cost else fix

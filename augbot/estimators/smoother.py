@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from dataclasses import replace
 
 import numpy as np
 
@@ -54,7 +55,7 @@ class EkfSmoothed(Estimator):
             f = self.bank.current(estimate.tag_id)
             if isinstance(message, UwbFrame) and f is not None and f.trace:
                 step = f.trace[-1]
-                step.published = [*(step.published or []), (estimate.stamp_ns, estimate.tag_id)]
+                step.published = [*(step.published or []), estimate]
         return []
 
     def finish(self) -> list[Estimate]:
@@ -97,7 +98,7 @@ class EkfSmoothed(Estimator):
                 ps = p[k] + c @ (ps - pred_p[k]) @ c.T
                 smoothed.append((xs, ps))
         smoothed.reverse()
-        out = []
+        out: list[Estimate] = []
         for step, (state, cov) in zip(steps, smoothed, strict=True):
             if not step.published or not np.all(np.isfinite(state)):
                 continue
@@ -112,6 +113,8 @@ class EkfSmoothed(Estimator):
                 (a, b), (c, d) = block
                 covariance = (a, b, 0.0, c, d, 0.0, 0.0, 0.0, 0.0)
             yaw = float(state[angles[0]]) if self.has_heading else None
-            for stamp, tag in step.published:
-                out.append(Estimate(stamp, tag, NAME, position, covariance, yaw))
+            out.extend(
+                replace(f, estimator=NAME, position=position, covariance=covariance, yaw_rad=yaw)
+                for f in step.published
+            )
         return out

@@ -98,28 +98,60 @@ def principal_axis(points: Sequence[tuple[float, float]]) -> Axis:
 LEVEL_TILT = math.radians(25.0)
 
 
-def level_thinness(points: Sequence[tuple[float, float, float]]) -> float:
-    """How nearly points lie in one *level* plane: their smallest principal spread over the
-    largest when the direction of the smallest is within :data:`LEVEL_TILT` of the vertical,
-    infinity otherwise (a tilted plane, or no plane). With anchors this thin a range cannot tell
-    above their plane from below it; only a prior on the tag's height can, and only for a level
-    plane."""
+@dataclass(frozen=True, slots=True)
+class Plane:
+    """The plane that points lie nearest: through ``centre``, with unit ``normal``; ``thinness``
+    is their smallest principal spread over the largest (0: exactly in it)."""
+
+    centre: tuple[float, float, float]
+    normal: tuple[float, float, float]
+    thinness: float
+
+    @property
+    def level(self) -> bool:
+        """Whether its normal is within :data:`LEVEL_TILT` of the vertical."""
+        return abs(self.normal[2]) >= math.cos(LEVEL_TILT)
+
+    def height_at(self, x: float, y: float) -> float:
+        """The plane's z above (x, y)."""
+        (cx, cy, cz), (nx, ny, nz) = self.centre, self.normal
+        return cz - (nx * (x - cx) + ny * (y - cy)) / nz
+
+    def mirror(self, x: float, y: float, z: float) -> tuple[float, float, float]:
+        """The point's mirror image across the plane."""
+        (cx, cy, cz), (nx, ny, nz) = self.centre, self.normal
+        d = 2 * ((x - cx) * nx + (y - cy) * ny + (z - cz) * nz)
+        return x - d * nx, y - d * ny, z - d * nz
+
+
+def best_plane(points: Sequence[tuple[float, float, float]]) -> Plane | None:
+    """The plane ``points`` lie nearest (least squares), or None for fewer than 3 or a point."""
     n = len(points)
     if n < 3:
-        return 0.0
+        return None
     m = [sum(p[k] for p in points) / n for k in range(3)]
     c = [
         [sum((p[i] - m[i]) * (p[j] - m[j]) for p in points) / n for j in range(3)] for i in range(3)
     ]
     low, _, high = _symmetric_eigenvalues(c)
     if high <= 0:
+        return None
+    shifted = [[c[i][j] - (low if i == j else 0.0) for j in range(3)] for i in range(3)]
+    normal = _null_direction(shifted) or (0.0, 0.0, 1.0)
+    if normal[2] < 0:
+        normal = (-normal[0], -normal[1], -normal[2])
+    return Plane((m[0], m[1], m[2]), normal, math.sqrt(max(low, 0.0) / high))
+
+
+def level_thinness(points: Sequence[tuple[float, float, float]]) -> float:
+    """How nearly points lie in one *level* plane: the :class:`Plane`'s thinness when it is
+    level, infinity otherwise (a tilted plane, or no plane: a point or a line gives 0). With
+    anchors this thin a range cannot tell above their plane from below it; only a prior on the
+    tag's height can, and only for a level plane."""
+    plane = best_plane(points)
+    if plane is None:
         return 0.0
-    normal = _null_direction(
-        [[c[i][j] - (low if i == j else 0.0) for j in range(3)] for i in range(3)]
-    )
-    if normal is not None and abs(normal[2]) < math.cos(LEVEL_TILT):
-        return math.inf
-    return math.sqrt(max(low, 0.0) / high)
+    return plane.thinness if plane.level else math.inf
 
 
 def _symmetric_eigenvalues(m: Sequence[Sequence[float]]) -> tuple[float, float, float]:
@@ -357,6 +389,33 @@ def solve_3d(
             raise NoFix("no_convergence")
         x, y, z, cost = nx, ny, nz, new_cost
     raise NoFix("no_convergence")
+
+
+def dilution(
+    anchors: Sequence[tuple[float, float, float]], at: tuple[float, float, float]
+) -> float:
+    """The planar dilution of precision (HDOP) of ranges from ``anchors`` at ``at``:
+    ``sqrt(trace((HᵀH)⁻¹))`` over x, y, with H the ranges' unit gradients; infinity when they fix
+    no position (fewer than two directions)."""
+    a = b = c = 0.0
+    x, y, z = at
+    for ax, ay, az in anchors:
+        dx, dy, dz = x - ax, y - ay, z - az
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 <= 0:
+            continue
+        a += dx * dx / d2
+        b += dx * dy / d2
+        c += dy * dy / d2
+    det = a * c - b * b
+    if det <= 1e-12 * max(a + c, 1e-300) ** 2:
+        return math.inf
+    return math.sqrt((a + c) / det)
+
+
+def unit_dilution(unit_covariance: Sequence[float]) -> float:
+    """The dilution of precision of a fix from its covariance per unit range variance."""
+    return math.sqrt(max(unit_covariance[0] + unit_covariance[4] + unit_covariance[8], 0.0))
 
 
 class RangeBias:

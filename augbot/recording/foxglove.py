@@ -224,7 +224,8 @@ class FoxgloveView:
             if stamp >= due:
                 period = self._truth_period_ns
                 self._next_truth_ns[message.tag_id] = stamp - stamp % period + period
-                encoded = pose_json(stamp, message.x, message.y, 0.0, message.yaw_rad)
+                z = 0.0 if message.z is None else message.z
+                encoded = pose_json(stamp, message.x, message.y, z, message.yaw_rad)
                 if encoded is not None:
                     out.append((POSE_PREFIX + "ground_truth", encoded, stamp))
         elif isinstance(message, AnchorConfig) and topic == ANCHOR_CONFIG.name:
