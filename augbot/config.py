@@ -382,9 +382,13 @@ class EkfConfig(Section):
 
 class SmootherConfig(Section):
     """``ekf_smoothed``: the ``ekf`` (its own settings) smoothed backwards, Rauch–Tung–Striebel,
-    once the input ends: sim and replay only, never the robot."""
+    ``lag_s`` behind its input: sim and replay only, never the robot."""
 
     enabled: bool = True
+    #: Each estimate is smoothed with this much of the input after it (s) and published then; a
+    #: longer lag changes nothing once it exceeds the filter's memory (a few seconds), and the
+    #: smoother holds about twice this much input, so its memory is bounded on any recording.
+    lag_s: PositiveFloat = 10.0
 
 
 class EstimatorsConfig(Section):
@@ -466,6 +470,9 @@ class UwbSerialConfig(Section):
     max_range_m: PositiveFloat = 100.0
     #: Plausibility: a line placing an anchor beyond ±this (m) is refused; a fix beyond, dropped.
     max_coordinate_m: PositiveFloat = 1000.0
+    #: No frame for this long with the port open (a module that reset or stalled): the shell and
+    #: the stream are started again; still none after as long again, the port is reopened.
+    stall_s: PositiveFloat = 3.0
 
 
 class ImuSerialConfig(Section):
@@ -475,6 +482,8 @@ class ImuSerialConfig(Section):
     port: str = "/dev/ttyACM0"
     baud: int = Field(default=115200, gt=0)
     heading_offset_deg: Finite = 10.0
+    #: No sample for this long with the port open: the port is reopened.
+    stall_s: PositiveFloat = 3.0
 
 
 class DriveConfig(Section):

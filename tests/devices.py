@@ -182,6 +182,10 @@ class FakeDwm1001(PtyDevice):
             elif char != b"\n":
                 self._line += char
 
+    def reset(self) -> None:
+        """The module restarts with its USB port left open: no shell, no stream, no word."""
+        self.shell, self.streaming, self.last_command = False, None, b""
+
     async def _stream(self) -> None:
         while True:
             await asyncio.sleep(1.0 / self.rate_hz)

@@ -48,7 +48,26 @@ def test_parses_a_line_into_si_units() -> None:
             '{"heading": 1, "accel_x": NaN, "accel_y": 0, "accel_z": 0, "timestamp": 0}',
             "accel_x is not",
         ),
-        ("[" * 100000, "not JSON"),
+        ("[" * 100000, "longer than any micro:bit line"),
+        ("[" * 500, "not JSON"),
+        # before: an uncaught OverflowError (the float of a 400-digit integer), exit 1
+        (
+            '{"heading": 1, "accel_x": 1' + "0" * 400 + ', "accel_y": 0, "accel_z": 0, '
+            '"timestamp": 0}',
+            "accel_x is not a finite number",
+        ),
+        (
+            '{"heading": 1, "accel_x": 1e308, "accel_y": 0, "accel_z": 0, "timestamp": 0}',
+            r"accel_x 1e\+308 mg beyond",
+        ),
+        (
+            '{"heading": 1, "accel_x": 0, "accel_y": 0, "accel_z": 0, "timestamp": -5}',
+            "timestamp -5 is not a whole number",
+        ),
+        (
+            '{"heading": 1, "accel_x": 0, "accel_y": 0, "accel_z": 0, "timestamp": 1.5}',
+            "timestamp 1.5 is not a whole number",
+        ),
     ],
 )
 def test_bad_lines_say_why(line: str | bytes, why: str) -> None:

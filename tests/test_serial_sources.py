@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import math
 import random
 from pathlib import Path
@@ -19,7 +20,7 @@ from augbot.messages import UwbFrame
 from augbot.recording import RecordingReader
 from augbot.sources.dwm1001 import Dwm1001Source
 from augbot.sources.microbit import MicrobitSource
-from augbot.topics import UWB
+from augbot.topics import IMU, UWB
 from tests.devices import FakeDwm1001, FakeMicrobit
 
 LES = ("1151[5.00,8.00,2.25]=6.48 0CA8[0.00,8.00,2.25]=6.51 111C[5.00,0.00,2.25]=3.18 "
@@ -323,6 +324,106 @@ def test_100_unplug_replug_cycles_resume_each_time(tmp_path: Path) -> None:
     resumed, reconnects = asyncio.run(scenario())
     assert resumed == 100
     assert reconnects >= 99
+
+
+def test_a_module_that_resets_with_its_port_open_is_started_again_20_times(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Before: a DWM1001 that reset or stalled with its USB port open was never noticed."""
+    stall_s = 0.3
+
+    async def scenario() -> tuple[list[float], Dwm1001Source]:
+        device = FakeDwm1001(tmp_path / "uwb", rate_hz=50, log_every=0, corrupt_every=0)
+        device.plug()
+        settings = config_for(tmp_path / "uwb", None, f"uwb.stall_s={stall_s}").uwb
+        source = Dwm1001Source(settings, pace_s=0.0, settle_s=0.1, confirm_s=1.0)
+        loop = asyncio.get_running_loop()
+        recoveries: list[float] = []
+        async with source:
+            iterator = source.__aiter__()
+            for _ in range(21):
+                got = 0
+                while got < 3:
+                    topic, _ = await asyncio.wait_for(iterator.__anext__(), 10)
+                    got += topic is UWB
+                if len(recoveries) < 20:
+                    device.reset()
+                    reset_at = loop.time()
+                    while True:  # frames still in flight, then silence, then frames again
+                        topic, _ = await asyncio.wait_for(iterator.__anext__(), 10)
+                        if topic is UWB and loop.time() - reset_at > 0.1:
+                            recoveries.append(loop.time() - reset_at)
+                            break
+        device.stop()
+        return recoveries, source
+
+    with caplog.at_level(logging.WARNING):
+        recoveries, source = asyncio.run(scenario())
+    assert len(recoveries) == 20
+    assert max(recoveries) <= stall_s + 3.0
+    assert source.counts["stall_restarts"] == 20
+    assert source.counts["stall_reopens"] == 0  # starting it again was enough each time
+    stalls = [r for r in caplog.records if "nothing for" in r.getMessage()]
+    assert len(stalls) == 20  # each stall logged once
+
+
+def test_a_silent_microbit_port_is_reopened(tmp_path: Path) -> None:
+    async def scenario() -> tuple[MicrobitSource, int]:
+        device = FakeMicrobit(tmp_path / "imu", rate_hz=100, bad_every=0)
+        device.plug()
+        source = MicrobitSource(config_for(None, tmp_path / "imu", "imu.stall_s=0.2").imu)
+        after = 0
+        async with source:
+            iterator = source.__aiter__()
+            await asyncio.wait_for(iterator.__anext__(), 10)
+            task = device._task
+            assert task is not None
+            task.cancel()  # it stops printing; the port stays open
+            device._task = None
+            await asyncio.sleep(0.05)
+            loop = asyncio.get_running_loop()
+            loop.call_later(0.6, device.start_streaming)  # and prints again later
+            while after < 20:
+                topic, _ = await asyncio.wait_for(iterator.__anext__(), 10)
+                after += topic is IMU
+        device.stop()
+        return source, after
+
+    source, after = asyncio.run(scenario())
+    assert after == 20  # samples again after the silence
+    assert source.counts["stall_reopens"] >= 1  # the port was reopened, not left waiting
+
+
+def test_a_parser_that_raises_costs_one_line_not_the_process(tmp_path: Path) -> None:
+    """Defence in depth: any exception from a parser is a counted, rejected line."""
+
+    async def scenario() -> tuple[int, MicrobitSource]:
+        device = FakeMicrobit(tmp_path / "imu", rate_hz=100, bad_every=0)
+        device.plug()
+        source = MicrobitSource(config_for(None, tmp_path / "imu").imu)
+        real = source._parse
+        calls = 0
+
+        def flaky(line: bytes, stamp: int) -> Any:
+            nonlocal calls
+            calls += 1
+            if calls % 3 == 0:
+                raise ZeroDivisionError("a bug")
+            return real(line, stamp)
+
+        source._parse = flaky  # type: ignore[method-assign]
+        got = 0
+        async with source:
+            iterator = source.__aiter__()
+            while got < 30:
+                topic, _ = await asyncio.wait_for(iterator.__anext__(), 10)
+                got += topic is IMU
+        device.stop()
+        return got, source
+
+    got, source = asyncio.run(scenario())
+    assert got == 30
+    assert source.counts["parser_errors"] >= 14 and source.counts["rejected"] >= 14
 
 
 def test_microbit_source_reads_samples_and_counts_bad_lines(tmp_path: Path) -> None:

@@ -56,8 +56,10 @@ def test_smoothing_beats_filtering_and_ends_where_the_filter_ends() -> None:
     frames = walk(1)
     truth = {f.stamp_ns: xy for f, xy in frames}
     filtered = [e for f, _ in frames for e in forward.update(f)]
-    assert all(smoother.update(f) == [] for f, _ in frames)  # nothing until the input ends
-    smoothed = smoother.finish()
+    early = [e for f, _ in frames for e in smoother.update(f)]
+    # published 10 s behind its input: the first 20 s by now, the rest when the input ends
+    assert early and max(e.stamp_ns for e in early) <= frames[-1][0].stamp_ns - 10 * 10**9
+    smoothed = early + smoother.finish()
     assert [e.stamp_ns for e in smoothed] == [e.stamp_ns for e in filtered]
     assert {e.estimator for e in smoothed} == {"ekf_smoothed"}
     assert rmse(smoothed, truth) < 0.8 * rmse(filtered, truth)
@@ -74,9 +76,8 @@ def test_a_restarted_filter_is_smoothed_on_its_own() -> None:
     forward, smoother = Ekf.from_config(config), EkfSmoothed.from_config(config)
     frames = walk(2, restart_at=150)
     filtered = [e for f, _ in frames for e in forward.update(f)]
-    for f, _ in frames:
-        smoother.update(f)
-    smoothed = smoother.finish()
+    smoothed = [e for f, _ in frames for e in smoother.update(f)]
+    smoothed = sorted(smoothed + smoother.finish(), key=lambda e: e.stamp_ns)
     assert forward.rejected["filter_restarted"] >= 1
     assert len(smoother.bank.traces or {}) == 0
     assert [e.stamp_ns for e in smoothed] == [e.stamp_ns for e in filtered]
@@ -109,3 +110,42 @@ def test_on_the_simulated_square_the_smoother_halves_the_ekf_error(tmp_path: Pat
     # the AlphaBot2 goes where its compass points: the compass stays trusted
     assert "compass_disagrees" not in result["refused"]["ekf"]
     assert stats["ekf_smoothed"]["rmse_m"] <= 0.8 * stats["ekf"]["rmse_m"]
+
+
+def test_a_fixed_lag_smoother_equals_the_whole_recording_one_and_holds_little(
+    tmp_path: Path,
+) -> None:
+    """Before: the whole trace was kept to the end (about 1 GB for an hour's replay)."""
+    path = tmp_path / "square.mcap"
+    assert main(["run", "--mode", "sim", "--config", str(CONFIGS / "sim.toml"), "--seed", "2",
+                 "--duration", "120", "--speed", "max", "--record", str(path),
+                 "--no-progress"]) == 0  # fmt: skip
+    from augbot.recording import RecordingReader  # noqa: PLC0415
+
+    inputs = [i.message for i in RecordingReader(path).messages() if i.topic in ("/uwb", "/imu")]
+    config = load_config(CONFIGS / "sim.toml")
+    whole = EkfSmoothed.from_config(
+        load_config(CONFIGS / "sim.toml", ["estimators.ekf_smoothed.lag_s=100000"])
+    )
+    lagged = EkfSmoothed.from_config(config)
+    early: list[Estimate] = []
+    longest = 0
+    for message in inputs:
+        assert whole.update(message) == []
+        early += lagged.update(message)
+        held = sum(len(t) for ts in (lagged.bank.traces or {}).values() for t in ts)
+        longest = max(longest, held)
+    everything = whole.finish()
+    lagged_all = early + lagged.finish()
+    assert len(early) > 0.7 * len(lagged_all)  # published as it goes, 10 s behind
+    assert [e.stamp_ns for e in sorted(lagged_all, key=lambda e: e.stamp_ns)] == [
+        e.stamp_ns for e in everything
+    ]
+    by_stamp = {e.stamp_ns: e for e in everything}
+    worst = max(
+        math.hypot(e.position.x - by_stamp[e.stamp_ns].position.x,
+                   e.position.y - by_stamp[e.stamp_ns].position.y)
+        for e in lagged_all
+    )  # fmt: skip
+    assert worst < 0.01
+    assert longest <= 2 * 10 * 60 + 60  # 2 lags of 50 Hz IMU + 10 Hz UWB steps, and a margin

@@ -23,6 +23,10 @@ from augbot.messages import ImuSample, Quaternion, Vector3
 
 MILLI_G = 0.00980665  # m/s² per milli-g
 FIELDS = ("heading", "accel_x", "accel_y", "accel_z", "timestamp")
+#: The micro:bit's accelerometer reads at most ±8 g; anything beyond twice that is not a reading.
+MAX_ACCEL_MG = 16_000.0
+#: Milliseconds since boot: 0 up to about 290 million years (2^53 ms, exact in a double).
+MAX_TIMESTAMP_MS = 2**53
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,9 +47,11 @@ def parse_line(line: str | bytes) -> MicrobitReading:
             line = line.decode("utf-8")
         except UnicodeDecodeError as exc:
             raise LineError("not UTF-8") from exc
+    if len(line) > MAX_LINE_CHARS:
+        raise LineError(f"{len(line)} characters, longer than any micro:bit line")
     try:
         data = json.loads(line)
-    except (json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:  # also Python's int-digits limit
         raise LineError("not JSON") from exc
     if not isinstance(data, dict):
         raise LineError("not a JSON object")
@@ -55,17 +61,34 @@ def parse_line(line: str | bytes) -> MicrobitReading:
     values = []
     for name in FIELDS:
         value = data[name]
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, int | float)
-            or not math.isfinite(value)
-        ):
-            raise LineError(f"{name} is not a finite number: {value!r}")
-        values.append(value)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise LineError(f"{name} is not a number: {_short(value)}")
+        try:
+            number = float(value)
+        except OverflowError:
+            raise LineError(f"{name} is not a finite number: {_short(value)}") from None
+        if not math.isfinite(number):
+            raise LineError(f"{name} is not a finite number: {_short(value)}")
+        values.append(number)
     heading, ax, ay, az, timestamp = values
     if not 0 <= heading <= 360:
         raise LineError(f"heading {heading!r} outside 0..360")
-    return MicrobitReading(float(heading), float(ax), float(ay), float(az), int(timestamp))
+    for name, accel in zip(FIELDS[1:4], (ax, ay, az), strict=True):
+        if abs(accel) > MAX_ACCEL_MG:
+            raise LineError(f"{name} {accel:g} mg beyond ±{MAX_ACCEL_MG:g} mg")
+    if not 0 <= timestamp <= MAX_TIMESTAMP_MS or timestamp != int(timestamp):
+        raise LineError(f"timestamp {timestamp:g} is not a whole number of ms in 0..2^53")
+    return MicrobitReading(heading, ax, ay, az, int(timestamp))
+
+
+#: No micro:bit line is longer than this.
+MAX_LINE_CHARS = 512
+
+
+def _short(value: object) -> str:
+    """``value``'s repr, cut to something a log line can hold."""
+    text = repr(value)
+    return text if len(text) <= 40 else f"{text[:37]}..."
 
 
 def wrap_degrees(angle: float) -> float:

@@ -56,6 +56,8 @@ class Step:
     transition: Matrix | None
     predicted_state: list[float]
     predicted_cov: Matrix
+    #: The filter's time at this step.
+    stamp_ns: int = 0
     state: list[float] | None = None
     cov: Matrix | None = None
     #: The estimates the forward filter published at this step.
@@ -164,7 +166,7 @@ class FilterBank(ABC):
         f.used = tuple(r.anchor_id for r in usable)
         f.used_at = tuple((r.position.x, r.position.y, r.position.z) for r in usable)
         if self.traces is not None:
-            f.trace = [Step(None, list(f.state), [list(r) for r in f.cov])]
+            f.trace = [Step(None, list(f.state), [list(r) for r in f.cov], f.stamp_ns)]
             self.traces.setdefault(frame.tag_id, []).append(f.trace)
         return f
 
@@ -202,6 +204,7 @@ def trace_predicted(f: Filter) -> None:
     """After ``f`` was predicted: its new step's predicted state and covariance."""
     assert f.trace is not None
     step = f.trace[-1]
+    step.stamp_ns = f.stamp_ns
     step.predicted_state = list(f.state)
     step.predicted_cov = f.cov  # never changed in place: every step builds a new one
 

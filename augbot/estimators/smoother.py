@@ -2,16 +2,18 @@
 
 It runs its own copy of the ``ekf`` (the same ``[estimators.ekf]`` settings, so the same motion
 model and forward estimates) and traces every prediction: the transition Jacobian ``F``, the
-predicted state and covariance, and the filtered ones after the updates at that time. At the end
-of the input it runs backwards over each filter's trace,
+predicted state and covariance, and the filtered ones after the updates at that time. Once its
+trace spans twice ``estimators.ekf_smoothed.lag_s``, it runs backwards over it,
 
     C_k = P_k|k F_k+1ᵀ P_k+1|k⁻¹,  x_k|N = x_k|k + C_k (x_k+1|N − x_k+1|k),
     P_k|N = P_k|k + C_k (P_k+1|N − P_k+1|k) C_kᵀ,
 
-and publishes an estimate at every UWB frame where the ``ekf`` published one, with the smoothed
-covariance. A filter the EKF restarted is smoothed on its own (nothing is carried across a
-restart). So it uses every range before and after each moment: offline only — sim and replay,
-never the robot (its estimates all arrive when the input ends).
+publishes an estimate (with the smoothed covariance) at every UWB frame of the older half where
+the ``ekf`` published one, and forgets that half. So every estimate is smoothed with at least
+``lag_s`` of input after it — a fixed-lag smoother, the same as the whole-recording one once the
+lag exceeds the filter's memory — and its memory stays bounded on a recording of any length. The
+rest is smoothed when the input ends. A filter the EKF restarted is smoothed on its own (nothing
+is carried across a restart). Offline only: sim and replay, never the robot.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ NAME = "ekf_smoothed"
 
 
 class EkfSmoothed(Estimator):
-    """A forward EKF whose trace is smoothed backwards when the input ends."""
+    """A forward EKF whose trace is smoothed backwards ``lag_s`` behind it."""
 
     name = NAME
     inputs = (UWB, IMU)
@@ -44,22 +46,47 @@ class EkfSmoothed(Estimator):
         self.forward.name = NAME  # its log lines (its estimates stay its own, unpublished)
         self.bank = self.forward.bank
         self.bank.traces = {}
+        self.lag_ns = round(settings.lag_s * 1e9)
         self.height = common.tag_height_m
         self.has_heading = bool(self.bank.angles)
         #: Inputs that gave no smoothed estimate, by reason: the forward filter's own.
         self.rejected: Counter[str] = self.forward.rejected
 
     def update(self, message: Message) -> list[Estimate]:
-        """Filter forwards; note which step each published estimate belongs to."""
+        """Filter forwards; note which step each published estimate belongs to; publish what is
+        ``lag_s`` old once the trace spans twice that."""
+        out: list[Estimate] = []
         for estimate in self.forward.update(message):
             f = self.bank.current(estimate.tag_id)
             if isinstance(message, UwbFrame) and f is not None and f.trace:
                 step = f.trace[-1]
                 step.published = [*(step.published or []), estimate]
-        return []
+                out += self._flush(estimate.tag_id, estimate.stamp_ns)
+        return out
+
+    def _flush(self, tag_id: str, now_ns: int) -> list[Estimate]:
+        """Smooth what the tag's traces hold that is ``lag_s`` old, and forget it."""
+        segments = (self.bank.traces or {}).get(tag_id, [])
+        out: list[Estimate] = []
+        while len(segments) > 1:  # filters the EKF restarted: they will not grow any more
+            out += self._smoothed(segments.pop(0))
+        if segments and now_ns - segments[0][0].stamp_ns >= 2 * self.lag_ns:
+            trace = segments[0]
+            last = trace[-1]
+            live = self.bank.current(tag_id)
+            closed = last.state is not None
+            if not closed and live is not None:
+                # the step being filtered: its values so far (its next prediction closes it)
+                last.state, last.cov = list(live.state), live.cov
+            keep = next(k for k, s in enumerate(trace) if s.stamp_ns >= now_ns - self.lag_ns)
+            out += self._smoothed(trace, keep)
+            del trace[:keep]  # the filter's own list: it goes on appending to what is left
+            if not closed:
+                last.state = last.cov = None
+        return out
 
     def finish(self) -> list[Estimate]:
-        """Smooth every traced filter; its estimates, in time order per tag."""
+        """Smooth what every trace still holds; its estimates, in time order."""
         self.bank.close_all()
         out: list[Estimate] = []
         for traces in (self.bank.traces or {}).values():
@@ -69,7 +96,9 @@ class EkfSmoothed(Estimator):
         self.bank.traces = {}
         return out
 
-    def _smoothed(self, trace: list[Step]) -> list[Estimate]:
+    def _smoothed(self, trace: list[Step], emit: int | None = None) -> list[Estimate]:
+        """Smooth ``trace`` backwards from its end; the estimates of its first ``emit`` steps
+        (all, when None)."""
         steps = [s for s in trace if s.state is not None and s.cov is not None]
         if len(steps) != len(trace) or not trace:
             return []
@@ -99,7 +128,7 @@ class EkfSmoothed(Estimator):
                 smoothed.append((xs, ps))
         smoothed.reverse()
         out: list[Estimate] = []
-        for step, (state, cov) in zip(steps, smoothed, strict=True):
+        for step, (state, cov) in zip(steps[:emit], smoothed[:emit], strict=True):
             if not step.published or not np.all(np.isfinite(state)):
                 continue
             index = self.bank.position_index

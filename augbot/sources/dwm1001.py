@@ -33,6 +33,7 @@ class Dwm1001Source(SerialLineSource):
 
     topics = (UWB, DIAGNOSTICS)
     kind = "uwb"
+    restartable = True
 
     @classmethod
     def for_run(cls, settings: UwbSerialConfig, run: RunContext) -> list[Self]:
@@ -55,7 +56,7 @@ class Dwm1001Source(SerialLineSource):
         link = SerialLink(
             f"uwb {uwb.port}", opener or serial_opener(uwb.port, uwb.baud), backoff_s=backoff_s
         )
-        super().__init__(link, clock=clock)
+        super().__init__(link, clock=clock, stall_s=uwb.stall_s)
         self.port = uwb.port
         self.command = uwb.stream.encode()
         self.tag_id = tag_id

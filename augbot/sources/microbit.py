@@ -37,7 +37,7 @@ class MicrobitSource(SerialLineSource):
         link = SerialLink(
             f"imu {imu.port}", opener or serial_opener(imu.port, imu.baud), backoff_s=backoff_s
         )
-        super().__init__(link, clock=clock)
+        super().__init__(link, clock=clock, stall_s=imu.stall_s)
         self.tag_id = tag_id
         self.offset = imu.heading_offset_deg
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import importlib
 import logging
+import re
 import time
 from collections import Counter, deque
 from collections.abc import Awaitable, Callable, Mapping
@@ -155,6 +156,15 @@ class SerialLink:
 
 #: Sources report their counters on /diagnostics at most this often.
 DIAGNOSTICS_EVERY_NS = 10_000_000_000
+#: A rejected line is logged at most once per reason this often; the count of the others follows.
+LOG_EVERY_NS = 10_000_000_000
+#: Rejections are reported on /diagnostics at most this often.
+REJECTION_REPORT_EVERY_NS = 1_000_000_000
+
+
+def _reason(why: str) -> str:
+    """A rejection's reason without its values: what rejections are grouped by in the log."""
+    return re.sub(r"[-+]?[0-9][0-9a-fA-FxX.e+]*|'[^']*'|\"[^\"]*\"", "#", why)[:80]
 
 
 class SerialLineSource(Source):
@@ -168,13 +178,29 @@ class SerialLineSource(Source):
 
     kind = "serial"
 
-    def __init__(self, link: SerialLink, *, clock: Callable[[], int] = time.time_ns) -> None:
+    #: Whether :meth:`_start` can bring a stalled device back without reopening its port.
+    restartable = False
+
+    def __init__(
+        self,
+        link: SerialLink,
+        *,
+        clock: Callable[[], int] = time.time_ns,
+        stall_s: float | None = None,
+    ) -> None:
         self.link = link
         self._clock = clock
+        #: No message for this long with the port open: a stall (see :meth:`_stalled`).
+        self.stall_s = stall_s
+        self._alive_at = 0.0
+        self._stalls_in_a_row = 0
         self._ready = False
         self._closed = False
         self._pending: deque[tuple[Topic[Any], Any]] = deque()
         self._next_report_ns = 0
+        #: Rejection reason → (when it was last logged, how many since).
+        self._quiet: dict[str, tuple[int, int]] = {}
+        self._last_rejection_report_ns = -REJECTION_REPORT_EVERY_NS
         #: Lines by what became of them, and reconnections.
         self.counts: Counter[str] = Counter()
 
@@ -184,6 +210,7 @@ class SerialLineSource(Source):
         return self.counts
 
     async def __anext__(self) -> tuple[Topic[Any], Any]:
+        loop = asyncio.get_running_loop()
         while not self._pending:
             if self._closed:
                 raise StopAsyncIteration
@@ -192,14 +219,52 @@ class SerialLineSource(Source):
                     await self.link.connect()
                     await self._start()
                     self._ready = True
-                line = await self.link.readline()
+                    self._alive_at = loop.time()
+                wait = None
+                if self.stall_s is not None:
+                    wait = max(self._alive_at + self.stall_s - loop.time(), 0.001)
+                line = await self.link.readline(wait)
+                if line is None:
+                    await self._stalled(loop.time() - self._alive_at)
+                    continue
             except Disconnected:
                 self._ready = False
                 await self._lost()
                 continue
-            if line is not None:
-                self._take(line)
+            topic = self._take(line)
+            if topic is not None and topic is not DIAGNOSTICS:
+                self._alive_at = loop.time()
+                if self._stalls_in_a_row:
+                    log.info("%s: data flowing again", self.link.name)
+                    self._stalls_in_a_row = 0
         return self._pending.popleft()
+
+    async def _stalled(self, silent_s: float) -> None:
+        """No message for :attr:`stall_s` with the port open. First (for a device that can be
+        started again) re-initialise it; if it stays silent, close the port, to be reopened."""
+        self._stalls_in_a_row += 1
+        stamp = self._clock()
+        if self.restartable and self._stalls_in_a_row == 1:
+            self.counts["stall_restarts"] += 1
+            log.warning(
+                "%s: nothing for %.1f s with the port open: starting the device again",
+                self.link.name,
+                silent_s,
+            )
+            self._report(stamp, f"stalled {silent_s:.1f} s: starting the device again")
+            await self._start()
+        else:
+            self.counts["stall_reopens"] += 1
+            log.warning(
+                "%s: nothing for %.1f s with the port open: reopening the port",
+                self.link.name,
+                silent_s,
+            )
+            self._report(stamp, f"stalled {silent_s:.1f} s: reopening the port")
+            self._stalls_in_a_row = 0
+            self._ready = False
+            await self.link.close()
+        self._alive_at = asyncio.get_running_loop().time()
 
     async def _lost(self) -> None:
         await self.link.lost()
@@ -215,9 +280,11 @@ class SerialLineSource(Source):
         try:
             out = self._parse(line, stamp)
         except LineError as exc:
-            self.counts["rejected"] += 1
-            log.warning("%s: rejected line %r: %s", self.link.name, line[:120], exc)
-            self._report(stamp, f"rejected {line[:80]!r}: {exc}")
+            self._rejected(stamp, line, str(exc))
+            return None
+        except Exception as exc:  # noqa: BLE001 - a parser bug must not end the process
+            self.counts["parser_errors"] += 1
+            self._rejected(stamp, line, f"the parser failed: {type(exc).__name__}: {exc}")
             return None
         if out is None:
             return None
@@ -225,6 +292,26 @@ class SerialLineSource(Source):
         if stamp >= self._next_report_ns:
             self._report(stamp, "ok")
         return out[0]
+
+    def _rejected(self, stamp: int, line: bytes, why: str) -> None:
+        """Count a rejected line; log it, one line per reason per :data:`LOG_EVERY_NS` (with how
+        many of that reason since), and report the counters at most once a second."""
+        self.counts["rejected"] += 1
+        reason = _reason(why)
+        since = self._quiet.get(reason)
+        if since is None or stamp - since[0] >= LOG_EVERY_NS:
+            more = (
+                f" (and {since[1]} more like it since the last such line)"
+                if since and since[1]
+                else ""
+            )
+            log.warning("%s: rejected line %r: %s%s", self.link.name, line[:120], why, more)
+            self._quiet[reason] = (stamp, 0)
+        else:
+            self._quiet[reason] = (since[0], since[1] + 1)
+        if stamp - self._last_rejection_report_ns >= REJECTION_REPORT_EVERY_NS:
+            self._last_rejection_report_ns = stamp
+            self._report(stamp, f"rejected {line[:80]!r}: {why}")
 
     def _parse(self, line: bytes, stamp_ns: int) -> tuple[Topic[Any], Any] | None:
         raise NotImplementedError
