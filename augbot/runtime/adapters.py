@@ -7,10 +7,13 @@ Each knows only its role's interface (:class:`~augbot.sources.Source`,
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+import math
+from collections import Counter as CollectionsCounter
+from collections.abc import Callable, Mapping
+from typing import Any
 
 from augbot.estimators import Estimator
-from augbot.messages import Counter, Diagnostics, UwbFrame
+from augbot.messages import Counter, Diagnostics, Estimate, UwbFrame
 from augbot.runtime.bus import Publisher, Subscription
 from augbot.sinks import Sink
 from augbot.sources import Source
@@ -35,7 +38,10 @@ async def run_source(source: Source, publisher: Publisher) -> None:
 
 
 async def run_estimator(
-    estimator: Estimator, subscription: Subscription, publisher: Publisher
+    estimator: Estimator,
+    subscription: Subscription,
+    publisher: Publisher,
+    rebuild: Callable[[], Estimator] | None = None,
 ) -> None:
     """Feed every input to ``estimator.update`` and publish what it returns; its counters go to
     /diagnostics when they change (every 10 s of message time at most) and once at the end.
@@ -43,10 +49,16 @@ async def run_estimator(
     UWB frames that gave no estimate are counted (``frames_in``, ``frames_without_estimate`` in
     the diagnostics); when they pass :data:`REFUSAL_WARN_SHARE` of at least
     :data:`REFUSAL_WARN_AFTER` frames, that is logged once at WARNING with the reasons.
+
+    An estimator that raises is replaced by a fresh one from ``rebuild`` (its state reset;
+    counted ``restarted``, logged with the traceback the first time), and the run goes on; an
+    estimate that is not finite is dropped (``non_finite_dropped``), never published.
     """
     out = estimate_topic(estimator.name)
     component = f"estimator:{estimator.name}"
     refusals = Refusals(component, estimator)
+    guard = Guard(component, rebuild)
+    refusals.carried = guard.carried
     inputs = estimates = 0
     last_stamp = 0
     next_report = DIAGNOSTICS_EVERY_NS
@@ -56,7 +68,12 @@ async def run_estimator(
             for _, message in batch:
                 inputs += 1
                 last_stamp = message.stamp_ns
-                produced = estimator.update(message)
+                try:
+                    produced = guard.finite(estimator.update(message))
+                except Exception as exc:  # noqa: BLE001 - one estimator's bug stops nothing else
+                    estimator = guard.restart(estimator, exc, message)
+                    refusals.estimator = estimator
+                    produced = []
                 if isinstance(message, UwbFrame) and not estimator.holds_back:
                     refusals.frame(answered=bool(produced))
                 for estimate in produced:
@@ -69,7 +86,12 @@ async def run_estimator(
                         await publisher.publish(
                             DIAGNOSTICS, _diagnostics(component, last_stamp, reported)
                         )
-        for estimate in estimator.finish():
+        try:
+            finished = guard.finite(estimator.finish())
+        except Exception as exc:  # noqa: BLE001
+            guard.restart(estimator, exc, None)
+            finished = []
+        for estimate in finished:
             estimates += 1
             await publisher.publish(out, estimate)
         refusals.finish()
@@ -86,6 +108,49 @@ async def run_estimator(
     )
 
 
+class Guard:
+    """What :func:`run_estimator` does about an estimator's failures: restarts and the
+    counters the failed instances had, and non-finite estimates."""
+
+    def __init__(self, component: str, rebuild: Callable[[], Estimator] | None) -> None:
+        self.component = component
+        self.rebuild = rebuild
+        #: Counters of instances replaced, with ``restarted`` and ``non_finite_dropped``.
+        self.carried: CollectionsCounter[str] = CollectionsCounter()
+
+    def finite(self, estimates: list[Estimate]) -> list[Estimate]:
+        """``estimates`` without any whose position or covariance is not finite (counted)."""
+        if all(map(_finite, estimates)):
+            return estimates
+        kept = [e for e in estimates if _finite(e)]
+        self.carried["non_finite_dropped"] += len(estimates) - len(kept)
+        return kept
+
+    def restart(self, estimator: Estimator, exc: Exception, message: Any) -> Estimator:
+        """Log and count ``exc``; a fresh estimator (the same one when it cannot be rebuilt)."""
+        self.carried["restarted"] += 1
+        self.carried.update(estimator.counters)
+        first = self.carried["restarted"] == 1
+        log.error(
+            "%s: raised %s: %s on %s; %s (restart %d)",
+            self.component,
+            type(exc).__name__,
+            exc,
+            type(message).__name__ if message is not None else "finish",
+            "restarted with its state reset" if self.rebuild else "kept (cannot be rebuilt)",
+            self.carried["restarted"],
+            exc_info=exc if first else None,
+        )
+        return self.rebuild() if self.rebuild is not None else estimator
+
+
+def _finite(e: Estimate) -> bool:
+    p = e.position
+    return math.isfinite(p.x + p.y + p.z) and (
+        e.covariance is None or all(map(math.isfinite, e.covariance))
+    )
+
+
 class Refusals:
     """An estimator's UWB frames in and frames that gave no estimate; warns once when too many
     gave none, naming the estimator's reasons."""
@@ -93,6 +158,8 @@ class Refusals:
     def __init__(self, component: str, estimator: Estimator) -> None:
         self.component = component
         self.estimator = estimator
+        #: Counters carried over from instances that were replaced (see :class:`Guard`).
+        self.carried: CollectionsCounter[str] = CollectionsCounter()
         self.frames = self.refused = 0
         self.warned = False
 
@@ -123,7 +190,7 @@ class Refusals:
 
     def counts(self) -> dict[str, int]:
         """The estimator's counters with ``frames_in`` and ``frames_without_estimate``."""
-        counts = dict(self.estimator.counters)
+        counts = dict(self.carried + CollectionsCounter(self.estimator.counters))
         if self.frames:
             counts["frames_in"] = self.frames
             counts["frames_without_estimate"] = self.refused

@@ -65,9 +65,16 @@ def build_graph(config: Config, options: Options) -> Graph:
             *(t.name for t in wanted), maxsize=size, policy=policy, name=node_name
         )
         publisher = graph.publisher(estimate_topic(name), DIAGNOSTICS, name=node_name)
+
+        def rebuild(entry: Any = entry) -> Estimator:
+            fresh: Estimator = entry.load()(entry.settings(config), common)
+            return fresh
+
         graph.nodes.append(
             Node(
-                node_name, Role.ESTIMATOR, _bind(run_estimator, estimator, subscription, publisher)
+                node_name,
+                Role.ESTIMATOR,
+                _bind(run_estimator, estimator, subscription, publisher, rebuild),
             )
         )
 
