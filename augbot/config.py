@@ -403,6 +403,11 @@ class EstimatorsConfig(Section):
     link_bias_m: dict[str, dict[str, Finite]] = Field(default_factory=dict)
     #: Added to the IMU yaw by the heading-using estimators (a compass offset calibration).
     heading_offset_deg: Finite = 0.0
+    #: No input for longer than this (s of message time) and an estimator starts the tag afresh
+    #: (counted ``time_gap``) instead of predicting or integrating across the gap; a stamp more
+    #: than 1 s before the last one (a recording's clock stepped back) starts it afresh too
+    #: (``time_went_back``).
+    max_gap_s: PositiveFloat = 5.0
     decawave: DecawaveConfig = DecawaveConfig()
     least_squares: LeastSquaresConfig = LeastSquaresConfig()
     least_squares_ma: MovingAverageConfig = MovingAverageConfig()

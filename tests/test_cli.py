@@ -227,13 +227,16 @@ def test_a_failing_task_is_named_and_the_recording_still_closes(
         "/uwb", "/imu", maxsize=16, policy=runtime.Overflow.BLOCK, name="estimator:exploding"
     )
     pub = graph.publisher(topics.estimate_topic("exploding"), name="estimator:exploding")
-    graph.nodes.append(
-        runtime.Node(
-            "estimator:exploding",
-            runtime.Role.ESTIMATOR,
-            lambda: runtime.run_estimator(estimator, sub, pub),
-        )
-    )
+
+    async def fragile_node() -> None:
+        """A node that fails (run_estimator would restart an estimator that raises: a node
+        itself failing is what the supervisor must name)."""
+        with sub, pub:
+            while batch := await sub.next_batch():
+                for _, message in batch:
+                    estimator.update(message)
+
+    graph.nodes.append(runtime.Node("estimator:exploding", runtime.Role.ESTIMATOR, fragile_node))
     code = asyncio.run(runtime.Supervisor(graph).run())
     assert code == 1
     assert "task 'estimator:exploding' failed: ZeroDivisionError: the 50th message" in caplog.text

@@ -289,9 +289,16 @@ def test_dead_reckoning_runs_at_constant_speed_along_the_heading() -> None:
     assert last.yaw_rad == pytest.approx(math.pi / 2)
     # another tag starts from the start, unaffected
     assert dr.update(imu(2000 * MS, 0.0, tag="b"))[0].position == Point(1.0, 2.0, HEIGHT)
-    # a sample from the past is dropped and counted
-    assert dr.update(imu(10 * MS, 0.0)) == []
+    # a sample from the recent past is dropped and counted
+    assert dr.update(imu(1500 * MS, 0.0)) == []
     assert dr.rejected == {"out_of_order": 1}
+    # a clock stepped back further: it goes on from where it is, on the new timeline
+    assert dr.update(imu(10 * MS, 0.0))[0].position.y == pytest.approx(3.0)
+    assert dr.rejected == {"out_of_order": 1, "time_went_back": 1}
+    # a gap longer than estimators.max_gap_s is not integrated across
+    [after_gap] = dr.update(imu(60_000 * MS, 0.0))
+    assert after_gap.position.y == pytest.approx(3.0)
+    assert dr.rejected["time_gap"] == 1
 
 
 def test_dead_reckoning_sp_resets_at_its_control_point() -> None:
@@ -416,7 +423,7 @@ def test_ekf_restarts_when_its_position_variance_passes_the_limit() -> None:
     """A frame after a long silence with no range to correct it: the prediction's variance is
     past the limit, so the filter is dropped and restarts at the next fix, never publishing a
     position it no longer knows."""
-    ekf = Ekf.from_config(config("estimators.range_std_m=0.05"))
+    ekf = Ekf.from_config(config("estimators.range_std_m=0.05", "estimators.max_gap_s=10000"))
     drive(ekf, 2)
     empty = UwbFrame(1_000_000 * MS, "t", ())  # 1,000 s later, no anchor heard
     assert ekf.update(empty) == []

@@ -25,6 +25,21 @@ from augbot.messages import Estimate, Message
 from augbot.runtime.parts import ALL_MODES, Entry, lookup
 from augbot.topics import Topic
 
+#: A stamp this far (ns) before a tag's last one is a clock stepped back, not a late message.
+STEP_BACK_NS = 1_000_000_000
+
+
+def time_break(last_ns: int | None, stamp_ns: int, max_gap_ns: int) -> str:
+    """``time_went_back``, ``time_gap`` or "" for an input at ``stamp_ns`` after one at
+    ``last_ns``: whether a tag's estimate must start afresh rather than go on."""
+    if last_ns is None:
+        return ""
+    if stamp_ns < last_ns - STEP_BACK_NS:
+        return "time_went_back"
+    if stamp_ns - last_ns > max_gap_ns:
+        return "time_gap"
+    return ""
+
 
 @dataclass(frozen=True, slots=True)
 class Common:
@@ -47,6 +62,8 @@ class Common:
     #: The multilateration settings, which the EKF's start and the moving average's own solver
     #: share with ``least_squares``.
     least_squares: LeastSquaresConfig = field(default_factory=LeastSquaresConfig)
+    #: Longer than this between a tag's inputs, an estimator starts the tag afresh (ns).
+    max_gap_ns: int = 5_000_000_000
     #: The EKF's settings, which its smoother (``ekf_smoothed``) runs with.
     ekf: EkfConfig = field(default_factory=EkfConfig)
 
@@ -67,6 +84,7 @@ class Common:
             config.tag.height_std_m,
             config.control_point_positions(),
             estimators.least_squares,
+            round(estimators.max_gap_s * 1e9),
             estimators.ekf,
         )
 

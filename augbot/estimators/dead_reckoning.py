@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 from augbot.config import DeadReckoningAccConfig, DeadReckoningConfig, DeadReckoningSpConfig
 from augbot.errors import ConfigError
-from augbot.estimators import Common, Estimator
+from augbot.estimators import Common, Estimator, time_break
 from augbot.geometry.angles import yaw_of
 from augbot.messages import Estimate, ImuSample, Message, Point, SyncPoint
 from augbot.topics import IMU, SYNC_POINT, Topic
@@ -57,6 +57,7 @@ class _DeadReckoningBase(Estimator):
         self.period_ns = round(1e9 / settings.publish_hz)
         self.heading_offset = math.radians(common.heading_offset_deg)
         self.height = common.tag_height_m
+        self.max_gap_ns = common.max_gap_ns
         self._tracks: dict[str, _Track] = {}
         #: Inputs that gave no estimate, by reason.
         self.rejected: Counter[str] = Counter()
@@ -77,10 +78,16 @@ class _DeadReckoningBase(Estimator):
         stamp = message.stamp_ns
         yaw = yaw_of(message.orientation) + self.heading_offset
         if track.stamp_ns is not None:
-            if stamp < track.stamp_ns:
+            why = time_break(track.stamp_ns, stamp, self.max_gap_ns)
+            if why:
+                # a new timeline, or a gap nobody measured: go on from here, not across it
+                self.rejected[why] += 1
+                track.next_publish_ns = None
+            elif stamp < track.stamp_ns:
                 self.rejected["out_of_order"] += 1
                 return []
-            self._integrate(track, message, (stamp - track.stamp_ns) / 1e9, yaw)
+            else:
+                self._integrate(track, message, (stamp - track.stamp_ns) / 1e9, yaw)
         track.stamp_ns = stamp
         track.yaw = yaw
         if track.next_publish_ns is None:

@@ -36,7 +36,7 @@ import math
 from collections import Counter, deque
 
 from augbot.config import EkfConfig
-from augbot.estimators import Common, Estimator
+from augbot.estimators import Common, Estimator, time_break
 from augbot.estimators.filter_bank import (
     Filter,
     FilterBank,
@@ -162,6 +162,7 @@ class Ekf(Estimator, FilterBank):
             common.range_bias(),
             settings.restart_after_bad_frames,
             self.rejected,
+            common.max_gap_ns,
         )
         self.angles = (HEADING,)
         self._holonomic = (
@@ -198,6 +199,10 @@ class Ekf(Estimator, FilterBank):
             self._last_yaw[sample.tag_id] = yaw
         f = self._filters.get(sample.tag_id)
         if f is None:
+            return
+        if why := time_break(f.stamp_ns, sample.stamp_ns, self.max_gap_ns):
+            self.rejected[why] += 1
+            self.forget(sample.tag_id)  # the next UWB frame starts it afresh
             return
         if not self._predict(f, sample.stamp_ns, sample.linear_acceleration.x):
             return

@@ -17,6 +17,7 @@ from abc import ABC, abstractmethod
 from collections import Counter
 from dataclasses import dataclass
 
+from augbot.estimators import time_break
 from augbot.estimators.least_squares import LeastSquares
 from augbot.geometry.multilateration import Fix, RangeBias, corrected_range, dilution
 from augbot.messages import Estimate, UwbFrame
@@ -82,8 +83,10 @@ class FilterBank(ABC):
         bias: RangeBias,
         restart_after: int,
         rejected: Counter[str],
+        max_gap_ns: int = 5_000_000_000,
     ) -> None:
         self._init = init
+        self.max_gap_ns = max_gap_ns
         self.bias = bias
         self.restart_after = restart_after
         self.rejected = rejected
@@ -110,6 +113,10 @@ class FilterBank(ABC):
     def _frame(self, frame: UwbFrame) -> Filter | None:
         """The tag's filter after ``frame``, or None when there is nothing to publish."""
         f = self._filters.get(frame.tag_id)
+        if f is not None and (why := time_break(f.stamp_ns, frame.stamp_ns, self.max_gap_ns)):
+            self.rejected[why] += 1  # a new timeline, or too long to predict across
+            self.forget(frame.tag_id)
+            f = None
         if f is None:
             f = self._start(frame)
             if f is None:
@@ -181,6 +188,12 @@ class FilterBank(ABC):
     def least_squares_fix(self, frame: UwbFrame) -> Fix | None:
         """The frame's own least-squares fix (None when it gives none), apart from the filter."""
         return self._init.solve(frame)
+
+    def forget(self, tag_id: str) -> None:
+        """Drop the tag's filter (its trace, if traced, ends there); the next frame starts one."""
+        f = self._filters.pop(tag_id, None)
+        if f is not None:
+            close_step(f)
 
     def current(self, tag_id: str) -> Filter | None:
         """The tag's filter now, if it has one."""

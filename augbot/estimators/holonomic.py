@@ -54,7 +54,13 @@ class HolonomicFilters(FilterBank):
         if self.dimensions == 3:
             solver = solver.model_copy(update={"dimensions": 3})
         init = LeastSquares(solver, common, name=name)
-        super().__init__(init, common.range_bias(), settings.restart_after_bad_frames, rejected)
+        super().__init__(
+            init,
+            common.range_bias(),
+            settings.restart_after_bad_frames,
+            rejected,
+            common.max_gap_ns,
+        )
         self.name = name
         self.n = 6 if self.dimensions == 3 else 4
         #: (position, velocity) index pairs.

@@ -6,7 +6,7 @@ from collections import Counter, deque
 from typing import Any
 
 from augbot.config import MovingAverageConfig
-from augbot.estimators import Common, Estimator
+from augbot.estimators import STEP_BACK_NS, Common, Estimator
 from augbot.estimators.least_squares import NAME as LEAST_SQUARES
 from augbot.estimators.least_squares import LeastSquares
 from augbot.messages import Estimate, Message, Point, UwbFrame
@@ -53,6 +53,9 @@ class LeastSquaresMovingAverage(Estimator):
         if recent is None:
             recent = self._recent[message.tag_id] = deque(maxlen=self.window)
         stamp = message.stamp_ns
+        if recent and stamp < recent[-1][0] - STEP_BACK_NS:
+            self.rejected["time_went_back"] += 1
+            recent.clear()
         recent.append((stamp, position))
         while stamp - recent[0][0] >= self.window_ns:  # the newest itself always stays
             recent.popleft()

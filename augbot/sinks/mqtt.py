@@ -28,7 +28,6 @@ import logging
 import random
 import socket
 import ssl
-import time
 from collections import Counter, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -42,6 +41,7 @@ from augbot.config import MqttConfig
 from augbot.errors import ConfigError
 from augbot.messages import Anchor, AnchorConfig, Point, encoder
 from augbot.runtime.bus import Overflow, Publisher, Subscription
+from augbot.runtime.clock import now_ns
 from augbot.runtime.parts import RunContext
 from augbot.sinks import Sink
 from augbot.topics import ANCHOR_CONFIG_SET, ESTIMATE_PREFIX, IMU, SYNC_POINT, UWB
@@ -160,7 +160,7 @@ class MqttBridge(Sink):
         *,
         robot_id: str = "augbot",
         inbound: bool = False,
-        clock: Callable[[], int] = time.time_ns,
+        clock: Callable[[], int] = now_ns,
     ) -> None:
         self.settings = settings
         self.subscribes = (ESTIMATE_PREFIX + "*", *(SENSORS if settings.publish_sensors else ()))

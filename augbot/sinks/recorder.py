@@ -20,6 +20,7 @@ from augbot.errors import RecordingError, UnwritableMessageError
 from augbot.recording import RUN_METADATA, RecordingReader, RecordingWriter
 from augbot.recording.foxglove import FoxgloveView
 from augbot.runtime.bus import Publisher, Subscription
+from augbot.runtime.clock import anchor
 from augbot.runtime.parts import Options, RunContext
 from augbot.sinks import Sink
 from augbot.topics import SENSOR_TOPICS
@@ -198,4 +199,6 @@ def run_metadata(config: Config, options: Options) -> dict[str, str]:
         "config": effective,
         "data_config": data_config,
         "augbot_version": __version__,
+        #: live runs: the wall-clock time their monotonic stamps are anchored to
+        "clock_wall_anchor_ns": str(anchor()[0]) if options.mode == "robot" else "",
     }

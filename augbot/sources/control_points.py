@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import time
 from collections.abc import Awaitable, Callable, Sequence
 from typing import Any, Self
 
 from augbot.config import DriveConfig
 from augbot.drive.alphabot2 import AlphaBot2, robot_of
 from augbot.messages import SyncPoint
+from augbot.runtime.clock import now_ns
 from augbot.runtime.parts import RunContext
 from augbot.sources import Source
 from augbot.topics import SYNC_POINT, Topic
@@ -43,7 +43,7 @@ class ControlPointSource(Source):
         *,
         points: Sequence[str],
         tag_id: str = "tag0",
-        clock: Callable[[], int] = time.time_ns,
+        clock: Callable[[], int] = now_ns,
         sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
     ) -> None:
         self.robot = robot

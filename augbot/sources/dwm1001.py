@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import time
 from collections.abc import Callable
 from typing import Any, Self
 
 from augbot.codecs.dwm1001 import Limits, decode
 from augbot.config import UwbSerialConfig
+from augbot.runtime.clock import now_ns
 from augbot.runtime.parts import RunContext
 from augbot.sources.serial_link import Opener, SerialLineSource, SerialLink, serial_opener
 from augbot.topics import DIAGNOSTICS, UWB, Topic
@@ -46,7 +46,7 @@ class Dwm1001Source(SerialLineSource):
         *,
         tag_id: str = "tag0",
         opener: Opener | None = None,
-        clock: Callable[[], int] = time.time_ns,
+        clock: Callable[[], int] = now_ns,
         backoff_s: tuple[float, float] = (0.2, 5.0),
         pace_s: float = 0.01,
         settle_s: float = 0.5,

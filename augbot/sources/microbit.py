@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from typing import Any, Self
 
 from augbot.codecs.microbit import parse_line, to_sample
 from augbot.config import ImuSerialConfig
+from augbot.runtime.clock import now_ns
 from augbot.runtime.parts import RunContext
 from augbot.sources.serial_link import Opener, SerialLineSource, SerialLink, serial_opener
 from augbot.topics import DIAGNOSTICS, IMU, Topic
@@ -30,7 +30,7 @@ class MicrobitSource(SerialLineSource):
         *,
         tag_id: str = "tag0",
         opener: Opener | None = None,
-        clock: Callable[[], int] = time.time_ns,
+        clock: Callable[[], int] = now_ns,
         backoff_s: tuple[float, float] = (0.2, 5.0),
     ) -> None:
         imu = settings

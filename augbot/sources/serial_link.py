@@ -13,7 +13,6 @@ import asyncio
 import importlib
 import logging
 import re
-import time
 from collections import Counter, deque
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Any
@@ -22,6 +21,7 @@ from augbot.codecs import LineError
 from augbot.errors import DeviceError
 from augbot.messages import Counter as DiagnosticCounter
 from augbot.messages import Diagnostics
+from augbot.runtime.clock import now_ns
 from augbot.sources import Source
 from augbot.topics import DIAGNOSTICS, Topic
 
@@ -185,7 +185,7 @@ class SerialLineSource(Source):
         self,
         link: SerialLink,
         *,
-        clock: Callable[[], int] = time.time_ns,
+        clock: Callable[[], int] = now_ns,
         stall_s: float | None = None,
     ) -> None:
         self.link = link
