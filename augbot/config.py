@@ -365,8 +365,8 @@ class EkfConfig(Section):
     #: Holonomic model: 3 adds z and its velocity to the state (a drone, a tag that changes
     #: height), started from a 3D least-squares fix; 2 takes ``tag.height_m`` as known.
     dimensions: Literal[2, 3] = 2
-    #: Holonomic model: ``huber`` down-weights ranges past ``huber_k`` sigmas instead of only
-    #: gating them at ``gate_sigma``.
+    #: ``huber`` down-weights ranges past ``huber_k`` sigmas (their variance inflated by the
+    #: ratio, one IRLS step) instead of only gating them at ``gate_sigma``; both models.
     robust: Literal["none", "huber"] = "none"
     huber_k: PositiveFloat = 1.5
 

@@ -591,3 +591,16 @@ def test_ekf_rides_out_nlos(tmp_path: Path) -> None:
     assert main(argv) == 0
     stats = _eval(path)["estimators"]
     assert stats["ekf"]["rmse_m"] <= 0.6 * stats["least_squares"]["rmse_m"]
+
+
+def test_the_differential_drive_ekf_can_down_weight_instead_of_gating() -> None:
+    """Huber in the AlphaBot2 model too: a biased range is used with less weight, not dropped."""
+    plain = Ekf.from_config(config("estimators.range_std_m=0.05"))
+    robust = Ekf.from_config(config("estimators.range_std_m=0.05", "estimators.ekf.robust='huber'"))
+    for ekf in (plain, robust):
+        drive(ekf, 2)
+    biased = frame(-8.95, -5.0, stamp=2_100 * MS, errors={1: 0.12})  # about 2.4 sigma off
+    plain.update(biased)
+    robust.update(biased)
+    assert robust.rejected["downweighted"] >= 1 and "downweighted" not in plain.rejected
+    assert robust.rejected["gated"] == plain.rejected["gated"]

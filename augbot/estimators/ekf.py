@@ -148,6 +148,7 @@ class Ekf(Estimator, FilterBank):
         self.range_var = common.range_std_m**2
         self.heading_var = math.radians(settings.heading_std_deg) ** 2
         self.gate2 = settings.gate_sigma**2
+        self.huber_k = settings.huber_k if settings.robust == "huber" else math.inf
         self.use_accel = settings.use_accel
         self.accel_q = settings.accel_noise**2
         self.turn_q = settings.angular_accel_noise**2
@@ -326,11 +327,17 @@ class Ekf(Estimator, FilterBank):
         h0, h1 = dx / predicted, dy / predicted
         p = f.cov
         ph = [p[i][X] * h0 + p[i][Y] * h1 for i in range(N)]
-        variance = h0 * ph[X] + h1 * ph[Y] + self.range_var
+        spread = h0 * ph[X] + h1 * ph[Y]
+        variance = spread + self.range_var
         innovation = measured - predicted
-        if innovation * innovation > self.gate2 * variance:
+        z2 = innovation * innovation / variance
+        if z2 > self.gate2:
             self.rejected["gated"] += 1
             return False
+        k = self.huber_k
+        if z2 > k * k:  # Huber's weight k/|z|, as an inflated range variance
+            variance = spread + self.range_var * math.sqrt(z2) / k
+            self.rejected["downweighted"] += 1
         self._apply(f, ph, variance, innovation)
         return True
 
