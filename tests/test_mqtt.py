@@ -16,10 +16,11 @@ import pytest
 
 from augbot import messages, runtime, topics
 from augbot.config import load_config
-from augbot.messages import Estimate
+from augbot.messages import Estimate, Point
 from augbot.recording import RecordingReader
 from augbot.sinks.mqtt import MqttBridge, validate_layout
 from tests.broker import Mosquitto, make_certificates
+from tests.conftest import CONFIGS
 from tests.old_broker import OldBroker, v5_connack
 
 PREFIX = "augbot/augbot/"
@@ -238,6 +239,74 @@ def test_tls_and_passwords_let_augbot_in_and_nobody_else(tmp_path: Path) -> None
     assert "s3cret-pass" not in log_text
 
 
+def test_the_shipped_acl_lets_the_operator_set_anchors_and_the_dashboard_only_read(
+    tmp_path: Path,
+) -> None:
+    """Before: with passwords and no ACL, the read-only dashboard moved the anchors and spoofed
+    an estimate. With ``configs/mosquitto/augbot.acl`` it can do neither; the operator can."""
+    users = {"augbot": "robot-pass", "operator": "op-pass", "dashboard": "look"}
+    server = Mosquitto(
+        tmp_path, users=users, acl=CONFIGS / "mosquitto" / "augbot.acl", max_packet_size=65536
+    )
+    server.start()
+    password_file = tmp_path / "mqtt-password"
+    password_file.write_text("robot-pass\n")
+    record = tmp_path / "acl.mcap"
+
+    def layout(prefix: str, x: float) -> bytes:
+        spots = [(x, 0.0), (x - 9.0, -9.0), (x - 9.0, 3.0)]
+        anchors = [
+            {"id": f"{prefix}{i}", "position": [a, b, 2.0]} for i, (a, b) in enumerate(spots)
+        ]
+        return json.dumps({"anchors": anchors}).encode()
+
+    async def scenario() -> tuple[list[Any], int]:
+        seen: list[Any] = []
+        ready = asyncio.Event()
+        watcher = asyncio.create_task(
+            subscriber(server.port, PREFIX + "estimate/#", seen, ready,
+                       username="operator", password="op-pass")
+        )  # fmt: skip
+        await asyncio.wait_for(ready.wait(), 10)
+        _, supervisor = sim(server.url, record, "mqtt.username='augbot'",
+                            f"mqtt.password_file='{password_file}'", "mqtt.publish_sensors=false",
+                            duration=12, speed=1)  # fmt: skip
+        run = asyncio.create_task(supervisor.run())
+        await asyncio.sleep(1.5)
+        spoof = Estimate(1, "tag0", "ekf", Point(99.0, 99.0))
+        for topic, payload in ((PREFIX + "anchor_config/set", layout("D", 3.0)),
+                               (PREFIX + "estimate/ekf", messages.encode(spoof))):  # fmt: skip
+            # the broker denies it (Mosquitto answers "not authorised" and paho then drops the
+            # connection): the publish goes nowhere, whichever way the client hears of it
+            with contextlib.suppress(aiomqtt.MqttError):
+                async with aiomqtt.Client("127.0.0.1", server.port, username="dashboard",
+                                          password="look") as dashboard:  # fmt: skip
+                    await dashboard.publish(topic, payload, qos=1)
+                    await asyncio.sleep(0.3)
+        await asyncio.sleep(2.0)
+        async with aiomqtt.Client("127.0.0.1", server.port, username="operator",
+                                  password="op-pass") as operator:  # fmt: skip
+            await operator.publish(PREFIX + "anchor_config/set", layout("O", 4.0), qos=1)
+        code = await run
+        watcher.cancel()
+        return seen, code
+
+    try:
+        seen, code = asyncio.run(scenario())
+    finally:
+        server.stop()
+    assert code == 0
+    layouts = [i.message for i in RecordingReader(record).messages() if i.topic == "/anchor_config"]
+    names = [[a.anchor_id for a in layout.anchors] for layout in layouts]
+    assert ["D0", "D1", "D2"] not in names  # the dashboard's layout never reached augbot
+    assert names[-1] == ["O0", "O1", "O2"]  # the operator's did
+    positions = [json.loads(p)["position"] for _, p in seen]
+    assert len(positions) > 50
+    assert all(p["x"] != 99.0 for p in positions)  # nor did its spoofed estimate
+    log_text = (tmp_path / "mosquitto.log").read_text()
+    assert log_text.count("Denied PUBLISH") == 2
+
+
 def hostile_payloads(n: int) -> list[bytes]:
     rng = random.Random(3)
     makers = [
@@ -274,9 +343,28 @@ def test_the_validator_refuses_each_kind_of_hostile_payload() -> None:
         with pytest.raises(ValueError, match=r"."):  # each with its reason
             validate_layout(payload, settings)
     good = validate_layout(
-        json.dumps({"anchors": [{"id": "A9", "position": [1.0, -2.0, 2.5]}]}).encode(), settings
-    )
-    assert [(a.anchor_id, a.position.y) for a in good] == [("A9", -2.0)]
+        json.dumps({"anchors": [{"id": "A9", "position": [1.0, -2.0, 2.5]},
+                                {"id": "B1", "position": [5.0, -2.0, 2.5]},
+                                {"id": "B2", "position": [3.0, 4.0, 2.5]}]}).encode(), settings
+    )  # fmt: skip
+    assert [(a.anchor_id, a.position.y) for a in good] == [("A9", -2.0), ("B1", -2.0), ("B2", 4.0)]
+
+
+@pytest.mark.parametrize(
+    ("positions", "why"),
+    [
+        ([], "0 anchors: a position needs at least 3"),
+        ([[0, 0, 2], [10, 0, 2]], "2 anchors"),
+        ([[1, 1, 2], [1.01, 1, 2], [1, 1.02, 2.5]], "all at one place"),
+        ([[0, 0, 2], [5, 0, 2], [10, 0, 2], [15, 0, 3]], "on one line"),
+    ],
+)
+def test_a_layout_that_fixes_nothing_is_refused(positions: list[list[float]], why: str) -> None:
+    """Before: empty, two-anchor, coincident and collinear layouts were accepted, retained by the
+    broker and applied again at every start."""
+    payload = {"anchors": [{"id": f"A{i}", "position": p} for i, p in enumerate(positions)]}
+    with pytest.raises(ValueError, match=why):
+        validate_layout(json.dumps(payload).encode(), load_config().mqtt)
 
 
 def test_10000_hostile_layouts_are_each_answered_and_a_good_one_applied(

@@ -53,6 +53,8 @@ class Mosquitto:
         tls: Tls | None = None,
         users: dict[str, str] | None = None,
         persistence: bool = False,
+        acl: Path | None = None,
+        max_packet_size: int | None = None,
     ) -> None:
         found = mosquitto_binary()
         if found is None:
@@ -63,6 +65,8 @@ class Mosquitto:
         self.tls = tls
         self.users = users or {}
         self.persistence = persistence
+        self.acl = acl
+        self.max_packet_size = max_packet_size
         self.process: subprocess.Popen[bytes] | None = None
         self.config = folder / "mosquitto.conf"
         self.log = folder / "mosquitto.log"
@@ -103,8 +107,12 @@ class Mosquitto:
                 )
             passwords.chmod(0o600)
             lines += ["allow_anonymous false", f"password_file {passwords}"]
+            if self.acl is not None:
+                lines.append(f"acl_file {self.acl}")
         else:
             lines.append("allow_anonymous true")
+        if self.max_packet_size is not None:
+            lines.append(f"max_packet_size {self.max_packet_size}")
         self.config.write_text("\n".join(lines) + "\n")
 
     def start(self) -> None:

@@ -25,6 +25,7 @@ import contextlib
 import importlib
 import json
 import logging
+import math
 import random
 import socket
 import ssl
@@ -39,6 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from augbot.config import MqttConfig
 from augbot.errors import ConfigError
+from augbot.geometry.multilateration import FLAT_RATIO, MIN_RANGES, principal_axis
 from augbot.messages import Anchor, AnchorConfig, Point, encoder
 from augbot.runtime.bus import Overflow, Publisher, Subscription
 from augbot.runtime.clock import now_ns
@@ -112,7 +114,28 @@ def validate_layout(payload: bytes, settings: MqttConfig) -> tuple[Anchor, ...]:
     for a in layout.anchors:
         if any(abs(v) > bound for v in a.position):
             raise ValueError(f"anchor {a.id}: a coordinate is beyond ±{bound:g} m")
+    degenerate = layout_degeneracy([tuple(a.position) for a in layout.anchors])
+    if degenerate:
+        raise ValueError(degenerate)
     return tuple(Anchor(a.id, Point(*a.position)) for a in layout.anchors)
+
+
+#: Anchors within this of each other (m) are at one place, as far as a fix is concerned.
+COINCIDENT_M = 0.05
+
+
+def layout_degeneracy(points: list[tuple[float, ...]]) -> str:
+    """Why these anchor positions can fix no position ("" when they can): fewer than 3, all at
+    one place, or all on one line seen from above (a plane fix needs them spread)."""
+    if len(points) < MIN_RANGES[2]:
+        return f"{len(points)} anchors: a position needs at least {MIN_RANGES[2]}"
+    flat = [(p[0], p[1]) for p in points]
+    centre = (sum(p[0] for p in flat) / len(flat), sum(p[1] for p in flat) / len(flat))
+    if max(math.dist(p, centre) for p in flat) < COINCIDENT_M:
+        return "the anchors are all at one place (within 5 cm): no position can be fixed"
+    if principal_axis(flat).thinness <= FLAT_RATIO:
+        return "the anchors lie on one line: a position off it cannot be told from its mirror"
+    return ""
 
 
 #: CONNACK codes that refuse the protocol version: 0x01 from a v3.1.1 broker (which answers a v5
