@@ -456,6 +456,9 @@ class MqttConfig(Section):
     anchor_bounds_m: PositiveFloat = 1000.0
     max_anchors: int = Field(default=64, ge=1, le=1024)
     keepalive_s: int = Field(default=10, ge=1)
+    #: At shutdown, how long the outbox may take to reach the broker; what is left is counted
+    #: (``undelivered``) and logged.
+    drain_s: NonNegative = 10.0
 
 
 class BusConfig(Section):

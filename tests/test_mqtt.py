@@ -307,6 +307,26 @@ def test_the_shipped_acl_lets_the_operator_set_anchors_and_the_dashboard_only_re
     assert log_text.count("Denied PUBLISH") == 2
 
 
+def test_stopping_with_the_broker_away_says_how_much_was_not_delivered(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Before: about 1,500 estimates in the outbox were dropped at shutdown without a word."""
+    import logging  # noqa: PLC0415
+
+    from tests.broker import free_port  # noqa: PLC0415
+
+    nobody = f"mqtt://127.0.0.1:{free_port()}"  # no broker listens there
+    record = tmp_path / "away.mcap"
+    _, supervisor = sim(nobody, record, "mqtt.drain_s=0.3", "mqtt.publish_sensors=false",
+                            duration=10)  # fmt: skip
+    with caplog.at_level(logging.WARNING):
+        assert asyncio.run(supervisor.run()) == 0
+    estimates = sum(len(v) for v in recorded_estimates(record).values())
+    said = [r.getMessage() for r in caplog.records if "not delivered" in r.getMessage()]
+    assert len(said) == 1
+    assert f"({estimates} estimates)" in said[0] and "in the recording" in said[0]
+
+
 def hostile_payloads(n: int) -> list[bytes]:
     rng = random.Random(3)
     makers = [

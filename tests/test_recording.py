@@ -237,6 +237,33 @@ def test_a_corrupt_chunk_is_skipped_and_reading_goes_on(
     assert stamps == list(range(10)) + list(range(20, 30))
 
 
+def test_a_chunk_claiming_a_terabyte_is_a_corrupt_chunk_not_a_memory_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before: a chunk header claiming 2^40 bytes made replay and eval die with MemoryError."""
+    import struct  # noqa: PLC0415
+
+    from augbot.cli import main  # noqa: PLC0415
+
+    path = tmp_path / "huge.mcap"
+    writer = RecordingWriter(path)
+    for i in range(30):
+        writer.write("/ground_truth", GroundTruth(i, "t", float(i), 0.0, 0.0))
+        if i % 10 == 9:
+            writer.flush()
+    writer.close()
+    data = bytearray(path.read_bytes())
+    second = data.find(b"zstd", data.find(b"zstd") + 4)  # the second chunk's compression
+    struct.pack_into("<Q", data, second - 16, 2**40)  # its uncompressed size
+    path.write_bytes(bytes(data))
+    reader = RecordingReader(path)
+    stamps = [item.message.stamp_ns for item in reader.messages()]
+    assert reader.corrupt_chunks == 1
+    assert stamps == list(range(10)) + list(range(20, 30))
+    assert main(["info", str(path)]) == 0
+    assert "MemoryError" not in capsys.readouterr().err
+
+
 def test_the_fast_reader_agrees_with_the_mcap_package(tmp_path: Path) -> None:
     path = tmp_path / "agree.mcap"
     with RecordingWriter(path, chunk_size=4096) as writer:

@@ -134,11 +134,20 @@ def _parse(opcode: int, body: bytes | memoryview) -> Record | None:
     return None
 
 
+#: No chunk augbot writes comes near this uncompressed (its writer cuts chunks at 1 MiB); a larger
+#: claim is a corrupt header, refused before any memory is taken for it.
+MAX_CHUNK_BYTES = 256 * 1024 * 1024
+
+
 def _chunk_records(body: bytes) -> Iterator[Record]:
     _, _, size, crc = struct.unpack_from("<QQQI", body, 0)
     compression, offset = _string(body, 28)
     (length,) = _U64.unpack_from(body, offset)
     data = body[offset + 8 : offset + 8 + length]
+    if size > MAX_CHUNK_BYTES:
+        raise CorruptError(
+            f"a chunk claims {size} bytes uncompressed, over the {MAX_CHUNK_BYTES} augbot reads"
+        )
     try:
         if compression == "zstd":
             raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
@@ -148,8 +157,8 @@ def _chunk_records(body: bytes) -> Iterator[Record]:
             raw = bytes(data)
         else:
             raise CorruptError(f"unknown chunk compression {compression!r}")
-    except (zstandard.ZstdError, RuntimeError) as exc:
-        raise CorruptError(f"chunk does not decompress: {exc}") from exc
+    except (zstandard.ZstdError, RuntimeError, MemoryError) as exc:
+        raise CorruptError(f"chunk does not decompress: {exc!r}") from exc
     if len(raw) != size:
         raise CorruptError(f"chunk holds {len(raw)} bytes, its header says {size}")
     if crc and zlib.crc32(raw) != crc:

@@ -54,8 +54,6 @@ log = logging.getLogger(__name__)
 MAX_PAYLOAD = 64 * 1024
 #: Messages published together, acknowledged together.
 BATCH = 200
-#: At the end of the data, how long the bridge waits for the outbox to empty.
-DRAIN_S = 10.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -270,7 +268,7 @@ class MqttBridge(Sink):
                     self.offer(topic, message)
             # the bus has ended: let the outbox reach the broker, if there is one to reach
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._drained(), DRAIN_S)
+                await asyncio.wait_for(self._drained(), self.settings.drain_s)
         finally:
             subscription.close()
             connection.cancel()
@@ -278,6 +276,22 @@ class MqttBridge(Sink):
                 await connection
             if self.inbound is not None:
                 self.inbound.close()
+            self._said_what_was_left()
+
+    def _said_what_was_left(self) -> None:
+        """At the end: how many messages never reached the broker (counted ``undelivered``)."""
+        left = len(self.outbox)
+        if not left:
+            return
+        estimates = sum(1 for m in self.outbox if "/estimate/" in m.topic)
+        self.counts["undelivered"] = left
+        log.warning(
+            "mqtt: stopped with %d message(s) not delivered to the broker (%d estimates), after "
+            "waiting %.0f s for it; they are in the recording, if one was made",
+            left,
+            estimates,
+            self.settings.drain_s,
+        )
 
     async def _drained(self) -> None:
         if self.outbox:
