@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import configparser
 import re
+import shutil
+import subprocess
 from pathlib import Path
+
+import pytest
 
 from augbot.cli import expand_time, main
 from augbot.config import load_config
@@ -33,6 +37,20 @@ def test_the_service_runs_unprivileged_hardened_and_restarts() -> None:
     assert "run --mode robot" in command
     assert "--record /var/lib/augbot/recordings/" in command
     assert unit()["Install"]["WantedBy"] == "multi-user.target"
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd-analyze here")
+def test_the_unit_is_rated_ok_by_systemd_analyze_security() -> None:
+    """Before: 7.6 EXPOSED. The unit also waits for the clock (live stamps anchor to it)."""
+    result = subprocess.run(
+        ["systemd-analyze", "security", "--offline=yes",
+         str(CONFIGS / "systemd" / "augbot.service")],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    found = re.search(r"Overall exposure level for augbot.service: ([0-9.]+)", result.stdout)
+    assert found is not None, result.stdout + result.stderr
+    assert float(found.group(1)) <= 2.0
+    assert "time-sync.target" in unit()["Unit"]["After"]
 
 
 def test_the_service_config_layers_load() -> None:
