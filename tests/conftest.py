@@ -6,7 +6,7 @@ import os
 import subprocess
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -39,3 +39,21 @@ def augbot_process(*args: str, **popen: Any) -> subprocess.Popen[str]:
     """``python -m augbot ARGS`` from this checkout as a real process (for signal tests)."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     return subprocess.Popen([sys.executable, "-m", "augbot", *args], env=env, text=True, **popen)
+
+
+def copy_recording(source: Path, target: Path, change: Callable[[str, Any], Any | None]) -> None:
+    """A copy of ``source`` (its metadata included) with each message through ``change(topic,
+    message)``: what it returns is written, None leaves the message out."""
+    from augbot.recording import RecordingReader, RecordingWriter  # noqa: PLC0415
+
+    reader = RecordingReader(source)
+    with RecordingWriter(target) as writer:
+        first = True
+        for item in reader.messages():
+            if first:
+                for name, data in reader.metadata.items():
+                    writer.add_metadata(name, data)
+                first = False
+            changed = change(item.topic, item.message)
+            if changed is not None:
+                writer.write(item.topic, changed)

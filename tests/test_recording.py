@@ -213,16 +213,21 @@ def test_files_pass_the_mcap_readers_crc_and_index_checks(tmp_path: Path) -> Non
     assert reader2.run_metadata() == {"mode": "sim", "seed": "3"}
 
 
-def test_a_corrupt_chunk_is_skipped_and_reading_goes_on(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
-) -> None:
-    path = tmp_path / "flip.mcap"
+def three_chunks(path: Path) -> Path:
+    """A recording of 30 ground-truth samples in three chunks of 10."""
     writer = RecordingWriter(path)
     for i in range(30):
         writer.write("/ground_truth", GroundTruth(i, "t", float(i), 0.0, 0.0))
         if i % 10 == 9:
             writer.flush()
     writer.close()
+    return path
+
+
+def test_a_corrupt_chunk_is_skipped_and_reading_goes_on(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = three_chunks(tmp_path / "flip.mcap")
     data = bytearray(path.read_bytes())
     # flip a byte inside the second chunk's compressed payload
     second = data.find(b"\x06", data.find(b"zstd") + 100)
@@ -245,13 +250,7 @@ def test_a_chunk_claiming_a_terabyte_is_a_corrupt_chunk_not_a_memory_error(
 
     from augbot.cli import main  # noqa: PLC0415
 
-    path = tmp_path / "huge.mcap"
-    writer = RecordingWriter(path)
-    for i in range(30):
-        writer.write("/ground_truth", GroundTruth(i, "t", float(i), 0.0, 0.0))
-        if i % 10 == 9:
-            writer.flush()
-    writer.close()
+    path = three_chunks(tmp_path / "huge.mcap")
     data = bytearray(path.read_bytes())
     second = data.find(b"zstd", data.find(b"zstd") + 4)  # the second chunk's compression
     struct.pack_into("<Q", data, second - 16, 2**40)  # its uncompressed size

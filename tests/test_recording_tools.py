@@ -23,9 +23,9 @@ from augbot import messages
 from augbot.analysis.evaluation import evaluate
 from augbot.cli import main
 from augbot.config import load_config
-from augbot.recording import RecordingReader, RecordingWriter
+from augbot.recording import RecordingReader
 from augbot.sim.world import World
-from tests.conftest import CONFIGS, augbot_process
+from tests.conftest import CONFIGS, augbot_process, copy_recording
 
 ROOM = str(CONFIGS / "sim_room.toml")
 
@@ -43,16 +43,7 @@ def json_of(argv: list[str]) -> Any:
 
 def without_ground_truth(source: Path, target: Path) -> None:
     """A copy of a recording as the real robot would have made it: no ground truth."""
-    reader = RecordingReader(source)
-    with RecordingWriter(target) as writer:
-        first = True
-        for item in reader.messages():
-            if first:
-                for name, data in reader.metadata.items():
-                    writer.add_metadata(name, data)
-                first = False
-            if item.topic != "/ground_truth":
-                writer.write(item.topic, item.message)
+    copy_recording(source, target, lambda topic, m: None if topic == "/ground_truth" else m)
 
 
 @pytest.fixture(scope="module")

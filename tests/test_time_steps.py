@@ -14,9 +14,9 @@ import pytest
 
 from augbot.analysis.evaluation import Track
 from augbot.cli import main
-from augbot.recording import RecordingReader, RecordingWriter
+from augbot.recording import RecordingReader
 from augbot.runtime import clock
-from tests.conftest import CONFIGS
+from tests.conftest import CONFIGS, copy_recording
 
 STEP_AT_NS = 30 * 10**9
 #: The simulation's stamps start at 0; a robot's at the wall clock. Moved there first.
@@ -25,20 +25,14 @@ BASE_NS = 10**4 * 10**9
 
 def stepped(source: Path, target: Path, shift_ns: int) -> None:
     """A copy of ``source`` whose every stamp from 30 s on is moved by ``shift_ns``."""
-    reader = RecordingReader(source)
-    with RecordingWriter(target) as writer:
-        first = True
-        for item in reader.messages():
-            if first:
-                for name, data in reader.metadata.items():
-                    writer.add_metadata(name, data)
-                first = False
-            if item.topic.startswith(("/estimate/", "/foxglove", "/diagnostics")):
-                continue
-            message: Any = item.message
-            moved = BASE_NS + (shift_ns if message.stamp_ns >= STEP_AT_NS else 0)
-            message = dataclasses.replace(message, stamp_ns=message.stamp_ns + moved)
-            writer.write(item.topic, message)
+
+    def moved(topic: str, message: Any) -> Any | None:
+        if topic.startswith(("/estimate/", "/foxglove", "/diagnostics")):
+            return None
+        shift = BASE_NS + (shift_ns if message.stamp_ns >= STEP_AT_NS else 0)
+        return dataclasses.replace(message, stamp_ns=message.stamp_ns + shift)
+
+    copy_recording(source, target, moved)
 
 
 @pytest.fixture(scope="module")

@@ -78,13 +78,17 @@ def ekf_update_us(frames: list[Any]) -> float:
     from augbot.config import Config  # noqa: PLC0415
     from augbot.estimators.ekf import Ekf  # noqa: PLC0415
 
-    ekf = Ekf.from_config(Config())
-    ekf.update(frames[0])
+    return _update_p50_us(Ekf.from_config(Config()), frames)
+
+
+def _update_p50_us(estimator: Any, frames: list[Any]) -> float:
+    """The median time of ``estimator.update`` over ``frames`` after the first (which starts it)."""
+    estimator.update(frames[0])
     clock = time.perf_counter
     times = []
     for frame in frames[1:]:
         start = clock()
-        ekf.update(frame)
+        estimator.update(frame)
         times.append(clock() - start)
     return p50_us(times)
 
@@ -137,15 +141,7 @@ def ekf3d_update_us(count: int) -> float:
     frames: list[UwbFrame] = []
     while len(frames) < count and not world.finished:
         frames += [m for topic, m in world.step() if topic.name == "/uwb"]
-    ekf = Ekf.from_config(config)
-    ekf.update(frames[0])
-    clock = time.perf_counter
-    times = []
-    for frame in frames[1:]:
-        start = clock()
-        ekf.update(frame)
-        times.append(clock() - start)
-    return p50_us(times)
+    return _update_p50_us(Ekf.from_config(config), frames)
 
 
 def multitag_epochs_per_s(tags: int, epochs_per_tag: int) -> float:

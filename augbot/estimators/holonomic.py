@@ -36,7 +36,7 @@ from augbot.estimators.filter_bank import (
     trace_predicted,
 )
 from augbot.estimators.least_squares import THIN, LeastSquares
-from augbot.geometry.multilateration import Fix, Plane, best_plane
+from augbot.geometry.multilateration import Fix, LevelPlanes
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
 
 X, Y, VX, VY, Z, VZ = range(6)
@@ -73,7 +73,7 @@ class HolonomicFilters(FilterBank):
         self.huber_k = settings.huber_k if settings.robust == "huber" else math.inf
         self.accel_q = settings.accel_noise**2
         #: Anchor layout → the plane they lie in when level and thin (None when not).
-        self._planes: dict[tuple[tuple[float, float, float], ...], Plane | None] = {}
+        self._planes = LevelPlanes(THIN)
 
     def update(self, message: Message) -> list[Estimate]:
         """A prediction and a correction per UWB frame; the IMU is counted and left out."""
@@ -190,14 +190,7 @@ class HolonomicFilters(FilterBank):
         image below: keep the filter on the side the height prior is on, reflecting it (z and vz)
         back when it drifts across (counted ``mirror_side``)."""
         anchors = tuple((r.position.x, r.position.y, r.position.z) for r in frame.ranges)
-        if anchors in self._planes:
-            plane = self._planes[anchors]
-        else:
-            if len(self._planes) > 1024:
-                self._planes.clear()
-            best = best_plane(anchors)
-            level = best is not None and best.level and best.thinness < THIN
-            plane = self._planes[anchors] = best if level else None
+        plane = self._planes.of(anchors)
         if plane is None:
             return
         x, y, z = f.state[X], f.state[Y], f.state[Z]

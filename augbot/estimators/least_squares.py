@@ -28,10 +28,9 @@ from augbot.geometry.multilateration import (
     NO_ROBUST,
     Axis,
     Fix,
+    LevelPlanes,
     NoFix,
-    Plane,
     Row,
-    best_plane,
     corrected_range,
     corrected_ranges,
     linearised_2d,
@@ -83,7 +82,7 @@ class LeastSquares(Estimator):
         self._last: dict[str, tuple[float, float, float]] = {}
         self._axes: dict[tuple[tuple[float, float], ...], Axis] = {}
         #: Anchor layout → the plane they lie in when it is level and thin, None when not.
-        self._level: dict[tuple[tuple[float, float, float], ...], Plane | None] = {}
+        self._level = LevelPlanes(THIN)
         #: 3D: the tag-height prior (height, weight per unit range variance), used with anchors
         #: at about one height; and how many fixes needed it.
         self.z_prior = (common.tag_height_m, self.range_var / common.tag_height_std_m**2)
@@ -198,14 +197,7 @@ class LeastSquares(Estimator):
         (counted ``z_prior``): solved from both sides of the plane, the better fit (the prior
         included) kept, so the ranges decide where they can and the prior where they cannot."""
         anchors = tuple((r[0], r[1], r[2]) for r in rows)
-        if anchors in self._level:
-            plane = self._level[anchors]
-        else:
-            if len(self._level) > 1024:
-                self._level.clear()
-            best = best_plane(anchors)
-            level = best is not None and best.level and best.thinness < THIN
-            plane = self._level[anchors] = best if level else None
+        plane = self._level.of(anchors)
         if plane is None:
             if not volume_spread_ok(anchors):
                 raise NoFix("coplanar_anchors")  # a tilted plane: no prior tells its sides apart

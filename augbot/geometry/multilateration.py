@@ -143,6 +143,26 @@ def best_plane(points: Sequence[tuple[float, float, float]]) -> Plane | None:
     return Plane((m[0], m[1], m[2]), normal, math.sqrt(max(low, 0.0) / high))
 
 
+class LevelPlanes:
+    """Anchor layout → the :class:`Plane` its anchors lie in when it is level and thinner than
+    ``thin``, None otherwise; remembered per layout (layouts rarely change)."""
+
+    def __init__(self, thin: float) -> None:
+        self.thin = thin
+        self._known: dict[tuple[tuple[float, float, float], ...], Plane | None] = {}
+
+    def of(self, anchors: tuple[tuple[float, float, float], ...]) -> Plane | None:
+        """The level plane of ``anchors``, or None."""
+        if anchors in self._known:
+            return self._known[anchors]
+        if len(self._known) > 1024:
+            self._known.clear()
+        best = best_plane(anchors)
+        level = best is not None and best.level and best.thinness < self.thin
+        plane = self._known[anchors] = best if level else None
+        return plane
+
+
 def level_thinness(points: Sequence[tuple[float, float, float]]) -> float:
     """How nearly points lie in one *level* plane: the :class:`Plane`'s thinness when it is
     level, infinity otherwise (a tilted plane, or no plane: a point or a line gives 0). With
