@@ -107,6 +107,21 @@ class PtyDevice:
         with contextlib.suppress(OSError):  # nobody reading: a real UART drops it too
             os.write(self.master, data)
 
+    async def send_all(self, lines: list[bytes], done: asyncio.Event) -> None:
+        """Write every line, none dropped: wait whenever the pty's buffer is full."""
+        for line in lines:
+            data = memoryview(line)
+            while data:
+                if self.master is None:
+                    return
+                try:
+                    written = os.write(self.master, data)
+                except BlockingIOError:
+                    await asyncio.sleep(0.001)
+                    continue
+                data = data[written:]
+        done.set()
+
     def _readable(self) -> None:
         assert self.master is not None
         try:

@@ -426,6 +426,94 @@ def test_a_parser_that_raises_costs_one_line_not_the_process(tmp_path: Path) -> 
     assert source.counts["parser_errors"] >= 14 and source.counts["rejected"] >= 14
 
 
+MUTATED_LINES = 250_000
+
+
+def mutated_lines(rng: random.Random, valid: list[str], n: int) -> list[bytes]:
+    """``n`` lines: every third random bytes, the rest mutations of ``valid``; no line end
+    inside one, so each is one line on the wire."""
+    out = []
+    for k in range(n):
+        if k % 3 == 0:
+            line = "".join(chr(rng.randrange(0, 256)) for _ in range(rng.randrange(0, 80)))
+        else:
+            line = mutate(rng, rng.choice(valid))
+        out.append(line.replace("\r", " ").replace("\n", " ").encode("latin-1") + b"\r\n")
+    return out
+
+
+def test_250k_mutated_lines_per_device_into_robot_mode(tmp_path: Path) -> None:
+    """Through real ptys into a running robot mode: it stays up, nothing non-finite or
+    implausible reaches /uwb, /imu or an estimate, and every line is accounted for."""
+    rng = random.Random(11)
+    good_imu = '{"heading": 93, "accel_x": -12, "accel_y": 4, "accel_z": 1021, "timestamp": 81234}'
+    uwb_lines = mutated_lines(rng, [LES, LEC, LEP], MUTATED_LINES)
+    imu_lines = mutated_lines(rng, [good_imu], MUTATED_LINES)
+    record = tmp_path / "fuzz.mcap"
+    config = config_for(tmp_path / "uwb", tmp_path / "imu", "uwb.stall_s=30", "imu.stall_s=30")
+
+    async def scenario() -> int:
+        from augbot import runtime  # noqa: PLC0415
+
+        uwb = FakeDwm1001(tmp_path / "uwb", rate_hz=20, streaming="lec", log_every=0,
+                          corrupt_every=0)  # fmt: skip
+        imu = FakeMicrobit(tmp_path / "imu", rate_hz=50, bad_every=0)
+        uwb.plug()
+        imu.plug()
+        options = runtime.Options(mode="robot", record=record, progress=False)
+        supervisor = runtime.Supervisor(runtime.build_graph(config, options))
+        run = asyncio.create_task(supervisor.run())
+        await asyncio.sleep(1.0)  # the source found the stream running
+        for device in (uwb, imu):  # the fakes' own streams stop; the fuzz starts
+            if device._task is not None:
+                device._task.cancel()
+                device._task = None
+        done_uwb, done_imu = asyncio.Event(), asyncio.Event()
+        senders = [
+            asyncio.create_task(uwb.send_all(uwb_lines, done_uwb)),
+            asyncio.create_task(imu.send_all(imu_lines, done_imu)),
+        ]
+        await asyncio.wait_for(asyncio.gather(done_uwb.wait(), done_imu.wait()), 300)
+        await asyncio.sleep(2.0)  # let the last lines through
+        supervisor.request_stop("fuzz over")
+        code = await run
+        for task in senders:
+            task.cancel()
+        uwb.stop()
+        imu.stop()
+        return code
+
+    assert asyncio.run(scenario()) == 0  # alive to the end, and a clean stop
+    limits = config.uwb
+    finals: dict[str, dict[str, int]] = {}
+    for item in RecordingReader(record).messages():
+        m = item.message
+        if item.topic == "/uwb":
+            for r in m.ranges:
+                assert math.isfinite(r.range_m) and 0 < r.range_m <= limits.max_range_m
+                p = r.position
+                assert all(abs(v) <= limits.max_coordinate_m for v in (p.x, p.y, p.z))
+        elif item.topic == "/imu":
+            a = m.linear_acceleration
+            assert all(math.isfinite(v) and abs(v) <= 16 * 9.81 for v in (a.x, a.y, a.z))
+        elif item.topic.startswith("/estimate/"):
+            p = m.position
+            assert math.isfinite(p.x + p.y + p.z)
+            assert m.covariance is None or all(map(math.isfinite, m.covariance))
+        elif item.topic == "/diagnostics" and m.component.startswith("source:"):
+            finals[m.component.split()[0]] = {c.name: c.value for c in m.counters}
+    uwb_counts, imu_counts = finals["source:uwb"], finals["source:imu"]
+    # every fuzz line became a frame, a skipped line or a counted rejection (the start-up's own
+    # lines — shell prompt, echoes — come on top)
+    uwb_seen = sum(v for k, v in uwb_counts.items() if k == "frames" or k == "rejected"
+                   or k.startswith("skipped"))  # fmt: skip
+    assert MUTATED_LINES <= uwb_seen <= MUTATED_LINES + 1000
+    assert uwb_counts["rejected"] > MUTATED_LINES // 3
+    imu_seen = sum(v for k, v in imu_counts.items() if k in ("samples", "rejected")
+                   or k.startswith("skipped"))  # fmt: skip
+    assert MUTATED_LINES <= imu_seen <= MUTATED_LINES + 1000
+
+
 def test_microbit_source_reads_samples_and_counts_bad_lines(tmp_path: Path) -> None:
     async def scenario() -> tuple[FakeMicrobit, list[tuple[str, Any]], MicrobitSource]:
         device = FakeMicrobit(tmp_path / "imu", rate_hz=100)

@@ -6,6 +6,7 @@ Each knows only its role's interface (:class:`~augbot.sources.Source`,
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from collections import Counter as CollectionsCounter
@@ -33,8 +34,14 @@ async def run_source(source: Source, publisher: Publisher) -> None:
     """Pump a source into the bus until it ends or the task is cancelled."""
     with publisher:
         async with source:
-            async for topic, message in source:
-                await publisher.publish(topic, message)
+            try:
+                async for topic, message in source:
+                    await publisher.publish(topic, message)
+            finally:
+                # also when cancelled at a stop: its last counters reach the recording
+                for topic, message in source.final():
+                    with contextlib.suppress(Exception):
+                        await publisher.publish(topic, message)
 
 
 async def run_estimator(

@@ -48,6 +48,10 @@ class Source(Part):
     async def __anext__(self) -> tuple[Topic[Any], Any]:
         """The next ``(topic, message)``; :class:`StopAsyncIteration` at the end."""
 
+    def final(self) -> list[tuple[Topic[Any], Any]]:
+        """What it says when it ends, however it ends (its last counters); nothing by default."""
+        return []
+
 
 #: Source name → registry line; the node is called ``source:<name>``.
 SOURCES: Final[Mapping[str, Entry]] = {

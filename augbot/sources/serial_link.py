@@ -316,6 +316,12 @@ class SerialLineSource(Source):
     def _parse(self, line: bytes, stamp_ns: int) -> tuple[Topic[Any], Any] | None:
         raise NotImplementedError
 
+    def final(self) -> list[tuple[Topic[Any], Any]]:
+        """Its counters as they are at the end."""
+        counters = tuple(DiagnosticCounter(k, v) for k, v in sorted(self.counts.items()))
+        component = f"source:{self.kind} {self.link.name}"
+        return [(DIAGNOSTICS, Diagnostics(self._clock(), component, "info", "final", counters))]
+
     def _report(self, stamp: int, note: str) -> None:
         self._next_report_ns = stamp + DIAGNOSTICS_EVERY_NS
         counters = tuple(DiagnosticCounter(k, v) for k, v in sorted(self.counts.items()))
