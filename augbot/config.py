@@ -425,6 +425,11 @@ class RecordConfig(Section):
     foxglove: bool = True
     #: Ground-truth poses for Foxglove are thinned to this rate (estimates go as they come).
     foxglove_ground_truth_hz: PositiveFloat = 10.0
+    #: Start the next file (``NAME-0001.mcap``, ``NAME-0002.mcap``, ... beside ``NAME.mcap``) once
+    #: the current one holds this many MB, or this many seconds of message time; each file is
+    #: complete (summary, index, the run's metadata, the anchor layout in force). Unset: one file.
+    max_size_mb: PositiveFloat | None = None
+    max_duration_s: PositiveFloat | None = None
 
 
 class MqttConfig(Section):

@@ -514,3 +514,41 @@ def test_the_fast_pose_encoding_is_the_records_encoding(yaw: float) -> None:
     assert fast is not None
     assert json.loads(fast) == json.loads(messages.encode(record))
     assert pose_json(1, float("nan"), 0.0, 0.0, 0.0) is None
+
+
+# -- rotation ----------------------------------------------------------------------------------
+
+
+def test_long_runs_rotate_into_complete_files_that_lose_nothing(tmp_path: Path) -> None:
+    """Before: one file per run, its indexes held in memory for as long as the run lasted."""
+    whole, rotated = tmp_path / "whole.mcap", tmp_path / "part.mcap"
+    assert run("--seed", "5", "--record", str(whole)) == 0
+    assert run("--seed", "5", "--record", str(rotated), "--set", "record.max_duration_s=60") == 0
+    parts = sorted(tmp_path.glob("part*.mcap"))
+    assert [p.name for p in parts][:3] == ["part-0001.mcap", "part-0002.mcap", "part-0003.mcap"]
+    assert rotated in parts and len(parts) >= 5  # 5 laps of the square: about 343 s
+    totals: dict[str, int] = {}
+    for part in parts:
+        with part.open("rb") as stream:
+            summary = make_reader(stream).get_summary()  # the mcap package reads each, indexed
+        assert summary is not None and summary.statistics is not None
+        reader = RecordingReader(part)
+        counts = reader.topic_counts()
+        assert counts["/anchor_config"] >= 1  # each file holds the layout in force
+        assert reader.run_metadata()["config"]  # and replays on its own
+        stamps = [i.message.stamp_ns for i in reader.messages() if i.topic == "/uwb"]
+        assert stamps and stamps[-1] - stamps[0] < 60 * 10**9
+        for topic, n in counts.items():
+            totals[topic] = totals.get(topic, 0) + n
+    reference = RecordingReader(whole).topic_counts()
+    for topic in ("/uwb", "/imu", "/ground_truth", "/estimate/ekf", "/estimate/least_squares",
+                  "/sync_point"):  # fmt: skip
+        assert totals[topic] == reference[topic], topic  # nothing lost, nothing twice
+
+    sized = tmp_path / "sized" / "s.mcap"
+    sized.parent.mkdir()
+    assert run("--seed", "5", "--duration", "120", "--record", str(sized),
+               "--set", "record.max_size_mb=0.5") == 0  # fmt: skip
+    files = sorted(sized.parent.glob("*.mcap"))
+    assert len(files) >= 3
+    assert all(f.stat().st_size < 0.5e6 + 1.2e6 for f in files)  # the limit, plus a chunk or so

@@ -119,6 +119,11 @@ class RecordingWriter:
         channel[1] += 1
         self.count += 1
 
+    @property
+    def size(self) -> int:
+        """Bytes written to the file so far (the open chunk not yet among them)."""
+        return self._stream.tell()
+
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """A named key-value record in the file (run provenance: mode, config, versions)."""
         try:

@@ -200,6 +200,11 @@ class FoxgloveView:
         self._next_truth_ns: dict[str, int] = {}
         self._started = False
 
+    def restart(self) -> None:
+        """For a new file: its frame transform and poses start again."""
+        self._started = False
+        self._next_truth_ns.clear()
+
     def convert(self, topic: str, message: Any) -> list[tuple[str, Any, int]]:
         """The Foxglove records that show ``message`` (often none)."""
         kind = type(message)

@@ -11,8 +11,9 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Self
+from typing import Any, Self
 
 from augbot import __version__
 from augbot.config import Config, RecordConfig
@@ -23,7 +24,7 @@ from augbot.runtime.bus import Publisher, Subscription
 from augbot.runtime.clock import anchor
 from augbot.runtime.parts import Options, RunContext
 from augbot.sinks import Sink
-from augbot.topics import SENSOR_TOPICS
+from augbot.topics import ANCHOR_CONFIG, SENSOR_TOPICS
 
 log = logging.getLogger(__name__)
 
@@ -55,8 +56,9 @@ class Recorder(Sink):
                     list(run.control_points.items()), settings.foxglove_ground_truth_hz
                 )
             recorders.append(
-                cls(options.record, ("*",), clock=clock, metadata=metadata, view=view, label="mcap")
-            )
+                cls(options.record, ("*",), clock=clock, metadata=metadata, view=view,
+                    label="mcap", rotation=Rotation.of(settings))
+            )  # fmt: skip
         if options.record_sensors is not None:
             sensors = tuple(t.name for t in SENSOR_TOPICS)
             recorders.append(
@@ -66,6 +68,7 @@ class Recorder(Sink):
                     clock=clock,
                     metadata=metadata,
                     label="mcap-sensors",
+                    rotation=Rotation.of(settings),
                 )
             )
         return recorders
@@ -79,8 +82,15 @@ class Recorder(Sink):
         metadata: Mapping[str, dict[str, str]] | None = None,
         view: FoxgloveView | None = None,
         label: str = "mcap",
+        rotation: Rotation | None = None,
     ) -> None:
         self.path = Path(path)
+        self.first_path = self.path
+        self.rotation = rotation or Rotation()
+        #: The files written so far, in order.
+        self.paths: list[Path] = [self.path]
+        self._started_ns: int | None = None
+        self._layout: tuple[str, Any] | None = None
         self.subscribes = patterns
         self.label = label
         self.metadata = dict(metadata or {})
@@ -115,7 +125,7 @@ class Recorder(Sink):
         writer, self._writer = self._writer, None
         if writer is None:
             return
-        self._written = writer.count
+        self._written += writer.count
         try:
             writer.close()
         except RecordingError as exc:
@@ -131,13 +141,13 @@ class Recorder(Sink):
             self._subscription.close()
         writer, self._writer = self._writer, None
         if writer is not None:
-            self._written = writer.count
+            self._written += writer.count
             writer.abandon()
 
     @property
     def counters(self) -> Mapping[str, int]:
         """``written``, and ``rejected:<topic>`` for messages that could not be written."""
-        written = self._written if self._writer is None else self._writer.count
+        written = self._written + (0 if self._writer is None else self._writer.count)
         return {"written": written, **{f"rejected:{t}": n for t, n in self.rejected.items()}}
 
     def _reject(self, topic: str, exc: UnwritableMessageError) -> None:
@@ -164,6 +174,13 @@ class Recorder(Sink):
         try:
             while batch := await subscription.next_batch():
                 for topic, message in batch:
+                    if self.rotation.due(writer, self._started_ns, message.stamp_ns):
+                        writer = self._rotate(writer)
+                        last_flush = None
+                    if self._started_ns is None:
+                        self._started_ns = message.stamp_ns
+                    if topic == ANCHOR_CONFIG.name:
+                        self._layout = (topic, message)
                     try:
                         writer.write(topic, message)
                         if view is not None:
@@ -180,6 +197,54 @@ class Recorder(Sink):
                         last_flush = now
         except RecordingError as exc:
             self._fail(exc)
+
+    def _rotate(self, writer: RecordingWriter) -> RecordingWriter:
+        """Finish this file; the next one, with the metadata and the anchor layout in force."""
+        writer.close()
+        log.info("recorded %d messages to %s; going on in the next file", writer.count, self.path)
+        self._written += writer.count
+        part = len(self.paths)
+        self.path = self.first_path.with_name(f"{self.first_path.stem}-{part:04d}.mcap")
+        self.paths.append(self.path)
+        fresh = self._writer = RecordingWriter(self.path)
+        for name, data in self.metadata.items():
+            fresh.add_metadata(name, {**data, "part": str(part)})
+        if self.view is not None:
+            self.view.restart()
+        if self._layout is not None:
+            topic, layout = self._layout
+            fresh.write(topic, layout)
+            for extra_topic, record, stamp in self.view.convert(topic, layout) if self.view else []:
+                fresh.write_record(extra_topic, record, stamp)
+        self._started_ns = None
+        return fresh
+
+
+@dataclass(frozen=True, slots=True)
+class Rotation:
+    """When the recorder starts its next file (never, by default)."""
+
+    max_bytes: int | None = None
+    max_duration_ns: int | None = None
+
+    @classmethod
+    def of(cls, settings: RecordConfig) -> Rotation:
+        """From ``record.max_size_mb`` and ``record.max_duration_s``."""
+        size, duration = settings.max_size_mb, settings.max_duration_s
+        return cls(
+            None if size is None else round(size * 1e6),
+            None if duration is None else round(duration * 1e9),
+        )
+
+    def due(self, writer: RecordingWriter, started_ns: int | None, stamp_ns: int) -> bool:
+        """Whether the message at ``stamp_ns`` should open the next file."""
+        if (
+            self.max_duration_ns is not None
+            and started_ns is not None
+            and stamp_ns - started_ns >= self.max_duration_ns
+        ):
+            return True
+        return self.max_bytes is not None and writer.size >= self.max_bytes
 
 
 def run_metadata(config: Config, options: Options) -> dict[str, str]:
