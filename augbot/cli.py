@@ -233,6 +233,16 @@ def _info_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
+def _recover_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="the cut recording")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        metavar="OUT.mcap",
+        help="where to write it (default: FILE.recovered.mcap beside it; never over a file)",
+    )
+
+
 def _bench_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument(
@@ -518,6 +528,28 @@ def _info(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _recover(args: argparse.Namespace) -> int:
+    from augbot.recording.recover import recover  # noqa: PLC0415
+
+    if not args.recording.is_file():
+        raise RecordingError(f"{args.recording}: no such recording")
+    out = args.out or args.recording.with_suffix(".recovered.mcap")
+    if out.exists():
+        raise ConfigError(f"--out {out}: exists; augbot does not write over a file")
+    result = recover(args.recording, out)
+    print(
+        f"{out}: {result.messages} messages on {result.channels} channels, "
+        f"{result.metadata} metadata records, with its summary and index"
+    )
+    if result.cut:
+        print(f"the source was cut: {result.cut}; everything before the cut is kept")
+    if result.corrupt_chunks:
+        print(f"{result.corrupt_chunks} unreadable chunk(s) skipped", file=sys.stderr)
+    if result.orphans:
+        print(f"{result.orphans} message(s) left out: their channel was lost", file=sys.stderr)
+    return EXIT_OK
+
+
 def _bench(args: argparse.Namespace) -> int:
     from augbot.bench import run_benchmarks  # noqa: PLC0415
 
@@ -572,6 +604,13 @@ COMMANDS: dict[str, Command] = {
         "summary (where the data came from, anchors, estimators).",
         _info_arguments,
         _info,
+    ),
+    "recover": Command(
+        "a cut recording (SIGKILL, power loss) rewritten with its summary and index",
+        "Read every record a cut recording still holds and write them, unchanged, to a new file "
+        "finished with its summary and index, which the mcap package and Foxglove need.",
+        _recover_arguments,
+        _recover,
     ),
     "calibrate": Command(
         "measure anchor range biases and the IMU heading offset from a recording",

@@ -85,6 +85,18 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path: Path) -> None:
     # the simulation had reached `seen` seconds; everything up to a second before is on disk
     assert max(stamps) / 1e9 >= seen - 1.0 - 0.05
     assert min(stamps) == 0  # the file reads from its start
+    # the mcap package cannot read it (no summary); recovered, it can, and it holds the same
+    recovered = tmp_path / "killed.recovered.mcap"
+    assert main(["recover", str(record)]) == 0
+    with recovered.open("rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None and summary.statistics is not None
+    again = RecordingReader(recovered)
+    assert [i.message.stamp_ns for i in again.messages()] == stamps
+    assert not again.truncated
+    assert again.run_metadata() == reader.run_metadata()
+    assert summary.statistics.message_count >= len(stamps)  # Foxglove's records too
+    assert main(["recover", str(record)]) == 2  # never over an existing file
 
 
 def test_a_disk_that_fills_up_stops_the_recorder_not_the_run(
