@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import datetime
+import glob
 import json
 import logging
 import math
@@ -104,7 +105,16 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seed", type=int, default=0, metavar="N", help="sim only: random seed (default: 0)"
     )
+    _overwrite_argument(parser)
     _progress_argument(parser)
+
+
+def _overwrite_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="write over an existing --record/--record-sensors file (refused otherwise)",
+    )
 
 
 def _replay_arguments(parser: argparse.ArgumentParser) -> None:
@@ -130,6 +140,7 @@ def _replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--record-sensors", type=Path, metavar="OUT.mcap", help="record the sensor topics alone"
     )
+    _overwrite_argument(parser)
     _progress_argument(parser)
 
 
@@ -411,6 +422,14 @@ def _check_outputs(args: argparse.Namespace) -> None:
     for flag, path in outputs:
         if path is not None:
             check_writable(path, flag)
+            parts = sorted(path.parent.glob(f"{glob.escape(path.stem)}-[0-9][0-9][0-9][0-9].mcap"))
+            taken = [p for p in (path, *parts) if p.is_file()]  # a device (/dev/null) is no file
+            if taken and not args.overwrite:
+                raise ConfigError(
+                    f"{flag} {path}: {taken[0]} exists (with {len(taken) - 1} rotated part(s)); "
+                    "pass --overwrite to write over it, or choose another name "
+                    "({time} in the name becomes the start time)"
+                )
     both = args.record is not None and args.record_sensors is not None
     if both and args.record.resolve() == args.record_sensors.resolve():
         raise ConfigError("--record and --record-sensors name the same file")

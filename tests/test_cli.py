@@ -310,3 +310,27 @@ def test_epochs_without_a_fix_are_counted_on_diagnostics(tmp_path: Path) -> None
         "frames_in": 300,
         "frames_without_estimate": 300,
     }
+
+
+def test_record_onto_an_existing_file_is_refused_unless_overwrite(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before: `--record` onto an existing recording replaced it silently (823 KB -> 39 KB)."""
+    path = tmp_path / "keep.mcap"
+    argv = ["run", "--mode", "sim", "--duration", "2", "--speed", "max", "--no-progress"]
+    assert main([*argv, "--record", str(path)]) == 0
+    before = path.read_bytes()
+    capsys.readouterr()
+    assert main([*argv, "--seed", "9", "--record", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "exists" in err and "--overwrite" in err
+    assert path.read_bytes() == before  # untouched
+    # a rotated part of that name counts too
+    (tmp_path / "keep-0001.mcap").write_bytes(before)
+    path.unlink()
+    assert main([*argv, "--record", str(path)]) == 2
+    assert main([*argv, "--seed", "9", "--record", str(path), "--overwrite"]) == 0
+    assert path.read_bytes() != before
+    replayed = tmp_path / "replayed.mcap"
+    assert main(["replay", str(path), "--record", str(replayed), "--no-progress"]) == 0
+    assert main(["replay", str(path), "--record", str(replayed), "--no-progress"]) == 2
