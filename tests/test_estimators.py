@@ -19,7 +19,7 @@ from augbot.estimators.decawave import Decawave
 from augbot.estimators.ekf import Ekf
 from augbot.estimators.least_squares import THIN, LeastSquares
 from augbot.estimators.least_squares_ma import LeastSquaresMovingAverage
-from augbot.geometry.multilateration import level_thinness
+from augbot.geometry.multilateration import LevelPlanes
 from augbot.messages import (
     AnchorRange,
     Estimate,
@@ -196,7 +196,7 @@ def test_property_3d_noise_free_recovery_or_a_counted_refusal(
         return
     p = out[0].position
     used = [(r.position.x, r.position.y, r.position.z) for r in given.ranges if r.range_m > 0]
-    if level_thinness(used) < THIN:
+    if LevelPlanes(THIN).of(tuple(used)) is not None:
         # anchors in a level plane: above and below it fit exact ranges equally, and the height
         # prior picks the side; the fix reproduces every range, wherever the prior put it
         assert ls.counters["z_prior"] == 1

@@ -163,17 +163,6 @@ class LevelPlanes:
         return plane
 
 
-def level_thinness(points: Sequence[tuple[float, float, float]]) -> float:
-    """How nearly points lie in one *level* plane: the :class:`Plane`'s thinness when it is
-    level, infinity otherwise (a tilted plane, or no plane: a point or a line gives 0). With
-    anchors this thin a range cannot tell above their plane from below it; only a prior on the
-    tag's height can, and only for a level plane."""
-    plane = best_plane(points)
-    if plane is None:
-        return 0.0
-    return plane.thinness if plane.level else math.inf
-
-
 def _symmetric_eigenvalues(m: Sequence[Sequence[float]]) -> tuple[float, float, float]:
     """The eigenvalues of a symmetric 3×3 matrix, ascending (the trigonometric closed form)."""
     p1 = m[0][1] ** 2 + m[0][2] ** 2 + m[1][2] ** 2
