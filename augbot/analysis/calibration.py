@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from augbot.analysis.evaluation import RecordingData, Track, load
+from augbot.analysis.evaluation import RecordingData, Track, load, range_residuals
 from augbot.config import Config
 from augbot.errors import RecordingError
 from augbot.geometry.angles import yaw_of
@@ -296,18 +296,12 @@ def calibrate(path: Path | str, data: RecordingData | None = None) -> Calibratio
 
 def _against_truth(data: RecordingData, height: float, residuals: Residuals) -> list[float]:
     """Range residuals against the ground truth; the IMU-minus-true yaw of every IMU sample."""
+    tracks = {tag: Track(truth) for tag, truth in data.truth.items()}
+    for tag, by_anchor in range_residuals(data.frames, tracks, height).items():
+        for anchor, values in by_anchor.items():
+            residuals[tag][anchor] += values
     heading: list[float] = []
-    for tag, truth in data.truth.items():
-        track = Track(truth)
-        frames = data.frames.get(tag, [])
-        xs, ys, _, covered = track.at(np.array([f.stamp_ns for f in frames], dtype=np.float64))
-        for frame, x, y, ok in zip(frames, xs, ys, covered, strict=True):
-            if not ok:
-                continue
-            for r in frame.ranges:
-                p = r.position
-                true = math.sqrt((p.x - x) ** 2 + (p.y - y) ** 2 + (p.z - height) ** 2)
-                residuals[tag][r.anchor_id].append(r.range_m - true)
+    for tag, track in tracks.items():
         samples = data.imu.get(tag, [])
         _, _, yaws, covered = track.at(np.array([s.stamp_ns for s in samples], dtype=float))
         for sample, truth_yaw, ok in zip(samples, yaws, covered, strict=True):

@@ -518,30 +518,34 @@ def measured_range_spread(data: RecordingData) -> dict[str, float]:
     5 % tails at each end cut (NLoS outliers)."""
     if data.config is None:
         return {}
-    height = data.config.tag.height_m
+    tracks = {tag: Track(samples) for tag, samples in data.truth.items()}
+    variances: dict[str, list[float]] = defaultdict(list)
+    for by_anchor in range_residuals(data.frames, tracks, data.config.tag.height_m).values():
+        for anchor, values in by_anchor.items():
+            if len(values) >= 10:
+                v = np.sort(np.asarray(values))
+                cut = len(v) // 20
+                variances[anchor].append(float(np.var(v[cut : len(v) - cut])))
+    return {anchor: math.sqrt(sum(vs) / len(vs)) for anchor, vs in variances.items()}
+
+
+def range_residuals(
+    frames: dict[str, list[UwbFrame]], tracks: dict[str, Track], height: float
+) -> dict[str, dict[str, list[float]]]:
+    """Tag → anchor → ``measured - true range`` of each range the truth covers, in time order,
+    the true range from the tag's interpolated position at ``height``."""
     residuals: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
-    for tag, samples in data.truth.items():
-        frames = data.frames.get(tag, [])
-        if not frames:
-            continue
-        xs, ys, _, covered = Track(samples).at(np.array([f.stamp_ns for f in frames], dtype=float))
-        for frame, x, y, ok in zip(frames, xs, ys, covered, strict=True):
+    for tag, track in tracks.items():
+        tag_frames = frames.get(tag, [])
+        stamps = np.array([f.stamp_ns for f in tag_frames], dtype=np.float64)
+        xs, ys, _, covered = track.at(stamps)
+        for frame, x, y, ok in zip(tag_frames, xs, ys, covered, strict=True):
             if ok:
                 for r in frame.ranges:
                     p = r.position
                     true = math.sqrt((p.x - x) ** 2 + (p.y - y) ** 2 + (p.z - height) ** 2)
-                    residuals[r.anchor_id][tag].append(r.range_m - true)
-    out = {}
-    for anchor, by_tag in residuals.items():
-        variances = []
-        for values in by_tag.values():
-            if len(values) >= 10:
-                v = np.sort(np.asarray(values))
-                cut = len(v) // 20
-                variances.append(float(np.var(v[cut : len(v) - cut])))
-        if variances:
-            out[anchor] = math.sqrt(sum(variances) / len(variances))
-    return out
+                    residuals[tag][r.anchor_id].append(r.range_m - true)
+    return residuals
 
 
 def _data_config(reader: RecordingReader) -> Config | None:
