@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import datetime
-import glob
 import json
 import logging
 import math
@@ -413,6 +412,7 @@ def expand_time(path: Path | None) -> Path | None:
 
 
 def _check_outputs(args: argparse.Namespace) -> None:
+    from augbot.recording.files import rotated_parts  # noqa: PLC0415
     from augbot.runtime import check_writable  # noqa: PLC0415
 
     args.record = expand_time(args.record)
@@ -422,8 +422,8 @@ def _check_outputs(args: argparse.Namespace) -> None:
     for flag, path in outputs:
         if path is not None:
             check_writable(path, flag)
-            parts = sorted(path.parent.glob(f"{glob.escape(path.stem)}-[0-9][0-9][0-9][0-9].mcap"))
-            taken = [p for p in (path, *parts) if p.is_file()]  # a device (/dev/null) is no file
+            # a device (/dev/null) is no file
+            taken = [p for p in (path, *rotated_parts(path)) if p.is_file()]
             if taken and not args.overwrite:
                 raise ConfigError(
                     f"{flag} {path}: {taken[0]} exists (with {len(taken) - 1} rotated part(s)); "

@@ -10,6 +10,7 @@ messages up to the last complete chunk), and says that the file was truncated.
 from __future__ import annotations
 
 import contextlib
+import glob
 import logging
 import os
 import struct
@@ -314,6 +315,17 @@ def _version() -> str:
     from augbot import __version__  # noqa: PLC0415 - avoids a cycle at import time
 
     return __version__
+
+
+def part_path(first: Path, part: int) -> Path:
+    """The name of a rotated recording's ``part`` (1, 2, ...): ``NAME-0001.mcap`` beside
+    ``NAME.mcap``, the first."""
+    return first.with_name(f"{first.stem}-{part:04d}.mcap")
+
+
+def rotated_parts(first: Path) -> list[Path]:
+    """The rotated parts of ``first`` already on disk, in order."""
+    return sorted(first.parent.glob(f"{glob.escape(first.stem)}-[0-9][0-9][0-9][0-9].mcap"))
 
 
 @contextlib.contextmanager

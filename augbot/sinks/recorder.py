@@ -19,6 +19,7 @@ from augbot import __version__
 from augbot.config import Config, RecordConfig
 from augbot.errors import RecordingError, UnwritableMessageError
 from augbot.recording import RUN_METADATA, RecordingReader, RecordingWriter
+from augbot.recording.files import part_path
 from augbot.recording.foxglove import FoxgloveView
 from augbot.runtime.bus import Publisher, Subscription
 from augbot.runtime.clock import anchor
@@ -204,7 +205,7 @@ class Recorder(Sink):
         log.info("recorded %d messages to %s; going on in the next file", writer.count, self.path)
         self._written += writer.count
         part = len(self.paths)
-        self.path = self.first_path.with_name(f"{self.first_path.stem}-{part:04d}.mcap")
+        self.path = part_path(self.first_path, part)
         self.paths.append(self.path)
         fresh = self._writer = RecordingWriter(self.path)
         for name, data in self.metadata.items():
