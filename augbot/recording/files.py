@@ -58,7 +58,7 @@ class RecordingWriter:
             raise RecordingError(f"{self.path}: cannot create recording: {exc}") from exc
         try:
             self._writer: StorageWriter = make_writer(
-                self._stream, PROFILE, f"augbot {_version()}", chunk_size
+                self._stream, PROFILE, library_name(), chunk_size
             )
         except OSError as exc:
             self._stream.close()
@@ -311,10 +311,11 @@ def _unwritable(path: Path, topic: str, stamp: Any) -> UnwritableMessageError:
     )
 
 
-def _version() -> str:
+def library_name() -> str:
+    """What an augbot recording names as the library that wrote it."""
     from augbot import __version__  # noqa: PLC0415 - avoids a cycle at import time
 
-    return __version__
+    return f"augbot {__version__}"
 
 
 def part_path(first: Path, part: int) -> Path:
@@ -336,14 +337,24 @@ def recording_to(path: Path | str, **options: Any) -> Iterator[RecordingWriter]:
     anything raises on the way, the partial file is removed, so a failed import never leaves a
     file that looks like a valid recording.
     """
-    final = Path(path)
-    partial = final.with_name(final.name + ".partial")
-    writer = RecordingWriter(partial, **options)
+    with completed_file(Path(path)) as partial:
+        writer = RecordingWriter(partial, **options)
+        try:
+            yield writer
+            writer.close()
+        except BaseException:
+            writer.abandon()
+            raise
+
+
+@contextlib.contextmanager
+def completed_file(path: Path) -> Iterator[Path]:
+    """The path to write instead of ``path`` (``path`` + ``.partial``): renamed to ``path`` when
+    the block ends, removed if it raises, so no half-written file ever stands at ``path``."""
+    partial = path.with_name(path.name + ".partial")
     try:
-        yield writer
-        writer.close()
+        yield partial
     except BaseException:
-        writer.abandon()
         partial.unlink(missing_ok=True)
         raise
-    os.replace(partial, final)
+    os.replace(partial, path)

@@ -9,12 +9,11 @@ that is finished properly. It is written beside as ``.partial`` and renamed when
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from augbot.errors import RecordingError
-from augbot.recording.files import PROFILE, _version
+from augbot.recording.files import PROFILE, completed_file, library_name
 from augbot.recording.mcap_reader import (
     ChannelRecord,
     CorruptChunk,
@@ -45,14 +44,17 @@ class Recovered:
 def recover(source: Path, target: Path) -> Recovered:
     """Rewrite ``source`` into ``target`` with a summary and index; RecordingError when
     ``source`` is not an MCAP file or ``target`` cannot be written."""
-    partial = target.with_name(target.name + ".partial")
     messages = metadata = corrupt = orphans = 0
     cut = ""
     schemas: dict[int, int] = {}
     channels: dict[int, int] = {}
     try:
-        with source.open("rb") as stream, partial.open("wb") as out:
-            writer = McapWriter(out, profile=PROFILE, library=f"augbot {_version()} (recovered)")
+        with (
+            completed_file(target) as partial,
+            source.open("rb") as stream,
+            partial.open("wb") as out,
+        ):
+            writer = McapWriter(out, profile=PROFILE, library=f"{library_name()} (recovered)")
             try:
                 for record in read_records(stream):
                     if isinstance(record, MessageRecord):
@@ -84,10 +86,5 @@ def recover(source: Path, target: Path) -> Recovered:
                 raise RecordingError(f"{source}: cannot recover: {exc}") from exc
             writer.finish()
     except OSError as exc:
-        partial.unlink(missing_ok=True)
         raise RecordingError(f"cannot recover {source} into {target}: {exc}") from exc
-    except BaseException:
-        partial.unlink(missing_ok=True)
-        raise
-    os.replace(partial, target)
     return Recovered(messages, len(channels), metadata, corrupt, orphans, cut)
