@@ -63,9 +63,8 @@ async def run_estimator(
     """
     out = estimate_topic(estimator.name)
     component = f"estimator:{estimator.name}"
-    refusals = Refusals(component, estimator)
     guard = Guard(component, rebuild)
-    refusals.carried = guard.carried
+    refusals = Refusals(component, estimator, guard.carried)
     inputs = estimates = 0
     last_stamp = 0
     next_report = DIAGNOSTICS_EVERY_NS
@@ -162,11 +161,16 @@ class Refusals:
     """An estimator's UWB frames in and frames that gave no estimate; warns once when too many
     gave none, naming the estimator's reasons."""
 
-    def __init__(self, component: str, estimator: Estimator) -> None:
+    def __init__(
+        self,
+        component: str,
+        estimator: Estimator,
+        carried: CollectionsCounter[str] | None = None,
+    ) -> None:
         self.component = component
         self.estimator = estimator
         #: Counters carried over from instances that were replaced (see :class:`Guard`).
-        self.carried: CollectionsCounter[str] = CollectionsCounter()
+        self.carried: CollectionsCounter[str] = CollectionsCounter() if carried is None else carried
         self.frames = self.refused = 0
         self.warned = False
 

@@ -243,24 +243,20 @@ class SerialLineSource(Source):
         """No message for :attr:`stall_s` with the port open. First (for a device that can be
         started again) re-initialise it; if it stays silent, close the port, to be reopened."""
         self._stalls_in_a_row += 1
-        stamp = self._clock()
-        if self.restartable and self._stalls_in_a_row == 1:
-            self.counts["stall_restarts"] += 1
-            log.warning(
-                "%s: nothing for %.1f s with the port open: starting the device again",
-                self.link.name,
-                silent_s,
-            )
-            self._report(stamp, f"stalled {silent_s:.1f} s: starting the device again")
+        restart = self.restartable and self._stalls_in_a_row == 1
+        counter, action = (
+            ("stall_restarts", "starting the device again")
+            if restart
+            else ("stall_reopens", "reopening the port")
+        )
+        self.counts[counter] += 1
+        log.warning(
+            "%s: nothing for %.1f s with the port open: %s", self.link.name, silent_s, action
+        )
+        self._report(self._clock(), f"stalled {silent_s:.1f} s: {action}")
+        if restart:
             await self._start()
         else:
-            self.counts["stall_reopens"] += 1
-            log.warning(
-                "%s: nothing for %.1f s with the port open: reopening the port",
-                self.link.name,
-                silent_s,
-            )
-            self._report(stamp, f"stalled {silent_s:.1f} s: reopening the port")
             self._stalls_in_a_row = 0
             self._ready = False
             await self.link.close()
