@@ -108,16 +108,15 @@ class LeastSquares(Estimator):
         used = tuple(r.anchor_id for r in message.ranges if corrected_range(r, bias) is not None)
         position = Point(fix.x, fix.y, fix.z)
         gdop = unit_dilution(fix.unit_covariance)
-        if gdop > MAX_GDOP:
-            self.rejected["poor_geometry"] += 1
-            return []
         return [
             Estimate(message.stamp_ns, message.tag_id, self.name, position, covariance,
                      anchors=used, gdop=gdop)
         ]  # fmt: skip
 
     def solve(self, frame: UwbFrame) -> Fix | None:
-        """The fix for one frame (and remember it as the tag's next warm start), or None."""
+        """The fix for one frame (and remember it as the tag's next warm start), or None; a fix
+        whose dilution of precision passes :data:`MAX_GDOP` is none (``poor_geometry``), here
+        for every user of the solver (the EKF's start and side checks too)."""
         try:
             fix = self._solve(frame)
         except NoFix as why:
@@ -127,6 +126,12 @@ class LeastSquares(Estimator):
         return fix
 
     def _solve(self, frame: UwbFrame) -> Fix:
+        fix = self._fix(frame)
+        if unit_dilution(fix.unit_covariance) > MAX_GDOP:
+            raise NoFix("poor_geometry")
+        return fix
+
+    def _fix(self, frame: UwbFrame) -> Fix:
         ranges = corrected_ranges(frame, self.bias.of(frame.tag_id))
         if len(ranges) < MIN_RANGES[self.dimensions]:
             raise NoFix("too_few_ranges")
