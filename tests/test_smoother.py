@@ -149,3 +149,15 @@ def test_a_fixed_lag_smoother_equals_the_whole_recording_one_and_holds_little(
     )  # fmt: skip
     assert worst < 0.01
     assert longest <= 2 * 10 * 60 + 60  # 2 lags of 50 Hz IMU + 10 Hz UWB steps, and a margin
+
+
+def test_a_trace_that_cannot_be_smoothed_is_counted_not_dropped_quietly() -> None:
+    config = holonomic()
+    smoother = EkfSmoothed.from_config(config)
+    frames = walk(4)[:50]  # 5 s: all still held at the end
+    for f, _ in frames:
+        assert smoother.update(f) == []
+    (trace,) = (smoother.bank.traces or {})["t"]
+    trace[10].predicted_cov = [[0.0] * 4 for _ in range(4)]  # singular: no gain to compute
+    assert smoother.finish() == []
+    assert smoother.rejected["unsmoothed"] == 50  # every forward estimate, said

@@ -96,11 +96,16 @@ class EkfSmoothed(Estimator):
         self.bank.traces = {}
         return out
 
+    def _unsmoothed(self, trace: list[Step], emit: int | None) -> None:
+        """Count the forward estimates of ``trace[:emit]`` that get no smoothed one."""
+        self.rejected["unsmoothed"] += sum(len(s.published or ()) for s in trace[:emit])
+
     def _smoothed(self, trace: list[Step], emit: int | None = None) -> list[Estimate]:
         """Smooth ``trace`` backwards from its end; the estimates of its first ``emit`` steps
         (all, when None)."""
         steps = [s for s in trace if s.state is not None and s.cov is not None]
         if len(steps) != len(trace) or not trace:
+            self._unsmoothed(trace, emit)
             return []
         angles = list(self.bank.angles)
         x = np.array([s.state for s in steps])
@@ -114,6 +119,7 @@ class EkfSmoothed(Estimator):
             try:
                 gains = p[:-1] @ np.transpose(f, (0, 2, 1)) @ np.linalg.inv(pred_p)
             except np.linalg.LinAlgError:
+                self._unsmoothed(trace, emit)
                 return []
             xs, ps = x[-1], p[-1]
             for k in range(len(steps) - 2, -1, -1):
@@ -129,7 +135,10 @@ class EkfSmoothed(Estimator):
         smoothed.reverse()
         out: list[Estimate] = []
         for step, (state, cov) in zip(steps[:emit], smoothed[:emit], strict=True):
-            if not step.published or not np.all(np.isfinite(state)):
+            if not step.published:
+                continue
+            if not np.all(np.isfinite(state)):
+                self.rejected["unsmoothed"] += len(step.published)
                 continue
             index = self.bank.position_index
             block = [[float(cov[i, j]) for j in index] for i in index]
