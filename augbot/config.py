@@ -464,6 +464,10 @@ class MqttConfig(Section):
     #: At shutdown, how long the outbox may take to reach the broker; what is left is counted
     #: (``undelivered``) and logged.
     drain_s: NonNegative = 10.0
+    #: Messages that arrive within this long of the last send go out together with it, at
+    #: most one send every this long (0: each as soon as it comes). Batching costs a message
+    #: up to this much latency and saves most of the per-message CPU (see README "MQTT").
+    flush_interval_s: NonNegative = 0.05
 
 
 class BusConfig(Section):

@@ -218,3 +218,39 @@ def test_next_batch_takes_everything_waiting_in_order_and_ends_with_the_stream()
     assert [s for batch in batches for s in batch] == list(range(20))
     assert max(len(batch) for batch in batches) == 3
     assert dropped == 0
+
+
+def test_next_batch_every_s_gathers_what_comes_meanwhile_into_one_batch() -> None:
+    """A paced consumer (the live recorder) wakes once for a burst, not once per message, and
+    loses nothing; the end of the stream is not held back."""
+
+    async def scenario() -> tuple[list[list[int]], list[float]]:
+        loop = asyncio.get_running_loop()
+        b = Bus()
+        publisher = b.publisher(A, name="p")
+        subscription = b.subscribe("/a", maxsize=100, policy=Overflow.DROP_OLDEST)
+        b.start()
+        batches: list[list[int]] = []
+        times: list[float] = []
+        first = asyncio.Event()
+
+        async def consume() -> None:
+            with subscription:
+                while batch := await subscription.next_batch(every_s=0.3):
+                    times.append(loop.time())
+                    batches.append([m.stamp_ns for _, m in batch])
+                    first.set()
+
+        consumer = asyncio.create_task(consume())
+        await publisher.publish(A, truth(0))
+        await asyncio.wait_for(first.wait(), 5)
+        for i in range(1, 10):  # a burst right after the first batch
+            await publisher.publish(A, truth(i))
+            await asyncio.sleep(0.001)
+        publisher.close()
+        await asyncio.wait_for(consumer, 5)
+        return batches, times
+
+    batches, times = asyncio.run(scenario())
+    assert batches == [[0], list(range(1, 10))]
+    assert times[1] - times[0] >= 0.29  # the burst waited for its turn

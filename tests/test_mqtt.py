@@ -545,3 +545,120 @@ def test_status_is_online_while_running_and_offline_after(
         return during, after
 
     assert asyncio.run(scenario()) == (b"online", b"offline")
+
+
+def test_messages_within_the_flush_interval_go_out_together_and_none_is_lost(
+    broker: Mosquitto,
+) -> None:
+    """``mqtt.flush_interval_s``: one send per interval on the robot (the CPU it saves is in
+    ``augbot bench``'s ``robot_cpu_pct``), every message delivered, in order."""
+    from augbot.runtime.bus import Bus  # noqa: PLC0415
+
+    async def scenario() -> list[tuple[int, float]]:
+        loop = asyncio.get_running_loop()
+        config = load_config(None, [f"mqtt.url='{broker.url}'", "mqtt.flush_interval_s=0.4"])
+        topic = topics.estimate_topic("paced")
+        bus = Bus()
+        publisher = bus.publisher(topic, name="test")
+        subscription = bus.subscribe("/estimate/*", maxsize=100, name="sink:mqtt")
+        bus.start()
+        bridge = MqttBridge(config.mqtt)
+        arrived: list[tuple[int, float]] = []
+        ready, first = asyncio.Event(), asyncio.Event()
+
+        async def listen() -> None:
+            async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+                await client.subscribe(PREFIX + "estimate/paced", qos=1)
+                ready.set()
+                async for message in client.messages:
+                    stamp = json.loads(message.payload)["stamp_ns"]  # type: ignore[arg-type]
+                    arrived.append((stamp, loop.time()))
+                    first.set()
+
+        listener = asyncio.create_task(listen())
+        runner = asyncio.create_task(bridge.run(subscription))
+        await asyncio.wait_for(ready.wait(), 10)
+        await asyncio.wait_for(bridge.connected.wait(), 10)
+        await publisher.publish(topic, Estimate(0, "t", "paced", Point(1.0, 2.0)))
+        await asyncio.wait_for(first.wait(), 10)
+        for k in range(1, 5):
+            await publisher.publish(topic, Estimate(k, "t", "paced", Point(1.0, 2.0)))
+            await asyncio.sleep(0.01)
+        publisher.close()
+        await asyncio.wait_for(runner, 10)
+        await asyncio.sleep(0.3)
+        listener.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await listener
+        return arrived
+
+    arrived = asyncio.run(scenario())
+    assert [stamp for stamp, _ in arrived] == [0, 1, 2, 3, 4]
+    times = [t for _, t in arrived]
+    assert times[1] - times[0] >= 0.3  # held for the interval after the first send ...
+    assert times[4] - times[1] < 0.2  # ... and then sent as one batch
+
+
+def rss_mb(pid: int) -> float:
+    for row in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if row.startswith("VmRSS:"):
+            return int(row.split()[1]) / 1024
+    raise AssertionError(f"no VmRSS for {pid}")
+
+
+def test_a_50_mb_payload_leaves_augbots_memory_where_it_was(
+    broker: Mosquitto, tmp_path: Path
+) -> None:
+    """Before: a 42 MB layout raised the RSS from 57 to 98 MB for good (paho reads a packet
+    whole). Now augbot tells the broker (MQTT v5 Maximum Packet Size) to send it nothing over
+    1 MiB: the broker drops the 50 MB packet; a payload a little over the 64 KiB limit still
+    reaches augbot and is answered on the error topic."""
+    import subprocess  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+
+    process = subprocess.Popen(
+        [sys.executable, "-m", "augbot", "run", "--mode", "sim", "--speed", "1",
+         "--duration", "60", "--no-progress", "--set", f"mqtt.url='{broker.url}'",
+         "--set", "mqtt.publish_sensors=false",
+         "--set", "estimators.ekf_smoothed.enabled=false"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+
+    async def scenario() -> tuple[float, float, list[dict[str, Any]]]:
+        answers: list[dict[str, Any]] = []
+        ready = asyncio.Event()
+
+        async def listen() -> None:
+            async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+                await client.subscribe(PREFIX + "anchor_config/error", qos=1)
+                ready.set()
+                async for message in client.messages:
+                    answers.append(json.loads(message.payload))  # type: ignore[arg-type]
+
+        listener = asyncio.create_task(listen())
+        await asyncio.wait_for(ready.wait(), 10)
+        await asyncio.sleep(8)  # started, connected, its estimators warm
+        before = rss_mb(process.pid)
+        async with aiomqtt.Client("127.0.0.1", broker.port, timeout=60) as client:
+            await client.publish(PREFIX + "anchor_config/set", b"[" * (50 << 20), qos=1)
+        await asyncio.sleep(3)
+        after = rss_mb(process.pid)
+        async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+            await client.publish(PREFIX + "anchor_config/set", b"x" * 70_000, qos=1)
+        for _ in range(100):
+            if answers:
+                break
+            await asyncio.sleep(0.1)
+        listener.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await listener
+        return before, after, answers
+
+    try:
+        before, after, answers = asyncio.run(scenario())
+    finally:
+        process.terminate()
+        process.wait(30)
+    assert after <= before + 5, (before, after)
+    assert [a["bytes"] for a in answers] == [70_000]  # the big one never reached augbot
+    assert "over the 65536 byte limit" in answers[0]["error"]

@@ -3,12 +3,12 @@
 Each figure is a plain JSON key. Baselines are named ``*_baseline_*`` and measured by the same
 harness on the same machine at the same time, so a figure and its baseline share the noise. The
 figures live by subject: :mod:`.estimators`, :mod:`.bus`, :mod:`.runs`, :mod:`.serial`,
-:mod:`.mqtt`; :mod:`.broker` is the Mosquitto launcher the tests use too.
+:mod:`.mqtt`, :mod:`.robot`; :mod:`.broker` is the Mosquitto launcher the tests use too.
 """
 
 from __future__ import annotations
 
-from augbot.bench import bus, estimators, mqtt, runs, serial
+from augbot.bench import bus, estimators, mqtt, robot, runs, serial
 from augbot.bench.harness import best_of
 
 
@@ -34,4 +34,5 @@ def run_benchmarks(*, quick: bool = False) -> dict[str, float | None]:
             max(int(mqtt.MQTT_MESSAGES * scale), 200),
             max(int(mqtt.MQTT_LATENCY_SAMPLES * scale), 20),
         ),
+        **robot.robot_figures(robot.ROBOT_SECONDS * scale),
     }

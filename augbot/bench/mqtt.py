@@ -19,13 +19,26 @@ MQTT_LATENCY_SAMPLES = 500
 def mqtt_figures(messages_: int, samples: int) -> dict[str, float | None]:
     """Latency and throughput through a throwaway broker (None each without Mosquitto)."""
     if mosquitto_binary() is None:
-        return {"mqtt_latency_ms_p99": None, "mqtt_msgs_per_s": None,
+        return {"mqtt_latency_ms_p99": None, "mqtt_baseline_unbatched_latency_ms_p99": None,
+                "mqtt_msgs_per_s": None,
                 "mqtt_baseline_sequential_qos1_msgs_per_s": None}  # fmt: skip
     with tempfile.TemporaryDirectory() as folder, Mosquitto(Path(folder)) as broker, quiet():
-        return asyncio.run(_mqtt_bench(broker.port, messages_, samples))
+        figures = asyncio.run(_mqtt_bench(broker.port, messages_, samples))
+        unbatched = asyncio.run(_mqtt_bench(broker.port, samples, samples, "flush_interval_s=0"))
+    return {
+        "mqtt_latency_ms_p99": figures["mqtt_latency_ms_p99"],
+        "mqtt_baseline_unbatched_latency_ms_p99": unbatched["mqtt_latency_ms_p99"],
+        "mqtt_msgs_per_s": figures["mqtt_msgs_per_s"],
+        "mqtt_baseline_sequential_qos1_msgs_per_s": figures[
+            "mqtt_baseline_sequential_qos1_msgs_per_s"
+        ],
+    }
 
 
-async def _mqtt_bench(port: int, count: int, samples: int) -> dict[str, float | None]:
+async def _mqtt_bench(
+    port: int, count: int, samples: int, *settings: str
+) -> dict[str, float | None]:
+    """At the default settings, or with ``mqtt.`` ``settings`` laid over them."""
     import aiomqtt  # noqa: PLC0415
 
     from augbot.config import load_config  # noqa: PLC0415
@@ -35,8 +48,10 @@ async def _mqtt_bench(port: int, count: int, samples: int) -> dict[str, float | 
     from augbot.topics import estimate_topic  # noqa: PLC0415
 
     config = load_config(
-        None, [f"mqtt.url='mqtt://127.0.0.1:{port}'", "mqtt.publish_sensors=false"]
-    )
+        None,
+        [f"mqtt.url='mqtt://127.0.0.1:{port}'", "mqtt.publish_sensors=false",
+         *(f"mqtt.{setting}" for setting in settings)],
+    )  # fmt: skip
     topic = estimate_topic("bench")
     bus_ = Bus()
     publisher = bus_.publisher(topic, name="bench")

@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import fnmatch
 import logging
+import math
 from collections import deque
 from collections.abc import AsyncIterator
 from enum import StrEnum
@@ -76,6 +77,7 @@ class Subscription:
         self._queue: deque[Delivery] = deque()
         self._waiter: asyncio.Future[None] | None = None
         self._space_waiters: deque[asyncio.Future[None]] = deque()
+        self._last_batch = -math.inf
         self._ended = False
         self._closed = False
         _open_subscriptions.add(self)
@@ -132,21 +134,29 @@ class Subscription:
                 waiter.set_result(None)
         return item
 
-    async def next_batch(self, limit: int = 1024) -> list[Delivery]:
+    async def next_batch(self, limit: int = 1024, *, every_s: float = 0.0) -> list[Delivery]:
         """Every delivery waiting (up to ``limit``), waiting for one if none is; [] at the end.
 
         For consumers that handle many small messages: one wake-up, one loop. Order as with
-        ``async for``.
+        ``async for``. With ``every_s``, a batch comes at most that often: what arrives
+        meanwhile waits in the queue and comes with it (fewer wake-ups for a consumer that
+        need not be prompt; the queue must hold ``every_s`` worth of messages).
         """
         queue = self._queue
+        loop = asyncio.get_running_loop()
         while not queue:
             if self._ended or self._closed:
                 return []
-            self._waiter = asyncio.get_running_loop().create_future()
+            self._waiter = loop.create_future()
             try:
                 await self._waiter
             finally:
                 self._waiter = None
+        if every_s > 0:
+            wait = self._last_batch + every_s - loop.time()
+            if wait > 0 and not (self._ended or self._closed):
+                await asyncio.sleep(wait)
+            self._last_batch = loop.time()
         count = min(len(queue), limit)
         batch = [queue.popleft() for _ in range(count)]
         waiters = self._space_waiters

@@ -52,6 +52,10 @@ log = logging.getLogger(__name__)
 
 #: Largest inbound payload looked at (bytes); anything longer is refused unread.
 MAX_PAYLOAD = 64 * 1024
+#: Largest packet the broker may send augbot (MQTT v5's Maximum Packet Size): a larger one is
+#: dropped by the broker, never read into memory here. Above :data:`MAX_PAYLOAD`, so a payload
+#: a little too long still gets its answer on the error topic.
+MAX_INBOUND_PACKET = 1024 * 1024
 #: Messages published together, acknowledged together.
 BATCH = 200
 
@@ -361,6 +365,13 @@ class MqttBridge(Sink):
             aiomqtt.ProtocolVersion.V5 if self._protocol == "5" else aiomqtt.ProtocolVersion.V311
         )
         will = aiomqtt.Will(self.prefix + "status", b"offline", qos=1, retain=True)
+        properties = None
+        if self._protocol == "5":
+            from paho.mqtt.packettypes import PacketTypes  # noqa: PLC0415 - with aiomqtt
+            from paho.mqtt.properties import Properties  # noqa: PLC0415
+
+            properties = Properties(PacketTypes.CONNECT)
+            properties.MaximumPacketSize = MAX_INBOUND_PACKET
         client = aiomqtt.Client(
             self.host,
             self.port,
@@ -375,6 +386,7 @@ class MqttBridge(Sink):
             # a batch in flight at once, and no Nagle delay on small messages
             max_inflight_messages=BATCH,
             socket_options=((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),),
+            properties=properties,
         )
         client.pending_calls_threshold = 2 * BATCH  # a batch in flight is expected, not a leak
         return client
@@ -390,11 +402,18 @@ class MqttBridge(Sink):
         return context
 
     async def _send(self, client: Any) -> None:
+        loop = asyncio.get_running_loop()
+        last = -math.inf
         while True:
             if not self.outbox:
                 self._wake.clear()
                 await self._wake.wait()
                 continue
+            # at most one send per flush interval: what comes meanwhile goes out together
+            wait = last + self.settings.flush_interval_s - loop.time()
+            if wait > 0:
+                await asyncio.sleep(wait)
+            last = loop.time()
             batch = [self.outbox[i] for i in range(min(BATCH, len(self.outbox)))]
             results = await asyncio.gather(
                 *(client.publish(m.topic, m.payload, qos=m.qos, retain=m.retain) for m in batch),

@@ -31,6 +31,9 @@ log = logging.getLogger(__name__)
 
 #: The longest the recorder keeps messages in memory before pushing them to the file.
 FLUSH_INTERVAL_S = 1.0
+#: Live, messages reach the recorder at most this often, in batches (a bus queue holds
+#: thousands, so nothing is dropped for it): fewer wake-ups on the robot.
+LIVE_BATCH_S = 0.1
 
 
 class Recorder(Sink):
@@ -172,8 +175,10 @@ class Recorder(Sink):
         view = self.view
         interval = FLUSH_INTERVAL_S if clock is not None else FLUSH_INTERVAL_S * 1e9
         last_flush: float | None = None
+        # live, nothing waits for the recorder: it takes what came in batches, fewer wake-ups
+        every_s = LIVE_BATCH_S if clock is not None else 0.0
         try:
-            while batch := await subscription.next_batch():
+            while batch := await subscription.next_batch(every_s=every_s):
                 for topic, message in batch:
                     if self.rotation.due(writer, self._started_ns, message.stamp_ns):
                         writer = self._rotate(writer)

@@ -103,10 +103,8 @@ class SerialLink:
         if reader is None:
             raise Disconnected(self.name)
         try:
-            if wait_s is None:
+            async with asyncio.timeout(wait_s):  # no extra task per line, as wait_for makes
                 line = await reader.readuntil(b"\n")
-            else:
-                line = await asyncio.wait_for(reader.readuntil(b"\n"), wait_s)
         except TimeoutError:
             return None
         except asyncio.IncompleteReadError as exc:

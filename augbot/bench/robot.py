@@ -1,0 +1,146 @@
+"""Robot mode's footprint: ``augbot run --mode robot`` as its own process, fed by a DWM1001 at
+10 Hz and a micro:bit at 50 Hz on pseudo-terminals, with MQTT and the recorder on, beside the
+same run with neither.
+
+The devices are written from a thread of the benchmark process, so their cost is not the
+robot's; the robot's CPU is read from ``/proc/<pid>/stat`` over a window that starts after its
+start-up (imports, opening ports), and its RSS from ``/proc/<pid>/status`` at the window's end.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import tty
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+from augbot.bench.broker import Mosquitto, mosquitto_binary
+
+ROBOT_SECONDS = 60.0
+WARM_UP_S = 5.0
+UWB_HZ = 10.0
+IMU_HZ = 50.0
+_ANCHORS = [("1151", 5.0, 8.0, 2.25), ("0CA8", 0.0, 8.0, 2.25), ("111C", 5.0, 0.0, 2.25),
+            ("1150", 0.0, 0.0, 2.25)]  # fmt: skip
+
+
+def robot_figures(seconds: float) -> dict[str, float | None]:
+    """``robot_cpu_pct`` and ``robot_rss_mb`` (MQTT and recorder on) beside
+    ``robot_cpu_pct_no_sinks`` and ``robot_rss_mb_no_sinks``; None each without Mosquitto."""
+    if mosquitto_binary() is None:
+        return dict.fromkeys(("robot_cpu_pct", "robot_rss_mb", "robot_cpu_pct_no_sinks",
+                              "robot_rss_mb_no_sinks"))  # fmt: skip
+    with tempfile.TemporaryDirectory() as name:
+        folder = Path(name)
+        with Mosquitto(folder) as broker:
+            cpu, rss = robot_footprint(folder, seconds, mqtt_url=broker.url)
+        bare_cpu, bare_rss = robot_footprint(folder, seconds, mqtt_url=None)
+    return {"robot_cpu_pct": cpu, "robot_rss_mb": rss,
+            "robot_cpu_pct_no_sinks": bare_cpu, "robot_rss_mb_no_sinks": bare_rss}  # fmt: skip
+
+
+def robot_footprint(folder: Path, seconds: float, *, mqtt_url: str | None) -> tuple[float, float]:
+    """Percent of one core and RSS (MiB) of robot mode over ``seconds`` after its warm-up; with
+    ``mqtt_url`` it publishes there and records to MCAP, without it does neither."""
+    with _pty() as (uwb_master, uwb_path), _pty() as (imu_master, imu_path):
+        stop = threading.Event()
+        feeders = [
+            threading.Thread(target=_feed, args=(uwb_master, UWB_HZ, _dwm_line, stop), daemon=True),
+            threading.Thread(target=_feed, args=(imu_master, IMU_HZ, _microbit_line, stop),
+                             daemon=True),
+        ]  # fmt: skip
+        for feeder in feeders:
+            feeder.start()
+        command = [sys.executable, "-m", "augbot", "--log-level", "warning", "run",
+                   "--mode", "robot", "--duration", str(WARM_UP_S + seconds + 3.0),
+                   "--no-progress", "--set", "drive.enabled=false",
+                   "--set", f"uwb.port='{uwb_path}'",
+                   "--set", f"imu.port='{imu_path}'"]  # fmt: skip
+        if mqtt_url is not None:
+            record = folder / "robot.mcap"
+            record.unlink(missing_ok=True)
+            command += ["--set", f"mqtt.url='{mqtt_url}'", "--record", str(record)]
+        process = subprocess.Popen(  # noqa: S603 - our own interpreter and module
+            command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        )
+        try:
+            time.sleep(WARM_UP_S)
+            start_cpu, start = _cpu_s(process.pid), time.monotonic()
+            time.sleep(seconds)
+            cpu, elapsed = _cpu_s(process.pid) - start_cpu, time.monotonic() - start
+            rss = _rss_mb(process.pid)
+            _, errors = process.communicate(timeout=60)
+        finally:
+            stop.set()
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+        for feeder in feeders:
+            feeder.join()
+    if process.returncode != 0:
+        raise RuntimeError(
+            f"robot benchmark run failed with exit code {process.returncode}: "
+            f"{errors.decode(errors='replace')[-2000:]}"
+        )
+    return 100.0 * cpu / elapsed, rss
+
+
+@contextlib.contextmanager
+def _pty() -> Iterator[tuple[int, str]]:
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    try:
+        yield master, os.ttyname(slave)
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def _feed(master: int, rate_hz: float, line: Callable[[int], bytes], stop: threading.Event) -> None:
+    """Write ``line(k)`` every 1/rate_hz seconds, on a fixed schedule, until ``stop``."""
+    period, k = 1.0 / rate_hz, 0
+    next_at = time.monotonic()
+    while not stop.is_set():
+        with contextlib.suppress(OSError):  # nobody reading yet: a real UART drops it too
+            os.write(master, line(k))
+        k += 1
+        next_at += period
+        stop.wait(max(0.0, next_at - time.monotonic()))
+
+
+def _dwm_line(k: int) -> bytes:
+    """A ``lec`` line of a tag going round a 1.5 m circle once a minute, ranges to 1 cm."""
+    angle = 2 * math.pi * k / (60 * UWB_HZ)
+    x, y, z = 2.5 + 1.5 * math.cos(angle), 4.0 + 1.5 * math.sin(angle), 0.15
+    parts = [f"DIST,{len(_ANCHORS)}"]
+    for i, (anchor, ax, ay, az) in enumerate(_ANCHORS):
+        r = math.dist((ax, ay, az), (x, y, z))
+        parts.append(f"AN{i},{anchor},{ax:.2f},{ay:.2f},{az:.2f},{r:.2f}")
+    return (",".join(parts) + f",POS,{x:.2f},{y:.2f},{z:.2f},95\r\n").encode()
+
+
+def _microbit_line(k: int) -> bytes:
+    reading = {"heading": (k // 5) % 360, "accel_x": -12, "accel_y": 4, "accel_z": 1021,
+               "timestamp": k * 20}  # fmt: skip
+    return json.dumps(reading).encode() + b"\r\n"
+
+
+def _cpu_s(pid: int) -> float:
+    """User plus system CPU seconds of ``pid`` so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _rss_mb(pid: int) -> float:
+    for row in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if row.startswith("VmRSS:"):
+            return int(row.split()[1]) / 1024
+    raise RuntimeError(f"no VmRSS for process {pid}")
