@@ -370,7 +370,7 @@ class MqttBridge(Sink):
             from paho.mqtt.packettypes import PacketTypes  # noqa: PLC0415 - with aiomqtt
             from paho.mqtt.properties import Properties  # noqa: PLC0415
 
-            properties = Properties(PacketTypes.CONNECT)
+            properties = Properties(PacketTypes.CONNECT)  # type: ignore[no-untyped-call]
             properties.MaximumPacketSize = MAX_INBOUND_PACKET
         client = aiomqtt.Client(
             self.host,
