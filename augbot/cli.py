@@ -1,12 +1,15 @@
 """The ``augbot`` command line: ``run``, ``replay``, ``eval`` and ``bench``.
 
-Exit codes: 0 success, 1 runtime failure, 2 usage, configuration or input error.
+Exit codes: 0 success, 1 runtime failure, 2 usage, configuration or input error, 130 stopped
+by Ctrl-C (``eval``, ``report``, ``bench``, ...; ``run`` and ``replay`` stop cleanly with 0), 141
+stdout closed by its reader.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import datetime
 import json
 import logging
@@ -26,6 +29,10 @@ log = logging.getLogger("augbot")
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2
+#: Stopped by Ctrl-C (128 + SIGINT), as a shell reports a process killed by it.
+EXIT_INTERRUPTED = 130
+#: The reader of stdout went away (128 + SIGPIPE).
+EXIT_BROKEN_PIPE = 141
 
 DESCRIPTION = """\
 augbot locates a robot or tagged asset indoors from UWB ranges and IMU readings, and runs the
@@ -55,18 +62,36 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"augbot {__version__}")
-    parser.add_argument(
-        "--log-level",
-        default=os.environ.get("AUGBOT_LOG_LEVEL", "info"),
-        choices=["debug", "info", "warning", "error"],
-        help="how much to log on stderr (default: info, or $AUGBOT_LOG_LEVEL)",
-    )
+    _log_level_argument(parser, default=None)
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, command in COMMANDS.items():
-        command.arguments(
-            commands.add_parser(name, help=command.help, description=command.description)
-        )
+        sub = commands.add_parser(name, help=command.help, description=command.description)
+        command.arguments(sub)
+        _log_level_argument(sub, default=argparse.SUPPRESS)  # before or after the command
     return parser
+
+
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def _log_level_argument(parser: argparse.ArgumentParser, default: object) -> None:
+    parser.add_argument(
+        "--log-level",
+        default=default,
+        choices=LOG_LEVELS,
+        help="how much to log on stderr: debug adds per-second detail of each part "
+        "(default: info, or $AUGBOT_LOG_LEVEL)",
+    )
+
+
+def _log_level(args: argparse.Namespace) -> str:
+    """``--log-level``, else ``$AUGBOT_LOG_LEVEL``, else info; a bad one is a usage error."""
+    if args.log_level is not None:
+        return str(args.log_level)
+    level = os.environ.get("AUGBOT_LOG_LEVEL", "info").strip().lower() or "info"
+    if level not in LOG_LEVELS:
+        raise ConfigError(f"AUGBOT_LOG_LEVEL={level!r}: expected one of {', '.join(LOG_LEVELS)}")
+    return level
 
 
 def _run_arguments(parser: argparse.ArgumentParser) -> None:
@@ -102,7 +127,11 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
         help="sim only: X times real time, or 'max' for as fast as the CPU allows (default: 1)",
     )
     parser.add_argument(
-        "--seed", type=int, default=0, metavar="N", help="sim only: random seed (default: 0)"
+        "--seed",
+        type=_seed,
+        default=0,
+        metavar="N",
+        help="sim only: random seed, an integer >= 0 (default: 0)",
     )
     _overwrite_argument(parser)
     _progress_argument(parser)
@@ -309,6 +338,16 @@ def _number(*, zero_allowed: bool, expected: str) -> Callable[[str], float]:
     return parse
 
 
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
+
+
 _duration = _number(zero_allowed=False, expected="a positive number of seconds")
 _rate = _number(zero_allowed=False, expected="a positive rate in Hz")
 _seconds = _number(zero_allowed=True, expected="seconds >= 0")
@@ -338,15 +377,29 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exit_:
         return exit_.code if isinstance(exit_.code, int) else EXIT_USAGE
-    setup_logging(args.log_level)
     try:
-        return COMMANDS[args.command].handler(args)
+        setup_logging(_log_level(args))
+        code = COMMANDS[args.command].handler(args)
+        sys.stdout.flush()  # a closed stdout fails here, where it is caught, not at exit
     except (ConfigError, RecordingError) as exc:
         print(f"augbot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except AugbotError as exc:
         print(f"augbot: error: {exc}", file=sys.stderr)
         return EXIT_FAILURE
+    except KeyboardInterrupt:  # Ctrl-C outside run/replay (which stop cleanly on SIGINT)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:  # `augbot eval x.mcap | head`: the reader has gone; so do we
+        _stdout_to_devnull()
+        return EXIT_BROKEN_PIPE
+    return code
+
+
+def _stdout_to_devnull() -> None:
+    """Point stdout at /dev/null so that Python's own flush at exit does not fail again."""
+    with contextlib.suppress(OSError, ValueError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -374,6 +427,7 @@ def _replay(args: argparse.Namespace) -> int:
 
     if not args.recording.is_file():
         raise RecordingError(f"{args.recording}: no such recording")
+    _require_replayable(args.recording)
     base = None
     origin = f"{args.recording}'s stored config"
     if args.stored_config:
@@ -401,6 +455,21 @@ def _replay(args: argparse.Namespace) -> int:
         progress=args.progress,
     )
     return asyncio.run(runtime.run(config, options))
+
+
+def _require_replayable(path: Path) -> None:
+    """A recording with no sensor message is refused: a replay of it would do nothing."""
+    from augbot.recording import RecordingReader  # noqa: PLC0415
+    from augbot.topics import GROUND_TRUTH, IMU, SYNC_POINT, UWB  # noqa: PLC0415
+
+    reader = RecordingReader(path)
+    names = [t.name for t in (UWB, IMU, SYNC_POINT, GROUND_TRUTH)]  # an anchor layout alone: no
+    if next(iter(reader.messages(names)), None) is None:
+        counts = reader.topic_counts()
+        held = ", ".join(f"{t} ({n})" for t, n in sorted(counts.items())) or "no messages at all"
+        raise RecordingError(
+            f"{path}: nothing to replay: no {', '.join(names)} message; it holds {held}"
+        )
 
 
 def expand_time(path: Path | None) -> Path | None:
@@ -570,15 +639,16 @@ def _recover(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from augbot.bench import run_benchmarks  # noqa: PLC0415
+    from augbot.bench import run_benchmarks, table  # noqa: PLC0415
 
-    figures = run_benchmarks(quick=args.quick)
-    if args.json:
-        print(json.dumps(figures, indent=2))
-    else:
-        for key, value in figures.items():
-            shown = "n/a (mosquitto not installed)" if value is None else f"{value:,.2f}"
-            print(f"{key:<44}{shown:>20}")
+    def progress(k: int, n: int, name: str, seconds: float | None) -> None:
+        if seconds is None:
+            log.info("bench [%d/%d] %s ...", k, n, name)
+        else:
+            log.info("bench [%d/%d] %s: done in %.1f s", k, n, name, seconds)
+
+    figures = run_benchmarks(quick=args.quick, progress=progress)
+    print(json.dumps(figures, indent=2) if args.json else table(figures))
     return EXIT_OK
 
 

@@ -662,3 +662,35 @@ def test_a_50_mb_payload_leaves_augbots_memory_where_it_was(
     assert after <= before + 5, (before, after)
     assert [a["bytes"] for a in answers] == [70_000]  # the big one never reached augbot
     assert "over the 65536 byte limit" in answers[0]["error"]
+
+
+def test_a_backlog_goes_out_at_once_whatever_the_flush_interval(broker: Mosquitto) -> None:
+    """The flush interval paces small batches only: a full one (a simulation at max speed, an
+    outbox refilled after an outage) is sent at once. Before, 200 messages per interval was a
+    ceiling (4,000 a second at 0.05 s), and a fast run overflowed the outbox."""
+    from augbot.runtime.bus import Bus  # noqa: PLC0415
+
+    async def scenario() -> tuple[int, float]:
+        loop = asyncio.get_running_loop()
+        config = load_config(None, [f"mqtt.url='{broker.url}'", "mqtt.flush_interval_s=5"])
+        topic = topics.estimate_topic("burst")
+        bus = Bus()
+        publisher = bus.publisher(topic, name="test")
+        subscription = bus.subscribe("/estimate/*", maxsize=2000, name="sink:mqtt")
+        bus.start()
+        bridge = MqttBridge(config.mqtt)
+        runner = asyncio.create_task(bridge.run(subscription))
+        await asyncio.wait_for(bridge.connected.wait(), 10)
+        start = loop.time()
+        for k in range(1000):
+            await publisher.publish(topic, Estimate(k, "t", "burst", Point(1.0, 2.0)))
+        while bridge.counts["published"] < 1000 and loop.time() - start < 30:  # noqa: ASYNC110
+            await asyncio.sleep(0.01)
+        took = loop.time() - start
+        publisher.close()
+        await asyncio.wait_for(runner, 30)
+        return bridge.counts["published"], took
+
+    published, took = asyncio.run(scenario())
+    assert published >= 1000
+    assert took < 4.0  # five batches of 200; paced, they would take 20 s

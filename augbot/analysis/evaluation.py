@@ -410,6 +410,20 @@ def _stats_by_estimator(passes: list[PointError]) -> dict[str, ErrorStats]:
     return {name: ErrorStats.of(np.array(values)) for name, values in collected.items() if values}
 
 
+def nothing_to_score(data: RecordingData) -> str:
+    """Why a recording without estimates cannot be scored, and what to do about it."""
+    sensors = sum(len(v) for held in (data.frames, data.imu, data.syncs, data.truth)
+                  for v in held.values())  # fmt: skip
+    if sensors:
+        return (
+            f"{data.path}: holds no /estimate/* topic to score, only sensor data ({sensors} "
+            f"messages): replay it to compute the estimates (augbot replay {data.path} "
+            "--record OUT.mcap) and score OUT.mcap"
+        )
+    cut = " (it is cut short)" if data.truncated else ""
+    return f"{data.path}: holds no messages{cut}: nothing to score"
+
+
 def evaluate(path: Path | str, config: Config | None = None) -> Evaluation:
     """Score every ``/estimate/*`` topic of a recording: against ground truth when it has some,
     against the control points otherwise."""
@@ -418,6 +432,8 @@ def evaluate(path: Path | str, config: Config | None = None) -> Evaluation:
 
 def evaluate_data(data: RecordingData) -> Evaluation:
     """:func:`evaluate` on loaded data."""
+    if not data.estimates:
+        raise RecordingError(nothing_to_score(data))
     sigma, noise, note = _range_noise(data)
     height = data.config.tag.height_m if data.config is not None else 0.0
     refused = {

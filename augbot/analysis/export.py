@@ -13,7 +13,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from augbot.errors import ConfigError
+from augbot.errors import ConfigError, RecordingError
 from augbot.messages import AnchorConfig, Diagnostics, FirmwareEstimate, Point, UwbFrame
 from augbot.recording import RecordingReader
 
@@ -121,4 +121,6 @@ def export_csv(recording: Path | str, folder: Path | str) -> dict[Path, int]:
     finally:
         for stream, _, _ in writers.values():
             stream.close()
+    if not counts:
+        raise RecordingError(f"{recording}: holds no messages: nothing to export")
     return counts

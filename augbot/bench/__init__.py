@@ -8,31 +8,112 @@ figures live by subject: :mod:`.estimators`, :mod:`.bus`, :mod:`.runs`, :mod:`.s
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
 from augbot.bench import bus, estimators, mqtt, robot, runs, serial
 from augbot.bench.harness import best_of
 
+Figures = dict[str, float | None]
 
-def run_benchmarks(*, quick: bool = False) -> dict[str, float | None]:
-    """Every figure, in a stable key order; ``quick`` shrinks every workload (a smoke test)."""
+
+class Step(NamedTuple):
+    """One measurement: what it is called while it runs, and the figures it returns."""
+
+    name: str
+    measure: Callable[[], Figures]
+
+
+#: Each figure beside the figure it is compared with (its baseline, or a sibling in the run).
+BASELINES: dict[str, str] = {
+    "ls_solve_us_p50": "ls_baseline_us_p50",
+    "ekf3d_update_us_p50": "ekf_update_us_p50",
+    "bus_msgs_per_s": "bus_baseline_asyncio_queue_msgs_per_s",
+    "sim_x_realtime": "sim_baseline_world_only_x_realtime",
+    "replay_x_realtime": "replay_baseline_read_only_x_realtime",
+    "uwb_line_to_estimate_ms_p99": "uwb_baseline_parse_and_solve_ms_p99",
+    "mqtt_latency_ms_p99": "mqtt_baseline_unbatched_latency_ms_p99",
+    "mqtt_msgs_per_s": "mqtt_baseline_sequential_qos1_msgs_per_s",
+    "robot_cpu_pct": "robot_cpu_pct_no_sinks",
+    "robot_rss_mb": "robot_rss_mb_no_sinks",
+}
+
+
+def steps(*, quick: bool = False) -> list[Step]:
+    """Every measurement, in the order they run; ``quick`` shrinks every workload."""
     scale = 0.05 if quick else 1.0
-    frames = estimators.uwb_frames(max(int(2000 * scale), 50))
+    frames: list[Any] = []
+
+    def with_frames(measure: Callable[[list[Any]], Figures]) -> Callable[[], Figures]:
+        def run() -> Figures:
+            if not frames:
+                frames.extend(estimators.uwb_frames(max(int(2000 * scale), 50)))
+            return measure(frames)
+
+        return run
+
     sim_s = runs.SIM_SECONDS * scale
     messages = int(bus.BUS_MESSAGES * scale)
-    return {
-        "ls_solve_us_p50": estimators.ls_solve_us(frames),
-        "ls_baseline_us_p50": estimators.ls_baseline_us(frames[:500]),
-        "ekf_update_us_p50": estimators.ekf_update_us(frames),
-        "ekf3d_update_us_p50": estimators.ekf3d_update_us(max(int(2000 * scale), 50)),
-        "multitag_epochs_per_s": estimators.multitag_epochs_per_s(1000, 20 if not quick else 2),
-        "bus_msgs_per_s": best_of(3, lambda: bus.bus_fanout(messages)),
-        "bus_baseline_asyncio_queue_msgs_per_s": best_of(3, lambda: bus.queue_fanout(messages)),
-        "sim_x_realtime": max(runs.sim_x_realtime(sim_s) for _ in range(2)),
-        "sim_baseline_world_only_x_realtime": max(runs.world_x_realtime(sim_s) for _ in range(2)),
-        **runs.replay_figures(runs.REPLAY_SECONDS * scale),
-        **serial.latency_figures(max(int(serial.LATENCY_LINES * scale), 20)),
-        **mqtt.mqtt_figures(
+    return [
+        Step("least squares", with_frames(lambda f: {
+            "ls_solve_us_p50": estimators.ls_solve_us(f),
+            "ls_baseline_us_p50": estimators.ls_baseline_us(f[:500])})),
+        Step("EKF", with_frames(lambda f: {
+            "ekf_update_us_p50": estimators.ekf_update_us(f),
+            "ekf3d_update_us_p50": estimators.ekf3d_update_us(max(int(2000 * scale), 50))})),
+        Step("1,000 tags", lambda: {"multitag_epochs_per_s":
+             estimators.multitag_epochs_per_s(1000, 20 if not quick else 2)}),
+        Step("bus", lambda: {
+            "bus_msgs_per_s": best_of(3, lambda: bus.bus_fanout(messages)),
+            "bus_baseline_asyncio_queue_msgs_per_s":
+                best_of(3, lambda: bus.queue_fanout(messages))}),
+        Step("simulation", lambda: {
+            "sim_x_realtime": max(runs.sim_x_realtime(sim_s) for _ in range(2)),
+            "sim_baseline_world_only_x_realtime":
+                max(runs.world_x_realtime(sim_s) for _ in range(2))}),
+        Step("replay", lambda: dict(runs.replay_figures(runs.REPLAY_SECONDS * scale))),
+        Step("serial latency", lambda: dict(
+            serial.latency_figures(max(int(serial.LATENCY_LINES * scale), 20)))),
+        Step("MQTT", lambda: mqtt.mqtt_figures(
             max(int(mqtt.MQTT_MESSAGES * scale), 200),
-            max(int(mqtt.MQTT_LATENCY_SAMPLES * scale), 20),
-        ),
-        **robot.robot_figures(robot.ROBOT_SECONDS * scale),
-    }
+            max(int(mqtt.MQTT_LATENCY_SAMPLES * scale), 20))),
+        Step(f"robot mode, 2 x {robot.ROBOT_SECONDS * scale:.0f} s",
+             lambda: robot.robot_figures(robot.ROBOT_SECONDS * scale)),
+    ]  # fmt: skip
+
+
+def run_benchmarks(
+    *, quick: bool = False, progress: Callable[[int, int, str, float | None], None] | None = None
+) -> Figures:
+    """Every figure, in a stable key order. ``progress(k, n, name, seconds)`` is told before
+    each step (``seconds`` None) and after it (how long it took)."""
+    figures: Figures = {}
+    plan = steps(quick=quick)
+    for k, step in enumerate(plan, 1):
+        if progress is not None:
+            progress(k, len(plan), step.name, None)
+        start = time.perf_counter()
+        figures.update(step.measure())
+        if progress is not None:
+            progress(k, len(plan), step.name, time.perf_counter() - start)
+    return figures
+
+
+def table(figures: Figures) -> str:
+    """Each figure, its baseline beside it and their ratio; the baselines are not repeated."""
+    shown = {v for v in BASELINES.values() if "_baseline_" in v or v.endswith("_no_sinks")}
+    rows = [f"{'figure':<34}{'value':>14}  {'compared with':<40}{'value':>14}{'ratio':>9}"]
+    for key, value in figures.items():
+        if key in shown:
+            continue
+        other = BASELINES.get(key)
+        base = figures.get(other) if other else None
+        ratio = f"{value / base:.2f}x" if value is not None and base else ""
+        rows.append(f"{key:<34}{_value(value):>14}  {other or '':<40}"
+                    f"{_value(base) if other else '':>14}{ratio:>9}")  # fmt: skip
+    return "\n".join(rows)
+
+
+def _value(value: float | None) -> str:
+    return "n/a (no broker)" if value is None else f"{value:,.2f}"

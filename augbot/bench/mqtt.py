@@ -87,6 +87,10 @@ async def _mqtt_bench(
         sent[k] = time.perf_counter()
         await publisher.publish(topic, Estimate(k, "t", "bench", Point(1.0, 2.0)))
         await asyncio.sleep(0.002)
+    for _ in range(2000):  # the last may wait out a flush interval; 10 s at most
+        if received >= samples:
+            break
+        await asyncio.sleep(0.005)
     start = time.perf_counter()
     for k in range(samples, samples + count):  # throughput: a burst through the outbox
         await publisher.publish(topic, Estimate(k, "t", "bench", Point(1.0, 2.0)))

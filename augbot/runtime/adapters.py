@@ -30,13 +30,54 @@ REFUSAL_WARN_SHARE = 0.01
 REFUSAL_WARN_AFTER = 200
 
 
+#: With ``--log-level debug``, each part says what it did in each second of message time.
+DEBUG_EVERY_NS = 1_000_000_000
+
+
+class Tally:
+    """The per-second DEBUG line of one part: counts by kind, and the last of something."""
+
+    def __init__(self, component: str) -> None:
+        self.component = component
+        self.counts: CollectionsCounter[str] = CollectionsCounter()
+        self.last = ""
+        self._next = 0
+
+    def add(self, kind: str, stamp_ns: int, last: str = "") -> None:
+        self.counts[kind] += 1
+        if last:
+            self.last = last
+        if stamp_ns >= self._next:
+            if self._next:  # not at the very first message: a second has passed
+                self.flush(stamp_ns)
+            self._next = stamp_ns + DEBUG_EVERY_NS
+
+    def flush(self, stamp_ns: int) -> None:
+        if self.counts:
+            what = ", ".join(f"{kind} {n}" for kind, n in sorted(self.counts.items()))
+            log.debug("%s at %.1f s: %s in the last second%s", self.component, stamp_ns / 1e9,
+                      what, f"; last {self.last}" if self.last else "")  # fmt: skip
+        self.counts.clear()
+
+
+def _described(estimate: Estimate) -> str:
+    p = estimate.position
+    spread = ""
+    if estimate.covariance is not None:
+        spread = f" ±{math.sqrt(max(estimate.covariance[0] + estimate.covariance[4], 0.0)):.3f} m"
+    return f"{estimate.tag_id} ({p.x:.3f}, {p.y:.3f}){spread}"
+
+
 async def run_source(source: Source, publisher: Publisher) -> None:
     """Pump a source into the bus until it ends or the task is cancelled."""
+    tally = Tally(publisher.name) if log.isEnabledFor(logging.DEBUG) else None
     with publisher:
         async with source:
             try:
                 async for topic, message in source:
                     await publisher.publish(topic, message)
+                    if tally is not None:
+                        tally.add(topic.name, message.stamp_ns)
             finally:
                 # also when cancelled at a stop: its last counters reach the recording
                 for topic, message in source.final():
@@ -69,9 +110,10 @@ async def run_estimator(
     last_stamp = 0
     next_report = DIAGNOSTICS_EVERY_NS
     reported: dict[str, int] = {}
+    tally = Tally(component) if log.isEnabledFor(logging.DEBUG) else None
     with subscription, publisher:
         while batch := await subscription.next_batch():
-            for _, message in batch:
+            for topic, message in batch:
                 inputs += 1
                 last_stamp = message.stamp_ns
                 try:
@@ -85,6 +127,10 @@ async def run_estimator(
                 for estimate in produced:
                     estimates += 1
                     await publisher.publish(out, estimate)
+                if tally is not None:
+                    tally.add(f"{topic} in", last_stamp)
+                    for estimate in produced:
+                        tally.add("estimates", last_stamp, _described(estimate))
                 if last_stamp >= next_report:
                     next_report = last_stamp + DIAGNOSTICS_EVERY_NS
                     if refusals.counts() != reported:

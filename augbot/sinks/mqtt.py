@@ -409,9 +409,10 @@ class MqttBridge(Sink):
                 self._wake.clear()
                 await self._wake.wait()
                 continue
-            # at most one send per flush interval: what comes meanwhile goes out together
+            # at most one send per flush interval, what comes meanwhile going out together; a
+            # full batch waiting (a backlog, a simulation at max speed) goes at once
             wait = last + self.settings.flush_interval_s - loop.time()
-            if wait > 0:
+            if wait > 0 and len(self.outbox) < BATCH:
                 await asyncio.sleep(wait)
             last = loop.time()
             batch = [self.outbox[i] for i in range(min(BATCH, len(self.outbox)))]
