@@ -23,6 +23,7 @@ from typing import NamedTuple
 from augbot import __version__
 from augbot.errors import AugbotError, ConfigError, RecordingError
 from augbot.runtime.pacing import parse_speed
+from augbot.runtime.progress import LogHandler
 
 log = logging.getLogger("augbot")
 
@@ -363,7 +364,7 @@ def setup_logging(level: str) -> None:
     for handler in list(root.handlers):
         if getattr(handler, "_augbot", False):
             root.removeHandler(handler)
-    handler = logging.StreamHandler(sys.stderr)
+    handler = LogHandler(sys.stderr)  # never over the progress line
     handler.setFormatter(logging.Formatter(fmt))
     handler._augbot = True  # type: ignore[attr-defined]
     root.addHandler(handler)

@@ -1,7 +1,9 @@
-"""Progress of long work (simulation at max speed, replay, reports) for the person watching.
+"""Progress of long work (simulation, replay, reports) for the person watching.
 
-On a terminal: one line rewritten in place, at most a few times a second. Elsewhere (systemd,
-pipes, CI logs): a log record at every tenth of the work, so journald is not flooded.
+On a terminal: one line rewritten in place, at most a few times a second; a log record written
+meanwhile clears the line, is printed on a line of its own, and the progress line is drawn again
+under it (:class:`LogHandler`). Elsewhere (systemd, pipes, CI logs): a log record at every tenth
+of the work, so journald is not flooded.
 """
 
 from __future__ import annotations
@@ -10,13 +12,20 @@ import logging
 import sys
 import time
 from collections.abc import Callable
-from typing import TextIO
+from typing import ClassVar, TextIO
 
 log = logging.getLogger("augbot.runtime.progress")
 
+#: Back to the start of the line and clear it.
+CLEAR_LINE = "\r\033[K"
+
 
 class Progress:
-    """Reports ``done`` out of ``total`` units of ``what`` (seconds of data, usually)."""
+    """Reports work done: ``done`` seconds of data, and the share of the whole work (by default
+    ``done`` out of ``total``; a simulation says its share from its laps)."""
+
+    #: The progress line on the terminal now, if any (one at a time: the run's).
+    active: ClassVar[Progress | None] = None
 
     def __init__(
         self,
@@ -36,33 +45,79 @@ class Progress:
         self._last_draw = -1.0
         self._last_decile = 0
         self._done = 0.0
+        self._fraction = 0.0
+        self._detail = ""
+        self._drawn = ""
+        if self.interactive:
+            Progress.active = self
 
-    def update(self, done: float) -> None:
-        """Record that ``done`` units are finished."""
+    @property
+    def fraction(self) -> float:
+        """The share of the work done, 0 to 1."""
+        return self._fraction
+
+    def update(self, done: float, *, fraction: float | None = None, detail: str = "") -> None:
+        """``done`` seconds of data so far; ``fraction`` of the work (default done/total)."""
         self._done = done
-        fraction = min(done / self.total, 1.0)
+        share = done / self.total if fraction is None else fraction
+        self._fraction = min(max(share, self._fraction), 1.0)  # never backwards
+        self._detail = detail
         if self.interactive:
             now = self._clock()
             if now - self._last_draw >= 0.2:
                 self._last_draw = now
-                self.stream.write(f"\r{self._line(fraction, now)}")
-                self.stream.flush()
+                self._draw(now)
             return
-        decile = int(fraction * 10)
+        decile = int(self._fraction * 10)
         if decile > self._last_decile:
             self._last_decile = decile
-            log.info("%s", self._line(fraction, self._clock()))
+            log.info("%s", self._line(self._clock()))
 
     def close(self) -> None:
         """Draw the final state and end the line."""
         if self.interactive:
-            self.stream.write(f"\r{self._line(min(self._done / self.total, 1.0), self._clock())}\n")
+            self._draw(self._clock())
+            self.stream.write("\n")
+            self.stream.flush()
+            self._drawn = ""
+            if Progress.active is self:
+                Progress.active = None
+
+    def clear(self) -> None:
+        """Take the line off the terminal (a log record is about to be written)."""
+        if self._drawn:
+            self.stream.write(CLEAR_LINE)
             self.stream.flush()
 
-    def _line(self, fraction: float, now: float) -> str:
+    def redraw(self) -> None:
+        """Put the line back after :meth:`clear`."""
+        if self._drawn:
+            self.stream.write(self._drawn)
+            self.stream.flush()
+
+    def _draw(self, now: float) -> None:
+        self._drawn = self._line(now)
+        self.stream.write(CLEAR_LINE + self._drawn)
+        self.stream.flush()
+
+    def _line(self, now: float) -> str:
         elapsed = max(now - self._start, 1e-9)
         rate = self._done / elapsed
+        detail = f", {self._detail}" if self._detail else ""
         return (
-            f"{self.what}: {self._done:.1f}/{self.total:.1f} s ({fraction:4.0%}), "
+            f"{self.what}: {self._fraction:4.0%} ({self._done:.1f} s of data{detail}), "
             f"{rate:.0f}x real time"
         )
+
+
+class LogHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """A stream handler that never writes over a progress line on the same terminal."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        active = Progress.active
+        if active is None or active.stream is not self.stream:
+            super().emit(record)
+            return
+        active.clear()
+        super().emit(record)
+        active.redraw()

@@ -15,6 +15,22 @@ ARRIVED_M = 0.005
 ALIGNED_RAD = math.radians(0.2)
 
 
+def lap_share(
+    path: list[tuple[float, float]] | tuple[tuple[float, float], ...],
+    target: int,
+    x: float,
+    y: float,
+) -> float:
+    """How much of a lap round ``path`` is behind a body at (x, y) heading for corner
+    ``target`` (0 to 1): the legs before it, and the part of the current leg covered."""
+    points = list(path)
+    legs = [math.dist(points[k - 1], points[k]) for k in range(len(points))]
+    lap = sum(legs) or 1.0
+    leg = legs[target] or 1.0
+    covered = min(max(leg - math.dist((x, y), points[target]), 0.0), leg)
+    return (sum(legs[:target]) + covered) / lap
+
+
 class SquareDriver:
     """The original's scripted driving: turn on the spot to face the next corner, drive to it.
 
@@ -55,6 +71,12 @@ class SquareDriver:
         linear = min(self.speed, 3.0 * distance)
         angular = max(-self.turn_rate, min(self.turn_rate, 4.0 * error))
         return linear, angular
+
+    def laps_done(self, x: float, y: float) -> float:
+        """Laps behind a body at (x, y), with the share of the current one."""
+        if self.finished:
+            return float(self.lap)
+        return self.lap + lap_share(self.path, self.target, x, y)
 
     def _next_corner(self) -> None:
         self.turning = True
@@ -97,6 +119,12 @@ class HolonomicDriver:
     def finished(self) -> bool:
         """True once every lap has been walked."""
         return self.lap >= self.laps
+
+    def laps_done(self, x: float, y: float) -> float:
+        """Laps behind a body at (x, y), with the share of the current one."""
+        if self.finished:
+            return float(self.lap)
+        return self.lap + lap_share(self.path, self.target, x, y)
 
     def velocity(self, x: float, y: float) -> tuple[float, float]:
         """The wanted world velocity (m/s) at (x, y)."""

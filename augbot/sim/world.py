@@ -136,18 +136,28 @@ class World:
 
     @property
     def laps_done(self) -> float:
-        """Laps completed so far (fractional along a track)."""
-        if self.square is not None:
-            return float(self.square.lap)
-        if self.walker is not None:
-            return float(self.walker.lap)
+        """Laps behind the body so far, with the share of the current one."""
+        if self.square is not None or self.walker is not None:
+            x, y, _ = self.robot.pose
+            driver = self.square if self.square is not None else self.walker
+            assert driver is not None
+            return driver.laps_done(x, y)
         if self.track is None:
             return 0.0
         return self._progress_m / self.track.length
 
     @property
+    def laps(self) -> int:
+        """The laps the run drives."""
+        return self._laps
+
+    @property
     def finished(self) -> bool:
         """True once the configured laps are done."""
+        if self.square is not None:
+            return self.square.finished
+        if self.walker is not None:
+            return self.walker.finished
         return self.laps_done >= self._laps
 
     def lateral_deviation(self) -> float:

@@ -44,7 +44,7 @@ class SimSource(Source):
         """The world of the run's whole configuration (the scenario), paced and seeded as asked."""
         options = run.options
         progress = None
-        if options.progress and (math.isinf(options.speed) or options.duration_s is not None):
+        if options.progress:
             progress = Progress("sim", expected_duration_s(run.config, options.duration_s))
         source = cls(
             run.config,
@@ -74,6 +74,7 @@ class SimSource(Source):
         self.pacer = pacer
         self.end_ns = None if duration_s is None else round(duration_s * 1e9)
         self.progress = progress
+        self._next_report_ns = 0
         self._pending: deque[Output] = deque(self.world.start())
         self._closed = False
 
@@ -86,6 +87,7 @@ class SimSource(Source):
         if self.requests is not None:
             self.requests.close()
         if self.progress is not None:
+            self._report(self.progress)
             self.progress.close()
 
     async def __anext__(self) -> Output:
@@ -104,9 +106,20 @@ class SimSource(Source):
             if out:
                 await self.pacer.wait_until(world.time_ns)
                 pending.extend(out)
-                if self.progress is not None:
-                    self.progress.update(world.time_ns / 1e9)
+                if self.progress is not None and world.time_ns >= self._next_report_ns:
+                    self._next_report_ns = world.time_ns + 100_000_000  # every 0.1 s simulated
+                    self._report(self.progress)
         return pending.popleft()
+
+    def _report(self, progress: Progress) -> None:
+        """The share of the run done: of its laps, or of its duration if that ends it first."""
+        world = self.world
+        laps = world.laps_done
+        share = laps / max(world.laps, 1)
+        if self.end_ns is not None:
+            share = max(share, world.time_ns / self.end_ns)
+        progress.update(world.time_ns / 1e9, fraction=share,
+                        detail=f"lap {min(laps, world.laps):.1f} of {world.laps}")  # fmt: skip
 
     def _apply_requests(self, requests: Subscription) -> None:
         """Apply anchor changes that arrived since the last step, announcing each layout."""
