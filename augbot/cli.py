@@ -176,6 +176,25 @@ def _replay_arguments(parser: argparse.ArgumentParser) -> None:
 def _eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to score")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    _window_arguments(parser)
+    parser.add_argument("--tag", metavar="ID", help="score this tag only (default: every tag)")
+
+
+def _window_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--from",
+        dest="start",
+        type=_seconds,
+        metavar="S",
+        help="score from S s after the recording's first message (default: its start)",
+    )
+    parser.add_argument(
+        "--to",
+        dest="end",
+        type=_seconds,
+        metavar="S",
+        help="score until S s after the recording's first message (default: its end)",
+    )
     _config_option(
         parser, "take control points and noise from FILE, not from the config the recording holds"
     )
@@ -510,7 +529,7 @@ def _eval(args: argparse.Namespace) -> int:
     from augbot.config import load_config  # noqa: PLC0415
 
     config = load_config(args.config) if args.config else None
-    result = evaluate(args.recording, config)
+    result = evaluate(args.recording, config, start_s=args.start, end_s=args.end, tag=args.tag)
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
     else:

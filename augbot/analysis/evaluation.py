@@ -10,8 +10,8 @@ import bisect
 import logging
 import math
 from collections import defaultdict
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +47,7 @@ class ErrorStats:
     mean_m: float
     p95_m: float
     max_m: float
+    median_m: float = math.nan
 
     @classmethod
     def of(cls, errors: np.ndarray[Any, np.dtype[np.float64]]) -> ErrorStats:
@@ -57,6 +58,7 @@ class ErrorStats:
             mean_m=float(np.mean(errors)),
             p95_m=float(np.percentile(errors, 95)),
             max_m=float(np.max(errors)),
+            median_m=float(np.median(errors)),
         )
 
 
@@ -82,6 +84,9 @@ class Evaluation:
     #: Estimator → what it refused: ``frames_in``, ``frames_without_estimate`` and its reasons,
     #: from its last /diagnostics record.
     refused: dict[str, dict[str, int]] = field(default_factory=dict)
+    #: What was scored, when not everything: ``from_s``/``to_s`` (seconds after the
+    #: recording's first message) and ``tag``.
+    selection: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """The documented JSON object (with ``laps`` when scored against control points)."""
@@ -90,6 +95,8 @@ class Evaluation:
             "crlb_rmse_m": self.crlb_rmse_m,
             "estimators": _stats_json(self.estimators),
         }
+        if self.selection:
+            out["selection"] = self.selection
         if self.estimators_3d:
             out["estimators_3d"] = _stats_json(self.estimators_3d)
         if self.crlb_noise:
@@ -116,14 +123,15 @@ class Evaluation:
             if self.crlb_note
             else ""
         )
-        lines = [
-            f"reference: {self.reference}{bound}",
-            f"{'estimator':<22}{'n':>8}{'rmse m':>10}{'mean m':>10}{'p95 m':>10}{'max m':>10}",
-        ]
-        for name, s in sorted(self.estimators.items()):
-            lines.append(
-                f"{name:<22}{s.n:>8}{s.rmse_m:>10.3f}{s.mean_m:>10.3f}{s.p95_m:>10.3f}{s.max_m:>10.3f}"
+        scored = ""
+        if self.selection:
+            scored = "   scored: " + ", ".join(
+                f"{k.removesuffix('_s')} {v}{' s' if k.endswith('_s') else ''}"
+                for k, v in self.selection.items()
             )
+        lines = [f"reference: {self.reference}{bound}{scored}", _HEADER]
+        for name, s in sorted(self.estimators.items()):
+            lines.append(_row(name, s))
         if not self.estimators:
             lines.append("(no estimates in the recording)")
         for lap, stats in sorted(self.laps.items()):
@@ -133,10 +141,7 @@ class Evaluation:
             summary = ", ".join(f"{name} {st.rmse_m:.3f}" for name, st in sorted(stats.items()))
             lines.append(f"tag {tag}: rmse m: {summary}")
         for name, s in sorted(self.estimators_3d.items()):
-            lines.append(
-                f"{name + ' (3D)':<22}{s.n:>8}{s.rmse_m:>10.3f}{s.mean_m:>10.3f}{s.p95_m:>10.3f}"
-                f"{s.max_m:>10.3f}"
-            )
+            lines.append(_row(name + " (3D)", s))
         for name, counts in sorted(self.refused.items()):
             frames, refused = counts.get("frames_in", 0), counts.get("frames_without_estimate", 0)
             if frames and refused:
@@ -150,11 +155,25 @@ class Evaluation:
         return "\n".join(lines)
 
 
+_HEADER = (
+    f"{'estimator':<22}{'n':>8}{'rmse m':>10}{'median m':>10}{'mean m':>10}{'p95 m':>10}"
+    f"{'max m':>10}"
+)
+
+
+def _row(name: str, s: ErrorStats) -> str:
+    return (
+        f"{name:<22}{s.n:>8}{s.rmse_m:>10.3f}{s.median_m:>10.3f}{s.mean_m:>10.3f}"
+        f"{s.p95_m:>10.3f}{s.max_m:>10.3f}"
+    )
+
+
 def _stats_json(stats: dict[str, ErrorStats]) -> dict[str, dict[str, float | int]]:
     return {
-        name: {"n": s.n, "rmse_m": s.rmse_m, "mean_m": s.mean_m, "p95_m": s.p95_m, "max_m": s.max_m}
+        name: {"n": s.n, "rmse_m": s.rmse_m, "median_m": s.median_m, "mean_m": s.mean_m,
+               "p95_m": s.p95_m, "max_m": s.max_m}
         for name, s in sorted(stats.items())
-    }
+    }  # fmt: skip
 
 
 #: Where the Cramér–Rao bound takes its range noise from: the simulator's true noise for simulated
@@ -424,10 +443,95 @@ def nothing_to_score(data: RecordingData) -> str:
     return f"{data.path}: holds no messages{cut}: nothing to score"
 
 
-def evaluate(path: Path | str, config: Config | None = None) -> Evaluation:
+def evaluate(
+    path: Path | str,
+    config: Config | None = None,
+    *,
+    start_s: float | None = None,
+    end_s: float | None = None,
+    tag: str | None = None,
+) -> Evaluation:
     """Score every ``/estimate/*`` topic of a recording: against ground truth when it has some,
-    against the control points otherwise."""
-    return evaluate_data(load(path, config))
+    against the control points otherwise; only from ``start_s`` to ``end_s`` (seconds after
+    its first message) and only ``tag``, when given."""
+    data = load(path, config)
+    if start_s is None and end_s is None and tag is None:
+        return evaluate_data(data)
+    result = evaluate_data(select(data, start_s=start_s, end_s=end_s, tag=tag))
+    chosen = {"from_s": start_s, "to_s": end_s, "tag": tag}
+    return replace(result, selection={k: v for k, v in chosen.items() if v is not None})
+
+
+def select(
+    data: RecordingData,
+    *,
+    start_s: float | None = None,
+    end_s: float | None = None,
+    tag: str | None = None,
+) -> RecordingData:
+    """``data`` with only the estimates, frames and control-point passes of one window (seconds
+    after the first message) and one tag; the ground truth is kept whole, to interpolate at
+    the window's edges. A window or tag that leaves nothing is an error naming what there is."""
+    held = _tags(data)
+    if tag is not None and tag not in held:
+        raise RecordingError(
+            f"{data.path}: no tag {tag!r}; it holds {', '.join(sorted(held)) or 'none'}"
+        )
+    first = _first_stamp(data)
+    low = -math.inf if start_s is None else first + start_s * 1e9
+    high = math.inf if end_s is None else first + end_s * 1e9
+    if low >= high:
+        raise RecordingError(f"--from {start_s} is not before --to {end_s}")
+
+    def keep(per_tag: dict[str, list[Any]], *, window: bool = True) -> dict[str, list[Any]]:
+        out: dict[str, list[Any]] = defaultdict(list)
+        for name, items in per_tag.items():
+            if tag is None or name == tag:
+                out[name] = [m for m in items if not window or low <= m.stamp_ns <= high]
+        return out
+
+    estimates: dict[str, dict[str, list[Estimate]]] = defaultdict(lambda: defaultdict(list))
+    for name, per_tag in data.estimates.items():
+        kept = {t: items for t, items in keep(per_tag).items() if items}
+        if kept:
+            estimates[name].update(kept)
+    if not estimates:
+        span = (_last_stamp(data) - first) / 1e9
+        raise RecordingError(
+            f"{data.path}: no estimate from {start_s or 0:g} s to "
+            f"{'the end' if end_s is None else f'{end_s:g} s'}"
+            f"{f' for tag {tag}' if tag else ''}; the recording spans {span:.1f} s"
+        )
+    return RecordingData(
+        data.path, keep(data.truth, window=False), keep(data.frames), keep(data.imu),
+        keep(data.syncs), estimates, data.anchors, data.config, data.truncated, data.data_mode,
+        data.diagnostics,
+    )  # fmt: skip
+
+
+def _tags(data: RecordingData) -> set[str]:
+    held = set(data.truth) | set(data.frames) | set(data.syncs)
+    for per_tag in data.estimates.values():
+        held |= set(per_tag)
+    return held
+
+
+def _all_stamps(data: RecordingData) -> Iterator[int]:
+    held: list[dict[str, list[Any]]] = [data.truth, data.frames, data.imu, data.syncs]
+    held += list(data.estimates.values())
+    for per_tag in held:
+        for items in per_tag.values():
+            if items:
+                yield items[0].stamp_ns
+                yield items[-1].stamp_ns
+
+
+def _first_stamp(data: RecordingData) -> int:
+    return min(_all_stamps(data), default=0)
+
+
+def _last_stamp(data: RecordingData) -> int:
+    return max(_all_stamps(data), default=0)
 
 
 def evaluate_data(data: RecordingData) -> Evaluation:
