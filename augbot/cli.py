@@ -178,6 +178,9 @@ def _eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     _window_arguments(parser)
     parser.add_argument("--tag", metavar="ID", help="score this tag only (default: every tag)")
+    _config_option(
+        parser, "take control points and noise from FILE, not from the config the recording holds"
+    )
 
 
 def _window_arguments(parser: argparse.ArgumentParser) -> None:
@@ -194,9 +197,6 @@ def _window_arguments(parser: argparse.ArgumentParser) -> None:
         type=_seconds,
         metavar="S",
         help="score until S s after the recording's first message (default: its end)",
-    )
-    _config_option(
-        parser, "take control points and noise from FILE, not from the config the recording holds"
     )
 
 
@@ -572,8 +572,39 @@ def _report(args: argparse.Namespace) -> int:
     from augbot.config import load_config  # noqa: PLC0415
 
     config = load_config(args.config) if args.config else None
-    for path in write_report(args.recording, args.out, config):
+    for path in write_report(args.recording, args.out, config, progress=_step("report")):
         print(path)
+    return EXIT_OK
+
+
+def _step(what: str) -> Callable[[str], None]:
+    """A progress callback for work in a few long steps: one log line as each starts."""
+    return lambda step: log.info("%s: %s ...", what, step)
+
+
+def _compare_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "recordings", type=Path, nargs="+", metavar="FILE.mcap", help="recordings to compare"
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--out", type=Path, metavar="DIR", help="write the error CDF figure (PNG and SVG) here"
+    )
+    _config_option(parser, "take control points and noise from FILE, not from the recordings")
+    _window_arguments(parser)
+    parser.add_argument("--tag", metavar="ID", help="score this tag only (default: every tag)")
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from augbot.analysis.compare import compare  # noqa: PLC0415
+    from augbot.config import load_config  # noqa: PLC0415
+
+    config = load_config(args.config) if args.config else None
+    result = compare(args.recordings, config, start_s=args.start, end_s=args.end, tag=args.tag,
+                     out=args.out, progress=_step("compare"))  # fmt: skip
+    print(json.dumps(result.to_json(), indent=2) if args.json else result.table())
+    for path in result.figures:
+        print(path, file=sys.stderr if args.json else sys.stdout)
     return EXIT_OK
 
 
@@ -737,11 +768,20 @@ COMMANDS: dict[str, Command] = {
         _export,
     ),
     "report": Command(
-        "figures and a summary of a recording (PNG and Markdown)",
-        "Trajectories over the anchors and control points, error over time, error at "
-        "each control point per lap, and a Markdown summary with the evaluation table.",
+        "figures and a summary of a recording (PNG, SVG and Markdown)",
+        "One trajectory panel per estimator over the room, the error over time (rolling "
+        "median), the error CDF, the error at each control point across laps, and a Markdown "
+        "summary with the evaluation table.",
         _report_arguments,
         _report,
+    ),
+    "compare": Command(
+        "the same estimators on several recordings, side by side",
+        "One table (RMSE, median, p95, max, n, refused) of every estimator on every recording "
+        "(several runs, seeds, or replays of one recording with other settings), and with --out "
+        "one error CDF figure of them all.",
+        _compare_arguments,
+        _compare,
     ),
     "import-rosbag": Command(
         "convert an original AugBot ROS1 bag to an augbot recording",

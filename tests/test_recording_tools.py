@@ -344,9 +344,10 @@ def test_report_writes_the_figures_and_a_summary(
     recording = room[0] if which == "ground_truth" else room[1]
     out = tmp_path / "report"
     assert main(["report", str(recording), "--out", str(out)]) == 0
-    for name in ("trajectory.png", "error_over_time.png", "control_points.png"):
-        data = (out / name).read_bytes()
+    for name in ("trajectories", "error_over_time", "error_cdf", "control_points"):
+        data = (out / f"{name}.png").read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+        assert (out / f"{name}.svg").read_text().lstrip().startswith("<?xml")
     summary = (out / "summary.md").read_text()
     assert f"reference: {which}" in summary
     assert "| ekf |" in summary

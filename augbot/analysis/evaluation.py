@@ -429,6 +429,40 @@ def _stats_by_estimator(passes: list[PointError]) -> dict[str, ErrorStats]:
     return {name: ErrorStats.of(np.array(values)) for name, values in collected.items() if values}
 
 
+def error_series(data: RecordingData) -> dict[str, tuple[FloatArray, FloatArray]]:
+    """Estimator → (seconds after the first message, planar error in m) of every estimate
+    scored, all tags together in time order: against the ground truth when there is one, at
+    the control-point passes otherwise (the figures and ``compare`` draw from these)."""
+    first = _first_stamp(data)
+    out: dict[str, tuple[FloatArray, FloatArray]] = {}
+    if data.truth:
+        tracks = {tag: Track(list(samples)) for tag, samples in data.truth.items()}
+        for name, per_tag in data.estimates.items():
+            stamps: list[FloatArray] = []
+            errors: list[FloatArray] = []
+            for tag, items in per_tag.items():
+                if tag not in tracks:
+                    continue
+                t = np.array([e.stamp_ns for e in items], dtype=np.float64)
+                _, _, _, covered = tracks[tag].at(t)
+                stamps.append(t[covered])
+                errors.append(tracks[tag].errors(items))
+            if stamps:
+                t_all, e_all = np.concatenate(stamps), np.concatenate(errors)
+                keep = np.isfinite(e_all)
+                order = np.argsort(t_all[keep], kind="stable")
+                out[name] = ((t_all[keep][order] - first) / 1e9, e_all[keep][order])
+        return out
+    passes = control_point_passes(data)
+    for name in sorted({n for p in passes for n in p.errors}):
+        points = [(p.stamp_ns, p.errors[name]) for p in passes if name in p.errors]
+        out[name] = (
+            (np.array([t for t, _ in points], dtype=np.float64) - first) / 1e9,
+            np.array([e for _, e in points], dtype=np.float64),
+        )
+    return out
+
+
 def nothing_to_score(data: RecordingData) -> str:
     """Why a recording without estimates cannot be scored, and what to do about it."""
     sensors = sum(len(v) for held in (data.frames, data.imu, data.syncs, data.truth)
