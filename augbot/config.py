@@ -42,20 +42,25 @@ class Section(BaseModel):
 class AnchorSpec(Section):
     """A surveyed UWB anchor."""
 
+    #: Anchor id, as the DWM1001 names it (e.g. ``1151``) or as you like in sim.
     id: str
+    #: Surveyed x, y, z (m).
     position: XYZ
 
 
 class ControlPointSpec(Section):
     """A surveyed control point (the cardboard boxes of the original experiment)."""
 
+    #: Its name (``A``, ``B``, ...), as the SyncPoint carries it.
     name: str
+    #: Surveyed x, y (m).
     position: XY
 
 
 class TagConfig(Section):
     """The tag carried by the robot."""
 
+    #: The robot's UWB tag id, as its frames carry it.
     id: str = "tag0"
     #: Height of the tag's antenna above the floor; 2D estimators take it as known.
     height_m: Finite = 0.15
@@ -68,15 +73,20 @@ class TagConfig(Section):
 class AnchorNoiseConfig(Section):
     """One anchor's own range error model; unset fields take the ``sim.uwb`` values."""
 
+    #: This anchor's own noise mean (unset: ``sim.uwb``'s).
     noise_mean: Finite | None = None
+    #: This anchor's own noise standard deviation.
     noise_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    #: This anchor's own bias.
     bias_m: Finite | None = None
+    #: This anchor's own dropout chance.
     dropout_probability: Annotated[float, Field(ge=0, le=1)] | None = None
 
 
 class NlosConfig(Section):
     """Non-line-of-sight ranging: the anchor→tag segment crosses an obstacle that blocks UWB."""
 
+    #: Ranges through a ``blocks_uwb`` obstacle are delayed (NLoS).
     enabled: bool = True
     #: Distribution of the extra delay, as a positive range error (m).
     distribution: Literal["exponential", "uniform", "constant"] = "exponential"
@@ -91,11 +101,17 @@ class NlosConfig(Section):
 class SimUwbConfig(Section):
     """Simulated DWM1001 ranging: Gaussian noise, biases, dropouts, range limit, NLoS."""
 
+    #: UWB epochs per second.
     rate_hz: int = Field(default=10, gt=0)
+    #: Mean of the Gaussian range noise (m).
     noise_mean: Finite = 0.0
+    #: Standard deviation of the Gaussian range noise (m).
     noise_std: NonNegative = 0.5
+    #: Constant range bias added to every range (m).
     bias_m: Finite = 0.0
+    #: Chance that a range is missing from an epoch.
     dropout_probability: Annotated[float, Field(ge=0, le=1)] = 0.0
+    #: Anchors further away give no range.
     max_range_m: PositiveFloat = 60.0
     #: Ranges are reported rounded to this step (the DWM1001 prints cm); 0 = no rounding.
     resolution_m: NonNegative = 0.0
@@ -109,19 +125,26 @@ class SimUwbConfig(Section):
 class SimImuConfig(Section):
     """Simulated micro:bit: compass heading (noise, constant offset, drift) and accelerometer."""
 
+    #: IMU samples per second.
     rate_hz: int = Field(default=50, gt=0)
+    #: Noise of the compass heading.
     heading_noise_std_deg: NonNegative = 4.0
     #: A compass error nobody calibrated away (what ``augbot calibrate`` estimates).
     heading_offset_deg: Finite = 0.0
+    #: Drift of the compass heading.
     heading_drift_deg_s: Finite = 0.0
+    #: Noise of each acceleration axis (m/s²).
     accel_noise_std: NonNegative = 0.0
 
 
 class RobotModelConfig(Section):
     """The simulated two-wheeled robot, sized like an AlphaBot2."""
 
+    #: Body radius.
     radius_m: PositiveFloat = 0.06
+    #: Body mass.
     mass_kg: PositiveFloat = 0.5
+    #: Distance between the wheels.
     wheel_track_m: PositiveFloat = 0.09
     #: Ground speed of a wheel at motor power 100. With 0.7 m/s the original's PID (max power 35,
     #: steering by slowing one wheel) averages the 0.15 m/s the original robot was measured at.
@@ -130,20 +153,26 @@ class RobotModelConfig(Section):
     motor_time_constant_s: PositiveFloat = 0.05
     #: Distance of the IR reflectance array ahead of the wheel axle.
     ir_array_forward_m: PositiveFloat = 0.05
+    #: Distance between neighbouring reflectance sensors.
     ir_sensor_spacing_m: PositiveFloat = 0.015
     #: Diameter of the floor patch one reflectance sensor sees.
     ir_footprint_m: PositiveFloat = 0.02
+    #: Noise of a reflectance reading (its scale is 0-1000).
     ir_noise: NonNegative = 10.0
     #: Where the two IR obstacle sensors sit: ahead of the axle, and to each side.
     obstacle_sensor_forward_m: Finite = 0.05
+    #: ... and their distance to each side of the centre line.
     obstacle_sensor_side_m: NonNegative = 0.04
 
 
 class SquareConfig(Section):
     """The original's scripted driving: turn on the spot to face each corner, then drive to it."""
 
+    #: Driving speed along each side.
     speed_m_s: PositiveFloat = 0.7
+    #: Turning rate on the spot at each corner.
     turn_rate_rad_s: PositiveFloat = 1.0
+    #: Where the robot starts (x, y in m).
     start: XY = (0.0, 0.0)
     #: Corners driven in order from ``start``; the last one closes the lap.
     path: list[XY] = Field(
@@ -157,9 +186,11 @@ class HolonomicConfig(Section):
     ``path`` (a closed loop from ``start``) at ``speed_m_s``, its heading independent of its
     direction of travel, its tag's height following ``height``."""
 
+    #: Walking or flying speed.
     speed_m_s: PositiveFloat = 1.0
     #: Corners walked in order from ``start``; the last one closes the lap.
     start: XY = (0.0, 0.0)
+    #: Corners visited in order from ``start``; the last one closes the lap.
     path: list[XY] = Field(
         default_factory=lambda: [(6.0, 0.0), (6.0, 4.0), (0.0, 4.0), (0.0, 0.0)], min_length=1
     )
@@ -169,8 +200,11 @@ class HolonomicConfig(Section):
     #: ``look_deg`` amplitude over ``look_period_s`` (someone looking about as they walk);
     #: ``spin``: turning at ``spin_rad_s`` whatever the travel (a drone's yaw).
     heading: Literal["travel", "look_around", "spin"] = "look_around"
+    #: ``look_around``: how far the heading swings either side of travel.
     look_deg: NonNegative = 70.0
+    #: ``look_around``: the period of that swing.
     look_period_s: PositiveFloat = 6.0
+    #: ``spin``: the turn rate.
     spin_rad_s: Finite = 0.5
     #: The tag's height: ``tag.height_m`` when None; else (low, high, period s), a sine between.
     height: (
@@ -183,7 +217,9 @@ class HolonomicConfig(Section):
 class TrackConfig(Section):
     """A closed loop of tape on the floor, as a polyline; the robot starts on its first point."""
 
+    #: The taped loop's corners (x, y in m), in driving order.
     points: list[XY] = Field(default_factory=list)
+    #: Width of the tape the reflectance array sees.
     tape_width_m: PositiveFloat = 0.019
     #: Where on the loop the robot starts, as a distance along it from the first point (m).
     start_m: NonNegative = 0.0
@@ -199,7 +235,9 @@ class TrackConfig(Section):
 class ObstacleConfig(Section):
     """A wall, table or box in the room: a convex polygon (x, y in m)."""
 
+    #: What it is (for logs and figures).
     name: str
+    #: Its outline (x, y in m); two points make a wall.
     points: list[XY] = Field(min_length=2)
     #: Whether the UWB signal is blocked (metal tables, walls) or passes (cardboard).
     blocks_uwb: bool = True
@@ -210,11 +248,14 @@ class ObstacleConfig(Section):
 class SimConfig(Section):
     """The simulated world: by default the original's 10 m square, 0.7 m/s, 5 laps."""
 
+    #: Physics steps per second; every sensor rate must divide it.
     physics_hz: int = Field(default=50, gt=0)
+    #: Ground-truth messages per second.
     ground_truth_hz: int = Field(default=50, gt=0)
     #: ``square``: the scripted AlphaBot2 square; ``line_follow``: the PID on a taped track;
     #: ``holonomic``: a walker or a drone (``sim.holonomic``), heading apart from travel.
     controller: Literal["square", "line_follow", "holonomic"] = "square"
+    #: Laps to drive; the run ends after them (or after ``--duration``).
     laps: int = Field(default=5, ge=1)
     #: ``proximity``: a control point is seen when the robot is within reach of it (the original
     #: Gazebo world). ``ir``: a box beside the track is seen by an IR obstacle sensor.
@@ -225,6 +266,7 @@ class SimConfig(Section):
     control_point_holdoff_s: NonNegative = 5.0
     #: ``ir`` boxes: their centre's distance from the tape, and which side they stand on.
     control_point_box_offset_m: PositiveFloat = 0.15
+    #: Which side of the tape the ``ir`` boxes stand on.
     control_point_box_side: Literal["left", "right"] = "left"
     robot: RobotModelConfig = RobotModelConfig()
     square: SquareConfig = SquareConfig()
@@ -254,12 +296,15 @@ class SimConfig(Section):
 class LeastSquaresConfig(Section):
     """Per-epoch multilateration."""
 
+    #: Run least squares.
     enabled: bool = True
     #: 2: solve x, y with the tag height known (``tag.height_m``); 3: solve x, y, z.
     dimensions: Literal[2, 3] = 2
     #: ``huber``: ranges more than ``huber_k`` range-sigmas off count linearly, not squared.
     robust: Literal["none", "huber"] = "none"
+    #: ``huber``: ranges off by more than this many σ are down-weighted.
     huber_k: PositiveFloat = 1.5
+    #: Gauss-Newton iterations at most per frame.
     max_iterations: int = Field(default=20, ge=1)
 
 
@@ -267,7 +312,9 @@ class MovingAverageConfig(Section):
     """``least_squares_ma``: the mean of the last ``window`` least-squares fixes, within the last
     ``window_s`` seconds of message time."""
 
+    #: Run the moving average of least squares.
     enabled: bool = True
+    #: Estimates averaged at most (with ``window_s``).
     window: int = Field(default=10, ge=1)
     #: Fixes older than this (s, before the newest) leave the average, however few remain: at the
     #: original's 10 Hz this is its 10 fixes; at 2 Hz it is 2 fixes, not a 5 s lag.
@@ -277,6 +324,7 @@ class MovingAverageConfig(Section):
 class DecawaveConfig(Section):
     """``decawave``: the DWM1001 firmware's own position, passed through."""
 
+    #: Publish the DWM1001 firmware's own fix.
     enabled: bool = True
     #: Firmware fixes with a lower quality factor are not passed on.
     min_quality: int = Field(default=0, ge=0, le=100)
@@ -292,7 +340,10 @@ class DeadReckoningBaseConfig(Section):
     imported data) nobody knows them, and 0.7 m/s from (0, 0) would be a made-up track.
     """
 
+    #: Run it; unset: when what it needs (``start``, and ``speed_m_s`` where it has one) is
+    #: configured.
     enabled: bool | None = None
+    #: Where the robot starts (x, y in m).
     start: XY | None = None
     #: Estimates are published at this rate (integration runs at every IMU sample).
     publish_hz: PositiveFloat = 10.0
@@ -345,6 +396,7 @@ class EkfConfig(Section):
     Mahalanobis gate.
     """
 
+    #: Run the EKF.
     enabled: bool = True
     #: Compass heading noise the filter assumes (deg).
     heading_std_deg: PositiveFloat = 4.0
@@ -354,6 +406,7 @@ class EkfConfig(Section):
     use_accel: bool = True
     #: Process noise: acceleration (m/s²) and angular acceleration (rad/s²) spectral densities.
     accel_noise: PositiveFloat = 0.5
+    #: Process noise of the turn rate (rad/s²).
     angular_accel_noise: PositiveFloat = 2.0
     #: Frames in a row in which most ranges fail the gate, after which the filter (not the
     #: anchors) is taken to be wrong and restarts from that frame's least-squares fix.
@@ -368,6 +421,7 @@ class EkfConfig(Section):
     #: ``huber`` down-weights ranges past ``huber_k`` sigmas (their variance inflated by the
     #: ratio, one IRLS step) instead of only gating them at ``gate_sigma``; both models.
     robust: Literal["none", "huber"] = "none"
+    #: ``huber``: ranges off by more than this many σ are down-weighted.
     huber_k: PositiveFloat = 1.5
 
     @model_validator(mode="after")
@@ -384,6 +438,7 @@ class SmootherConfig(Section):
     """``ekf_smoothed``: the ``ekf`` (its own settings) smoothed backwards, Rauch–Tung–Striebel,
     ``lag_s`` behind its input: sim and replay only, never the robot."""
 
+    #: Run the fixed-lag smoother (simulation and replay only).
     enabled: bool = True
     #: Each estimate is smoothed with this much of the input after it (s) and published then; a
     #: longer lag changes nothing once it exceeds the filter's memory (a few seconds), and the
@@ -429,6 +484,7 @@ class RecordConfig(Section):
     #: the current one holds this many MB, or this many seconds of message time; each file is
     #: complete (summary, index, the run's metadata, the anchor layout in force). Unset: one file.
     max_size_mb: PositiveFloat | None = None
+    #: Start the next file after this much message time (unset: never).
     max_duration_s: PositiveFloat | None = None
 
 
@@ -437,29 +493,38 @@ class MqttConfig(Section):
 
     #: ``mqtt://host:port`` or ``mqtts://host:port`` (TLS, the server's certificate verified).
     url: str = Field(default="", pattern=r"^$|^mqtts?://[^\s/:]+(:\d{1,5})?/?$")
+    #: User name at the broker (with ``password_file``).
     username: str = ""
     #: A file holding the password (one line); the password itself is never in the config.
     password_file: str = ""
     #: CA certificate(s) to verify the broker with (default: the system's).
     ca_file: str = ""
+    #: A client certificate for ``mqtts://`` (with ``client_key``).
     client_cert: str = ""
+    #: Its private key.
     client_key: str = ""
     #: ``auto``: MQTT v5, falling back to v3.1.1 when the broker does not speak it.
     protocol: Literal["auto", "5", "3.1.1"] = "auto"
+    #: QoS of the estimates.
     qos_estimates: int = Field(default=1, ge=0, le=2)
+    #: QoS of the sensor topics.
     qos_sensors: int = Field(default=0, ge=0, le=2)
     #: Also publish the raw sensor topics (/uwb, /imu, /sync_point).
     publish_sensors: bool = True
     #: Messages kept while the broker is unreachable (the oldest go first when full): 50,000 is
     #: over 10 minutes of every estimator at live rates.
     outbox_size: int = Field(default=50_000, ge=1)
+    #: First wait before reconnecting (doubling, with jitter) ...
     reconnect_min_s: PositiveFloat = 0.5
+    #: ... up to this.
     reconnect_max_s: PositiveFloat = 30.0
     #: Accept anchor layouts on ``augbot/<robot_id>/anchor_config/set``; default: in sim only.
     inbound_anchor_config: bool | None = None
     #: Inbound layouts: coordinates within ±this (m), at most this many anchors.
     anchor_bounds_m: PositiveFloat = 1000.0
+    #: Inbound layouts: at most this many anchors.
     max_anchors: int = Field(default=64, ge=1, le=1024)
+    #: MQTT keep-alive interval.
     keepalive_s: int = Field(default=10, ge=1)
     #: At shutdown, how long the outbox may take to reach the broker; what is left is counted
     #: (``undelivered``) and logged.
@@ -473,15 +538,20 @@ class MqttConfig(Section):
 class BusConfig(Section):
     """Bus queues. Sim and replay block when full (nothing lost); robot mode drops the oldest."""
 
+    #: Messages each subscriber's queue holds.
     queue_size: int = Field(default=4096, ge=1)
 
 
 class UwbSerialConfig(Section):
     """The DWM1001 tag on USB serial (robot mode)."""
 
+    #: Read the DWM1001 in robot mode.
     enabled: bool = True
+    #: Its serial port (udev rules in ``deploy/`` make ``/dev/augbot-uwb``).
     port: str = "/dev/ttyACM1"
+    #: Its baud rate.
     baud: int = Field(default=115200, gt=0)
+    #: The shell command that starts the stream: ``lec`` (CSV) or ``les``.
     stream: Literal["lec", "les"] = "lec"
     #: Plausibility: longer ranges are dropped and counted (``implausible``), never passed on.
     max_range_m: PositiveFloat = 100.0
@@ -495,9 +565,13 @@ class UwbSerialConfig(Section):
 class ImuSerialConfig(Section):
     """The micro:bit IMU on USB serial (robot mode)."""
 
+    #: Read the micro:bit in robot mode (false for a robot without one).
     enabled: bool = True
+    #: Its serial port.
     port: str = "/dev/ttyACM0"
+    #: Its baud rate.
     baud: int = Field(default=115200, gt=0)
+    #: Added to the compass heading to turn it into the room's frame.
     heading_offset_deg: Finite = 10.0
     #: No sample for this long with the port open: the port is reopened.
     stall_s: PositiveFloat = 3.0
@@ -506,22 +580,31 @@ class ImuSerialConfig(Section):
 class DriveConfig(Section):
     """The AlphaBot2's line-follow PID (robot mode); gains as in the original."""
 
+    #: Drive the AlphaBot2's motors (false: sensors and estimators only).
     enabled: bool = True
+    #: PID proportional gain.
     kp: Finite = 0.6
+    #: PID integral gain.
     ki: Finite = 0.00005
+    #: PID derivative gain.
     kd: Finite = 0.0
+    #: Motor power at full speed (0-100).
     max_power: Annotated[float, Field(ge=0, le=100)] = 35.0
+    #: PID loop period.
     loop_ms: PositiveFloat = 10.0
     #: Motors stop when no reflectance reading has been taken for this long.
     watchdog_ms: PositiveFloat = 200.0
     #: Calibrate the reflectance array at start by turning on the spot (right, left, right).
     calibrate: bool = True
+    #: How long the reflectance calibration turns on the spot.
     calibration_s: PositiveFloat = 4.0
+    #: Motor power while calibrating.
     calibration_power: Annotated[float, Field(gt=0, le=100)] = 20.0
     #: Wait for the joystick button before driving (after calibration).
     wait_for_button: bool = True
     #: After a control point, the obstacle sensors are ignored this long (the original: 5 s).
     control_point_holdoff_s: NonNegative = 5.0
+    #: Buzzer beep at each control point.
     beep_s: PositiveFloat = 0.1
 
 
@@ -549,6 +632,7 @@ def _square_anchors() -> list[AnchorSpec]:
 class Config(Section):
     """The whole configuration of one augbot process."""
 
+    #: Name of this robot in MQTT topics (``augbot/<robot_id>/...``).
     robot_id: str = Field(default="augbot", pattern=r"^[A-Za-z0-9_-]{1,64}$")
     tag: TagConfig = TagConfig()
     anchors: list[AnchorSpec] = Field(default_factory=_square_anchors)
