@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from pydantic import BaseModel
-from pydantic_core import PydanticUndefined
 
 from augbot.config import Config
 
@@ -80,7 +79,7 @@ def _model_in(annotation: Any) -> tuple[str, type[BaseModel]] | None:
 def _default(field: Any) -> str:
     if field.default_factory is not None:
         value = field.default_factory()
-    elif field.default is PydanticUndefined:
+    elif field.is_required():
         return "required"
     else:
         value = field.default

@@ -117,8 +117,9 @@ def test_replay_uses_the_recordings_own_config(
     again = tmp_path / "again.mcap"
     assert main(["replay", str(room), "--record", str(again), "--no-progress"]) == 0
     assert "config from " + str(room) + "'s stored config" in caplog.text
-    for name in ("ekf", "dead_reckoning_sp", "least_squares"):
-        assert estimates(again, name) == estimates(room, name)
+    live = estimates(room)
+    assert {e.estimator for e in live} == {e.estimator for e in estimates(again)}
+    assert estimates(again) == live  # every /estimate/* message identical, smoother included
     defaults = tmp_path / "defaults.mcap"
     assert main(["replay", str(room), "--no-stored-config", "--record", str(defaults),
                  "--no-progress"]) == 0  # fmt: skip
@@ -136,7 +137,8 @@ def test_eval_json_shape(minute: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert result["refused"]["least_squares"] == {"frames_in": 600, "frames_without_estimate": 0}
     assert result["refused"]["ekf"]["frames_in"] == 600
     stats = result["estimators"]["least_squares"]
-    assert set(stats) == {"n", "rmse_m", "mean_m", "p95_m", "max_m"}
+    assert set(stats) == {"n", "rmse_m", "median_m", "mean_m", "p95_m", "max_m"}
+    assert stats["median_m"] <= stats["p95_m"]
     assert stats["n"] == 600
     assert 0.1 < stats["rmse_m"] < 1.0  # 0.5 m range noise
     assert stats["mean_m"] <= stats["rmse_m"] <= stats["max_m"]

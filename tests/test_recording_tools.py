@@ -70,8 +70,8 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path: Path) -> None:
         try:
             assert process.stderr is not None
             for line in process.stderr:  # progress every 2 simulated seconds, at real time
-                if "sim: " in line and "/20.0 s" in line:
-                    seen = float(line.split("sim: ")[1].split("/")[0])
+                if "sim: " in line and " s of data" in line:
+                    seen = float(line.split("(")[1].split(" s of data")[0])
                     if seen >= 4.0:
                         break
             process.send_signal(signal.SIGKILL)
