@@ -547,22 +547,31 @@ def test_status_is_online_while_running_and_offline_after(
     assert asyncio.run(scenario()) == (b"online", b"offline")
 
 
+def paced_bridge(broker: Mosquitto, name: str, flush_interval_s: float) -> tuple[Any, ...]:
+    """A bridge to ``broker`` on a bus of its own: the estimate topic ``name``, its publisher,
+    the bridge's subscription and the bridge."""
+    from augbot.runtime.bus import Bus  # noqa: PLC0415
+
+    config = load_config(
+        None, [f"mqtt.url='{broker.url}'", f"mqtt.flush_interval_s={flush_interval_s}"]
+    )
+    topic = topics.estimate_topic(name)
+    bus = Bus()
+    publisher = bus.publisher(topic, name="test")
+    subscription = bus.subscribe("/estimate/*", maxsize=2000, name="sink:mqtt")
+    bus.start()
+    return topic, publisher, subscription, MqttBridge(config.mqtt)
+
+
 def test_messages_within_the_flush_interval_go_out_together_and_none_is_lost(
     broker: Mosquitto,
 ) -> None:
     """``mqtt.flush_interval_s``: one send per interval on the robot (the CPU it saves is in
     ``augbot bench``'s ``robot_cpu_pct``), every message delivered, in order."""
-    from augbot.runtime.bus import Bus  # noqa: PLC0415
 
     async def scenario() -> list[tuple[int, float]]:
         loop = asyncio.get_running_loop()
-        config = load_config(None, [f"mqtt.url='{broker.url}'", "mqtt.flush_interval_s=0.4"])
-        topic = topics.estimate_topic("paced")
-        bus = Bus()
-        publisher = bus.publisher(topic, name="test")
-        subscription = bus.subscribe("/estimate/*", maxsize=100, name="sink:mqtt")
-        bus.start()
-        bridge = MqttBridge(config.mqtt)
+        topic, publisher, subscription, bridge = paced_bridge(broker, "paced", 0.4)
         arrived: list[tuple[int, float]] = []
         ready, first = asyncio.Event(), asyncio.Event()
 
@@ -668,17 +677,10 @@ def test_a_backlog_goes_out_at_once_whatever_the_flush_interval(broker: Mosquitt
     """The flush interval paces small batches only: a full one (a simulation at max speed, an
     outbox refilled after an outage) is sent at once. Before, 200 messages per interval was a
     ceiling (4,000 a second at 0.05 s), and a fast run overflowed the outbox."""
-    from augbot.runtime.bus import Bus  # noqa: PLC0415
 
     async def scenario() -> tuple[int, float]:
         loop = asyncio.get_running_loop()
-        config = load_config(None, [f"mqtt.url='{broker.url}'", "mqtt.flush_interval_s=5"])
-        topic = topics.estimate_topic("burst")
-        bus = Bus()
-        publisher = bus.publisher(topic, name="test")
-        subscription = bus.subscribe("/estimate/*", maxsize=2000, name="sink:mqtt")
-        bus.start()
-        bridge = MqttBridge(config.mqtt)
+        topic, publisher, subscription, bridge = paced_bridge(broker, "burst", 5.0)
         runner = asyncio.create_task(bridge.run(subscription))
         await asyncio.wait_for(bridge.connected.wait(), 10)
         start = loop.time()
