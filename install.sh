@@ -38,7 +38,7 @@ venv_flags=""
 [ -x .venv/bin/python ] || python3 -m venv $venv_flags .venv
 .venv/bin/python -m pip install -q --upgrade pip
 if [ "$runtime" = true ]; then
-    .venv/bin/python -m pip install -q .
+    .venv/bin/python -m pip install -q '.[live]'
 else
     .venv/bin/python -m pip install -q -e '.[dev]'
 fi

@@ -135,7 +135,17 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
         help="sim only: random seed, an integer >= 0 (default: 0)",
     )
     _overwrite_argument(parser)
+    _live_argument(parser)
     _progress_argument(parser)
+
+
+def _live_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--live",
+        action="store_true",
+        help="serve a Foxglove live view (viz.enabled; ws://127.0.0.1:8765 unless viz.host and "
+        "viz.port say otherwise)",
+    )
 
 
 def _overwrite_argument(parser: argparse.ArgumentParser) -> None:
@@ -170,6 +180,7 @@ def _replay_arguments(parser: argparse.ArgumentParser) -> None:
         "--record-sensors", type=Path, metavar="OUT.mcap", help="record the sensor topics alone"
     )
     _overwrite_argument(parser)
+    _live_argument(parser)
     _progress_argument(parser)
 
 
@@ -426,7 +437,7 @@ def _run(args: argparse.Namespace) -> int:
     from augbot import runtime  # noqa: PLC0415 - keep `augbot --help` fast
     from augbot.config import load_config  # noqa: PLC0415
 
-    config = load_config(args.config, args.overrides)
+    config = load_config(args.config, _with_live(args))
     _check_outputs(args)
     options = runtime.Options(
         mode=args.mode,
@@ -458,7 +469,7 @@ def _replay(args: argparse.Namespace) -> int:
         else:
             log.warning("%s holds no config; replaying with %s", args.recording,
                         " + ".join(map(str, args.config)) or "the built-in defaults")  # fmt: skip
-    config = load_config(args.config, args.overrides, base=base, base_origin=origin)
+    config = load_config(args.config, _with_live(args), base=base, base_origin=origin)
     used = [origin] if base is not None else []
     used += [str(p) for p in args.config] + [f"--set {o}" for o in args.overrides]
     log.info("replay: config from %s", " + ".join(used) or "the built-in defaults")
@@ -475,6 +486,11 @@ def _replay(args: argparse.Namespace) -> int:
         progress=args.progress,
     )
     return asyncio.run(runtime.run(config, options))
+
+
+def _with_live(args: argparse.Namespace) -> list[str]:
+    """The ``--set`` overrides, with ``viz.enabled=true`` first for ``--live``."""
+    return ["viz.enabled=true", *args.overrides] if args.live else list(args.overrides)
 
 
 def _require_replayable(path: Path) -> None:

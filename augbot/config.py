@@ -473,6 +473,22 @@ class EstimatorsConfig(Section):
     ekf_smoothed: SmootherConfig = SmootherConfig()
 
 
+class VizConfig(Section):
+    """The live view: a Foxglove WebSocket server in the augbot process (off by default)."""
+
+    #: Serve the live view (``--live`` on ``run`` and ``replay`` sets it).
+    enabled: bool = False
+    #: Address to listen on: loopback by default; the protocol has no authentication, so bind
+    #: it beyond loopback only on a network you trust.
+    host: str = "127.0.0.1"
+    #: Port to listen on (0: any free one, logged).
+    port: int = Field(default=8765, ge=0, le=65535)
+    #: Ground-truth poses per second in the view.
+    ground_truth_hz: PositiveFloat = 10.0
+    #: Messages queued for each client; a client that falls further behind loses the oldest.
+    client_queue: int = Field(default=1024, ge=1)
+
+
 class RecordConfig(Section):
     """What recordings hold besides augbot's own topics."""
 
@@ -641,6 +657,7 @@ class Config(Section):
     estimators: EstimatorsConfig = EstimatorsConfig()
     bus: BusConfig = BusConfig()
     record: RecordConfig = RecordConfig()
+    viz: VizConfig = VizConfig()
     mqtt: MqttConfig = MqttConfig()
     uwb: UwbSerialConfig = UwbSerialConfig()
     imu: ImuSerialConfig = ImuSerialConfig()

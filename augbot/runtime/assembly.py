@@ -46,6 +46,15 @@ def build_graph(config: Config, options: Options) -> Graph:
     graph = Graph(Bus())
     run = RunContext.of(config, options)
     graph.resources = run.closers  # hardware made by the parts, closed after every node
+    try:
+        _add_nodes(graph, config, options, run)
+    except BaseException:
+        graph.close()  # a part that could not be made: release what the others opened
+        raise
+    return graph
+
+
+def _add_nodes(graph: Graph, config: Config, options: Options, run: RunContext) -> None:
     # Live sensors must never wait on a slow consumer; sim and replay must never lose a message.
     policy = Overflow.DROP_OLDEST if run.live else Overflow.BLOCK
     size = config.bus.queue_size
@@ -82,7 +91,6 @@ def build_graph(config: Config, options: Options) -> Graph:
         if options.mode in entry.modes:
             for sink in entry.load().for_run(entry.settings(config), run):
                 _add_sink(graph, sink, name, policy, size)
-    return graph
 
 
 def _add_source(graph: Graph, source: Source, name: str) -> None:

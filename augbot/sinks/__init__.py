@@ -54,4 +54,5 @@ SINKS: Final[Mapping[str, Entry]] = {
     "line_follow": Entry("augbot.sinks.line_follow:LineFollower", "drive", ROBOT),
     "mqtt": Entry("augbot.sinks.mqtt:MqttBridge", "mqtt"),
     "recorder": Entry("augbot.sinks.recorder:Recorder", "record"),
+    "live": Entry("augbot.sinks.live:LiveView", "viz", extra="live"),
 }

@@ -1,0 +1,119 @@
+"""The live view: a real WebSocket client speaking the Foxglove protocol against `--live`."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import struct
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from augbot.recording import RecordingReader
+from tests.broker import free_port
+from tests.conftest import augbot_process
+
+websockets = pytest.importorskip("websockets")
+SUBPROTOCOL = "foxglove.sdk.v1"
+
+
+async def watch(port: int, topics: set[str], seconds: float) -> tuple[dict[str, Any], list[Any]]:
+    """Connect (retrying while the server starts), subscribe to ``topics``, collect for
+    ``seconds``: the advertised channels by topic, and (topic, log time, payload) received."""
+    for _ in range(200):
+        try:
+            connection = await websockets.connect(
+                f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], max_size=None
+            )
+            break
+        except OSError:
+            await asyncio.sleep(0.05)
+    else:
+        raise AssertionError(f"no live view on port {port}")
+    channels: dict[str, Any] = {}
+    by_subscription: dict[int, str] = {}
+    received: list[tuple[str, int, bytes]] = []
+    loop = asyncio.get_running_loop()
+    end = loop.time() + seconds
+    async with connection:
+        while loop.time() < end:
+            try:
+                frame = await asyncio.wait_for(connection.recv(), max(end - loop.time(), 0.01))
+            except (TimeoutError, websockets.ConnectionClosed):
+                break
+            if isinstance(frame, str):
+                message = json.loads(frame)
+                if message.get("op") == "advertise":
+                    wanted = []
+                    for channel in message["channels"]:
+                        channels[channel["topic"]] = channel
+                        if channel["topic"] in topics:
+                            sub = len(by_subscription) + 1
+                            by_subscription[sub] = channel["topic"]
+                            wanted.append({"id": sub, "channelId": channel["id"]})
+                    if wanted:
+                        await connection.send(json.dumps({"op": "subscribe",
+                                                          "subscriptions": wanted}))  # fmt: skip
+            elif frame[0] == 0x01:  # message data: subscription id, log time, payload
+                sub, stamp = struct.unpack_from("<IQ", frame, 1)
+                received.append((by_subscription[sub], stamp, bytes(frame[13:])))
+    return channels, received
+
+
+def test_a_foxglove_client_sees_the_run_as_the_recording_has_it(tmp_path: Path) -> None:
+    port = free_port()
+    record = tmp_path / "live.mcap"
+    process = augbot_process(
+        "run", "--mode", "sim", "--speed", "1", "--duration", "8", "--live", "--no-progress",
+        "--set", f"viz.port={port}", "--record", str(record),
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    wanted = {"/estimate/ekf", "/foxglove/pose/ekf", "/foxglove/anchors", "/uwb"}
+    try:
+        channels, received = asyncio.run(watch(port, wanted, 6.0))
+    finally:
+        _, err = process.communicate(timeout=60)
+    assert process.returncode == 0, err
+    # the channels advertised: augbot's topics and Foxglove's, with their schemas
+    assert wanted <= set(channels)
+    assert channels["/foxglove/pose/ekf"]["schemaName"] == "foxglove.PoseInFrame"
+    assert channels["/foxglove/anchors"]["schemaName"] == "foxglove.SceneUpdate"
+    assert channels["/estimate/ekf"]["encoding"] == "json"
+    # what arrived is what the recording holds, message for message
+    recorded: dict[tuple[str, int], bytes] = {}
+    for item in RecordingReader(record).messages(["/estimate/ekf"]):
+        recorded[(item.topic, item.message.stamp_ns)] = item.message
+    estimates = [(t, s, p) for t, s, p in received if t == "/estimate/ekf"]
+    assert len(estimates) >= 20  # 10 Hz for the seconds watched
+    for topic, stamp, payload in estimates:
+        live = json.loads(payload)
+        mine = recorded[(topic, stamp)]
+        assert live["position"]["x"] == pytest.approx(mine.position.x)
+        assert live["position"]["y"] == pytest.approx(mine.position.y)
+    poses = [json.loads(p) for t, _, p in received if t == "/foxglove/pose/ekf"]
+    assert len(poses) >= 20 and all(p["frame_id"] == "room" for p in poses)
+    scenes = [json.loads(p) for t, _, p in received if t == "/foxglove/anchors"]
+    # a late subscriber gets no scene sent before it subscribed (the layout goes out at start)
+    assert all(len(s["entities"]) >= 5 for s in scenes)
+
+
+def test_live_without_the_sdk_names_the_extra(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import builtins  # noqa: PLC0415
+
+    from augbot.cli import main  # noqa: PLC0415
+
+    real = builtins.__import__
+
+    def no_foxglove(name: str, *args: Any, **kwargs: Any) -> Any:
+        if name == "foxglove" or name.startswith("foxglove."):
+            raise ImportError(name)
+        return real(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_foxglove)
+    monkeypatch.delitem(__import__("sys").modules, "foxglove", raising=False)
+    assert main(["run", "--mode", "sim", "--duration", "1", "--live", "--no-progress"]) == 2
+    assert "pip install 'augbot[live]'" in capsys.readouterr().err
