@@ -117,3 +117,78 @@ def test_live_without_the_sdk_names_the_extra(
     monkeypatch.delitem(__import__("sys").modules, "foxglove", raising=False)
     assert main(["run", "--mode", "sim", "--duration", "1", "--live", "--no-progress"]) == 2
     assert "pip install 'augbot[live]'" in capsys.readouterr().err
+
+
+async def call_services(port: int, calls: list[bytes], seconds: float) -> list[tuple[str, str]]:
+    """Connect, call ``set_anchors`` with each payload in turn (waiting for each answer), stay
+    connected for ``seconds``; each answer as ("ok", response) or ("error", message)."""
+    for _ in range(200):
+        try:
+            connection = await websockets.connect(
+                f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], max_size=None
+            )
+            break
+        except OSError:
+            await asyncio.sleep(0.05)
+    else:
+        raise AssertionError(f"no live view on port {port}")
+    answers: list[tuple[str, str]] = []
+    loop = asyncio.get_running_loop()
+    end = loop.time() + seconds
+    service: int | None = None
+    pending = list(calls)
+    async with connection:
+        while loop.time() < end:
+            try:
+                frame = await asyncio.wait_for(connection.recv(), max(end - loop.time(), 0.01))
+            except (TimeoutError, websockets.ConnectionClosed):
+                break
+            if isinstance(frame, str):
+                message = json.loads(frame)
+                if message.get("op") == "advertiseServices":
+                    service = next(s["id"] for s in message["services"]
+                                   if s["name"] == "set_anchors")  # fmt: skip
+                elif message.get("op") == "serviceCallFailure":
+                    answers.append(("error", message["message"]))
+            elif frame[0] == 0x03:  # a service call's response
+                _, _, length = struct.unpack_from("<III", frame, 1)
+                answers.append(("ok", bytes(frame[13 + length :]).decode()))
+            if service is not None and pending and len(answers) == len(calls) - len(pending):
+                payload = pending.pop(0)
+                call_id = len(calls) - len(pending)
+                encoding = b"json"
+                await connection.send(struct.pack("<BIII", 0x02, service, call_id, len(encoding))
+                                      + encoding + payload)  # fmt: skip
+    return answers
+
+
+def test_anchors_set_from_the_viewer_are_applied_and_a_degenerate_layout_refused(
+    tmp_path: Path,
+) -> None:
+    """Through the same validation and bus topic as MQTT's inbound layouts."""
+    port = free_port()
+    record = tmp_path / "set.mcap"
+    process = augbot_process(
+        "run", "--mode", "sim", "--speed", "2", "--duration", "16", "--live", "--no-progress",
+        "--set", f"viz.port={port}", "--record", str(record),
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    good = {"anchors": [{"id": "L0", "position": [-11.0, 1.0, 2.0]},
+                        {"id": "L1", "position": [1.0, 1.0, 2.0]},
+                        {"id": "L2", "position": [1.0, -11.0, 2.0]},
+                        {"id": "L3", "position": [-11.0, -11.0, 2.5]}]}  # fmt: skip
+    collinear = {"anchors": [{"id": f"C{k}", "position": [k * 1.0, 0.0, 2.0]} for k in range(4)]}
+    try:
+        answers = asyncio.run(call_services(
+            port, [json.dumps(good).encode(), json.dumps(collinear).encode()], 5.0))  # fmt: skip
+    finally:
+        _, err = process.communicate(timeout=60)
+    assert process.returncode == 0, err
+    assert answers[0] == ("ok", json.dumps({"applied": ["L0", "L1", "L2", "L3"]}))
+    assert answers[1][0] == "error" and "line" in answers[1][1]
+    layouts = [[a.anchor_id for a in item.message.anchors]
+               for item in RecordingReader(record).messages(["/anchor_config"])]  # fmt: skip
+    assert ["L0", "L1", "L2", "L3"] in layouts
+    assert not any(ids and ids[0].startswith("C") for ids in layouts)
+    frames = [item.message for item in RecordingReader(record).messages(["/uwb"])]
+    assert {r.anchor_id for r in frames[-1].ranges} <= {"L0", "L1", "L2", "L3"}

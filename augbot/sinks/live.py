@@ -14,19 +14,45 @@ protocol has no authentication: bind it beyond loopback only on a network you tr
 
 from __future__ import annotations
 
+import asyncio
 import importlib
+import json
 import logging
 from collections import Counter
 from collections.abc import Mapping
 from typing import Any, Self
 
 from augbot import messages
-from augbot.config import VizConfig
+from augbot.config import MqttConfig, VizConfig
 from augbot.errors import ConfigError
+from augbot.messages import AnchorConfig
 from augbot.recording.foxglove import FoxgloveView
 from augbot.runtime.bus import Overflow, Publisher, Subscription
+from augbot.runtime.clock import now_ns
 from augbot.runtime.parts import RunContext
 from augbot.sinks import Sink
+from augbot.sinks.mqtt import validate_layout
+from augbot.topics import ANCHOR_CONFIG_SET, ESTIMATE_PREFIX, FIXED_TOPICS
+
+#: The service that sets the anchor layout: its name, and the JSON Schema of its request.
+SET_ANCHORS = "set_anchors"
+LAYOUT_SCHEMA = {
+    "type": "object",
+    "required": ["anchors"],
+    "properties": {
+        "anchors": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["id", "position"],
+                "properties": {
+                    "id": {"type": "string"},
+                    "position": {"type": "array", "items": {"type": "number"}},
+                },
+            },
+        }
+    },
+}
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +71,12 @@ def foxglove_sdk() -> Any:
 class LiveView(Sink):
     """Serves every bus message, and its Foxglove records, to Foxglove clients."""
 
-    subscribes = ("*",)
+    #: Every topic but the anchor requests it may publish itself (a sink that took its own
+    #: topic would wait for itself at the end).
+    subscribes = (
+        *(t.name for t in FIXED_TOPICS if t is not ANCHOR_CONFIG_SET),
+        ESTIMATE_PREFIX + "*",
+    )
     #: A viewer never holds anyone up: what it cannot take in time is dropped, counted.
     overflow = Overflow.DROP_OLDEST
 
@@ -55,11 +86,21 @@ class LiveView(Sink):
         if not settings.enabled:
             return []
         view = FoxgloveView(list(run.control_points.items()), settings.ground_truth_hz)
-        return [cls(settings, view)]
+        # anchors can be set where something takes them: the simulator
+        layouts = run.config.mqtt if run.options.mode == "sim" else None
+        return [cls(settings, view, layouts)]
 
-    def __init__(self, settings: VizConfig, view: FoxgloveView) -> None:
+    def __init__(
+        self, settings: VizConfig, view: FoxgloveView, layouts: MqttConfig | None = None
+    ) -> None:
         self.settings = settings
         self.view = view
+        #: With the limits of inbound layouts (MQTT's, the same validation): the
+        #: ``set_anchors`` service, publishing on ``/anchor_config/set``.
+        self.layouts = layouts
+        self.publishes = (ANCHOR_CONFIG_SET,) if layouts is not None else ()
+        self.inbound: Publisher | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
         self.counts: Counter[str] = Counter()
         self._sdk = foxglove_sdk()
         self._context = self._sdk.Context()
@@ -81,10 +122,20 @@ class LiveView(Sink):
     def start(self) -> None:
         """Start the server (in the SDK's own threads)."""
         s = self.settings
+        sdk = self._sdk
+        services = []
+        if self.layouts is not None:
+            request = sdk.MessageSchema(encoding="json", schema=sdk.Schema(
+                name="augbot.AnchorLayout", encoding="jsonschema",
+                data=json.dumps(LAYOUT_SCHEMA).encode()))  # fmt: skip
+            schema = sdk.ServiceSchema(SET_ANCHORS, request=request)
+            services.append(sdk.Service(SET_ANCHORS, handler=self._set_anchors, schema=schema))
         try:
-            self.server = self._sdk.start_server(
+            self.server = sdk.start_server(
                 name="augbot", host=s.host, port=s.port, context=self._context,
-                message_backlog_size=s.client_queue,
+                message_backlog_size=s.client_queue, services=services or None,
+                capabilities=[sdk.Capability.Services] if services else None,
+                supported_encodings=["json"] if services else None,
             )  # fmt: skip
         except Exception as exc:
             raise ConfigError(f"viz: cannot serve on {s.host}:{s.port}: {exc}") from exc
@@ -97,6 +148,8 @@ class LiveView(Sink):
         """Serve every message of ``subscription`` until it ends; then stop the server."""
         if subscription is None:
             raise ConfigError("the live view needs a subscription")
+        self._loop = asyncio.get_running_loop()
+        self.inbound = publisher if self.publishes else None
         if self.server is None:
             self.start()
         try:
@@ -107,6 +160,28 @@ class LiveView(Sink):
             self.counts["dropped"] = subscription.dropped
             subscription.close()
             await self.aclose()
+            if self.inbound is not None:
+                self.inbound.close()
+
+    def _set_anchors(self, request: Any) -> bytes:
+        """The ``set_anchors`` service (in the SDK's thread): validated as MQTT's inbound
+        layouts are, then on the bus as ``/anchor_config/set``; a bad one is refused with the
+        reason, which the client gets as the call's error."""
+        payload = bytes(request.payload)
+        try:
+            anchors = validate_layout(payload, self.layouts)  # type: ignore[arg-type]
+        except ValueError as exc:
+            self.counts["layouts_rejected"] += 1
+            log.warning("viz: rejected anchor layout: %s", exc)
+            raise
+        loop, inbound = self._loop, self.inbound
+        if loop is None or inbound is None or inbound.closed:
+            raise RuntimeError("the run is stopping: nothing takes anchor layouts now")
+        layout = AnchorConfig(now_ns(), anchors)
+        asyncio.run_coroutine_threadsafe(inbound.publish(ANCHOR_CONFIG_SET, layout), loop).result(5)
+        self.counts["layouts_accepted"] += 1
+        log.info("viz: anchor layout received: %s", ", ".join(a.anchor_id for a in anchors))
+        return json.dumps({"applied": [a.anchor_id for a in anchors]}).encode()
 
     def _send(self, topic: str, message: Any) -> None:
         stamp = message.stamp_ns
