@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import struct
 import subprocess
@@ -192,3 +193,100 @@ def test_anchors_set_from_the_viewer_are_applied_and_a_degenerate_layout_refused
     assert not any(ids and ids[0].startswith("C") for ids in layouts)
     frames = [item.message for item in RecordingReader(record).messages(["/uwb"])]
     assert {r.anchor_id for r in frames[-1].ranges} <= {"L0", "L1", "L2", "L3"}
+
+
+async def stalled_client(port: int, connected: asyncio.Event, hold_s: float) -> None:
+    """A client that subscribes to every channel and then never reads again."""
+    for _ in range(400):
+        try:
+            connection = await websockets.connect(
+                f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], max_size=None,
+                max_queue=1,
+            )  # fmt: skip
+            break
+        except OSError:
+            await asyncio.sleep(0.01)
+    else:
+        raise AssertionError(f"no live view on port {port}")
+    async with connection:
+        while True:
+            message = json.loads(await connection.recv())
+            if message.get("op") == "advertise" and message["channels"]:
+                wanted = [{"id": k, "channelId": c["id"]}
+                          for k, c in enumerate(message["channels"], 1)]  # fmt: skip
+                await connection.send(json.dumps({"op": "subscribe", "subscriptions": wanted}))
+                break
+        connected.set()
+        connection.transport.pause_reading()  # stop reading: the server's buffers fill
+        await asyncio.sleep(hold_s)
+
+
+def test_a_client_that_stops_reading_changes_no_estimate_and_no_recording(
+    tmp_path: Path,
+) -> None:
+    """The same seed with and without a stalled viewer gives the same estimates."""
+    from augbot.cli import main  # noqa: PLC0415
+
+    plain = tmp_path / "plain.mcap"
+    assert main(["run", "--mode", "sim", "--speed", "max", "--duration", "60", "--seed", "3",
+                 "--record", str(plain), "--no-progress"]) == 0  # fmt: skip
+    port = free_port()
+    watched = tmp_path / "watched.mcap"
+    process = augbot_process(
+        "run", "--mode", "sim", "--speed", "5", "--duration", "60", "--seed", "3", "--live",
+        "--no-progress", "--set", f"viz.port={port}", "--record", str(watched),
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+
+    async def scenario() -> None:
+        connected = asyncio.Event()
+        client = asyncio.create_task(stalled_client(port, connected, 30.0))
+        await asyncio.wait_for(connected.wait(), 20)
+        await asyncio.to_thread(process.wait, 60)
+        client.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await client
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        _, err = process.communicate(timeout=60)
+    assert process.returncode == 0, err
+    assert "live view stopped" in err
+
+    def estimates(path: Path) -> dict[str, list[Any]]:
+        out: dict[str, list[Any]] = {}
+        for item in RecordingReader(path).messages():
+            if item.topic.startswith("/estimate/"):
+                out.setdefault(item.topic, []).append(item.message)
+        return out
+
+    assert estimates(watched) == estimates(plain)
+
+
+def test_a_replay_with_live_is_watched_as_it_replays(tmp_path: Path) -> None:
+    from augbot.cli import main  # noqa: PLC0415
+
+    source = tmp_path / "source.mcap"
+    assert main(["run", "--mode", "sim", "--speed", "max", "--duration", "8", "--seed", "2",
+                 "--record", str(source), "--no-progress"]) == 0  # fmt: skip
+    port = free_port()
+    again = tmp_path / "again.mcap"
+    process = augbot_process(
+        "replay", str(source), "--speed", "1", "--live", "--no-progress",
+        "--set", f"viz.port={port}", "--record", str(again),
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        _, received = asyncio.run(watch(port, {"/estimate/ekf", "/ground_truth"}, 6.0))
+    finally:
+        _, err = process.communicate(timeout=60)
+    assert process.returncode == 0, err
+    assert "set_anchors" not in err  # nothing takes anchors in a replay: no service offered
+    recorded = {item.message.stamp_ns: item.message
+                for item in RecordingReader(again).messages(["/estimate/ekf"])}  # fmt: skip
+    estimates = [(s, json.loads(p)) for t, s, p in received if t == "/estimate/ekf"]
+    assert len(estimates) >= 20
+    for stamp, live in estimates:
+        assert live["position"]["x"] == pytest.approx(recorded[stamp].position.x)
+    assert any(t == "/ground_truth" for t, _, _ in received)
