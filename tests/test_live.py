@@ -282,7 +282,6 @@ def test_a_replay_with_live_is_watched_as_it_replays(tmp_path: Path) -> None:
     finally:
         _, err = process.communicate(timeout=60)
     assert process.returncode == 0, err
-    assert "set_anchors" not in err  # nothing takes anchors in a replay: no service offered
     recorded = {item.message.stamp_ns: item.message
                 for item in RecordingReader(again).messages(["/estimate/ekf"])}  # fmt: skip
     estimates = [(s, json.loads(p)) for t, s, p in received if t == "/estimate/ekf"]

@@ -37,6 +37,7 @@ BASELINES: dict[str, str] = {
     "mqtt_msgs_per_s": "mqtt_baseline_sequential_qos1_msgs_per_s",
     "robot_cpu_pct": "robot_cpu_pct_no_sinks",
     "robot_rss_mb": "robot_rss_mb_no_sinks",
+    "viz_cpu_pct": "robot_cpu_pct",
 }
 
 
@@ -78,7 +79,7 @@ def steps(*, quick: bool = False) -> list[Step]:
         Step("MQTT", lambda: mqtt.mqtt_figures(
             max(int(mqtt.MQTT_MESSAGES * scale), 200),
             max(int(mqtt.MQTT_LATENCY_SAMPLES * scale), 20))),
-        Step(f"robot mode, 2 x {robot.ROBOT_SECONDS * scale:.0f} s",
+        Step(f"robot mode, 3 x {robot.ROBOT_SECONDS * scale:.0f} s",
              lambda: robot.robot_figures(robot.ROBOT_SECONDS * scale)),
     ]  # fmt: skip
 

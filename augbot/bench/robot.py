@@ -10,6 +10,7 @@ start-up (imports, opening ports), and its RSS from ``/proc/<pid>/status`` at th
 from __future__ import annotations
 
 import contextlib
+import importlib
 import json
 import math
 import os
@@ -21,8 +22,9 @@ import time
 import tty
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
-from augbot.bench.broker import Mosquitto, mosquitto_binary
+from augbot.bench.broker import Mosquitto, free_port, mosquitto_binary
 
 ROBOT_SECONDS = 60.0
 WARM_UP_S = 5.0
@@ -37,19 +39,33 @@ def robot_figures(seconds: float) -> dict[str, float | None]:
     ``robot_cpu_pct_no_sinks`` and ``robot_rss_mb_no_sinks``; None each without Mosquitto."""
     if mosquitto_binary() is None:
         return dict.fromkeys(("robot_cpu_pct", "robot_rss_mb", "robot_cpu_pct_no_sinks",
-                              "robot_rss_mb_no_sinks"))  # fmt: skip
+                              "robot_rss_mb_no_sinks", "viz_cpu_pct"))  # fmt: skip
     with tempfile.TemporaryDirectory() as name:
         folder = Path(name)
         with Mosquitto(folder) as broker:
             cpu, rss = robot_footprint(folder, seconds, mqtt_url=broker.url)
+            viz_cpu = _viz_cpu(folder, seconds, broker.url)
         bare_cpu, bare_rss = robot_footprint(folder, seconds, mqtt_url=None)
     return {"robot_cpu_pct": cpu, "robot_rss_mb": rss,
-            "robot_cpu_pct_no_sinks": bare_cpu, "robot_rss_mb_no_sinks": bare_rss}  # fmt: skip
+            "robot_cpu_pct_no_sinks": bare_cpu, "robot_rss_mb_no_sinks": bare_rss,
+            "viz_cpu_pct": viz_cpu}  # fmt: skip
 
 
-def robot_footprint(folder: Path, seconds: float, *, mqtt_url: str | None) -> tuple[float, float]:
+def _viz_cpu(folder: Path, seconds: float, mqtt_url: str) -> float | None:
+    """``robot_cpu_pct``'s run with the live view and one client; None without the SDK."""
+    try:
+        importlib.import_module("foxglove")
+    except ImportError:
+        return None
+    return robot_footprint(folder, seconds, mqtt_url=mqtt_url, live=True)[0]
+
+
+def robot_footprint(
+    folder: Path, seconds: float, *, mqtt_url: str | None, live: bool = False
+) -> tuple[float, float]:
     """Percent of one core and RSS (MiB) of robot mode over ``seconds`` after its warm-up; with
-    ``mqtt_url`` it publishes there and records to MCAP, without it does neither."""
+    ``mqtt_url`` it publishes there and records to MCAP, without it does neither; ``live`` adds
+    the live view with one client that subscribes to everything."""
     with _pty() as (uwb_master, uwb_path), _pty() as (imu_master, imu_path):
         stop = threading.Event()
         feeders = [
@@ -68,9 +84,16 @@ def robot_footprint(folder: Path, seconds: float, *, mqtt_url: str | None) -> tu
             record = folder / "robot.mcap"
             record.unlink(missing_ok=True)
             command += ["--set", f"mqtt.url='{mqtt_url}'", "--record", str(record)]
+        client = None
+        if live:
+            port = free_port()
+            command += ["--live", "--set", f"viz.port={port}"]
+            client = FoxgloveClient(port)
         process = subprocess.Popen(  # noqa: S603 - our own interpreter and module
             command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
         )
+        if client is not None:
+            client.start()
         try:
             time.sleep(WARM_UP_S)
             start_cpu, start = _cpu_s(process.pid), time.monotonic()
@@ -80,6 +103,8 @@ def robot_footprint(folder: Path, seconds: float, *, mqtt_url: str | None) -> tu
             _, errors = process.communicate(timeout=60)
         finally:
             stop.set()
+            if client is not None:
+                client.stop()
             if process.poll() is None:
                 process.kill()
                 process.wait()
@@ -144,3 +169,86 @@ def _rss_mb(pid: int) -> float:
         if row.startswith("VmRSS:"):
             return int(row.split()[1]) / 1024
     raise RuntimeError(f"no VmRSS for process {pid}")
+
+
+class FoxgloveClient:
+    """A minimal Foxglove WebSocket client on a plain socket (the bench needs no WebSocket
+    package): it subscribes to every channel advertised and reads everything, in a thread."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.frames = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+    def _run(self) -> None:
+        import base64  # noqa: PLC0415
+        import socket  # noqa: PLC0415
+
+        for _ in range(500):
+            try:
+                sock = socket.create_connection(("127.0.0.1", self.port), timeout=1)
+                break
+            except OSError:
+                if self._stop.wait(0.02):
+                    return
+        else:
+            return
+        key = base64.b64encode(os.urandom(16)).decode()
+        sock.sendall(
+            (f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{self.port}\r\nUpgrade: websocket\r\n"
+             f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+             "Sec-WebSocket-Protocol: foxglove.sdk.v1\r\n\r\n").encode()
+        )  # fmt: skip
+        stream = sock.makefile("rb")
+        while stream.readline() not in (b"\r\n", b""):
+            pass  # the upgrade's headers
+        subscribed = 0
+        with sock, stream:
+            while not self._stop.is_set():
+                try:
+                    opcode, payload = _read_frame(stream)
+                except (OSError, ValueError):
+                    return
+                self.frames += 1
+                if opcode == 1:
+                    message = json.loads(payload)
+                    if message.get("op") == "advertise":
+                        wanted = []
+                        for channel in message["channels"]:
+                            subscribed += 1
+                            wanted.append({"id": subscribed, "channelId": channel["id"]})
+                        text = json.dumps({"op": "subscribe", "subscriptions": wanted})
+                        sock.sendall(_masked_frame(text.encode()))
+
+
+def _read_frame(stream: Any) -> tuple[int, bytes]:
+    head = stream.read(2)
+    if len(head) < 2:
+        raise ValueError("closed")
+    opcode, length = head[0] & 0x0F, head[1] & 0x7F
+    if length == 126:
+        length = int.from_bytes(stream.read(2), "big")
+    elif length == 127:
+        length = int.from_bytes(stream.read(8), "big")
+    return opcode, stream.read(length)
+
+
+def _masked_frame(payload: bytes) -> bytes:
+    mask = os.urandom(4)
+    size = len(payload)
+    head = bytes([0x81])
+    if size < 126:
+        head += bytes([0x80 | size])
+    elif size < 65536:
+        head += bytes([0x80 | 126]) + size.to_bytes(2, "big")
+    else:
+        head += bytes([0x80 | 127]) + size.to_bytes(8, "big")
+    return head + mask + bytes(b ^ mask[k % 4] for k, b in enumerate(payload))
