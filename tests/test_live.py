@@ -101,21 +101,13 @@ def test_a_foxglove_client_sees_the_run_as_the_recording_has_it(tmp_path: Path) 
 
 
 def test_live_without_the_sdk_names_the_extra(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import builtins  # noqa: PLC0415
+    import sys  # noqa: PLC0415
 
     from augbot.cli import main  # noqa: PLC0415
 
-    real = builtins.__import__
-
-    def no_foxglove(name: str, *args: Any, **kwargs: Any) -> Any:
-        if name == "foxglove" or name.startswith("foxglove."):
-            raise ImportError(name)
-        return real(name, *args, **kwargs)
-
-    monkeypatch.setattr(builtins, "__import__", no_foxglove)
-    monkeypatch.delitem(__import__("sys").modules, "foxglove", raising=False)
+    monkeypatch.setitem(sys.modules, "foxglove", None)  # as if not installed: import fails
     assert main(["run", "--mode", "sim", "--duration", "1", "--live", "--no-progress"]) == 2
     assert "pip install 'augbot[live]'" in capsys.readouterr().err
 
