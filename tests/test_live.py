@@ -7,6 +7,7 @@ import contextlib
 import json
 import struct
 import subprocess
+from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
@@ -20,30 +21,39 @@ websockets = pytest.importorskip("websockets")
 SUBPROTOCOL = "foxglove.sdk.v1"
 
 
+async def connect(port: int, **options: Any) -> Any:
+    """A client connection to the live view on ``port``, retrying while its server starts."""
+    for _ in range(400):
+        try:
+            return await websockets.connect(
+                f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], max_size=None, **options
+            )
+        except OSError:
+            await asyncio.sleep(0.02)
+    raise AssertionError(f"no live view on port {port}")
+
+
+async def frames(connection: Any, seconds: float) -> AsyncIterator[Any]:
+    """Each frame the server sends for ``seconds`` (or until it closes the connection)."""
+    loop = asyncio.get_running_loop()
+    end = loop.time() + seconds
+    while loop.time() < end:
+        try:
+            yield await asyncio.wait_for(connection.recv(), max(end - loop.time(), 0.01))
+        except (TimeoutError, websockets.ConnectionClosed):
+            return
+
+
 async def watch(port: int, topics: set[str], seconds: float) -> tuple[dict[str, Any], list[Any]]:
     """Connect (retrying while the server starts), subscribe to ``topics``, collect for
-    ``seconds``: the advertised channels by topic, and (topic, log time, payload) received."""
-    for _ in range(200):
-        try:
-            connection = await websockets.connect(
-                f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], max_size=None
-            )
-            break
-        except OSError:
-            await asyncio.sleep(0.05)
-    else:
-        raise AssertionError(f"no live view on port {port}")
+    ``seconds`` (or until the server goes, at the end of the run): the advertised channels by
+    topic, and (topic, log time, payload) received."""
+    connection = await connect(port)
     channels: dict[str, Any] = {}
     by_subscription: dict[int, str] = {}
     received: list[tuple[str, int, bytes]] = []
-    loop = asyncio.get_running_loop()
-    end = loop.time() + seconds
     async with connection:
-        while loop.time() < end:
-            try:
-                frame = await asyncio.wait_for(connection.recv(), max(end - loop.time(), 0.01))
-            except (TimeoutError, websockets.ConnectionClosed):
-                break
+        async for frame in frames(connection, seconds):
             if isinstance(frame, str):
                 message = json.loads(frame)
                 if message.get("op") == "advertise":
@@ -63,17 +73,20 @@ async def watch(port: int, topics: set[str], seconds: float) -> tuple[dict[str, 
     return channels, received
 
 
+def serving(port: int, record: Path, *args: str) -> subprocess.Popen[str]:
+    """``augbot ARGS --live`` serving on ``port`` and recording to ``record``."""
+    return augbot_process(*args, "--live", "--no-progress", "--set", f"viz.port={port}",
+                          "--record", str(record), stdout=subprocess.DEVNULL,
+                          stderr=subprocess.PIPE)  # fmt: skip
+
+
 def test_a_foxglove_client_sees_the_run_as_the_recording_has_it(tmp_path: Path) -> None:
     port = free_port()
     record = tmp_path / "live.mcap"
-    process = augbot_process(
-        "run", "--mode", "sim", "--speed", "1", "--duration", "8", "--live", "--no-progress",
-        "--set", f"viz.port={port}", "--record", str(record),
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )  # fmt: skip
+    process = serving(port, record, "run", "--mode", "sim", "--speed", "1", "--duration", "8")
     wanted = {"/estimate/ekf", "/foxglove/pose/ekf", "/foxglove/anchors", "/uwb"}
     try:
-        channels, received = asyncio.run(watch(port, wanted, 6.0))
+        channels, received = asyncio.run(watch(port, wanted, 15.0))
     finally:
         _, err = process.communicate(timeout=60)
     assert process.returncode == 0, err
@@ -115,27 +128,12 @@ def test_live_without_the_sdk_names_the_extra(
 async def call_services(port: int, calls: list[bytes], seconds: float) -> list[tuple[str, str]]:
     """Connect, call ``set_anchors`` with each payload in turn (waiting for each answer), stay
     connected for ``seconds``; each answer as ("ok", response) or ("error", message)."""
-    for _ in range(200):
-        try:
-            connection = await websockets.connect(
-                f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], max_size=None
-            )
-            break
-        except OSError:
-            await asyncio.sleep(0.05)
-    else:
-        raise AssertionError(f"no live view on port {port}")
+    connection = await connect(port)
     answers: list[tuple[str, str]] = []
-    loop = asyncio.get_running_loop()
-    end = loop.time() + seconds
     service: int | None = None
     pending = list(calls)
     async with connection:
-        while loop.time() < end:
-            try:
-                frame = await asyncio.wait_for(connection.recv(), max(end - loop.time(), 0.01))
-            except (TimeoutError, websockets.ConnectionClosed):
-                break
+        async for frame in frames(connection, seconds):
             if isinstance(frame, str):
                 message = json.loads(frame)
                 if message.get("op") == "advertiseServices":
@@ -161,11 +159,7 @@ def test_anchors_set_from_the_viewer_are_applied_and_a_degenerate_layout_refused
     """Through the same validation and bus topic as MQTT's inbound layouts."""
     port = free_port()
     record = tmp_path / "set.mcap"
-    process = augbot_process(
-        "run", "--mode", "sim", "--speed", "2", "--duration", "16", "--live", "--no-progress",
-        "--set", f"viz.port={port}", "--record", str(record),
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )  # fmt: skip
+    process = serving(port, record, "run", "--mode", "sim", "--speed", "2", "--duration", "16")
     good = {"anchors": [{"id": "L0", "position": [-11.0, 1.0, 2.0]},
                         {"id": "L1", "position": [1.0, 1.0, 2.0]},
                         {"id": "L2", "position": [1.0, -11.0, 2.0]},
@@ -189,17 +183,7 @@ def test_anchors_set_from_the_viewer_are_applied_and_a_degenerate_layout_refused
 
 async def stalled_client(port: int, connected: asyncio.Event, hold_s: float) -> None:
     """A client that subscribes to every channel and then never reads again."""
-    for _ in range(400):
-        try:
-            connection = await websockets.connect(
-                f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], max_size=None,
-                max_queue=1,
-            )  # fmt: skip
-            break
-        except OSError:
-            await asyncio.sleep(0.01)
-    else:
-        raise AssertionError(f"no live view on port {port}")
+    connection = await connect(port, max_queue=1)
     async with connection:
         while True:
             message = json.loads(await connection.recv())
@@ -224,11 +208,8 @@ def test_a_client_that_stops_reading_changes_no_estimate_and_no_recording(
                  "--record", str(plain), "--no-progress"]) == 0  # fmt: skip
     port = free_port()
     watched = tmp_path / "watched.mcap"
-    process = augbot_process(
-        "run", "--mode", "sim", "--speed", "5", "--duration", "60", "--seed", "3", "--live",
-        "--no-progress", "--set", f"viz.port={port}", "--record", str(watched),
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )  # fmt: skip
+    process = serving(port, watched, "run", "--mode", "sim", "--speed", "5", "--duration", "60",
+                   "--seed", "3")  # fmt: skip
 
     async def scenario() -> None:
         connected = asyncio.Event()
@@ -264,13 +245,9 @@ def test_a_replay_with_live_is_watched_as_it_replays(tmp_path: Path) -> None:
                  "--record", str(source), "--no-progress"]) == 0  # fmt: skip
     port = free_port()
     again = tmp_path / "again.mcap"
-    process = augbot_process(
-        "replay", str(source), "--speed", "1", "--live", "--no-progress",
-        "--set", f"viz.port={port}", "--record", str(again),
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )  # fmt: skip
+    process = serving(port, again, "replay", str(source), "--speed", "1")
     try:
-        _, received = asyncio.run(watch(port, {"/estimate/ekf", "/ground_truth"}, 6.0))
+        _, received = asyncio.run(watch(port, {"/estimate/ekf", "/ground_truth"}, 15.0))
     finally:
         _, err = process.communicate(timeout=60)
     assert process.returncode == 0, err
