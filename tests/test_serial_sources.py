@@ -292,6 +292,14 @@ def test_one_frame_in_the_settle_window_is_enough_to_leave_a_stream_alone(tmp_pa
     assert device.streaming == "lec"  # left streaming, as it was found
 
 
+async def uwb_frames(iterator: Any, count: int) -> None:
+    """Read the source until ``count`` UWB frames came (10 s at most for each message)."""
+    got = 0
+    while got < count:
+        topic, _ = await asyncio.wait_for(iterator.__anext__(), 10)
+        got += topic is UWB
+
+
 def test_100_unplug_replug_cycles_resume_each_time(tmp_path: Path) -> None:
     async def scenario() -> tuple[int, int]:
         device = FakeDwm1001(tmp_path / "uwb", rate_hz=100, log_every=0, corrupt_every=0)
@@ -307,11 +315,7 @@ def test_100_unplug_replug_cycles_resume_each_time(tmp_path: Path) -> None:
         async with source:
             iterator = source.__aiter__()
             for _ in range(100):
-                # frames flow...
-                got = 0
-                while got < 3:
-                    topic, _ = await asyncio.wait_for(iterator.__anext__(), 10)
-                    got += topic is UWB
+                await uwb_frames(iterator, 3)  # frames flow...
                 resumed += 1
                 # ...the cable is pulled and plugged back
                 device.unplug()
@@ -342,10 +346,7 @@ def test_a_module_that_resets_with_its_port_open_is_started_again_20_times(
         async with source:
             iterator = source.__aiter__()
             for _ in range(21):
-                got = 0
-                while got < 3:
-                    topic, _ = await asyncio.wait_for(iterator.__anext__(), 10)
-                    got += topic is UWB
+                await uwb_frames(iterator, 3)
                 if len(recoveries) < 20:
                     device.reset()
                     reset_at = loop.time()
