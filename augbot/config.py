@@ -487,6 +487,11 @@ class VizConfig(Section):
     ground_truth_hz: PositiveFloat = 10.0
     #: Messages queued for each client; a client that falls further behind loses the oldest.
     client_queue: int = Field(default=1024, ge=1)
+    #: Each estimator's trail and covariance ellipse, and each tag's range circles, are drawn
+    #: this often (per second of message time), here and in recordings, which look alike.
+    scene_hz: PositiveFloat = 2.0
+    #: How far back each estimator's trail reaches (s).
+    trail_s: PositiveFloat = Field(default=5.0, le=60.0)
 
 
 class RecordConfig(Section):

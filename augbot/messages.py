@@ -169,6 +169,11 @@ class Estimate:
     __pydantic_config__ = _EDGE
 
 
+#: Ground truth is interpolated between two valid samples at most this far apart; an estimate in
+#: a longer gap (a motion-capture dropout) is not scored.
+MAX_TRUTH_GAP_NS: Final = 500_000_000
+
+
 @dataclass(frozen=True, slots=True)
 class GroundTruth:
     """The true planar pose of ``tag_id`` (the simulator's, or an imported motion capture's).

@@ -20,7 +20,15 @@ from pydantic import ValidationError
 
 from augbot.config import Config
 from augbot.errors import RecordingError
-from augbot.messages import AnchorConfig, Estimate, GroundTruth, ImuSample, SyncPoint, UwbFrame
+from augbot.messages import (
+    MAX_TRUTH_GAP_NS,
+    AnchorConfig,
+    Estimate,
+    GroundTruth,
+    ImuSample,
+    SyncPoint,
+    UwbFrame,
+)
 from augbot.recording import RUN_METADATA, RecordingReader
 from augbot.topics import (
     ANCHOR_CONFIG,
@@ -180,10 +188,6 @@ def _stats_json(stats: dict[str, ErrorStats]) -> dict[str, dict[str, float | int
 #: data; for real data, the spread of each anchor's ranges about their per-link mean error against
 #: the ground truth; without ground truth, the configured ``estimators.range_std_m``.
 CRLB_NOISE = ("sim.uwb.noise_std", "measured_residuals", "estimators.range_std_m")
-
-#: Ground truth is interpolated between two valid samples at most this far apart; an estimate in
-#: a longer gap (a motion-capture dropout) is not scored.
-MAX_TRUTH_GAP_NS = 500_000_000
 
 FloatArray = np.ndarray[Any, np.dtype[np.float64]]
 BoolArray = np.ndarray[Any, np.dtype[np.bool_]]

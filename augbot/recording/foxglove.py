@@ -2,18 +2,24 @@
 
 The records here carry the field names Foxglove documents for ``foxglove.PoseInFrame``,
 ``foxglove.SceneUpdate`` and ``foxglove.FrameTransform`` (JSON encoding), and their JSON Schemas
-are generated from these definitions like augbot's own. :class:`FoxgloveView` derives them from
-augbot's messages as the recorder writes: the anchors and control points as a scene, each
-estimator's and the ground truth's pose, and the ``world`` → ``room`` transform they hang from.
+are generated from these definitions like augbot's own (a test holds their fields to the
+SDK's). :class:`FoxgloveView` derives them from augbot's messages, for the recorder and the live
+view alike: the room as a scene (anchors, control points, walls, tables, the taped track), each
+estimator's and the ground truth's pose, each estimator's trail and covariance ellipse, the
+latest ranges as circles, each estimate's error against ground truth, and the ``world`` →
+``room`` transform they hang from.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from augbot.messages import AnchorConfig, Estimate, GroundTruth
+from augbot.config import Config, ObstacleConfig
+from augbot.messages import MAX_TRUTH_GAP_NS, AnchorConfig, Estimate, GroundTruth, UwbFrame
 from augbot.topics import ANCHOR_CONFIG
 
 FRAME = "room"
@@ -21,6 +27,10 @@ ROOT_FRAME = "world"
 ANCHORS_TOPIC = "/foxglove/anchors"
 POSE_PREFIX = "/foxglove/pose/"
 TRANSFORM_TOPIC = "/foxglove/tf"
+ROOM_TOPIC = "/foxglove/room"
+RANGES_TOPIC = "/foxglove/ranges"
+SCENE_PREFIX = "/foxglove/estimate/"
+ERROR_PREFIX = "/foxglove/error/"
 
 
 @dataclass(frozen=True, slots=True)
@@ -135,6 +145,40 @@ class TextPrimitive:
 
 
 @dataclass(frozen=True, slots=True)
+class Point3:
+    """foxglove.Point3."""
+
+    x: float
+    y: float
+    z: float
+
+
+@dataclass(frozen=True, slots=True)
+class LinePrimitive:
+    """foxglove.LinePrimitive: ``type`` 0 a strip, 1 a loop, 2 a list of segments."""
+
+    type: int
+    pose: Pose
+    thickness: float
+    scale_invariant: bool
+    points: tuple[Point3, ...]
+    color: Color
+    colors: tuple[Color, ...] = ()
+    indices: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class TriangleListPrimitive:
+    """foxglove.TriangleListPrimitive: every three points a triangle."""
+
+    pose: Pose
+    points: tuple[Point3, ...]
+    color: Color
+    colors: tuple[Color, ...] = ()
+    indices: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
 class Duration:
     """A span of seconds and nanoseconds; zero means forever."""
 
@@ -156,8 +200,8 @@ class SceneEntity:
     cubes: tuple[CubePrimitive, ...] = ()
     spheres: tuple[SpherePrimitive, ...] = ()
     cylinders: tuple[dict[str, Any], ...] = ()
-    lines: tuple[dict[str, Any], ...] = ()
-    triangles: tuple[dict[str, Any], ...] = ()
+    lines: tuple[LinePrimitive, ...] = ()
+    triangles: tuple[TriangleListPrimitive, ...] = ()
     texts: tuple[TextPrimitive, ...] = ()
     models: tuple[dict[str, Any], ...] = ()
 
@@ -180,30 +224,137 @@ class SceneUpdate:
     entities: tuple[SceneEntity, ...] = field(default=())
 
 
+@dataclass(frozen=True, slots=True)
+class EstimateError:
+    """An estimate's planar distance from the ground truth at its stamp (for a plot)."""
+
+    SCHEMA: ClassVar[str] = "augbot.foxglove.EstimateError"
+    timestamp: Time
+    tag_id: str
+    error_m: float
+
+
 ANCHOR_COLOR = Color(1.0, 0.55, 0.0, 1.0)
 POINT_COLOR = Color(0.2, 0.6, 1.0, 0.8)
 TEXT_COLOR = Color(1.0, 1.0, 1.0, 1.0)
+WALL_COLOR = Color(0.55, 0.55, 0.55, 1.0)
+TABLE_COLOR = Color(0.55, 0.55, 0.6, 0.6)
+OPEN_COLOR = Color(0.7, 0.6, 0.4, 0.35)  # an obstacle the signal passes (cardboard)
+TRACK_COLOR = Color(0.1, 0.1, 0.1, 0.8)
+RANGE_COLOR = Color(1.0, 0.55, 0.0, 0.7)
+
+#: Each estimator's colour in the scene; one not named here gets one of them by its name.
+PALETTE: dict[str, Color] = {
+    "ekf": Color(0.12, 0.47, 0.71, 1.0),
+    "ekf_smoothed": Color(0.17, 0.63, 0.17, 1.0),
+    "least_squares": Color(0.84, 0.15, 0.16, 1.0),
+    "least_squares_ma": Color(1.0, 0.5, 0.05, 1.0),
+    "decawave": Color(0.58, 0.4, 0.74, 1.0),
+    "dead_reckoning": Color(0.55, 0.34, 0.29, 1.0),
+    "dead_reckoning_sp": Color(0.89, 0.47, 0.76, 1.0),
+    "dead_reckoning_acc": Color(0.5, 0.5, 0.5, 1.0),
+    "ground_truth": Color(1.0, 1.0, 1.0, 1.0),
+}
+
+#: The 2D Gaussian's ellipse drawn around each estimate holds 95 % of it: k² = χ²₂(0.95).
+ELLIPSE_K = math.sqrt(5.991464547107979)
+#: Points on each range circle.
+CIRCLE_POINTS = 24
+_CIRCLE = tuple(
+    (math.cos(2 * math.pi * k / CIRCLE_POINTS), math.sin(2 * math.pi * k / CIRCLE_POINTS))
+    for k in range(CIRCLE_POINTS)
+)
 
 
-_SHOWN = frozenset({Estimate, GroundTruth, AnchorConfig})
+def color_of(name: str) -> Color:
+    """The scene colour of estimator ``name``."""
+    known = PALETTE.get(name)
+    if known is not None:
+        return known
+    colors = list(PALETTE.values())[:-1]
+    return colors[sum(name.encode()) % len(colors)]
+
+
+_SHOWN = frozenset({Estimate, GroundTruth, AnchorConfig, UwbFrame})
 _NOTHING: list[tuple[str, Any, int]] = []
+ORIGIN = Pose(Vector3(0.0, 0.0, 0.0), IDENTITY)
+
+
+@dataclass(frozen=True, slots=True)
+class Room:
+    """What the scene shows besides the data, from a run's config: the control points, the
+    walls and tables, the taped track, and the tag's height (the range circles are cut there)."""
+
+    control_points: tuple[tuple[str, tuple[float, float]], ...] = ()
+    obstacles: tuple[ObstacleConfig, ...] = ()
+    track: tuple[tuple[float, float], ...] = ()
+    tag_height_m: float = 0.0
+    #: Ground truth kept this long to score late estimates against (ns): the smoother's lag,
+    #: and the estimators' lag behind the simulator at full speed (their queues, a minute).
+    truth_window_ns: int = 70_000_000_000
+
+    @classmethod
+    def of(cls, config: Config) -> Room:
+        """The room of ``config``."""
+        return cls(
+            tuple(config.control_point_positions().items()),
+            tuple(config.sim.obstacles),
+            tuple(config.sim.track.points),
+            config.tag.height_m,
+            round((config.estimators.ekf_smoothed.lag_s + 60.0) * 1e9),
+        )
+
+
+@dataclass(slots=True)
+class _Trail:
+    """One estimator's recent positions for one tag, and when it was last drawn."""
+
+    points: deque[Point3]
+    next_ns: int = -(2**63)
 
 
 class FoxgloveView:
-    """Turns augbot messages into Foxglove records: ``(topic, record, stamp_ns)``."""
+    """Turns augbot messages into Foxglove records: ``(topic, record, stamp_ns)``.
+
+    The scene, on its own topics: the ``world`` → ``room`` frame (:data:`TRANSFORM_TOPIC`); the
+    anchors and control points, again on each new layout (:data:`ANCHORS_TOPIC`); the walls,
+    tables and taped track, once (:data:`ROOM_TOPIC`); each estimator's pose, and ground
+    truth's at ``ground_truth_hz`` (:data:`POSE_PREFIX`); at ``scene_hz``, each estimator's
+    trail over the last ``trail_s`` and its 95 % covariance ellipse (:data:`SCENE_PREFIX`) and
+    each tag's latest ranges as circles around their anchors (:data:`RANGES_TOPIC`); and with
+    ground truth, each estimate's error (:data:`ERROR_PREFIX`), for a plot. Rates are of
+    message time, so a simulation's records are the same however fast it runs.
+    """
 
     def __init__(
-        self, control_points: list[tuple[str, tuple[float, float]]], ground_truth_hz: float
+        self,
+        room: Room | list[tuple[str, tuple[float, float]]],
+        ground_truth_hz: float,
+        scene_hz: float = 2.0,
+        trail_s: float = 5.0,
     ) -> None:
-        self.control_points = control_points
+        self.room = room if isinstance(room, Room) else Room(tuple(room))
         self._truth_period_ns = round(1e9 / ground_truth_hz)
+        self._scene_period_ns = round(1e9 / scene_hz)
+        self._trail_len = max(2, math.ceil(trail_s * scene_hz) + 1)
         self._next_truth_ns: dict[str, int] = {}
+        self._next_ranges_ns: dict[str, int] = {}
+        self._trails: dict[tuple[str, str], _Trail] = {}
+        self._truth: dict[str, list[GroundTruth]] = {}
         self._started = False
 
+    @classmethod
+    def of(cls, config: Config, ground_truth_hz: float) -> FoxgloveView:
+        """The view of a run of ``config`` (its room, and ``viz``'s scene rate and trail)."""
+        return cls(Room.of(config), ground_truth_hz, config.viz.scene_hz, config.viz.trail_s)
+
     def restart(self) -> None:
-        """For a new file: its frame transform and poses start again."""
+        """For a new file: its frame transform, room and poses start again."""
         self._started = False
         self._next_truth_ns.clear()
+        self._next_ranges_ns.clear()
+        for trail in self._trails.values():
+            trail.next_ns = -(2**63)
 
     def convert(self, topic: str, message: Any) -> list[tuple[str, Any, int]]:
         """The Foxglove records that show ``message`` (often none)."""
@@ -218,13 +369,18 @@ class FoxgloveView:
                 Time.of(stamp), ROOT_FRAME, FRAME, Vector3(0.0, 0.0, 0.0), IDENTITY
             )
             out.append((TRANSFORM_TOPIC, transform, stamp))
+            room = self._room_scene(stamp)
+            if room.entities:
+                out.append((ROOM_TOPIC, room, stamp))
         if kind is Estimate:
-            p = message.position
-            yaw = message.yaw_rad
-            encoded = pose_json(stamp, p.x, p.y, p.z, 0.0 if yaw is None else yaw)
-            if encoded is not None:
-                out.append((POSE_PREFIX + message.estimator, encoded, stamp))
+            self._estimate(message, stamp, out)
+        elif kind is UwbFrame:
+            due = self._next_ranges_ns.get(message.tag_id, stamp)
+            if stamp >= due and message.ranges:
+                self._next_ranges_ns[message.tag_id] = stamp + self._scene_period_ns
+                out.append((RANGES_TOPIC, self._ranges(message), stamp))
         elif kind is GroundTruth:
+            self._keep_truth(message)
             due = self._next_truth_ns.get(message.tag_id, stamp)
             if stamp >= due:
                 period = self._truth_period_ns
@@ -236,6 +392,125 @@ class FoxgloveView:
         elif isinstance(message, AnchorConfig) and topic == ANCHOR_CONFIG.name:
             out.append((ANCHORS_TOPIC, self._scene(message), stamp))
         return out
+
+    def _estimate(self, message: Estimate, stamp: int, out: list[tuple[str, Any, int]]) -> None:
+        p = message.position
+        yaw = message.yaw_rad
+        encoded = pose_json(stamp, p.x, p.y, p.z, 0.0 if yaw is None else yaw)
+        if encoded is None:
+            return  # nothing finite to draw or score
+        name = message.estimator
+        out.append((POSE_PREFIX + name, encoded, stamp))
+        trail = self._trails.get((name, message.tag_id))
+        if trail is None:
+            trail = self._trails[name, message.tag_id] = _Trail(deque(maxlen=self._trail_len))
+        if stamp >= trail.next_ns:
+            trail.next_ns = stamp + self._scene_period_ns
+            trail.points.append(Point3(round(p.x, 3), round(p.y, 3), round(p.z, 3)))
+            out.append((SCENE_PREFIX + name, self._estimate_scene(message, trail), stamp))
+        if self._truth:
+            error = self._error(message)
+            if error is not None:
+                out.append((ERROR_PREFIX + name, error, stamp))
+
+    def _estimate_scene(self, estimate: Estimate, trail: _Trail) -> SceneUpdate:
+        t = Time.of(estimate.stamp_ns)
+        color = color_of(estimate.estimator)
+        lines: tuple[LinePrimitive, ...] = ()
+        if len(trail.points) >= 2:
+            faded = Color(color.r, color.g, color.b, 0.7)
+            lines = (LinePrimitive(0, ORIGIN, 0.03, False, tuple(trail.points), faded),)
+        spheres: tuple[SpherePrimitive, ...] = ()
+        ellipse = covariance_ellipse(estimate.covariance)
+        if ellipse is not None:
+            a, b, angle = ellipse
+            p = estimate.position
+            shade = Color(color.r, color.g, color.b, 0.25)
+            pose = Pose(Vector3(p.x, p.y, p.z), Quaternion.yaw(angle))
+            spheres = (SpherePrimitive(pose, Vector3(2 * a, 2 * b, 0.01), shade),)
+        entity = SceneEntity(
+            t, FRAME, f"{estimate.estimator}/{estimate.tag_id}", lines=lines, spheres=spheres
+        )
+        return SceneUpdate((), (entity,))
+
+    def _ranges(self, frame: UwbFrame) -> SceneUpdate:
+        """The frame's ranges, each a circle about its anchor where it meets the tag's height."""
+        h = self.room.tag_height_m
+        circles = []
+        for r in frame.ranges:
+            a = r.position
+            dz = a.z - h
+            radius = math.sqrt(r.range_m * r.range_m - dz * dz) if r.range_m > abs(dz) else 0.0
+            if not math.isfinite(radius):
+                continue
+            points = tuple(  # to the mm: a third of the bytes
+                Point3(round(a.x + radius * c, 3), round(a.y + radius * s, 3), h)
+                for c, s in _CIRCLE
+            )
+            circles.append(LinePrimitive(1, ORIGIN, 0.02, False, points, RANGE_COLOR))
+        entity = SceneEntity(
+            Time.of(frame.stamp_ns), FRAME, f"ranges/{frame.tag_id}", lines=tuple(circles)
+        )
+        return SceneUpdate((), (entity,))
+
+    def _keep_truth(self, truth: GroundTruth) -> None:
+        samples = self._truth.setdefault(truth.tag_id, [])
+        if samples and truth.stamp_ns < samples[-1].stamp_ns:
+            samples.clear()  # the clock went back: the history is of another time
+        samples.append(truth)
+        cut = truth.stamp_ns - self.room.truth_window_ns
+        if samples[0].stamp_ns < cut and len(samples) > 64:
+            del samples[: bisect.bisect_left(samples, cut, key=_stamp)]
+
+    def _error(self, estimate: Estimate) -> EstimateError | None:
+        """The estimate's planar error against the truth interpolated at its stamp; None when
+        the truth does not cover it (outside what is kept, a dropout, another tag)."""
+        samples = self._truth.get(estimate.tag_id)
+        if not samples:
+            return None
+        t = estimate.stamp_ns
+        k = bisect.bisect_left(samples, t, key=_stamp)
+        if k < len(samples) and samples[k].stamp_ns == t:
+            before = after = samples[k]
+        elif 0 < k < len(samples):
+            before, after = samples[k - 1], samples[k]
+        else:
+            return None
+        span = after.stamp_ns - before.stamp_ns
+        if not (before.valid and after.valid) or span > MAX_TRUTH_GAP_NS:
+            return None
+        w = (t - before.stamp_ns) / span if span else 0.0
+        x = before.x + w * (after.x - before.x)
+        y = before.y + w * (after.y - before.y)
+        p = estimate.position
+        return EstimateError(Time.of(t), estimate.tag_id, math.hypot(p.x - x, p.y - y))
+
+    def _room_scene(self, stamp: int) -> SceneUpdate:
+        t = Time.of(stamp)
+        entities = []
+        for k, obstacle in enumerate(self.room.obstacles):
+            ident = f"obstacle/{k}/{obstacle.name}"
+            outline = tuple(Point3(x, y, 0.0) for x, y in obstacle.points)
+            if len(outline) == 2:  # a wall given as a segment
+                wall = LinePrimitive(0, ORIGIN, obstacle.thickness_m, False, outline, WALL_COLOR)
+                entities.append(SceneEntity(t, FRAME, ident, lines=(wall,)))
+                continue
+            color = TABLE_COLOR if obstacle.blocks_uwb else OPEN_COLOR
+            corner = outline[0]  # a convex polygon as a fan of triangles
+            fan = tuple(p for i in range(1, len(outline) - 1)
+                        for p in (corner, outline[i], outline[i + 1]))  # fmt: skip
+            edge = LinePrimitive(1, ORIGIN, 0.02, False, outline, WALL_COLOR)
+            entities.append(
+                SceneEntity(t, FRAME, ident, lines=(edge,),
+                            triangles=(TriangleListPrimitive(ORIGIN, fan, color),))
+            )  # fmt: skip
+        if self.room.track:
+            tape = tuple(Point3(x, y, 0.0) for x, y in self.room.track)
+            entities.append(
+                SceneEntity(t, FRAME, "track", lines=(LinePrimitive(1, ORIGIN, 0.02, False, tape,
+                                                                    TRACK_COLOR),))
+            )  # fmt: skip
+        return SceneUpdate((SceneEntityDeletion(t, 1, ""),), tuple(entities))
 
     def _scene(self, layout: AnchorConfig) -> SceneUpdate:
         t = Time.of(layout.stamp_ns)
@@ -267,10 +542,30 @@ class FoxgloveView:
                 ),
                 texts=(_label(x, y, 0.3, name),),
             )
-            for name, (x, y) in self.control_points
+            for name, (x, y) in self.room.control_points
         ]
         # a new layout replaces the old one: delete everything first
         return SceneUpdate((SceneEntityDeletion(t, 1, ""),), tuple(entities))
+
+
+def covariance_ellipse(covariance: tuple[float, ...] | None) -> tuple[float, float, float] | None:
+    """The 95 % ellipse of a row-major 3×3 position covariance's x, y block: its semi-axes
+    (m) and the angle of the first (rad); None without a finite, positive one."""
+    if covariance is None or len(covariance) != 9:
+        return None
+    xx, xy, yy = covariance[0], covariance[1], covariance[4]
+    if not math.isfinite(xx + xy + yy):
+        return None
+    mean, half = (xx + yy) / 2, math.hypot((xx - yy) / 2, xy)
+    major, minor = mean + half, mean - half
+    if minor <= 0.0:
+        return None
+    angle = 0.5 * math.atan2(2 * xy, xx - yy)
+    return ELLIPSE_K * math.sqrt(major), ELLIPSE_K * math.sqrt(minor), angle
+
+
+def _stamp(truth: GroundTruth) -> int:
+    return truth.stamp_ns
 
 
 class EncodedPose(bytes):

@@ -85,7 +85,7 @@ class LiveView(Sink):
         """The live view, when ``viz.enabled`` (``--live``)."""
         if not settings.enabled:
             return []
-        view = FoxgloveView(list(run.control_points.items()), settings.ground_truth_hz)
+        view = FoxgloveView.of(run.config, settings.ground_truth_hz)
         # anchors can be set where something takes them: the simulator
         layouts = run.config.mqtt if run.options.mode == "sim" else None
         return [cls(settings, view, layouts)]

@@ -56,9 +56,7 @@ class Recorder(Sink):
         if options.record is not None:
             view = None
             if settings.foxglove:
-                view = FoxgloveView(
-                    list(run.control_points.items()), settings.foxglove_ground_truth_hz
-                )
+                view = FoxgloveView.of(run.config, settings.foxglove_ground_truth_hz)
             recorders.append(
                 cls(options.record, ("*",), clock=clock, metadata=metadata, view=view,
                     label="mcap", rotation=Rotation.of(settings))

@@ -1,0 +1,185 @@
+"""The scene that recordings and the live view share: the room (walls, tables, taped track), each
+estimator's trail and 95 % covariance ellipse, each tag's latest ranges as circles, each
+estimate's error against ground truth; its records have the fields of Foxglove's own."""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from augbot.analysis.evaluation import Track, load
+from augbot.cli import main
+from augbot.config import load_config
+from augbot.messages import Estimate, GroundTruth, Point
+from augbot.recording import foxglove as fx
+from tests.conftest import CONFIGS
+
+ROOM = CONFIGS / "sim_room.toml"
+#: χ²₂(0.95): a point on the 95 % ellipse is this far from its centre in Mahalanobis terms.
+CHI2_95 = 5.991464547107979
+
+Records = dict[str, list[tuple[int, Any]]]
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Records]:
+    """A 30-s run of the room, and its Foxglove records by topic: (log time, decoded JSON)."""
+    path = tmp_path_factory.mktemp("scene") / "room.mcap"
+    assert main(["run", "--mode", "sim", "--config", str(ROOM), "--speed", "max", "--seed", "4",
+                 "--duration", "30", "--no-progress", "--record", str(path)]) == 0  # fmt: skip
+    records: Records = defaultdict(list)
+    with path.open("rb") as stream:
+        for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
+            if channel.topic.startswith("/foxglove/"):
+                records[channel.topic].append((message.log_time, json.loads(message.data)))
+    return path, records
+
+
+def sdk_fields(name: str) -> set[str]:
+    messages = pytest.importorskip("foxglove.messages")
+    return set(inspect.signature(getattr(messages, name)).parameters)
+
+
+@pytest.mark.parametrize(
+    ("record", "sdk_name"),
+    [(fx.Time, "Timestamp"), (fx.Duration, "Duration"), (fx.Vector3, "Vector3"),
+     (fx.Point3, "Point3"), (fx.Quaternion, "Quaternion"), (fx.Pose, "Pose"),
+     (fx.Color, "Color"), (fx.PoseInFrame, "PoseInFrame"),
+     (fx.FrameTransform, "FrameTransform"), (fx.SpherePrimitive, "SpherePrimitive"),
+     (fx.CubePrimitive, "CubePrimitive"), (fx.TextPrimitive, "TextPrimitive"),
+     (fx.LinePrimitive, "LinePrimitive"), (fx.TriangleListPrimitive, "TriangleListPrimitive"),
+     (fx.SceneEntity, "SceneEntity"), (fx.SceneEntityDeletion, "SceneEntityDeletion"),
+     (fx.SceneUpdate, "SceneUpdate")],
+)  # fmt: skip
+def test_each_record_has_the_fields_of_foxglove_s_own_schema(record: type, sdk_name: str) -> None:
+    """Foxglove's 3D panel reads the JSON by these names; a misspelt one would be ignored."""
+    assert {f.name for f in dataclasses.fields(record)} == sdk_fields(sdk_name)
+
+
+def test_the_room_shows_its_walls_tables_and_taped_track(
+    recording: tuple[Path, Records],
+) -> None:
+    config = load_config(ROOM)
+    (_, room), *others = recording[1]["/foxglove/room"]
+    assert not others  # drawn once, at the start
+    entities = {e["id"]: e for e in room["entities"]}
+    assert len(entities) == len(config.sim.obstacles) + 1
+    for k, obstacle in enumerate(config.sim.obstacles):
+        entity = entities[f"obstacle/{k}/{obstacle.name}"]
+        corners = [[p["x"], p["y"]] for p in (entity["lines"][0]["points"])]
+        assert corners == [list(p) for p in obstacle.points]
+        if len(obstacle.points) == 2:  # a wall: a line as thick as the wall
+            assert entity["lines"][0]["thickness"] == obstacle.thickness_m
+            assert not entity["triangles"]
+        else:  # a table: filled, its triangles covering exactly its area
+            (fill,) = entity["triangles"]
+            points = [(p["x"], p["y"]) for p in fill["points"]]
+            triangles = [points[i : i + 3] for i in range(0, len(points), 3)]
+            area = sum(abs((b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1])) / 2
+                       for a, b, c in triangles)  # fmt: skip
+            xs, ys = zip(*obstacle.points, strict=True)
+            shoelace = abs(sum(xs[i] * ys[i - 1] - xs[i - 1] * ys[i] for i in range(len(xs)))) / 2
+            assert area == pytest.approx(shoelace)
+    tape = entities["track"]["lines"][0]
+    assert tape["type"] == 1  # a closed loop
+    assert [[p["x"], p["y"]] for p in tape["points"]] == [list(p) for p in config.sim.track.points]
+
+
+def test_each_estimator_has_its_trail_and_its_95_percent_ellipse(
+    recording: tuple[Path, Records],
+) -> None:
+    path, records = recording
+    estimates = {e.stamp_ns: e for e in load(path).estimates["ekf"]["tag0"]}
+    scenes = records["/foxglove/estimate/ekf"]
+    # two a second of message time (viz.scene_hz), from the first estimate on
+    assert len(scenes) == pytest.approx(2 * 30, abs=2)
+    drawn: list[tuple[float, float]] = []
+    for stamp, scene in scenes:
+        (entity,) = scene["entities"]
+        assert entity["id"] == "ekf/tag0" and entity["frame_id"] == "room"
+        estimate = estimates[stamp]
+        drawn.append((round(estimate.position.x, 3), round(estimate.position.y, 3)))
+        # the trail: the positions drawn over the last 5 s (viz.trail_s), to the current one
+        if len(drawn) >= 2:
+            trail = [(p["x"], p["y"]) for p in entity["lines"][0]["points"]]
+            assert trail == drawn[-11:]
+        # the ellipse: a flat sphere whose semi-axes' ends are at χ²₂(0.95) of the covariance
+        (sphere,) = entity["spheres"]
+        centre = sphere["pose"]["position"]
+        assert (centre["x"], centre["y"]) == (estimate.position.x, estimate.position.y)
+        q = sphere["pose"]["orientation"]
+        angle = 2 * math.atan2(q["z"], q["w"])
+        assert estimate.covariance is not None
+        c = np.array(estimate.covariance).reshape(3, 3)[:2, :2]
+        along = np.array([math.cos(angle), math.sin(angle)])
+        across = np.array([-math.sin(angle), math.cos(angle)])
+        for axis, size in ((along, sphere["size"]["x"]), (across, sphere["size"]["y"])):
+            end = axis * size / 2
+            assert end @ np.linalg.solve(c, end) == pytest.approx(CHI2_95, rel=1e-9)
+
+
+def test_the_latest_ranges_are_circles_about_their_anchors_at_the_tag_s_height(
+    recording: tuple[Path, Records],
+) -> None:
+    path, records = recording
+    frames = {f.stamp_ns: f for f in load(path).frames["tag0"]}
+    height = load_config(ROOM).tag.height_m
+    scenes = records["/foxglove/ranges"]
+    assert len(scenes) == pytest.approx(2 * 30, abs=2)
+    for stamp, scene in scenes:
+        (entity,) = scene["entities"]
+        frame = frames[stamp]
+        assert len(entity["lines"]) == len(frame.ranges)
+        for circle, r in zip(entity["lines"], frame.ranges, strict=True):
+            a = r.position
+            radius = math.sqrt(r.range_m**2 - (a.z - height) ** 2)
+            for p in circle["points"]:
+                assert math.hypot(p["x"] - a.x, p["y"] - a.y) == pytest.approx(radius, abs=1e-3)
+                assert p["z"] == height
+
+
+def test_each_estimate_s_error_is_the_one_eval_scores(recording: tuple[Path, Records]) -> None:
+    path, records = recording
+    data = load(path)
+    track = Track(data.truth["tag0"])
+    for name, by_tag in data.estimates.items():
+        scored = track.errors(by_tag["tag0"])
+        errors = [e["error_m"] for _, e in sorted(records[f"/foxglove/error/{name}"],
+                                                   key=lambda r: r[0])]  # fmt: skip
+        assert len(errors) == len(scored) > 200, name
+        assert errors == pytest.approx(list(scored), abs=1e-9), name
+
+
+def test_the_error_is_left_out_where_the_truth_does_not_cover_the_estimate() -> None:
+    view = fx.FoxgloveView(fx.Room(), ground_truth_hz=10.0)
+    for stamp, x, valid in ((0, 0.0, True), (100, 1.0, True), (200, 2.0, False), (300, 3.0, True)):
+        view.convert("/ground_truth", GroundTruth(stamp, "t", x, 0.0, 0.0, valid=valid))
+
+    def error(stamp: int) -> list[float]:
+        estimate = Estimate(stamp, "t", "e", Point(0.0, 1.0, 0.0))
+        return [r.error_m for topic, r, _ in view.convert("/estimate/e", estimate)
+                if topic == "/foxglove/error/e"]  # fmt: skip
+
+    assert error(50) == [pytest.approx(math.hypot(0.5, 1.0))]
+    assert error(100) == [pytest.approx(math.hypot(1.0, 1.0))]
+    assert error(150) == []  # next to a dropout
+    assert error(301) == []  # after the last sample
+    assert error(1000) == []
+
+
+@pytest.mark.parametrize(
+    "covariance",
+    [None, (1.0,) * 3, (1.0, 1.0, 0, 1.0, 1.0, 0, 0, 0, 1.0), (math.nan, 0, 0, 0, 1, 0, 0, 0, 1)],
+)
+def test_no_ellipse_without_a_proper_covariance(covariance: tuple[float, ...] | None) -> None:
+    """Missing, not 3×3, singular (a line, not an ellipse), not finite."""
+    assert fx.covariance_ellipse(covariance) is None
