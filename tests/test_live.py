@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import socket
 import struct
 import subprocess
 from collections.abc import AsyncIterator
@@ -12,10 +13,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from mcap.reader import make_reader
 
 from augbot.recording import RecordingReader
 from tests.broker import free_port
-from tests.conftest import augbot_process
+from tests.conftest import CONFIGS, augbot_process
 
 websockets = pytest.importorskip("websockets")
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -23,7 +25,7 @@ SUBPROTOCOL = "foxglove.sdk.v1"
 
 async def connect(port: int, **options: Any) -> Any:
     """A client connection to the live view on ``port``, retrying while its server starts."""
-    for _ in range(400):
+    for _ in range(1500):
         try:
             return await websockets.connect(
                 f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], max_size=None, **options
@@ -44,11 +46,17 @@ async def frames(connection: Any, seconds: float) -> AsyncIterator[Any]:
             return
 
 
-async def watch(port: int, topics: set[str], seconds: float) -> tuple[dict[str, Any], list[Any]]:
-    """Connect (retrying while the server starts), subscribe to ``topics``, collect for
-    ``seconds`` (or until the server goes, at the end of the run): the advertised channels by
-    topic, and (topic, log time, payload) received."""
+async def watch(
+    port: int, topics: set[str], seconds: float, late_s: float = 0.0
+) -> tuple[dict[str, Any], list[Any]]:
+    """Connect (retrying while the server starts; ``late_s`` after it has), subscribe to
+    ``topics``, collect for ``seconds`` (or until the server goes, at the end of the run): the
+    advertised channels by topic, and (topic, log time, payload) received."""
     connection = await connect(port)
+    if late_s:
+        await connection.close()
+        await asyncio.sleep(late_s)
+        connection = await connect(port)
     channels: dict[str, Any] = {}
     by_subscription: dict[int, str] = {}
     received: list[tuple[str, int, bytes]] = []
@@ -83,10 +91,13 @@ def serving(port: int, record: Path, *args: str) -> subprocess.Popen[str]:
 def test_a_foxglove_client_sees_the_run_as_the_recording_has_it(tmp_path: Path) -> None:
     port = free_port()
     record = tmp_path / "live.mcap"
-    process = serving(port, record, "run", "--mode", "sim", "--speed", "1", "--duration", "8")
-    wanted = {"/estimate/ekf", "/foxglove/pose/ekf", "/foxglove/anchors", "/uwb"}
+    process = serving(port, record, "run", "--mode", "sim", "--speed", "1", "--duration", "8",
+                      "--config", str(CONFIGS / "sim_room.toml"))  # fmt: skip
+    scene = {"/foxglove/anchors", "/foxglove/room", "/foxglove/tf", "/foxglove/estimate/ekf",
+             "/foxglove/ranges", "/foxglove/error/ekf"}  # fmt: skip
+    wanted = {"/estimate/ekf", "/foxglove/pose/ekf", "/uwb", *scene}
     try:
-        channels, received = asyncio.run(watch(port, wanted, 15.0))
+        channels, received = asyncio.run(watch(port, wanted, 15.0, late_s=1.5))
     finally:
         _, err = process.communicate(timeout=60)
     assert process.returncode == 0, err
@@ -108,9 +119,18 @@ def test_a_foxglove_client_sees_the_run_as_the_recording_has_it(tmp_path: Path) 
         assert live["position"]["y"] == pytest.approx(mine.position.y)
     poses = [json.loads(p) for t, _, p in received if t == "/foxglove/pose/ekf"]
     assert len(poses) >= 20 and all(p["frame_id"] == "room" for p in poses)
-    scenes = [json.loads(p) for t, _, p in received if t == "/foxglove/anchors"]
-    # a late subscriber gets no scene sent before it subscribed (the layout goes out at start)
-    assert all(len(s["entities"]) >= 5 for s in scenes)
+    # the scene as the recording has it, byte for byte; the frame, anchors and room (sent once,
+    # at the start) reach a client that subscribed later too
+    with record.open("rb") as stream:
+        messages = make_reader(stream).iter_messages(topics=sorted(scene))
+        stored = {(c.topic, m.log_time): m.data for _, c, m in messages}
+    for topic in scene:
+        live = [(s, p) for t, s, p in received if t == topic]
+        assert live, topic
+        for stamp, payload in live:
+            assert payload == stored[(topic, stamp)], topic
+    assert {t for t, s, _ in received if s == 0} >= {"/foxglove/anchors", "/foxglove/room",
+                                                     "/foxglove/tf"}  # fmt: skip
 
 
 def test_live_without_the_sdk_names_the_extra(
@@ -123,6 +143,26 @@ def test_live_without_the_sdk_names_the_extra(
     monkeypatch.setitem(sys.modules, "foxglove", None)  # as if not installed: import fails
     assert main(["run", "--mode", "sim", "--duration", "1", "--live", "--no-progress"]) == 2
     assert "pip install 'augbot[live]'" in capsys.readouterr().err
+
+
+def test_a_port_in_use_is_one_line_naming_it_before_the_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before: the run started, the live view's task failed with a traceback, exit 1."""
+    from augbot.cli import main  # noqa: PLC0415
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        record = tmp_path / "never.mcap"
+        argv = ["run", "--mode", "sim", "--duration", "2", "--live", "--no-progress",
+                "--set", f"viz.port={port}", "--record", str(record)]  # fmt: skip
+        assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"viz: cannot serve on 127.0.0.1:{port}" in err and "Address already in use" in err
+    assert "Traceback" not in err
+    assert not record.exists() or RecordingReader(record).span_s() is None
 
 
 async def call_services(port: int, calls: list[bytes], seconds: float) -> list[tuple[str, str]]:
@@ -182,16 +222,34 @@ def test_anchors_set_from_the_viewer_are_applied_and_a_degenerate_layout_refused
 
 
 async def stalled_client(port: int, connected: asyncio.Event, hold_s: float) -> None:
-    """A client that subscribes to every channel and then never reads again."""
-    connection = await connect(port, max_queue=1)
+    """A client that subscribes to every channel and then never reads again (with a small
+    socket buffer, so that the server's queue for it fills, not the kernel's buffers)."""
+    for _ in range(1500):  # while the server starts
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        try:
+            sock.connect(("127.0.0.1", port))
+            break
+        except OSError:
+            sock.close()
+            await asyncio.sleep(0.02)
+    else:
+        raise AssertionError(f"no live view on port {port}")
+    connection = await websockets.connect(
+        f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], max_queue=1, sock=sock
+    )
+    subscribed = 0
     async with connection:
-        while True:
-            message = json.loads(await connection.recv())
+        # subscribe to every channel advertised in the first 2 s (the run's topics appear as
+        # their first messages go out), then stop reading
+        async for frame in frames(connection, 2.0):
+            message = json.loads(frame) if isinstance(frame, str) else {}
             if message.get("op") == "advertise" and message["channels"]:
-                wanted = [{"id": k, "channelId": c["id"]}
+                wanted = [{"id": subscribed + k, "channelId": c["id"]}
                           for k, c in enumerate(message["channels"], 1)]  # fmt: skip
+                subscribed += len(wanted)
                 await connection.send(json.dumps({"op": "subscribe", "subscriptions": wanted}))
-                break
+        assert subscribed >= 30
         connected.set()
         connection.transport.pause_reading()  # stop reading: the server's buffers fill
         await asyncio.sleep(hold_s)
@@ -200,32 +258,42 @@ async def stalled_client(port: int, connected: asyncio.Event, hold_s: float) -> 
 def test_a_client_that_stops_reading_changes_no_estimate_and_no_recording(
     tmp_path: Path,
 ) -> None:
-    """The same seed with and without a stalled viewer gives the same estimates."""
+    """The same seed with and without a viewer that stops reading for 30 s gives the same
+    estimates; its falling behind is logged and counted."""
     from augbot.cli import main  # noqa: PLC0415
 
     plain = tmp_path / "plain.mcap"
-    assert main(["run", "--mode", "sim", "--speed", "max", "--duration", "60", "--seed", "3",
+    assert main(["run", "--mode", "sim", "--speed", "max", "--duration", "64", "--seed", "3",
                  "--record", str(plain), "--no-progress"]) == 0  # fmt: skip
     port = free_port()
     watched = tmp_path / "watched.mcap"
-    process = serving(port, watched, "run", "--mode", "sim", "--speed", "5", "--duration", "60",
-                   "--seed", "3")  # fmt: skip
+    # 64 s of simulation at twice real time: the client reads nothing for the last 30 s, and
+    # holds on until the run has ended (the end of the run must not wait for it)
+    process = serving(port, watched, "run", "--mode", "sim", "--speed", "2", "--duration", "64",
+                   "--seed", "3", "--set", "viz.client_queue=64")  # fmt: skip
 
-    async def scenario() -> None:
+    async def scenario() -> float:
         connected = asyncio.Event()
-        client = asyncio.create_task(stalled_client(port, connected, 30.0))
+        client = asyncio.create_task(stalled_client(port, connected, 120.0))
         await asyncio.wait_for(connected.wait(), 20)
-        await asyncio.to_thread(process.wait, 60)
+        loop = asyncio.get_running_loop()
+        stalled_at = loop.time()
+        await asyncio.to_thread(process.wait, 120)
         client.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await client
+        return loop.time() - stalled_at
 
     try:
-        asyncio.run(scenario())
+        stalled_s = asyncio.run(scenario())
     finally:
         _, err = process.communicate(timeout=60)
     assert process.returncode == 0, err
-    assert "live view stopped" in err
+    assert stalled_s >= 30.0
+    assert "fell behind: its queue of 64 messages (viz.client_queue) is full" in err
+    stopped = next(line for line in err.splitlines() if "live view stopped" in line)
+    assert "0 dropped from its bus queue" in stopped
+    assert int(stopped.split("clients fell behind ")[1].split()[0]) >= 1
 
     def estimates(path: Path) -> dict[str, list[Any]]:
         out: dict[str, list[Any]] = {}

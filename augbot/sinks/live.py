@@ -4,9 +4,11 @@ Every bus message goes out on its own channel, as in a recording (augbot's JSON 
 Schema), and so do the Foxglove records the recorder derives from them (the frame transform,
 the anchors and control points as a scene, each estimator's and the ground truth's pose): a
 recording and the live view look alike, in the same layout. The server is Foxglove's SDK
-(``foxglove-sdk``, the ``live`` extra), which keeps a bounded queue per client and drops its
-oldest messages for a client that does not keep up; the bridge's own bus queue drops its oldest
-too and counts them, so a slow or vanished viewer never slows an estimator.
+(``foxglove-sdk``, the ``live`` extra), which keeps a bounded queue per client
+(``viz.client_queue``) and drops messages for a client that does not keep up: it logs when a
+client's queue fills, and augbot counts those (``clients_fell_behind``) and says so, though the
+SDK does not say how many messages the client lost. The view's own bus queue drops its oldest
+and counts them. Either way a slow or vanished viewer never slows an estimator.
 
 Safe by default: off unless enabled, bound to loopback unless ``viz.host`` says otherwise. The
 protocol has no authentication: bind it beyond loopback only on a network you trust.
@@ -18,6 +20,7 @@ import asyncio
 import importlib
 import json
 import logging
+import threading
 from collections import Counter
 from collections.abc import Mapping
 from typing import Any, Self
@@ -26,13 +29,13 @@ from augbot import messages
 from augbot.config import MqttConfig, VizConfig
 from augbot.errors import ConfigError
 from augbot.messages import AnchorConfig
-from augbot.recording.foxglove import FoxgloveView
+from augbot.recording.foxglove import ANCHORS_TOPIC, ROOM_TOPIC, TRANSFORM_TOPIC, FoxgloveView
 from augbot.runtime.bus import Overflow, Publisher, Subscription
 from augbot.runtime.clock import now_ns
 from augbot.runtime.parts import RunContext
 from augbot.sinks import Sink
 from augbot.sinks.mqtt import validate_layout
-from augbot.topics import ANCHOR_CONFIG_SET, ESTIMATE_PREFIX, FIXED_TOPICS
+from augbot.topics import ANCHOR_CONFIG, ANCHOR_CONFIG_SET, ESTIMATE_PREFIX, FIXED_TOPICS
 
 #: The service that sets the anchor layout: its name, and the JSON Schema of its request.
 SET_ANCHORS = "set_anchors"
@@ -56,6 +59,38 @@ LAYOUT_SCHEMA = {
 
 log = logging.getLogger(__name__)
 
+#: Topics sent once (at the start, or on a change) that a client subscribing later must see.
+LATCHED = frozenset({TRANSFORM_TOPIC, ANCHORS_TOPIC, ROOM_TOPIC, ANCHOR_CONFIG.name})
+
+#: The end of a run waits this long at most for the live view's clients to close (s).
+STOP_WAIT_S = 2.0
+
+#: Where the SDK logs that a client's queue is full (Rust's log target, as a Python logger).
+SDK_BEHIND_LOGGER = "foxglove.websocket.connected_client.send_lossy"
+
+
+class _FellBehind(logging.Handler):
+    """Counts the SDK's "outbox for client … full" records: a viewer that fell behind."""
+
+    def __init__(self, counts: Counter[str], queue: int) -> None:
+        super().__init__(logging.INFO)
+        self.counts = counts
+        self.queue = queue
+
+    def emit(self, record: logging.LogRecord) -> None:
+        message = record.getMessage()
+        if "full" not in message:
+            return
+        self.counts["clients_fell_behind"] += 1
+        client = message.removeprefix("outbox for client ").removesuffix(" full")
+        log.warning(
+            "viz: client %s fell behind: its queue of %d messages (viz.client_queue) is full, "
+            "and it loses messages until it catches up; the estimates and recordings do not "
+            "wait for it (counted: clients_fell_behind)",
+            client,
+            self.queue,
+        )
+
 
 def foxglove_sdk() -> Any:
     """The Foxglove SDK, or an error naming the extra that installs it."""
@@ -66,6 +101,17 @@ def foxglove_sdk() -> Any:
             "viz.enabled (--live) needs the Foxglove SDK: pip install 'augbot[live]' "
             "(./install.sh installs it)"
         ) from exc
+
+
+class _Listener:
+    """The SDK's server listener: a client subscribing to a latched topic gets its latest."""
+
+    def __init__(self, view: LiveView) -> None:
+        self.view = view
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        """Called in the SDK's thread."""
+        self.view.resend_latched(channel.topic)
 
 
 class LiveView(Sink):
@@ -88,7 +134,12 @@ class LiveView(Sink):
         view = FoxgloveView.of(run.config, settings.ground_truth_hz)
         # anchors can be set where something takes them: the simulator
         layouts = run.config.mqtt if run.options.mode == "sim" else None
-        return [cls(settings, view, layouts)]
+        live = cls(settings, view, layouts)
+        # serving now, before the run: a port in use is an error in the config (exit 2), and
+        # a run that never starts (another part failed) still lets go of the port
+        live.start()
+        run.closers.append(live.stop_soon)
+        return [live]
 
     def __init__(
         self, settings: VizConfig, view: FoxgloveView, layouts: MqttConfig | None = None
@@ -101,6 +152,9 @@ class LiveView(Sink):
         self.publishes = (ANCHOR_CONFIG_SET,) if layouts is not None else ()
         self.inbound: Publisher | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        #: Set once the run has started: a service call from a client that connected before
+        #: (the server is up from the assembly on) waits for it.
+        self._running = threading.Event()
         self.counts: Counter[str] = Counter()
         self._sdk = foxglove_sdk()
         self._context = self._sdk.Context()
@@ -108,10 +162,15 @@ class LiveView(Sink):
         self._encoders: dict[type[Any], Any] = {}
         self.server: Any = None
         self._port = settings.port
+        self._behind = _FellBehind(self.counts, settings.client_queue)
+        #: The latest message of each topic a client must see whenever it subscribes (the
+        #: frame, the anchors, the room: they are sent once, at the start or on a change).
+        self._latched: dict[str, tuple[bytes, int]] = {}
 
     @property
     def counters(self) -> Mapping[str, int]:
-        """``sent`` messages, and ``dropped`` ones (the bus queue's, for a slow run of ours)."""
+        """``sent`` messages, ``dropped`` ones (the bus queue's, for a slow run of ours) and
+        ``clients_fell_behind`` (times a client's queue at the SDK filled)."""
         return self.counts
 
     @property
@@ -123,6 +182,19 @@ class LiveView(Sink):
         """Start the server (in the SDK's own threads)."""
         s = self.settings
         sdk = self._sdk
+        # the SDK's log of a client falling behind, counted and said in augbot's words: its
+        # logger passes INFO to the counter (and no further), and Python's root logger is
+        # given a handler for the moment the SDK's set-up would add one (it calls basicConfig)
+        behind = logging.getLogger(SDK_BEHIND_LOGGER)
+        behind.setLevel(logging.INFO)
+        behind.propagate = False
+        behind.addHandler(self._behind)
+        root, placeholder = logging.getLogger(), logging.NullHandler()
+        root.addHandler(placeholder)
+        try:
+            sdk.set_log_level("INFO")  # the first call in a process sets it up; later: nothing
+        finally:
+            root.removeHandler(placeholder)
         services = []
         if self.layouts is not None:
             request = sdk.MessageSchema(encoding="json", schema=sdk.Schema(
@@ -134,6 +206,7 @@ class LiveView(Sink):
             self.server = sdk.start_server(
                 name="augbot", host=s.host, port=s.port, context=self._context,
                 message_backlog_size=s.client_queue, services=services or None,
+                server_listener=_Listener(self),
                 capabilities=[sdk.Capability.Services] if services else None,
                 supported_encodings=["json"] if services else None,
             )  # fmt: skip
@@ -150,6 +223,7 @@ class LiveView(Sink):
             raise ConfigError("the live view needs a subscription")
         self._loop = asyncio.get_running_loop()
         self.inbound = publisher if self.publishes else None
+        self._running.set()
         if self.server is None:
             self.start()
         try:
@@ -174,9 +248,10 @@ class LiveView(Sink):
             self.counts["layouts_rejected"] += 1
             log.warning("viz: rejected anchor layout: %s", exc)
             raise
+        self._running.wait(5.0)
         loop, inbound = self._loop, self.inbound
         if loop is None or inbound is None or inbound.closed:
-            raise RuntimeError("the run is stopping: nothing takes anchor layouts now")
+            raise RuntimeError("the run is not running (not started yet, or stopping): nothing takes anchor layouts now")
         layout = AnchorConfig(now_ns(), anchors)
         asyncio.run_coroutine_threadsafe(inbound.publish(ANCHOR_CONFIG_SET, layout), loop).result(5)
         self.counts["layouts_accepted"] += 1
@@ -199,8 +274,17 @@ class LiveView(Sink):
             encode = self._encoders[kind] = (
                 bytes if issubclass(kind, bytes) else (messages.encoder(kind))
             )
-        channel.log(encode(record), log_time=max(stamp, 0))
+        payload = encode(record)
+        if topic in LATCHED:
+            self._latched[topic] = (payload, max(stamp, 0))
+        channel.log(payload, log_time=max(stamp, 0))
         self.counts["sent"] += 1
+
+    def resend_latched(self, topic: str) -> None:
+        """Send a latched topic's latest message again (a client subscribed to it)."""
+        latest, channel = self._latched.get(topic), self._channels.get(topic)
+        if latest is not None and channel is not None:
+            channel.log(latest[0], log_time=latest[1])
 
     def _channel(self, topic: str, kind: type[Any]) -> Any:
         sdk = self._sdk
@@ -208,9 +292,36 @@ class LiveView(Sink):
                             data=messages.json_schema_bytes(kind))  # fmt: skip
         return sdk.Channel(topic, schema=schema, message_encoding="json", context=self._context)
 
-    async def aclose(self) -> None:
-        """Stop the server. Idempotent."""
+    def stop_soon(self) -> threading.Thread | None:
+        """Start stopping the server (in a thread of its own: see :meth:`aclose`); None when
+        it was not serving. Idempotent."""
         server, self.server = self.server, None
-        if server is not None:
-            server.stop()
-            log.info("viz: live view stopped (%d messages sent)", self.counts["sent"])
+        if server is None:
+            return None
+        stopper = threading.Thread(target=server.stop, name="viz-stop", daemon=True)
+        stopper.start()
+        return stopper
+
+    async def aclose(self) -> None:
+        """Stop the server, waiting :data:`STOP_WAIT_S` at most: the SDK's stop waits for each
+        client to close, and one that stopped reading holds it for tens of seconds — the run
+        goes on to its end without it (the process exits from under its threads). Idempotent."""
+        stopper = self.stop_soon()
+        if stopper is not None:
+            for _ in range(round(STOP_WAIT_S / 0.05)):
+                if not stopper.is_alive():
+                    break
+                await asyncio.sleep(0.05)
+            else:
+                log.warning(
+                    "viz: a client did not close within %.0f s of the end of the run; the live "
+                    "view is left to close with the process",
+                    STOP_WAIT_S,
+                )
+            logging.getLogger(SDK_BEHIND_LOGGER).removeHandler(self._behind)
+            c = self.counts
+            log.info(
+                "viz: live view stopped: %d messages sent, %d dropped from its bus queue, "
+                "clients fell behind %d time(s)",
+                c["sent"], c["dropped"], c["clients_fell_behind"],
+            )  # fmt: skip
