@@ -251,7 +251,9 @@ class LiveView(Sink):
         self._running.wait(5.0)
         loop, inbound = self._loop, self.inbound
         if loop is None or inbound is None or inbound.closed:
-            raise RuntimeError("the run is not running (not started yet, or stopping): nothing takes anchor layouts now")
+            raise RuntimeError(
+                "the run has not started or is stopping: nothing takes anchor layouts now"
+            )
         layout = AnchorConfig(now_ns(), anchors)
         asyncio.run_coroutine_threadsafe(inbound.publish(ANCHOR_CONFIG_SET, layout), loop).result(5)
         self.counts["layouts_accepted"] += 1
