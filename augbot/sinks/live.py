@@ -138,7 +138,7 @@ class LiveView(Sink):
         # serving now, before the run: a port in use is an error in the config (exit 2), and
         # a run that never starts (another part failed) still lets go of the port
         live.start()
-        run.closers.append(live.stop_soon)
+        run.closers.append(live.close)
         return [live]
 
     def __init__(
@@ -303,6 +303,10 @@ class LiveView(Sink):
         stopper = threading.Thread(target=server.stop, name="viz-stop", daemon=True)
         stopper.start()
         return stopper
+
+    def close(self) -> None:
+        """Let go of the port now, without waiting (a run that never started). Idempotent."""
+        self.stop_soon()
 
     async def aclose(self) -> None:
         """Stop the server, waiting :data:`STOP_WAIT_S` at most: the SDK's stop waits for each
