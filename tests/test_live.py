@@ -326,3 +326,49 @@ def test_a_replay_with_live_is_watched_as_it_replays(tmp_path: Path) -> None:
     for stamp, live in estimates:
         assert live["position"]["x"] == pytest.approx(recorded[stamp].position.x)
     assert any(t == "/ground_truth" for t, _, _ in received)
+
+
+def test_robot_mode_on_the_fake_devices_is_watched_as_it_runs(tmp_path: Path) -> None:
+    """A DWM1001 and a micro:bit on real ptys, robot mode with the live view and a recorder,
+    a client watching: what it receives is what the recording holds."""
+    from augbot import runtime  # noqa: PLC0415
+    from augbot.config import load_config  # noqa: PLC0415
+    from tests.devices import FakeDwm1001, FakeMicrobit  # noqa: PLC0415
+
+    port = free_port()
+    record = tmp_path / "robot.mcap"
+    config = load_config(None, ["drive.enabled=false", f"uwb.port='{tmp_path / 'uwb'}'",
+                                f"imu.port='{tmp_path / 'imu'}'", "viz.enabled=true",
+                                f"viz.port={port}"])  # fmt: skip
+    topics = {"/uwb", "/imu", "/estimate/least_squares", "/foxglove/pose/least_squares",
+              "/foxglove/estimate/least_squares", "/foxglove/ranges", "/foxglove/tf"}  # fmt: skip
+
+    async def scenario() -> tuple[int, list[Any]]:
+        uwb = FakeDwm1001(tmp_path / "uwb", rate_hz=10, streaming="lec", log_every=0,
+                          corrupt_every=0)  # fmt: skip
+        imu = FakeMicrobit(tmp_path / "imu", rate_hz=50, bad_every=0)
+        uwb.plug()
+        imu.plug()
+        options = runtime.Options(mode="robot", record=record, progress=False)
+        supervisor = runtime.Supervisor(runtime.build_graph(config, options))
+        run = asyncio.create_task(supervisor.run())
+        _, received = await watch(port, topics, 6.0)
+        supervisor.request_stop("watched")
+        code = await run
+        uwb.stop()
+        imu.stop()
+        return code, received
+
+    code, received = asyncio.run(scenario())
+    assert code == 0
+    with record.open("rb") as stream:
+        messages = make_reader(stream).iter_messages(topics=sorted(topics))
+        stored = {(c.topic, m.log_time): m.data for _, c, m in messages}
+    for topic in topics:
+        live = [(stamp, payload) for t, stamp, payload in received if t == topic]
+        assert live, topic
+        for stamp, payload in live:
+            assert json.loads(payload) == json.loads(stored[(topic, stamp)]), topic
+    counts = {t: sum(1 for r in received if r[0] == t) for t in topics}
+    assert counts["/uwb"] >= 30 and counts["/imu"] >= 150  # 10 and 50 Hz for about 5 s
+    assert counts["/estimate/least_squares"] >= 30
