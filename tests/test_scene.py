@@ -20,6 +20,7 @@ from augbot.analysis.evaluation import Track, load
 from augbot.cli import main
 from augbot.config import load_config
 from augbot.messages import Estimate, GroundTruth, Point
+from augbot.recording import RecordingReader
 from augbot.recording import foxglove as fx
 from tests.conftest import CONFIGS
 
@@ -183,3 +184,67 @@ def test_the_error_is_left_out_where_the_truth_does_not_cover_the_estimate() -> 
 def test_no_ellipse_without_a_proper_covariance(covariance: tuple[float, ...] | None) -> None:
     """Missing, not 3×3, singular (a line, not an ellipse), not finite."""
     assert fx.covariance_ellipse(covariance) is None
+
+
+# -- the shipped layout -----------------------------------------------------------------------
+
+LAYOUT = CONFIGS / "foxglove" / "augbot.json"
+
+
+def layout_references(node: Any) -> tuple[set[str], set[str]]:
+    """The topics a layout's panels read, and the /diagnostics components its filters name."""
+    topics: set[str] = set()
+    components: set[str] = set()
+
+    def walk(item: Any) -> None:
+        if isinstance(item, dict):
+            if item.get("panelType") == "ThreeDee":
+                topics.update(item["config"]["topics"])
+            for key in ("value", "topicPath"):
+                path = item.get(key)
+                if isinstance(path, str) and path.startswith("/"):
+                    topics.add(path.split("{")[0].split(".")[0])
+                    if '{component=="' in path:
+                        components.add(path.split('{component=="')[1].split('"')[0])
+            for value in item.values():
+                walk(value)
+        elif isinstance(item, list):
+            for value in item:
+                walk(value)
+
+    walk(node)
+    return topics, components
+
+
+def test_the_shipped_layout_is_current() -> None:
+    """Regenerate with python -m augbot.recording.layout configs/foxglove/augbot.json."""
+    from augbot.recording.layout import build_layout  # noqa: PLC0415
+
+    pytest.importorskip("foxglove.layouts")
+    assert json.loads(LAYOUT.read_text()) == json.loads(build_layout())
+
+
+def test_the_layout_reads_topics_a_recording_has(recording: tuple[Path, Records]) -> None:
+    """A misspelt topic or component would leave a panel empty, silently."""
+    path, records = recording
+    layout = json.loads(LAYOUT.read_text())
+    topics, components = layout_references(layout)
+    with path.open("rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None
+    recorded = {c.topic for c in summary.channels.values()}
+    assert topics <= recorded, topics - recorded
+    ran = {item.message.component for item in RecordingReader(path).messages(["/diagnostics"])}
+    assert components == {f"estimator:{name}" for name in load(path).estimates}
+    # every estimator that reported counters has its tab (one that counted nothing reports none)
+    reported = {c for c in ran if c.startswith("estimator:")}
+    assert reported and reported <= components
+    # the 3D panel shows every estimator's pose and scene, the ranges, the room and the anchors
+    for name in records_names(records):
+        assert {f"/foxglove/pose/{name}", f"/foxglove/estimate/{name}"} <= topics
+    assert {"/foxglove/ranges", "/foxglove/room", "/foxglove/anchors"} <= topics
+
+
+def records_names(records: Records) -> set[str]:
+    return {t.removeprefix("/foxglove/estimate/") for t in records
+            if t.startswith("/foxglove/estimate/")}  # fmt: skip
