@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from augbot.analysis.evaluation import crlb_rmse
@@ -181,6 +181,10 @@ coords = st.floats(min_value=-20, max_value=20, allow_nan=False)
     y=coords,
     z=st.floats(0.0, 3.0),
 )
+# found by this test: anchors thin but not flat, the tag 0.5 m over one; Gauss-Newton stopped in
+# a local minimum 6-12 cm off every range, published as a fix (now started again off the plane)
+@example(anchors=[(0.0, 0.0, 1.5), (0.0, 3.0, 0.0), (2.0, 0.0, 0.0), (6.0, 0.0, 0.0)],
+         x=0.0, y=0.0, z=2.0)  # fmt: skip
 def test_property_3d_noise_free_recovery_or_a_counted_refusal(
     anchors: list[tuple[float, float, float]], x: float, y: float, z: float
 ) -> None:

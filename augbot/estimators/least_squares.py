@@ -232,11 +232,23 @@ class LeastSquares(Estimator):
             # their ranges about equally, and a height prior picks no point of it
             raise NoFix("ambiguous_geometry")
         fix = self._best(rows, last, solve, cold)
-        try:
-            mirror = solve(plane.mirror(fix.x, fix.y, fix.z))
-        except NoFix:
-            return fix
-        return mirror if mirror.cost < fix.cost else fix
+        starts = [plane.mirror(fix.x, fix.y, fix.z)]
+        if fix.cost > self.suspect_cost * len(rows):
+            # residuals far above the range noise: a local minimum (the anchors are thin, not
+            # flat, so z is not free); start again above and below the plane, keep the best
+            spread = max(math.dist(a[:2], plane.centre[:2]) for a in anchors)
+            x0, y0, _ = cold()
+            for k in (0.5, 1.0, 2.0):
+                starts += [(x0, y0, plane.centre[2] + k * spread),
+                           (x0, y0, plane.centre[2] - k * spread)]  # fmt: skip
+        for start in starts:
+            try:
+                other = solve(start)
+            except NoFix:
+                continue
+            if other.cost < fix.cost:
+                fix = other
+        return fix
 
     def _best(
         self,
