@@ -824,6 +824,24 @@ def load_config(
     return _validate(data, f"{origin} with {flags}")
 
 
+def retuned(config: Config, values: Mapping[str, Any], origin: str) -> Config:
+    """``config`` with ``values`` (by dotted key) laid over it, validated as a config file is;
+    a :class:`ConfigError` naming ``origin``, the key and the reason when it is not valid."""
+    data = config.model_dump(mode="json")
+    for key, given in values.items():
+        path = key.split(".")
+        node: Any = data
+        for part in path[:-1]:
+            node = node.get(part) if isinstance(node, dict) else None
+        old = node.get(path[-1]) if isinstance(node, dict) else None
+        value = given
+        if isinstance(old, int) and not isinstance(old, bool) and isinstance(given, float):
+            # a whole number for a count (a setting's values travel as floats)
+            value = int(given) if given.is_integer() else given
+        _apply(data, path, value, origin)
+    return _validate(data, origin)
+
+
 def config_keys(model: type[BaseModel] = Config, prefix: str = "") -> Sequence[str]:
     """Every dotted key the configuration accepts (for help text and error hints)."""
     keys: list[str] = []

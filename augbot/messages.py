@@ -228,6 +228,33 @@ class Diagnostics:
     __pydantic_config__ = _EDGE
 
 
+@dataclass(frozen=True, slots=True)
+class Setting:
+    """One config key and its new value (``estimators.ekf.gate_sigma``, 4.0)."""
+
+    key: str
+    value: float
+
+    __pydantic_config__ = _EDGE
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorSettings:
+    """Estimator settings changed while running, validated as a config file is.
+
+    On ``/estimator_config/set`` a request (from the live view; ``estimator`` empty): each
+    estimator takes the keys of its own section, keeping its state. On ``/estimator_config``
+    what one ``estimator`` took, after its input stamped ``stamp_ns``: recorded, and replayed
+    at the same point, so a replay reproduces the run.
+    """
+
+    stamp_ns: int
+    settings: tuple[Setting, ...]
+    estimator: str = ""
+
+    __pydantic_config__ = _EDGE
+
+
 Message = (
     UwbFrame
     | ImuSample
@@ -237,6 +264,7 @@ Message = (
     | GroundTruth
     | VelocityCommand
     | Diagnostics
+    | EstimatorSettings
 )
 
 #: Every top-level record type, in the order the schemas are documented.
@@ -249,6 +277,7 @@ MESSAGE_TYPES: Final[tuple[type[Any], ...]] = (
     GroundTruth,
     VelocityCommand,
     Diagnostics,
+    EstimatorSettings,
 )
 
 SCHEMA_PREFIX: Final = "augbot."

@@ -14,6 +14,7 @@ from augbot.messages import (
     AnchorConfig,
     Diagnostics,
     Estimate,
+    EstimatorSettings,
     GroundTruth,
     ImuSample,
     SyncPoint,
@@ -39,15 +40,28 @@ GROUND_TRUTH: Final = Topic("/ground_truth", GroundTruth)
 ANCHOR_CONFIG: Final = Topic("/anchor_config", AnchorConfig)
 #: Requests to change the anchors (from MQTT, say); a simulator answers on /anchor_config.
 ANCHOR_CONFIG_SET: Final = Topic("/anchor_config/set", AnchorConfig)
+#: Estimator settings changed while running: what each estimator took, and when (replayed).
+ESTIMATOR_CONFIG: Final = Topic("/estimator_config", EstimatorSettings)
+#: Requests to change them (the live view's parameters); each estimator answers on the above.
+ESTIMATOR_CONFIG_SET: Final = Topic("/estimator_config/set", EstimatorSettings)
 CMD_VEL: Final = Topic("/cmd_vel", VelocityCommand)
 DIAGNOSTICS: Final = Topic("/diagnostics", Diagnostics)
 ESTIMATE_PREFIX: Final = "/estimate/"
 
-#: Topics a sensor source produces; replay feeds exactly these back.
-SENSOR_TOPICS: Final[tuple[Topic[Any], ...]] = (UWB, IMU, SYNC_POINT, GROUND_TRUTH, ANCHOR_CONFIG)
+#: Topics a sensor source produces, and the settings changed during a run: what a replay needs
+#: (it feeds exactly these back).
+SENSOR_TOPICS: Final[tuple[Topic[Any], ...]] = (
+    UWB,
+    IMU,
+    SYNC_POINT,
+    GROUND_TRUTH,
+    ANCHOR_CONFIG,
+    ESTIMATOR_CONFIG,
+)
 FIXED_TOPICS: Final[tuple[Topic[Any], ...]] = (
     *SENSOR_TOPICS,
     ANCHOR_CONFIG_SET,
+    ESTIMATOR_CONFIG_SET,
     CMD_VEL,
     DIAGNOSTICS,
 )

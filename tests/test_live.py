@@ -372,3 +372,102 @@ def test_robot_mode_on_the_fake_devices_is_watched_as_it_runs(tmp_path: Path) ->
     counts = {t: sum(1 for r in received if r[0] == t) for t in topics}
     assert counts["/uwb"] >= 30 and counts["/imu"] >= 150  # 10 and 50 Hz for about 5 s
     assert counts["/estimate/least_squares"] >= 30
+
+
+async def tune(port: int, requests: list[list[dict[str, Any]]], seconds: float) -> list[Any]:
+    """Connect, get every parameter, then send each ``setParameters`` request in turn (after
+    the answer to the one before), staying ``seconds``: the server's parameterValues and status
+    messages, in order."""
+    connection = await connect(port)
+    answers: list[Any] = []
+    pending = list(requests)
+    async with connection:
+        await connection.send(json.dumps({"op": "getParameters", "parameterNames": [],
+                                          "id": "all"}))  # fmt: skip
+        async for frame in frames(connection, seconds):
+            message = json.loads(frame) if isinstance(frame, str) else {}
+            if message.get("op") in ("parameterValues", "status"):
+                answers.append(message)
+                if message["op"] == "parameterValues" and pending:
+                    await asyncio.sleep(1.0)  # some data between one change and the next
+                    request = {"op": "setParameters", "parameters": pending.pop(0),
+                               "id": f"set{len(requests) - len(pending)}"}  # fmt: skip
+                    await connection.send(json.dumps(request))
+    return answers
+
+
+def test_estimator_settings_from_the_viewer_are_taken_recorded_and_replayed(
+    tmp_path: Path,
+) -> None:
+    """Foxglove parameters through /estimator_config/set, validated as a config file is; what
+    each estimator took is on /estimator_config, and a replay takes it at the same point."""
+    from augbot.cli import main  # noqa: PLC0415
+
+    port = free_port()
+    record = tmp_path / "tuned.mcap"
+    process = serving(port, record, "run", "--mode", "sim", "--speed", "2", "--duration", "20",
+                      "--seed", "4")  # fmt: skip
+    window = "estimators.least_squares_ma.window"
+    requests = [
+        [{"name": window, "value": 3}],
+        [{"name": "estimators.ekf.gate_sigma", "value": -1.0}],  # out of range
+        [{"name": "estimators.ekf.motion_model", "value": 1.0}],  # not tunable
+        [{"name": "estimators.ekf.gate_sigma", "value": 5.0}],
+    ]
+    try:
+        answers = asyncio.run(tune(port, requests, 8.0))
+    finally:
+        _, err = process.communicate(timeout=60)
+    assert process.returncode == 0, err
+    values = [{p["name"]: p["value"] for p in a["parameters"]} for a in answers
+              if a["op"] == "parameterValues"]  # fmt: skip
+    assert values[0] == {
+        "estimators.decawave.min_quality": 0, window: 10,
+        "estimators.least_squares_ma.window_s": 1.0, "estimators.ekf.gate_sigma": 3.5,
+        "estimators.ekf.heading_std_deg": 4.0, "estimators.ekf.accel_noise": 0.5,
+        "estimators.ekf.angular_accel_noise": 2.0,
+    }  # fmt: skip
+    # each answer: the values in force of the parameters asked for (a refused one unchanged)
+    assert values[1:] == [{window: 3}, {"estimators.ekf.gate_sigma": 3.5}, {},
+                          {"estimators.ekf.gate_sigma": 5.0}]  # fmt: skip
+    statuses = [a["message"] for a in answers if a["op"] == "status"]
+    assert len(statuses) == 2
+    assert "gate_sigma" in statuses[0] and "greater than 0" in statuses[0]
+    assert "motion_model: not a setting estimators take while running" in statuses[1]
+    # what each estimator took, and after which input, is recorded
+    taken = [(item.message.estimator, [(s.key, s.value) for s in item.message.settings],
+              item.message.stamp_ns)
+             for item in RecordingReader(record).messages(["/estimator_config"])]  # fmt: skip
+    assert [(e, s) for e, s, _ in taken] == [
+        ("least_squares_ma", [(window, 3.0)]), ("ekf", [("estimators.ekf.gate_sigma", 5.0)])
+    ]  # fmt: skip
+    # the moving average averages 3 fixes from then on: each estimate after the change is the
+    # mean of the last 3 least-squares fixes
+    fixes = [item.message for item in RecordingReader(record).messages(["/estimate/least_squares"])]
+    averaged = [
+        item.message for item in RecordingReader(record).messages(["/estimate/least_squares_ma"])
+    ]
+    after = taken[0][2]
+    later = [m for m in averaged if m.stamp_ns > after]
+    assert len(later) > 50
+    for estimate in later:
+        k = next(i for i, f in enumerate(fixes) if f.stamp_ns == estimate.stamp_ns)
+        last3 = fixes[k - 2 : k + 1]
+        assert estimate.position.x == pytest.approx(sum(f.position.x for f in last3) / 3)
+    before = [m for m in averaged if 1e9 <= m.stamp_ns <= after]
+    k = next(i for i, f in enumerate(fixes) if f.stamp_ns == before[-1].stamp_ns)
+    assert before[-1].position.x == pytest.approx(
+        sum(f.position.x for f in fixes[k - 9 : k + 1]) / 10
+    )
+    # a replay takes the same settings at the same points: every estimate the same
+    again = tmp_path / "again.mcap"
+    assert main(["replay", str(record), "--record", str(again), "--no-progress"]) == 0
+
+    def estimates(path: Path) -> dict[str, list[Any]]:
+        out: dict[str, list[Any]] = {}
+        for item in RecordingReader(path).messages():
+            if item.topic.startswith("/estimate/"):
+                out.setdefault(item.topic, []).append(item.message)
+        return out
+
+    assert estimates(again) == estimates(record)

@@ -21,11 +21,13 @@ from augbot.messages import (
     DecodeError,
     Diagnostics,
     Estimate,
+    EstimatorSettings,
     FirmwareEstimate,
     GroundTruth,
     ImuSample,
     Point,
     Quaternion,
+    Setting,
     SyncPoint,
     UwbFrame,
     Vector3,
@@ -76,6 +78,9 @@ STRATEGIES: dict[type[Any], st.SearchStrategy[Any]] = {
         ids,
         ids,
         st.lists(st.builds(Counter, ids, st.integers()), max_size=4).map(tuple),
+    ),
+    EstimatorSettings: st.builds(
+        EstimatorSettings, stamps, st.lists(st.builds(Setting, ids, finite), max_size=4).map(tuple)
     ),
 }
 

@@ -17,7 +17,7 @@ from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Final, Self
+from typing import Any, ClassVar, Final, Self
 
 from augbot.config import Config, EkfConfig, LeastSquaresConfig
 from augbot.geometry.multilateration import RangeBias
@@ -100,6 +100,9 @@ class Estimator(ABC):
     rejected: Counter[str]
     #: True for an offline smoother: it publishes everything from :meth:`finish`.
     holds_back: bool = False
+    #: Keys of its config section it takes while running (:meth:`retune`): the live view's
+    #: parameters ``estimators.<name>.<key>``.
+    tunable: ClassVar[tuple[str, ...]] = ()
 
     @abstractmethod
     def __init__(self, settings: Any, common: Common) -> None:
@@ -108,6 +111,11 @@ class Estimator(ABC):
     @abstractmethod
     def update(self, message: Message) -> list[Estimate]:
         """The estimates this message produces (often none)."""
+
+    def retune(self, settings: Any, common: Common) -> None:
+        """Take new values of the :attr:`tunable` keys from ``settings``, keeping its state
+        (each estimator with tunable keys has its own)."""
+        raise NotImplementedError(f"{self.name} has no settings it takes while running")
 
     def finish(self) -> list[Estimate]:
         """The estimates it holds back until its input ends (an offline smoother's); none."""
@@ -156,6 +164,18 @@ def enabled_estimators(config: Config, mode: str | None = None) -> list[str]:
 def _on(settings: Any) -> bool:
     """A section's ``active`` (on when fully configured), else its ``enabled``."""
     return bool(getattr(settings, "active", settings.enabled))
+
+
+def tunable_values(config: Config, mode: str | None = None) -> dict[str, float | int]:
+    """Every setting the estimators ``config`` enables take while running, by its config key
+    (``estimators.ekf.gate_sigma``), with its value in ``config``."""
+    values: dict[str, float | int] = {}
+    for name in enabled_estimators(config, mode):
+        entry = ESTIMATORS[name]
+        section = entry.settings(config)
+        for key in entry.load().tunable:
+            values[f"{entry.section}.{key}"] = getattr(section, key)
+    return values
 
 
 def create_estimator(name: str, config: Config) -> Estimator:

@@ -17,11 +17,16 @@ class Decawave(Estimator):
 
     name = NAME
     inputs = (UWB,)
+    tunable = ("min_quality",)
 
     def __init__(self, settings: DecawaveConfig, common: Common) -> None:
         self.min_quality = settings.min_quality
         #: Frames that gave no estimate, by reason.
         self.rejected: Counter[str] = Counter()
+
+    def retune(self, settings: DecawaveConfig, common: Common) -> None:
+        """The quality a fix needs, from now on."""
+        self.min_quality = settings.min_quality
 
     def update(self, message: Message) -> list[Estimate]:
         """The firmware's fix of a UWB frame, if it has a usable one."""

@@ -142,16 +142,14 @@ class Ekf(Estimator, FilterBank):
 
     name = NAME
     inputs = (UWB, IMU)
+    tunable = ("gate_sigma", "heading_std_deg", "accel_noise", "angular_accel_noise")
 
     def __init__(self, settings: EkfConfig, common: Common) -> None:
         self.height = common.tag_height_m
         self.range_var = common.range_std_m**2
-        self.heading_var = math.radians(settings.heading_std_deg) ** 2
-        self.gate2 = settings.gate_sigma**2
         self.huber_k = settings.huber_k if settings.robust == "huber" else math.inf
         self.use_accel = settings.use_accel
-        self.accel_q = settings.accel_noise**2
-        self.turn_q = settings.angular_accel_noise**2
+        self._tune(settings)
         self.heading_offset = math.radians(common.heading_offset_deg)
         self._last_yaw: dict[str, float] = {}
         self._compass: dict[str, CompassCheck] = {}
@@ -171,6 +169,18 @@ class Ekf(Estimator, FilterBank):
             if settings.motion_model == "holonomic"
             else None
         )
+
+    def _tune(self, settings: EkfConfig) -> None:
+        self.heading_var = math.radians(settings.heading_std_deg) ** 2
+        self.gate2 = settings.gate_sigma**2
+        self.accel_q = settings.accel_noise**2
+        self.turn_q = settings.angular_accel_noise**2
+
+    def retune(self, settings: EkfConfig, common: Common) -> None:
+        """The gate and the noise densities from now on; the filters go on."""
+        self._tune(settings)
+        if self._holonomic is not None:
+            self._holonomic.retune(settings)
 
     @property
     def bank(self) -> FilterBank:

@@ -75,6 +75,11 @@ class HolonomicFilters(FilterBank):
         #: Anchor layout → the plane they lie in when level and thin (None when not).
         self._planes = LevelPlanes(THIN)
 
+    def retune(self, settings: EkfConfig) -> None:
+        """The gate and the acceleration noise from now on; the filters go on."""
+        self.gate2 = settings.gate_sigma**2
+        self.accel_q = settings.accel_noise**2
+
     def update(self, message: Message) -> list[Estimate]:
         """A prediction and a correction per UWB frame; the IMU is counted and left out."""
         if isinstance(message, UwbFrame):

@@ -24,6 +24,7 @@ class LeastSquaresMovingAverage(Estimator):
     """
 
     name = NAME
+    tunable = ("window", "window_s")
 
     def __init__(self, settings: MovingAverageConfig, common: Common) -> None:
         self.window = settings.window
@@ -37,6 +38,13 @@ class LeastSquaresMovingAverage(Estimator):
             self.inputs = (UWB,)
             self.rejected = self._solver.rejected
         self._recent: dict[str, deque[tuple[int, Point]]] = {}
+
+    def retune(self, settings: MovingAverageConfig, common: Common) -> None:
+        """The window from now on; the fixes it holds stay (the newest, when it shrinks)."""
+        self.window = settings.window
+        self.window_ns = round(settings.window_s * 1e9)
+        for tag, recent in self._recent.items():
+            self._recent[tag] = deque(recent, maxlen=self.window)
 
     def update(self, message: Message) -> list[Estimate]:
         """The average after this epoch's fix; nothing when the epoch gave none."""

@@ -10,15 +10,26 @@ import contextlib
 import logging
 import math
 from collections import Counter as CollectionsCounter
+from collections import deque
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from augbot.estimators import Estimator
-from augbot.messages import Counter, Diagnostics, Estimate, UwbFrame
+from augbot.config import Config, retuned
+from augbot.errors import ConfigError
+from augbot.estimators import Common, Estimator
+from augbot.messages import (
+    Counter,
+    Diagnostics,
+    Estimate,
+    EstimatorSettings,
+    Setting,
+    UwbFrame,
+)
 from augbot.runtime.bus import Publisher, Subscription
+from augbot.runtime.parts import Entry
 from augbot.sinks import Sink
 from augbot.sources import Source
-from augbot.topics import DIAGNOSTICS, estimate_topic
+from augbot.topics import DIAGNOSTICS, ESTIMATOR_CONFIG, estimate_topic
 
 log = logging.getLogger(__name__)
 
@@ -85,14 +96,53 @@ async def run_source(source: Source, publisher: Publisher) -> None:
                         await publisher.publish(topic, message)
 
 
+class Tuning:
+    """One estimator's config as it stands in a run: built from it, rebuilt from it (after a
+    failure), retuned by each /estimator_config message (validated as a config file is)."""
+
+    def __init__(self, entry: Entry, config: Config) -> None:
+        self.entry = entry
+        self.config = config
+
+    def create(self) -> Estimator:
+        """A new estimator of the config as it stands."""
+        made: Estimator = self.entry.load()(
+            self.entry.settings(self.config), Common.of(self.config)
+        )
+        return made
+
+    def retune(self, estimator: Estimator, message: EstimatorSettings) -> tuple[Setting, ...]:
+        """The settings of ``message`` in this estimator's section, laid over the config and
+        taken by the estimator. A :class:`ConfigError` for one that is not valid (one it does
+        not take while running, a value out of range, a tampered recording): nothing changes."""
+        prefix = f"{self.entry.section}."
+        mine = tuple(s for s in message.settings if s.key.startswith(prefix))
+        if not mine:
+            return ()
+        unknown = [s.key for s in mine if s.key.removeprefix(prefix) not in estimator.tunable]
+        if unknown:
+            raise ConfigError(f"{', '.join(unknown)}: not a setting it takes while running")
+        self.config = retuned(self.config, {s.key: s.value for s in mine}, "settings")
+        estimator.retune(self.entry.settings(self.config), Common.of(self.config))
+        return mine
+
+
 async def run_estimator(
     estimator: Estimator,
     subscription: Subscription,
     publisher: Publisher,
     rebuild: Callable[[], Estimator] | None = None,
+    tuning: Tuning | None = None,
 ) -> None:
     """Feed every input to ``estimator.update`` and publish what it returns; its counters go to
     /diagnostics when they change (every 10 s of message time at most) and once at the end.
+
+    Settings changed while running go to ``tuning`` (its config as it stands): a request on
+    /estimator_config/set is taken at once, the keys of the estimator's own section (counted
+    ``settings_taken``, logged, and published on /estimator_config after the last input's
+    stamp); in a replay, what was taken then is taken before the first input after that stamp,
+    where it was taken live. One that is not valid changes nothing (``settings_refused``,
+    logged).
 
     UWB frames that gave no estimate are counted (``frames_in``, ``frames_without_estimate`` in
     the diagnostics); when they pass :data:`REFUSAL_WARN_SHARE` of at least
@@ -111,9 +161,16 @@ async def run_estimator(
     next_report = DIAGNOSTICS_EVERY_NS
     reported: dict[str, int] = {}
     tally = Tally(component) if log.isEnabledFor(logging.DEBUG) else None
+    settings = _Settings(component, tuning, guard.carried)
     with subscription, publisher:
         while batch := await subscription.next_batch():
             for topic, message in batch:
+                if isinstance(message, EstimatorSettings):
+                    answer = settings.arrived(topic, message, estimator, last_stamp)
+                    if answer is not None:
+                        await publisher.publish(ESTIMATOR_CONFIG, answer)
+                    continue
+                settings.due(message.stamp_ns, estimator)
                 inputs += 1
                 last_stamp = message.stamp_ns
                 try:
@@ -158,6 +215,50 @@ async def run_estimator(
         inputs,
         f"; counters {dict(estimator.counters)}" if estimator.counters else "",
     )
+
+
+class _Settings:
+    """An estimator's settings changed while running: see :func:`run_estimator`."""
+
+    def __init__(
+        self, component: str, tuning: Tuning | None, counts: CollectionsCounter[str]
+    ) -> None:
+        self.component = component
+        self.tuning = tuning
+        self.counts = counts
+        #: A replay's, each waiting for the first input after its stamp.
+        self.replayed: deque[EstimatorSettings] = deque()
+
+    def arrived(
+        self, topic: str, message: EstimatorSettings, estimator: Estimator, last_stamp: int
+    ) -> EstimatorSettings | None:
+        """A request is taken now (what was taken is the answer); a replay's is held."""
+        if topic == ESTIMATOR_CONFIG.name:
+            if message.estimator == estimator.name:
+                self.replayed.append(message)
+            return None
+        taken = self._take(estimator, message)
+        return EstimatorSettings(last_stamp, taken, estimator.name) if taken else None
+
+    def due(self, stamp: int, estimator: Estimator) -> None:
+        """Before an input at ``stamp``: take the replay's settings taken before it live."""
+        while self.replayed and stamp > self.replayed[0].stamp_ns:
+            self._take(estimator, self.replayed.popleft())
+
+    def _take(self, estimator: Estimator, message: EstimatorSettings) -> tuple[Setting, ...]:
+        if self.tuning is None:
+            return ()
+        try:
+            changed = self.tuning.retune(estimator, message)
+        except ConfigError as exc:
+            self.counts["settings_refused"] += 1
+            log.warning("%s: settings not taken, nothing changed: %s", self.component, exc)
+            return ()
+        if changed:
+            self.counts["settings_taken"] += 1
+            log.info("%s: settings taken: %s", self.component,
+                     ", ".join(f"{s.key} = {s.value:g}" for s in changed))  # fmt: skip
+        return changed
 
 
 class Guard:

@@ -20,14 +20,23 @@ from typing import Any
 
 from augbot.config import Config
 from augbot.errors import ConfigError
-from augbot.estimators import ESTIMATORS, Common, Estimator, enabled_estimators
-from augbot.runtime.adapters import run_estimator, run_sink, run_source
+from augbot.estimators import ESTIMATORS, enabled_estimators
+from augbot.runtime.adapters import Tuning, run_estimator, run_sink, run_source
 from augbot.runtime.bus import Bus, Overflow
 from augbot.runtime.parts import Options, RunContext
 from augbot.runtime.supervisor import Graph, Node, Role, Supervisor
 from augbot.sinks import SINKS, Sink
 from augbot.sources import SOURCES, Source
-from augbot.topics import ANCHOR_CONFIG, DIAGNOSTICS, IMU, SYNC_POINT, UWB, estimate_topic
+from augbot.topics import (
+    ANCHOR_CONFIG,
+    DIAGNOSTICS,
+    ESTIMATOR_CONFIG,
+    ESTIMATOR_CONFIG_SET,
+    IMU,
+    SYNC_POINT,
+    UWB,
+    estimate_topic,
+)
 
 log = logging.getLogger(__name__)
 
@@ -64,26 +73,25 @@ def _add_nodes(graph: Graph, config: Config, options: Options, run: RunContext) 
             for source in entry.load().for_run(entry.settings(config), run):
                 _add_source(graph, source, name)
 
-    common = Common.of(config)
     for name in enabled_estimators(config, options.mode):
         entry = ESTIMATORS[name]
-        estimator: Estimator = entry.load()(entry.settings(config), common)
+        tuning = Tuning(entry, config)
+        estimator = tuning.create()
         node_name = f"estimator:{name}"
         wanted = estimator.inputs or ESTIMATOR_INPUTS
-        subscription = graph.subscribe(
-            *(t.name for t in wanted), maxsize=size, policy=policy, name=node_name
-        )
-        publisher = graph.publisher(estimate_topic(name), DIAGNOSTICS, name=node_name)
-
-        def rebuild(entry: Any = entry) -> Estimator:
-            fresh: Estimator = entry.load()(entry.settings(config), common)
-            return fresh
-
+        # settings changed while running come in beside the data and keep nothing going: the
+        # requests, live (what was taken is published), or in a replay what was taken then
+        replay = options.mode == "replay"
+        settings = ESTIMATOR_CONFIG if replay else ESTIMATOR_CONFIG_SET
+        subscription = graph.subscribe(*(t.name for t in wanted), maxsize=size, policy=policy,
+                                       name=node_name, side=(settings.name,))  # fmt: skip
+        answers = () if replay else (ESTIMATOR_CONFIG,)
+        publisher = graph.publisher(estimate_topic(name), DIAGNOSTICS, *answers, name=node_name)
         graph.nodes.append(
             Node(
                 node_name,
                 Role.ESTIMATOR,
-                _bind(run_estimator, estimator, subscription, publisher, rebuild),
+                _bind(run_estimator, estimator, subscription, publisher, tuning.create, tuning),
             )
         )
 

@@ -59,7 +59,14 @@ class Subscription:
     """A bounded queue of ``(topic_name, message)`` deliveries; iterate it with ``async for``."""
 
     def __init__(
-        self, bus: Bus, patterns: tuple[str, ...], maxsize: int, policy: Overflow, name: str
+        self,
+        bus: Bus,
+        patterns: tuple[str, ...],
+        maxsize: int,
+        policy: Overflow,
+        name: str,
+        *,
+        side: tuple[str, ...] = (),
     ) -> None:
         if maxsize < 1:
             raise ValueError(f"subscription {name!r}: maxsize must be >= 1, got {maxsize}")
@@ -67,6 +74,10 @@ class Subscription:
             raise ValueError(f"subscription {name!r}: needs at least one topic pattern")
         self.bus = bus
         self.patterns = patterns
+        #: Topics received too but that keep nothing going: the subscription ends when the
+        #: publishers of ``patterns`` are gone, whoever still publishes these (an estimator's
+        #: settings from a viewer, which lasts as long as the estimates it shows).
+        self.side = side
         self.maxsize = maxsize
         self.policy = Overflow(policy)
         self.name = name or ",".join(patterns)
@@ -84,6 +95,12 @@ class Subscription:
 
     def matches(self, topic_name: str) -> bool:
         """Whether this subscription receives messages published on ``topic_name``."""
+        return self.kept_by(topic_name) or any(
+            fnmatch.fnmatchcase(topic_name, pattern) for pattern in self.side
+        )
+
+    def kept_by(self, topic_name: str) -> bool:
+        """Whether a publisher of ``topic_name`` keeps this subscription from ending."""
         return any(fnmatch.fnmatchcase(topic_name, pattern) for pattern in self.patterns)
 
     def __len__(self) -> int:
@@ -287,9 +304,11 @@ class Bus:
         maxsize: int = 1024,
         policy: Overflow | str = Overflow.DROP_OLDEST,
         name: str = "",
+        side: tuple[str, ...] = (),
     ) -> Subscription:
-        """A new subscription, one queue for every topic matching any of ``patterns``."""
-        subscription = Subscription(self, patterns, maxsize, Overflow(policy), name)
+        """A new subscription, one queue for every topic matching any of ``patterns`` or
+        ``side`` (topics that do not keep it going: see :attr:`Subscription.side`)."""
+        subscription = Subscription(self, patterns, maxsize, Overflow(policy), name, side=side)
         self._subscriptions.append(subscription)
         self._routes.clear()
         if self._started and not self._has_publisher_for(subscription):
@@ -337,7 +356,7 @@ class Bus:
 
     def _has_publisher_for(self, subscription: Subscription) -> bool:
         return any(
-            subscription.matches(topic)
+            subscription.kept_by(topic)
             for publisher in self._publishers
             for topic in publisher.topics
         )

@@ -61,9 +61,18 @@ class Graph:
     #: Closed after every node has finished (hardware: the motors are left off).
     resources: list[Callable[[], None]] = field(default_factory=list)
 
-    def subscribe(self, *patterns: str, maxsize: int, policy: Overflow, name: str) -> Subscription:
+    def subscribe(
+        self,
+        *patterns: str,
+        maxsize: int,
+        policy: Overflow,
+        name: str,
+        side: tuple[str, ...] = (),
+    ) -> Subscription:
         """A subscription the graph will close at the end of the run."""
-        subscription = self.bus.subscribe(*patterns, maxsize=maxsize, policy=policy, name=name)
+        subscription = self.bus.subscribe(
+            *patterns, maxsize=maxsize, policy=policy, name=name, side=side
+        )
         self.subscriptions.append(subscription)
         return subscription
 

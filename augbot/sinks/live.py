@@ -23,19 +23,27 @@ import logging
 import threading
 from collections import Counter
 from collections.abc import Mapping
-from typing import Any, Self
+from typing import Any, Self, TypeVar
 
 from augbot import messages
-from augbot.config import MqttConfig, VizConfig
+from augbot.config import Config, MqttConfig, VizConfig, retuned
 from augbot.errors import ConfigError
-from augbot.messages import AnchorConfig
+from augbot.estimators import tunable_values
+from augbot.messages import AnchorConfig, EstimatorSettings, Setting
 from augbot.recording.foxglove import ANCHORS_TOPIC, ROOM_TOPIC, TRANSFORM_TOPIC, FoxgloveView
 from augbot.runtime.bus import Overflow, Publisher, Subscription
 from augbot.runtime.clock import now_ns
 from augbot.runtime.parts import RunContext
 from augbot.sinks import Sink
 from augbot.sinks.mqtt import validate_layout
-from augbot.topics import ANCHOR_CONFIG, ANCHOR_CONFIG_SET, ESTIMATE_PREFIX, FIXED_TOPICS
+from augbot.topics import (
+    ANCHOR_CONFIG,
+    ANCHOR_CONFIG_SET,
+    ESTIMATE_PREFIX,
+    ESTIMATOR_CONFIG_SET,
+    FIXED_TOPICS,
+    Topic,
+)
 
 #: The service that sets the anchor layout: its name, and the JSON Schema of its request.
 SET_ANCHORS = "set_anchors"
@@ -58,6 +66,7 @@ LAYOUT_SCHEMA = {
 }
 
 log = logging.getLogger(__name__)
+M = TypeVar("M")
 
 #: Topics sent once (at the start, or on a change) that a client subscribing later must see.
 LATCHED = frozenset({TRANSFORM_TOPIC, ANCHORS_TOPIC, ROOM_TOPIC, ANCHOR_CONFIG.name})
@@ -103,6 +112,39 @@ def foxglove_sdk() -> Any:
         ) from exc
 
 
+class Tunables:
+    """The settings the run's estimators take while running, and the config they stand in."""
+
+    def __init__(self, config: Config, mode: str) -> None:
+        self.config = config
+        self.values = tunable_values(config, mode)
+
+    @classmethod
+    def of(cls, config: Config, mode: str) -> Tunables:
+        """Those of a run of ``config`` in ``mode``."""
+        return cls(config, mode)
+
+    def check(self, requested: Mapping[str, Any]) -> dict[str, float]:
+        """``requested`` as numbers, laid over the config and validated as a config file is;
+        a :class:`ConfigError` naming the setting and the reason otherwise."""
+        values: dict[str, float] = {}
+        for name, value in requested.items():
+            if name not in self.values:
+                known = ", ".join(self.values)
+                raise ConfigError(f"{name}: not a setting estimators take while running ({known})")
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ConfigError(f"{name}: expected a number, got {value!r}")
+            values[name] = float(value)
+        retuned(self.config, values, "viz parameters")
+        return values
+
+    def apply(self, values: Mapping[str, float]) -> None:
+        """Take checked ``values`` as the ones in force."""
+        self.config = retuned(self.config, values, "viz parameters")
+        for name, value in values.items():
+            self.values[name] = int(value) if isinstance(self.values[name], int) else value
+
+
 class _Listener:
     """The SDK's server listener: a client subscribing to a latched topic gets its latest."""
 
@@ -113,14 +155,26 @@ class _Listener:
         """Called in the SDK's thread."""
         self.view.resend_latched(channel.topic)
 
+    def on_get_parameters(
+        self, client: Any, param_names: list[str], request_id: str | None = None
+    ) -> list[Any]:
+        """The estimators' settings they take while running (all of them, or those named)."""
+        return self.view.parameters(param_names)
+
+    def on_set_parameters(
+        self, client: Any, parameters: list[Any], request_id: str | None = None
+    ) -> list[Any]:
+        """Set them, or refuse them (the values returned are those in force either way)."""
+        return self.view.set_parameters(parameters)
+
 
 class LiveView(Sink):
     """Serves every bus message, and its Foxglove records, to Foxglove clients."""
 
-    #: Every topic but the anchor requests it may publish itself (a sink that took its own
-    #: topic would wait for itself at the end).
+    #: Every topic but those it may publish itself, the anchor requests and the estimators'
+    #: settings (a sink that took its own topic would wait for itself at the end).
     subscribes = (
-        *(t.name for t in FIXED_TOPICS if t is not ANCHOR_CONFIG_SET),
+        *(t.name for t in FIXED_TOPICS if t not in (ANCHOR_CONFIG_SET, ESTIMATOR_CONFIG_SET)),
         ESTIMATE_PREFIX + "*",
     )
     #: A viewer never holds anyone up: what it cannot take in time is dropped, counted.
@@ -134,7 +188,10 @@ class LiveView(Sink):
         view = FoxgloveView.of(run.config, settings.ground_truth_hz)
         # anchors can be set where something takes them: the simulator
         layouts = run.config.mqtt if run.options.mode == "sim" else None
-        live = cls(settings, view, layouts)
+        # a replay takes the settings that were changed while it was recorded, at the same
+        # points: changing them again would leave the replay reproducing neither
+        tunables = None if run.mode == "replay" else Tunables.of(run.config, run.mode)
+        live = cls(settings, view, layouts, tunables)
         # serving now, before the run: a port in use is an error in the config (exit 2), and
         # a run that never starts (another part failed) still lets go of the port
         live.start()
@@ -142,14 +199,24 @@ class LiveView(Sink):
         return [live]
 
     def __init__(
-        self, settings: VizConfig, view: FoxgloveView, layouts: MqttConfig | None = None
+        self,
+        settings: VizConfig,
+        view: FoxgloveView,
+        layouts: MqttConfig | None = None,
+        tunables: Tunables | None = None,
     ) -> None:
         self.settings = settings
         self.view = view
         #: With the limits of inbound layouts (MQTT's, the same validation): the
         #: ``set_anchors`` service, publishing on ``/anchor_config/set``.
         self.layouts = layouts
-        self.publishes = (ANCHOR_CONFIG_SET,) if layouts is not None else ()
+        #: The estimators' settings they take while running, as Foxglove parameters, set
+        #: through ``/estimator_config/set``.
+        self.tunables = tunables if tunables is not None and tunables.values else None
+        self.publishes = (
+            *((ANCHOR_CONFIG_SET,) if layouts is not None else ()),
+            *((ESTIMATOR_CONFIG_SET,) if self.tunables is not None else ()),
+        )
         self.inbound: Publisher | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         #: Set once the run has started: a service call from a client that connected before
@@ -202,12 +269,14 @@ class LiveView(Sink):
                 data=json.dumps(LAYOUT_SCHEMA).encode()))  # fmt: skip
             schema = sdk.ServiceSchema(SET_ANCHORS, request=request)
             services.append(sdk.Service(SET_ANCHORS, handler=self._set_anchors, schema=schema))
+        capabilities = [sdk.Capability.Services] if services else []
+        if self.tunables is not None:
+            capabilities.append(sdk.Capability.Parameters)
         try:
             self.server = sdk.start_server(
                 name="augbot", host=s.host, port=s.port, context=self._context,
                 message_backlog_size=s.client_queue, services=services or None,
-                server_listener=_Listener(self),
-                capabilities=[sdk.Capability.Services] if services else None,
+                server_listener=_Listener(self), capabilities=capabilities or None,
                 supported_encodings=["json"] if services else None,
             )  # fmt: skip
         except Exception as exc:
@@ -248,17 +317,64 @@ class LiveView(Sink):
             self.counts["layouts_rejected"] += 1
             log.warning("viz: rejected anchor layout: %s", exc)
             raise
-        self._running.wait(5.0)
-        loop, inbound = self._loop, self.inbound
-        if loop is None or inbound is None or inbound.closed:
-            raise RuntimeError(
-                "the run has not started or is stopping: nothing takes anchor layouts now"
-            )
-        layout = AnchorConfig(now_ns(), anchors)
-        asyncio.run_coroutine_threadsafe(inbound.publish(ANCHOR_CONFIG_SET, layout), loop).result(5)
+        self._publish(ANCHOR_CONFIG_SET, AnchorConfig(now_ns(), anchors))
         self.counts["layouts_accepted"] += 1
         log.info("viz: anchor layout received: %s", ", ".join(a.anchor_id for a in anchors))
         return json.dumps({"applied": [a.anchor_id for a in anchors]}).encode()
+
+    def _publish(self, topic: Topic[M], message: M) -> None:
+        """Publish on the bus from the SDK's thread, once the run is going (a client may call
+        before it has started: the server is up from the assembly on); a :class:`ConfigError`
+        when nothing would take it (the run has not started in 5 s, or is stopping)."""
+        self._running.wait(5.0)
+        loop, inbound = self._loop, self.inbound
+        if loop is None or inbound is None or inbound.closed:
+            raise ConfigError(f"the run has not started or is stopping: nothing takes {topic.name}")
+        asyncio.run_coroutine_threadsafe(inbound.publish(topic, message), loop).result(5)
+
+    def parameters(self, names: list[str] | None = None) -> list[Any]:
+        """The tunable settings in force as Foxglove parameters: all, or those ``names``."""
+        if self.tunables is None:
+            return []
+        values = self.tunables.values
+        wanted = [n for n in names if n in values] if names else list(values)
+        return [self._parameter(n, values[n]) for n in wanted]
+
+    def _parameter(self, name: str, value: float) -> Any:
+        sdk = self._sdk
+        if isinstance(value, int):
+            return sdk.Parameter(name, value=value)
+        return sdk.Parameter(name, value=value, type=sdk.ParameterType.Float64)
+
+    def set_parameters(self, parameters: list[Any]) -> list[Any]:
+        """Parameters from a client (in the SDK's thread): validated as a config file is, then
+        on the bus as ``/estimator_config/set``, which each estimator takes and answers on
+        ``/estimator_config`` (recorded, replayed); refused
+        whole with the reason (logged, counted, a status to the clients) otherwise. The values
+        in force either way."""
+        tunables = self.tunables
+        requested = {p.name: p.get_value() for p in parameters}
+        names = list(requested)
+        if tunables is None:
+            return []
+        try:
+            values = tunables.check(requested)
+            settings = tuple(Setting(k, v) for k, v in values.items())
+            self._publish(ESTIMATOR_CONFIG_SET, EstimatorSettings(now_ns(), settings))
+        except ConfigError as exc:
+            self.counts["parameters_rejected"] += 1
+            log.warning("viz: parameters refused, nothing changed: %s", exc)
+            if self.server is not None:
+                self.server.publish_status(f"augbot refused {', '.join(names)}: {exc}",
+                                           self._sdk.StatusLevel.Error)  # fmt: skip
+            return self.parameters(names)
+        tunables.apply(values)
+        self.counts["parameters_accepted"] += 1
+        log.info("viz: parameters set: %s", ", ".join(f"{k} = {v:g}" for k, v in values.items()))
+        changed = self.parameters(names)
+        if self.server is not None:
+            self.server.publish_parameter_values(changed)
+        return changed
 
     def _send(self, topic: str, message: Any) -> None:
         stamp = message.stamp_ns
