@@ -485,7 +485,8 @@ class VizConfig(Section):
     port: int = Field(default=8765, ge=0, le=65535)
     #: Ground-truth poses per second in the view.
     ground_truth_hz: PositiveFloat = 10.0
-    #: Messages queued for each client; a client that falls further behind loses the oldest.
+    #: Messages queued for each client (beyond the socket buffers); a client that falls
+    #: further behind loses messages, and each time that starts it is logged and counted.
     client_queue: int = Field(default=1024, ge=1)
     #: Each estimator's trail and covariance ellipse, and each tag's range circles, are drawn
     #: this often (per second of message time), here and in recordings, which look alike.

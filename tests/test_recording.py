@@ -32,6 +32,7 @@ TOPIC_OF = {
     messages.GroundTruth: "/ground_truth",
     messages.VelocityCommand: "/cmd_vel",
     messages.Diagnostics: "/diagnostics",
+    messages.EstimatorSettings: "/estimator_config",
 }
 
 

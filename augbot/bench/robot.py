@@ -10,7 +10,7 @@ start-up (imports, opening ports), and its RSS from ``/proc/<pid>/status`` at th
 from __future__ import annotations
 
 import contextlib
-import importlib
+import importlib.util
 import json
 import math
 import os
@@ -53,9 +53,7 @@ def robot_figures(seconds: float) -> dict[str, float | None]:
 
 def _viz_cpu(folder: Path, seconds: float, mqtt_url: str) -> float | None:
     """``robot_cpu_pct``'s run with the live view and one client; None without the SDK."""
-    try:
-        importlib.import_module("foxglove")
-    except ImportError:
+    if importlib.util.find_spec("foxglove") is None:
         return None
     return robot_footprint(folder, seconds, mqtt_url=mqtt_url, live=True)[0]
 
