@@ -230,6 +230,42 @@ def _calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _survey_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "recording", type=Path, metavar="FILE.mcap", help="a recording of tags moving about"
+    )
+    _config_option(
+        parser,
+        "lay FILE over the recording's config: the anchors (their heights, and positions as "
+        "first guesses: a floor plan's are enough), the tag height, the control points",
+    )
+    parser.add_argument(
+        "--frame",
+        choices=["anchors", "control_points"],
+        default="anchors",
+        help="fix the frame by three anchors (the first at the origin, the second on +x, the "
+        "third in the +y half-plane; default), or by the control points the tag passed",
+    )
+    parser.add_argument(
+        "--frame-anchors",
+        metavar="A,B,C",
+        help="the three anchors of --frame anchors (default: the first three configured)",
+    )
+    parser.add_argument(
+        "--biases",
+        action="store_true",
+        help="also solve for each anchor's and link's range bias (for real modules, whose "
+        "ranges run long by a few tenths; needs a path near and far from each anchor)",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        metavar="FRAGMENT.toml",
+        help="where to write the fragment (default: FILE.survey.toml beside the recording)",
+    )
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
 def _export_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to export")
     parser.add_argument(
@@ -575,6 +611,36 @@ def _calibrate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _survey(args: argparse.Namespace) -> int:
+    from augbot.analysis.evaluation import load  # noqa: PLC0415
+    from augbot.analysis.survey import survey  # noqa: PLC0415
+    from augbot.config import load_config  # noqa: PLC0415
+
+    data = load(args.recording)
+    if args.config:  # laid over the recording's own
+        base = data.config.model_dump(mode="json") if data.config is not None else None
+        data.config = load_config(args.config, base=base, base_origin=f"{args.recording}'s config")
+    if data.config is None:
+        raise ConfigError(
+            f"{args.recording}: no config stored in it: pass --config with its anchors "
+            "(heights, and positions as first guesses) and the tag height"
+        )
+    chosen = args.frame_anchors.split(",") if args.frame_anchors else None
+    result = survey(data, data.config, frame=args.frame, frame_anchors=chosen,
+                    biases=args.biases, progress=_step("survey"))  # fmt: skip
+    out = args.out or args.recording.with_suffix(".survey.toml")
+    try:
+        out.write_text(result.fragment(), encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot write: {exc}") from exc
+    if args.json:
+        print(json.dumps({**result.to_json(), "fragment": str(out)}, indent=2))
+    else:
+        print(result.table())
+        print(f"wrote {out}: use it with --config SCENARIO.toml --config {out}")
+    return EXIT_OK
+
+
 def _export(args: argparse.Namespace) -> int:
     from augbot.analysis.export import export_csv  # noqa: PLC0415
 
@@ -775,6 +841,16 @@ COMMANDS: dict[str, Command] = {
         "config fragment: replay or run with --config SCENARIO --config FRAGMENT to use them.",
         _calibrate_arguments,
         _calibrate,
+    ),
+    "survey": Command(
+        "estimate the anchors' positions from a recording of tags moving about",
+        "Solve the anchors' x, y (heights given) jointly with every tag's path, from all the "
+        "ranges of a recording (a lap, a walk), NLoS-robust; the frame fixed by three anchors or "
+        "by the control points passed. Prints each anchor with its standard deviation and range "
+        "residuals, names anchors poorly determined or inconsistent, and writes a config "
+        "fragment.",
+        _survey_arguments,
+        _survey,
     ),
     "export": Command(
         "write each topic of a recording as a CSV file",

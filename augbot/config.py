@@ -582,6 +582,10 @@ class UwbSerialConfig(Section):
     #: No frame for this long with the port open (a module that reset or stalled): the shell and
     #: the stream are started again; still none after as long again, the port is reopened.
     stall_s: PositiveFloat = 3.0
+    #: Where each anchor is: ``module``, as the DWM1001 reports it (its anchors' own set-up);
+    #: ``config``, the config's ``[[anchors]]`` (by id: a survey's, say), an anchor not there
+    #: keeping the module's (counted ``anchor_not_in_config``, logged once per anchor).
+    anchor_positions: Literal["module", "config"] = "module"
 
 
 class ImuSerialConfig(Section):

@@ -575,3 +575,37 @@ def test_robot_mode_without_motors_records_uwb_imu_and_estimates(tmp_path: Path)
     assert metadata["mode"] == "robot"
     assert json.loads(metadata["config"])["drive"]["enabled"] is False
     assert dwm1001.PROMPT == "dwm>"
+
+
+def test_anchor_positions_from_the_config_replace_the_modules(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """uwb.anchor_positions = 'config': a survey's positions, by anchor id; an anchor not in the
+    config keeps the module's, counted and logged once."""
+    from augbot.runtime.parts import Options, RunContext  # noqa: PLC0415
+    from augbot.sources.dwm1001 import Dwm1001Source  # noqa: PLC0415
+
+    config = load_config(None, [
+        "drive.enabled=false", "uwb.anchor_positions='config'",
+        'anchors=[{id="1151", position=[5.1, 8.2, 2.3]}, {id="0CA8", position=[0.1, 8.1, 2.2]},'
+        ' {id="111C", position=[5.2, 0.1, 2.25]}]',
+    ])  # fmt: skip
+    (source,) = Dwm1001Source.for_run(config.uwb, RunContext.of(config, Options(mode="robot")))
+    for _ in range(2):
+        parsed = source._parse(LEC.encode(), 1)
+        assert parsed is not None
+        frame = parsed[1]
+    placed = {r.anchor_id: (r.position.x, r.position.y, r.position.z) for r in frame.ranges}
+    assert placed == {"1151": (5.1, 8.2, 2.3), "0CA8": (0.1, 8.1, 2.2), "111C": (5.2, 0.1, 2.25),
+                      "1150": (0.0, 0.0, 2.25)}  # fmt: skip
+    assert [r.range_m for r in frame.ranges] == [r.range_m for r in parse_line(LEC).ranges]
+    assert source.counts["anchor_not_in_config"] == 2
+    assert sum("anchor 1150 is not in the config" in m for m in caplog.messages) == 1
+    # by default the module's positions stand
+    (plain,) = Dwm1001Source.for_run(
+        load_config(None, ["drive.enabled=false"]).uwb,
+        RunContext.of(config, Options(mode="robot")),
+    )
+    parsed = plain._parse(LEC.encode(), 1)
+    assert parsed is not None
+    assert parsed[1].ranges[0].position.x == 5.0

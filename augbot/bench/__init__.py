@@ -38,6 +38,7 @@ BASELINES: dict[str, str] = {
     "robot_cpu_pct": "robot_cpu_pct_no_sinks",
     "robot_rss_mb": "robot_rss_mb_no_sinks",
     "viz_cpu_pct": "robot_cpu_pct",
+    "survey_s": "survey_laps_s",
 }
 
 
@@ -79,6 +80,7 @@ def steps(*, quick: bool = False) -> list[Step]:
         Step("MQTT", lambda: mqtt.mqtt_figures(
             max(int(mqtt.MQTT_MESSAGES * scale), 200),
             max(int(mqtt.MQTT_LATENCY_SAMPLES * scale), 20))),
+        Step("survey", lambda: runs.survey_figures(1 if quick else runs.SURVEY_LAPS)),
         Step(f"robot mode, 3 x {robot.ROBOT_SECONDS * scale:.0f} s",
              lambda: robot.robot_figures(robot.ROBOT_SECONDS * scale)),
     ]  # fmt: skip
@@ -103,7 +105,8 @@ def run_benchmarks(
 
 def table(figures: Figures) -> str:
     """Each figure, its baseline beside it and their ratio; the baselines are not repeated."""
-    shown = {v for v in BASELINES.values() if "_baseline_" in v or v.endswith("_no_sinks")}
+    shown = {v for v in BASELINES.values()
+             if "_baseline_" in v or v.endswith(("_no_sinks", "_laps_s"))}  # fmt: skip
     rows = [f"{'figure':<34}{'value':>14}  {'compared with':<40}{'value':>14}{'ratio':>9}"]
     for key, value in figures.items():
         if key in shown:

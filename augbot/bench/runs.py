@@ -95,3 +95,38 @@ def replay_figures(seconds: float) -> dict[str, float]:
                 _read_x_realtime(recording, seconds) for _ in range(2)
             ),
         }
+
+
+SURVEY_LAPS = 5
+
+
+def survey_figures(laps: int) -> dict[str, float | None]:
+    """``survey_s``: ``augbot survey`` of a ``laps``-lap ``sim_room.toml`` run (range noise
+    σ = 0.1 m, the frame by its control points), beside ``survey_laps_s``, the run's own
+    duration: a survey must take less time than the laps it surveys."""
+    from augbot.analysis.evaluation import load  # noqa: PLC0415
+    from augbot.analysis.survey import survey  # noqa: PLC0415
+    from augbot.cli import main  # noqa: PLC0415
+
+    room = Path(__file__).resolve().parents[2] / "configs" / "sim_room.toml"
+    with tempfile.TemporaryDirectory() as name:
+        path = Path(name) / "laps.mcap"
+        code = main(["--log-level", "warning", "run", "--mode", "sim", "--config", str(room),
+                     "--speed", "max", "--seed", "1", "--set", "sim.uwb.noise_std=0.1",
+                     "--set", f"sim.laps={laps}", "--no-progress", "--record-sensors",
+                     str(path)])  # fmt: skip
+        if code != 0:
+            raise RuntimeError(f"the survey benchmark's run failed (exit {code})")
+        start = time.perf_counter()
+        data = load(path)
+        assert data.config is not None
+        survey(data, data.config, frame="control_points")
+        seconds = time.perf_counter() - start
+        span = data_span_s(data)
+    return {"survey_s": seconds, "survey_laps_s": span}
+
+
+def data_span_s(data: Any) -> float:
+    """Seconds from a recording's first UWB frame to its last."""
+    stamps: list[int] = [f.stamp_ns for frames in data.frames.values() for f in frames]
+    return (max(stamps) - min(stamps)) / 1e9

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, Self
 
 from augbot.codecs.dwm1001 import Limits, decode
 from augbot.config import UwbSerialConfig
+from augbot.messages import AnchorRange, Point, UwbFrame
 from augbot.runtime.clock import now_ns
 from augbot.runtime.parts import RunContext
 from augbot.sources.serial_link import Opener, SerialLineSource, SerialLink, serial_opener
@@ -38,7 +39,12 @@ class Dwm1001Source(SerialLineSource):
     @classmethod
     def for_run(cls, settings: UwbSerialConfig, run: RunContext) -> list[Self]:
         """The tag, unless ``uwb.enabled`` is off."""
-        return [cls(settings, tag_id=run.tag_id)] if settings.enabled else []
+        if not settings.enabled:
+            return []
+        positions = None
+        if settings.anchor_positions == "config":
+            positions = {a.id: Point(*a.position) for a in run.config.anchors}
+        return [cls(settings, tag_id=run.tag_id, positions=positions)]
 
     def __init__(
         self,
@@ -51,6 +57,7 @@ class Dwm1001Source(SerialLineSource):
         pace_s: float = 0.01,
         settle_s: float = 0.5,
         confirm_s: float = 2.0,
+        positions: Mapping[str, Point] | None = None,
     ) -> None:
         uwb = settings
         link = SerialLink(
@@ -65,10 +72,36 @@ class Dwm1001Source(SerialLineSource):
         self._settle = settle_s
         self._confirm = confirm_s
         self._started_stream = False
+        #: With ``uwb.anchor_positions = "config"``: each anchor's position by id.
+        self.positions = positions
+        self._unknown: set[str] = set()
 
     def _parse(self, line: bytes, stamp_ns: int) -> tuple[Topic[Any], Any] | None:
         frame = decode(line, stamp_ns, self.tag_id, self.counts, self.limits)
-        return None if frame is None else (UWB, frame)
+        if frame is None:
+            return None
+        if self.positions is not None:
+            frame = self._placed(frame, self.positions)
+        return UWB, frame
+
+    def _placed(self, frame: UwbFrame, positions: Mapping[str, Point]) -> UwbFrame:
+        """``frame`` with each anchor where the config has it."""
+        ranges = []
+        for r in frame.ranges:
+            known = positions.get(r.anchor_id)
+            if known is None:
+                self.counts["anchor_not_in_config"] += 1
+                if r.anchor_id not in self._unknown:
+                    self._unknown.add(r.anchor_id)
+                    log.warning(
+                        "uwb: anchor %s is not in the config's [[anchors]] "
+                        "(uwb.anchor_positions = 'config'): its position is the module's, %s",
+                        r.anchor_id, r.position,
+                    )  # fmt: skip
+                ranges.append(r)
+            else:
+                ranges.append(AnchorRange(r.anchor_id, known, r.range_m, r.quality))
+        return UwbFrame(frame.stamp_ns, frame.tag_id, tuple(ranges), frame.firmware)
 
     async def _start(self) -> None:
         """Shell mode, then the stream, unless it is already running."""
