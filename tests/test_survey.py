@@ -180,3 +180,29 @@ def test_the_trolley_s_anchors_within_15_cm_of_the_dataset_s_table(tmp_path: Pat
     # the links' biases come out as the dataset says: between about +0.09 and +0.32 m
     biases = [b for tag in result["link_bias_m"].values() for b in tag.values()]
     assert len(biases) == 24 and 0.0 < np.median(biases) < 0.35
+
+
+def test_what_a_survey_cannot_do_is_one_line_and_exit_2(
+    laps: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An anchor with no height or guess (neither in the config nor in the recording's layout),
+    a wrong frame anchor, no control point passes."""
+    only_a0 = tmp_path / "only_a0.toml"
+    only_a0.write_text('[[anchors]]\nid = "A0"\nposition = [1.0, 0.0, 2.0]\n')
+    no_layout = tmp_path / "no_layout.mcap"
+    copy_recording(laps[0], no_layout, lambda topic, m: None if topic == "/anchor_config" else m)
+    out = str(tmp_path / "a.toml")
+    cases = [
+        ([str(no_layout), "--config", str(only_a0)],
+         "no height or first guess for anchor(s) A1, A2, A3, A4"),
+        ([str(laps[0]), "--frame-anchors", "A0,A0,A9"],
+         "three different anchors of A0, A1, A2, A3, A4"),
+    ]  # fmt: skip
+    for argv, said in cases:
+        assert main(["survey", *argv, "--out", out]) == 2
+        err = capsys.readouterr().err
+        assert said in err and "Traceback" not in err
+    no_passes = tmp_path / "no_passes.mcap"
+    copy_recording(laps[0], no_passes, lambda topic, m: None if topic == "/sync_point" else m)
+    assert main(["survey", str(no_passes), "--frame", "control_points", "--out", out]) == 2
+    assert "0 control point pass(es)" in capsys.readouterr().err

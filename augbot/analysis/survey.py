@@ -18,10 +18,13 @@ The frame is fixed the way a user can fix it:
   frame the control points were surveyed in.
 
 It starts from the anchor positions the recording's config has (a floor plan's guess is enough:
-tested from positions a metre off). Each anchor's standard deviation comes from the Gauss-Newton
-covariance at the solution, scaled by the residuals; an anchor whose deviation passes
-:data:`POOR_STD_M` is named as poorly determined (geometry), one whose range residuals shift
-over the recording (NLoS from one side, an anchor moved part-way) as inconsistent.
+tested from positions a metre off). Each half of the recording is surveyed on its own too. Each
+anchor's standard deviation is the Gauss-Newton covariance's at the solution (scaled by the
+residuals) with half the halves' difference added (what the covariance cannot see: errors along
+one path are correlated, NLoS is systematic); an anchor whose deviation passes
+:data:`POOR_STD_M` is named as poorly determined (geometry), one the two halves put apart, or
+whose range residuals shift over the recording, as inconsistent (moved part-way, NLoS from one
+side).
 """
 
 from __future__ import annotations
@@ -339,6 +342,7 @@ def survey(
     out = _result(problem, frame, (ax, ay, tx, ty), std, problem.bias(p))
     say("each half on its own")
     _compare_halves(data, config, ids, options, out)
+    _warn(out)
     return out
 
 
@@ -377,9 +381,15 @@ def _compare_halves(
         halves.append((ax, ay, std[problem.ax], std[problem.ay]))
     (ax1, ay1, sx1, sy1), (ax2, ay2, sx2, sy2) = halves
     for k, anchor in enumerate(ids):
-        moved = math.hypot(ax2[k] - ax1[k], ay2[k] - ay1[k])
+        dx, dy = ax2[k] - ax1[k], ay2[k] - ay1[k]
+        moved = math.hypot(dx, dy)
         spread = math.sqrt(sx1[k] ** 2 + sy1[k] ** 2 + sx2[k] ** 2 + sy2[k] ** 2)
         out.halves_m[anchor] = moved
+        # the halves' difference is a measured error the covariance does not see (errors along
+        # one path are correlated, NLoS is systematic): half of it is the standard error of the
+        # whole's mean, added to the covariance's
+        sx, sy = out.std[anchor]
+        out.std[anchor] = (math.hypot(sx, dx / 2), math.hypot(sy, dy / 2))
         if moved > max(HALVES_SIGMAS * spread, HALVES_MIN_M):
             out.warnings.append(
                 f"{anchor} is inconsistent: the recording's two halves put it {moved:.2f} m "
@@ -666,8 +676,13 @@ def _result(
             if part.size >= 10:
                 medians.append(float(np.median(part)))
         out.shift[anchor] = max(medians) - min(medians) if len(medians) >= 2 else 0.0
-    limit = max(SHIFT_SIGMAS * sigma, SHIFT_MIN_M)
-    for anchor in problem.anchor_ids:
+    return out
+
+
+def _warn(out: SurveyResult) -> None:
+    """Name the anchors poorly determined or inconsistent."""
+    limit = max(SHIFT_SIGMAS * out.range_std_m, SHIFT_MIN_M)
+    for anchor in out.anchors:
         sx, sy = out.std[anchor]
         if max(sx, sy) > POOR_STD_M:
             out.warnings.append(
@@ -680,7 +695,6 @@ def _result(
                 "over the recording (an anchor moved part-way, or NLoS from one side); check it "
                 "and survey again"
             )
-    return out
 
 
 def rigid_alignment(
