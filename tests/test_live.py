@@ -219,6 +219,9 @@ def test_anchors_set_from_the_viewer_are_applied_and_a_degenerate_layout_refused
     assert not any(ids and ids[0].startswith("C") for ids in layouts)
     frames = [item.message for item in RecordingReader(record).messages(["/uwb"])]
     assert {r.anchor_id for r in frames[-1].ranges} <= {"L0", "L1", "L2", "L3"}
+    # and the estimates after it rest on the new anchors
+    fixes = [item.message for item in RecordingReader(record).messages(["/estimate/least_squares"])]
+    assert set(fixes[-1].anchors) <= {"L0", "L1", "L2", "L3"} and len(fixes[-1].anchors) >= 3
 
 
 async def stalled_client(port: int, connected: asyncio.Event, hold_s: float) -> None:
