@@ -18,7 +18,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 from augbot import __version__
 from augbot.errors import AugbotError, ConfigError, RecordingError
@@ -598,7 +598,21 @@ def _calibrate(args: argparse.Namespace) -> int:
 
     config = load_config(args.config) if args.config else None
     result = calibrate(args.recording, load(args.recording, config))
-    out = args.out or args.recording.with_suffix(".calibration.toml")
+    return _fragment_written(args, result, ".calibration.toml")
+
+
+class _Fragment(Protocol):
+    """What ``calibrate`` and ``survey`` find: a config fragment, a table, its JSON."""
+
+    def fragment(self) -> str: ...
+    def table(self) -> str: ...
+    def to_json(self) -> dict[str, Any]: ...
+
+
+def _fragment_written(args: argparse.Namespace, result: _Fragment, suffix: str) -> int:
+    """Write ``result``'s config fragment to ``--out`` (or beside the recording, ``suffix``)
+    and print the result (its table, or with ``--json`` everything)."""
+    out = args.out or args.recording.with_suffix(suffix)
     try:
         out.write_text(result.fragment(), encoding="utf-8")
     except OSError as exc:
@@ -628,17 +642,7 @@ def _survey(args: argparse.Namespace) -> int:
     chosen = args.frame_anchors.split(",") if args.frame_anchors else None
     result = survey(data, data.config, frame=args.frame, frame_anchors=chosen,
                     biases=args.biases, progress=_step("survey"))  # fmt: skip
-    out = args.out or args.recording.with_suffix(".survey.toml")
-    try:
-        out.write_text(result.fragment(), encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"--out {out}: cannot write: {exc}") from exc
-    if args.json:
-        print(json.dumps({**result.to_json(), "fragment": str(out)}, indent=2))
-    else:
-        print(result.table())
-        print(f"wrote {out}: use it with --config SCENARIO.toml --config {out}")
-    return EXIT_OK
+    return _fragment_written(args, result, ".survey.toml")
 
 
 def _export(args: argparse.Namespace) -> int:

@@ -57,3 +57,14 @@ def copy_recording(source: Path, target: Path, change: Callable[[str, Any], Any 
             changed = change(item.topic, item.message)
             if changed is not None:
                 writer.write(item.topic, changed)
+
+
+def estimates_by_topic(path: Path) -> dict[str, list[Any]]:
+    """Every ``/estimate/*`` message of a recording, by topic, in recorded order."""
+    from augbot.recording import RecordingReader  # noqa: PLC0415
+
+    out: dict[str, list[Any]] = {}
+    for item in RecordingReader(path).messages():
+        if item.topic.startswith("/estimate/"):
+            out.setdefault(item.topic, []).append(item.message)
+    return out

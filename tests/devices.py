@@ -16,6 +16,7 @@ import random
 import tty
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 BANNER = (
     b"\r\n\r\nDWM1001 TWR Real Time Location System\r\n\r\n"
@@ -252,3 +253,44 @@ class FakeMicrobit(PtyDevice):
             }
             self.sent.append(reading)
             self.send(json.dumps(reading).encode() + b"\r\n")
+
+
+class RobotRun:
+    """Robot mode on a fake DWM1001 (``lec`` at ``uwb_hz``) and micro:bit (``imu_hz``) on
+    ptys at ``folder/uwb`` and ``folder/imu``, recording to ``record``: ``async with`` starts
+    the devices and the run; :meth:`stop` asks the run to stop and returns its exit code."""
+
+    def __init__(
+        self, config: Any, folder: Path, record: Path, uwb_hz: float = 10.0, imu_hz: float = 50.0
+    ) -> None:
+        self.config = config
+        self.record = record
+        self.uwb = FakeDwm1001(folder / "uwb", rate_hz=uwb_hz, streaming="lec", log_every=0,
+                               corrupt_every=0)  # fmt: skip
+        self.imu = FakeMicrobit(folder / "imu", rate_hz=imu_hz, bad_every=0)
+        self.supervisor: Any = None
+        self._run: asyncio.Task[int] | None = None
+
+    async def __aenter__(self) -> RobotRun:
+        from augbot import runtime  # noqa: PLC0415
+
+        self.uwb.plug()
+        self.imu.plug()
+        options = runtime.Options(mode="robot", record=self.record, progress=False)
+        self.supervisor = runtime.Supervisor(runtime.build_graph(self.config, options))
+        self._run = asyncio.create_task(self.supervisor.run())
+        return self
+
+    async def stop(self, reason: str) -> int:
+        """Stop the run; its exit code."""
+        assert self._run is not None
+        self.supervisor.request_stop(reason)
+        return await self._run
+
+    async def __aexit__(self, *exc: object) -> None:
+        if self._run is not None and not self._run.done():
+            self.supervisor.request_stop("test over")
+            with contextlib.suppress(Exception):
+                await self._run
+        self.uwb.stop()
+        self.imu.stop()

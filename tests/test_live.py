@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 
 from augbot.recording import RecordingReader
 from tests.broker import free_port
-from tests.conftest import CONFIGS, augbot_process
+from tests.conftest import CONFIGS, augbot_process, estimates_by_topic
 
 websockets = pytest.importorskip("websockets")
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -298,14 +298,7 @@ def test_a_client_that_stops_reading_changes_no_estimate_and_no_recording(
     assert "0 dropped from its bus queue" in stopped
     assert int(stopped.split("clients fell behind ")[1].split()[0]) >= 1
 
-    def estimates(path: Path) -> dict[str, list[Any]]:
-        out: dict[str, list[Any]] = {}
-        for item in RecordingReader(path).messages():
-            if item.topic.startswith("/estimate/"):
-                out.setdefault(item.topic, []).append(item.message)
-        return out
-
-    assert estimates(watched) == estimates(plain)
+    assert estimates_by_topic(watched) == estimates_by_topic(plain)
 
 
 def test_a_replay_with_live_is_watched_as_it_replays(tmp_path: Path) -> None:
@@ -334,9 +327,8 @@ def test_a_replay_with_live_is_watched_as_it_replays(tmp_path: Path) -> None:
 def test_robot_mode_on_the_fake_devices_is_watched_as_it_runs(tmp_path: Path) -> None:
     """A DWM1001 and a micro:bit on real ptys, robot mode with the live view and a recorder,
     a client watching: what it receives is what the recording holds."""
-    from augbot import runtime  # noqa: PLC0415
     from augbot.config import load_config  # noqa: PLC0415
-    from tests.devices import FakeDwm1001, FakeMicrobit  # noqa: PLC0415
+    from tests.devices import RobotRun  # noqa: PLC0415
 
     port = free_port()
     record = tmp_path / "robot.mcap"
@@ -347,20 +339,9 @@ def test_robot_mode_on_the_fake_devices_is_watched_as_it_runs(tmp_path: Path) ->
               "/foxglove/estimate/least_squares", "/foxglove/ranges", "/foxglove/tf"}  # fmt: skip
 
     async def scenario() -> tuple[int, list[Any]]:
-        uwb = FakeDwm1001(tmp_path / "uwb", rate_hz=10, streaming="lec", log_every=0,
-                          corrupt_every=0)  # fmt: skip
-        imu = FakeMicrobit(tmp_path / "imu", rate_hz=50, bad_every=0)
-        uwb.plug()
-        imu.plug()
-        options = runtime.Options(mode="robot", record=record, progress=False)
-        supervisor = runtime.Supervisor(runtime.build_graph(config, options))
-        run = asyncio.create_task(supervisor.run())
-        _, received = await watch(port, topics, 6.0)
-        supervisor.request_stop("watched")
-        code = await run
-        uwb.stop()
-        imu.stop()
-        return code, received
+        async with RobotRun(config, tmp_path, record) as robot:
+            _, received = await watch(port, topics, 6.0)
+            return await robot.stop("watched"), received
 
     code, received = asyncio.run(scenario())
     assert code == 0
@@ -466,11 +447,4 @@ def test_estimator_settings_from_the_viewer_are_taken_recorded_and_replayed(
     again = tmp_path / "again.mcap"
     assert main(["replay", str(record), "--record", str(again), "--no-progress"]) == 0
 
-    def estimates(path: Path) -> dict[str, list[Any]]:
-        out: dict[str, list[Any]] = {}
-        for item in RecordingReader(path).messages():
-            if item.topic.startswith("/estimate/"):
-                out.setdefault(item.topic, []).append(item.message)
-        return out
-
-    assert estimates(again) == estimates(record)
+    assert estimates_by_topic(again) == estimates_by_topic(record)

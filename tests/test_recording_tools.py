@@ -25,7 +25,7 @@ from augbot.cli import main
 from augbot.config import load_config
 from augbot.recording import RecordingReader
 from augbot.sim.world import World
-from tests.conftest import CONFIGS, augbot_process, copy_recording
+from tests.conftest import CONFIGS, augbot_process, copy_recording, estimates_by_topic
 
 ROOM = str(CONFIGS / "sim_room.toml")
 
@@ -165,14 +165,7 @@ def test_sensors_only_recording_replays_to_the_same_estimates(tmp_path: Path) ->
     assert not any(c.topic.startswith("/foxglove") for c in summary.channels.values())
     assert main(["replay", str(sensors), "--record", str(again)]) == 0
 
-    def per_estimator(path: Path) -> dict[str, list[Any]]:
-        out: dict[str, list[Any]] = {}
-        for item in RecordingReader(path).messages():
-            if item.topic.startswith("/estimate/"):
-                out.setdefault(item.topic, []).append(item.message)
-        return out
-
-    assert per_estimator(again) == per_estimator(full)
+    assert estimates_by_topic(again) == estimates_by_topic(full)
 
 
 @pytest.mark.parametrize("speed", ["max", "3"])

@@ -21,7 +21,7 @@ from augbot.recording import RecordingReader
 from augbot.sources.dwm1001 import Dwm1001Source
 from augbot.sources.microbit import MicrobitSource
 from augbot.topics import IMU, UWB
-from tests.devices import FakeDwm1001, FakeMicrobit
+from tests.devices import FakeDwm1001, FakeMicrobit, RobotRun
 
 LES = ("1151[5.00,8.00,2.25]=6.48 0CA8[0.00,8.00,2.25]=6.51 111C[5.00,0.00,2.25]=3.18 "
        "1150[0.00,0.00,2.25]=3.16 le_us=2576 est[2.57,1.98,1.68,100]")  # fmt: skip
@@ -454,35 +454,24 @@ def test_250k_mutated_lines_per_device_into_robot_mode(tmp_path: Path) -> None:
     config = config_for(tmp_path / "uwb", tmp_path / "imu", "uwb.stall_s=30", "imu.stall_s=30")
 
     async def scenario() -> int:
-        from augbot import runtime  # noqa: PLC0415
-
-        uwb = FakeDwm1001(tmp_path / "uwb", rate_hz=20, streaming="lec", log_every=0,
-                          corrupt_every=0)  # fmt: skip
-        imu = FakeMicrobit(tmp_path / "imu", rate_hz=50, bad_every=0)
-        uwb.plug()
-        imu.plug()
-        options = runtime.Options(mode="robot", record=record, progress=False)
-        supervisor = runtime.Supervisor(runtime.build_graph(config, options))
-        run = asyncio.create_task(supervisor.run())
-        await asyncio.sleep(1.0)  # the source found the stream running
-        for device in (uwb, imu):  # the fakes' own streams stop; the fuzz starts
-            if device._task is not None:
-                device._task.cancel()
-                device._task = None
-        done_uwb, done_imu = asyncio.Event(), asyncio.Event()
-        senders = [
-            asyncio.create_task(uwb.send_all(uwb_lines, done_uwb)),
-            asyncio.create_task(imu.send_all(imu_lines, done_imu)),
-        ]
-        await asyncio.wait_for(asyncio.gather(done_uwb.wait(), done_imu.wait()), 300)
-        await asyncio.sleep(2.0)  # let the last lines through
-        supervisor.request_stop("fuzz over")
-        code = await run
-        for task in senders:
-            task.cancel()
-        uwb.stop()
-        imu.stop()
-        return code
+        async with RobotRun(config, tmp_path, record, uwb_hz=20) as robot:
+            uwb, imu = robot.uwb, robot.imu
+            await asyncio.sleep(1.0)  # the source found the stream running
+            for device in (uwb, imu):  # the fakes' own streams stop; the fuzz starts
+                if device._task is not None:
+                    device._task.cancel()
+                    device._task = None
+            done_uwb, done_imu = asyncio.Event(), asyncio.Event()
+            senders = [
+                asyncio.create_task(uwb.send_all(uwb_lines, done_uwb)),
+                asyncio.create_task(imu.send_all(imu_lines, done_imu)),
+            ]
+            await asyncio.wait_for(asyncio.gather(done_uwb.wait(), done_imu.wait()), 300)
+            await asyncio.sleep(2.0)  # let the last lines through
+            code = await robot.stop("fuzz over")
+            for task in senders:
+                task.cancel()
+            return code
 
     assert asyncio.run(scenario()) == 0  # alive to the end, and a clean stop
     limits = config.uwb

@@ -87,6 +87,13 @@ def test_five_laps_put_every_anchor_within_10_cm_inside_3_sigma(
         assert anchor == name and (x, y) == pytest.approx(found["position"][:2], abs=1e-4)
 
 
+def survey_from_a_plan(recording: Path, folder: Path, *flags: str) -> dict[str, Any]:
+    """``augbot survey`` of a simulated room from first guesses up to a metre off."""
+    guesses = rough_guesses(load_config(ROOM, [NOISY]), folder / "plan.toml", 1.0)
+    return surveyed([str(recording), "--config", str(guesses), *flags,
+                     "--out", str(folder / "a.toml")])  # fmt: skip
+
+
 def least_squares_rmse(path: Path, anchors: dict[str, tuple[float, float, float]]) -> float:
     """Least squares over a recording's frames with the anchors at ``anchors``, scored
     against its ground truth."""
@@ -108,9 +115,7 @@ def test_least_squares_with_surveyed_anchors_is_within_10_percent_on_another_see
     laps: tuple[Path, Path], tmp_path: Path
 ) -> None:
     config = load_config(ROOM, [NOISY])
-    guesses = rough_guesses(config, tmp_path / "plan.toml", 1.0)
-    result = surveyed([str(laps[0]), "--config", str(guesses), "--frame", "control_points",
-                       "--out", str(tmp_path / "a.toml")])  # fmt: skip
+    result = survey_from_a_plan(laps[0], tmp_path, "--frame", "control_points")
     found = {a: tuple(f["position"]) for a, f in result["anchors"].items()}
     true = {a.id: a.position for a in config.anchors}
     with_true, with_surveyed = least_squares_rmse(laps[1], true), least_squares_rmse(laps[1], found)
@@ -122,9 +127,7 @@ def test_three_anchors_fix_the_frame_and_the_relations_come_out_right(
 ) -> None:
     """A1 at the origin, A0 on +x, A2 in the +y half-plane; no control point used."""
     config = load_config(ROOM, [NOISY])
-    guesses = rough_guesses(config, tmp_path / "plan.toml", 1.0)
-    result = surveyed([str(laps[0]), "--config", str(guesses), "--frame-anchors", "A1,A0,A2",
-                       "--out", str(tmp_path / "a.toml")])  # fmt: skip
+    result = survey_from_a_plan(laps[0], tmp_path, "--frame-anchors", "A1,A0,A2")
     anchors = {a: tuple(f["position"]) for a, f in result["anchors"].items()}
     assert anchors["A1"][:2] == (0.0, 0.0) and anchors["A0"][1] == 0.0 and anchors["A2"][1] > 0
     errors = rigid_alignment(anchors, {a.id: a.position for a in config.anchors})
