@@ -8,7 +8,7 @@ import json
 import socket
 import struct
 import subprocess
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
 
@@ -81,6 +81,21 @@ async def watch(
     return channels, received
 
 
+def assert_as_recorded(
+    received: list[Any], record: Path, topics: set[str], same: Callable[[bytes], Any]
+) -> None:
+    """Each of ``topics`` was received, and each message received is the one the recording
+    holds at its log time (compared as ``same`` makes them: ``bytes``, ``json.loads``)."""
+    with record.open("rb") as stream:
+        messages = make_reader(stream).iter_messages(topics=sorted(topics))
+        stored = {(c.topic, m.log_time): m.data for _, c, m in messages}
+    for topic in topics:
+        live = [(stamp, payload) for t, stamp, payload in received if t == topic]
+        assert live, topic
+        for stamp, payload in live:
+            assert same(payload) == same(stored[(topic, stamp)]), topic
+
+
 def serving(port: int, record: Path, *args: str) -> subprocess.Popen[str]:
     """``augbot ARGS --live`` serving on ``port`` and recording to ``record``."""
     return augbot_process(*args, "--live", "--no-progress", "--set", f"viz.port={port}",
@@ -121,14 +136,7 @@ def test_a_foxglove_client_sees_the_run_as_the_recording_has_it(tmp_path: Path) 
     assert len(poses) >= 20 and all(p["frame_id"] == "room" for p in poses)
     # the scene as the recording has it, byte for byte; the frame, anchors and room (sent once,
     # at the start) reach a client that subscribed later too
-    with record.open("rb") as stream:
-        messages = make_reader(stream).iter_messages(topics=sorted(scene))
-        stored = {(c.topic, m.log_time): m.data for _, c, m in messages}
-    for topic in scene:
-        live = [(s, p) for t, s, p in received if t == topic]
-        assert live, topic
-        for stamp, payload in live:
-            assert payload == stored[(topic, stamp)], topic
+    assert_as_recorded(received, record, scene, bytes)
     assert {t for t, s, _ in received if s == 0} >= {"/foxglove/anchors", "/foxglove/room",
                                                      "/foxglove/tf"}  # fmt: skip
 
@@ -345,14 +353,7 @@ def test_robot_mode_on_the_fake_devices_is_watched_as_it_runs(tmp_path: Path) ->
 
     code, received = asyncio.run(scenario())
     assert code == 0
-    with record.open("rb") as stream:
-        messages = make_reader(stream).iter_messages(topics=sorted(topics))
-        stored = {(c.topic, m.log_time): m.data for _, c, m in messages}
-    for topic in topics:
-        live = [(stamp, payload) for t, stamp, payload in received if t == topic]
-        assert live, topic
-        for stamp, payload in live:
-            assert json.loads(payload) == json.loads(stored[(topic, stamp)]), topic
+    assert_as_recorded(received, record, topics, json.loads)
     counts = {t: sum(1 for r in received if r[0] == t) for t in topics}
     assert counts["/uwb"] >= 30 and counts["/imu"] >= 150  # 10 and 50 Hz for about 5 s
     assert counts["/estimate/least_squares"] >= 30

@@ -13,12 +13,14 @@ latest ranges as circles, each estimate's error against ground truth, and the ``
 from __future__ import annotations
 
 import bisect
+import importlib
 import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 from augbot.config import Config, ObstacleConfig
+from augbot.errors import ConfigError
 from augbot.messages import MAX_TRUTH_GAP_NS, AnchorConfig, Estimate, GroundTruth, UwbFrame
 from augbot.topics import ANCHOR_CONFIG
 
@@ -573,6 +575,18 @@ class EncodedPose(bytes):
 
     SCHEMA: ClassVar[str] = PoseInFrame.SCHEMA
     ENCODES: ClassVar[type[PoseInFrame]] = PoseInFrame
+
+
+def sdk_module(name: str, needed_by: str) -> Any:
+    """A module of Foxglove's SDK (``foxglove-sdk``, the ``live`` extra), or an error naming
+    what needs it and the extra that installs it."""
+    try:
+        return importlib.import_module(name)
+    except ImportError as exc:
+        raise ConfigError(
+            f"{needed_by} needs the Foxglove SDK: pip install 'augbot[live]' "
+            "(./install.sh installs it)"
+        ) from exc
 
 
 def pose_json(stamp: int, x: float, y: float, z: float, yaw: float) -> EncodedPose | None:

@@ -13,13 +13,11 @@ extra); regenerate the file with ``python -m augbot.recording.layout configs/fox
 
 from __future__ import annotations
 
-import importlib
 import json
 import sys
 from pathlib import Path
 from typing import Any
 
-from augbot.errors import ConfigError
 from augbot.estimators import ESTIMATORS
 from augbot.recording.foxglove import (
     ANCHORS_TOPIC,
@@ -32,18 +30,13 @@ from augbot.recording.foxglove import (
     SCENE_PREFIX,
     Color,
     color_of,
+    sdk_module,
 )
 from augbot.topics import DIAGNOSTICS, UWB
 
 
 def _layouts() -> Any:
-    try:
-        return importlib.import_module("foxglove.layouts")
-    except ImportError as exc:
-        raise ConfigError(
-            "augbot layout needs the Foxglove SDK: pip install 'augbot[live]' "
-            "(./install.sh installs it)"
-        ) from exc
+    return sdk_module("foxglove.layouts", "python -m augbot.recording.layout")
 
 
 def _hex(color: Color) -> str:

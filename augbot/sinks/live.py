@@ -17,7 +17,6 @@ protocol has no authentication: bind it beyond loopback only on a network you tr
 from __future__ import annotations
 
 import asyncio
-import importlib
 import json
 import logging
 import threading
@@ -30,7 +29,13 @@ from augbot.config import Config, MqttConfig, VizConfig, retuned
 from augbot.errors import ConfigError
 from augbot.estimators import tunable_values
 from augbot.messages import AnchorConfig, EstimatorSettings, Setting
-from augbot.recording.foxglove import ANCHORS_TOPIC, ROOM_TOPIC, TRANSFORM_TOPIC, FoxgloveView
+from augbot.recording.foxglove import (
+    ANCHORS_TOPIC,
+    ROOM_TOPIC,
+    TRANSFORM_TOPIC,
+    FoxgloveView,
+    sdk_module,
+)
 from augbot.runtime.bus import Overflow, Publisher, Subscription
 from augbot.runtime.clock import now_ns
 from augbot.runtime.parts import RunContext
@@ -103,13 +108,7 @@ class _FellBehind(logging.Handler):
 
 def foxglove_sdk() -> Any:
     """The Foxglove SDK, or an error naming the extra that installs it."""
-    try:
-        return importlib.import_module("foxglove")
-    except ImportError as exc:
-        raise ConfigError(
-            "viz.enabled (--live) needs the Foxglove SDK: pip install 'augbot[live]' "
-            "(./install.sh installs it)"
-        ) from exc
+    return sdk_module("foxglove", "viz.enabled (--live)")
 
 
 class Tunables:
