@@ -113,7 +113,7 @@ def table(figures: Figures) -> str:
             continue
         other = BASELINES.get(key)
         base = figures.get(other) if other else None
-        ratio = f"{value / base:.2f}x" if value is not None and base else ""
+        ratio = f"{value / base:.3g}x" if value is not None and base else ""
         rows.append(f"{key:<34}{_value(value):>14}  {other or '':<40}"
                     f"{_value(base) if other else '':>14}{ratio:>9}")  # fmt: skip
     return "\n".join(rows)
