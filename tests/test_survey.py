@@ -23,7 +23,8 @@ from augbot.messages import AnchorRange, Point, UwbFrame
 from tests.conftest import CONFIGS, copy_recording
 
 ROOM = CONFIGS / "sim_room.toml"
-DATASET = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "lias_planar_mid"
+#: The trolley dataset's ranges, whole, without its motion capture (see its README).
+RANGES_ONLY = Path(__file__).resolve().parent / "data" / "lias_planar_uwb"
 NOISY = "sim.uwb.noise_std=0.1"
 
 
@@ -165,13 +166,18 @@ def test_an_anchor_moved_halfway_is_named(laps: tuple[Path, Path], tmp_path: Pat
     assert len(named) == 1 and named[0].startswith("A2 is inconsistent"), result["warnings"]
 
 
-@pytest.mark.skipif(not DATASET.exists(), reason="the shared trolley dataset is not here")
 def test_the_trolley_s_anchors_within_15_cm_of_the_dataset_s_table(tmp_path: Path) -> None:
-    """No ground truth used: the frame fixed by three anchors' relations, each link's range
-    bias solved for; compared after the best rigid alignment with the dataset's anchor table."""
+    """No ground truth used (there is none in the data): the frame fixed by three anchors'
+    relations, each link's range bias solved for; compared after the best rigid alignment with
+    the dataset's anchor table."""
+    spec = (CONFIGS / "import" / "lias_planar.toml").read_text()
+    head, rest = spec.split("[ground_truth]", 1)
+    ranges_only = tmp_path / "ranges_only.toml"
+    ranges_only.write_text(head + "[config.tag]" + rest.split("[config.tag]", 1)[1])
     recording = tmp_path / "lias.mcap"
-    assert main(["import-csv", str(CONFIGS / "import" / "lias_planar.toml"), "--data",
-                 str(DATASET), "--out", str(recording)]) == 0  # fmt: skip
+    assert main(["import-csv", str(ranges_only), "--data", str(RANGES_ONLY),
+                 "--out", str(recording)]) == 0  # fmt: skip
+    assert not load(recording).truth
     table = {a.id: a.position for a in load(recording).config.anchors}  # type: ignore[union-attr]
     # first guesses half a metre off: no survey needs the table it is scored against
     guesses = rough_guesses(load(recording).config, tmp_path / "plan.toml", 0.5)  # type: ignore[arg-type]
