@@ -558,3 +558,24 @@ def test_long_runs_rotate_into_complete_files_that_lose_nothing(tmp_path: Path) 
     files = sorted(sized.parent.glob("*.mcap"))
     assert len(files) >= 3
     assert all(f.stat().st_size < 0.5e6 + 1.2e6 for f in files)  # the limit, plus a chunk or so
+
+
+def test_export_gives_each_setting_changed_while_running_a_row(tmp_path: Path) -> None:
+    """Before: one cell holding the settings' Python repr."""
+    from augbot.messages import EstimatorSettings, Setting  # noqa: PLC0415
+    from augbot.recording import RecordingWriter  # noqa: PLC0415
+
+    path = tmp_path / "settings.mcap"
+    taken = EstimatorSettings(
+        5, (Setting("estimators.ekf.gate_sigma", 5.0), Setting("estimators.ekf.accel_noise", 1.0)),
+        "ekf",
+    )  # fmt: skip
+    with RecordingWriter(path) as writer:
+        writer.write("/estimator_config", taken)
+    assert main(["export", str(path), "--csv", str(tmp_path / "csv")]) == 0
+    with (tmp_path / "csv" / "estimator_config.csv").open() as stream:
+        rows = list(csv.DictReader(stream))
+    assert rows == [
+        {"stamp_ns": "5", "estimator": "ekf", "key": "estimators.ekf.gate_sigma", "value": "5.0"},
+        {"stamp_ns": "5", "estimator": "ekf", "key": "estimators.ekf.accel_noise", "value": "1.0"},
+    ]

@@ -14,7 +14,14 @@ from pathlib import Path
 from typing import Any
 
 from augbot.errors import ConfigError, RecordingError
-from augbot.messages import AnchorConfig, Diagnostics, FirmwareEstimate, Point, UwbFrame
+from augbot.messages import (
+    AnchorConfig,
+    Diagnostics,
+    EstimatorSettings,
+    FirmwareEstimate,
+    Point,
+    UwbFrame,
+)
 from augbot.recording import RecordingReader
 
 #: Unit of a leaf field, by the name of the field that holds it (or its own name).
@@ -91,6 +98,9 @@ def rows_of(message: Any) -> list[dict[str, Any]]:
             "message": message.message,
         }
         return [{**head, "counter": c.name, "value": c.value} for c in message.counters] or [head]
+    if isinstance(message, EstimatorSettings):
+        head = {"stamp_ns": message.stamp_ns, "estimator": message.estimator}
+        return [{**head, "key": s.key, "value": s.value} for s in message.settings] or [head]
     flat: dict[str, Any] = {}
     _flatten(message, "", "", flat)
     return [flat]
