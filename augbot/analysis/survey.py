@@ -180,9 +180,8 @@ class _Problem:
     r_epoch: np.ndarray[Any, np.dtype[np.int64]]
     r_anchor: np.ndarray[Any, np.dtype[np.int64]]
     r_value: FloatArray
-    # smoothness triples (k-1, k, k+1) and their weights
+    # smoothness triples (k-1, k, k+1) and their two time steps
     triples: np.ndarray[Any, np.dtype[np.int64]]
-    triple_w: FloatArray
     triple_dt: FloatArray
     # control points: epoch index, x, y
     c_epoch: np.ndarray[Any, np.dtype[np.int64]]
@@ -198,16 +197,17 @@ class _Problem:
     )
     links: list[tuple[str, str]] = field(default_factory=list)
     biases: bool = False
+    #: Each link's anchor (an index into ``anchor_ids``).
+    link_anchor: np.ndarray[Any, np.dtype[np.int64]] = field(init=False)
+
+    def __post_init__(self) -> None:
+        index = {a: k for k, a in enumerate(self.anchor_ids)}
+        self.link_anchor = np.array([index[a] for _, a in self.links], dtype=np.int64)
 
     @property
     def n_bias(self) -> int:
         """An anchor's bias each, and each link's own part beside it."""
         return len(self.anchor_ids) + len(self.links) if self.biases else 0
-
-    @property
-    def link_anchor(self) -> np.ndarray[Any, np.dtype[np.int64]]:
-        index = {a: k for k, a in enumerate(self.anchor_ids)}
-        return np.array([index[a] for _, a in self.links], dtype=np.int64)
 
     @property
     def base(self) -> int:
@@ -235,20 +235,28 @@ class _Problem:
         biases: FloatArray = params[:n][self.link_anchor] + params[n:]
         return biases
 
-    def residuals(self, p: FloatArray) -> FloatArray:
+    def misfit(self, p: FloatArray) -> FloatArray:
+        """Each range measured minus fitted (m): positive is late."""
         ax, ay, tx, ty = self.unpack(p)
         e, a = self.r_epoch, self.r_anchor
         d = np.sqrt((ax[a] - tx[e]) ** 2 + (ay[a] - ty[e]) ** 2
                     + (self.heights[a] - self.epoch_z[e]) ** 2)  # fmt: skip
         if self.biases:
             d = d + self.bias(p)[self.r_link]
-        parts = [(d - self.r_value) / self.range_std]
+        late: FloatArray = self.r_value - d
+        return late
+
+    def residuals(self, p: FloatArray) -> FloatArray:
+        """Every residual, in standard deviations: the ranges, the path prior, the control
+        points, the biases' priors."""
+        _, _, tx, ty = self.unpack(p)
+        parts = [-self.misfit(p) / self.range_std]
         if len(self.triples):
             k0, k1, k2 = self.triples.T
             dt0, dt1 = self.triple_dt.T
             for t in (tx, ty):
                 accel = ((t[k2] - t[k1]) / dt1 - (t[k1] - t[k0]) / dt0) / ((dt0 + dt1) / 2)
-                parts.append(accel * self.triple_w)
+                parts.append(accel / ACCEL_STD)
         if len(self.c_epoch):
             parts.append((tx[self.c_epoch] - self.c_xy[:, 0]) / CONTROL_POINT_STD_M)
             parts.append((ty[self.c_epoch] - self.c_xy[:, 1]) / CONTROL_POINT_STD_M)
@@ -331,29 +339,29 @@ def survey(
         raise ConfigError(f"survey: ranges to {len(ids)} anchor(s); it needs at least 3")
     sigma = range_std_m if range_std_m is not None else _range_std(config)
     options = _Options(guesses, frame, frame_anchors, sigma, biases)
-    say("epochs")
-    problem, init = _problem(data, config, ids, options)
-    say(f"solving for {len(ids)} anchors and {problem.n_epochs} epochs")
-    result = _solve(problem, init)
-    p: FloatArray = result.x
-    ax, ay, tx, ty = _unreflected(problem, p)
-    say("uncertainty")
-    std = _anchor_std(problem, result)
-    out = _result(problem, frame, (ax, ay, tx, ty), std, problem.bias(p))
+    say(f"solving for {len(ids)} anchors")
+    problem, p, std = _fit(data, config, ids, options)
+    out = _result(problem, frame, p, std)
     say("each half on its own")
     _compare_halves(data, config, ids, options, out)
     _warn(out)
     return out
 
 
-def _unreflected(
-    problem: _Problem, p: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Anchor and epoch x, y, with the frame's third anchor in the +y half-plane."""
-    ax, ay, tx, ty = problem.unpack(p)
-    if problem.frame_third >= 0 and ay[problem.frame_third] < 0:
-        ay, ty = -ay, -ty
-    return ax, ay, tx, ty
+def _fit(
+    data: RecordingData, config: Config, ids: list[str], options: _Options
+) -> tuple[_Problem, FloatArray, FloatArray]:
+    """The problem ``data`` poses, its solution (the frame's third anchor in the +y
+    half-plane) and each anchor parameter's standard deviation."""
+    problem, init = _problem(data, config, ids, options)
+    result = _solve(problem, init)
+    p: FloatArray = result.x
+    if problem.frame_third >= 0 and problem.unpack(p)[1][problem.frame_third] < 0:
+        # the reflection: y of every anchor parameter and every epoch turned over
+        p = p.copy()
+        p[problem.ay[problem.ay >= 0]] *= -1
+        p[problem.base + 1 :: 2] *= -1
+    return problem, p, _anchor_std(problem, result)
 
 
 def _compare_halves(
@@ -372,12 +380,11 @@ def _compare_halves(
         part.syncs = {t: [s for s in ss if (s.stamp_ns < middle) == first]
                       for t, ss in data.syncs.items()}  # fmt: skip
         try:
-            problem, init = _problem(part, config, ids, options)
+            problem, solution, std = _fit(part, config, ids, options)
         except ConfigError:
             return  # too little in a half (control point passes, say): no comparison
-        result = _solve(problem, init)
-        ax, ay, _, _ = _unreflected(problem, result.x)
-        std = np.concatenate([_anchor_std(problem, result), [0.0]])
+        ax, ay, _, _ = problem.unpack(solution)
+        std = np.concatenate([std, [0.0]])
         halves.append((ax, ay, std[problem.ax], std[problem.ay]))
     (ax1, ay1, sx1, sy1), (ax2, ay2, sx2, sy2) = halves
     for k, anchor in enumerate(ids):
@@ -418,7 +425,7 @@ def _solve(problem: _Problem, init: FloatArray) -> Any:
         result = least_squares(weighted, x, jac_sparsity=sparsity, method="trf",
                                tr_solver="lsmr", max_nfev=50)  # fmt: skip
         x = result.x
-        late = -problem.residuals(x)[:n_ranges]  # measured minus fitted, in σ
+        late = problem.misfit(x) / problem.range_std
         new = np.where(late > LATE_K, (LATE_K / np.maximum(late, LATE_K)) ** 4, 1.0)
         if np.max(np.abs(new - weights)) < 0.01:
             break
@@ -557,7 +564,6 @@ def _problem(data: RecordingData, config: Config, ids: list[str], options: _Opti
         np.full(len(seen.t), config.tag.height_m), np.array(seen.r_epoch, dtype=np.int64),
         np.array(seen.r_anchor, dtype=np.int64), np.array(seen.r_value),
         np.array(seen.triples, dtype=np.int64).reshape(-1, 3),
-        np.full(len(seen.triples), 1.0 / ACCEL_STD),
         np.array(seen.triple_dt, dtype=np.float64).reshape(-1, 2),
         np.array(seen.c_epoch, dtype=np.int64),
         np.array(seen.c_xy, dtype=np.float64).reshape(-1, 2), options.sigma, layout.third,
@@ -641,19 +647,12 @@ def _anchor_std(problem: _Problem, result: Any) -> FloatArray:
     return std
 
 
-def _result(
-    problem: _Problem,
-    frame: Frame,
-    solution: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
-    std: FloatArray,
-    link_bias: FloatArray,
-) -> SurveyResult:
-    ax, ay, tx, ty = solution
+def _result(problem: _Problem, frame: Frame, p: FloatArray, std: FloatArray) -> SurveyResult:
+    ax, ay, _, _ = problem.unpack(p)
+    link_bias = problem.bias(p)
     sigma = problem.range_std
     e, a = problem.r_epoch, problem.r_anchor
-    d = np.sqrt((ax[a] - tx[e]) ** 2 + (ay[a] - ty[e]) ** 2
-                + (problem.heights[a] - problem.epoch_z[e]) ** 2)  # fmt: skip
-    residual = problem.r_value - d - link_bias[problem.r_link]
+    residual = problem.misfit(p)
     out = SurveyResult(frame, {}, {}, {}, {}, {}, {}, epochs=problem.n_epochs,
                        tags=tuple(sorted(set(problem.epoch_tag))), range_std_m=sigma)  # fmt: skip
     if problem.biases:
