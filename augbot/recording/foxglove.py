@@ -330,12 +330,12 @@ class FoxgloveView:
 
     def __init__(
         self,
-        room: Room | list[tuple[str, tuple[float, float]]],
+        room: Room,
         ground_truth_hz: float,
         scene_hz: float = 2.0,
         trail_s: float = 5.0,
     ) -> None:
-        self.room = room if isinstance(room, Room) else Room(tuple(room))
+        self.room = room
         self._truth_period_ns = round(1e9 / ground_truth_hz)
         self._scene_period_ns = round(1e9 / scene_hz)
         self._trail_len = max(2, math.ceil(trail_s * scene_hz) + 1)

@@ -115,17 +115,12 @@ class Tunables:
     """The settings the run's estimators take while running, and the config they stand in."""
 
     def __init__(self, config: Config, mode: str) -> None:
-        self.config = config
-        self.values = tunable_values(config, mode)
+        self.mode = mode
+        self.apply(config)
 
-    @classmethod
-    def of(cls, config: Config, mode: str) -> Tunables:
-        """Those of a run of ``config`` in ``mode``."""
-        return cls(config, mode)
-
-    def check(self, requested: Mapping[str, Any]) -> dict[str, float]:
-        """``requested`` as numbers, laid over the config and validated as a config file is;
-        a :class:`ConfigError` naming the setting and the reason otherwise."""
+    def check(self, requested: Mapping[str, Any]) -> tuple[dict[str, float], Config]:
+        """``requested`` as numbers, and the config with them laid over it, validated as a
+        config file is; a :class:`ConfigError` naming the setting and the reason otherwise."""
         values: dict[str, float] = {}
         for name, value in requested.items():
             if name not in self.values:
@@ -134,14 +129,12 @@ class Tunables:
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise ConfigError(f"{name}: expected a number, got {value!r}")
             values[name] = float(value)
-        retuned(self.config, values, "viz parameters")
-        return values
+        return values, retuned(self.config, values, "viz parameters")
 
-    def apply(self, values: Mapping[str, float]) -> None:
-        """Take checked ``values`` as the ones in force."""
-        self.config = retuned(self.config, values, "viz parameters")
-        for name, value in values.items():
-            self.values[name] = int(value) if isinstance(self.values[name], int) else value
+    def apply(self, config: Config) -> None:
+        """Take a checked config's settings as the ones in force."""
+        self.config = config
+        self.values = tunable_values(config, self.mode)
 
 
 class _Listener:
@@ -189,7 +182,7 @@ class LiveView(Sink):
         layouts = run.config.mqtt if run.options.mode == "sim" else None
         # a replay takes the settings that were changed while it was recorded, at the same
         # points: changing them again would leave the replay reproducing neither
-        tunables = None if run.mode == "replay" else Tunables.of(run.config, run.mode)
+        tunables = None if run.mode == "replay" else Tunables(run.config, run.mode)
         live = cls(settings, view, layouts, tunables)
         # serving now, before the run: a port in use is an error in the config (exit 2), and
         # a run that never starts (another part failed) still lets go of the port
@@ -348,16 +341,15 @@ class LiveView(Sink):
     def set_parameters(self, parameters: list[Any]) -> list[Any]:
         """Parameters from a client (in the SDK's thread): validated as a config file is, then
         on the bus as ``/estimator_config/set``, which each estimator takes and answers on
-        ``/estimator_config`` (recorded, replayed); refused
-        whole with the reason (logged, counted, a status to the clients) otherwise. The values
-        in force either way."""
+        ``/estimator_config`` (recorded, replayed); otherwise refused whole with the reason
+        (logged, counted, a status to the clients). The values in force either way."""
         tunables = self.tunables
         requested = {p.name: p.get_value() for p in parameters}
         names = list(requested)
         if tunables is None:
             return []
         try:
-            values = tunables.check(requested)
+            values, config = tunables.check(requested)
             settings = tuple(Setting(k, v) for k, v in values.items())
             self._publish(ESTIMATOR_CONFIG_SET, EstimatorSettings(now_ns(), settings))
         except ConfigError as exc:
@@ -367,7 +359,7 @@ class LiveView(Sink):
                 self.server.publish_status(f"augbot refused {', '.join(names)}: {exc}",
                                            self._sdk.StatusLevel.Error)  # fmt: skip
             return self.parameters(names)
-        tunables.apply(values)
+        tunables.apply(config)
         self.counts["parameters_accepted"] += 1
         log.info("viz: parameters set: %s", ", ".join(f"{k} = {v:g}" for k, v in values.items()))
         changed = self.parameters(names)
