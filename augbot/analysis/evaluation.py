@@ -433,10 +433,13 @@ def _stats_by_estimator(passes: list[PointError]) -> dict[str, ErrorStats]:
     return {name: ErrorStats.of(np.array(values)) for name, values in collected.items() if values}
 
 
-def error_series(data: RecordingData) -> dict[str, tuple[FloatArray, FloatArray]]:
+def error_series(
+    data: RecordingData, passes: list[PointError] | None = None
+) -> dict[str, tuple[FloatArray, FloatArray]]:
     """Estimator → (seconds after the first message, planar error in m) of every estimate
     scored, all tags together in time order: against the ground truth when there is one, at
-    the control-point passes otherwise (the figures and ``compare`` draw from these)."""
+    the control-point passes otherwise (``passes``, when they are already known: an
+    :class:`Evaluation`'s). The figures and ``compare`` draw from these."""
     first = _first_stamp(data)
     out: dict[str, tuple[FloatArray, FloatArray]] = {}
     if data.truth:
@@ -457,7 +460,8 @@ def error_series(data: RecordingData) -> dict[str, tuple[FloatArray, FloatArray]
                 order = np.argsort(t_all[keep], kind="stable")
                 out[name] = ((t_all[keep][order] - first) / 1e9, e_all[keep][order])
         return out
-    passes = control_point_passes(data)
+    if passes is None:
+        passes = control_point_passes(data)
     for name in sorted({n for p in passes for n in p.errors}):
         points = [(p.stamp_ns, p.errors[name]) for p in passes if name in p.errors]
         out[name] = (

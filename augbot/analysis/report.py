@@ -103,10 +103,14 @@ def figures(
 ) -> dict[str, Any]:
     """Every figure of the report as a matplotlib figure, by name (:data:`FIGURES`)."""
     say("scoring every estimate")
-    series = error_series(data)
+    # the evaluation has the control-point passes when it scored against them; with ground
+    # truth they are found here, for their own figure
+    passes = evaluation.passes
+    if not passes and data.config is not None and data.syncs:
+        passes = control_point_passes(data)
+    series = error_series(data, passes)
     colours = estimator_colours(sorted(data.estimates))
     corner = config_summary(data)
-    passes = control_point_passes(data) if data.config is not None and data.syncs else []
     out = {
         "trajectories": trajectories(plt, data, evaluation, colours),
         "error_over_time": errors_over_time(plt, series, evaluation, colours),
