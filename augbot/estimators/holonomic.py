@@ -69,9 +69,8 @@ class HolonomicFilters(FilterBank):
         self.height = common.tag_height_m
         self.height_var = common.tag_height_std_m**2
         self.range_var = common.range_std_m**2
-        self.gate2 = settings.gate_sigma**2
         self.huber_k = settings.huber_k if settings.robust == "huber" else math.inf
-        self.accel_q = settings.accel_noise**2
+        self.retune(settings)
         #: Anchor layout → the plane they lie in when level and thin (None when not).
         self._planes = LevelPlanes(THIN)
 
