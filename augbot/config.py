@@ -135,6 +135,13 @@ class SimImuConfig(Section):
     heading_drift_deg_s: Finite = 0.0
     #: Noise of each acceleration axis (m/s²).
     accel_noise_std: NonNegative = 0.0
+    #: Simulate a gyroscope too (the micro:bit has none: its samples carry zero rates): the
+    #: samples' angular velocity z is the body's true turn rate plus noise and bias.
+    gyro: bool = False
+    #: The gyroscope's noise (deg/s).
+    gyro_noise_std_deg_s: NonNegative = 0.5
+    #: The gyroscope's constant bias (deg/s).
+    gyro_bias_deg_s: Finite = 0.0
 
 
 class RobotModelConfig(Section):
@@ -434,6 +441,40 @@ class EkfConfig(Section):
         return self
 
 
+class RigidBodyConfig(Section):
+    """``rigid_body``: the body's position and heading from the ranges of every tag on it
+    (``body.lever_arms``), fused with the IMU's turn rate when it measures one; no compass.
+
+    On only when ``body.lever_arms`` names the body's tags.
+    """
+
+    #: Run it (when ``body.lever_arms`` is given).
+    enabled: bool = True
+    #: ``holonomic``: constant velocity in x, y and constant turn rate, heading apart from travel
+    #: (a trolley, a person); ``differential_drive``: the body moves along its heading (the
+    #: AlphaBot2), so travel tells the heading too.
+    motion_model: Literal["holonomic", "differential_drive"] = "holonomic"
+    #: Ranges whose normalised innovation exceeds this many sigmas are rejected (NLoS gate).
+    gate_sigma: PositiveFloat = 5.0
+    #: Process noise: acceleration spectral density (m/s²/√Hz).
+    accel_noise: PositiveFloat = 0.5
+    #: Process noise of the turn rate (rad/s²/√Hz).
+    angular_accel_noise: PositiveFloat = 0.3
+    #: Fuse the IMU's turn rate (angular velocity z) when it has one (the micro:bit has none:
+    #: its samples carry zero rates and are counted ``no_turn_rate``).
+    use_gyro: bool = True
+    #: The turn rate's noise the filter assumes (deg/s).
+    gyro_std_deg_s: PositiveFloat = 1.0
+    #: The filter starts from the tags' least-squares fixes no further apart in time than this.
+    start_window_s: PositiveFloat = 0.2
+    #: A frame up to this much older than the filter (several tags on their own serial links
+    #: arrive a little out of order) is applied at the filter's time (counted ``applied_late``);
+    #: older, it is dropped (``out_of_order``).
+    max_late_s: NonNegative = 0.1
+    #: Frames in a row in which most ranges fail the gate, after which the filter restarts.
+    restart_after_bad_frames: int = Field(default=3, ge=1)
+
+
 class SmootherConfig(Section):
     """``ekf_smoothed``: the ``ekf`` (its own settings) smoothed backwards, Rauch–Tung–Striebel,
     ``lag_s`` behind its input: sim and replay only, never the robot."""
@@ -471,6 +512,7 @@ class EstimatorsConfig(Section):
     dead_reckoning_acc: DeadReckoningAccConfig = DeadReckoningAccConfig()
     ekf: EkfConfig = EkfConfig()
     ekf_smoothed: SmootherConfig = SmootherConfig()
+    rigid_body: RigidBodyConfig = RigidBodyConfig()
 
 
 class VizConfig(Section):
@@ -565,12 +607,16 @@ class BusConfig(Section):
 
 
 class UwbSerialConfig(Section):
-    """The DWM1001 tag on USB serial (robot mode)."""
+    """A DWM1001 tag on USB serial (robot mode): ``[uwb]`` for one, ``[[uwb]]`` for each of
+    several tags on the robot (each on its own serial link, each with its ``tag_id``)."""
 
     #: Read the DWM1001 in robot mode.
     enabled: bool = True
     #: Its serial port (udev rules in ``deploy/`` make ``/dev/augbot-uwb``).
     port: str = "/dev/ttyACM1"
+    #: The tag id its frames carry; unset: ``tag.id`` (one tag only: with several ``[[uwb]]``
+    #: each names its own).
+    tag_id: str | None = None
     #: Its baud rate.
     baud: int = Field(default=115200, gt=0)
     #: The shell command that starts the stream: ``lec`` (CSV) or ``les``.
@@ -586,6 +632,23 @@ class UwbSerialConfig(Section):
     #: ``config``, the config's ``[[anchors]]`` (by id: a survey's, say), an anchor not there
     #: keeping the module's (counted ``anchor_not_in_config``, logged once per anchor).
     anchor_positions: Literal["module", "config"] = "module"
+
+
+def _one_or_many(value: Any) -> Any:
+    """``[uwb]`` (one table) as a list of one; ``[[uwb]]`` as it is."""
+    return [value] if isinstance(value, dict | UwbSerialConfig) else value
+
+
+class BodyConfig(Section):
+    """The robot's body when it carries several UWB tags: where each sits on it. The simulator
+    puts its tags there, the ``rigid_body`` estimator solves the body's position and heading
+    from all their ranges, and ground truth is the body's (its origin, its x axis)."""
+
+    #: The body's id: the tag id of the ``rigid_body`` estimates and of the body's ground truth.
+    id: str = Field(default="body", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    #: Each tag on the body by id: its (x, y) in the body frame (m; x forward, y left). Empty:
+    #: one tag, at the body's origin (no ``rigid_body``).
+    lever_arms: dict[str, XY] = Field(default_factory=dict)
 
 
 class ImuSerialConfig(Section):
@@ -669,9 +732,16 @@ class Config(Section):
     record: RecordConfig = RecordConfig()
     viz: VizConfig = VizConfig()
     mqtt: MqttConfig = MqttConfig()
-    uwb: UwbSerialConfig = UwbSerialConfig()
+    uwb: Annotated[list[UwbSerialConfig], BeforeValidator(_one_or_many)] = Field(
+        default_factory=lambda: [UwbSerialConfig()], min_length=1
+    )
     imu: ImuSerialConfig = ImuSerialConfig()
     drive: DriveConfig = DriveConfig()
+    body: BodyConfig = BodyConfig()
+
+    def uwb_tags(self) -> list[tuple[str, UwbSerialConfig]]:
+        """Each ``[[uwb]]`` source with the tag id its frames carry."""
+        return [(u.tag_id or self.tag.id, u) for u in self.uwb]
 
     def control_point_positions(self) -> dict[str, tuple[float, float]]:
         """Each control point's surveyed (x, y), by name, in the configured order."""
@@ -714,6 +784,7 @@ class Config(Section):
         unknown = sorted(set(self.sim.uwb.anchors) - known)
         if unknown:
             raise ValueError(f"sim.uwb.anchors: no anchor with id {', '.join(unknown)}")
+        self._check_tags()
         if self.sim.controller == "line_follow":
             step_ms = 1000 / self.sim.physics_hz
             ratio = self.drive.loop_ms / step_ms
@@ -723,6 +794,27 @@ class Config(Section):
                     f"({step_ms:g} ms) for the simulated line follower"
                 )
         return self
+
+    def _check_tags(self) -> None:
+        if len(self.uwb) > 1 and any(u.tag_id is None for u in self.uwb):
+            raise ValueError("uwb: with several [[uwb]] sources each needs its own tag_id")
+        for key, values in (
+            ("port", [u.port for u in self.uwb]),
+            ("tag_id", [tag for tag, _ in self.uwb_tags()]),
+        ):
+            if len(set(values)) != len(values):
+                raise ValueError(f"uwb: each [[uwb]] source needs its own {key}, got {values}")
+        arms = self.body.lever_arms
+        if not arms:
+            return
+        if self.body.id in arms:
+            raise ValueError(f"body.id {self.body.id!r} is also a tag in body.lever_arms")
+        if self.tag.id not in arms and self.tag.id != self.body.id:
+            raise ValueError(
+                f"tag.id {self.tag.id!r} is neither one of body.lever_arms' tags "
+                f"({', '.join(arms)}) nor body.id: the IMU's samples and the control points "
+                "carry tag.id, so it must name the body or a tag on it"
+            )
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -747,6 +839,13 @@ def _apply(data: dict[str, Any], path: list[str], value: Any, origin: str) -> No
     node = data
     for depth, part in enumerate(path[:-1]):
         child = node.setdefault(part, {})
+        if isinstance(child, list) and path[depth + 1].isdigit():  # uwb.1.port: the second
+            index = int(path[depth + 1])
+            if len(path) < depth + 3 or index >= len(child) or not isinstance(child[index], dict):
+                where = ".".join(path[: depth + 2])
+                raise ConfigError(f"{origin}: {where}: there are {len(child)} entries")
+            _apply(child[index], path[depth + 2 :], value, origin)
+            return
         if not isinstance(child, dict):
             where = ".".join(path[: depth + 1])
             raise ConfigError(f"{origin}: {where} is a value, not a section")

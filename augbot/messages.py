@@ -165,6 +165,9 @@ class Estimate:
     #: Their geometry at the estimate: the dilution of precision ``sqrt(trace((HᵀH)⁻¹))`` (HDOP
     #: in 2D, PDOP in 3D; 1 is ideal, above about 5 poor); None when not computed.
     gdop: float | None = None
+    #: The row-major 3×3 covariance of (x, y, yaw) (m², m·rad, rad²) from an estimator that
+    #: tracks heading with its uncertainty (``rigid_body``); None otherwise.
+    pose_covariance: tuple[float, ...] | None = None
 
     __pydantic_config__ = _EDGE
 

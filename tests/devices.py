@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import random
 import tty
@@ -148,8 +149,12 @@ class FakeDwm1001(PtyDevice):
         log_every: int = 7,
         corrupt_every: int = 11,
         streaming: str | None = None,
+        position: tuple[float, float, float] | None = None,
     ) -> None:
         super().__init__(path)
+        #: Where the tag is: its ranges are the true distances with 1 cm noise (None: random
+        #: ranges, 1-9 m, that fit no position).
+        self.position = position
         self.rate_hz = rate_hz
         self.rng = random.Random(seed)
         self.shell = streaming is not None
@@ -212,7 +217,7 @@ class FakeDwm1001(PtyDevice):
                 self.send(f"[{self._count:06d}.290 INF] uwb: tag rx\r\n".encode())
             if self.corrupt_every and self._count % self.corrupt_every == 0:
                 self.send(b"DIST,4,AN0,1151,5.00,8.0\xff\x13,2.25\r\n")
-            ranges = [round(self.rng.uniform(1.0, 9.0), 2) for _ in ANCHORS]
+            ranges = [round(self._range(anchor), 2) for anchor in ANCHORS]
             if self._count % 13 == 0:
                 ranges[2] = 0.0  # the module's "no range this epoch"
             pos = None if self._count % 5 == 0 else (2.57, 1.98, 1.68, 100)
@@ -220,6 +225,11 @@ class FakeDwm1001(PtyDevice):
             line = make(ranges, pos)
             self.sent.append((line, ranges, pos))
             self.send(line.encode() + b"\r\n")
+
+    def _range(self, anchor: tuple[str, float, float, float]) -> float:
+        if self.position is None:
+            return self.rng.uniform(1.0, 9.0)
+        return math.dist(anchor[1:], self.position) + self.rng.gauss(0.0, 0.01)
 
 
 class FakeMicrobit(PtyDevice):
@@ -261,12 +271,24 @@ class RobotRun:
     the devices and the run; :meth:`stop` asks the run to stop and returns its exit code."""
 
     def __init__(
-        self, config: Any, folder: Path, record: Path, uwb_hz: float = 10.0, imu_hz: float = 50.0
+        self,
+        config: Any,
+        folder: Path,
+        record: Path,
+        uwb_hz: float = 10.0,
+        imu_hz: float = 50.0,
+        tags: dict[str, tuple[float, float, float]] | None = None,
     ) -> None:
         self.config = config
         self.record = record
-        self.uwb = FakeDwm1001(folder / "uwb", rate_hz=uwb_hz, streaming="lec", log_every=0,
-                               corrupt_every=0)  # fmt: skip
+        #: With ``tags``: one DWM1001 per tag at ``folder/uwb-<tag>``, at the tag's position.
+        self.uwbs = [
+            FakeDwm1001(folder / ("uwb" if tags is None else f"uwb-{tag}"), rate_hz=uwb_hz,
+                        streaming="lec", log_every=0, corrupt_every=0, position=position,
+                        seed=k + 1)
+            for k, (tag, position) in enumerate((tags or {"": None}).items())
+        ]  # fmt: skip
+        self.uwb = self.uwbs[0]
         self.imu = FakeMicrobit(folder / "imu", rate_hz=imu_hz, bad_every=0)
         self.supervisor: Any = None
         self._run: asyncio.Task[int] | None = None
@@ -274,7 +296,8 @@ class RobotRun:
     async def __aenter__(self) -> RobotRun:
         from augbot import runtime  # noqa: PLC0415
 
-        self.uwb.plug()
+        for uwb in self.uwbs:
+            uwb.plug()
         self.imu.plug()
         options = runtime.Options(mode="robot", record=self.record, progress=False)
         self.supervisor = runtime.Supervisor(runtime.build_graph(self.config, options))
@@ -292,5 +315,6 @@ class RobotRun:
             self.supervisor.request_stop("test over")
             with contextlib.suppress(Exception):
                 await self._run
-        self.uwb.stop()
+        for uwb in self.uwbs:
+            uwb.stop()
         self.imu.stop()

@@ -80,7 +80,7 @@ def test_replay_at_max_speed_reproduces_every_estimate(minute: Path, tmp_path: P
     )
     live, again = estimates(minute), estimates(out)
     assert len(estimates(minute, "least_squares")) == 600
-    assert {e.estimator for e in live} == set(ESTIMATORS)
+    assert {e.estimator for e in live} == set(ESTIMATORS) - {"rigid_body"}  # no body
     assert again == live  # every estimator, value for value, stamp for stamp
     counts = RecordingReader(out).topic_counts()
     assert counts["/uwb"] == 600 and counts["/ground_truth"] == 3001
@@ -129,8 +129,15 @@ def test_replay_uses_the_recordings_own_config(
 def test_eval_json_shape(minute: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["eval", str(minute), "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert set(result) == {"reference", "crlb_rmse_m", "crlb_noise", "estimators", "refused"}
+    assert set(result) == {"reference", "crlb_rmse_m", "crlb_noise", "estimators", "refused",
+                           "heading_deg"}  # fmt: skip
     assert result["reference"] == "ground_truth"
+    # the estimators that give a heading are scored on it too, in degrees
+    assert set(result["heading_deg"]) == {"ekf", "ekf_smoothed", "dead_reckoning",
+                                          "dead_reckoning_sp", "dead_reckoning_acc"}  # fmt: skip
+    ekf = result["heading_deg"]["ekf"]
+    assert set(ekf) == {"n", "rmse_deg", "median_deg", "mean_deg", "p95_deg", "max_deg"}
+    assert ekf["n"] == 600 and 0.0 < ekf["rmse_deg"] < 10.0
     assert 0.3 < result["crlb_rmse_m"] < 0.7
     assert result["crlb_noise"] == "sim.uwb.noise_std"  # a simulation knows its true noise
     # every UWB frame of the minute is accounted for; least squares answered each one

@@ -64,7 +64,7 @@ def test_sim_toml_has_the_originals_numbers() -> None:
 
 def test_robot_toml_has_the_originals_set_up() -> None:
     config = load_config(CONFIGS / "robot.toml")
-    assert (config.uwb.port, config.uwb.baud) == ("/dev/ttyACM1", 115200)
+    assert (config.uwb[0].port, config.uwb[0].baud) == ("/dev/ttyACM1", 115200)
     assert (config.imu.port, config.imu.baud, config.imu.heading_offset_deg) == (
         "/dev/ttyACM0",
         115200,
@@ -235,3 +235,66 @@ def test_nan_and_inf_coordinates_are_refused_naming_the_key(
 def test_nan_coordinates_in_set_are_refused_naming_the_key(override: str, key: str) -> None:
     with pytest.raises(ConfigError, match=rf"--set .*{re.escape(key)}: .*finite"):
         load_config(None, [override])
+
+
+SEVERAL_TAGS = """
+[tag]
+id = "front"
+[body]
+id = "robot"
+lever_arms = { front = [0.1, 0.0], rear = [-0.1, 0.0] }
+[[uwb]]
+port = "/dev/augbot-uwb-front"
+tag_id = "front"
+[[uwb]]
+port = "/dev/augbot-uwb-rear"
+tag_id = "rear"
+stream = "les"
+"""
+
+
+def test_several_uwb_sources_each_with_its_port_and_tag(tmp_path: Path) -> None:
+    path = tmp_path / "two.toml"
+    path.write_text(SEVERAL_TAGS, encoding="utf-8")
+    config = load_config(path)
+    assert [(tag, u.port, u.stream) for tag, u in config.uwb_tags()] == [
+        ("front", "/dev/augbot-uwb-front", "lec"), ("rear", "/dev/augbot-uwb-rear", "les"),
+    ]  # fmt: skip
+    assert config.body.lever_arms == {"front": (0.1, 0.0), "rear": (-0.1, 0.0)}
+    assert "rigid_body" in enabled_estimators(config)
+    # one of them changed from the command line, by its place in the list
+    again = load_config(path, ["uwb.1.baud=921600"])
+    assert [u.baud for u in again.uwb] == [115200, 921600]
+    with pytest.raises(ConfigError, match=r"--set uwb\.5\.baud=9600: uwb\.5: there are 2 entries"):
+        load_config(path, ["uwb.5.baud=9600"])
+    # one [uwb] table is the one tag it always was, carrying tag.id
+    single = load_config(None, ["uwb.port='/dev/ttyUSB0'"])
+    assert [(tag, u.port) for tag, u in single.uwb_tags()] == [("tag0", "/dev/ttyUSB0")]
+    assert "rigid_body" not in enabled_estimators(single)
+
+
+@pytest.mark.parametrize(
+    ("change", "expected"),
+    [
+        ('tag_id = "rear"\n', "uwb: each \\[\\[uwb\\]\\] source needs its own tag_id"),
+        ('port = "/dev/augbot-uwb-rear"\ntag_id = "spare"\n', "needs its own port"),
+        (None, "with several \\[\\[uwb\\]\\] sources each needs its own tag_id"),
+    ],
+    ids=["same tag", "same port", "no tag id"],
+)
+def test_several_uwb_sources_that_clash_are_refused(
+    tmp_path: Path, change: str | None, expected: str
+) -> None:
+    text = SEVERAL_TAGS.replace('port = "/dev/augbot-uwb-front"\ntag_id = "front"\n',
+                                change if change is not None else 'port = "/dev/x"\n')  # fmt: skip
+    path = tmp_path / "clash.toml"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(ConfigError, match=expected):
+        load_config(path)
+
+
+def test_a_body_must_carry_the_tag_the_imu_goes_with() -> None:
+    with pytest.raises(ConfigError, match=r"tag\.id 'tag0' is neither one of body\.lever_arms"):
+        load_config(None, ["body.lever_arms={left=[0.0, 0.1], right=[0.0, -0.1]}"])
+    with pytest.raises(ConfigError, match=r"body\.id 'left' is also a tag"):
+        load_config(None, ["tag.id='left'", "body.id='left'", "body.lever_arms={left=[0, 0.1]}"])

@@ -55,7 +55,7 @@ def test_the_unit_is_rated_ok_by_systemd_analyze_security() -> None:
 
 def test_the_service_config_layers_load() -> None:
     config = load_config([CONFIGS / "robot.toml", CONFIGS / "systemd" / "local.toml"])
-    assert (config.uwb.port, config.imu.port) == ("/dev/augbot-uwb", "/dev/augbot-imu")
+    assert (config.uwb[0].port, config.imu.port) == ("/dev/augbot-uwb", "/dev/augbot-imu")
     assert config.drive.kp == 0.6
 
 

@@ -81,12 +81,15 @@ def config(*overrides: str):  # type: ignore[no-untyped-def]
 def test_every_estimator_is_registered_enabled_and_named() -> None:
     assert set(ESTIMATORS) == {
         "decawave", "least_squares", "least_squares_ma", "dead_reckoning", "dead_reckoning_sp",
-        "dead_reckoning_acc", "ekf", "ekf_smoothed",
+        "dead_reckoning_acc", "ekf", "ekf_smoothed", "rigid_body",
     }  # fmt: skip
     simulated = config().simulated()  # the dead reckonings need the square's start and speed
-    assert enabled_estimators(simulated) == list(ESTIMATORS)
+    # rigid_body needs a body carrying tags
+    assert enabled_estimators(simulated) == [n for n in ESTIMATORS if n != "rigid_body"]
+    on_a_body = config("tag.id='front'", "body.lever_arms={front=[0.1, 0.0], rear=[-0.1, 0.0]}")
+    assert enabled_estimators(on_a_body.simulated()) == list(ESTIMATORS)
     for name in ESTIMATORS:
-        assert create_estimator(name, simulated).name == name
+        assert create_estimator(name, on_a_body.simulated()).name == name
 
 
 # -- decawave ---------------------------------------------------------------------------------
@@ -570,7 +573,7 @@ def _eval(path: Path) -> dict:  # type: ignore[type-arg]
 
 
 def test_every_estimator_reports_on_the_square(square_eval: dict) -> None:  # type: ignore[type-arg]
-    assert set(square_eval["estimators"]) == set(ESTIMATORS)
+    assert set(square_eval["estimators"]) == set(ESTIMATORS) - {"rigid_body"}  # no body
     assert square_eval["crlb_rmse_m"] == pytest.approx(0.48, abs=0.05)
 
 

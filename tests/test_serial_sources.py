@@ -214,7 +214,7 @@ def test_dwm1001_source_enters_shell_mode_starts_lec_and_stops_it_on_close(tmp_p
     async def scenario() -> tuple[FakeDwm1001, list[tuple[str, Any]], Dwm1001Source]:
         device = FakeDwm1001(tmp_path / "augbot-uwb", rate_hz=50)
         device.plug()
-        source = Dwm1001Source(config_for(tmp_path / "augbot-uwb").uwb, settle_s=0.2)
+        source = Dwm1001Source(config_for(tmp_path / "augbot-uwb").uwb[0], settle_s=0.2)
         async with source:
             out = await collect(source, 40)
             assert device.streaming == "lec"
@@ -254,7 +254,7 @@ def test_a_module_already_streaming_is_left_streaming(tmp_path: Path) -> None:
         device = FakeDwm1001(tmp_path / "uwb", rate_hz=50, streaming="les")
         device.plug()
         source = Dwm1001Source(
-            config_for(tmp_path / "uwb", None, "uwb.stream='les'").uwb, settle_s=0.5
+            config_for(tmp_path / "uwb", None, "uwb.stream='les'").uwb[0], settle_s=0.5
         )
         async with source:
             out = await collect(source, 10)
@@ -280,7 +280,7 @@ def test_one_frame_in_the_settle_window_is_enough_to_leave_a_stream_alone(tmp_pa
             tmp_path / "uwb", rate_hz=5, streaming="lec", log_every=0, corrupt_every=0
         )
         device.plug()
-        source = Dwm1001Source(config_for(tmp_path / "uwb").uwb, settle_s=0.3, pace_s=0.0)
+        source = Dwm1001Source(config_for(tmp_path / "uwb").uwb[0], settle_s=0.3, pace_s=0.0)
         async with source:
             out = await collect(source, 3)
         device.stop()
@@ -305,7 +305,7 @@ def test_100_unplug_replug_cycles_resume_each_time(tmp_path: Path) -> None:
         device = FakeDwm1001(tmp_path / "uwb", rate_hz=100, log_every=0, corrupt_every=0)
         device.plug()
         source = Dwm1001Source(
-            config_for(tmp_path / "uwb").uwb,
+            config_for(tmp_path / "uwb").uwb[0],
             backoff_s=(0.01, 0.05),
             pace_s=0.0,
             settle_s=0.05,
@@ -339,7 +339,7 @@ def test_a_module_that_resets_with_its_port_open_is_started_again_20_times(
     async def scenario() -> tuple[list[float], Dwm1001Source]:
         device = FakeDwm1001(tmp_path / "uwb", rate_hz=50, log_every=0, corrupt_every=0)
         device.plug()
-        settings = config_for(tmp_path / "uwb", None, f"uwb.stall_s={stall_s}").uwb
+        settings = config_for(tmp_path / "uwb", None, f"uwb.stall_s={stall_s}").uwb[0]
         source = Dwm1001Source(settings, pace_s=0.0, settle_s=0.1, confirm_s=1.0)
         loop = asyncio.get_running_loop()
         recoveries: list[float] = []
@@ -474,7 +474,7 @@ def test_250k_mutated_lines_per_device_into_robot_mode(tmp_path: Path) -> None:
             return code
 
     assert asyncio.run(scenario()) == 0  # alive to the end, and a clean stop
-    limits = config.uwb
+    limits = config.uwb[0]
     finals: dict[str, dict[str, int]] = {}
     for item in RecordingReader(record).messages():
         m = item.message

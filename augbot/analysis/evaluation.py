@@ -95,6 +95,9 @@ class Evaluation:
     #: What was scored, when not everything: ``from_s``/``to_s`` (seconds after the
     #: recording's first message) and ``tag``.
     selection: dict[str, Any] = field(default_factory=dict)
+    #: Against ground truth, each estimator that gives a heading: its absolute heading errors'
+    #: statistics, in degrees (the fields named ``_m`` hold degrees here).
+    heading: dict[str, ErrorStats] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """The documented JSON object (with ``laps`` when scored against control points)."""
@@ -120,6 +123,11 @@ class Evaluation:
             ]
         if self.tags:
             out["tags"] = {tag: _stats_json(stats) for tag, stats in sorted(self.tags.items())}
+        if self.heading:
+            out["heading_deg"] = {
+                name: {key.replace("_m", "_deg"): value for key, value in stats.items()}
+                for name, stats in _stats_json(self.heading).items()
+            }
         return out
 
     def table(self) -> str:
@@ -150,6 +158,8 @@ class Evaluation:
             lines.append(f"tag {tag}: rmse m: {summary}")
         for name, s in sorted(self.estimators_3d.items()):
             lines.append(_row(name + " (3D)", s))
+        for name, s in sorted(self.heading.items()):
+            lines.append(_row(name + " (heading °)", s))
         for name, counts in sorted(self.refused.items()):
             frames, refused = counts.get("frames_in", 0), counts.get("frames_without_estimate", 0)
             if frames and refused:
@@ -243,6 +253,16 @@ class Track:
             + (e[keep, 2] - gz[keep]) ** 2
         )
         return d
+
+    def heading_errors(self, estimates: list[Estimate]) -> FloatArray:
+        """Heading error (degrees, wrapped to ±180) of each estimate with a yaw that the truth
+        covers."""
+        with_yaw = [e for e in estimates if e.yaw_rad is not None]
+        t = np.array([e.stamp_ns for e in with_yaw], dtype=np.float64)
+        _, _, yaw, covered = self.at(t)
+        got = np.array([e.yaw_rad for e in with_yaw], dtype=np.float64)
+        wrapped: FloatArray = np.degrees(np.angle(np.exp(1j * (got[covered] - yaw[covered]))))
+        return wrapped
 
     def errors(self, estimates: list[Estimate]) -> FloatArray:
         """Planar error of each estimate the truth covers (the others are left out)."""
@@ -645,6 +665,12 @@ def evaluate_data(data: RecordingData) -> Evaluation:
             joined = joined[np.isfinite(joined)]
             if joined.size:
                 in_3d[name] = ErrorStats.of(joined)
+    heading: dict[str, ErrorStats] = {}
+    for name, per_tag in data.estimates.items():
+        parts = [tracks[t].heading_errors(items) for t, items in per_tag.items() if t in tracks]
+        joined = np.abs(np.concatenate(parts)) if parts else np.empty(0)
+        if joined.size:
+            heading[name] = ErrorStats.of(joined)
     return Evaluation(
         "ground_truth",
         bound,
@@ -655,6 +681,7 @@ def evaluate_data(data: RecordingData) -> Evaluation:
         crlb_noise=noise if bound is not None else "",
         estimators_3d=in_3d,
         refused=refused,
+        heading=heading,
     )
 
 

@@ -54,7 +54,7 @@ def _line_to_estimate_ms(lines: int) -> tuple[float, float]:
 
     async def scenario() -> None:
         bus_ = Bus()
-        source = Dwm1001Source(config.uwb, tag_id=config.tag.id, settle_s=0.3, pace_s=0.0)
+        source = Dwm1001Source(config.uwb[0], tag_id=config.tag.id, settle_s=0.3, pace_s=0.0)
         publisher = bus_.publisher(*source.topics, name="source")
         ls = LeastSquares.from_config(config)
         sub = bus_.subscribe(UWB.name, maxsize=4096, name="ls")

@@ -66,6 +66,9 @@ class Common:
     max_gap_ns: int = 5_000_000_000
     #: The EKF's settings, which its smoother (``ekf_smoothed``) runs with.
     ekf: EkfConfig = field(default_factory=EkfConfig)
+    #: The body carrying several tags: its id, and each tag's (x, y) on it (``[body]``).
+    body_id: str = "body"
+    lever_arms: Mapping[str, tuple[float, float]] = field(default_factory=dict)
 
     def range_bias(self) -> RangeBias:
         """The biases to subtract from each tag's ranges."""
@@ -86,6 +89,8 @@ class Common:
             estimators.least_squares,
             round(estimators.max_gap_s * 1e9),
             estimators.ekf,
+            config.body.id,
+            dict(config.body.lever_arms),
         )
 
 
@@ -147,6 +152,7 @@ ESTIMATORS: Final[Mapping[str, Entry]] = {
         "dead_reckoning_acc": "augbot.estimators.dead_reckoning:DeadReckoningAcc",
         "ekf": "augbot.estimators.ekf:Ekf",
         "ekf_smoothed": "augbot.estimators.smoother:EkfSmoothed",
+        "rigid_body": "augbot.estimators.rigid_body:RigidBody",
     }.items()
 }
 
@@ -157,12 +163,15 @@ def enabled_estimators(config: Config, mode: str | None = None) -> list[str]:
     return [
         name
         for name, entry in ESTIMATORS.items()
-        if _on(entry.settings(config)) and (mode is None or mode in entry.modes)
+        if _on(name, entry.settings(config), config) and (mode is None or mode in entry.modes)
     ]
 
 
-def _on(settings: Any) -> bool:
-    """A section's ``active`` (on when fully configured), else its ``enabled``."""
+def _on(name: str, settings: Any, config: Config) -> bool:
+    """A section's ``active`` (on when fully configured), else its ``enabled``; ``rigid_body``
+    needs a body of several tags besides."""
+    if name == "rigid_body" and not config.body.lever_arms:
+        return False
     return bool(getattr(settings, "active", settings.enabled))
 
 

@@ -173,6 +173,10 @@ class GroundTruthSpec(FileSpec):
     transform: TransformSpec = TransformSpec()
     #: A column whose 0/false/no marks a row the reference could not give.
     valid_column: Column | None = None
+    #: The body's id: its own ground truth (the reference point and its heading) is written
+    #: under it too, and the config's ``[body]`` gets this id and the lever arms (x, y), unless
+    #: ``[config.body]`` says otherwise (so ``rigid_body`` runs on the import).
+    body: str | None = None
 
 
 Triple = Annotated[tuple[Column, Column, Column], BeforeValidator(_list_to_tuple)]
@@ -471,6 +475,10 @@ def _truth(
             values = [0.0, 0.0]
         yaw = heading + offset
         cx, cy = values[0], values[1]
+        if spec.body is not None:
+            wx = tx + cos_t * cx - sin_t * cy
+            wy = ty + sin_t * cx + cos_t * cy
+            yield GroundTruth(stamp, spec.body, wx, wy, math.remainder(yaw + turn, math.tau), valid)
         for tag, arm in arms.items():
             ax, ay = arm[0], arm[1]
             px = cx + math.cos(yaw) * ax - math.sin(yaw) * ay
@@ -549,6 +557,12 @@ def _config(spec: ImportSpec, anchors: Mapping[str, Point], tags: Sequence[str])
     tag = dict(data.get("tag", {}))
     tag.setdefault("id", tags[0])
     data["tag"] = tag
+    truth = spec.ground_truth
+    if truth is not None and truth.body is not None:
+        body = dict(data.get("body", {}))
+        body.setdefault("id", truth.body)
+        body.setdefault("lever_arms", {t: list(truth.lever_arms[t][:2]) for t in truth.lever_arms})
+        data["body"] = body
     try:
         return Config.model_validate(data)
     except ValidationError as exc:

@@ -111,7 +111,7 @@ def import_uart(
     except OSError as exc:
         raise RecordingError(f"{capture}: cannot read: {exc.strerror or exc}") from exc
     tz = datetime.timezone(datetime.timedelta(hours=utc_offset_h))
-    uwb = config.uwb
+    uwb = config.uwb[0]
     limits = Limits(uwb.max_range_m, uwb.max_coordinate_m)
     report = UartReport()
     counts = report.counts

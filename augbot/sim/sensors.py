@@ -7,6 +7,7 @@ sample took.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -25,7 +26,15 @@ from augbot.config import (
     SimUwbConfig,
 )
 from augbot.geometry.multilateration import NoFix, linearised_2d, principal_axis
-from augbot.messages import Anchor, AnchorRange, FirmwareEstimate, ImuSample, Point, UwbFrame
+from augbot.messages import (
+    Anchor,
+    AnchorRange,
+    FirmwareEstimate,
+    ImuSample,
+    Point,
+    UwbFrame,
+    Vector3,
+)
 from augbot.sim.track import Track
 
 STANDARD_GRAVITY_MG = 1000.0
@@ -177,6 +186,7 @@ class ImuModel:
         self.rng = rng
         self.source_offset_deg = source_offset_deg
         self._last_velocity = (0.0, 0.0)
+        self._last_yaw: float | None = None
 
     def sample(
         self,
@@ -213,9 +223,17 @@ class ImuModel:
             accel_z_mg=float(round(STANDARD_GRAVITY_MG + config.accel_noise_std * noise[3] * mg)),
             timestamp_ms=stamp_ns // 1_000_000,
         )
-        return microbit.to_sample(
+        sample = microbit.to_sample(
             reading, stamp_ns=stamp_ns, tag_id=tag_id, heading_offset_deg=self.source_offset_deg
         )
+        last_yaw, self._last_yaw = self._last_yaw, yaw
+        if not config.gyro:
+            return sample
+        # its own draw, only when simulated, so that a run without a gyro draws as before
+        error = config.gyro_bias_deg_s + config.gyro_noise_std_deg_s * self.rng.standard_normal()
+        turn = 0.0 if last_yaw is None else math.remainder(yaw - last_yaw, math.tau) / period_s
+        rate = Vector3(0.0, 0.0, turn + math.radians(error))
+        return dataclasses.replace(sample, angular_velocity=rate)
 
 
 class ReflectanceArray:

@@ -57,6 +57,12 @@ class World:
         sim = config.sim
         self.config = config
         self.tag_id = config.tag.id
+        #: The tags the body carries and where (x forward, y left): one at its origin unless
+        #: ``body.lever_arms`` places several; with a body, ground truth is the body's too.
+        self.tags: dict[str, tuple[float, float]] = dict(config.body.lever_arms) or {
+            self.tag_id: (0.0, 0.0)
+        }
+        self.body_id = config.body.id if config.body.lever_arms else None
         # one stream per sensor, so that adding draws to one never shifts another's
         streams = np.random.SeedSequence(seed).spawn(3)
         self.step_ns = 1_000_000_000 // sim.physics_hz
@@ -178,9 +184,11 @@ class World:
 
     def start(self) -> list[Output]:
         """Messages describing the world at time zero (the anchor layout, the first pose)."""
+        x, y, yaw = self.robot.pose
+        z = None if self.walker is None else self.walker.height(0.0)
         return [
             (ANCHOR_CONFIG, AnchorConfig(0, self.uwb.anchors)),
-            (GROUND_TRUTH, self._ground_truth()),
+            *((GROUND_TRUTH, truth) for truth in self._truths(x, y, yaw, z)),
         ]
 
     def step(self) -> list[Output]:
@@ -212,8 +220,7 @@ class World:
         n = self.steps
         now = self.time_ns
         if n % self._gt_every == 0:
-            truth = GroundTruth(now, self.tag_id, x, y, wrap_angle(yaw), z=z)
-            out.append((GROUND_TRUTH, truth))
+            out.extend((GROUND_TRUTH, truth) for truth in self._truths(x, y, yaw, z))
         if n % self._imu_every == 0:
             period = self.dt * self._imu_every
             velocity = tuple(robot.body.velocity)
@@ -224,7 +231,8 @@ class World:
                 )
             )
         if n % self._uwb_every == 0:
-            out.append((UWB, self.uwb.frame(now, self.tag_id, x, y, z)))
+            for tag, (tx, ty) in self._placed(x, y, yaw):
+                out.append((UWB, self.uwb.frame(now, tag, tx, ty, z)))
         seen = self.control_points.check(now, x, y, yaw) if self._check_points else None
         if seen is not None:
             index, name, since = seen
@@ -246,7 +254,19 @@ class World:
             self._progress_m += delta
         self._track_s = s
 
-    def _ground_truth(self) -> GroundTruth:
-        x, y, yaw = self.robot.pose
-        z = None if self.walker is None else self.walker.height(0.0)
-        return GroundTruth(self.time_ns, self.tag_id, x, y, wrap_angle(yaw), z=z)
+    def _placed(self, x: float, y: float, yaw: float) -> list[tuple[str, tuple[float, float]]]:
+        """Each tag with where it is when the body is at (x, y, yaw)."""
+        c, s = math.cos(yaw), math.sin(yaw)
+        return [
+            (tag, (x + c * ax - s * ay, y + s * ax + c * ay)) for tag, (ax, ay) in self.tags.items()
+        ]
+
+    def _truths(self, x: float, y: float, yaw: float, z: float | None) -> list[GroundTruth]:
+        """The true pose of the body (with several tags) and of each tag."""
+        now, heading = self.time_ns, wrap_angle(yaw)
+        body = self.body_id
+        truths = [] if body is None else [GroundTruth(now, body, x, y, heading, z=z)]
+        truths += [
+            GroundTruth(now, tag, tx, ty, heading, z=z) for tag, (tx, ty) in self._placed(x, y, yaw)
+        ]
+        return truths

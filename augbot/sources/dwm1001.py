@@ -37,14 +37,22 @@ class Dwm1001Source(SerialLineSource):
     restartable = True
 
     @classmethod
-    def for_run(cls, settings: UwbSerialConfig, run: RunContext) -> list[Self]:
-        """The tag, unless ``uwb.enabled`` is off."""
-        if not settings.enabled:
-            return []
-        positions = None
-        if settings.anchor_positions == "config":
-            positions = {a.id: Point(*a.position) for a in run.config.anchors}
-        return [cls(settings, tag_id=run.tag_id, positions=positions)]
+    def for_run(cls, settings: list[UwbSerialConfig], run: RunContext) -> list[Self]:
+        """One source per ``[[uwb]]`` entry that is enabled, each for its own tag."""
+        placed = {a.id: Point(*a.position) for a in run.config.anchors}
+        sources = [
+            cls(
+                source,
+                tag_id=source.tag_id or run.tag_id,
+                positions=placed if source.anchor_positions == "config" else None,
+            )
+            for source in settings
+            if source.enabled
+        ]
+        if len(settings) > 1:
+            for made in sources:
+                made.label = f"uwb {made.tag_id}"
+        return sources
 
     def __init__(
         self,

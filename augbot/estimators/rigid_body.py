@@ -1,0 +1,375 @@
+"""``rigid_body``: a body's position and heading from the ranges of every UWB tag it carries.
+
+The tags sit at known lever arms on the body (``body.lever_arms``: x forward, y left); a range
+from tag k to an anchor is ``|p + R(yaw)·aₖ − anchor|``, so ranges from two or more tags tell the
+heading with no compass, and every tag's ranges improve the same position. An extended Kalman
+filter over the body's pose:
+
+* ``holonomic`` (default): state ``[x, y, yaw, vx, vy, turn rate]``, constant velocity and turn
+  rate, heading apart from travel (a pushed trolley, a person, a robot that slides);
+  ``differential_drive``: ``[x, y, yaw, speed, turn rate]``, the body moving along its heading
+  (the AlphaBot2), so its travel tells the heading too.
+* Each UWB frame (of any of the body's tags, each at its own stamp: tags on their own serial
+  links are not synchronised) predicts to its stamp and updates with all its ranges at once, after
+  a Mahalanobis gate on each range (NLoS, counted ``gated``). A frame up to ``max_late_s`` older
+  than the filter is applied at the filter's time (``applied_late``); older ones are dropped
+  (``out_of_order``). After ``restart_after_bad_frames`` frames in a row in which most ranges
+  fail the gate, the filter is taken to be wrong and starts again (``restarts``).
+* An IMU sample of the body (its ``tag_id`` the body's or one of its tags') predicts and, when it
+  measures a turn rate, updates the turn rate with it. The micro:bit has no gyroscope (its rates
+  are exactly zero): such samples are counted ``no_turn_rate`` and only predict.
+* The filter starts from the tags' own least-squares fixes within ``start_window_s`` of each
+  other: the rigid alignment of the lever arms onto them gives position and heading, with their
+  uncertainty. A body with one tag starts with its heading unknown (travel may teach it, with
+  ``differential_drive``).
+
+Estimates carry the body's id as ``tag_id``, its yaw, the position covariance and the full
+(x, y, yaw) covariance (``pose_covariance``); one follows every frame that updated the filter.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from augbot.config import RigidBodyConfig
+from augbot.estimators import Common, Estimator, time_break
+from augbot.estimators.least_squares import LeastSquares
+from augbot.geometry.multilateration import corrected_range
+from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
+from augbot.topics import IMU, UWB
+
+log = logging.getLogger(__name__)
+
+NAME = "rigid_body"
+X, Y, YAW = 0, 1, 2
+#: A body's start from fixes taken up to this far apart (s) is uncertain by this speed times
+#: their spread (m/s): the body may have moved in between.
+START_SPEED_M_S = 1.0
+#: ``differential_drive``: the share of the acceleration noise that moves the body sideways.
+SLIP = 0.01
+#: Start-up uncertainty of the velocity and turn-rate states.
+INITIAL_SPEED_STD = 1.0
+INITIAL_TURN_STD = 1.0
+FloatArray = np.ndarray[Any, np.dtype[np.float64]]
+
+
+def _wrap(angle: float) -> float:
+    return math.remainder(angle, math.tau)
+
+
+class _Pose:
+    """The filter of one body: state, covariance, time, bad frames in a row."""
+
+    __slots__ = ("bad", "cov", "stamp_ns", "state")
+
+    def __init__(self, state: FloatArray, cov: FloatArray, stamp_ns: int) -> None:
+        self.state = state
+        self.cov = cov
+        self.stamp_ns = stamp_ns
+        self.bad = 0
+
+
+def align(
+    arms: list[tuple[float, float]], points: list[tuple[float, float]]
+) -> tuple[float, float, float]:
+    """The body pose (x, y, yaw) that best puts lever arms ``arms`` on ``points`` (2D Procrustes,
+    rotation only: a body cannot be mirrored)."""
+    n = len(arms)
+    ax = sum(a[0] for a in arms) / n
+    ay = sum(a[1] for a in arms) / n
+    px = sum(p[0] for p in points) / n
+    py = sum(p[1] for p in points) / n
+    cross = dot = 0.0
+    for (a0, a1), (p0, p1) in zip(arms, points, strict=True):
+        u, v, s, t = a0 - ax, a1 - ay, p0 - px, p1 - py
+        cross += u * t - v * s
+        dot += u * s + v * t
+    yaw = math.atan2(cross, dot) if cross or dot else 0.0
+    c, s = math.cos(yaw), math.sin(yaw)
+    return px - (c * ax - s * ay), py - (s * ax + c * ay), yaw
+
+
+class RigidBody(Estimator):
+    """The body's pose filter; see the module docstring."""
+
+    name = NAME
+    inputs = (UWB, IMU)
+    tunable = ("gate_sigma", "accel_noise", "angular_accel_noise")
+
+    def __init__(self, settings: RigidBodyConfig, common: Common) -> None:
+        self.body_id = common.body_id
+        self.arms = dict(common.lever_arms)
+        self.height = common.tag_height_m
+        self.range_var = common.range_std_m**2
+        self.bias = common.range_bias()
+        self.holonomic = settings.motion_model == "holonomic"
+        self.n = 6 if self.holonomic else 5
+        self.turn = self.n - 1
+        self.gyro_var = math.radians(settings.gyro_std_deg_s) ** 2 if settings.use_gyro else None
+        self.restart_after = settings.restart_after_bad_frames
+        self.max_gap_ns = common.max_gap_ns
+        self.max_late_ns = round(settings.max_late_s * 1e9)
+        self.start_window_ns = round(settings.start_window_s * 1e9)
+        self._tune(settings)
+        #: Each tag's own fixes, for the start.
+        self.solver = LeastSquares(common.least_squares, common, name=NAME)
+        self._fixes: dict[str, tuple[int, float, float, float]] = {}
+        self._pose: _Pose | None = None
+        self._said_no_gyro = False
+        #: Inputs or ranges not used, by reason.
+        self.rejected: Counter[str] = Counter()
+        #: Frames applied at the filter's time, a little after their own.
+        self.applied_late = 0
+
+    def _tune(self, settings: RigidBodyConfig) -> None:
+        self.gate2 = settings.gate_sigma**2
+        self.accel_q = settings.accel_noise**2
+        self.turn_q = settings.angular_accel_noise**2
+
+    def retune(self, settings: RigidBodyConfig, common: Common) -> None:
+        """The gate and the noise densities from now on; the filter goes on."""
+        self._tune(settings)
+
+    @property
+    def counters(self) -> Mapping[str, int]:
+        """:attr:`rejected`, and ``applied_late`` when some frames were."""
+        if self.applied_late:
+            return {**self.rejected, "applied_late": self.applied_late}
+        return self.rejected
+
+    def update(self, message: Message) -> list[Estimate]:
+        """Predict and correct with one message; an estimate after each UWB frame it used."""
+        if isinstance(message, UwbFrame):
+            return self._uwb(message)
+        if isinstance(message, ImuSample):
+            self._imu(message)
+        return []
+
+    # -- inputs ---------------------------------------------------------------------------
+
+    def _imu(self, sample: ImuSample) -> None:
+        if sample.tag_id != self.body_id and sample.tag_id not in self.arms:
+            self.rejected["imu_not_on_body"] += 1
+            return
+        pose = self._pose
+        if pose is None:
+            self.rejected["imu_before_start"] += 1
+            return
+        if not self._advance(pose, sample.stamp_ns):
+            return
+        rate = sample.angular_velocity
+        if self.gyro_var is None:
+            return
+        if rate.x == 0.0 and rate.y == 0.0 and rate.z == 0.0:
+            self.rejected["no_turn_rate"] += 1
+            if not self._said_no_gyro:
+                self._said_no_gyro = True
+                log.info("%s: the IMU measures no turn rate (a micro:bit): heading from the "
+                         "ranges alone", self.name)  # fmt: skip
+            return
+        h = np.zeros((1, self.n))
+        h[0, self.turn] = 1.0
+        innovation = np.array([rate.z - pose.state[self.turn]])
+        self._correct(pose, h, innovation, np.array([self.gyro_var]))
+
+    def _uwb(self, frame: UwbFrame) -> list[Estimate]:
+        arm = self.arms.get(frame.tag_id)
+        if arm is None:
+            self.rejected["tag_not_on_body"] += 1
+            return []
+        pose = self._pose
+        if pose is not None and (why := time_break(pose.stamp_ns, frame.stamp_ns, self.max_gap_ns)):
+            self.rejected[why] += 1
+            pose = self._pose = None
+            self._fixes.clear()
+        if pose is None:
+            return self._start(frame)
+        if not self._advance(pose, frame.stamp_ns):
+            return []
+        bias = self.bias.of(frame.tag_id)
+        ranges = [
+            (r.anchor_id, r.position, value)
+            for r in frame.ranges
+            if (value := corrected_range(r, bias)) is not None
+        ]
+        if not ranges:
+            self.rejected["no_usable_range"] += 1
+            return []
+        used = self._ranges(pose, arm, ranges)
+        if used is None:  # the filter, not most anchors, is wrong: start again
+            self.rejected["restarts"] += 1
+            self._pose = None
+            self._fixes.clear()
+            return self._start(frame)
+        if not used:
+            return []
+        return [self._estimate(pose, frame, used)]
+
+    # -- the start ------------------------------------------------------------------------
+
+    def _start(self, frame: UwbFrame) -> list[Estimate]:
+        fix = self.solver.solve(frame)
+        if fix is None:
+            return []
+        u = fix.unit_covariance
+        self._fixes[frame.tag_id] = (
+            frame.stamp_ns,
+            fix.x,
+            fix.y,
+            (u[0] + u[4]) / 2 * self.range_var,
+        )
+        recent = {
+            tag: f
+            for tag, f in self._fixes.items()
+            if frame.stamp_ns - f[0] <= self.start_window_ns
+        }
+        if len(recent) < min(2, len(self.arms)):
+            return []
+        arms = [self.arms[tag] for tag in recent]
+        x, y, yaw = align(arms, [(f[1], f[2]) for f in recent.values()])
+        spread_s = (frame.stamp_ns - min(f[0] for f in recent.values())) / 1e9
+        var = max(f[3] for f in recent.values()) + (START_SPEED_M_S * spread_s) ** 2
+        mx = sum(a[0] for a in arms) / len(arms)
+        my = sum(a[1] for a in arms) / len(arms)
+        spread = sum((a[0] - mx) ** 2 + (a[1] - my) ** 2 for a in arms)
+        yaw_var = min(var / spread, math.pi**2) if spread > 0 else math.pi**2
+        state = np.zeros(self.n)
+        state[:3] = (x, y, yaw)
+        cov = np.zeros((self.n, self.n))
+        lever = math.hypot(mx, my)
+        cov[X, X] = cov[Y, Y] = var / len(arms) + yaw_var * lever**2
+        cov[YAW, YAW] = yaw_var
+        for i in range(3, self.turn):
+            cov[i, i] = INITIAL_SPEED_STD**2
+        cov[self.turn, self.turn] = INITIAL_TURN_STD**2
+        self._pose = pose = _Pose(state, cov, frame.stamp_ns)
+        self._fixes.clear()
+        bias = self.bias.of(frame.tag_id)
+        used = tuple(r.anchor_id for r in frame.ranges if corrected_range(r, bias) is not None)
+        return [self._estimate(pose, frame, used)]
+
+    # -- the filter -----------------------------------------------------------------------
+
+    def _advance(self, pose: _Pose, stamp_ns: int) -> bool:
+        """Predict ``pose`` to ``stamp_ns``; a little late is applied now, more is refused."""
+        if stamp_ns < pose.stamp_ns:
+            if pose.stamp_ns - stamp_ns > self.max_late_ns:
+                self.rejected["out_of_order"] += 1
+                return False
+            self.applied_late += 1
+            return True
+        dt = (stamp_ns - pose.stamp_ns) / 1e9
+        pose.stamp_ns = stamp_ns
+        if dt > 0.0:
+            self._predict(pose, dt)
+        return True
+
+    def _predict(self, pose: _Pose, dt: float) -> None:
+        s = pose.state
+        n = self.n
+        f = np.eye(n)
+        q = np.zeros((n, n))
+        qa, qt = self.accel_q, self.turn_q
+        if self.holonomic:
+            f[X, 3] = f[Y, 4] = dt
+            s[X] += s[3] * dt
+            s[Y] += s[4] * dt
+            for p, v in ((X, 3), (Y, 4)):
+                q[p, p] = qa * dt**3 / 3
+                q[p, v] = q[v, p] = qa * dt**2 / 2
+                q[v, v] = qa * dt
+        else:
+            c, si, speed = math.cos(s[YAW]), math.sin(s[YAW]), s[3]
+            f[X, YAW], f[X, 3] = -speed * si * dt, c * dt
+            f[Y, YAW], f[Y, 3] = speed * c * dt, si * dt
+            s[X] += speed * c * dt
+            s[Y] += speed * si * dt
+            q[X, X] = q[Y, Y] = SLIP * qa * dt**3 / 3
+            q[3, 3] = qa * dt
+        t = self.turn
+        f[YAW, t] = dt
+        s[YAW] = _wrap(s[YAW] + s[t] * dt)
+        q[YAW, YAW] = qt * dt**3 / 3
+        q[YAW, t] = q[t, YAW] = qt * dt**2 / 2
+        q[t, t] = qt * dt
+        pose.cov = f @ pose.cov @ f.T + q
+
+    def _ranges(
+        self, pose: _Pose, arm: tuple[float, float], ranges: list[tuple[str, Point, float]]
+    ) -> tuple[str, ...] | None:
+        """Update with one tag's ranges (anchor, its position, range less bias); the anchors
+        used, or None when the frame is one too many in which most failed the gate."""
+        s = pose.state
+        c, si = math.cos(s[YAW]), math.sin(s[YAW])
+        ax, ay = arm
+        tx = s[X] + c * ax - si * ay
+        ty = s[Y] + si * ax + c * ay
+        dtx_dyaw = -si * ax - c * ay
+        dty_dyaw = c * ax - si * ay
+        rows = []
+        innovations = []
+        for _, anchor, measured in ranges:
+            dx, dy, dz = tx - anchor.x, ty - anchor.y, self.height - anchor.z
+            predicted = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if predicted < 1e-6:
+                rows.append([0.0] * self.n)
+                innovations.append(0.0)
+                continue
+            row = [0.0] * self.n
+            row[X], row[Y] = dx / predicted, dy / predicted
+            row[YAW] = (dx * dtx_dyaw + dy * dty_dyaw) / predicted
+            rows.append(row)
+            innovations.append(measured - predicted)
+        h = np.array(rows)
+        nu = np.array(innovations)
+        spread = np.einsum("ij,jk,ik->i", h, pose.cov, h)
+        z2 = nu * nu / (spread + self.range_var)
+        keep = z2 <= self.gate2
+        gated = int(keep.size - keep.sum())
+        if gated:
+            self.rejected["gated"] += gated
+        if 2 * gated > keep.size:
+            pose.bad += 1
+            if pose.bad >= self.restart_after:
+                return None
+        else:
+            pose.bad = 0
+        if not keep.any():
+            return ()
+        self._correct(pose, h[keep], nu[keep], np.full(int(keep.sum()), self.range_var))
+        return tuple(r[0] for r, k in zip(ranges, keep, strict=True) if k)
+
+    @staticmethod
+    def _correct(pose: _Pose, h: FloatArray, innovation: FloatArray, variance: FloatArray) -> None:
+        """The Kalman update with rows ``h``, in Joseph form (the covariance stays symmetric and
+        positive however large the gain)."""
+        p = pose.cov
+        ph = p @ h.T
+        s = h @ ph + np.diag(variance)
+        gain = np.linalg.solve(s, ph.T).T
+        pose.state = pose.state + gain @ innovation
+        pose.state[YAW] = _wrap(pose.state[YAW])
+        a = np.eye(p.shape[0]) - gain @ h
+        pose.cov = a @ p @ a.T + (gain * variance) @ gain.T
+
+    def _estimate(self, pose: _Pose, frame: UwbFrame, anchors: tuple[str, ...]) -> Estimate:
+        p = pose.cov
+        s = pose.state
+        covariance = (p[X, X], p[X, Y], 0.0, p[Y, X], p[Y, Y], 0.0, 0.0, 0.0, 0.0)
+        block = p[:3, :3]
+        return Estimate(
+            frame.stamp_ns,
+            self.body_id,
+            NAME,
+            Point(float(s[X]), float(s[Y]), self.height),
+            tuple(float(v) for v in covariance),
+            _wrap(float(s[YAW])),
+            anchors,
+            pose_covariance=tuple(float(v) for v in block.ravel()),
+        )
