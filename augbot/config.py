@@ -455,7 +455,7 @@ class RigidBodyConfig(Section):
     #: AlphaBot2), so travel tells the heading too.
     motion_model: Literal["holonomic", "differential_drive"] = "holonomic"
     #: Ranges whose normalised innovation exceeds this many sigmas are rejected (NLoS gate).
-    gate_sigma: PositiveFloat = 5.0
+    gate_sigma: PositiveFloat = 3.5
     #: Process noise: acceleration spectral density (m/s²/√Hz).
     accel_noise: PositiveFloat = 0.5
     #: Process noise of the turn rate (rad/s²/√Hz).
@@ -732,6 +732,8 @@ class Config(Section):
     record: RecordConfig = RecordConfig()
     viz: VizConfig = VizConfig()
     mqtt: MqttConfig = MqttConfig()
+    #: The DWM1001 tags on USB serial (robot mode): one ``[uwb]`` table, or a ``[[uwb]]`` table
+    #: for each of several tags on the robot, each on its own port with its own ``tag_id``.
     uwb: Annotated[list[UwbSerialConfig], BeforeValidator(_one_or_many)] = Field(
         default_factory=lambda: [UwbSerialConfig()], min_length=1
     )

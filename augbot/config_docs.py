@@ -98,15 +98,19 @@ def _literal(value: Any) -> str:
     if isinstance(value, BaseModel):
         return "(a table)"
     if isinstance(value, dict):
-        return "none" if not value else f"{len(value)} entries"
+        return "none" if not value else _entries(len(value))
     if isinstance(value, list | tuple):
         if not value:
             return "none"
         if all(isinstance(v, BaseModel) for v in value):
-            return f"{len(value)} entries"
+            return _entries(len(value))
         text = "[" + ", ".join(_literal(v) for v in value) + "]"
-        return text if len(text) <= 48 else f"{len(value)} entries"
+        return text if len(text) <= 48 else _entries(len(value))
     return str(value)
+
+
+def _entries(count: int) -> str:
+    return "1 entry" if count == 1 else f"{count} entries"
 
 
 def rows(model: type[BaseModel] = Config, prefix: str = "") -> Iterator[Row]:
@@ -133,7 +137,7 @@ def _unoptional(annotation: Any) -> Any:
 
 
 def _first_line(model: type[BaseModel]) -> str:
-    return (model.__doc__ or "").strip().split("\n\n")[0].replace("\n", " ")
+    return " ".join((model.__doc__ or "").strip().split("\n\n")[0].split())
 
 
 def table() -> str:

@@ -69,11 +69,14 @@ def test_least_squares_scores_each_tag_within_a_quarter_metre_and_calibration_he
     # bias, never from the simulator's section (0.5 m there would give about 0.48 m)
     assert result["crlb_noise"] == "measured_residuals"
     assert 0.01 < result["crlb_rmse_m"] < 0.06
-    assert set(result["refused"]) == {"least_squares", "ekf", "ekf_smoothed"}  # no decawave here
+    assert set(result["refused"]) == {"least_squares", "ekf", "ekf_smoothed", "rigid_body"}
     assert all(r["frames_without_estimate"] <= 0.01 * r["frames_in"]
                for name, r in result["refused"].items() if name != "ekf_smoothed")  # fmt: skip
     assert "frames_in" not in result["refused"]["ekf_smoothed"]  # it answers at the end
-    assert set(result["tags"]) == {"t0", "t1", "t2"}
+    assert set(result["tags"]) == {"t0", "t1", "t2", "trolley"}  # no decawave here
+    trolley = result["tags"].pop("trolley")
+    assert set(trolley) == {"rigid_body"}  # the body's own estimator, the body's own truth
+    assert trolley["rigid_body"]["rmse_m"] < 0.25
     for tag, stats in result["tags"].items():
         assert 0.05 < stats["least_squares"]["rmse_m"] < 0.25, tag
         # the spec's holonomic EKF is no worse than least squares on a trolley pushed sideways
@@ -89,6 +92,7 @@ def test_least_squares_scores_each_tag_within_a_quarter_metre_and_calibration_he
     assert main(["replay", str(second), "--config", str(fragment), "--record", str(calibrated),
                  "--no-progress"]) == 0  # fmt: skip
     after = eval_json(calibrated, capsys)
+    assert after["tags"].pop("trolley")["rigid_body"]["rmse_m"] < 0.10
     for tag, stats in after["tags"].items():
         assert stats["least_squares"]["rmse_m"] < 0.10, tag
 
@@ -194,7 +198,11 @@ def test_info_says_what_a_recording_holds(
         i.message.tag_id for i in RecordingReader(out).messages() if i.topic == "/ground_truth"
     )
     assert truth["t0"] > 3700
-    assert summary["tags"] == {tag: 3000 + truth[tag] for tag in ("t0", "t1", "t2")}
+    # each tag's frames and truth, and the trolley's own truth (the spec's ground_truth.body)
+    assert summary["tags"] == {
+        **{tag: 3000 + truth[tag] for tag in ("t0", "t1", "t2")},
+        "trolley": truth["t0"],
+    }
     assert summary["topics"]["/uwb"]["count"] == 9000
     assert summary["topics"]["/uwb"]["rate_hz"] == pytest.approx(300, rel=0.01)
     assert summary["duration_s"] == pytest.approx(31.0, abs=0.1)  # the truth runs 1 s past

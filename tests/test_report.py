@@ -7,10 +7,12 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
+from matplotlib.quiver import Quiver
 
 from augbot.analysis.evaluation import evaluate_data, load
-from augbot.analysis.report import FIGURES, figures, pyplot
+from augbot.analysis.report import FIGURES, HEADING_ARROWS, figures, pyplot
 from augbot.cli import main
 from tests.conftest import CONFIGS
 
@@ -55,6 +57,19 @@ def test_each_figure_has_its_panels_and_lines(run: tuple[Path, int], tmp_path: P
         tables = [o for o in data.config.sim.obstacles if len(o.points) > 2]  # type: ignore[union-attr]
         assert len(axes.patches) == len(tables) == 2
         assert len(axes.texts) == 5 + 4  # anchors and control points, labelled
+        # the estimators that give a heading draw it along their track, as arrows
+        name = axes.get_title().split(":")[0]
+        (estimates,) = data.estimates[name].values()
+        quivers = [c for c in axes.collections if isinstance(c, Quiver)]
+        if estimates[0].yaw_rad is None:
+            assert not quivers
+            continue
+        (arrows,) = quivers
+        step = len(estimates) // HEADING_ARROWS
+        assert len(estimates[::step]) == arrows.N
+        drawn = np.arctan2(arrows.V, arrows.U)
+        wanted = [e.yaw_rad for e in estimates[::step]]
+        assert np.allclose(np.angle(np.exp(1j * (drawn - wanted))), 0.0, atol=1e-6)
     # error over time: raw points and a rolling median per estimator, and the bound
     (over_time,) = made["error_over_time"].axes
     assert len(over_time.collections) == 8
@@ -87,6 +102,11 @@ def test_report_writes_png_and_svg_of_each(run: tuple[Path, int], tmp_path: Path
         assert (out / f"{name}.png").stat().st_size > 20_000
         svg = (out / f"{name}.svg").read_text()
         assert svg.lstrip().startswith("<?xml") and len(svg) < 3_000_000  # dense layers rasterised
+    # the heading errors, in their own table
+    summary = (out / "summary.md").read_text()
+    assert "Heading error (degrees)" in summary
+    ekf = evaluate_data(load(path)).heading["ekf"]
+    assert f"| ekf | {ekf.n} | {ekf.rmse_m:.1f} |" in summary
 
 
 def test_compare_three_seeds_prints_the_table_and_writes_the_cdf(

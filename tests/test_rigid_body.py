@@ -133,6 +133,15 @@ def test_late_frames_are_applied_or_counted_and_a_gap_starts_afresh() -> None:
     assert len(later) == 1
     assert (later[0].position.x, later[0].position.y) == pytest.approx((5.0, 4.0), abs=1e-3)
     assert later[0].yaw_rad == pytest.approx(1.0, abs=1e-3)
+    # an IMU sample after such a gap is not predicted across it either
+    still = (Quaternion(0.0, 0.0, 0.0, 1.0), Vector3(0.0, 0.0, 0.0), Vector3(0.0, 0.0, 9.8))
+    fed(rigid, [ImuSample(20_000_000_000, "front", *still)])
+    assert rigid.counters["time_gap"] == 2
+    assert rigid.counters["imu_before_start"] == 1
+    # a frame that gives no fix to start from (two ranges) says so
+    (a, b, *_) = frame(20.1, "front", 5.0, 4.0, 1.0).ranges
+    assert fed(rigid, [UwbFrame(20_100_000_000, "front", (a, b))]) == []
+    assert rigid.counters["no_start_fix"] == 1
 
 
 def test_a_gyroscope_s_turn_rate_is_fused_and_the_micro_bit_s_zeros_are_not() -> None:

@@ -57,6 +57,7 @@ def sdk_fields(name: str) -> set[str]:
      (fx.Color, "Color"), (fx.PoseInFrame, "PoseInFrame"),
      (fx.FrameTransform, "FrameTransform"), (fx.SpherePrimitive, "SpherePrimitive"),
      (fx.CubePrimitive, "CubePrimitive"), (fx.TextPrimitive, "TextPrimitive"),
+     (fx.ArrowPrimitive, "ArrowPrimitive"),
      (fx.LinePrimitive, "LinePrimitive"), (fx.TriangleListPrimitive, "TriangleListPrimitive"),
      (fx.SceneEntity, "SceneEntity"), (fx.SceneEntityDeletion, "SceneEntityDeletion"),
      (fx.SceneUpdate, "SceneUpdate")],
@@ -126,6 +127,17 @@ def test_each_estimator_has_its_trail_and_its_95_percent_ellipse(
         for axis, size in ((along, sphere["size"]["x"]), (across, sphere["size"]["y"])):
             end = axis * size / 2
             assert end @ np.linalg.solve(c, end) == pytest.approx(CHI2_95, rel=1e-9)
+        # the heading: an arrow from the estimate's position, turned by its yaw
+        (arrow,) = entity["arrows"]
+        start = arrow["pose"]["position"]
+        assert (start["x"], start["y"]) == (estimate.position.x, estimate.position.y)
+        q = arrow["pose"]["orientation"]
+        assert estimate.yaw_rad is not None
+        turned = math.remainder(2 * math.atan2(q["z"], q["w"]) - estimate.yaw_rad, math.tau)
+        assert turned == pytest.approx(0.0, abs=1e-9)
+    # an estimator without a heading draws none
+    assert all(not scene["entities"][0]["arrows"]
+               for _, scene in records["/foxglove/estimate/least_squares"])  # fmt: skip
 
 
 def test_the_latest_ranges_are_circles_about_their_anchors_at_the_tag_s_height(
@@ -233,9 +245,13 @@ def test_the_layout_reads_topics_a_recording_has(recording: tuple[Path, Records]
         summary = make_reader(stream).get_summary()
     assert summary is not None
     recorded = {c.topic for c in summary.channels.values()}
-    assert topics <= recorded, topics - recorded
+    # the room's robot carries one tag: rigid_body (a body of several) does not run there, and
+    # its panels are named as every other estimator's
+    bodiless = {f"/foxglove/{kind}/rigid_body" for kind in ("estimate", "pose", "error")}
+    assert topics - recorded == bodiless
     ran = {item.message.component for item in RecordingReader(path).messages(["/diagnostics"])}
-    assert components == {f"estimator:{name}" for name in load(path).estimates}
+    ran_estimators = {f"estimator:{name}" for name in load(path).estimates}
+    assert components == ran_estimators | {"estimator:rigid_body"}
     # every estimator that reported counters has its tab (one that counted nothing reports none)
     reported = {c for c in ran if c.startswith("estimator:")}
     assert reported and reported <= components

@@ -36,6 +36,7 @@ from augbot.analysis.evaluation import (
 )
 from augbot.config import Config
 from augbot.errors import AugbotError, ConfigError
+from augbot.messages import Estimate
 
 #: What the report writes, in this order, each as PNG and SVG.
 FIGURES = ("trajectories", "error_over_time", "error_cdf", "control_points")
@@ -197,6 +198,7 @@ def trajectories(
             axes.plot([e.position.x for e in items], [e.position.y for e in items], lw=0.6,
                       color=colours[name], alpha=0.85, rasterized=True,
                       label=name if tag == min(data.estimates[name]) else None)  # fmt: skip
+            _headings(axes, items, colours[name])
         stats = evaluation.estimators.get(name)
         score = f": RMSE {stats.rmse_m:.3f} m" if stats is not None else ""
         axes.set_title(f"{name}{score}", fontsize=9)
@@ -218,6 +220,22 @@ def trajectories(
     figure.suptitle(f"Trajectories: {data.path.name}", fontsize=11)
     figure.tight_layout(rect=(0, 0.03, 1, 0.97))
     return figure
+
+
+#: Heading arrows drawn along each track that has a heading.
+HEADING_ARROWS = 40
+
+
+def _headings(axes: Any, items: list[Estimate], colour: Any) -> None:
+    """Arrows along a track at :data:`HEADING_ARROWS` evenly spaced estimates with a heading."""
+    with_yaw = [e for e in items if e.yaw_rad is not None and math.isfinite(e.yaw_rad)]
+    if not with_yaw:
+        return
+    picked = with_yaw[:: max(1, len(with_yaw) // HEADING_ARROWS)]
+    yaw = [e.yaw_rad or 0.0 for e in picked]
+    axes.quiver([e.position.x for e in picked], [e.position.y for e in picked],
+                [math.cos(a) for a in yaw], [math.sin(a) for a in yaw], color=colour,
+                angles="xy", scale=25, width=0.006, alpha=0.9)  # fmt: skip
 
 
 def _room(axes: Any, data: RecordingData) -> None:
@@ -429,6 +447,17 @@ def _summary(data: RecordingData, evaluation: Evaluation, figures: list[Path]) -
     for name, s in sorted(evaluation.estimators.items()):
         lines.append(f"| {name} | {s.n} | {s.rmse_m:.3f} | {s.median_m:.3f} | {s.mean_m:.3f} "
                      f"| {s.p95_m:.3f} | {s.max_m:.3f} |")  # fmt: skip
+    if evaluation.heading:
+        lines += [
+            "",
+            "Heading error (degrees), of the estimators that give a heading:",
+            "",
+            "| estimator | n | RMSE | median | mean | p95 | max |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for name, s in sorted(evaluation.heading.items()):
+            lines.append(f"| {name} | {s.n} | {s.rmse_m:.1f} | {s.median_m:.1f} "
+                         f"| {s.mean_m:.1f} | {s.p95_m:.1f} | {s.max_m:.1f} |")  # fmt: skip
     if evaluation.laps:
         names = sorted({n for stats in evaluation.laps.values() for n in stats})
         lines += [

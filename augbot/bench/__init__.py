@@ -29,6 +29,7 @@ class Step(NamedTuple):
 BASELINES: dict[str, str] = {
     "ls_solve_us_p50": "ls_baseline_us_p50",
     "ekf3d_update_us_p50": "ekf_update_us_p50",
+    "rigid_body_update_us_p50": "ekf_update_us_p50",
     "bus_msgs_per_s": "bus_baseline_asyncio_queue_msgs_per_s",
     "sim_x_realtime": "sim_baseline_world_only_x_realtime",
     "replay_x_realtime": "replay_baseline_read_only_x_realtime",
@@ -63,7 +64,9 @@ def steps(*, quick: bool = False) -> list[Step]:
             "ls_baseline_us_p50": estimators.ls_baseline_us(f[:500])})),
         Step("EKF", with_frames(lambda f: {
             "ekf_update_us_p50": estimators.ekf_update_us(f),
-            "ekf3d_update_us_p50": estimators.ekf3d_update_us(max(int(2000 * scale), 50))})),
+            "ekf3d_update_us_p50": estimators.ekf3d_update_us(max(int(2000 * scale), 50)),
+            "rigid_body_update_us_p50":
+                estimators.rigid_body_update_us(max(int(2000 * scale), 50))})),
         Step("1,000 tags", lambda: {"multitag_epochs_per_s":
              estimators.multitag_epochs_per_s(1000, 20 if not quick else 2)}),
         Step("bus", lambda: {

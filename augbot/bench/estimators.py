@@ -144,6 +144,32 @@ def ekf3d_update_us(count: int) -> float:
     return _update_p50_us(Ekf.from_config(config), frames)
 
 
+#: Two tags 0.2 m apart on the square's robot (``configs/two_tags.toml``).
+TWO_TAGS: dict[str, Any] = {
+    "tag": {"id": "front"},
+    "body": {"id": "robot", "lever_arms": {"front": [0.1, 0.0], "rear": [-0.1, 0.0]}},
+    "estimators": {"rigid_body": {"motion_model": "differential_drive"}},
+}
+
+
+def rigid_body_update_us(count: int) -> float:
+    """One rigid_body step on a frame of one of the square robot's two tags (5 ranges): predict
+    to its stamp, gate the ranges, one update of the pose with them all."""
+    from augbot.config import Config  # noqa: PLC0415
+    from augbot.estimators.rigid_body import RigidBody  # noqa: PLC0415
+    from augbot.messages import UwbFrame  # noqa: PLC0415
+    from augbot.sim.world import World  # noqa: PLC0415
+
+    config = Config.model_validate(TWO_TAGS)
+    world = World(config, 1)
+    frames: list[UwbFrame] = []
+    while len(frames) < count and not world.finished:
+        frames += [m for topic, m in world.step() if topic.name == "/uwb"]
+    rigid = RigidBody.from_config(config)
+    rigid.update(frames[0])  # the first tag's fix; the second starts the filter
+    return _update_p50_us(rigid, frames[1:])
+
+
 def multitag_epochs_per_s(tags: int, epochs_per_tag: int) -> float:
     """Frames of ``tags`` tags, interleaved, through least_squares and ekf on one core."""
     from augbot.config import Config  # noqa: PLC0415

@@ -157,7 +157,7 @@ class RigidBody(Estimator):
         if sample.tag_id != self.body_id and sample.tag_id not in self.arms:
             self.rejected["imu_not_on_body"] += 1
             return
-        pose = self._pose
+        pose = self._going_on(sample.stamp_ns)
         if pose is None:
             self.rejected["imu_before_start"] += 1
             return
@@ -183,11 +183,7 @@ class RigidBody(Estimator):
         if arm is None:
             self.rejected["tag_not_on_body"] += 1
             return []
-        pose = self._pose
-        if pose is not None and (why := time_break(pose.stamp_ns, frame.stamp_ns, self.max_gap_ns)):
-            self.rejected[why] += 1
-            pose = self._pose = None
-            self._fixes.clear()
+        pose = self._going_on(frame.stamp_ns)
         if pose is None:
             return self._start(frame)
         if not self._advance(pose, frame.stamp_ns):
@@ -211,11 +207,22 @@ class RigidBody(Estimator):
             return []
         return [self._estimate(pose, frame, used)]
 
+    def _going_on(self, stamp_ns: int) -> _Pose | None:
+        """The filter, unless there is none or an input at ``stamp_ns`` must start it afresh
+        (a long gap, a clock stepped back: counted)."""
+        pose = self._pose
+        if pose is not None and (why := time_break(pose.stamp_ns, stamp_ns, self.max_gap_ns)):
+            self.rejected[why] += 1
+            pose = self._pose = None
+            self._fixes.clear()
+        return pose
+
     # -- the start ------------------------------------------------------------------------
 
     def _start(self, frame: UwbFrame) -> list[Estimate]:
         fix = self.solver.solve(frame)
-        if fix is None:
+        if fix is None:  # why is in the solver's counters, which are not ours: say it here
+            self.rejected["no_start_fix"] += 1
             return []
         u = fix.unit_covariance
         self._fixes[frame.tag_id] = (

@@ -74,6 +74,9 @@ class Quaternion:
 
 
 IDENTITY = Quaternion(0.0, 0.0, 0.0, 1.0)
+#: An estimate's heading, drawn from its position: shaft length and diameter, head length and
+#: diameter (m).
+HEADING_ARROW = (0.3, 0.03, 0.1, 0.08)
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,6 +134,18 @@ class CubePrimitive:
 
     pose: Pose
     size: Vector3
+    color: Color
+
+
+@dataclass(frozen=True, slots=True)
+class ArrowPrimitive:
+    """foxglove.ArrowPrimitive: along the pose's +x."""
+
+    pose: Pose
+    shaft_length: float
+    shaft_diameter: float
+    head_length: float
+    head_diameter: float
     color: Color
 
 
@@ -198,7 +213,7 @@ class SceneEntity:
     lifetime: Duration = Duration()
     frame_locked: bool = False
     metadata: tuple[dict[str, str], ...] = ()
-    arrows: tuple[dict[str, Any], ...] = ()
+    arrows: tuple[ArrowPrimitive, ...] = ()
     cubes: tuple[CubePrimitive, ...] = ()
     spheres: tuple[SpherePrimitive, ...] = ()
     cylinders: tuple[dict[str, Any], ...] = ()
@@ -430,9 +445,15 @@ class FoxgloveView:
             shade = Color(color.r, color.g, color.b, 0.25)
             pose = Pose(Vector3(p.x, p.y, p.z), Quaternion.yaw(angle))
             spheres = (SpherePrimitive(pose, Vector3(2 * a, 2 * b, 0.01), shade),)
+        arrows: tuple[ArrowPrimitive, ...] = ()
+        if estimate.yaw_rad is not None and math.isfinite(estimate.yaw_rad):
+            p = estimate.position
+            pose = Pose(Vector3(p.x, p.y, p.z), Quaternion.yaw(estimate.yaw_rad))
+            arrows = (ArrowPrimitive(pose, *HEADING_ARROW, color),)
         entity = SceneEntity(
-            t, FRAME, f"{estimate.estimator}/{estimate.tag_id}", lines=lines, spheres=spheres
-        )
+            t, FRAME, f"{estimate.estimator}/{estimate.tag_id}", lines=lines, spheres=spheres,
+            arrows=arrows,
+        )  # fmt: skip
         return SceneUpdate((), (entity,))
 
     def _ranges(self, frame: UwbFrame) -> SceneUpdate:
