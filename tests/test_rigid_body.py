@@ -114,6 +114,7 @@ def test_a_still_body_is_found_with_its_heading_and_what_is_not_its_is_counted()
     assert np.allclose(pose, pose.T) and np.all(np.linalg.eigvalsh(pose) > 0)
     assert pose[0, 0] == pytest.approx(last.covariance[0])  # type: ignore[index]
     assert rigid.counters["tag_not_on_body"] == 1
+    assert rigid.counters["held_for_start"] == 1  # the first frame, until the second tag's
 
 
 def test_late_frames_are_applied_or_counted_and_a_gap_starts_afresh() -> None:
@@ -223,8 +224,8 @@ def test_two_tags_alone_give_a_heading_many_times_better_than_their_fixes(no_gyr
     result = evaluate(no_gyro).to_json()
     heading = result["heading_deg"]["rigid_body"]["rmse_deg"]
     fixes = heading_rmse_deg(two_fix_headings(load(no_gyro)))
-    assert heading <= 12.0  # measured 8.4
-    assert heading < fixes / 3  # measured 8.4 against 32.7 from the fixes alone
+    assert heading <= 12.0  # measured 8.5
+    assert heading < fixes / 3  # measured 8.5 against 32.7 from the fixes alone
     assert result["tags"]["robot"]["rigid_body"]["rmse_m"] < 0.06  # least squares: 0.095
     # the micro:bit measures no turn rate: every sample of it said so (or came before the start)
     refused = result["refused"]["rigid_body"]
@@ -324,5 +325,5 @@ def test_rigid_body_on_the_trolley_beats_each_tag_s_least_squares(
     assert rigid.size > 18_000
     assert rmse <= 0.05  # measured 0.044
     assert all(rmse < float(np.sqrt(np.mean(e**2))) for e in per_tag.values())  # 0.054-0.064
-    # the issue asks 3 degrees; this data gives 4.2 (README: "Two tags for heading")
+    # the issue asks 3 degrees; this data gives 4.1 (README: "Two tags for heading")
     assert heading_rmse_deg(heading) <= 4.5

@@ -204,6 +204,7 @@ class RigidBody(Estimator):
             self._fixes.clear()
             return self._start(frame)
         if not used:
+            self.rejected["all_ranges_gated"] += 1
             return []
         return [self._estimate(pose, frame, used)]
 
@@ -237,6 +238,7 @@ class RigidBody(Estimator):
             if frame.stamp_ns - f[0] <= self.start_window_ns
         }
         if len(recent) < min(2, len(self.arms)):
+            self.rejected["held_for_start"] += 1  # its fix waits for another tag's
             return []
         arms = [self.arms[tag] for tag in recent]
         x, y, yaw = align(arms, [(f[1], f[2]) for f in recent.values()])
