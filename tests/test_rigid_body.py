@@ -5,6 +5,7 @@ and the real trolley's motion capture)."""
 from __future__ import annotations
 
 import asyncio
+import csv
 import math
 from collections import Counter
 from pathlib import Path
@@ -110,6 +111,8 @@ def test_a_still_body_is_found_with_its_heading_and_what_is_not_its_is_counted()
     assert last.position.y == pytest.approx(2.0, abs=1e-3)
     assert last.yaw_rad == pytest.approx(yaw, abs=math.radians(0.5))
     assert last.anchors == ("A", "B", "C", "D")
+    # four anchors at the corners of an 8 m x 6 m room, the tag inside: a good geometry
+    assert last.gdop is not None and 0.7 < last.gdop < 1.5
     pose = np.array(last.pose_covariance).reshape(3, 3)
     assert np.allclose(pose, pose.T) and np.all(np.linalg.eigvalsh(pose) > 0)
     assert pose[0, 0] == pytest.approx(last.covariance[0])  # type: ignore[index]
@@ -218,6 +221,20 @@ def test_two_tags_and_a_gyroscope_give_the_heading_within_3_degrees(tmp_path: Pa
     body = result["tags"]["robot"]["rigid_body"]["rmse_m"]
     assert body < 0.5 * result["tags"]["front"]["least_squares"]["rmse_m"]
     assert "no_turn_rate" not in result["refused"]["rigid_body"]
+
+
+def test_the_export_names_the_pose_covariance_s_columns_by_what_they_hold(
+    no_gyro: Path, tmp_path: Path
+) -> None:
+    assert main(["export", str(no_gyro), "--csv", str(tmp_path)]) == 0
+    with (tmp_path / "estimate_rigid_body.csv").open() as stream:
+        rows = list(csv.DictReader(stream))
+    (estimate, *_) = load(no_gyro).estimates["rigid_body"]["robot"][-1:]
+    last = rows[-1]
+    assert estimate.pose_covariance is not None
+    assert float(last["pose_covariance.yaw_yaw [rad²]"]) == estimate.pose_covariance[8]
+    assert float(last["pose_covariance.x_yaw [m·rad]"]) == estimate.pose_covariance[2]
+    assert float(last["covariance.xx [m²]"]) == estimate.pose_covariance[0]
 
 
 def test_two_tags_alone_give_a_heading_many_times_better_than_their_fixes(no_gyro: Path) -> None:

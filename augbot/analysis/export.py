@@ -35,6 +35,12 @@ UNITS = {
 }
 UNIT_SUFFIXES = ("_m", "_s", "_ns", "_us", "_rad", "_deg", "_m_s", "_rad_s")
 COVARIANCE = ("xx", "xy", "xz", "yx", "yy", "yz", "zx", "zy", "zz")
+#: ``pose_covariance`` is over (x, y, yaw): its columns, each with its unit.
+POSE_COVARIANCE = (
+    ("xx", "m²"), ("xy", "m²"), ("x_yaw", "m·rad"),
+    ("yx", "m²"), ("yy", "m²"), ("y_yaw", "m·rad"),
+    ("yaw_x", "m·rad"), ("yaw_y", "m·rad"), ("yaw_yaw", "rad²"),
+)  # fmt: skip
 _NO_FIRMWARE = FirmwareEstimate(Point(0.0, 0.0, 0.0), 0, valid=False, le_us=None)
 
 
@@ -53,8 +59,13 @@ def _flatten(value: Any, prefix: str, unit: str, out: dict[str, Any]) -> None:
     if prefix.endswith("covariance"):
         # always nine columns, empty when the estimator has no covariance
         items = value if isinstance(value, tuple) else (None,) * 9
-        for label, item in zip(COVARIANCE, items, strict=True):
-            out[_header(f"{prefix}.{label}", "m²")] = item
+        labels = (
+            POSE_COVARIANCE
+            if prefix.endswith("pose_covariance")
+            else [(label, "m²") for label in COVARIANCE]
+        )
+        for (label, its_unit), item in zip(labels, items, strict=True):
+            out[_header(f"{prefix}.{label}", its_unit)] = item
         return
     if isinstance(value, tuple):  # anchor ids
         value = " ".join(map(str, value))

@@ -75,6 +75,17 @@ class _Pose:
         self.bad = 0
 
 
+def _dilution(rows: FloatArray) -> float | None:
+    """``sqrt(trace((HᵀH)⁻¹))`` of the used ranges' position gradients (this frame's HDOP);
+    None when they cannot fix a position (fewer than 3, or along one line)."""
+    if rows.shape[0] < 3:
+        return None
+    normal = rows.T @ rows
+    if np.linalg.det(normal) < 1e-9:
+        return None
+    return float(math.sqrt(max(float(np.trace(np.linalg.inv(normal))), 0.0)))
+
+
 def align(
     arms: list[tuple[float, float]], points: list[tuple[float, float]]
 ) -> tuple[float, float, float]:
@@ -126,6 +137,8 @@ class RigidBody(Estimator):
         self.rejected: Counter[str] = Counter()
         #: Frames applied at the filter's time, a little after their own.
         self.applied_late = 0
+        #: The dilution of precision of the last frame's ranges that were used.
+        self.gdop: float | None = None
 
     def _tune(self, settings: RigidBodyConfig) -> None:
         self.gate2 = settings.gate_sigma**2
@@ -206,7 +219,7 @@ class RigidBody(Estimator):
         if not used:
             self.rejected["all_ranges_gated"] += 1
             return []
-        return [self._estimate(pose, frame, used)]
+        return [self._estimate(pose, frame, used, self.gdop)]
 
     def _going_on(self, stamp_ns: int) -> _Pose | None:
         """The filter, unless there is none or an input at ``stamp_ns`` must start it afresh
@@ -352,6 +365,7 @@ class RigidBody(Estimator):
         if not keep.any():
             return ()
         self._correct(pose, h[keep], nu[keep], np.full(int(keep.sum()), self.range_var))
+        self.gdop = _dilution(h[keep, :2])
         return tuple(r[0] for r, k in zip(ranges, keep, strict=True) if k)
 
     @staticmethod
@@ -367,7 +381,9 @@ class RigidBody(Estimator):
         a = np.eye(p.shape[0]) - gain @ h
         pose.cov = a @ p @ a.T + (gain * variance) @ gain.T
 
-    def _estimate(self, pose: _Pose, frame: UwbFrame, anchors: tuple[str, ...]) -> Estimate:
+    def _estimate(
+        self, pose: _Pose, frame: UwbFrame, anchors: tuple[str, ...], gdop: float | None = None
+    ) -> Estimate:
         p = pose.cov
         s = pose.state
         covariance = (p[X, X], p[X, Y], 0.0, p[Y, X], p[Y, Y], 0.0, 0.0, 0.0, 0.0)
@@ -380,5 +396,6 @@ class RigidBody(Estimator):
             tuple(float(v) for v in covariance),
             _wrap(float(s[YAW])),
             anchors,
-            pose_covariance=tuple(float(v) for v in block.ravel()),
+            gdop,
+            tuple(float(v) for v in block.ravel()),
         )
