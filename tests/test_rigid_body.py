@@ -344,3 +344,24 @@ def test_rigid_body_on_the_trolley_beats_each_tag_s_least_squares(
     assert all(rmse < float(np.sqrt(np.mean(e**2))) for e in per_tag.values())  # 0.054-0.064
     # the issue asks 3 degrees; this data gives 4.1 (README: "Two tags for heading")
     assert heading_rmse_deg(heading) <= 4.5
+
+
+def test_eval_scores_each_tag_s_heading_on_its_own() -> None:
+    """Pooled, a tag whose heading is wrong hides behind one whose heading is right."""
+    from augbot.analysis.evaluation import RecordingData, evaluate_data  # noqa: PLC0415
+
+    stamps = range(0, 10_000_000_000, 100_000_000)
+    truth = {tag: [GroundTruth(s, tag, 1.0, 2.0, 0.5) for s in stamps] for tag in ("a", "b")}
+    off = {"a": math.radians(2.0), "b": math.radians(90.0)}
+    estimates = {
+        "ekf": {
+            tag: [Estimate(s, tag, "ekf", Point(1.0, 2.0), yaw_rad=0.5 + off[tag]) for s in stamps]
+            for tag in ("a", "b")
+        }
+    }
+    data = RecordingData(Path("x.mcap"), truth, {}, {}, {}, estimates, [], None, False)
+    result = evaluate_data(data).to_json()
+    assert result["tags_heading_deg"]["a"]["ekf"]["rmse_deg"] == pytest.approx(2.0)
+    assert result["tags_heading_deg"]["b"]["ekf"]["rmse_deg"] == pytest.approx(90.0)
+    assert result["heading_deg"]["ekf"]["rmse_deg"] == pytest.approx(math.sqrt((4 + 8100) / 2))
+    assert result["heading_deg"]["ekf"]["n"] == 2 * len(stamps)

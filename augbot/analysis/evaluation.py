@@ -98,6 +98,8 @@ class Evaluation:
     #: Against ground truth, each estimator that gives a heading: its absolute heading errors'
     #: statistics, in degrees (the fields named ``_m`` hold degrees here).
     heading: dict[str, ErrorStats] = field(default_factory=dict)
+    #: With several tags giving headings: each tag's heading statistics (degrees), on its own.
+    tags_heading: dict[str, dict[str, ErrorStats]] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """The documented JSON object (with ``laps`` when scored against control points)."""
@@ -127,6 +129,14 @@ class Evaluation:
             out["heading_deg"] = {
                 name: {key.replace("_m", "_deg"): value for key, value in stats.items()}
                 for name, stats in _stats_json(self.heading).items()
+            }
+        if self.tags_heading:
+            out["tags_heading_deg"] = {
+                tag: {
+                    name: {key.replace("_m", "_deg"): value for key, value in stats.items()}
+                    for name, stats in _stats_json(by_name).items()
+                }
+                for tag, by_name in sorted(self.tags_heading.items())
             }
         return out
 
@@ -160,6 +170,9 @@ class Evaluation:
             lines.append(_row(name + " (3D)", s))
         for name, s in sorted(self.heading.items()):
             lines.append(_row(name + " (heading °)", s))
+        for tag, stats in sorted(self.tags_heading.items()):
+            summary = ", ".join(f"{name} {st.rmse_m:.1f}" for name, st in sorted(stats.items()))
+            lines.append(f"tag {tag}: heading rmse °: {summary}")
         for name, counts in sorted(self.refused.items()):
             frames, refused = counts.get("frames_in", 0), counts.get("frames_without_estimate", 0)
             if frames and refused:
@@ -666,9 +679,17 @@ def evaluate_data(data: RecordingData) -> Evaluation:
             if joined.size:
                 in_3d[name] = ErrorStats.of(joined)
     heading: dict[str, ErrorStats] = {}
+    heading_by_tag: dict[str, dict[str, ErrorStats]] = defaultdict(dict)
     for name, per_tag in data.estimates.items():
-        parts = [tracks[t].heading_errors(items) for t, items in per_tag.items() if t in tracks]
-        joined = np.abs(np.concatenate(parts)) if parts else np.empty(0)
+        headings: dict[str, FloatArray] = {
+            tag: np.abs(tracks[tag].heading_errors(found))
+            for tag, found in per_tag.items()
+            if tag in tracks
+        }
+        for tag, part in headings.items():
+            if part.size:
+                heading_by_tag[tag][name] = ErrorStats.of(part)
+        joined = np.concatenate(list(headings.values())) if headings else np.empty(0)
         if joined.size:
             heading[name] = ErrorStats.of(joined)
     return Evaluation(
@@ -682,6 +703,7 @@ def evaluate_data(data: RecordingData) -> Evaluation:
         estimators_3d=in_3d,
         refused=refused,
         heading=heading,
+        tags_heading=dict(heading_by_tag) if len(heading_by_tag) > 1 else {},
     )
 
 
