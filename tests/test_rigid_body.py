@@ -365,3 +365,19 @@ def test_eval_scores_each_tag_s_heading_on_its_own() -> None:
     assert result["tags_heading_deg"]["b"]["ekf"]["rmse_deg"] == pytest.approx(90.0)
     assert result["heading_deg"]["ekf"]["rmse_deg"] == pytest.approx(math.sqrt((4 + 8100) / 2))
     assert result["heading_deg"]["ekf"]["n"] == 2 * len(stamps)
+
+
+def test_the_body_s_imu_turns_the_ekf_of_every_tag_on_it() -> None:
+    """Before: the IMU's samples carried tag.id ("front") alone, so the rear tag's EKF had no
+    compass and could settle on its heading turned by 180 degrees (72 degrees RMSE there)."""
+    ekf = create_estimator("ekf", body_config())
+    yaw = math.radians(60.0)
+    compass = Quaternion(0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+    messages: list[object] = []
+    for k in range(30):
+        messages.append(ImuSample(round(k * 0.1e9), "front", compass, Vector3(0.0, 0.0, 0.0),
+                                  Vector3(0.0, 0.0, 9.8)))  # fmt: skip
+        messages.append(frame(k * 0.1 + 0.05, "rear", 3.0, 2.0, yaw))
+    rear = [e for e in fed(ekf, messages) if e.tag_id == "rear"]
+    assert len(rear) == 30
+    assert rear[-1].yaw_rad == pytest.approx(yaw, abs=math.radians(1.0))

@@ -10,7 +10,8 @@ State ``[x, y, heading, speed, turn rate]``, a constant-speed, constant-turn-rat
   filter that is wrong, not the anchors; after ``restart_after_bad_frames`` such frames in a row
   the filter restarts from that frame's least-squares fix (keeping its heading).
 * The filter starts at the first frame that gives a least-squares fix, with the heading of the
-  last compass reading.
+  last compass reading. With several tags on one body (``body.lever_arms``) the IMU's samples
+  are every tag's: the compass turns them all.
 * Measurements older than the filter's time are dropped and counted (``out_of_order``); they are
   never applied out of order.
 * The compass is checked against the direction of travel: over each stretch the filter travels
@@ -34,6 +35,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import Counter, deque
+from dataclasses import replace
 
 from augbot.config import EkfConfig
 from augbot.estimators import Common, Estimator, time_break
@@ -164,6 +166,11 @@ class Ekf(Estimator, FilterBank):
             common.max_gap_ns,
         )
         self.angles = (HEADING,)
+        #: With several tags on a body (``body.lever_arms``): an IMU sample of the body or of
+        #: any of its tags is every tag's (one compass turns them all).
+        self._body_tags = tuple(common.lever_arms)
+        on_body = (*self._body_tags, common.body_id) if self._body_tags else ()
+        self._body = frozenset(on_body)
         self._holonomic = (
             HolonomicFilters(settings, common, NAME, self.rejected)
             if settings.motion_model == "holonomic"
@@ -192,7 +199,11 @@ class Ekf(Estimator, FilterBank):
         if self._holonomic is not None:
             return self._holonomic.update(message)
         if isinstance(message, ImuSample):
-            self._imu(message)
+            if message.tag_id in self._body:  # the body's IMU turns every tag on it
+                for tag in self._body_tags:
+                    self._imu(replace(message, tag_id=tag))
+            else:
+                self._imu(message)
             return []
         if isinstance(message, UwbFrame):
             return self._uwb(message)
