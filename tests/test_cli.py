@@ -73,6 +73,19 @@ def test_sim_run_records_every_topic(minute: Path) -> None:
     assert summary is not None and summary.chunk_indexes
 
 
+def test_info_lists_the_estimators_that_ran(
+    minute: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before: the dead reckonings the square's run configured for itself were left out, and a
+    rigid_body without a body would have been listed."""
+    assert main(["info", str(minute), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    ran = {t.removeprefix("/estimate/") for t in summary["topics"] if t.startswith("/estimate/")}
+    assert set(summary["config"]["estimators"]) == ran
+    assert "dead_reckoning" in ran and "rigid_body" not in ran
+    assert summary["config"]["body"] is None
+
+
 def test_replay_at_max_speed_reproduces_every_estimate(minute: Path, tmp_path: Path) -> None:
     out = tmp_path / "b.mcap"
     assert (

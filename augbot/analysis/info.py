@@ -17,6 +17,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from augbot.config import Config
+from augbot.estimators import enabled_estimators
 from augbot.recording import RUN_METADATA, RecordingReader
 from augbot.topics import UWB
 
@@ -63,6 +64,11 @@ class Info:
         """Seconds from the first message to the last."""
         return 0.0 if self.first_ns is None else (self.last_ns - self.first_ns) / 1e9
 
+    def _run_mode(self) -> str | None:
+        """The mode of the run that wrote the file (its estimators' mode), when it was a run."""
+        mode = self.run.get("mode", "")
+        return mode if mode in ("sim", "robot", "replay") else None
+
     def to_json(self) -> dict[str, Any]:
         """A JSON-ready summary."""
         config = self.config
@@ -87,11 +93,13 @@ class Info:
             else {
                 "tag": {"id": config.tag.id, "height_m": config.tag.height_m},
                 "anchors": {a.id: list(a.position) for a in config.anchors},
-                "estimators": [
-                    name
-                    for name in type(config.estimators).model_fields
-                    if getattr(getattr(config.estimators, name), "enabled", False)
-                ],
+                "estimators": enabled_estimators(config, self._run_mode()),
+                "body": {
+                    "id": config.body.id,
+                    "lever_arms": {t: list(a) for t, a in config.body.lever_arms.items()},
+                }
+                if config.body.lever_arms
+                else None,
             },
         }
 
@@ -129,6 +137,10 @@ class Info:
             lines.append(f"estimators: {', '.join(summary['estimators'])}")
             tag = summary["tag"]
             lines.append(f"tag: {tag['id']} at {tag['height_m']:g} m")
+            body = summary["body"]
+            if body is not None:
+                arms = ", ".join(f"{t} ({x:g}, {y:g})" for t, (x, y) in body["lever_arms"].items())
+                lines.append(f"body: {body['id']}, its tags at {arms} (x forward, y left, m)")
         return "\n".join(lines)
 
 
