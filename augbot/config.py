@@ -612,7 +612,7 @@ class UwbSerialConfig(Section):
 
     #: Read the DWM1001 in robot mode.
     enabled: bool = True
-    #: Its serial port (udev rules in ``deploy/`` make ``/dev/augbot-uwb``).
+    #: Its serial port (``configs/udev/99-augbot.rules`` makes ``/dev/augbot-uwb``).
     port: str = "/dev/ttyACM1"
     #: The tag id its frames carry; unset: ``tag.id`` (one tag only: with several ``[[uwb]]``
     #: each names its own).
