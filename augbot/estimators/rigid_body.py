@@ -40,7 +40,7 @@ import numpy as np
 from augbot.config import RigidBodyConfig
 from augbot.estimators import Common, Estimator, time_break
 from augbot.estimators.least_squares import LeastSquares
-from augbot.geometry.multilateration import corrected_range
+from augbot.geometry.multilateration import corrected_range, dilution
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
 from augbot.topics import IMU, UWB
 
@@ -73,17 +73,6 @@ class _Pose:
         self.cov = cov
         self.stamp_ns = stamp_ns
         self.bad = 0
-
-
-def _dilution(rows: FloatArray) -> float | None:
-    """``sqrt(trace((HᵀH)⁻¹))`` of the used ranges' position gradients (this frame's HDOP);
-    None when they cannot fix a position (fewer than 3, or along one line)."""
-    if rows.shape[0] < 3:
-        return None
-    normal = rows.T @ rows
-    if np.linalg.det(normal) < 1e-9:
-        return None
-    return float(math.sqrt(max(float(np.trace(np.linalg.inv(normal))), 0.0)))
 
 
 def align(
@@ -137,8 +126,6 @@ class RigidBody(Estimator):
         self.rejected: Counter[str] = Counter()
         #: Frames applied at the filter's time, a little after their own.
         self.applied_late = 0
-        #: The dilution of precision of the last frame's ranges that were used.
-        self.gdop: float | None = None
 
     def _tune(self, settings: RigidBodyConfig) -> None:
         self.gate2 = settings.gate_sigma**2
@@ -201,12 +188,7 @@ class RigidBody(Estimator):
             return self._start(frame)
         if not self._advance(pose, frame.stamp_ns):
             return []
-        bias = self.bias.of(frame.tag_id)
-        ranges = [
-            (r.anchor_id, r.position, value)
-            for r in frame.ranges
-            if (value := corrected_range(r, bias)) is not None
-        ]
+        ranges = self._usable(frame)
         if not ranges:
             self.rejected["no_usable_range"] += 1
             return []
@@ -219,7 +201,27 @@ class RigidBody(Estimator):
         if not used:
             self.rejected["all_ranges_gated"] += 1
             return []
-        return [self._estimate(pose, frame, used, self.gdop)]
+        at = [(p.x, p.y, p.z) for anchor, p, _ in ranges if anchor in used]
+        return [self._estimate(pose, frame, used, self._dilution(pose, arm, at))]
+
+    def _usable(self, frame: UwbFrame) -> list[tuple[str, Point, float]]:
+        """The frame's usable ranges: (anchor, its position, range less bias)."""
+        bias = self.bias.of(frame.tag_id)
+        return [
+            (r.anchor_id, r.position, value)
+            for r in frame.ranges
+            if (value := corrected_range(r, bias)) is not None
+        ]
+
+    def _dilution(
+        self, pose: _Pose, arm: tuple[float, float], anchors: list[tuple[float, float, float]]
+    ) -> float | None:
+        """The used anchors' dilution of precision at the tag (None when they fix no position)."""
+        s = pose.state
+        c, si = math.cos(s[YAW]), math.sin(s[YAW])
+        at = (s[X] + c * arm[0] - si * arm[1], s[Y] + si * arm[0] + c * arm[1], self.height)
+        gdop = dilution(anchors, at)
+        return gdop if math.isfinite(gdop) else None
 
     def _going_on(self, stamp_ns: int) -> _Pose | None:
         """The filter, unless there is none or an input at ``stamp_ns`` must start it afresh
@@ -272,9 +274,7 @@ class RigidBody(Estimator):
         cov[self.turn, self.turn] = INITIAL_TURN_STD**2
         self._pose = pose = _Pose(state, cov, frame.stamp_ns)
         self._fixes.clear()
-        bias = self.bias.of(frame.tag_id)
-        used = tuple(r.anchor_id for r in frame.ranges if corrected_range(r, bias) is not None)
-        return [self._estimate(pose, frame, used)]
+        return [self._estimate(pose, frame, tuple(r[0] for r in self._usable(frame)))]
 
     # -- the filter -----------------------------------------------------------------------
 
@@ -365,7 +365,6 @@ class RigidBody(Estimator):
         if not keep.any():
             return ()
         self._correct(pose, h[keep], nu[keep], np.full(int(keep.sum()), self.range_var))
-        self.gdop = _dilution(h[keep, :2])
         return tuple(r[0] for r, k in zip(ranges, keep, strict=True) if k)
 
     @staticmethod
