@@ -140,9 +140,17 @@ class Estimator(ABC):
 #: Estimators that need the whole input before they publish: sim and replay only.
 OFFLINE = frozenset({"sim", "replay"})
 
+#: Estimators that run only where the config gives them what they need (a body of several tags).
+NEEDS = {"rigid_body": "body.lever_arms"}
+
 #: Estimator name → registry line (section ``estimators.<name>``), imported only when enabled.
 ESTIMATORS: Final[Mapping[str, Entry]] = {
-    name: Entry(target, f"estimators.{name}", OFFLINE if name == "ekf_smoothed" else ALL_MODES)
+    name: Entry(
+        target,
+        f"estimators.{name}",
+        OFFLINE if name == "ekf_smoothed" else ALL_MODES,
+        needs=NEEDS.get(name),
+    )
     for name, target in {
         "decawave": "augbot.estimators.decawave:Decawave",
         "least_squares": "augbot.estimators.least_squares:LeastSquares",
@@ -163,15 +171,14 @@ def enabled_estimators(config: Config, mode: str | None = None) -> list[str]:
     return [
         name
         for name, entry in ESTIMATORS.items()
-        if _on(name, entry.settings(config), config) and (mode is None or mode in entry.modes)
+        if entry.possible(config)
+        and _on(entry.settings(config))
+        and (mode is None or mode in entry.modes)
     ]
 
 
-def _on(name: str, settings: Any, config: Config) -> bool:
-    """A section's ``active`` (on when fully configured), else its ``enabled``; ``rigid_body``
-    needs a body of several tags besides."""
-    if name == "rigid_body" and not config.body.lever_arms:
-        return False
+def _on(settings: Any) -> bool:
+    """A section's ``active`` (on when fully configured), else its ``enabled``."""
     return bool(getattr(settings, "active", settings.enabled))
 
 

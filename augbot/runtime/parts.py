@@ -63,6 +63,9 @@ class Entry:
     modes: frozenset[str] = ALL_MODES
     #: The pip extra that brings what the module imports, named when the import fails.
     extra: str | None = None
+    #: Dotted path of a config value the part needs (non-empty) to run at all, whatever its own
+    #: section says (``body.lever_arms`` for the estimator of a body's several tags).
+    needs: str | None = None
 
     def load(self) -> type[Any]:
         """The class, imported now; a missing dependency is a :class:`ConfigError`."""
@@ -77,10 +80,18 @@ class Entry:
 
     def settings(self, config: Config) -> Any:
         """The part's config section (None for a part without one)."""
-        node: Any = config
-        for key in self.section.split(".") if self.section else ():
-            node = getattr(node, key)
-        return node if self.section else None
+        return _at(config, self.section) if self.section else None
+
+    def possible(self, config: Config) -> bool:
+        """Whether ``config`` gives the part what it :attr:`needs`."""
+        return self.needs is None or bool(_at(config, self.needs))
+
+
+def _at(config: Config, path: str) -> Any:
+    node: Any = config
+    for key in path.split("."):
+        node = getattr(node, key)
+    return node
 
 
 def lookup(registry: Mapping[str, Entry], name: str, role: str) -> Entry:
