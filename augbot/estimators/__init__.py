@@ -70,6 +70,12 @@ class Common:
     body_id: str = "body"
     lever_arms: Mapping[str, tuple[float, float]] = field(default_factory=dict)
 
+    @property
+    def on_body(self) -> frozenset[str]:
+        """The ids an IMU sample of the body may carry: the body's and its tags' (none without a
+        body of tags): one IMU turns every tag on it."""
+        return frozenset((*self.lever_arms, self.body_id)) if self.lever_arms else frozenset()
+
     def range_bias(self) -> RangeBias:
         """The biases to subtract from each tag's ranges."""
         return RangeBias(self.range_bias_m, self.link_bias_m)

@@ -169,8 +169,7 @@ class Ekf(Estimator, FilterBank):
         #: With several tags on a body (``body.lever_arms``): an IMU sample of the body or of
         #: any of its tags is every tag's (one compass turns them all).
         self._body_tags = tuple(common.lever_arms)
-        on_body = (*self._body_tags, common.body_id) if self._body_tags else ()
-        self._body = frozenset(on_body)
+        self._on_body = common.on_body
         self._holonomic = (
             HolonomicFilters(settings, common, NAME, self.rejected)
             if settings.motion_model == "holonomic"
@@ -199,7 +198,7 @@ class Ekf(Estimator, FilterBank):
         if self._holonomic is not None:
             return self._holonomic.update(message)
         if isinstance(message, ImuSample):
-            if message.tag_id in self._body:  # the body's IMU turns every tag on it
+            if message.tag_id in self._on_body:  # the body's IMU turns every tag on it
                 for tag in self._body_tags:
                     self._imu(replace(message, tag_id=tag))
             else:

@@ -105,6 +105,7 @@ class RigidBody(Estimator):
     def __init__(self, settings: RigidBodyConfig, common: Common) -> None:
         self.body_id = common.body_id
         self.arms = dict(common.lever_arms)
+        self.on_body = common.on_body
         self.height = common.tag_height_m
         self.range_var = common.range_std_m**2
         self.bias = common.range_bias()
@@ -154,7 +155,7 @@ class RigidBody(Estimator):
     # -- inputs ---------------------------------------------------------------------------
 
     def _imu(self, sample: ImuSample) -> None:
-        if sample.tag_id != self.body_id and sample.tag_id not in self.arms:
+        if sample.tag_id not in self.on_body:
             self.rejected["imu_not_on_body"] += 1
             return
         pose = self._going_on(sample.stamp_ns)
