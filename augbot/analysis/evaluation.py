@@ -126,17 +126,10 @@ class Evaluation:
         if self.tags:
             out["tags"] = {tag: _stats_json(stats) for tag, stats in sorted(self.tags.items())}
         if self.heading:
-            out["heading_deg"] = {
-                name: {key.replace("_m", "_deg"): value for key, value in stats.items()}
-                for name, stats in _stats_json(self.heading).items()
-            }
+            out["heading_deg"] = _degrees_json(self.heading)
         if self.tags_heading:
             out["tags_heading_deg"] = {
-                tag: {
-                    name: {key.replace("_m", "_deg"): value for key, value in stats.items()}
-                    for name, stats in _stats_json(by_name).items()
-                }
-                for tag, by_name in sorted(self.tags_heading.items())
+                tag: _degrees_json(by_name) for tag, by_name in sorted(self.tags_heading.items())
             }
         return out
 
@@ -205,6 +198,14 @@ def _stats_json(stats: dict[str, ErrorStats]) -> dict[str, dict[str, float | int
                "p95_m": s.p95_m, "max_m": s.max_m}
         for name, s in sorted(stats.items())
     }  # fmt: skip
+
+
+def _degrees_json(stats: dict[str, ErrorStats]) -> dict[str, dict[str, float | int]]:
+    """:func:`_stats_json` of heading errors: the fields that hold degrees named so."""
+    return {
+        name: {key.replace("_m", "_deg"): value for key, value in fields.items()}
+        for name, fields in _stats_json(stats).items()
+    }
 
 
 #: Where the Cramér–Rao bound takes its range noise from: the simulator's true noise for simulated

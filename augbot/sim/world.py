@@ -32,6 +32,8 @@ from augbot.sim.track import Track
 from augbot.topics import ANCHOR_CONFIG, GROUND_TRUTH, IMU, SYNC_POINT, UWB, Topic
 
 Output = tuple[Topic[Any], Any]
+#: A tag and where it is (x, y).
+Placed = tuple[str, tuple[float, float]]
 
 __all__ = ["Output", "World", "wrap_angle"]
 
@@ -186,9 +188,10 @@ class World:
         """Messages describing the world at time zero (the anchor layout, the first pose)."""
         x, y, yaw = self.robot.pose
         z = None if self.walker is None else self.walker.height(0.0)
+        truths = self._truths(x, y, yaw, z, self._placed(x, y, yaw))
         return [
             (ANCHOR_CONFIG, AnchorConfig(0, self.uwb.anchors)),
-            *((GROUND_TRUTH, truth) for truth in self._truths(x, y, yaw, z)),
+            *((GROUND_TRUTH, truth) for truth in truths),
         ]
 
     def step(self) -> list[Output]:
@@ -219,8 +222,9 @@ class World:
         out: list[Output] = []
         n = self.steps
         now = self.time_ns
+        placed = self._placed(x, y, yaw)  # the tags where they are now: truth and ranges alike
         if n % self._gt_every == 0:
-            out.extend((GROUND_TRUTH, truth) for truth in self._truths(x, y, yaw, z))
+            out.extend((GROUND_TRUTH, truth) for truth in self._truths(x, y, yaw, z, placed))
         if n % self._imu_every == 0:
             period = self.dt * self._imu_every
             velocity = tuple(robot.body.velocity)
@@ -231,7 +235,7 @@ class World:
                 )
             )
         if n % self._uwb_every == 0:
-            for tag, (tx, ty) in self._placed(x, y, yaw):
+            for tag, (tx, ty) in placed:
                 out.append((UWB, self.uwb.frame(now, tag, tx, ty, z)))
         seen = self.control_points.check(now, x, y, yaw) if self._check_points else None
         if seen is not None:
@@ -254,19 +258,19 @@ class World:
             self._progress_m += delta
         self._track_s = s
 
-    def _placed(self, x: float, y: float, yaw: float) -> list[tuple[str, tuple[float, float]]]:
+    def _placed(self, x: float, y: float, yaw: float) -> list[Placed]:
         """Each tag with where it is when the body is at (x, y, yaw)."""
         c, s = math.cos(yaw), math.sin(yaw)
         return [
             (tag, (x + c * ax - s * ay, y + s * ax + c * ay)) for tag, (ax, ay) in self.tags.items()
         ]
 
-    def _truths(self, x: float, y: float, yaw: float, z: float | None) -> list[GroundTruth]:
-        """The true pose of the body (with several tags) and of each tag."""
+    def _truths(
+        self, x: float, y: float, yaw: float, z: float | None, placed: list[Placed]
+    ) -> list[GroundTruth]:
+        """The true pose of the body (with several tags) and of each tag, ``placed``."""
         now, heading = self.time_ns, wrap_angle(yaw)
         body = self.body_id
         truths = [] if body is None else [GroundTruth(now, body, x, y, heading, z=z)]
-        truths += [
-            GroundTruth(now, tag, tx, ty, heading, z=z) for tag, (tx, ty) in self._placed(x, y, yaw)
-        ]
+        truths += [GroundTruth(now, tag, tx, ty, heading, z=z) for tag, (tx, ty) in placed]
         return truths
