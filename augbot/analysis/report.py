@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from augbot.analysis.evaluation import (
+    ErrorStats,
     Evaluation,
     PointError,
     RecordingData,
@@ -416,6 +417,12 @@ def control_point_boxes(plt: Any, passes: list[PointError], colours: dict[str, A
     return figure
 
 
+def _stats_row(name: str, s: ErrorStats, digits: int) -> str:
+    """One estimator's statistics as a Markdown table row."""
+    cells = (s.rmse_m, s.median_m, s.mean_m, s.p95_m, s.max_m)
+    return f"| {name} | {s.n} | " + " | ".join(f"{v:.{digits}f}" for v in cells) + " |"
+
+
 def _summary(data: RecordingData, evaluation: Evaluation, figures: list[Path]) -> str:
     frames = sum(len(v) for v in data.frames.values())
     imu = sum(len(v) for v in data.imu.values())
@@ -444,9 +451,7 @@ def _summary(data: RecordingData, evaluation: Evaluation, figures: list[Path]) -
         "| estimator | n | RMSE (m) | median (m) | mean (m) | p95 (m) | max (m) |",
         "|---|---|---|---|---|---|---|",
     ]
-    for name, s in sorted(evaluation.estimators.items()):
-        lines.append(f"| {name} | {s.n} | {s.rmse_m:.3f} | {s.median_m:.3f} | {s.mean_m:.3f} "
-                     f"| {s.p95_m:.3f} | {s.max_m:.3f} |")  # fmt: skip
+    lines += [_stats_row(name, s, 3) for name, s in sorted(evaluation.estimators.items())]
     if evaluation.heading:
         lines += [
             "",
@@ -455,9 +460,7 @@ def _summary(data: RecordingData, evaluation: Evaluation, figures: list[Path]) -
             "| estimator | n | RMSE | median | mean | p95 | max |",
             "|---|---|---|---|---|---|---|",
         ]
-        for name, s in sorted(evaluation.heading.items()):
-            lines.append(f"| {name} | {s.n} | {s.rmse_m:.1f} | {s.median_m:.1f} "
-                         f"| {s.mean_m:.1f} | {s.p95_m:.1f} | {s.max_m:.1f} |")  # fmt: skip
+        lines += [_stats_row(name, s, 1) for name, s in sorted(evaluation.heading.items())]
     if evaluation.laps:
         names = sorted({n for stats in evaluation.laps.values() for n in stats})
         lines += [
