@@ -21,9 +21,9 @@ from pathlib import Path
 from typing import Any, NamedTuple, Protocol
 
 from augbot import __version__
+from augbot.core.pacing import parse_speed
+from augbot.core.progress import LogHandler
 from augbot.errors import AugbotError, ConfigError, RecordingError
-from augbot.runtime.pacing import parse_speed
-from augbot.runtime.progress import LogHandler
 
 log = logging.getLogger("augbot")
 

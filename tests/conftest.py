@@ -12,10 +12,33 @@ from typing import Any
 
 import pytest
 
-from augbot.runtime.bus import open_subscriptions
+from augbot.core.bus import open_subscriptions
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIGS = REPO / "configs"
+
+
+#: The modules that take longest (minutes, most of it a simulated run or a broker's timeout),
+#: started first: the workers (pytest-xdist, one module each at a time) then finish together
+#: instead of one waiting on a long module picked up last.
+SLOW_FIRST = (
+    "test_report_50_laps",
+    "test_serial_sources",
+    "test_live",
+    "test_mqtt",
+    "test_cli",
+    "test_recording_tools",
+    "test_report",
+    "test_survey",
+    "test_import",
+    "test_rigid_body",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The slow modules first, the rest in their usual order (the sort is stable)."""
+    rank = {name: k for k, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))
 
 
 @pytest.fixture(autouse=True)

@@ -10,8 +10,8 @@ import pytest
 
 from augbot import runtime, sinks, sources
 from augbot.config import load_config
+from augbot.core.parts import Entry
 from augbot.errors import ConfigError
-from augbot.runtime.parts import Entry
 from tests.toy_parts import TOY_MESSAGES, ToySink
 
 PACKAGE = Path(__file__).resolve().parent.parent / "augbot"
@@ -57,6 +57,95 @@ def imports_of(path: Path) -> set[str]:
     return found
 
 
+#: DESIGN.md's layers, bottom first: a package imports its own layer or those below it.
+LAYERS: tuple[frozenset[str], ...] = (
+    frozenset({"errors", "messages", "topics", "codecs", "geometry"}),
+    frozenset({"config", "core"}),
+    frozenset({"recording", "sim", "drive"}),
+    frozenset({"sources", "estimators", "sinks"}),
+    frozenset({"runtime", "analysis", "importers", "config_docs"}),
+    frozenset({"cli", "bench", "__main__"}),
+)
+
+
+def package_of(path: Path) -> str:
+    """``augbot/sinks/mqtt.py`` → ``sinks``; ``augbot/config.py`` → ``config``."""
+    parts = path.relative_to(PACKAGE).with_suffix("").parts
+    return parts[0]
+
+
+def package_graph() -> dict[str, dict[str, str]]:
+    """Package → the augbot packages it imports (anywhere in a file: at the top, inside a
+    function or under TYPE_CHECKING), each with one file that does."""
+    graph: dict[str, dict[str, str]] = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        source = package_of(path)
+        if source == "__init__":
+            continue
+        edges = graph.setdefault(source, {})
+        for name in imports_of(path):
+            parts = name.split(".")
+            if parts[0] == "augbot" and len(parts) > 1 and parts[1] != source:
+                target = parts[1]
+                if (PACKAGE / target).is_dir() or (PACKAGE / f"{target}.py").is_file():
+                    edges.setdefault(target, path.relative_to(PACKAGE.parent).as_posix())
+    return graph
+
+
+def test_every_package_has_a_layer() -> None:
+    placed = set().union(*LAYERS)
+    packages = set(package_graph())
+    assert packages - placed == set(), "give these packages a layer in DESIGN.md and here"
+    assert len(packages) >= 18
+
+
+def test_layers_import_only_down() -> None:
+    """No package imports one from a layer above its own (DESIGN.md, "Layers")."""
+    layer = {name: k for k, names in enumerate(LAYERS) for name in names}
+    upward = [
+        f"{source} (layer {layer[source] + 1}) imports {target} (layer {layer[target] + 1}) "
+        f"in {where}"
+        for source, edges in package_graph().items()
+        for target, where in edges.items()
+        if layer[target] > layer[source]
+    ]
+    assert not upward, upward
+
+
+def test_the_package_graph_has_no_cycle() -> None:
+    """Not even through an import inside a function: that is a cycle too."""
+    graph = package_graph()
+    cycles: list[list[str]] = []
+
+    def walk(node: str, path: list[str]) -> None:
+        for target in graph.get(node, {}):
+            if target in path:
+                cycles.append([*path[path.index(target) :], target])
+            elif target not in done:
+                walk(target, [*path, target])
+        done.add(node)
+
+    done: set[str] = set()
+    for start in sorted(graph):
+        if start not in done:
+            walk(start, [start])
+    assert not cycles, [" -> ".join(c) for c in cycles]
+
+
+def test_the_core_imports_no_part_and_no_assembly() -> None:
+    """``augbot.core`` is the floor: the parts import it, it imports none of them."""
+    above = {"sources", "sinks", "estimators", "runtime", "recording", "sim", "drive", "cli"}
+    wrong = set(package_graph()["core"]) & above
+    assert not wrong, f"augbot.core imports {sorted(wrong)}"
+
+
+def test_the_graph_finds_an_upward_import_hidden_in_a_function(tmp_path: Path) -> None:
+    """The check can fail: an import inside a function body is found like one at the top."""
+    hidden = tmp_path / "hidden.py"
+    hidden.write_text("def f():\n    from augbot.cli import main\n    return main\n")
+    assert "augbot.cli" in imports_of(hidden)
+
+
 def test_the_simulator_imports_no_source_and_no_estimator() -> None:
     files = sorted((PACKAGE / "sim").glob("*.py"))
     assert len(files) >= 5
@@ -89,7 +178,7 @@ def test_estimators_import_no_runtime_io() -> None:
             n
             for n in names
             if n.split(".")[0] in {"asyncio", "serial", "serial_asyncio", "aiomqtt", "gpiozero"}
-            or n.startswith(("augbot.runtime.bus", "augbot.sources", "augbot.sinks"))
+            or n.startswith(("augbot.core.bus", "augbot.sources", "augbot.sinks"))
         }
         assert not wrong, f"{path.name} imports {sorted(wrong)}"
 

@@ -6,8 +6,8 @@ import asyncio
 
 import pytest
 
+from augbot.core.bus import Bus, Overflow, Subscription, open_subscriptions
 from augbot.messages import GroundTruth, SyncPoint
-from augbot.runtime.bus import Bus, Overflow, Subscription, open_subscriptions
 from augbot.topics import UWB, Topic, estimate_topic, topic_for
 
 A = Topic("/a", GroundTruth)

@@ -10,10 +10,10 @@ from typing import Any
 
 import pytest
 
+from augbot.core.bus import Bus, Overflow
 from augbot.estimators import Common, Estimator
 from augbot.messages import AnchorRange, Diagnostics, Estimate, Message, Point, UwbFrame
 from augbot.runtime.adapters import run_estimator
-from augbot.runtime.bus import Bus, Overflow
 from augbot.topics import DIAGNOSTICS, UWB, estimate_topic
 
 

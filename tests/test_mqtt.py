@@ -550,7 +550,7 @@ def test_status_is_online_while_running_and_offline_after(
 def paced_bridge(broker: Mosquitto, name: str, flush_interval_s: float) -> tuple[Any, ...]:
     """A bridge to ``broker`` on a bus of its own: the estimate topic ``name``, its publisher,
     the bridge's subscription and the bridge."""
-    from augbot.runtime.bus import Bus  # noqa: PLC0415
+    from augbot.core.bus import Bus  # noqa: PLC0415
 
     config = load_config(
         None, [f"mqtt.url='{broker.url}'", f"mqtt.flush_interval_s={flush_interval_s}"]

@@ -7,8 +7,8 @@ import math
 
 import pytest
 
+from augbot.core.pacing import YIELD_EVERY, Pacer, parse_speed
 from augbot.errors import ConfigError
-from augbot.runtime.pacing import YIELD_EVERY, Pacer, parse_speed
 
 
 class FakeTime:

@@ -11,7 +11,7 @@ import pytest
 from augbot import runtime
 from augbot.cli import main
 from augbot.config import load_config
-from augbot.runtime.progress import CLEAR_LINE, LogHandler, Progress
+from augbot.core.progress import CLEAR_LINE, LogHandler, Progress
 from tests.conftest import CONFIGS
 
 LINE = re.compile(r"sim: +(\d+)% \(([\d.]+) s of data, lap ([\d.]+) of (\d+)\)")
@@ -21,7 +21,7 @@ def progress_lines(caplog: pytest.LogCaptureFixture) -> list[tuple[float, float,
     found = []
     for record in caplog.records:
         match = LINE.search(record.getMessage())
-        if record.name == "augbot.runtime.progress" and match:
+        if record.name == "augbot.core.progress" and match:
             found.append((int(match[1]) / 100, float(match[2]), float(match[3])))
     return found
 

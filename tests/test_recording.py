@@ -322,7 +322,7 @@ def test_a_failed_import_leaves_no_file_that_looks_valid(tmp_path: Path) -> None
 def test_the_recorder_counts_an_unwritable_message_and_records_on(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    from augbot.runtime.bus import Bus, Overflow  # noqa: PLC0415
+    from augbot.core.bus import Bus, Overflow  # noqa: PLC0415
     from augbot.sinks.recorder import Recorder  # noqa: PLC0415
 
     path = tmp_path / "live.mcap"

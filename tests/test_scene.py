@@ -229,8 +229,8 @@ def layout_references(node: Any) -> tuple[set[str], set[str]]:
 
 
 def test_the_shipped_layout_is_current() -> None:
-    """Regenerate with python -m augbot.recording.layout configs/foxglove/augbot.json."""
-    from augbot.recording.layout import build_layout  # noqa: PLC0415
+    """Regenerate with python -m augbot.analysis.layout configs/foxglove/augbot.json."""
+    from augbot.analysis.layout import build_layout  # noqa: PLC0415
 
     pytest.importorskip("foxglove.layouts")
     assert json.loads(LAYOUT.read_text()) == json.loads(build_layout())

@@ -571,7 +571,7 @@ def test_anchor_positions_from_the_config_replace_the_modules(
 ) -> None:
     """uwb.anchor_positions = 'config': a survey's positions, by anchor id; an anchor not in the
     config keeps the module's, counted and logged once."""
-    from augbot.runtime.parts import Options, RunContext  # noqa: PLC0415
+    from augbot.core.parts import Options, RunContext  # noqa: PLC0415
     from augbot.sources.dwm1001 import Dwm1001Source  # noqa: PLC0415
 
     config = load_config(None, [

@@ -11,9 +11,9 @@ import pytest
 from augbot import runtime
 from augbot.cli import main
 from augbot.config import load_config
+from augbot.core.bus import Overflow
 from augbot.messages import Anchor, AnchorConfig, Point
 from augbot.recording import RecordingReader
-from augbot.runtime.bus import Overflow
 from augbot.topics import ANCHOR_CONFIG_SET
 from tests.conftest import CONFIGS
 

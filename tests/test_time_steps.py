@@ -14,8 +14,8 @@ import pytest
 
 from augbot.analysis.evaluation import Track
 from augbot.cli import main
+from augbot.core import clock
 from augbot.recording import RecordingReader
-from augbot.runtime import clock
 from tests.conftest import CONFIGS, copy_recording
 
 STEP_AT_NS = 30 * 10**9

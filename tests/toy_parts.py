@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Any, Self
 
+from augbot.core.bus import Publisher, Subscription
+from augbot.core.parts import RunContext
 from augbot.messages import Diagnostics
-from augbot.runtime.bus import Publisher, Subscription
-from augbot.runtime.parts import RunContext
 from augbot.sinks import Sink
 from augbot.sources import Source
 from augbot.topics import DIAGNOSTICS, Topic

@@ -5,8 +5,8 @@ from __future__ import annotations
 import asyncio
 import time
 
+from augbot.core.bus import Bus, Overflow
 from augbot.messages import Point
-from augbot.runtime.bus import Bus, Overflow
 from augbot.topics import Topic
 
 BUS_SUBSCRIBERS = 4

@@ -42,8 +42,8 @@ async def _mqtt_bench(
     import aiomqtt  # noqa: PLC0415
 
     from augbot.config import load_config  # noqa: PLC0415
+    from augbot.core.bus import Bus  # noqa: PLC0415
     from augbot.messages import Estimate, Point  # noqa: PLC0415
-    from augbot.runtime.bus import Bus  # noqa: PLC0415
     from augbot.sinks.mqtt import MqttBridge  # noqa: PLC0415
     from augbot.topics import estimate_topic  # noqa: PLC0415
 

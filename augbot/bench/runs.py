@@ -104,17 +104,19 @@ def survey_figures(laps: int) -> dict[str, float | None]:
     """``survey_s``: ``augbot survey`` of a ``laps``-lap ``sim_room.toml`` run (range noise
     σ = 0.1 m, the frame by its control points), beside ``survey_laps_s``, the run's own
     duration: a survey must take less time than the laps it surveys."""
+    from augbot import runtime  # noqa: PLC0415
     from augbot.analysis.evaluation import load  # noqa: PLC0415
     from augbot.analysis.survey import survey  # noqa: PLC0415
-    from augbot.cli import main  # noqa: PLC0415
+    from augbot.config import load_config  # noqa: PLC0415
 
     room = Path(__file__).resolve().parents[2] / "configs" / "sim_room.toml"
-    with tempfile.TemporaryDirectory() as name:
+    config = load_config([room], ["sim.uwb.noise_std=0.1", f"sim.laps={laps}"])
+    with tempfile.TemporaryDirectory() as name, quiet():
         path = Path(name) / "laps.mcap"
-        code = main(["--log-level", "warning", "run", "--mode", "sim", "--config", str(room),
-                     "--speed", "max", "--seed", "1", "--set", "sim.uwb.noise_std=0.1",
-                     "--set", f"sim.laps={laps}", "--no-progress", "--record-sensors",
-                     str(path)])  # fmt: skip
+        run = runtime.Options(
+            mode="sim", record_sensors=path, speed=math.inf, seed=1, progress=False
+        )
+        code = asyncio.run(runtime.run(config, run))
         if code != 0:
             raise RuntimeError(f"the survey benchmark's run failed (exit {code})")
         start = time.perf_counter()

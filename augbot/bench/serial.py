@@ -29,8 +29,8 @@ def _line_to_estimate_ms(lines: int) -> tuple[float, float]:
     from augbot import runtime  # noqa: PLC0415
     from augbot.codecs.dwm1001 import parse_line  # noqa: PLC0415
     from augbot.config import load_config  # noqa: PLC0415
+    from augbot.core.bus import Bus  # noqa: PLC0415
     from augbot.estimators.least_squares import LeastSquares  # noqa: PLC0415
-    from augbot.runtime.bus import Bus  # noqa: PLC0415
     from augbot.sources.dwm1001 import Dwm1001Source  # noqa: PLC0415
     from augbot.topics import DIAGNOSTICS, UWB, estimate_topic  # noqa: PLC0415
 

@@ -19,7 +19,7 @@ from augbot.drive.control import SENSORS, MotorPower
 from augbot.errors import DeviceError
 
 if TYPE_CHECKING:
-    from augbot.runtime.parts import RunContext
+    from augbot.core.parts import RunContext
 
 MOTOR_PWM_HZ = 500
 

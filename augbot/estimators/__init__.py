@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Final, Self
 
 from augbot.config import Config, EkfConfig, LeastSquaresConfig
+from augbot.core.parts import ALL_MODES, Entry, lookup
 from augbot.geometry.multilateration import RangeBias
 from augbot.messages import Estimate, Message
-from augbot.runtime.parts import ALL_MODES, Entry, lookup
 from augbot.topics import Topic
 
 #: A stamp this far (ns) before a tag's last one is a clock stepped back, not a late message.

@@ -15,6 +15,8 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from augbot.config import Config, retuned
+from augbot.core.bus import Publisher, Subscription
+from augbot.core.parts import Entry
 from augbot.errors import ConfigError
 from augbot.estimators import Common, Estimator
 from augbot.messages import (
@@ -25,8 +27,6 @@ from augbot.messages import (
     Setting,
     UwbFrame,
 )
-from augbot.runtime.bus import Publisher, Subscription
-from augbot.runtime.parts import Entry
 from augbot.sinks import Sink
 from augbot.sources import Source
 from augbot.topics import DIAGNOSTICS, ESTIMATOR_CONFIG, estimate_topic

@@ -19,11 +19,11 @@ from pathlib import Path
 from typing import Any
 
 from augbot.config import Config
+from augbot.core.bus import Bus, Overflow
+from augbot.core.parts import Options, RunContext
 from augbot.errors import ConfigError
 from augbot.estimators import ESTIMATORS, enabled_estimators
 from augbot.runtime.adapters import Tuning, run_estimator, run_sink, run_source
-from augbot.runtime.bus import Bus, Overflow
-from augbot.runtime.parts import Options, RunContext
 from augbot.runtime.supervisor import Graph, Node, Role, Supervisor
 from augbot.sinks import SINKS, Sink
 from augbot.sources import SOURCES, Source

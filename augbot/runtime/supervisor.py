@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
+from augbot.core.bus import Bus, Overflow, Publisher, Subscription
 from augbot.errors import AugbotError
-from augbot.runtime.bus import Bus, Overflow, Publisher, Subscription
 from augbot.topics import Topic
 
 log = logging.getLogger(__name__)

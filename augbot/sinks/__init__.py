@@ -12,11 +12,11 @@ from abc import abstractmethod
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, ClassVar, Final, Self
 
-from augbot.runtime.parts import ROBOT, Entry, Part
+from augbot.core.parts import ROBOT, Entry, Part
 
 if TYPE_CHECKING:
-    from augbot.runtime.bus import Overflow, Publisher, Subscription
-    from augbot.runtime.parts import RunContext
+    from augbot.core.bus import Overflow, Publisher, Subscription
+    from augbot.core.parts import RunContext
     from augbot.topics import Topic
 
 

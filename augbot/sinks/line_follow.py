@@ -18,10 +18,10 @@ from collections.abc import Awaitable, Callable
 from typing import Self
 
 from augbot.config import DriveConfig
+from augbot.core.bus import Publisher, Subscription
+from augbot.core.parts import RunContext
 from augbot.drive.alphabot2 import AlphaBot2, robot_of
 from augbot.drive.control import STOP, LineFollowPid, MotorPower
-from augbot.runtime.bus import Publisher, Subscription
-from augbot.runtime.parts import RunContext
 from augbot.sinks import Sink
 
 log = logging.getLogger(__name__)

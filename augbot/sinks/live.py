@@ -26,6 +26,9 @@ from typing import Any, Self, TypeVar
 
 from augbot import messages
 from augbot.config import Config, MqttConfig, VizConfig, retuned
+from augbot.core.bus import Overflow, Publisher, Subscription
+from augbot.core.clock import now_ns
+from augbot.core.parts import RunContext
 from augbot.errors import ConfigError
 from augbot.estimators import tunable_values
 from augbot.messages import AnchorConfig, EstimatorSettings, Setting
@@ -36,9 +39,6 @@ from augbot.recording.foxglove import (
     FoxgloveView,
     sdk_module,
 )
-from augbot.runtime.bus import Overflow, Publisher, Subscription
-from augbot.runtime.clock import now_ns
-from augbot.runtime.parts import RunContext
 from augbot.sinks import Sink
 from augbot.sinks.mqtt import validate_layout
 from augbot.topics import (

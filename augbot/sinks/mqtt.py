@@ -39,12 +39,12 @@ from urllib.parse import urlsplit
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from augbot.config import MqttConfig
+from augbot.core.bus import Overflow, Publisher, Subscription
+from augbot.core.clock import now_ns
+from augbot.core.parts import RunContext
 from augbot.errors import ConfigError
 from augbot.geometry.multilateration import FLAT_RATIO, MIN_RANGES, principal_axis
 from augbot.messages import Anchor, AnchorConfig, Point, encoder
-from augbot.runtime.bus import Overflow, Publisher, Subscription
-from augbot.runtime.clock import now_ns
-from augbot.runtime.parts import RunContext
 from augbot.sinks import Sink
 from augbot.topics import ANCHOR_CONFIG_SET, ESTIMATE_PREFIX, IMU, SYNC_POINT, UWB
 

@@ -17,13 +17,13 @@ from typing import Any, Self
 
 from augbot import __version__
 from augbot.config import Config, RecordConfig
+from augbot.core.bus import Publisher, Subscription
+from augbot.core.clock import anchor
+from augbot.core.parts import Options, RunContext
 from augbot.errors import RecordingError, UnwritableMessageError
 from augbot.recording import RUN_METADATA, RecordingReader, RecordingWriter
 from augbot.recording.files import part_path
 from augbot.recording.foxglove import FoxgloveView
-from augbot.runtime.bus import Publisher, Subscription
-from augbot.runtime.clock import anchor
-from augbot.runtime.parts import Options, RunContext
 from augbot.sinks import Sink
 from augbot.topics import ANCHOR_CONFIG, SENSOR_TOPICS
 

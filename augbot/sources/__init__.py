@@ -12,12 +12,12 @@ from abc import abstractmethod
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, ClassVar, Final, Self
 
-from augbot.runtime.parts import ROBOT, Entry, Part
+from augbot.core.parts import ROBOT, Entry, Part
 from augbot.topics import Topic
 
 if TYPE_CHECKING:
-    from augbot.runtime.bus import Subscription
-    from augbot.runtime.parts import RunContext
+    from augbot.core.bus import Subscription
+    from augbot.core.parts import RunContext
 
 
 class Source(Part):

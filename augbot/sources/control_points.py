@@ -12,10 +12,10 @@ from collections.abc import Awaitable, Callable, Sequence
 from typing import Any, Self
 
 from augbot.config import DriveConfig
+from augbot.core.clock import now_ns
+from augbot.core.parts import RunContext
 from augbot.drive.alphabot2 import AlphaBot2, robot_of
 from augbot.messages import SyncPoint
-from augbot.runtime.clock import now_ns
-from augbot.runtime.parts import RunContext
 from augbot.sources import Source
 from augbot.topics import SYNC_POINT, Topic
 

@@ -15,9 +15,9 @@ from typing import Any, Self
 
 from augbot.codecs.dwm1001 import Limits, decode
 from augbot.config import UwbSerialConfig
+from augbot.core.clock import now_ns
+from augbot.core.parts import RunContext
 from augbot.messages import AnchorRange, Point, UwbFrame
-from augbot.runtime.clock import now_ns
-from augbot.runtime.parts import RunContext
 from augbot.sources.serial_link import Opener, SerialLineSource, SerialLink, serial_opener
 from augbot.topics import DIAGNOSTICS, UWB, Topic
 

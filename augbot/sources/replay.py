@@ -1,7 +1,7 @@
 """Replay: a recording's sensor topics fed back in the order they were recorded.
 
 Reader plus pacer: :class:`~augbot.recording.RecordingReader` yields the messages in the order
-they were published, a :class:`~augbot.runtime.pacing.Pacer` spaces them by their stamps
+they were published, a :class:`~augbot.core.pacing.Pacer` spaces them by their stamps
 (``speed=inf``: as fast as possible). Everything derived (every ``/estimate/*``) is recomputed
 by the estimators.
 """
@@ -12,11 +12,11 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Self
 
+from augbot.core.pacing import Pacer
+from augbot.core.parts import RunContext
+from augbot.core.progress import Progress
 from augbot.errors import ConfigError
 from augbot.recording import Recorded, RecordingReader
-from augbot.runtime.pacing import Pacer
-from augbot.runtime.parts import RunContext
-from augbot.runtime.progress import Progress
 from augbot.sources import Source
 from augbot.topics import SENSOR_TOPICS, Topic
 

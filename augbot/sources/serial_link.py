@@ -18,10 +18,10 @@ from collections.abc import Awaitable, Callable, Mapping
 from typing import Any
 
 from augbot.codecs import LineError
+from augbot.core.clock import now_ns
 from augbot.errors import DeviceError
 from augbot.messages import Counter as DiagnosticCounter
 from augbot.messages import Diagnostics
-from augbot.runtime.clock import now_ns
 from augbot.sources import Source
 from augbot.topics import DIAGNOSTICS, Topic
 

@@ -9,10 +9,10 @@ from collections import deque
 from typing import Self
 
 from augbot.config import Config, SimConfig
-from augbot.runtime.bus import Subscription
-from augbot.runtime.pacing import Pacer
-from augbot.runtime.parts import RunContext
-from augbot.runtime.progress import Progress
+from augbot.core.bus import Subscription
+from augbot.core.pacing import Pacer
+from augbot.core.parts import RunContext
+from augbot.core.progress import Progress
 from augbot.sim.world import Output, World
 from augbot.sources import Source
 from augbot.topics import (

@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from typing import ClassVar, TextIO
 
-log = logging.getLogger("augbot.runtime.progress")
+log = logging.getLogger("augbot.core.progress")
 
 #: Back to the start of the line and clear it.
 CLEAR_LINE = "\r\033[K"

@@ -7,7 +7,7 @@ against ground truth (when the data has one), each anchor's range (a series per 
 the data: any anchors), and the /diagnostics counters, the latest of any part and a tab per
 estimator. It names every estimator augbot has, so it fits any config (an estimator that does
 not run leaves its series empty). Built with the layout types of Foxglove's SDK (the ``live``
-extra); regenerate the file with ``python -m augbot.recording.layout configs/foxglove/augbot.json``
+extra); regenerate the file with ``python -m augbot.analysis.layout configs/foxglove/augbot.json``
 (a test checks that it is current).
 """
 
@@ -36,7 +36,7 @@ from augbot.topics import DIAGNOSTICS, UWB
 
 
 def _layouts() -> Any:
-    return sdk_module("foxglove.layouts", "python -m augbot.recording.layout")
+    return sdk_module("foxglove.layouts", "python -m augbot.analysis.layout")
 
 
 def _hex(color: Color) -> str:
@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     """Write the layout to the file named on the command line."""
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 1:
-        print("usage: python -m augbot.recording.layout FILE.json", file=sys.stderr)
+        print("usage: python -m augbot.analysis.layout FILE.json", file=sys.stderr)
         return 2
     Path(args[0]).write_text(json.dumps(json.loads(build_layout()), indent=1) + "\n")
     return 0
