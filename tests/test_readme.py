@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from augbot.cli import COMMANDS, _parser
+from augbot.cli import COMMANDS, build_parser
 
 README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
 
@@ -30,7 +30,7 @@ def synopsis() -> dict[str, str]:
 
 
 def flags(command: str) -> set[str]:
-    parser = _parser()
+    parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     return {
         option

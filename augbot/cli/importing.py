@@ -1,0 +1,122 @@
+"""``augbot import-rosbag``, ``import-csv`` and ``import-uart``: other tools' data as augbot
+recordings."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from augbot.cli.common import (
+    EXIT_OK,
+    config_arguments,
+    config_option,
+    rate,
+    seconds,
+)
+from augbot.errors import ConfigError, RecordingError
+
+
+def import_rosbag_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("bag", type=Path, metavar="FILE.bag", help="ROS1 bag to read")
+    parser.add_argument(
+        "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
+    )
+    config_option(
+        parser, "config for the recording (control points, tag id): default the original robot's"
+    )
+
+
+def import_rosbag_command(args: argparse.Namespace) -> int:
+    from augbot.config import load_config  # noqa: PLC0415
+    from augbot.importers.rosbag import import_bag  # noqa: PLC0415
+    from augbot.runtime import check_writable  # noqa: PLC0415
+
+    check_writable(args.out, "--out")
+    if not args.bag.is_file():
+        raise RecordingError(f"{args.bag}: no such bag")
+    config = load_config(args.config) if args.config else None
+    counts = import_bag(args.bag, args.out, config)
+    for topic, count in sorted(counts.items()):
+        print(f"{topic}: {count}")
+    return EXIT_OK
+
+
+def import_csv_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("spec", type=Path, metavar="SPEC.toml", help="the import spec")
+    parser.add_argument(
+        "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
+    )
+    parser.add_argument(
+        "--data",
+        type=Path,
+        metavar="DIR",
+        help="where the spec's files are (default: the spec's own folder)",
+    )
+    parser.add_argument(
+        "--from",
+        dest="start",
+        type=seconds,
+        metavar="S",
+        help="keep from S s after the first range",
+    )
+    parser.add_argument(
+        "--to", dest="end", type=seconds, metavar="S", help="keep until S s after the first range"
+    )
+
+
+def import_csv_command(args: argparse.Namespace) -> int:
+    from augbot.importers.tabular import import_csv  # noqa: PLC0415
+    from augbot.runtime import check_writable  # noqa: PLC0415
+
+    check_writable(args.out, "--out")
+    if args.start is not None and args.end is not None and args.end <= args.start:
+        raise ConfigError(f"--to {args.end:g} must come after --from {args.start:g}")
+    report = import_csv(args.spec, args.out, data_dir=args.data, start_s=args.start, end_s=args.end)
+    for topic, count in sorted(report.written.items()):
+        print(f"{topic}: {count}")
+    print(f"tags: {', '.join(report.tags)}; {report.span_s:.1f} s")
+    for reason, count in sorted(report.dropped.items()):
+        print(f"left out: {count} {reason}")
+    return EXIT_OK
+
+
+def import_uart_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("capture", type=Path, metavar="CAPTURE.log", help="the terminal capture")
+    parser.add_argument(
+        "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
+    )
+    config_arguments(parser)
+    parser.add_argument(
+        "--rate-hz",
+        type=rate,
+        default=10.0,
+        metavar="HZ",
+        help="spacing of the frames of a capture without times (default: 10, the module's)",
+    )
+    parser.add_argument(
+        "--utc-offset",
+        type=float,
+        default=0.0,
+        metavar="H",
+        help="the clock of date-time prefixes without a zone, in hours from UTC (default: 0)",
+    )
+
+
+def import_uart_command(args: argparse.Namespace) -> int:
+    from augbot.config import load_config  # noqa: PLC0415
+    from augbot.importers.uart import import_uart  # noqa: PLC0415
+    from augbot.runtime import check_writable  # noqa: PLC0415
+
+    config = load_config(args.config, args.overrides)
+    check_writable(args.out, "--out")
+    if not args.capture.is_file():
+        raise RecordingError(f"{args.capture}: no such capture")
+    report = import_uart(
+        args.capture, args.out, config, rate_hz=args.rate_hz, utc_offset_h=args.utc_offset
+    )
+    print(f"timed by: {report.timed or f'nothing (frames spaced at {args.rate_hz:g} Hz)'}")
+    for tag, frames in sorted(report.tags.items()):
+        print(f"tag {tag}: {frames} frames")
+    for key, count in sorted(report.counts.items()):
+        print(f"{key}: {count}")
+    return EXIT_OK
