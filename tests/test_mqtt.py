@@ -7,7 +7,7 @@ import contextlib
 import json
 import random
 import ssl
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +47,10 @@ def sim(
     return graph, runtime.Supervisor(graph)
 
 
+def decoded(item: tuple[str, bytes]) -> Estimate:
+    return messages.decode(Estimate, item[1])
+
+
 def recorded_estimates(path: Path) -> dict[str, list[Estimate]]:
     out: dict[str, list[Estimate]] = {}
     for item in RecordingReader(path).messages():
@@ -65,6 +69,22 @@ async def subscriber(
             into.append((str(message.topic), message.payload))
 
 
+async def until(condition: Callable[[], bool], what: str, timeout_s: float = 60.0) -> None:
+    """Wait for ``condition`` (checked every 10 ms): an event the test awaits, however loaded the
+    machine, never a fixed sleep; past ``timeout_s`` the test fails naming ``what``."""
+    try:
+        async with asyncio.timeout(timeout_s):
+            # the condition is on what other tasks append (no event to set): looked at often
+            while not condition():  # noqa: ASYNC110
+                await asyncio.sleep(0.01)
+    except TimeoutError:
+        pytest.fail(f"still waiting after {timeout_s:g} s for {what}")
+
+
+def estimates_in(got: list[Any]) -> int:
+    return sum("/estimate/" in topic for topic, _ in got)
+
+
 def test_a_subscriber_receives_every_estimate_in_order(broker: Mosquitto, tmp_path: Path) -> None:
     record = tmp_path / "run.mcap"
 
@@ -75,7 +95,8 @@ def test_a_subscriber_receives_every_estimate_in_order(broker: Mosquitto, tmp_pa
         await asyncio.wait_for(ready.wait(), 10)
         _, supervisor = sim(broker.url, record)
         assert await supervisor.run() == 0
-        await asyncio.sleep(0.5)
+        sent = sum(map(len, recorded_estimates(record).values()))
+        await until(lambda: estimates_in(got) >= sent, f"{sent} estimates at the subscriber")
         listener.cancel()
         return got
 
@@ -133,7 +154,13 @@ def test_the_broker_away_for_10_s_loses_no_qos1_estimate(tmp_path: Path) -> None
         await asyncio.sleep(10)
         await asyncio.to_thread(server.start)
         code = await run
-        await asyncio.sleep(2)
+        want = recorded_estimates(record)
+
+        def all_arrived() -> bool:
+            stamps = {(e.estimator, e.stamp_ns) for e in map(decoded, got)}
+            return all((e.estimator, e.stamp_ns) in stamps for v in want.values() for e in v)
+
+        await until(all_arrived, "every recorded estimate at the persistent subscriber")
         listener.cancel()
         bridge_node = next(n for n in graph.nodes if n.name == "sink:mqtt")
         return got, code, bridge_node
@@ -224,7 +251,7 @@ def test_tls_and_passwords_let_augbot_in_and_nobody_else(tmp_path: Path) -> None
             duration=5,
         )
         assert await supervisor.run() == 0
-        await asyncio.sleep(0.5)
+        await until(lambda: len(got) >= 50, "50 ekf estimates over TLS")
         listener.cancel()
         return answers, got
 

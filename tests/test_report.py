@@ -17,7 +17,7 @@ from augbot.cli import main
 from tests.conftest import CONFIGS
 
 ROOM = str(CONFIGS / "sim_room.toml")
-pytestmark = pytest.mark.timeout(600)  # the 50-lap run and its report take a minute or two
+pytestmark = pytest.mark.timeout(600)  # a simulated run and its report take a minute or two
 
 
 def room_run(folder: Path, laps: int, seed: int = 1) -> Path:
@@ -28,12 +28,11 @@ def room_run(folder: Path, laps: int, seed: int = 1) -> Path:
     return path
 
 
-@pytest.fixture(scope="module", params=[5, 50], ids=["5 laps", "50 laps"])
-def run(
-    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
-) -> tuple[Path, int]:
-    laps: int = request.param
-    return room_run(tmp_path_factory.mktemp("room"), laps), laps
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
+    """5 laps; ``test_report_50_laps.py`` runs the same tests on 50 (a module of its own, so
+    that the suite's workers build the two recordings side by side)."""
+    return room_run(tmp_path_factory.mktemp("room"), 5), 5
 
 
 def test_each_figure_has_its_panels_and_lines(run: tuple[Path, int], tmp_path: Path) -> None:

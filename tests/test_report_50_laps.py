@@ -1,0 +1,23 @@
+"""The report's figure tests of ``test_report.py`` on a 50-lap run: boxes across every lap, every
+track thinned to its arrows, the files within their size."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tests.test_report import (
+    room_run,
+    test_each_figure_has_its_panels_and_lines,
+    test_report_writes_png_and_svg_of_each,
+)
+
+__all__ = ["test_each_figure_has_its_panels_and_lines", "test_report_writes_png_and_svg_of_each"]
+
+pytestmark = pytest.mark.timeout(600)  # the 50-lap run and its report take a minute or two
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
+    return room_run(tmp_path_factory.mktemp("room"), 50), 50
