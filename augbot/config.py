@@ -595,7 +595,7 @@ class MqttConfig(Section):
     drain_s: NonNegative = 10.0
     #: Messages that arrive within this long of the last send go out together with it, at
     #: most one send every this long (0: each as soon as it comes). Batching costs a message
-    #: up to this much latency and saves most of the per-message CPU (see README "MQTT").
+    #: up to this much latency and saves most of the per-message CPU (see docs/guide/mqtt.md).
     flush_interval_s: NonNegative = 0.05
 
 

@@ -33,10 +33,15 @@ class Topic(Generic[M]):
     kind: type[M]
 
 
+#: One UWB epoch of a tag: its ranges, and the firmware's own fix when it gives one.
 UWB: Final = Topic("/uwb", UwbFrame)
+#: The IMU's orientation, turn rate and acceleration.
 IMU: Final = Topic("/imu", ImuSample)
+#: A control point passed (the IR obstacle sensor saw its box).
 SYNC_POINT: Final = Topic("/sync_point", SyncPoint)
+#: The true pose (simulator, motion capture); never an estimator's input.
 GROUND_TRUTH: Final = Topic("/ground_truth", GroundTruth)
+#: The anchor layout in force, each time it changes.
 ANCHOR_CONFIG: Final = Topic("/anchor_config", AnchorConfig)
 #: Requests to change the anchors (from MQTT, say); a simulator answers on /anchor_config.
 ANCHOR_CONFIG_SET: Final = Topic("/anchor_config/set", AnchorConfig)
@@ -44,7 +49,9 @@ ANCHOR_CONFIG_SET: Final = Topic("/anchor_config/set", AnchorConfig)
 ESTIMATOR_CONFIG: Final = Topic("/estimator_config", EstimatorSettings)
 #: Requests to change them (the live view's parameters); each estimator answers on the above.
 ESTIMATOR_CONFIG_SET: Final = Topic("/estimator_config/set", EstimatorSettings)
+#: The drive's velocity command.
 CMD_VEL: Final = Topic("/cmd_vel", VelocityCommand)
+#: Each part's counters by reason: every 10 s of data, when its state changes, and at its end.
 DIAGNOSTICS: Final = Topic("/diagnostics", Diagnostics)
 ESTIMATE_PREFIX: Final = "/estimate/"
 

@@ -12,6 +12,7 @@ from augbot import runtime, sinks, sources
 from augbot.config import load_config
 from augbot.core.parts import Entry
 from augbot.errors import ConfigError
+from augbot.layers import LAYERS, layer_of
 from tests.toy_parts import TOY_MESSAGES, ToySink
 
 PACKAGE = Path(__file__).resolve().parent.parent / "augbot"
@@ -57,17 +58,6 @@ def imports_of(path: Path) -> set[str]:
     return found
 
 
-#: DESIGN.md's layers, bottom first: a package imports its own layer or those below it.
-LAYERS: tuple[frozenset[str], ...] = (
-    frozenset({"errors", "messages", "topics", "codecs", "geometry"}),
-    frozenset({"config", "core"}),
-    frozenset({"recording", "sim", "drive"}),
-    frozenset({"sources", "estimators", "sinks"}),
-    frozenset({"runtime", "analysis", "importers", "config_docs"}),
-    frozenset({"cli", "bench", "__main__"}),
-)
-
-
 def package_of(path: Path) -> str:
     """``augbot/sinks/mqtt.py`` → ``sinks``; ``augbot/config.py`` → ``config``."""
     parts = path.relative_to(PACKAGE).with_suffix("").parts
@@ -93,7 +83,7 @@ def package_graph() -> dict[str, dict[str, str]]:
 
 
 def test_every_package_has_a_layer() -> None:
-    placed = set().union(*LAYERS)
+    placed = {name for layer in LAYERS for name in layer.packages}
     packages = set(package_graph())
     assert packages - placed == set(), "give these packages a layer in DESIGN.md and here"
     assert len(packages) >= 18
@@ -101,13 +91,12 @@ def test_every_package_has_a_layer() -> None:
 
 def test_layers_import_only_down() -> None:
     """No package imports one from a layer above its own (DESIGN.md, "Layers")."""
-    layer = {name: k for k, names in enumerate(LAYERS) for name in names}
     upward = [
-        f"{source} (layer {layer[source] + 1}) imports {target} (layer {layer[target] + 1}) "
-        f"in {where}"
+        f"{source} (layer {layer_of(source) + 1}) imports {target} "
+        f"(layer {layer_of(target) + 1}) in {where}"
         for source, edges in package_graph().items()
         for target, where in edges.items()
-        if layer[target] > layer[source]
+        if layer_of(target) > layer_of(source)
     ]
     assert not upward, upward
 

@@ -342,7 +342,7 @@ def test_rigid_body_on_the_trolley_beats_each_tag_s_least_squares(
     assert rigid.size > 18_000
     assert rmse <= 0.05  # measured 0.044
     assert all(rmse < float(np.sqrt(np.mean(e**2))) for e in per_tag.values())  # 0.054-0.064
-    # the issue asks 3 degrees; this data gives 4.1 (README: "Two tags for heading")
+    # the issue asks 3 degrees; this data gives 4.1 (docs/guide/two-tags.md)
     assert heading_rmse_deg(heading) <= 4.5
 
 

@@ -1,7 +1,7 @@
 """``augbot import-csv``: tabular UWB logs and their ground truth as one augbot recording.
 
-A TOML *spec* says where everything is (see ``configs/import/lias_planar.toml`` and the README's
-"Importing your data"):
+A TOML *spec* says where everything is (see ``configs/import/lias_planar.toml`` and
+docs/guide/importing.md):
 
 * ``[ranges]``: the range file; its time column (ISO date-time, seconds or milliseconds since an
   epoch, with its UTC offset and a per-stream offset); the layout: ``wide`` (a row is one epoch:
