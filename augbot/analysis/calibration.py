@@ -42,7 +42,7 @@ import numpy as np
 from augbot.analysis.evaluation import RecordingData, Track, load, range_residuals
 from augbot.config import Config
 from augbot.errors import RecordingError
-from augbot.geometry.angles import yaw_of
+from augbot.geometry.angles import wrap_angle, yaw_of
 from augbot.messages import SyncPoint
 
 TRIM = 0.05
@@ -233,7 +233,7 @@ def _heading(errors: list[float]) -> Heading | None:
     mean = _circular_mean(errors)
     spread = math.degrees(_circular_std(errors))
     blocks = [_circular_mean(list(b)) for b in np.array_split(errors, BLOCKS) if len(b)]
-    deviations = [math.degrees(math.remainder(b - mean, math.tau)) for b in blocks]
+    deviations = [math.degrees(wrap_angle(b - mean)) for b in blocks]
     uncertainty = (
         float(np.std(deviations, ddof=1) / math.sqrt(len(blocks))) if len(blocks) > 1 else 0.0
     )
@@ -306,7 +306,7 @@ def _against_truth(data: RecordingData, height: float, residuals: Residuals) -> 
         _, _, yaws, covered = track.at(np.array([s.stamp_ns for s in samples], dtype=float))
         for sample, truth_yaw, ok in zip(samples, yaws, covered, strict=True):
             if ok:
-                heading.append(math.remainder(yaw_of(sample.orientation) - truth_yaw, math.tau))
+                heading.append(wrap_angle(yaw_of(sample.orientation) - truth_yaw))
     return heading
 
 
@@ -356,9 +356,9 @@ def _straight_stretches(
         if len(yaws) < 10:
             continue
         mean = _circular_mean(yaws)
-        spread = max(abs(math.remainder(y - mean, math.tau)) for y in yaws)
+        spread = max(abs(wrap_angle(y - mean)) for y in yaws)
         if spread > STRAIGHT_SPREAD:
             continue
         direction = math.atan2(by - ay, bx - ax)
-        out += [math.remainder(y - direction, math.tau) for y in yaws]
+        out += [wrap_angle(y - direction) for y in yaws]
     return out

@@ -20,6 +20,7 @@ from pydantic import ValidationError
 
 from augbot.config import Config
 from augbot.errors import RecordingError
+from augbot.geometry.angles import wrap_angle
 from augbot.messages import (
     MAX_TRUTH_GAP_NS,
     AnchorConfig,
@@ -275,7 +276,9 @@ class Track:
         t = np.array([e.stamp_ns for e in with_yaw], dtype=np.float64)
         _, _, yaw, covered = self.at(t)
         got = np.array([e.yaw_rad for e in with_yaw], dtype=np.float64)
-        wrapped: FloatArray = np.degrees(np.angle(np.exp(1j * (got[covered] - yaw[covered]))))
+        wrapped: FloatArray = np.degrees(
+            np.fromiter(map(wrap_angle, got[covered] - yaw[covered]), float)
+        )
         return wrapped
 
     def errors(self, estimates: list[Estimate]) -> FloatArray:

@@ -48,7 +48,7 @@ from augbot.estimators.filter_bank import (
 )
 from augbot.estimators.holonomic import HolonomicFilters
 from augbot.estimators.least_squares import LeastSquares
-from augbot.geometry.angles import yaw_of
+from augbot.geometry.angles import wrap_angle, yaw_of
 from augbot.geometry.multilateration import Fix
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
 from augbot.topics import IMU, UWB
@@ -63,10 +63,6 @@ INITIAL_HEADING_STD = math.radians(30)
 INITIAL_SPEED_STD = 1.0
 INITIAL_TURN_STD = 1.0
 Matrix = list[list[float]]
-
-
-def _wrap(angle: float) -> float:
-    return math.remainder(angle, math.tau)
 
 
 #: The compass is checked against the direction of each stretch the filter travels: at least this
@@ -115,7 +111,7 @@ class CompassCheck:
             dx, dy = fix.x - self.fix.x, fix.y - self.fix.y
             if math.hypot(dx, dy) > self.length / 2:
                 compass = math.atan2(self.sin, self.cos)
-                self.recent.append(abs(_wrap(compass - math.atan2(dy, dx))) > DISAGREE_RAD)
+                self.recent.append(abs(wrap_angle(compass - math.atan2(dy, dx))) > DISAGREE_RAD)
         self.start, self.fix = (x, y), fix
         self.sin = self.cos = 0.0
         if fix is not None:
@@ -211,7 +207,7 @@ class Ekf(Estimator, FilterBank):
     # -- measurements ---------------------------------------------------------------------
 
     def _imu(self, sample: ImuSample) -> None:
-        yaw = _wrap(yaw_of(sample.orientation) + self.heading_offset)
+        yaw = wrap_angle(yaw_of(sample.orientation) + self.heading_offset)
         check = self._compass.get(sample.tag_id)
         if check is None:
             check = self._compass[sample.tag_id] = CompassCheck()
@@ -277,7 +273,7 @@ class Ekf(Estimator, FilterBank):
             NAME,
             Point(f.state[X], f.state[Y], self.height),
             covariance,
-            _wrap(f.state[HEADING]),
+            wrap_angle(f.state[HEADING]),
             anchors,
             gdop,
         )
@@ -300,7 +296,7 @@ class Ekf(Estimator, FilterBank):
             trace_predict(f, _jacobian(c, si, speed, dt))
         s[X] += speed * c * dt
         s[Y] += speed * si * dt
-        s[HEADING] = _wrap(heading + s[TURN] * dt)
+        s[HEADING] = wrap_angle(heading + s[TURN] * dt)
         if self.use_accel and accel is not None:
             s[SPEED] = speed + accel * dt
         # P = F P Fᵀ + Q, with F = I + G and G non-zero only at (0,2) (0,3) (1,2) (1,3) (2,4):
@@ -333,9 +329,9 @@ class Ekf(Estimator, FilterBank):
         p = f.cov
         ph = [p[i][HEADING] for i in range(N)]
         s = ph[HEADING] + self.heading_var
-        innovation = _wrap(yaw - f.state[HEADING])
+        innovation = wrap_angle(yaw - f.state[HEADING])
         self._apply(f, ph, s, innovation)
-        f.state[HEADING] = _wrap(f.state[HEADING])
+        f.state[HEADING] = wrap_angle(f.state[HEADING])
 
     def _update_range(self, f: Filter, ax: float, ay: float, az: float, measured: float) -> bool:
         """Apply one range; False when the gate rejected it."""

@@ -40,6 +40,7 @@ import numpy as np
 from augbot.config import RigidBodyConfig
 from augbot.estimators import Common, Estimator, time_break
 from augbot.estimators.least_squares import LeastSquares
+from augbot.geometry.angles import wrap_angle
 from augbot.geometry.multilateration import corrected_range, dilution
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
 from augbot.topics import IMU, UWB
@@ -57,10 +58,6 @@ SLIP = 0.01
 INITIAL_SPEED_STD = 1.0
 INITIAL_TURN_STD = 1.0
 FloatArray = np.ndarray[Any, np.dtype[np.float64]]
-
-
-def _wrap(angle: float) -> float:
-    return math.remainder(angle, math.tau)
 
 
 class _Pose:
@@ -317,7 +314,7 @@ class RigidBody(Estimator):
             q[3, 3] = qa * dt
         t = self.turn
         f[YAW, t] = dt
-        s[YAW] = _wrap(s[YAW] + s[t] * dt)
+        s[YAW] = wrap_angle(s[YAW] + s[t] * dt)
         q[YAW, YAW] = qt * dt**3 / 3
         q[YAW, t] = q[t, YAW] = qt * dt**2 / 2
         q[t, t] = qt * dt
@@ -377,7 +374,7 @@ class RigidBody(Estimator):
         s = h @ ph + np.diag(variance)
         gain = np.linalg.solve(s, ph.T).T
         pose.state = pose.state + gain @ innovation
-        pose.state[YAW] = _wrap(pose.state[YAW])
+        pose.state[YAW] = wrap_angle(pose.state[YAW])
         a = np.eye(p.shape[0]) - gain @ h
         pose.cov = a @ p @ a.T + (gain * variance) @ gain.T
 
@@ -394,7 +391,7 @@ class RigidBody(Estimator):
             NAME,
             Point(float(s[X]), float(s[Y]), self.height),
             tuple(float(v) for v in covariance),
-            _wrap(float(s[YAW])),
+            wrap_angle(float(s[YAW])),
             anchors,
             gdop,
             tuple(float(v) for v in block.ravel()),

@@ -18,7 +18,6 @@ is carried across a restart). Offline only: sim and replay, never the robot.
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from dataclasses import replace
 
@@ -28,6 +27,7 @@ from augbot.config import SmootherConfig
 from augbot.estimators import Common, Estimator
 from augbot.estimators.ekf import Ekf
 from augbot.estimators.filter_bank import Step
+from augbot.geometry.angles import wrap_angle
 from augbot.messages import Estimate, Message, Point, UwbFrame
 from augbot.topics import IMU, UWB
 
@@ -126,10 +126,10 @@ class EkfSmoothed(Estimator):
                 c = gains[k]
                 dx = xs - pred_x[k]
                 for i in angles:
-                    dx[i] = math.remainder(dx[i], math.tau)
+                    dx[i] = wrap_angle(dx[i])
                 xs = x[k] + c @ dx
                 for i in angles:
-                    xs[i] = math.remainder(xs[i], math.tau)
+                    xs[i] = wrap_angle(xs[i])
                 ps = p[k] + c @ (ps - pred_p[k]) @ c.T
                 smoothed.append((xs, ps))
         smoothed.reverse()

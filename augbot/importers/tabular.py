@@ -43,6 +43,7 @@ from pydantic import BeforeValidator, Field, ValidationError, model_validator
 
 from augbot.config import XY, AnchorSpec, Config, Finite, PositiveFloat, Section
 from augbot.errors import ConfigError, RecordingError
+from augbot.geometry.angles import wrap_angle
 from augbot.messages import (
     Anchor,
     AnchorConfig,
@@ -478,14 +479,14 @@ def _truth(
         if spec.body is not None:
             wx = tx + cos_t * cx - sin_t * cy
             wy = ty + sin_t * cx + cos_t * cy
-            yield GroundTruth(stamp, spec.body, wx, wy, math.remainder(yaw + turn, math.tau), valid)
+            yield GroundTruth(stamp, spec.body, wx, wy, wrap_angle(yaw + turn), valid)
         for tag, arm in arms.items():
             ax, ay = arm[0], arm[1]
             px = cx + math.cos(yaw) * ax - math.sin(yaw) * ay
             py = cy + math.sin(yaw) * ax + math.cos(yaw) * ay
             wx = tx + cos_t * px - sin_t * py
             wy = ty + sin_t * px + cos_t * py
-            yield GroundTruth(stamp, tag, wx, wy, math.remainder(yaw + turn, math.tau), valid)
+            yield GroundTruth(stamp, tag, wx, wy, wrap_angle(yaw + turn), valid)
 
 
 def _number(row: list[str], index: int) -> float:

@@ -25,6 +25,7 @@ from augbot.config import (
     SimImuConfig,
     SimUwbConfig,
 )
+from augbot.geometry.angles import wrap_angle
 from augbot.geometry.multilateration import NoFix, linearised_2d, principal_axis
 from augbot.messages import (
     Anchor,
@@ -231,7 +232,7 @@ class ImuModel:
             return sample
         # its own draw, only when simulated, so that a run without a gyro draws as before
         error = config.gyro_bias_deg_s + config.gyro_noise_std_deg_s * self.rng.standard_normal()
-        turn = 0.0 if last_yaw is None else math.remainder(yaw - last_yaw, math.tau) / period_s
+        turn = 0.0 if last_yaw is None else wrap_angle(yaw - last_yaw) / period_s
         rate = Vector3(0.0, 0.0, turn + math.radians(error))
         return dataclasses.replace(sample, angular_velocity=rate)
 
