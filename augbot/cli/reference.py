@@ -187,7 +187,9 @@ def _package_rows() -> Iterator[str]:
             if folder.is_dir():
                 where, init = f"augbot/{name}/", folder / "__init__.py"
                 modules = ", ".join(
-                    f"`{p.name}`" for p in sorted(folder.glob("*.py")) if p.name != "__init__.py"
+                    f"`{p.relative_to(folder).as_posix()}`"
+                    for p in sorted(folder.rglob("*.py"))
+                    if p.name != "__init__.py"
                 )
             else:
                 where, init, modules = f"augbot/{name}.py", root / f"{name}.py", ""

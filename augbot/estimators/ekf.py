@@ -46,7 +46,8 @@ from augbot.estimators.filter_bank import (
     trace_predict,
     trace_predicted,
 )
-from augbot.estimators.holonomic import HolonomicFilters
+from augbot.estimators.holonomic import HolonomicFilters, robust_gate
+from augbot.estimators.kalman.heading import heading_update
 from augbot.estimators.least_squares import LeastSquares
 from augbot.geometry.angles import wrap_angle, yaw_of
 from augbot.geometry.multilateration import Fix
@@ -143,11 +144,7 @@ class Ekf(Estimator, FilterBank):
     tunable = ("gate_sigma", "heading_std_deg", "accel_noise", "angular_accel_noise")
 
     def __init__(self, settings: EkfConfig, common: Common) -> None:
-        self.height = common.tag_height_m
-        self.range_var = common.range_std_m**2
-        self.huber_k = settings.huber_k if settings.robust == "huber" else math.inf
         self.use_accel = settings.use_accel
-        self._tune(settings)
         self.heading_offset = math.radians(common.heading_offset_deg)
         self._last_yaw: dict[str, float] = {}
         self._compass: dict[str, CompassCheck] = {}
@@ -159,8 +156,12 @@ class Ekf(Estimator, FilterBank):
             common.range_bias(),
             settings.restart_after_bad_frames,
             self.rejected,
-            common.max_gap_ns,
+            range_var=common.range_std_m**2,
+            height=common.tag_height_m,
+            gate=robust_gate(settings, self.rejected),
+            max_gap_ns=common.max_gap_ns,
         )
+        self._tune(settings)
         self.angles = (HEADING,)
         #: With several tags on a body (``body.lever_arms``): an IMU sample of the body or of
         #: any of its tags is every tag's (one compass turns them all).
@@ -174,7 +175,7 @@ class Ekf(Estimator, FilterBank):
 
     def _tune(self, settings: EkfConfig) -> None:
         self.heading_var = math.radians(settings.heading_std_deg) ** 2
-        self.gate2 = settings.gate_sigma**2
+        self.gate.gate2 = settings.gate_sigma**2
         self.accel_q = settings.accel_noise**2
         self.turn_q = settings.angular_accel_noise**2
 
@@ -224,7 +225,7 @@ class Ekf(Estimator, FilterBank):
         if not self._predict(f, sample.stamp_ns, sample.linear_acceleration.x):
             return
         if check.trusted:
-            self._update_heading(f, yaw)
+            heading_update(f, yaw, index=HEADING, noise=self.heading_var)
         else:
             self.rejected["compass_unused"] += 1
 
@@ -324,46 +325,3 @@ class Ekf(Estimator, FilterBank):
         if f.trace is not None:
             trace_predicted(f)
         return True
-
-    def _update_heading(self, f: Filter, yaw: float) -> None:
-        p = f.cov
-        ph = [p[i][HEADING] for i in range(N)]
-        s = ph[HEADING] + self.heading_var
-        innovation = wrap_angle(yaw - f.state[HEADING])
-        self._apply(f, ph, s, innovation)
-        f.state[HEADING] = wrap_angle(f.state[HEADING])
-
-    def _update_range(self, f: Filter, ax: float, ay: float, az: float, measured: float) -> bool:
-        """Apply one range; False when the gate rejected it."""
-        s = f.state
-        dx, dy, dz = s[X] - ax, s[Y] - ay, self.height - az
-        predicted = math.sqrt(dx * dx + dy * dy + dz * dz)
-        if predicted < 1e-6:
-            return True
-        h0, h1 = dx / predicted, dy / predicted
-        p = f.cov
-        ph = [p[i][X] * h0 + p[i][Y] * h1 for i in range(N)]
-        spread = h0 * ph[X] + h1 * ph[Y]
-        variance = spread + self.range_var
-        innovation = measured - predicted
-        z2 = innovation * innovation / variance
-        if z2 > self.gate2:
-            self.rejected["gated"] += 1
-            return False
-        k = self.huber_k
-        if z2 > k * k:  # Huber's weight k/|z|, as an inflated range variance
-            variance = spread + self.range_var * math.sqrt(z2) / k
-            self.rejected["downweighted"] += 1
-        self._apply(f, ph, variance, innovation)
-        return True
-
-    @staticmethod
-    def _apply(f: Filter, ph: list[float], variance: float, innovation: float) -> None:
-        """The scalar Kalman update with ``ph`` = P Hᵀ and ``variance`` = H P Hᵀ + R."""
-        gain = [v / variance for v in ph]
-        f.state = [x + g * innovation for x, g in zip(f.state, gain, strict=True)]
-        h0, h1, h2, h3, h4 = ph
-        f.cov = [
-            [r0 - g * h0, r1 - g * h1, r2 - g * h2, r3 - g * h3, r4 - g * h4]
-            for (r0, r1, r2, r3, r4), g in zip(f.cov, gain, strict=True)
-        ]

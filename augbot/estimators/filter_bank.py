@@ -1,8 +1,9 @@
 """What the EKF's motion models share: one filter per tag, started, checked and restarted alike.
 
 A tag's filter starts at the first frame that gives a least-squares fix. Each later frame
-predicts it to the frame's stamp and applies every usable range on its own (the model's
-:meth:`FilterBank._update_range`, which may reject a range at its gate). The filter restarts from
+predicts it to the frame's stamp and applies every usable range on its own, through the filter
+core's range model and its robust gate (:mod:`augbot.estimators.kalman`), which may reject a
+range. The filter restarts from
 that frame's fix when most of a frame's ranges failed the gate ``restart_after`` times in a row,
 when its position variance passes :data:`LOST_VARIANCE` or its state is not finite, and, with
 anchors near one line, when least squares puts the tag on the line's other side; while a frame
@@ -18,6 +19,8 @@ from collections import Counter
 from dataclasses import dataclass
 
 from augbot.estimators import time_break
+from augbot.estimators.kalman.range import range_update
+from augbot.estimators.kalman.update import RobustGate
 from augbot.estimators.least_squares import LeastSquares
 from augbot.geometry.multilateration import Fix, RangeBias, corrected_range, dilution
 from augbot.messages import Estimate, UwbFrame
@@ -83,9 +86,20 @@ class FilterBank(ABC):
         bias: RangeBias,
         restart_after: int,
         rejected: Counter[str],
+        *,
+        range_var: float,
+        height: float,
+        gate: RobustGate,
         max_gap_ns: int = 5_000_000_000,
     ) -> None:
         self._init = init
+        #: Every range's noise variance (m²), and its gate and robust weighting.
+        self.range_var = range_var
+        self.gate = gate
+        #: The tag's height (m) where z is not a state.
+        self.height = height
+        #: Where z is in the state (None: in the plane, at :attr:`height`).
+        self.z_index: int | None = None
         self.max_gap_ns = max_gap_ns
         self.bias = bias
         self.restart_after = restart_after
@@ -105,10 +119,6 @@ class FilterBank(ABC):
     @abstractmethod
     def _predict_to(self, f: Filter, stamp_ns: int) -> bool:
         """Advance ``f`` to ``stamp_ns``; False (and counted) for a frame from its past."""
-
-    @abstractmethod
-    def _update_range(self, f: Filter, ax: float, ay: float, az: float, measured: float) -> bool:
-        """Apply one range from the anchor at (ax, ay, az); False when the gate rejected it."""
 
     def _frame(self, frame: UwbFrame) -> Filter | None:
         """The tag's filter after ``frame``, or None when there is nothing to publish."""
@@ -132,7 +142,7 @@ class FilterBank(ABC):
                 measured = corrected_range(r, bias)
                 if measured is not None:
                     p = r.position
-                    if self._update_range(f, p.x, p.y, p.z, measured):
+                    if self._range(f, (p.x, p.y, p.z), measured):
                         ids.append(r.anchor_id)
                         at.append((p.x, p.y, p.z))
                     else:
@@ -156,6 +166,11 @@ class FilterBank(ABC):
         if side == "other_side":
             f = self._restart(frame)
         return f
+
+    def _range(self, f: Filter, anchor: tuple[float, float, float], measured: float) -> bool:
+        """Apply one range through the filter core; False when the gate rejected it."""
+        return range_update(f, anchor, measured, noise=self.range_var, gate=self.gate,
+                            height=self.height, z_index=self.z_index)  # fmt: skip
 
     def _restart(self, frame: UwbFrame) -> Filter | None:
         self.rejected["filter_restarted"] += 1

@@ -35,12 +35,20 @@ from augbot.estimators.filter_bank import (
     trace_predict,
     trace_predicted,
 )
+from augbot.estimators.kalman.height import height_update
+from augbot.estimators.kalman.update import RobustGate
 from augbot.estimators.least_squares import THIN, LeastSquares
 from augbot.geometry.multilateration import Fix, LevelPlanes
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
 
 X, Y, VX, VY, Z, VZ = range(6)
 INITIAL_SPEED_STD = 1.0
+
+
+def robust_gate(settings: EkfConfig, rejected: Counter[str]) -> RobustGate:
+    """The EKF's range gate (``gate_sigma``) and Huber weighting (``robust``, ``huber_k``)."""
+    huber_k = settings.huber_k if settings.robust == "huber" else math.inf
+    return RobustGate(settings.gate_sigma**2, huber_k, rejected)
 
 
 class HolonomicFilters(FilterBank):
@@ -59,24 +67,25 @@ class HolonomicFilters(FilterBank):
             common.range_bias(),
             settings.restart_after_bad_frames,
             rejected,
-            common.max_gap_ns,
+            range_var=common.range_std_m**2,
+            height=common.tag_height_m,
+            gate=robust_gate(settings, rejected),
+            max_gap_ns=common.max_gap_ns,
         )
         self.name = name
         self.n = 6 if self.dimensions == 3 else 4
         #: (position, velocity) index pairs.
         self.pairs = ((X, VX), (Y, VY), (Z, VZ))[: self.dimensions]
         self.position_index = (X, Y, Z)[: self.dimensions]
-        self.height = common.tag_height_m
+        self.z_index = Z if self.dimensions == 3 else None
         self.height_var = common.tag_height_std_m**2
-        self.range_var = common.range_std_m**2
-        self.huber_k = settings.huber_k if settings.robust == "huber" else math.inf
         self.retune(settings)
         #: Anchor layout → the plane they lie in when level and thin (None when not).
         self._planes = LevelPlanes(THIN)
 
     def retune(self, settings: EkfConfig) -> None:
         """The gate and the acceleration noise from now on; the filters go on."""
-        self.gate2 = settings.gate_sigma**2
+        self.gate.gate2 = settings.gate_sigma**2
         self.accel_q = settings.accel_noise**2
 
     def update(self, message: Message) -> list[Estimate]:
@@ -160,35 +169,6 @@ class HolonomicFilters(FilterBank):
             f[pos][vel] = dt
         return f
 
-    def _update_range(self, f: Filter, ax: float, ay: float, az: float, measured: float) -> bool:
-        """Apply one range, down-weighted past ``huber_k``; False when the gate rejected it."""
-        s = f.state
-        three = self.dimensions == 3
-        dx, dy, dz = s[X] - ax, s[Y] - ay, (s[Z] if three else self.height) - az
-        predicted = math.sqrt(dx * dx + dy * dy + dz * dz)
-        if predicted < 1e-6:
-            return True
-        h0, h1, h2 = dx / predicted, dy / predicted, dz / predicted
-        p = f.cov
-        if three:
-            ph = [r[X] * h0 + r[Y] * h1 + r[Z] * h2 for r in p]
-            spread = h0 * ph[X] + h1 * ph[Y] + h2 * ph[Z]
-        else:
-            ph = [r[X] * h0 + r[Y] * h1 for r in p]
-            spread = h0 * ph[X] + h1 * ph[Y]
-        innovation = measured - predicted
-        z2 = innovation * innovation / (spread + self.range_var)
-        if z2 > self.gate2:
-            self.rejected["gated"] += 1
-            return False
-        noise = self.range_var
-        k = self.huber_k
-        if z2 > k * k:
-            noise *= math.sqrt(z2) / k  # Huber's weight k/|z|, as an inflated variance
-            self.rejected["downweighted"] += 1
-        self._apply(f, ph, spread + noise, innovation)
-        return True
-
     def _prior_side(self, f: Filter, frame: UwbFrame) -> None:
         """With anchors in a level plane, ranges fit a tag above it exactly as well as its mirror
         image below: keep the filter on the side the height prior is on, reflecting it (z and vz)
@@ -227,15 +207,4 @@ class HolonomicFilters(FilterBank):
     def _update_z(self, f: Filter) -> None:
         """The tag-height prior as one measurement of z."""
         self.rejected["z_prior"] += 1
-        ph = [r[Z] for r in f.cov]
-        self._apply(f, ph, ph[Z] + self.height_var, self.height - f.state[Z])
-
-    @staticmethod
-    def _apply(f: Filter, ph: list[float], variance: float, innovation: float) -> None:
-        """The scalar Kalman update with ``ph`` = P Hᵀ and ``variance`` = H P Hᵀ + R."""
-        gain = [v / variance for v in ph]
-        f.state = [x + g * innovation for x, g in zip(f.state, gain, strict=True)]
-        f.cov = [
-            [v - g * w for v, w in zip(row, ph, strict=True)]
-            for row, g in zip(f.cov, gain, strict=True)
-        ]
+        height_update(f, self.height, index=Z, noise=self.height_var)

@@ -39,6 +39,8 @@ import numpy as np
 
 from augbot.config import RigidBodyConfig
 from augbot.estimators import Common, Estimator, time_break
+from augbot.estimators.kalman.range_lever_arm import lever_arm_rows
+from augbot.estimators.kalman.update import RobustGate
 from augbot.estimators.least_squares import LeastSquares
 from augbot.geometry.angles import wrap_angle
 from augbot.geometry.multilateration import corrected_range, dilution
@@ -114,19 +116,21 @@ class RigidBody(Estimator):
         self.max_gap_ns = common.max_gap_ns
         self.max_late_ns = round(settings.max_late_s * 1e9)
         self.start_window_ns = round(settings.start_window_s * 1e9)
+        #: Inputs or ranges not used, by reason.
+        self.rejected: Counter[str] = Counter()
+        #: Each range's gate (no robust weighting: a frame's ranges are applied together).
+        self.gate = RobustGate(settings.gate_sigma**2, math.inf, self.rejected)
         self._tune(settings)
         #: Each tag's own fixes, for the start.
         self.solver = LeastSquares(common.least_squares, common, name=NAME)
         self._fixes: dict[str, tuple[int, float, float, float]] = {}
         self._pose: _Pose | None = None
         self._said_no_gyro = False
-        #: Inputs or ranges not used, by reason.
-        self.rejected: Counter[str] = Counter()
         #: Frames applied at the filter's time, a little after their own.
         self.applied_late = 0
 
     def _tune(self, settings: RigidBodyConfig) -> None:
-        self.gate2 = settings.gate_sigma**2
+        self.gate.gate2 = settings.gate_sigma**2
         self.accel_q = settings.accel_noise**2
         self.turn_q = settings.angular_accel_noise**2
 
@@ -325,35 +329,22 @@ class RigidBody(Estimator):
     ) -> tuple[str, ...] | None:
         """Update with one tag's ranges (anchor, its position, range less bias); the anchors
         used, or None when the frame is one too many in which most failed the gate."""
-        s = pose.state
-        c, si = math.cos(s[YAW]), math.sin(s[YAW])
-        ax, ay = arm
-        tx = s[X] + c * ax - si * ay
-        ty = s[Y] + si * ax + c * ay
-        dtx_dyaw = -si * ax - c * ay
-        dty_dyaw = c * ax - si * ay
-        rows = []
-        innovations = []
-        for _, anchor, measured in ranges:
-            dx, dy, dz = tx - anchor.x, ty - anchor.y, self.height - anchor.z
-            predicted = math.sqrt(dx * dx + dy * dy + dz * dz)
-            if predicted < 1e-6:
-                rows.append([0.0] * self.n)
-                innovations.append(0.0)
-                continue
-            row = [0.0] * self.n
-            row[X], row[Y] = dx / predicted, dy / predicted
-            row[YAW] = (dx * dtx_dyaw + dy * dty_dyaw) / predicted
-            rows.append(row)
-            innovations.append(measured - predicted)
+        rows, innovations = lever_arm_rows(
+            pose.state.tolist(),
+            arm,
+            [(a, m) for _, a, m in ranges],
+            height=self.height,
+            size=self.n,
+        )
         h = np.array(rows)
         nu = np.array(innovations)
         spread = np.einsum("ij,jk,ik->i", h, pose.cov, h)
-        z2 = nu * nu / (spread + self.range_var)
-        keep = z2 <= self.gate2
+        noises = [
+            self.gate.noise(v, w, self.range_var)
+            for v, w in zip(nu.tolist(), spread.tolist(), strict=True)
+        ]
+        keep = np.array([n is not None for n in noises])
         gated = int(keep.size - keep.sum())
-        if gated:
-            self.rejected["gated"] += gated
         if 2 * gated > keep.size:
             pose.bad += 1
             if pose.bad >= self.restart_after:
@@ -362,7 +353,7 @@ class RigidBody(Estimator):
             pose.bad = 0
         if not keep.any():
             return ()
-        self._correct(pose, h[keep], nu[keep], np.full(int(keep.sum()), self.range_var))
+        self._correct(pose, h[keep], nu[keep], np.array([n for n in noises if n is not None]))
         return tuple(r[0] for r, k in zip(ranges, keep, strict=True) if k)
 
     @staticmethod

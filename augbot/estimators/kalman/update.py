@@ -1,0 +1,56 @@
+"""The one scalar Kalman update, and the gate and robust weighting every range goes through."""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+from typing import Protocol
+
+Matrix = list[list[float]]
+
+
+class State(Protocol):
+    """What an update changes: a state vector and its covariance, replaced, never changed in
+    place (the smoother's trace keeps references to the old ones)."""
+
+    state: list[float]
+    cov: Matrix
+
+
+def scalar_update(f: State, ph: list[float], variance: float, innovation: float) -> None:
+    """The scalar Kalman update with ``ph`` = P Hᵀ and ``variance`` = H P Hᵀ + R."""
+    gain = [v / variance for v in ph]
+    f.state = [x + g * innovation for x, g in zip(f.state, gain, strict=True)]
+    f.cov = [
+        [v - g * w for v, w in zip(row, ph, strict=True)]
+        for row, g in zip(f.cov, gain, strict=True)
+    ]
+
+
+@dataclass(slots=True)
+class RobustGate:
+    """A measurement's Mahalanobis gate and its Huber down-weighting.
+
+    A measurement whose normalised innovation ``z`` passes ``gate_sigma`` is rejected (counted
+    ``gated``); past ``huber_k`` (infinite: never) its noise variance is inflated by ``|z| / k``,
+    Huber's weight ``k / |z|`` as one IRLS step (counted ``downweighted``), so that a biased range
+    still informs the fix instead of being thrown away.
+    """
+
+    gate2: float
+    huber_k: float
+    rejected: Counter[str]
+
+    def noise(self, innovation: float, spread: float, noise: float) -> float | None:
+        """The variance to give a measurement with ``spread`` = H P Hᵀ and noise variance
+        ``noise``; None (counted) when the gate rejects it."""
+        z2 = innovation * innovation / (spread + noise)
+        if z2 > self.gate2:
+            self.rejected["gated"] += 1
+            return None
+        k = self.huber_k
+        if z2 > k * k:
+            self.rejected["downweighted"] += 1
+            return noise * math.sqrt(z2) / k
+        return noise
