@@ -142,7 +142,9 @@ class FilterBank(ABC):
                 measured = corrected_range(r, bias)
                 if measured is not None:
                     p = r.position
-                    if self._range(f, (p.x, p.y, p.z), measured):
+                    if range_update(f, (p.x, p.y, p.z), measured, noise=self.range_var,
+                                    gate=self.gate, height=self.height,
+                                    z_index=self.z_index):  # fmt: skip
                         ids.append(r.anchor_id)
                         at.append((p.x, p.y, p.z))
                     else:
@@ -166,11 +168,6 @@ class FilterBank(ABC):
         if side == "other_side":
             f = self._restart(frame)
         return f
-
-    def _range(self, f: Filter, anchor: tuple[float, float, float], measured: float) -> bool:
-        """Apply one range through the filter core; False when the gate rejected it."""
-        return range_update(f, anchor, measured, noise=self.range_var, gate=self.gate,
-                            height=self.height, z_index=self.z_index)  # fmt: skip
 
     def _restart(self, frame: UwbFrame) -> Filter | None:
         self.rejected["filter_restarted"] += 1
