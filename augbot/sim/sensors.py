@@ -291,6 +291,9 @@ class ControlPointSensor:
         self.side = sim.robot.obstacle_sensor_side_m
         self.points = [(cp.name, cp.position) for cp in config.control_points]
         self.boxes: list[pymunk.Shape] = []
+        #: Each box's centre and the radius of the circle round it: an eye further than the
+        #: reach from that circle cannot see the box, and is not asked of pymunk.
+        self._circles: list[tuple[float, float, float]] = []
         if self.mode == "ir":
             if track is None:
                 raise ValueError("sim.control_point_sensor = 'ir' needs a track to place boxes by")
@@ -324,7 +327,16 @@ class ControlPointSensor:
         shape = pymunk.Poly(space.static_body, corners, transform)
         shape.filter = pymunk.ShapeFilter(categories=CARDBOARD)
         space.add(shape)
+        self._circles.append((cx, cy, half * math.sqrt(2.0)))
         return shape
+
+    def _near(self, circle: tuple[float, float, float], eyes: list[tuple[float, float]]) -> bool:
+        """Whether an eye may see the box in ``circle``: within the reach of its circumcircle
+        (a box's distance from a point is at least the distance to its centre less that
+        radius), with a millimetre to spare for pymunk's rounding."""
+        cx, cy, radius = circle
+        limit = self.reach + radius + 1e-3
+        return any(math.hypot(ex - cx, ey - cy) <= limit for ex, ey in eyes)
 
     def check(
         self, now_ns: int, x: float, y: float, yaw: float
@@ -338,8 +350,9 @@ class ControlPointSensor:
             ]
             in_view = [
                 index
-                for index, box in enumerate(self.boxes)
-                if min(box.point_query(eye).distance for eye in eyes) <= self.reach
+                for index, (box, circle) in enumerate(zip(self.boxes, self._circles, strict=True))
+                if self._near(circle, eyes)
+                and min(box.point_query(eye).distance for eye in eyes) <= self.reach
             ]
         else:
             in_view = [

@@ -26,31 +26,27 @@ class Track:
     def __len__(self) -> int:
         return len(self._segments)
 
-    def _on_segment(self, index: int, x: float, y: float) -> tuple[float, float]:
-        """Squared distance to segment ``index`` and the arc length of the nearest point."""
-        ax, ay, dx, dy, length, start = self._segments[index]
-        t = ((x - ax) * dx + (y - ay) * dy) / (length * length)
-        t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
-        px = ax + t * dx - x
-        py = ay + t * dy - y
-        return px * px + py * py, start + t * length
-
     def nearest(self, x: float, y: float, hint: int | None = None) -> tuple[int, float, float]:
         """(segment, distance, arc length) of the track point nearest to (x, y).
 
         With ``hint`` (the segment found last time), only its neighbours are searched, unless
         the point is far from all of them.
         """
-        n = len(self._segments)
+        segments = self._segments
+        n = len(segments)
         candidates: Sequence[int] = range(n)
         if hint is not None and n > 8:
             candidates = [(hint + k) % n for k in range(-2, 4)]
-        best = (0, math.inf, 0.0)
-        for index in candidates:
-            d2, s = self._on_segment(index, x, y)
-            if d2 < best[1]:
-                best = (index, d2, s)
-        index, d2, s = best
+        index, d2, s = 0, math.inf, 0.0
+        for k in candidates:  # _on_segment, inlined: this runs five times a physics step
+            ax, ay, dx, dy, length, start = segments[k]
+            t = ((x - ax) * dx + (y - ay) * dy) / (length * length)
+            t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
+            px = ax + t * dx - x
+            py = ay + t * dy - y
+            e2 = px * px + py * py
+            if e2 < d2:
+                index, d2, s = k, e2, start + t * length
         if hint is not None and n > 8 and d2 > 0.04:
             return self.nearest(x, y, None)
         return index, math.sqrt(d2), s
