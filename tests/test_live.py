@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import json
 import socket
@@ -329,7 +330,8 @@ def test_a_replay_with_live_is_watched_as_it_replays(tmp_path: Path) -> None:
     assert len(estimates) >= 20
     for stamp, live in estimates:
         assert live["position"]["x"] == pytest.approx(recorded[stamp].position.x)
-    assert any(t == "/ground_truth" for t, _, _ in received)
+    seen = collections.Counter(t for t, _, _ in received)
+    assert seen["/ground_truth"], seen
 
 
 def test_robot_mode_on_the_fake_devices_is_watched_as_it_runs(tmp_path: Path) -> None:

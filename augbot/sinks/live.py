@@ -30,7 +30,7 @@ from augbot.core.bus import Overflow, Publisher, Subscription
 from augbot.core.clock import now_ns
 from augbot.core.parts import RunContext
 from augbot.errors import ConfigError
-from augbot.estimators import tunable_values
+from augbot.estimators import enabled_estimators, tunable_values
 from augbot.messages import AnchorConfig, EstimatorSettings, Setting
 from augbot.recording.foxglove import (
     ANCHORS_TOPIC,
@@ -48,6 +48,7 @@ from augbot.topics import (
     ESTIMATOR_CONFIG_SET,
     FIXED_TOPICS,
     Topic,
+    estimate_topic,
 )
 
 #: The service that sets the anchor layout: its name, and the JSON Schema of its request.
@@ -184,6 +185,13 @@ class LiveView(Sink):
         # points: changing them again would leave the replay reproducing neither
         tunables = None if run.mode == "replay" else Tunables(run.config, run.mode)
         live = cls(settings, view, layouts, tunables)
+        # every channel of a bus topic the run will publish, before any client can connect: a
+        # channel added while a client subscribes can lose that client's subscription in the
+        # SDK ("Unknown channel ID"; seen under load, the estimates then never reached it)
+        topics = [t for t in FIXED_TOPICS if t.name in cls.subscribes]
+        topics += [estimate_topic(name) for name in enabled_estimators(run.config, run.mode)]
+        for topic in topics:
+            live.channel(topic.name, topic.kind)
         # serving now, before the run: a port in use is an error in the config (exit 2), and
         # a run that never starts (another part failed) still lets go of the port
         live.start()
@@ -373,11 +381,16 @@ class LiveView(Sink):
         for extra_topic, record, extra_stamp in self.view.convert(topic, message):
             self._log(extra_topic, record, extra_stamp)
 
-    def _log(self, topic: str, record: Any, stamp: int) -> None:
+    def channel(self, topic: str, kind: type[Any]) -> Any:
+        """The channel of ``topic`` (its records of type ``kind``), made on first use."""
         channel = self._channels.get(topic)
-        kind = type(record)
         if channel is None:
             channel = self._channels[topic] = self._channel(topic, kind)
+        return channel
+
+    def _log(self, topic: str, record: Any, stamp: int) -> None:
+        kind = type(record)
+        channel = self.channel(topic, kind)
         encode = self._encoders.get(kind)
         if encode is None:
             encode = self._encoders[kind] = (
