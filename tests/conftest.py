@@ -35,6 +35,13 @@ SLOW_FIRST = (
 )
 
 
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: one worker more than the cores. Many tests spend most of their time waiting
+    (a broker's timeout, a run paced at real time, a device's reconnection), and a third worker
+    on two cores runs a simulation while the other two wait."""
+    return (os.cpu_count() or 1) + 1
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """The slow modules first, the rest in their usual order (the sort is stable)."""
     rank = {name: k for k, name in enumerate(SLOW_FIRST)}
