@@ -16,11 +16,16 @@ from augbot.cli.common import (
 from augbot.errors import ConfigError, RecordingError
 
 
-def import_rosbag_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("bag", type=Path, metavar="FILE.bag", help="ROS1 bag to read")
+def _source_and_out(parser: argparse.ArgumentParser, name: str, metavar: str, what: str) -> None:
+    """An import's input file, and ``--out``, the recording it writes."""
+    parser.add_argument(name, type=Path, metavar=metavar, help=what)
     parser.add_argument(
         "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
     )
+
+
+def import_rosbag_arguments(parser: argparse.ArgumentParser) -> None:
+    _source_and_out(parser, "bag", "FILE.bag", "ROS1 bag to read")
     config_option(
         parser, "config for the recording (control points, tag id): default the original robot's"
     )
@@ -42,10 +47,7 @@ def import_rosbag_command(args: argparse.Namespace) -> int:
 
 
 def import_csv_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("spec", type=Path, metavar="SPEC.toml", help="the import spec")
-    parser.add_argument(
-        "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
-    )
+    _source_and_out(parser, "spec", "SPEC.toml", "the import spec")
     parser.add_argument(
         "--data",
         type=Path,
@@ -81,10 +83,7 @@ def import_csv_command(args: argparse.Namespace) -> int:
 
 
 def import_uart_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("capture", type=Path, metavar="CAPTURE.log", help="the terminal capture")
-    parser.add_argument(
-        "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
-    )
+    _source_and_out(parser, "capture", "CAPTURE.log", "the terminal capture")
     config_arguments(parser)
     parser.add_argument(
         "--rate-hz",
