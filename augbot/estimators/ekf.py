@@ -42,11 +42,12 @@ from augbot.estimators import Common, Estimator, time_break
 from augbot.estimators.filter_bank import (
     Filter,
     FilterBank,
+    robust_gate,
     start_covariance,
     trace_predict,
     trace_predicted,
 )
-from augbot.estimators.holonomic import HolonomicFilters, robust_gate
+from augbot.estimators.holonomic import HolonomicFilters
 from augbot.estimators.kalman.heading import heading_update
 from augbot.estimators.least_squares import LeastSquares
 from augbot.geometry.angles import wrap_angle, yaw_of

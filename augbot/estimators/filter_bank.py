@@ -18,6 +18,7 @@ from abc import ABC, abstractmethod
 from collections import Counter
 from dataclasses import dataclass
 
+from augbot.config import EkfConfig
 from augbot.estimators import time_break
 from augbot.estimators.kalman.range import range_update
 from augbot.estimators.kalman.update import RobustGate
@@ -66,6 +67,13 @@ class Step:
     cov: Matrix | None = None
     #: The estimates the forward filter published at this step.
     published: list[Estimate] | None = None
+
+
+def robust_gate(settings: EkfConfig, rejected: Counter[str]) -> RobustGate:
+    """The EKF's range gate (``gate_sigma``) and Huber weighting (``robust``, ``huber_k``), the
+    same for both its motion models."""
+    huber_k = settings.huber_k if settings.robust == "huber" else math.inf
+    return RobustGate(settings.gate_sigma**2, huber_k, rejected)
 
 
 def start_covariance(fix: Fix, range_var: float, size: int) -> Matrix:

@@ -22,7 +22,6 @@ ranges still inform the fix instead of being discarded one by one.
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 
 from augbot.config import EkfConfig
@@ -31,24 +30,18 @@ from augbot.estimators.filter_bank import (
     Filter,
     FilterBank,
     Matrix,
+    robust_gate,
     start_covariance,
     trace_predict,
     trace_predicted,
 )
 from augbot.estimators.kalman.height import height_update
-from augbot.estimators.kalman.update import RobustGate
 from augbot.estimators.least_squares import THIN, LeastSquares
 from augbot.geometry.multilateration import Fix, LevelPlanes
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
 
 X, Y, VX, VY, Z, VZ = range(6)
 INITIAL_SPEED_STD = 1.0
-
-
-def robust_gate(settings: EkfConfig, rejected: Counter[str]) -> RobustGate:
-    """The EKF's range gate (``gate_sigma``) and Huber weighting (``robust``, ``huber_k``)."""
-    huber_k = settings.huber_k if settings.robust == "huber" else math.inf
-    return RobustGate(settings.gate_sigma**2, huber_k, rejected)
 
 
 class HolonomicFilters(FilterBank):
