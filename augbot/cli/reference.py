@@ -194,11 +194,11 @@ def _package_rows() -> Iterator[str]:
             else:
                 where, init, modules = f"augbot/{name}.py", root / f"{name}.py", ""
             doc = ast.get_docstring(ast.parse(init.read_text(encoding="utf-8"))) or ""
-            yield f"| `{where}` | {index} | {_plain(doc.split(chr(10) * 2)[0])} | {modules} |"
+            summary = _plain(doc.split("\n\n")[0])
+            yield f"| `{where}` | {index} | {summary} | {modules} |"
 
 
 def _registries() -> dict[str, Mapping[str, Entry]]:
-
     return {"sources": SOURCES, "estimators": ESTIMATORS, "sinks": SINKS}
 
 
