@@ -3,12 +3,11 @@
 A tag's filter starts at the first frame that gives a least-squares fix. Each later frame
 predicts it to the frame's stamp and applies every usable range on its own, through the filter
 core's range model and its robust gate (:mod:`augbot.estimators.kalman`), which may reject a
-range. The filter restarts from
-that frame's fix when most of a frame's ranges failed the gate ``restart_after`` times in a row,
-when its position variance passes :data:`LOST_VARIANCE` or its state is not finite, and, with
-anchors near one line, when least squares puts the tag on the line's other side; while a frame
-cannot tell the two sides apart, nothing is published (``ambiguous_geometry``). Every case is
-counted in ``rejected``.
+range. The filter restarts from that frame's fix when most of a frame's ranges failed the gate
+``restart_after`` times in a row, when its position variance passes :data:`LOST_VARIANCE` or its
+state is not finite, and, with anchors near one line, when least squares puts the tag on the
+line's other side; while a frame cannot tell the two sides apart, nothing is published
+(``ambiguous_geometry``). Every case is counted in ``rejected``.
 """
 
 from __future__ import annotations

@@ -290,10 +290,9 @@ class ControlPointSensor:
         self.forward = sim.robot.obstacle_sensor_forward_m
         self.side = sim.robot.obstacle_sensor_side_m
         self.points = [(cp.name, cp.position) for cp in config.control_points]
-        self.boxes: list[pymunk.Shape] = []
-        #: Each box's centre and the radius of the circle round it: an eye further than the
-        #: reach from that circle cannot see the box, and is not asked of pymunk.
-        self._circles: list[tuple[float, float, float]] = []
+        #: Each box, with its centre and the radius of the circle round it: an eye further than
+        #: the reach from that circle cannot see the box, and is not asked of pymunk.
+        self.boxes: list[tuple[pymunk.Shape, tuple[float, float, float]]] = []
         if self.mode == "ir":
             if track is None:
                 raise ValueError("sim.control_point_sensor = 'ir' needs a track to place boxes by")
@@ -305,9 +304,9 @@ class ControlPointSensor:
 
     def _place_box(
         self, space: pymunk.Space, track: Track, position: tuple[float, float], sim: SimConfig
-    ) -> pymunk.Shape:
+    ) -> tuple[pymunk.Shape, tuple[float, float, float]]:
         """A cardboard box beside the tape, placed so that an IR obstacle sensor first sees it
-        with the robot's centre on the control point."""
+        with the robot's centre on the control point; with its circumcircle (x, y, radius)."""
         _, _, s = track.nearest(*position)
         _, _, heading = track.point_at(s)
         half = 0.05
@@ -327,8 +326,7 @@ class ControlPointSensor:
         shape = pymunk.Poly(space.static_body, corners, transform)
         shape.filter = pymunk.ShapeFilter(categories=CARDBOARD)
         space.add(shape)
-        self._circles.append((cx, cy, half * math.sqrt(2.0)))
-        return shape
+        return shape, (cx, cy, half * math.sqrt(2.0))
 
     def _near(self, circle: tuple[float, float, float], eyes: list[tuple[float, float]]) -> bool:
         """Whether an eye may see the box in ``circle``: within the reach of its circumcircle
@@ -350,7 +348,7 @@ class ControlPointSensor:
             ]
             in_view = [
                 index
-                for index, (box, circle) in enumerate(zip(self.boxes, self._circles, strict=True))
+                for index, (box, circle) in enumerate(self.boxes)
                 if self._near(circle, eyes)
                 and min(box.point_query(eye).distance for eye in eyes) <= self.reach
             ]

@@ -43,8 +43,8 @@ def range_update(
         ph = [r[X] * h0 + r[Y] * h1 + r[z_index] * h2 for r in f.cov]
         spread = h0 * ph[X] + h1 * ph[Y] + h2 * ph[z_index]
     innovation = measured - predicted
-    variance = gate.noise(innovation, spread, noise)
-    if variance is None:
+    weighted = gate.noise(innovation, spread, noise)  # the noise variance, Huber-inflated
+    if weighted is None:
         return False
-    scalar_update(f, ph, spread + variance, innovation)
+    scalar_update(f, ph, spread + weighted, innovation)
     return True
