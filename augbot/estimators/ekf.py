@@ -1,328 +1,59 @@
-"""``ekf``: a tightly coupled UWB + IMU extended Kalman filter, per tag.
+"""``ekf``: a tightly coupled UWB + IMU extended Kalman filter per tag, on either motion model.
 
-State ``[x, y, heading, speed, turn rate]``, a constant-speed, constant-turn-rate motion model.
+``estimators.ekf.motion_model`` picks the model from :data:`MOTION_MODELS`:
 
-* Each IMU sample predicts the state to its stamp (its forward acceleration drives the speed when
-  ``use_accel`` is on) and then corrects the heading with the compass yaw.
-* Each UWB frame predicts to its stamp and applies every range as its own scalar update, after a
-  Mahalanobis gate: a range whose innovation is more than ``gate_sigma`` standard deviations off
-  is rejected (NLoS, mostly) and counted. When most ranges of a frame fail the gate, it is the
-  filter that is wrong, not the anchors; after ``restart_after_bad_frames`` such frames in a row
-  the filter restarts from that frame's least-squares fix (keeping its heading).
-* The filter starts at the first frame that gives a least-squares fix, with the heading of the
-  last compass reading. With several tags on one body (``body.lever_arms``) the IMU's samples
-  are every tag's: the compass turns them all.
-* Measurements older than the filter's time are dropped and counted (``out_of_order``); they are
-  never applied out of order.
-* The compass is checked against the direction of travel: over each stretch the filter travels
-  (at least 1 m, and 8 times least squares' position sigma, so that the stretch's direction is
-  known to a few degrees), the compass's mean against that stretch's direction between the
-  least-squares fixes at its ends (never the filter's own track, which follows the compass). When
-  4 of the last 5 stretches disagree by more than 30°, the platform is not what this model
-  assumes (it moves sideways, or the compass is turned against the body); the compass stops
-  being fused for that tag (counted ``compass_disagrees`` once, then ``compass_unused``; logged
-  once at WARNING), and the heading is carried by the ranges through the motion alone.
+* ``differential_drive`` (:mod:`augbot.estimators.differential_drive`): heading = direction of
+  travel, the compass fused, the forward acceleration driving the speed: the AlphaBot2, any robot
+  on two wheels;
+* ``holonomic`` (:mod:`augbot.estimators.holonomic`): constant velocity in x, y (and z with
+  ``dimensions = 3``), the heading left out: a pushed trolley, a person carrying the tag, a drone.
 
-Plain Python on 5×5 lists: at this size that is several times faster than numpy.
-
-``estimators.ekf.motion_model = "holonomic"`` replaces this model with
-:mod:`augbot.estimators.holonomic` (constant velocity, no heading) for platforms that move
-sideways.
+Both are a :class:`~augbot.estimators.filter_bank.FilterBank` of one filter per tag, started,
+gated and restarted alike, their ranges applied through the filter core
+(:mod:`augbot.estimators.kalman`).
 """
 
 from __future__ import annotations
 
-import logging
-import math
-from collections import Counter, deque
-from dataclasses import replace
+from collections import Counter
+from typing import Final
 
 from augbot.config import EkfConfig
-from augbot.estimators import Common, Estimator, time_break
-from augbot.estimators.filter_bank import (
-    Filter,
-    FilterBank,
-    robust_gate,
-    start_covariance,
-    trace_predict,
-    trace_predicted,
-)
+from augbot.estimators import Common, Estimator
+from augbot.estimators.differential_drive import DifferentialDriveFilters
 from augbot.estimators.holonomic import HolonomicFilters
-from augbot.estimators.kalman.heading import heading_update
-from augbot.estimators.least_squares import LeastSquares
-from augbot.geometry.angles import wrap_angle, yaw_of
-from augbot.geometry.multilateration import Fix
-from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
+from augbot.messages import Estimate, Message
 from augbot.topics import IMU, UWB
 
-log = logging.getLogger(__name__)
-
 NAME = "ekf"
-N = 5
-X, Y, HEADING, SPEED, TURN = range(N)
-#: Start-up uncertainty of the states the first fix does not give.
-INITIAL_HEADING_STD = math.radians(30)
-INITIAL_SPEED_STD = 1.0
-INITIAL_TURN_STD = 1.0
-Matrix = list[list[float]]
+
+#: ``motion_model`` → the filters that implement it.
+MOTION_MODELS: Final[dict[str, type[DifferentialDriveFilters | HolonomicFilters]]] = {
+    "differential_drive": DifferentialDriveFilters,
+    "holonomic": HolonomicFilters,
+}
 
 
-#: The compass is checked against the direction of each stretch the filter travels: at least this
-#: long, and this many times least squares' position sigma.
-STRETCH_M = 1.0
-STRETCH_SIGMAS = 8.0
-#: A stretch disagrees when the compass's mean over it is this far from the stretch's direction;
-DISAGREE_RAD = math.radians(30.0)
-#: ... and the compass is no longer fused when this many of the last :data:`STRETCHES` disagree.
-DISAGREE_OF = 4
-STRETCHES = 5
-
-
-class CompassCheck:
-    """One tag's compass against its direction of travel: the differential-drive model says they
-    are one; on a platform where they are not (a trolley pushed sideways, a tag carried by a
-    person, a drone), fusing the compass makes the filter worse than least squares."""
-
-    __slots__ = ("cos", "fix", "length", "recent", "sin", "start", "trusted")
-
-    def __init__(self) -> None:
-        self.trusted = True
-        #: Where the filter was, and least squares' fix there, when the stretch began.
-        self.start: tuple[float, float] | None = None
-        self.fix: Fix | None = None
-        self.length = STRETCH_M
-        self.sin = self.cos = 0.0
-        self.recent: deque[bool] = deque(maxlen=STRETCHES)
-
-    def reading(self, yaw: float) -> None:
-        """A compass reading during the current stretch."""
-        self.sin += math.sin(yaw)
-        self.cos += math.cos(yaw)
-
-    def moved(
-        self, x: float, y: float, frame: UwbFrame, bank: FilterBank, range_var: float
-    ) -> bool:
-        """The filter is at (x, y) after ``frame``: True when this ends the compass's trust.
-
-        The filter's own track follows the compass it fuses, so the stretch's direction is taken
-        from least squares (which never sees the compass) at its two ends."""
-        if self.start is not None and math.dist((x, y), self.start) < self.length:
-            return False
-        fix = bank.least_squares_fix(frame)
-        if self.fix is not None and fix is not None and (self.sin or self.cos):
-            dx, dy = fix.x - self.fix.x, fix.y - self.fix.y
-            if math.hypot(dx, dy) > self.length / 2:
-                compass = math.atan2(self.sin, self.cos)
-                self.recent.append(abs(wrap_angle(compass - math.atan2(dy, dx))) > DISAGREE_RAD)
-        self.start, self.fix = (x, y), fix
-        self.sin = self.cos = 0.0
-        if fix is not None:
-            # long enough that the ends' own noise turns the direction by a few degrees only
-            u = fix.unit_covariance
-            self.length = max(STRETCH_M, STRETCH_SIGMAS * math.sqrt((u[0] + u[4]) * range_var))
-        if sum(self.recent) >= DISAGREE_OF:
-            self.trusted = False
-            return True
-        return False
-
-
-def _jacobian(c: float, s: float, speed: float, dt: float) -> Matrix:
-    """The motion model's transition Jacobian at heading (cos c, sin s) and ``speed``."""
-    return [
-        [1, 0, -speed * s * dt, c * dt, 0],
-        [0, 1, speed * c * dt, s * dt, 0],
-        [0, 0, 1, 0, dt],
-        [0, 0, 0, 1, 0],
-        [0, 0, 0, 0, 1],
-    ]
-
-
-class Ekf(Estimator, FilterBank):
-    """The fused estimator; see the module docstring."""
+class Ekf(Estimator):
+    """The fused estimator: the configured motion model's filters; see the module docstring."""
 
     name = NAME
     inputs = (UWB, IMU)
     tunable = ("gate_sigma", "heading_std_deg", "accel_noise", "angular_accel_noise")
 
     def __init__(self, settings: EkfConfig, common: Common) -> None:
-        self.use_accel = settings.use_accel
-        self.heading_offset = math.radians(common.heading_offset_deg)
-        self._last_yaw: dict[str, float] = {}
-        self._compass: dict[str, CompassCheck] = {}
         #: Inputs or ranges not used, by reason (``gated`` are the NLoS rejections).
         self.rejected: Counter[str] = Counter()
-        FilterBank.__init__(
-            self,
-            LeastSquares(common.least_squares, common, name=NAME),
-            common.range_bias(),
-            settings.restart_after_bad_frames,
-            self.rejected,
-            range_var=common.range_std_m**2,
-            height=common.tag_height_m,
-            gate=robust_gate(settings, self.rejected),
-            max_gap_ns=common.max_gap_ns,
+        model = MOTION_MODELS[settings.motion_model]
+        #: The per-tag filters of the configured motion model.
+        self.bank: DifferentialDriveFilters | HolonomicFilters = model(
+            settings, common, NAME, self.rejected
         )
-        self._tune(settings)
-        self.angles = (HEADING,)
-        #: With several tags on a body (``body.lever_arms``): an IMU sample of the body or of
-        #: any of its tags is every tag's (one compass turns them all).
-        self._body_tags = tuple(common.lever_arms)
-        self._on_body = common.on_body
-        self._holonomic = (
-            HolonomicFilters(settings, common, NAME, self.rejected)
-            if settings.motion_model == "holonomic"
-            else None
-        )
-
-    def _tune(self, settings: EkfConfig) -> None:
-        self.heading_var = math.radians(settings.heading_std_deg) ** 2
-        self.gate.gate2 = settings.gate_sigma**2
-        self.accel_q = settings.accel_noise**2
-        self.turn_q = settings.angular_accel_noise**2
 
     def retune(self, settings: EkfConfig, common: Common) -> None:
         """The gate and the noise densities from now on; the filters go on."""
-        self._tune(settings)
-        if self._holonomic is not None:
-            self._holonomic.retune(settings)
-
-    @property
-    def bank(self) -> FilterBank:
-        """The per-tag filters of the configured motion model."""
-        return self if self._holonomic is None else self._holonomic
+        self.bank.retune(settings)
 
     def update(self, message: Message) -> list[Estimate]:
         """Predict and correct with one message; an estimate after each UWB frame."""
-        if self._holonomic is not None:
-            return self._holonomic.update(message)
-        if isinstance(message, ImuSample):
-            if message.tag_id in self._on_body:  # the body's IMU turns every tag on it
-                for tag in self._body_tags:
-                    self._imu(replace(message, tag_id=tag))
-            else:
-                self._imu(message)
-            return []
-        if isinstance(message, UwbFrame):
-            return self._uwb(message)
-        return []
-
-    # -- measurements ---------------------------------------------------------------------
-
-    def _imu(self, sample: ImuSample) -> None:
-        yaw = wrap_angle(yaw_of(sample.orientation) + self.heading_offset)
-        check = self._compass.get(sample.tag_id)
-        if check is None:
-            check = self._compass[sample.tag_id] = CompassCheck()
-        check.reading(yaw)
-        if check.trusted:
-            self._last_yaw[sample.tag_id] = yaw
-        f = self._filters.get(sample.tag_id)
-        if f is None:
-            return
-        if why := time_break(f.stamp_ns, sample.stamp_ns, self.max_gap_ns):
-            self.rejected[why] += 1
-            self.forget(sample.tag_id)  # the next UWB frame starts it afresh
-            return
-        if not self._predict(f, sample.stamp_ns, sample.linear_acceleration.x):
-            return
-        if check.trusted:
-            heading_update(f, yaw, index=HEADING, noise=self.heading_var)
-        else:
-            self.rejected["compass_unused"] += 1
-
-    def _uwb(self, frame: UwbFrame) -> list[Estimate]:
-        f = self._frame(frame)
-        if f is None:
-            return []
-        check = self._compass.get(frame.tag_id)
-        if (
-            check is not None
-            and check.trusted
-            and check.moved(f.state[X], f.state[Y], frame, self, self.range_var)
-        ):
-            self.rejected["compass_disagrees"] += 1
-            log.warning(
-                "%s: tag %s: the compass disagrees with the direction of travel (by %.0f° or "
-                "more on %d of the last %d stretches of %.1f m): it is no longer fused; is the "
-                "platform holonomic (estimators.ekf.motion_model = 'holonomic')?",
-                self.name,
-                frame.tag_id,
-                math.degrees(DISAGREE_RAD),
-                DISAGREE_OF,
-                len(check.recent),
-                check.length,
-            )
-        return [self._estimate(f, frame)]
-
-    def _initial(self, fix: Fix, frame: UwbFrame) -> Filter:
-        heading = self._last_yaw.get(frame.tag_id)
-        cov = start_covariance(fix, self.range_var, N)
-        cov[HEADING][HEADING] = self.heading_var if heading is not None else math.pi**2
-        cov[SPEED][SPEED] = INITIAL_SPEED_STD**2
-        cov[TURN][TURN] = INITIAL_TURN_STD**2
-        return Filter([fix.x, fix.y, heading or 0.0, 0.0, 0.0], cov, frame.stamp_ns)
-
-    def _predict_to(self, f: Filter, stamp_ns: int) -> bool:
-        return self._predict(f, stamp_ns, None)
-
-    def _estimate(self, f: Filter, frame: UwbFrame) -> Estimate:
-        p = f.cov
-        covariance = (p[X][X], p[X][Y], 0.0, p[Y][X], p[Y][Y], 0.0, 0.0, 0.0, 0.0)
-        anchors, gdop = self.quality(f, self.height)
-        return Estimate(
-            frame.stamp_ns,
-            frame.tag_id,
-            NAME,
-            Point(f.state[X], f.state[Y], self.height),
-            covariance,
-            wrap_angle(f.state[HEADING]),
-            anchors,
-            gdop,
-        )
-
-    # -- the filter -----------------------------------------------------------------------
-
-    def _predict(self, f: Filter, stamp_ns: int, accel: float | None) -> bool:
-        """Advance ``f`` to ``stamp_ns``; False (and counted) for a message from its past."""
-        if stamp_ns < f.stamp_ns:
-            self.rejected["out_of_order"] += 1
-            return False
-        dt = (stamp_ns - f.stamp_ns) / 1e9
-        f.stamp_ns = stamp_ns
-        if dt == 0.0:
-            return True
-        s = f.state
-        heading, speed = s[HEADING], s[SPEED]
-        c, si = math.cos(heading), math.sin(heading)
-        if f.trace is not None:
-            trace_predict(f, _jacobian(c, si, speed, dt))
-        s[X] += speed * c * dt
-        s[Y] += speed * si * dt
-        s[HEADING] = wrap_angle(heading + s[TURN] * dt)
-        if self.use_accel and accel is not None:
-            s[SPEED] = speed + accel * dt
-        # P = F P Fᵀ + Q, with F = I + G and G non-zero only at (0,2) (0,3) (1,2) (1,3) (2,4):
-        # F P changes rows 0-2, (F P) Fᵀ then columns 0-2 of every row
-        g02, g03 = -speed * si * dt, c * dt
-        g12, g13 = speed * c * dt, si * dt
-        p0, p1, p2, p3, p4 = f.cov
-        a0 = [x0 + g02 * x2 + g03 * x3 for x0, x2, x3 in zip(p0, p2, p3, strict=True)]
-        a1 = [x1 + g12 * x2 + g13 * x3 for x1, x2, x3 in zip(p1, p2, p3, strict=True)]
-        a2 = [x2 + dt * x4 for x2, x4 in zip(p2, p4, strict=True)]
-        rows = [
-            [r0 + g02 * r2 + g03 * r3, r1 + g12 * r2 + g13 * r3, r2 + dt * r4, r3, r4]
-            for r0, r1, r2, r3, r4 in (a0, a1, a2, p3, p4)
-        ]
-        qa = self.accel_q
-        qt = self.turn_q
-        rows[0][0] += qa * dt**3 / 3
-        rows[1][1] += qa * dt**3 / 3
-        rows[SPEED][SPEED] += qa * dt
-        rows[HEADING][HEADING] += qt * dt**3 / 3
-        rows[HEADING][TURN] += qt * dt**2 / 2
-        rows[TURN][HEADING] += qt * dt**2 / 2
-        rows[TURN][TURN] += qt * dt
-        f.cov = rows
-        if f.trace is not None:
-            trace_predicted(f)
-        return True
+        return self.bank.update(message)

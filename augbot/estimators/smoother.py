@@ -43,8 +43,8 @@ class EkfSmoothed(Estimator):
 
     def __init__(self, settings: SmootherConfig, common: Common) -> None:
         self.forward = Ekf(common.ekf, common)
-        self.forward.name = NAME  # its log lines (its estimates stay its own, unpublished)
         self.bank = self.forward.bank
+        self.bank.name = NAME  # its log lines (its estimates stay its own, unpublished)
         self.bank.traces = {}
         self.lag_ns = round(settings.lag_s * 1e9)
         self.height = common.tag_height_m

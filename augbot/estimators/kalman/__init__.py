@@ -2,6 +2,7 @@
 measurement model per file, each giving its innovation and ``P Hᵀ``, and one scalar update
 (:mod:`.update`) that applies any of them, with the gate and the robust down-weighting written
 once. Motion models are the other axis: the differential-drive model in
-:mod:`augbot.estimators.ekf`, the constant-velocity (holonomic) one in
-:mod:`augbot.estimators.holonomic`, the rigid body's pose in :mod:`augbot.estimators.rigid_body`.
+:mod:`augbot.estimators.differential_drive`, the constant-velocity (holonomic) one in
+:mod:`augbot.estimators.holonomic`, the rigid body's pose in :mod:`augbot.estimators.rigid_body`;
+:mod:`augbot.estimators.ekf` picks one of the first two (``motion_model``).
 """
