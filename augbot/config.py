@@ -1,4 +1,11 @@
-"""Configuration: pydantic models, read from TOML, with ``--set section.key=value`` overrides.
+"""Configuration: the root model, gathered from the parts, read from TOML with ``--set
+section.key=value`` overrides.
+
+The root, :class:`Config`, is :class:`~augbot.core.settings.BaseConfig` (the settings every part
+shares: the room, the simulated world, the devices, the sinks) with each registered estimator's
+own section under ``[estimators]``, gathered from the estimator registry
+(:func:`augbot.estimators.settings_models`): an estimator's settings live beside it, and adding
+one changes nothing here.
 
 The model defaults are the original AugBot's simulation numbers (``configs/sim.toml`` spells them
 out); ``configs/robot.toml`` holds the original robot set-up. Unknown keys and wrong types are
@@ -8,890 +15,97 @@ nothing starts on a bad configuration.
 
 from __future__ import annotations
 
-import itertools
-import math
-import tomllib
+import functools
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal, Self
+from typing import TYPE_CHECKING, Any, Self
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, create_model, model_validator
 
-from augbot.errors import ConfigError
+from augbot.core.settings import (
+    BaseConfig,
+    EstimatorSettings,
+    EstimatorsShared,
+    Section,
+    apply_override,
+    merged,
+    parse_override,
+    read_toml,
+    validated,
+)
+from augbot.estimators import ESTIMATORS, settings_models
 
-
-def _list_to_tuple(value: Any) -> Any:
-    return tuple(value) if isinstance(value, list) else value
-
-
-PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-# TOML has arrays, not tuples: take an array of the right length, then check each number strictly
-# (TOML spells nan and inf: a coordinate must be neither).
-XY = Annotated[tuple[Finite, Finite], BeforeValidator(_list_to_tuple)]
-XYZ = Annotated[tuple[Finite, Finite, Finite], BeforeValidator(_list_to_tuple)]
-NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-
-
-class Section(BaseModel):
-    """A config table: unknown keys and wrong types are errors; TOML types are taken as given."""
-
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+__all__ = ["Config", "config_keys", "config_model", "load_config", "parse_override"]
 
 
-class AnchorSpec(Section):
-    """A surveyed UWB anchor."""
-
-    #: Anchor id, as the DWM1001 names it (e.g. ``1151``) or as you like in sim.
-    id: str
-    #: Surveyed x, y, z (m).
-    position: XYZ
-
-
-class ControlPointSpec(Section):
-    """A surveyed control point (the cardboard boxes of the original experiment)."""
-
-    #: Its name (``A``, ``B``, ...), as the SyncPoint carries it.
-    name: str
-    #: Surveyed x, y (m).
-    position: XY
-
-
-class TagConfig(Section):
-    """The tag carried by the robot."""
-
-    #: The robot's UWB tag id, as its frames carry it.
-    id: str = "tag0"
-    #: Height of the tag's antenna above the floor; 2D estimators take it as known.
-    height_m: Finite = 0.15
-    #: How well that height is known (m): with anchors at about one height (a plane, where a
-    #: range cannot tell above from below), 3D estimators hold z to ``height_m`` with this
-    #: standard deviation (a prior) instead of giving nothing.
-    height_std_m: PositiveFloat = 0.5
-
-
-class AnchorNoiseConfig(Section):
-    """One anchor's own range error model; unset fields take the ``sim.uwb`` values."""
-
-    #: This anchor's own noise mean (unset: ``sim.uwb``'s).
-    noise_mean: Finite | None = None
-    #: This anchor's own noise standard deviation.
-    noise_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
-    #: This anchor's own bias.
-    bias_m: Finite | None = None
-    #: This anchor's own dropout chance.
-    dropout_probability: Annotated[float, Field(ge=0, le=1)] | None = None
-
-
-class NlosConfig(Section):
-    """Non-line-of-sight ranging: the anchor→tag segment crosses an obstacle that blocks UWB."""
-
-    #: Ranges through a ``blocks_uwb`` obstacle are delayed (NLoS).
-    enabled: bool = True
-    #: Distribution of the extra delay, as a positive range error (m).
-    distribution: Literal["exponential", "uniform", "constant"] = "exponential"
-    #: Exponential: mean; uniform: maximum (from 0); constant: the value.
-    delay_m: NonNegative = 0.3
-    #: Extra Gaussian spread on blocked ranges (m).
-    extra_std_m: NonNegative = 0.1
-    #: Firmware quality factor lost per blocked anchor.
-    quality_penalty: int = Field(default=15, ge=0, le=100)
-
-
-class SimUwbConfig(Section):
-    """Simulated DWM1001 ranging: Gaussian noise, biases, dropouts, range limit, NLoS."""
-
-    #: UWB epochs per second.
-    rate_hz: int = Field(default=10, gt=0)
-    #: Mean of the Gaussian range noise (m).
-    noise_mean: Finite = 0.0
-    #: Standard deviation of the Gaussian range noise (m).
-    noise_std: NonNegative = 0.5
-    #: Constant range bias added to every range (m).
-    bias_m: Finite = 0.0
-    #: Chance that a range is missing from an epoch.
-    dropout_probability: Annotated[float, Field(ge=0, le=1)] = 0.0
-    #: Anchors further away give no range.
-    max_range_m: PositiveFloat = 60.0
-    #: Ranges are reported rounded to this step (the DWM1001 prints cm); 0 = no rounding.
-    resolution_m: NonNegative = 0.0
-    #: Per-anchor overrides, by anchor id.
-    anchors: dict[str, AnchorNoiseConfig] = Field(default_factory=dict)
-    nlos: NlosConfig = NlosConfig()
-    #: Produce the firmware's own position estimate (``les``/``lec`` ``POS``) in each frame.
-    firmware_estimate: bool = True
-
-
-class SimImuConfig(Section):
-    """Simulated micro:bit: compass heading (noise, constant offset, drift) and accelerometer."""
-
-    #: IMU samples per second.
-    rate_hz: int = Field(default=50, gt=0)
-    #: Noise of the compass heading.
-    heading_noise_std_deg: NonNegative = 4.0
-    #: A compass error nobody calibrated away (what ``augbot calibrate`` estimates).
-    heading_offset_deg: Finite = 0.0
-    #: Drift of the compass heading.
-    heading_drift_deg_s: Finite = 0.0
-    #: Noise of each acceleration axis (m/s²).
-    accel_noise_std: NonNegative = 0.0
-    #: Simulate a gyroscope too (the micro:bit has none: its samples carry zero rates): the
-    #: samples' angular velocity z is the body's true turn rate plus noise and bias.
-    gyro: bool = False
-    #: The gyroscope's noise (deg/s).
-    gyro_noise_std_deg_s: NonNegative = 0.5
-    #: The gyroscope's constant bias (deg/s).
-    gyro_bias_deg_s: Finite = 0.0
-
-
-class RobotModelConfig(Section):
-    """The simulated two-wheeled robot, sized like an AlphaBot2."""
-
-    #: Body radius.
-    radius_m: PositiveFloat = 0.06
-    #: Body mass.
-    mass_kg: PositiveFloat = 0.5
-    #: Distance between the wheels.
-    wheel_track_m: PositiveFloat = 0.09
-    #: Ground speed of a wheel at motor power 100. With 0.7 m/s the original's PID (max power 35,
-    #: steering by slowing one wheel) averages the 0.15 m/s the original robot was measured at.
-    max_wheel_speed_m_s: PositiveFloat = 0.7
-    #: Motor and traction lag: a wheel reaches 63 % of a new speed in this time.
-    motor_time_constant_s: PositiveFloat = 0.05
-    #: Distance of the IR reflectance array ahead of the wheel axle.
-    ir_array_forward_m: PositiveFloat = 0.05
-    #: Distance between neighbouring reflectance sensors.
-    ir_sensor_spacing_m: PositiveFloat = 0.015
-    #: Diameter of the floor patch one reflectance sensor sees.
-    ir_footprint_m: PositiveFloat = 0.02
-    #: Noise of a reflectance reading (its scale is 0-1000).
-    ir_noise: NonNegative = 10.0
-    #: Where the two IR obstacle sensors sit: ahead of the axle, and to each side.
-    obstacle_sensor_forward_m: Finite = 0.05
-    #: ... and their distance to each side of the centre line.
-    obstacle_sensor_side_m: NonNegative = 0.04
-
-
-class SquareConfig(Section):
-    """The original's scripted driving: turn on the spot to face each corner, then drive to it."""
-
-    #: Driving speed along each side.
-    speed_m_s: PositiveFloat = 0.7
-    #: Turning rate on the spot at each corner.
-    turn_rate_rad_s: PositiveFloat = 1.0
-    #: Where the robot starts (x, y in m).
-    start: XY = (0.0, 0.0)
-    #: Corners driven in order from ``start``; the last one closes the lap.
-    path: list[XY] = Field(
-        default_factory=lambda: [(0.0, -10.0), (-10.0, -10.0), (-10.0, 0.0), (0.0, 0.0)],
-        min_length=1,
+def estimators_model(models: Mapping[str, type[EstimatorSettings]]) -> type[EstimatorsShared]:
+    """``[estimators]``: the keys every estimator shares, and a section per estimator."""
+    fields: dict[str, Any] = {name: (model, model()) for name, model in models.items()}
+    return create_model(
+        "EstimatorsConfig",
+        __base__=EstimatorsShared,
+        __module__=__name__,
+        __doc__=EstimatorsShared.__doc__,
+        **fields,
     )
 
 
-class HolonomicConfig(Section):
-    """A body that moves any way it likes (a person carrying the tag, a drone): it walks or flies
-    ``path`` (a closed loop from ``start``) at ``speed_m_s``, its heading independent of its
-    direction of travel, its tag's height following ``height``."""
+if TYPE_CHECKING:
+    EstimatorsConfig = EstimatorsShared
+else:
+    EstimatorsConfig = estimators_model(settings_models(ESTIMATORS))
 
-    #: Walking or flying speed.
-    speed_m_s: PositiveFloat = 1.0
-    #: Corners walked in order from ``start``; the last one closes the lap.
-    start: XY = (0.0, 0.0)
-    #: Corners visited in order from ``start``; the last one closes the lap.
-    path: list[XY] = Field(
-        default_factory=lambda: [(6.0, 0.0), (6.0, 4.0), (0.0, 4.0), (0.0, 0.0)], min_length=1
-    )
-    #: Within this of a corner, it heads for the next one (so corners are cut, as a walker does).
-    corner_m: NonNegative = 0.5
-    #: ``travel``: heading = direction of travel; ``look_around``: travel plus a sway of
-    #: ``look_deg`` amplitude over ``look_period_s`` (someone looking about as they walk);
-    #: ``spin``: turning at ``spin_rad_s`` whatever the travel (a drone's yaw).
-    heading: Literal["travel", "look_around", "spin"] = "look_around"
-    #: ``look_around``: how far the heading swings either side of travel.
-    look_deg: NonNegative = 70.0
-    #: ``look_around``: the period of that swing.
-    look_period_s: PositiveFloat = 6.0
-    #: ``spin``: the turn rate.
-    spin_rad_s: Finite = 0.5
-    #: The tag's height: ``tag.height_m`` when None; else (low, high, period s), a sine between.
-    height: (
-        Annotated[tuple[Finite, Finite, PositiveFloat], BeforeValidator(_list_to_tuple)] | None
-    ) = None
-    #: Velocity response: the body reaches 63 % of a new velocity in this time.
-    response_s: PositiveFloat = 0.4
 
-
-class TrackConfig(Section):
-    """A closed loop of tape on the floor, as a polyline; the robot starts on its first point."""
-
-    #: The taped loop's corners (x, y in m), in driving order.
-    points: list[XY] = Field(default_factory=list)
-    #: Width of the tape the reflectance array sees.
-    tape_width_m: PositiveFloat = 0.019
-    #: Where on the loop the robot starts, as a distance along it from the first point (m).
-    start_m: NonNegative = 0.0
-
-    @model_validator(mode="after")
-    def _distinct_points(self) -> Self:
-        for a, b in itertools.pairwise([*self.points, *self.points[:1]]):
-            if a == b:
-                raise ValueError(f"track.points: repeated point {a}")
-        return self
-
-
-class ObstacleConfig(Section):
-    """A wall, table or box in the room: a convex polygon (x, y in m)."""
-
-    #: What it is (for logs and figures).
-    name: str
-    #: Its outline (x, y in m); two points make a wall.
-    points: list[XY] = Field(min_length=2)
-    #: Whether the UWB signal is blocked (metal tables, walls) or passes (cardboard).
-    blocks_uwb: bool = True
-    #: A wall given as two points is a segment of this thickness.
-    thickness_m: PositiveFloat = 0.05
-
-
-class SimConfig(Section):
-    """The simulated world: by default the original's 10 m square, 0.7 m/s, 5 laps."""
-
-    #: Physics steps per second; every sensor rate must divide it.
-    physics_hz: int = Field(default=50, gt=0)
-    #: Ground-truth messages per second.
-    ground_truth_hz: int = Field(default=50, gt=0)
-    #: ``square``: the scripted AlphaBot2 square; ``line_follow``: the PID on a taped track;
-    #: ``holonomic``: a walker or a drone (``sim.holonomic``), heading apart from travel.
-    controller: Literal["square", "line_follow", "holonomic"] = "square"
-    #: Laps to drive; the run ends after them (or after ``--duration``).
-    laps: int = Field(default=5, ge=1)
-    #: ``proximity``: a control point is seen when the robot is within reach of it (the original
-    #: Gazebo world). ``ir``: a box beside the track is seen by an IR obstacle sensor.
-    control_point_sensor: Literal["proximity", "ir"] = "proximity"
-    #: Distance at which the robot's IR sensor sees a control point box (10 cm on the AlphaBot2).
-    control_point_reach_m: PositiveFloat = 0.1
-    #: After a detection, further detections are ignored this long (the original waited 5 s).
-    control_point_holdoff_s: NonNegative = 5.0
-    #: ``ir`` boxes: their centre's distance from the tape, and which side they stand on.
-    control_point_box_offset_m: PositiveFloat = 0.15
-    #: Which side of the tape the ``ir`` boxes stand on.
-    control_point_box_side: Literal["left", "right"] = "left"
-    robot: RobotModelConfig = RobotModelConfig()
-    square: SquareConfig = SquareConfig()
-    holonomic: HolonomicConfig = HolonomicConfig()
-    track: TrackConfig = TrackConfig()
-    obstacles: list[ObstacleConfig] = Field(default_factory=list)
-    uwb: SimUwbConfig = SimUwbConfig()
-    imu: SimImuConfig = SimImuConfig()
-
-    @model_validator(mode="after")
-    def _rates_divide_physics(self) -> Self:
-        for key, rate in (
-            ("ground_truth_hz", self.ground_truth_hz),
-            ("uwb.rate_hz", self.uwb.rate_hz),
-            ("imu.rate_hz", self.imu.rate_hz),
-        ):
-            if rate > self.physics_hz or self.physics_hz % rate:
-                raise ValueError(
-                    f"sim.{key}={rate} must divide sim.physics_hz={self.physics_hz} "
-                    "(sensors sample on physics steps)"
-                )
-        if self.controller == "line_follow" and len(self.track.points) < 3:
-            raise ValueError("sim.controller = 'line_follow' needs sim.track.points (>= 3 points)")
-        return self
-
-
-class LeastSquaresConfig(Section):
-    """Per-epoch multilateration."""
-
-    #: Run least squares.
-    enabled: bool = True
-    #: 2: solve x, y with the tag height known (``tag.height_m``); 3: solve x, y, z.
-    dimensions: Literal[2, 3] = 2
-    #: ``huber``: ranges more than ``huber_k`` range-sigmas off count linearly, not squared.
-    robust: Literal["none", "huber"] = "none"
-    #: ``huber``: ranges off by more than this many σ are down-weighted.
-    huber_k: PositiveFloat = 1.5
-    #: Gauss-Newton iterations at most per frame.
-    max_iterations: int = Field(default=20, ge=1)
-
-
-class MovingAverageConfig(Section):
-    """``least_squares_ma``: the mean of the last ``window`` least-squares fixes, within the last
-    ``window_s`` seconds of message time."""
-
-    #: Run the moving average of least squares.
-    enabled: bool = True
-    #: Estimates averaged at most (with ``window_s``).
-    window: int = Field(default=10, ge=1)
-    #: Fixes older than this (s, before the newest) leave the average, however few remain: at the
-    #: original's 10 Hz this is its 10 fixes; at 2 Hz it is 2 fixes, not a 5 s lag.
-    window_s: PositiveFloat = 1.0
-
-
-class DecawaveConfig(Section):
-    """``decawave``: the DWM1001 firmware's own position, passed through."""
-
-    #: Publish the DWM1001 firmware's own fix.
-    enabled: bool = True
-    #: Firmware fixes with a lower quality factor are not passed on.
-    min_quality: int = Field(default=0, ge=0, le=100)
-
-
-class DeadReckoningBaseConfig(Section):
-    """A dead reckoning: it knows where it starts only when told, so it runs only when told.
-
-    ``enabled`` left unset means "on when ``start`` (and ``speed_m_s``, where the estimator has
-    one) is configured"; ``enabled = true`` without them is a config error. A simulation of the
-    square (``sim.controller = "square"``) configures them from its own ``sim.square`` (its speed
-    and start), as the original's simulation did; anywhere else (the robot, a replay of real or
-    imported data) nobody knows them, and 0.7 m/s from (0, 0) would be a made-up track.
-    """
-
-    #: Run it; unset: when what it needs (``start``, and ``speed_m_s`` where it has one) is
-    #: configured.
-    enabled: bool | None = None
-    #: Where the robot starts (x, y in m).
-    start: XY | None = None
-    #: Estimates are published at this rate (integration runs at every IMU sample).
-    publish_hz: PositiveFloat = 10.0
-    #: The keys it cannot run without.
-    needs: ClassVar[tuple[str, ...]] = ("start",)
-
-    @model_validator(mode="after")
-    def _complete_when_enabled(self) -> Self:
-        if self.enabled and self.missing():
-            raise ValueError(f"enabled = true needs {' and '.join(self.missing())}")
-        return self
-
-    def missing(self) -> list[str]:
-        """The keys in :attr:`needs` not configured."""
-        return [key for key in self.needs if getattr(self, key) is None]
-
-    @property
-    def active(self) -> bool:
-        """Whether it runs: enabled, or not disabled and fully configured."""
-        return self.enabled is True or (self.enabled is None and not self.missing())
-
-
-class DeadReckoningConfig(DeadReckoningBaseConfig):
-    """``dead_reckoning``: constant speed along the IMU heading, from a known start."""
-
-    #: The robot's assumed constant speed: 0.7 m/s in the simulated square, 0.15 on the robot.
-    speed_m_s: NonNegative | None = None
-    needs: ClassVar[tuple[str, ...]] = ("start", "speed_m_s")
-
-
-class DeadReckoningSpConfig(DeadReckoningConfig):
-    """``dead_reckoning_sp``: as ``dead_reckoning``, reset on passing a control point."""
-
-    #: The control point (by name, from ``control_points``) that resets the position; by
-    #: default the first one listed.
-    reset_point: str | None = None
-    #: Where it resets to; by default the control point's surveyed position.
-    reset_position: XY | None = None
-
-
-class DeadReckoningAccConfig(DeadReckoningBaseConfig):
-    """``dead_reckoning_acc``: double integration of the IMU's accelerations, gravity removed."""
-
-
-class EkfConfig(Section):
-    """``ekf``: tightly coupled UWB + IMU extended Kalman filter.
-
-    State x, y, heading, speed, turn rate. Predicts on each IMU sample (the forward acceleration
-    drives the speed), updates on the compass heading and on every range, one at a time, after a
-    Mahalanobis gate.
-    """
-
-    #: Run the EKF.
-    enabled: bool = True
-    #: Compass heading noise the filter assumes (deg).
-    heading_std_deg: PositiveFloat = 4.0
-    #: Ranges whose normalised innovation exceeds this many sigmas are rejected (NLoS gate).
-    gate_sigma: PositiveFloat = 3.5
-    #: Drive the speed with the IMU's forward acceleration (off: speed is a random walk).
-    use_accel: bool = True
-    #: Process noise: acceleration (m/s²) and angular acceleration (rad/s²) spectral densities.
-    accel_noise: PositiveFloat = 0.5
-    #: Process noise of the turn rate (rad/s²).
-    angular_accel_noise: PositiveFloat = 2.0
-    #: Frames in a row in which most ranges fail the gate, after which the filter (not the
-    #: anchors) is taken to be wrong and restarts from that frame's least-squares fix.
-    restart_after_bad_frames: int = Field(default=3, ge=1)
-    #: ``differential_drive``: heading = direction of travel, compass fused (the AlphaBot2, any
-    #: robot on two wheels). ``holonomic``: constant velocity in x, y, heading left out (a pushed
-    #: trolley, a person carrying the tag, a drone): see augbot.estimators.holonomic.
-    motion_model: Literal["differential_drive", "holonomic"] = "differential_drive"
-    #: Holonomic model: 3 adds z and its velocity to the state (a drone, a tag that changes
-    #: height), started from a 3D least-squares fix; 2 takes ``tag.height_m`` as known.
-    dimensions: Literal[2, 3] = 2
-    #: ``huber`` down-weights ranges past ``huber_k`` sigmas (their variance inflated by the
-    #: ratio, one IRLS step) instead of only gating them at ``gate_sigma``; both models.
-    robust: Literal["none", "huber"] = "none"
-    #: ``huber``: ranges off by more than this many σ are down-weighted.
-    huber_k: PositiveFloat = 1.5
-
-    @model_validator(mode="after")
-    def _three_d_is_holonomic(self) -> Self:
-        if self.dimensions == 3 and self.motion_model != "holonomic":
-            raise ValueError(
-                "dimensions = 3 needs motion_model = 'holonomic' (the differential-drive model "
-                "is planar)"
-            )
-        return self
-
-
-class RigidBodyConfig(Section):
-    """``rigid_body``: the body's position and heading from the ranges of every tag on it
-    (``body.lever_arms``), fused with the IMU's turn rate when it measures one; no compass.
-
-    On only when ``body.lever_arms`` names the body's tags.
-    """
-
-    #: Run it (when ``body.lever_arms`` is given).
-    enabled: bool = True
-    #: ``holonomic``: constant velocity in x, y and constant turn rate, heading apart from travel
-    #: (a trolley, a person); ``differential_drive``: the body moves along its heading (the
-    #: AlphaBot2), so travel tells the heading too.
-    motion_model: Literal["holonomic", "differential_drive"] = "holonomic"
-    #: Ranges whose normalised innovation exceeds this many sigmas are rejected (NLoS gate).
-    gate_sigma: PositiveFloat = 3.5
-    #: Process noise: acceleration spectral density (m/s²/√Hz).
-    accel_noise: PositiveFloat = 0.5
-    #: Process noise of the turn rate (rad/s²/√Hz).
-    angular_accel_noise: PositiveFloat = 0.3
-    #: Fuse the IMU's turn rate (angular velocity z) when it has one (the micro:bit has none:
-    #: its samples carry zero rates and are counted ``no_turn_rate``).
-    use_gyro: bool = True
-    #: The turn rate's noise the filter assumes (deg/s).
-    gyro_std_deg_s: PositiveFloat = 1.0
-    #: The filter starts from the tags' least-squares fixes no further apart in time than this.
-    start_window_s: PositiveFloat = 0.2
-    #: A frame up to this much older than the filter (several tags on their own serial links
-    #: arrive a little out of order) is applied at the filter's time (counted ``applied_late``);
-    #: older, it is dropped (``out_of_order``).
-    max_late_s: NonNegative = 0.1
-    #: Frames in a row in which most ranges fail the gate, after which the filter restarts.
-    restart_after_bad_frames: int = Field(default=3, ge=1)
-
-
-class SmootherConfig(Section):
-    """``ekf_smoothed``: the ``ekf`` (its own settings) smoothed backwards, Rauch–Tung–Striebel,
-    ``lag_s`` behind its input: sim and replay only, never the robot."""
-
-    #: Run the fixed-lag smoother (simulation and replay only).
-    enabled: bool = True
-    #: Each estimate is smoothed with this much of the input after it (s) and published then; a
-    #: longer lag changes nothing once it exceeds the filter's memory (a few seconds), and the
-    #: smoother holds about twice this much input, so its memory is bounded on any recording.
-    lag_s: PositiveFloat = 10.0
-
-
-class EstimatorsConfig(Section):
-    """Which estimators run, and their settings; the first keys are shared by all of them."""
-
-    #: Standard deviation of a UWB range (m): least squares' covariance, the EKF's range noise.
-    range_std_m: PositiveFloat = 0.5
-    #: Per-anchor range bias (m), subtracted from every range before it is used.
-    range_bias_m: dict[str, Finite] = Field(default_factory=dict)
-    #: Per tag–anchor link range bias (m), ``[estimators.link_bias_m.<tag>] <anchor> = bias``;
-    #: for that tag it replaces the anchor's ``range_bias_m`` (``augbot calibrate`` writes both).
-    link_bias_m: dict[str, dict[str, Finite]] = Field(default_factory=dict)
-    #: Added to the IMU yaw by the heading-using estimators (a compass offset calibration).
-    heading_offset_deg: Finite = 0.0
-    #: No input for longer than this (s of message time) and an estimator starts the tag afresh
-    #: (counted ``time_gap``) instead of predicting or integrating across the gap; a stamp more
-    #: than 1 s before the last one (a recording's clock stepped back) starts it afresh too
-    #: (``time_went_back``).
-    max_gap_s: PositiveFloat = 5.0
-    decawave: DecawaveConfig = DecawaveConfig()
-    least_squares: LeastSquaresConfig = LeastSquaresConfig()
-    least_squares_ma: MovingAverageConfig = MovingAverageConfig()
-    dead_reckoning: DeadReckoningConfig = DeadReckoningConfig()
-    dead_reckoning_sp: DeadReckoningSpConfig = DeadReckoningSpConfig()
-    dead_reckoning_acc: DeadReckoningAccConfig = DeadReckoningAccConfig()
-    ekf: EkfConfig = EkfConfig()
-    ekf_smoothed: SmootherConfig = SmootherConfig()
-    rigid_body: RigidBodyConfig = RigidBodyConfig()
-
-
-class VizConfig(Section):
-    """The live view: a Foxglove WebSocket server in the augbot process (off by default)."""
-
-    #: Serve the live view (``--live`` on ``run`` and ``replay`` sets it).
-    enabled: bool = False
-    #: Address to listen on: loopback by default; the protocol has no authentication, so bind
-    #: it beyond loopback only on a network you trust.
-    host: str = "127.0.0.1"
-    #: Port to listen on (0: any free one, logged).
-    port: int = Field(default=8765, ge=0, le=65535)
-    #: Ground-truth poses per second in the view.
-    ground_truth_hz: PositiveFloat = 10.0
-    #: Messages queued for each client (beyond the socket buffers); a client that falls
-    #: further behind loses messages, and each time that starts it is logged and counted.
-    client_queue: int = Field(default=1024, ge=1)
-    #: Each estimator's trail and covariance ellipse, and each tag's range circles, are drawn
-    #: this often (per second of message time), here and in recordings, which look alike.
-    scene_hz: PositiveFloat = 2.0
-    #: How far back each estimator's trail reaches (s).
-    trail_s: PositiveFloat = Field(default=5.0, le=60.0)
-
-
-class RecordConfig(Section):
-    """What recordings hold besides augbot's own topics."""
-
-    #: Also write Foxglove's well-known schemas (poses, anchors, frame), for its 3D panel.
-    foxglove: bool = True
-    #: Ground-truth poses for Foxglove are thinned to this rate (estimates go as they come).
-    foxglove_ground_truth_hz: PositiveFloat = 10.0
-    #: Start the next file (``NAME-0001.mcap``, ``NAME-0002.mcap``, ... beside ``NAME.mcap``) once
-    #: the current one holds this many MB, or this many seconds of message time; each file is
-    #: complete (summary, index, the run's metadata, the anchor layout in force). Unset: one file.
-    max_size_mb: PositiveFloat | None = None
-    #: Start the next file after this much message time (unset: never).
-    max_duration_s: PositiveFloat | None = None
-
-
-class MqttConfig(Section):
-    """The MQTT bridge: every estimate to a broker, anchor layouts from it. Off without ``url``."""
-
-    #: ``mqtt://host:port`` or ``mqtts://host:port`` (TLS, the server's certificate verified).
-    url: str = Field(default="", pattern=r"^$|^mqtts?://[^\s/:]+(:\d{1,5})?/?$")
-    #: User name at the broker (with ``password_file``).
-    username: str = ""
-    #: A file holding the password (one line); the password itself is never in the config.
-    password_file: str = ""
-    #: CA certificate(s) to verify the broker with (default: the system's).
-    ca_file: str = ""
-    #: A client certificate for ``mqtts://`` (with ``client_key``).
-    client_cert: str = ""
-    #: Its private key.
-    client_key: str = ""
-    #: ``auto``: MQTT v5, falling back to v3.1.1 when the broker does not speak it.
-    protocol: Literal["auto", "5", "3.1.1"] = "auto"
-    #: QoS of the estimates.
-    qos_estimates: int = Field(default=1, ge=0, le=2)
-    #: QoS of the sensor topics.
-    qos_sensors: int = Field(default=0, ge=0, le=2)
-    #: Also publish the raw sensor topics (/uwb, /imu, /sync_point).
-    publish_sensors: bool = True
-    #: Messages kept while the broker is unreachable (the oldest go first when full): 50,000 is
-    #: over 10 minutes of every estimator at live rates.
-    outbox_size: int = Field(default=50_000, ge=1)
-    #: First wait before reconnecting (doubling, with jitter) ...
-    reconnect_min_s: PositiveFloat = 0.5
-    #: ... up to this.
-    reconnect_max_s: PositiveFloat = 30.0
-    #: Accept anchor layouts on ``augbot/<robot_id>/anchor_config/set``; default: in sim only.
-    inbound_anchor_config: bool | None = None
-    #: Inbound layouts: coordinates within ±this (m), at most this many anchors.
-    anchor_bounds_m: PositiveFloat = 1000.0
-    #: Inbound layouts: at most this many anchors.
-    max_anchors: int = Field(default=64, ge=1, le=1024)
-    #: MQTT keep-alive interval.
-    keepalive_s: int = Field(default=10, ge=1)
-    #: At shutdown, how long the outbox may take to reach the broker; what is left is counted
-    #: (``undelivered``) and logged.
-    drain_s: NonNegative = 10.0
-    #: Messages that arrive within this long of the last send go out together with it, at
-    #: most one send every this long (0: each as soon as it comes). Batching costs a message
-    #: up to this much latency and saves most of the per-message CPU (see docs/guide/mqtt.md).
-    flush_interval_s: NonNegative = 0.05
-
-
-class BusConfig(Section):
-    """Bus queues. Sim and replay block when full (nothing lost); robot mode drops the oldest."""
-
-    #: Messages each subscriber's queue holds.
-    queue_size: int = Field(default=4096, ge=1)
-
-
-class UwbSerialConfig(Section):
-    """A DWM1001 tag on USB serial (robot mode): ``[uwb]`` for one, ``[[uwb]]`` for each of
-    several tags on the robot (each on its own serial link, each with its ``tag_id``)."""
-
-    #: Read the DWM1001 in robot mode.
-    enabled: bool = True
-    #: Its serial port (``configs/udev/99-augbot.rules`` makes ``/dev/augbot-uwb``).
-    port: str = "/dev/ttyACM1"
-    #: The tag id its frames carry; unset: ``tag.id`` (one tag only: with several ``[[uwb]]``
-    #: each names its own).
-    tag_id: str | None = None
-    #: Its baud rate.
-    baud: int = Field(default=115200, gt=0)
-    #: The shell command that starts the stream: ``lec`` (CSV) or ``les``.
-    stream: Literal["lec", "les"] = "lec"
-    #: Plausibility: longer ranges are dropped and counted (``implausible``), never passed on.
-    max_range_m: PositiveFloat = 100.0
-    #: Plausibility: a line placing an anchor beyond ±this (m) is refused; a fix beyond, dropped.
-    max_coordinate_m: PositiveFloat = 1000.0
-    #: No frame for this long with the port open (a module that reset or stalled): the shell and
-    #: the stream are started again; still none after as long again, the port is reopened.
-    stall_s: PositiveFloat = 3.0
-    #: Where each anchor is: ``module``, as the DWM1001 reports it (its anchors' own set-up);
-    #: ``config``, the config's ``[[anchors]]`` (by id: a survey's, say), an anchor not there
-    #: keeping the module's (counted ``anchor_not_in_config``, logged once per anchor).
-    anchor_positions: Literal["module", "config"] = "module"
-
-
-def _one_or_many(value: Any) -> Any:
-    """``[uwb]`` (one table) as a list of one; ``[[uwb]]`` as it is."""
-    return [value] if isinstance(value, dict | UwbSerialConfig) else value
-
-
-class BodyConfig(Section):
-    """The robot's body when it carries several UWB tags: where each sits on it. The simulator
-    puts its tags there, the ``rigid_body`` estimator solves the body's position and heading
-    from all their ranges, and ground truth is the body's (its origin, its x axis)."""
-
-    #: The body's id: the tag id of the ``rigid_body`` estimates and of the body's ground truth.
-    id: str = Field(default="body", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
-    #: Each tag on the body by id: its (x, y) in the body frame (m; x forward, y left). Empty:
-    #: one tag, at the body's origin (no ``rigid_body``).
-    lever_arms: dict[str, XY] = Field(default_factory=dict)
-
-
-class ImuSerialConfig(Section):
-    """The micro:bit IMU on USB serial (robot mode)."""
-
-    #: Read the micro:bit in robot mode (false for a robot without one).
-    enabled: bool = True
-    #: Its serial port.
-    port: str = "/dev/ttyACM0"
-    #: Its baud rate.
-    baud: int = Field(default=115200, gt=0)
-    #: Added to the compass heading to turn it into the room's frame.
-    heading_offset_deg: Finite = 10.0
-    #: No sample for this long with the port open: the port is reopened.
-    stall_s: PositiveFloat = 3.0
-
-
-class DriveConfig(Section):
-    """The AlphaBot2's line-follow PID (robot mode); gains as in the original."""
-
-    #: Drive the AlphaBot2's motors (false: sensors and estimators only).
-    enabled: bool = True
-    #: PID proportional gain.
-    kp: Finite = 0.6
-    #: PID integral gain.
-    ki: Finite = 0.00005
-    #: PID derivative gain.
-    kd: Finite = 0.0
-    #: Motor power at full speed (0-100).
-    max_power: Annotated[float, Field(ge=0, le=100)] = 35.0
-    #: PID loop period.
-    loop_ms: PositiveFloat = 10.0
-    #: Motors stop when no reflectance reading has been taken for this long.
-    watchdog_ms: PositiveFloat = 200.0
-    #: Calibrate the reflectance array at start by turning on the spot (right, left, right).
-    calibrate: bool = True
-    #: How long the reflectance calibration turns on the spot.
-    calibration_s: PositiveFloat = 4.0
-    #: Motor power while calibrating.
-    calibration_power: Annotated[float, Field(gt=0, le=100)] = 20.0
-    #: Wait for the joystick button before driving (after calibration).
-    wait_for_button: bool = True
-    #: After a control point, the obstacle sensors are ignored this long (the original: 5 s).
-    control_point_holdoff_s: NonNegative = 5.0
-    #: Buzzer beep at each control point.
-    beep_s: PositiveFloat = 0.1
-
-
-def _square_control_points() -> list[ControlPointSpec]:
-    corners = [
-        ("P1", (0.0, -10.0)),
-        ("P2", (-10.0, -10.0)),
-        ("P3", (-10.0, 0.0)),
-        ("P4", (0.0, 0.0)),
-    ]
-    return [ControlPointSpec(name=name, position=pos) for name, pos in corners]
-
-
-def _square_anchors() -> list[AnchorSpec]:
-    positions = [
-        (-1.0, 2.0, 2.0),
-        (2.0, -6.0, 2.0),
-        (-2.0, -12.0, 2.0),
-        (-12.0, -12.0, 2.0),
-        (-12.0, -2.0, 2.0),
-    ]
-    return [AnchorSpec(id=f"A{i}", position=pos) for i, pos in enumerate(positions)]
-
-
-class Config(Section):
+class Config(BaseConfig):
     """The whole configuration of one augbot process."""
 
-    #: Name of this robot in MQTT topics (``augbot/<robot_id>/...``).
-    robot_id: str = Field(default="augbot", pattern=r"^[A-Za-z0-9_-]{1,64}$")
-    tag: TagConfig = TagConfig()
-    anchors: list[AnchorSpec] = Field(default_factory=_square_anchors)
-    control_points: list[ControlPointSpec] = Field(default_factory=_square_control_points)
-    sim: SimConfig = SimConfig()
     estimators: EstimatorsConfig = EstimatorsConfig()
-    bus: BusConfig = BusConfig()
-    record: RecordConfig = RecordConfig()
-    viz: VizConfig = VizConfig()
-    mqtt: MqttConfig = MqttConfig()
-    #: The DWM1001 tags on USB serial (robot mode): one ``[uwb]`` table, or a ``[[uwb]]`` table
-    #: for each of several tags on the robot, each on its own port with its own ``tag_id``.
-    uwb: Annotated[list[UwbSerialConfig], BeforeValidator(_one_or_many)] = Field(
-        default_factory=lambda: [UwbSerialConfig()], min_length=1
-    )
-    imu: ImuSerialConfig = ImuSerialConfig()
-    drive: DriveConfig = DriveConfig()
-    body: BodyConfig = BodyConfig()
 
-    def uwb_tags(self) -> list[tuple[str, UwbSerialConfig]]:
-        """Each ``[[uwb]]`` source with the tag id its frames carry."""
-        return [(u.tag_id or self.tag.id, u) for u in self.uwb]
-
-    def control_point_positions(self) -> dict[str, tuple[float, float]]:
-        """Each control point's surveyed (x, y), by name, in the configured order."""
-        return {c.name: c.position for c in self.control_points}
-
-    def simulated(self) -> Config:
-        """This config as a simulation runs it: a dead reckoning left unconfigured (``enabled``
-        and its keys unset) takes the simulated square's speed and start (``sim.square``), which
-        the simulation knows; with the line follower nothing is known, and it stays off."""
-        if self.sim.controller != "square":
+    def simulated(self) -> Self:
+        """This config as a simulation runs it: each estimator's section as its
+        :meth:`~augbot.core.settings.EstimatorSettings.simulated` says (a dead reckoning left
+        unconfigured takes the simulated square's start and speed)."""
+        changed = {
+            name: simulated
+            for name, section in self.estimators.sections().items()
+            if (simulated := section.simulated(self)) is not section
+        }
+        if not changed:
             return self
-        square = self.sim.square
-        known = {"start": square.start, "speed_m_s": square.speed_m_s}
-        estimators = {}
-        for name in ("dead_reckoning", "dead_reckoning_sp", "dead_reckoning_acc"):
-            section: DeadReckoningBaseConfig = getattr(self.estimators, name)
-            if section.enabled is None and section.missing():
-                filled = {k: known[k] for k in section.needs if getattr(section, k) is None}
-                estimators[name] = section.model_copy(update=filled)
-        if not estimators:
-            return self
-        return self.model_copy(update={"estimators": self.estimators.model_copy(update=estimators)})
+        estimators = self.estimators.model_copy(update=changed)
+        return self.model_copy(update={"estimators": estimators})
 
     @model_validator(mode="after")
-    def _unique_names(self) -> Self:
-        for key, names in (
-            ("anchors", [a.id for a in self.anchors]),
-            ("control_points", [c.name for c in self.control_points]),
-        ):
-            if len(set(names)) != len(names):
-                raise ValueError(f"{key}: ids must be unique, got {names}")
-        sp = self.estimators.dead_reckoning_sp
-        points = {c.name for c in self.control_points}
-        if sp.reset_point is not None and sp.reset_point not in points:
-            raise ValueError(
-                f"estimators.dead_reckoning_sp.reset_point: no control point named "
-                f"{sp.reset_point!r} (known: {', '.join(sorted(points)) or 'none'})"
-            )
-        known = {a.id for a in self.anchors}
-        unknown = sorted(set(self.sim.uwb.anchors) - known)
-        if unknown:
-            raise ValueError(f"sim.uwb.anchors: no anchor with id {', '.join(unknown)}")
-        self._check_tags()
-        if self.sim.controller == "line_follow":
-            step_ms = 1000 / self.sim.physics_hz
-            ratio = self.drive.loop_ms / step_ms
-            if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-                raise ValueError(
-                    f"drive.loop_ms={self.drive.loop_ms} must be a multiple of the physics step "
-                    f"({step_ms:g} ms) for the simulated line follower"
-                )
+    def _sections_fit(self) -> Self:
+        for name, section in self.estimators.sections().items():
+            try:
+                section.check(self)
+            except ValueError as exc:
+                raise ValueError(f"estimators.{name}.{exc}") from exc
         return self
 
-    def _check_tags(self) -> None:
-        if len(self.uwb) > 1 and any(u.tag_id is None for u in self.uwb):
-            raise ValueError("uwb: with several [[uwb]] sources each needs its own tag_id")
-        for key, values in (
-            ("port", [u.port for u in self.uwb]),
-            ("tag_id", [tag for tag, _ in self.uwb_tags()]),
-        ):
-            if len(set(values)) != len(values):
-                raise ValueError(f"uwb: each [[uwb]] source needs its own {key}, got {values}")
-        arms = self.body.lever_arms
-        if not arms:
-            return
-        if self.body.id in arms:
-            raise ValueError(f"body.id {self.body.id!r} is also a tag in body.lever_arms")
-        if self.tag.id not in arms and self.tag.id != self.body.id:
-            raise ValueError(
-                f"tag.id {self.tag.id!r} is neither one of body.lever_arms' tags "
-                f"({', '.join(arms)}) nor body.id: the IMU's samples and the control points "
-                "carry tag.id, so it must name the body or a tag on it"
-            )
+
+@functools.cache
+def _root(models: tuple[tuple[str, type[EstimatorSettings]], ...]) -> type[Config]:
+    if models == _BUILT_WITH:
+        return Config
+    estimators = estimators_model(dict(models))
+    return create_model(
+        "Config",
+        __base__=Config,
+        __module__=__name__,
+        __doc__=Config.__doc__,
+        estimators=(estimators, estimators()),
+    )
 
 
-def parse_override(text: str) -> tuple[list[str], Any]:
-    """Split ``section.key=value`` into its key path and a TOML-typed value (bare text = string)."""
-    key, sep, raw = text.partition("=")
-    key = key.strip()
-    if not sep or not key:
-        raise ConfigError(f"--set {text!r}: expected section.key=value")
-    path = key.split(".")
-    if any(not part for part in path):
-        raise ConfigError(f"--set {text!r}: empty part in key {key!r}")
-    try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    if isinstance(value, float) and not math.isfinite(value):
-        raise ConfigError(f"--set {key}: {raw!r} is not a finite number")
-    return path, value
+_BUILT_WITH = tuple(settings_models(ESTIMATORS).items())
 
 
-def _apply(data: dict[str, Any], path: list[str], value: Any, origin: str) -> None:
-    node = data
-    for depth, part in enumerate(path[:-1]):
-        child = node.setdefault(part, {})
-        if isinstance(child, list) and path[depth + 1].isdigit():  # uwb.1.port: the second
-            index = int(path[depth + 1])
-            if len(path) < depth + 3 or index >= len(child) or not isinstance(child[index], dict):
-                where = ".".join(path[: depth + 2])
-                raise ConfigError(f"{origin}: {where}: there are {len(child)} entries")
-            _apply(child[index], path[depth + 2 :], value, origin)
-            return
-        if not isinstance(child, dict):
-            where = ".".join(path[: depth + 1])
-            raise ConfigError(f"{origin}: {where} is a value, not a section")
-        node = child
-    node[path[-1]] = value
-
-
-def _describe(error: Mapping[str, Any]) -> str:
-    key = ".".join(str(part) for part in error["loc"]) or "<top level>"
-    if error["type"] == "extra_forbidden":
-        return f"unknown key {key!r}"
-    got = error.get("input")
-    shown = "" if isinstance(got, dict) else f" (got {got!r})"
-    return f"{key}: {error['msg']}{shown}"
-
-
-def _validate(data: Mapping[str, Any], origin: str) -> Config:
-    try:
-        return Config.model_validate(data)
-    except ValidationError as exc:
-        problems = "; ".join(_describe(e) for e in exc.errors())
-        raise ConfigError(f"{origin}: {problems}") from exc
-
-
-def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
-    """``extra`` laid over ``base``: tables merge key by key, anything else replaces."""
-    out = dict(base)
-    for key, value in extra.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = value
-    return out
-
-
-def _read(path: Path) -> dict[str, Any]:
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{path}: no such config file") from exc
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read: {exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
+def config_model() -> type[Config]:
+    """The root model for the estimators registered now: :class:`Config`, or (with an
+    estimator registered since, a toy in a test, say) the same with that one's section."""
+    return _root(tuple(settings_models(ESTIMATORS).items()))
 
 
 def load_config(
@@ -907,51 +121,34 @@ def load_config(
     calibration fragment); each is checked on its own first, so an error names its file. ``base``
     (a recording's stored config, say; named ``base_origin`` in errors) lies under them all.
     """
+    model = config_model()
     paths = [] if path is None else [path] if isinstance(path, str | Path) else list(path)
     data: dict[str, Any] = {}
     origins = []
     if base is not None:
-        _validate(base, base_origin or "the base config")
+        validated(model, base, base_origin or "the base config")
         data = dict(base)
         origins.append(base_origin or "the base config")
     for item in paths:
-        fragment = _read(Path(item))
-        _validate(fragment, str(item))
-        data = _merge(data, fragment)
+        fragment = read_toml(Path(item))
+        validated(model, fragment, str(item))
+        data = merged(data, fragment)
     origin = " + ".join([*origins, *(str(p) for p in paths)]) or "built-in defaults"
     if len(paths) + len(origins) > 1:
-        _validate(data, origin)
+        validated(model, data, origin)
     parsed = [(text, *parse_override(text)) for text in overrides]
     for text, key_path, value in parsed:
-        _apply(data, key_path, value, f"--set {text}")
+        apply_override(data, key_path, value, f"--set {text}")
     if not parsed:
-        return _validate(data, origin)
+        return validated(model, data, origin)
     flags = " ".join(f"--set {text}" for text, _, _ in parsed)
-    return _validate(data, f"{origin} with {flags}")
+    return validated(model, data, f"{origin} with {flags}")
 
 
-def retuned(config: Config, values: Mapping[str, Any], origin: str) -> Config:
-    """``config`` with ``values`` (by dotted key) laid over it, validated as a config file is;
-    a :class:`ConfigError` naming ``origin``, the key and the reason when it is not valid."""
-    data = config.model_dump(mode="json")
-    for key, given in values.items():
-        path = key.split(".")
-        node: Any = data
-        for part in path[:-1]:
-            node = node.get(part) if isinstance(node, dict) else None
-        old = node.get(path[-1]) if isinstance(node, dict) else None
-        value = given
-        if isinstance(old, int) and not isinstance(old, bool) and isinstance(given, float):
-            # a whole number for a count (a setting's values travel as floats)
-            value = int(given) if given.is_integer() else given
-        _apply(data, path, value, origin)
-    return _validate(data, origin)
-
-
-def config_keys(model: type[BaseModel] = Config, prefix: str = "") -> Sequence[str]:
+def config_keys(model: type[BaseModel] | None = None, prefix: str = "") -> Sequence[str]:
     """Every dotted key the configuration accepts (for help text and error hints)."""
     keys: list[str] = []
-    for name, field in model.model_fields.items():
+    for name, field in (model or config_model()).model_fields.items():
         annotation = field.annotation
         if isinstance(annotation, type) and issubclass(annotation, Section):
             keys.extend(config_keys(annotation, f"{prefix}{name}."))

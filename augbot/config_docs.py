@@ -1,9 +1,10 @@
 """The table of config keys, made from the config model itself.
 
-Every key of :class:`augbot.config.Config`, with its default and the ``#:`` comment written
-above it in ``config.py`` (the section's docstring heads each table). The docs' configuration
-reference is this table (``python -m augbot.cli.reference docs`` writes it; a test fails when the
-page differs), so it cannot drift from the program.
+Every key of the root config (:func:`augbot.config.config_model`: the shared sections and every
+registered estimator's), with its default and the ``#:`` comment written above it in the model's
+own module (a section without one is described by its docstring's first paragraph). The docs'
+configuration reference is this table (``python -m augbot.cli.reference docs`` writes it; a test
+fails when the page differs), so it cannot drift from the program.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Any, NamedTuple
 
 from pydantic import BaseModel
 
-from augbot.config import Config
+from augbot.config import config_model
 
 
 class Row(NamedTuple):
@@ -108,8 +109,9 @@ def _entries(count: int) -> str:
     return "1 entry" if count == 1 else f"{count} entries"
 
 
-def rows(model: type[BaseModel] = Config, prefix: str = "") -> Iterator[Row]:
-    """Every key under ``model``: nested tables flattened to dotted keys."""
+def rows(model: type[BaseModel] | None = None, prefix: str = "") -> Iterator[Row]:
+    """Every key under ``model`` (the root by default): nested tables flattened to dotted keys."""
+    model = model or config_model()
     docs = field_docs(model)
     for name, field in model.model_fields.items():
         key = f"{prefix}{name}"

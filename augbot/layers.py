@@ -19,13 +19,14 @@ class Layer(NamedTuple):
 LAYERS: Final[tuple[Layer, ...]] = (
     Layer("pure: records, topics, errors, device codecs, geometry (no I/O, no asyncio)",
           ("errors", "messages", "topics", "codecs", "geometry", "layers")),
-    Layer("the core every part uses: the config models, the bus, the part base class and the "
-          "registries' entry type, the clock, pacing and progress", ("config", "core")),
+    Layer("the core every part uses: the settings models parts share, the bus, the part base "
+          "class and the registries' entry type, the clock, pacing and progress", ("core",)),
     Layer("recordings (storage, reader, writer), the simulator's world, the drive (PID, "
           "AlphaBot2)", ("recording", "sim", "drive")),
     Layer("parts: sources, estimators, sinks", ("sources", "estimators", "sinks")),
-    Layer("a run's assembly and supervisor, analysis, importers, the config reference",
-          ("runtime", "analysis", "importers", "config_docs")),
+    Layer("the root config (gathered from the parts), a run's assembly and supervisor, "
+          "analysis, importers, the config reference",
+          ("config", "runtime", "analysis", "importers", "config_docs")),
     Layer("the command line and the benchmarks", ("cli", "bench", "__main__")),
 )  # fmt: skip
 

@@ -8,10 +8,12 @@ from pathlib import Path
 
 import pytest
 
-from augbot import runtime, sinks, sources
-from augbot.config import load_config
+from augbot import estimators, runtime, sinks, sources
+from augbot.config import config_model, load_config
+from augbot.config_docs import rows
 from augbot.core.parts import Entry
 from augbot.errors import ConfigError
+from augbot.estimators import create_estimator, enabled_estimators
 from augbot.layers import LAYERS, layer_of
 from tests.toy_parts import TOY_MESSAGES, ToySink
 
@@ -39,6 +41,44 @@ def test_a_toy_source_and_sink_run_through_the_registries_alone(
     assert [e.stamp_ns for e in estimates] == [f.stamp_ns for f in frames]
     assert sink.closes == 1
     assert sink.counters == {"messages": len(sink.got)}
+
+
+def test_a_toy_estimator_with_settings_joins_through_its_module_and_registry_line_alone(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """Its settings model is in its module; nothing else names it, yet its keys are read from a
+    TOML file and ``--set``, checked, run in a simulation and in the generated reference."""
+    monkeypatch.setitem(
+        estimators.ESTIMATORS, "toy", Entry("tests.toy_parts:ToyEstimator", "estimators.toy")
+    )
+    path = tmp_path / "toy.toml"
+    path.write_text("[estimators.toy]\nscale = 2.5\n", encoding="utf-8")
+    config = load_config(path, ["estimators.toy.offset_m=-1.25", "sim.uwb.noise_std=0"])
+    toy = create_estimator("toy", config)
+    assert (toy.scale, toy.offset) == (2.5, -1.25)  # type: ignore[attr-defined]
+    assert enabled_estimators(config)[-1] == "toy"
+
+    with pytest.raises(ConfigError, match=r"--set estimators.toy.scael=1.*unknown key 'estimators"
+                       r"\.toy\.scael'"):  # fmt: skip
+        load_config(path, ["estimators.toy.scael=1"])
+    with pytest.raises(ConfigError, match=r"estimators\.toy\.offset_m: .*less than or equal to 10"):
+        load_config(path, ["estimators.toy.offset_m=11"])
+
+    documented = {row.key: row for row in rows(config_model())}
+    assert documented["estimators.toy.scale"][1:] == ("1", "What each range counts for (m).")
+    assert documented["estimators.toy.offset_m"].meaning == "Where the toy's y sits (m)."
+
+    ToySink.instances.clear()
+    monkeypatch.setitem(sinks.SINKS, "toy", Entry("tests.toy_parts:ToySink", None))
+    options = runtime.Options(mode="sim", duration_s=2, speed=float("inf"), progress=False)
+    assert asyncio.run(runtime.Supervisor(runtime.build_graph(config, options)).run()) == 0
+    [sink] = ToySink.instances
+    frames = [m for t, m in sink.got if t == "/uwb"]
+    made = [m for t, m in sink.got if t == "/estimate/toy"]
+    assert len(frames) == 20
+    assert [(e.position.x, e.position.y) for e in made] == [
+        (len(f.ranges) * 2.5, -1.25) for f in frames
+    ]
 
 
 def test_a_registry_line_for_a_missing_module_names_it() -> None:

@@ -41,9 +41,10 @@ WIDTH = 100
 def config_page() -> str:
     return "\n".join([
         "# Configuration keys", "", GENERATED, "",
-        "Every key of the TOML config, its default and what it does, from the config models "
-        "(`augbot/config.py`: the `#:` comment above each field). How configs are read, laid "
-        "over one another and overridden is in [Configuration](../guide/configuration.md).", "",
+        "Every key of the TOML config, its default and what it does, from the settings models "
+        "(the `#:` comment above each field: the shared sections in `augbot/core/settings.py`, "
+        "each estimator's beside it in `augbot/estimators/`). How configs are read, laid over "
+        "one another and overridden is in [Configuration](../guide/configuration.md).", "",
         config_table(), "",
     ])  # fmt: skip
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final, Literal, Self, TypeVar
 
-from augbot.config import Config
+from augbot.core.settings import BaseConfig
 from augbot.errors import ConfigError
 
 Mode = Literal["sim", "robot", "replay"]
@@ -78,16 +78,16 @@ class Entry:
         kind: type[Any] = getattr(module, class_name)
         return kind
 
-    def settings(self, config: Config) -> Any:
+    def settings(self, config: BaseConfig) -> Any:
         """The part's config section (None for a part without one)."""
         return _at(config, self.section) if self.section else None
 
-    def possible(self, config: Config) -> bool:
+    def possible(self, config: BaseConfig) -> bool:
         """Whether ``config`` gives the part what it :attr:`needs`."""
         return self.needs is None or bool(_at(config, self.needs))
 
 
-def _at(config: Config, path: str) -> Any:
+def _at(config: BaseConfig, path: str) -> Any:
     node: Any = config
     for key in path.split("."):
         node = getattr(node, key)
@@ -132,7 +132,7 @@ class RunContext:
     control_points: Mapping[str, tuple[float, float]]
     #: The whole configuration: only the simulator (its world is the whole scenario) and the
     #: recorder (which stores it as provenance) read it.
-    config: Config
+    config: BaseConfig
     #: Closed after every node has finished (hardware left safe: the motors off).
     closers: list[Callable[[], None]] = field(default_factory=list)
     _shared: dict[str, Any] = field(default_factory=dict)
@@ -148,7 +148,7 @@ class RunContext:
         return self.options.mode == "robot"
 
     @classmethod
-    def of(cls, config: Config, options: Options) -> RunContext:
+    def of(cls, config: BaseConfig, options: Options) -> RunContext:
         """The context of a run of ``config`` as ``options`` ask."""
         return cls(
             options,

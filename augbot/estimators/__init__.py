@@ -6,9 +6,11 @@ estimate (:attr:`Estimator.rejected`), and an ``update(message) -> list[Estimate
 every input message in order. The runtime's adapter connects them to the bus; batch evaluation and
 benchmarks call them directly.
 
-To add one: subclass :class:`Estimator` in a module of its own, give it a config section under
-``estimators`` in :mod:`augbot.config`, and add its line to :data:`ESTIMATORS`. Estimators are
-imported lazily by name, so a run imports only the ones its config enables.
+To add one: subclass :class:`Estimator` in a module of its own, with its settings model (an
+:class:`~augbot.core.settings.EstimatorSettings`, its ``#:`` comments the reference's text) in
+that module as its :attr:`Estimator.settings_model`, and add its line to :data:`ESTIMATORS`.
+:mod:`augbot.config` gathers every registered estimator's settings into ``[estimators]``
+(:func:`settings_models`), so nothing else changes.
 """
 
 from __future__ import annotations
@@ -17,13 +19,16 @@ from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Final, Self
+from typing import Any, ClassVar, Final, Self, TypeVar
 
-from augbot.config import Config, EkfConfig, LeastSquaresConfig
 from augbot.core.parts import ALL_MODES, Entry, lookup
+from augbot.core.settings import BaseConfig, EstimatorSettings
+from augbot.errors import ConfigError
 from augbot.geometry.multilateration import RangeBias
 from augbot.messages import Estimate, Message
 from augbot.topics import Topic
+
+S = TypeVar("S", bound=EstimatorSettings)
 
 #: A stamp this far (ns) before a tag's last one is a clock stepped back, not a late message.
 STEP_BACK_NS = 1_000_000_000
@@ -59,13 +64,12 @@ class Common:
     tag_height_std_m: float = 0.5
     #: Surveyed control points by name (x, y), in their configured order.
     control_points: Mapping[str, tuple[float, float]] = field(default_factory=dict)
-    #: The multilateration settings, which the EKF's start and the moving average's own solver
-    #: share with ``least_squares``.
-    least_squares: LeastSquaresConfig = field(default_factory=LeastSquaresConfig)
     #: Longer than this between a tag's inputs, an estimator starts the tag afresh (ns).
     max_gap_ns: int = 5_000_000_000
-    #: The EKF's settings, which its smoother (``ekf_smoothed``) runs with.
-    ekf: EkfConfig = field(default_factory=EkfConfig)
+    #: Every estimator's own section, by name: an estimator that runs another's model reads its
+    #: settings here (the EKF's start and the moving average read ``least_squares``'s, the
+    #: smoother the ``ekf``'s), through :meth:`section`.
+    sections: Mapping[str, EstimatorSettings] = field(default_factory=dict)
     #: The body carrying several tags: its id, and each tag's (x, y) on it (``[body]``).
     body_id: str = "body"
     lever_arms: Mapping[str, tuple[float, float]] = field(default_factory=dict)
@@ -76,12 +80,21 @@ class Common:
         body of tags): one IMU turns every tag on it."""
         return frozenset((*self.lever_arms, self.body_id)) if self.lever_arms else frozenset()
 
+    def section(self, name: str, kind: type[S]) -> S:
+        """Estimator ``name``'s section, a ``kind`` (its defaults when the config has none)."""
+        found = self.sections.get(name)
+        if found is None:
+            return kind()
+        if not isinstance(found, kind):
+            raise TypeError(f"estimators.{name} is a {type(found).__name__}, not a {kind.__name__}")
+        return found
+
     def range_bias(self) -> RangeBias:
         """The biases to subtract from each tag's ranges."""
         return RangeBias(self.range_bias_m, self.link_bias_m)
 
     @classmethod
-    def of(cls, config: Config) -> Common:
+    def of(cls, config: BaseConfig) -> Common:
         """The shared values of ``config``."""
         estimators = config.estimators
         return cls(
@@ -92,9 +105,8 @@ class Common:
             config.tag.height_m,
             config.tag.height_std_m,
             config.control_point_positions(),
-            estimators.least_squares,
             round(estimators.max_gap_s * 1e9),
-            estimators.ekf,
+            estimators.sections(),
             config.body.id,
             dict(config.body.lever_arms),
         )
@@ -105,6 +117,9 @@ class Estimator(ABC):
 
     #: Its name: topic ``/estimate/<name>``, config table, registry key.
     name: str = ""
+    #: Its section's model (``[estimators.<name>]``), defined beside it; :mod:`augbot.config`
+    #: gathers them from the registry.
+    settings_model: ClassVar[type[EstimatorSettings]]
     #: The topics it reads (never ground truth, which only evaluation may see).
     inputs: tuple[Topic[Any], ...] = ()
     #: Inputs that gave no estimate, or ranges it did not use, by reason.
@@ -138,7 +153,7 @@ class Estimator(ABC):
         return self.rejected
 
     @classmethod
-    def from_config(cls, config: Config) -> Self:
+    def from_config(cls, config: BaseConfig) -> Self:
         """This estimator configured from a whole configuration (tests, analysis, benchmarks)."""
         return cls(lookup(ESTIMATORS, cls.name, "estimator").settings(config), Common.of(config))
 
@@ -171,7 +186,7 @@ ESTIMATORS: Final[Mapping[str, Entry]] = {
 }
 
 
-def enabled_estimators(config: Config, mode: str | None = None) -> list[str]:
+def enabled_estimators(config: BaseConfig, mode: str | None = None) -> list[str]:
     """Names of the estimators the config enables (for ``mode``'s runs, when given), in
     :data:`ESTIMATORS` order."""
     return [
@@ -188,7 +203,7 @@ def _on(settings: Any) -> bool:
     return bool(getattr(settings, "active", settings.enabled))
 
 
-def tunable_values(config: Config, mode: str | None = None) -> dict[str, float | int]:
+def tunable_values(config: BaseConfig, mode: str | None = None) -> dict[str, float | int]:
     """Every setting the estimators ``config`` enables take while running, by its config key
     (``estimators.ekf.gate_sigma``), with its value in ``config``."""
     values: dict[str, float | int] = {}
@@ -200,8 +215,26 @@ def tunable_values(config: Config, mode: str | None = None) -> dict[str, float |
     return values
 
 
-def create_estimator(name: str, config: Config) -> Estimator:
+def create_estimator(name: str, config: BaseConfig) -> Estimator:
     """A new estimator ``name`` configured from ``config``."""
     entry = lookup(ESTIMATORS, name, "estimator")
     estimator: Estimator = entry.load()(entry.settings(config), Common.of(config))
     return estimator
+
+
+def settings_models(
+    registry: Mapping[str, Entry] = ESTIMATORS,
+) -> dict[str, type[EstimatorSettings]]:
+    """Each registered estimator's settings model, by name: what :mod:`augbot.config` gathers
+    into ``[estimators]``. Imports every estimator's module (each imports only what it needs)."""
+    models: dict[str, type[EstimatorSettings]] = {}
+    for name, entry in registry.items():
+        if entry.section != f"estimators.{name}":
+            raise ConfigError(f"estimator {name!r}: its section must be estimators.{name}")
+        model = getattr(entry.load(), "settings_model", None)
+        if not (isinstance(model, type) and issubclass(model, EstimatorSettings)):
+            raise ConfigError(
+                f"estimator {name!r} ({entry.target}) has no settings_model (an EstimatorSettings)"
+            )
+        models[name] = model
+    return models

@@ -16,8 +16,11 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass
+from typing import ClassVar, Self
 
-from augbot.config import DeadReckoningAccConfig, DeadReckoningConfig, DeadReckoningSpConfig
+from pydantic import model_validator
+
+from augbot.core.settings import XY, BaseConfig, EstimatorSettings, NonNegative, PositiveFloat
 from augbot.errors import ConfigError
 from augbot.estimators import Common, Estimator, time_break
 from augbot.geometry.angles import yaw_of
@@ -25,6 +28,83 @@ from augbot.messages import Estimate, ImuSample, Message, Point, SyncPoint
 from augbot.topics import IMU, SYNC_POINT, Topic
 
 _NOTHING: list[Estimate] = []  # shared, never appended to
+
+
+class DeadReckoningBaseConfig(EstimatorSettings):
+    """A dead reckoning: it knows where it starts only when told, so it runs only when told.
+
+    ``enabled`` left unset means "on when ``start`` (and ``speed_m_s``, where the estimator has
+    one) is configured"; ``enabled = true`` without them is a config error. A simulation of the
+    square (``sim.controller = "square"``) configures them from its own ``sim.square`` (its speed
+    and start), as the original's simulation did; anywhere else (the robot, a replay of real or
+    imported data) nobody knows them, and 0.7 m/s from (0, 0) would be a made-up track.
+    """
+
+    #: Run it; unset: when what it needs (``start``, and ``speed_m_s`` where it has one) is
+    #: configured.
+    enabled: bool | None = None
+    #: Where the robot starts (x, y in m).
+    start: XY | None = None
+    #: Estimates are published at this rate (integration runs at every IMU sample).
+    publish_hz: PositiveFloat = 10.0
+    #: The keys it cannot run without.
+    needs: ClassVar[tuple[str, ...]] = ("start",)
+
+    @model_validator(mode="after")
+    def _complete_when_enabled(self) -> Self:
+        if self.enabled and self.missing():
+            raise ValueError(f"enabled = true needs {' and '.join(self.missing())}")
+        return self
+
+    def missing(self) -> list[str]:
+        """The keys in :attr:`needs` not configured."""
+        return [key for key in self.needs if getattr(self, key) is None]
+
+    @property
+    def active(self) -> bool:
+        """Whether it runs: enabled, or not disabled and fully configured."""
+        return self.enabled is True or (self.enabled is None and not self.missing())
+
+    def simulated(self, config: BaseConfig) -> Self:
+        """Left unconfigured (``enabled`` and its keys unset) in a simulation of the square, it
+        takes the square's start and speed (``sim.square``), which the simulation knows; with
+        any other controller nothing is known, and it stays off."""
+        if config.sim.controller != "square" or self.enabled is not None or not self.missing():
+            return self
+        square = config.sim.square
+        known = {"start": square.start, "speed_m_s": square.speed_m_s}
+        return self.model_copy(update={k: known[k] for k in self.needs if getattr(self, k) is None})
+
+
+class DeadReckoningConfig(DeadReckoningBaseConfig):
+    """``dead_reckoning``: constant speed along the IMU heading, from a known start."""
+
+    #: The robot's assumed constant speed: 0.7 m/s in the simulated square, 0.15 on the robot.
+    speed_m_s: NonNegative | None = None
+    needs: ClassVar[tuple[str, ...]] = ("start", "speed_m_s")
+
+
+class DeadReckoningSpConfig(DeadReckoningConfig):
+    """``dead_reckoning_sp``: as ``dead_reckoning``, reset on passing a control point."""
+
+    #: The control point (by name, from ``control_points``) that resets the position; by
+    #: default the first one listed.
+    reset_point: str | None = None
+    #: Where it resets to; by default the control point's surveyed position.
+    reset_position: XY | None = None
+
+    def check(self, config: BaseConfig) -> None:
+        """The reset point must be one of the config's control points."""
+        points = {c.name for c in config.control_points}
+        if self.reset_point is not None and self.reset_point not in points:
+            raise ValueError(
+                f"reset_point: no control point named {self.reset_point!r} "
+                f"(known: {', '.join(sorted(points)) or 'none'})"
+            )
+
+
+class DeadReckoningAccConfig(DeadReckoningBaseConfig):
+    """``dead_reckoning_acc``: double integration of the IMU's accelerations, gravity removed."""
 
 
 @dataclass(slots=True)
@@ -111,6 +191,8 @@ class _DeadReckoningBase(Estimator):
 class DeadReckoning(_DeadReckoningBase):
     """Constant speed along the IMU heading (the heading of the sample that starts each step)."""
 
+    settings_model = DeadReckoningConfig
+
     name = "dead_reckoning"
 
     def __init__(self, settings: DeadReckoningConfig, common: Common) -> None:
@@ -126,6 +208,8 @@ class DeadReckoning(_DeadReckoningBase):
 
 class DeadReckoningSp(DeadReckoning):
     """:class:`DeadReckoning`, reset to a known position at each pass of one control point."""
+
+    settings_model = DeadReckoningSpConfig
 
     name = "dead_reckoning_sp"
     inputs = (IMU, SYNC_POINT)
@@ -151,6 +235,8 @@ class DeadReckoningSp(DeadReckoning):
 
 class DeadReckoningAcc(_DeadReckoningBase):
     """Double integration of the horizontal accelerations, rotated by the IMU heading."""
+
+    settings_model = DeadReckoningAccConfig
 
     name = "dead_reckoning_acc"
 

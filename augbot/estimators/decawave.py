@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from collections import Counter
 
-from augbot.config import DecawaveConfig
+from pydantic import Field
+
+from augbot.core.settings import EstimatorSettings
 from augbot.estimators import Common, Estimator
 from augbot.messages import Estimate, Message, UwbFrame
 from augbot.topics import UWB
@@ -12,8 +14,19 @@ from augbot.topics import UWB
 NAME = "decawave"
 
 
+class DecawaveConfig(EstimatorSettings):
+    """``decawave``: the DWM1001 firmware's own position, passed through."""
+
+    #: Publish the DWM1001 firmware's own fix.
+    enabled: bool = True
+    #: Firmware fixes with a lower quality factor are not passed on.
+    min_quality: int = Field(default=0, ge=0, le=100)
+
+
 class Decawave(Estimator):
     """Publishes each frame's firmware fix when it is valid and good enough."""
+
+    settings_model = DecawaveConfig
 
     name = NAME
     inputs = (UWB,)

@@ -32,8 +32,8 @@ import logging
 import math
 from collections import Counter, deque
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
-from augbot.config import EkfConfig
 from augbot.estimators import Common, time_break
 from augbot.estimators.filter_bank import (
     Filter,
@@ -44,10 +44,14 @@ from augbot.estimators.filter_bank import (
     trace_predicted,
 )
 from augbot.estimators.kalman.heading import heading_update
-from augbot.estimators.least_squares import LeastSquares
+from augbot.estimators.least_squares import NAME as LEAST_SQUARES
+from augbot.estimators.least_squares import LeastSquares, LeastSquaresConfig
 from augbot.geometry.angles import wrap_angle, yaw_of
 from augbot.geometry.multilateration import Fix
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
+
+if TYPE_CHECKING:
+    from augbot.estimators.ekf import EkfConfig
 
 log = logging.getLogger(__name__)
 
@@ -142,7 +146,7 @@ class DifferentialDriveFilters(FilterBank):
         self._last_yaw: dict[str, float] = {}
         self._compass: dict[str, CompassCheck] = {}
         super().__init__(
-            LeastSquares(common.least_squares, common, name=name),
+            LeastSquares(common.section(LEAST_SQUARES, LeastSquaresConfig), common, name=name),
             common.range_bias(),
             settings.restart_after_bad_frames,
             rejected,

@@ -16,16 +16,52 @@ gated and restarted alike, their ranges applied through the filter core
 from __future__ import annotations
 
 from collections import Counter
-from typing import Final
+from typing import Final, Literal, Self
 
-from augbot.config import EkfConfig
+from pydantic import model_validator
+
+from augbot.core.settings import PositiveFloat, RobustSettings
 from augbot.estimators import Common, Estimator
 from augbot.estimators.differential_drive import DifferentialDriveFilters
 from augbot.estimators.holonomic import HolonomicFilters
+from augbot.estimators.kalman.settings import FilterSettings
 from augbot.messages import Estimate, Message
 from augbot.topics import IMU, UWB
 
 NAME = "ekf"
+
+
+class EkfConfig(FilterSettings, RobustSettings):
+    """``ekf``: tightly coupled UWB + IMU extended Kalman filter.
+
+    State x, y, heading, speed, turn rate. Predicts on each IMU sample (the forward acceleration
+    drives the speed), updates on the compass heading and on every range, one at a time, after a
+    Mahalanobis gate.
+    """
+
+    #: Run the EKF.
+    enabled: bool = True
+    #: Compass heading noise the filter assumes (deg).
+    heading_std_deg: PositiveFloat = 4.0
+    #: Drive the speed with the IMU's forward acceleration (off: speed is a random walk).
+    use_accel: bool = True
+    #: ``differential_drive``: heading = direction of travel, compass fused (the AlphaBot2, any
+    #: robot on two wheels). ``holonomic``: constant velocity in x, y, heading left out (a pushed
+    #: trolley, a person carrying the tag, a drone): see augbot.estimators.holonomic.
+    motion_model: Literal["differential_drive", "holonomic"] = "differential_drive"
+    #: Holonomic model: 3 adds z and its velocity to the state (a drone, a tag that changes
+    #: height), started from a 3D least-squares fix; 2 takes ``tag.height_m`` as known.
+    dimensions: Literal[2, 3] = 2
+
+    @model_validator(mode="after")
+    def _three_d_is_holonomic(self) -> Self:
+        if self.dimensions == 3 and self.motion_model != "holonomic":
+            raise ValueError(
+                "dimensions = 3 needs motion_model = 'holonomic' (the differential-drive model "
+                "is planar)"
+            )
+        return self
+
 
 #: ``motion_model`` → the filters that implement it.
 MOTION_MODELS: Final[dict[str, type[DifferentialDriveFilters | HolonomicFilters]]] = {
@@ -38,6 +74,7 @@ class Ekf(Estimator):
     """The fused estimator: the configured motion model's filters; see the module docstring."""
 
     name = NAME
+    settings_model = EkfConfig
     inputs = (UWB, IMU)
     tunable = ("gate_sigma", "heading_std_deg", "accel_noise", "angular_accel_noise")
 

@@ -16,14 +16,17 @@ import math
 from abc import ABC, abstractmethod
 from collections import Counter
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from augbot.config import EkfConfig
 from augbot.estimators import time_break
 from augbot.estimators.kalman.range import range_update
 from augbot.estimators.kalman.update import RobustGate
 from augbot.estimators.least_squares import LeastSquares
 from augbot.geometry.multilateration import Fix, RangeBias, corrected_range, dilution
 from augbot.messages import Estimate, UwbFrame
+
+if TYPE_CHECKING:
+    from augbot.estimators.ekf import EkfConfig
 
 #: A filter whose position variance grows beyond this (m²) is restarted from the next fix.
 LOST_VARIANCE = 1e4

@@ -23,8 +23,8 @@ ranges still inform the fix instead of being discarded one by one.
 from __future__ import annotations
 
 from collections import Counter
+from typing import TYPE_CHECKING
 
-from augbot.config import EkfConfig
 from augbot.estimators import Common
 from augbot.estimators.filter_bank import (
     Filter,
@@ -36,9 +36,13 @@ from augbot.estimators.filter_bank import (
     trace_predicted,
 )
 from augbot.estimators.kalman.height import height_update
-from augbot.estimators.least_squares import THIN, LeastSquares
+from augbot.estimators.least_squares import NAME as LEAST_SQUARES
+from augbot.estimators.least_squares import THIN, LeastSquares, LeastSquaresConfig
 from augbot.geometry.multilateration import Fix, LevelPlanes
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
+
+if TYPE_CHECKING:
+    from augbot.estimators.ekf import EkfConfig
 
 X, Y, VX, VY, Z, VZ = range(6)
 INITIAL_SPEED_STD = 1.0
@@ -51,7 +55,7 @@ class HolonomicFilters(FilterBank):
         self, settings: EkfConfig, common: Common, name: str, rejected: Counter[str]
     ) -> None:
         self.dimensions = settings.dimensions
-        solver = common.least_squares
+        solver = common.section(LEAST_SQUARES, LeastSquaresConfig)
         if self.dimensions == 3:
             solver = solver.model_copy(update={"dimensions": 3})
         init = LeastSquares(solver, common, name=name)

@@ -18,9 +18,11 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
-from typing import TypeVar
+from typing import Literal, TypeVar
 
-from augbot.config import LeastSquaresConfig
+from pydantic import Field
+
+from augbot.core.settings import RobustSettings
 from augbot.estimators import Common, Estimator
 from augbot.geometry.multilateration import (
     FLAT_RATIO,
@@ -60,8 +62,21 @@ MAX_GDOP = 30.0
 S = TypeVar("S", tuple[float, float], tuple[float, float, float])
 
 
+class LeastSquaresConfig(RobustSettings):
+    """Per-epoch multilateration."""
+
+    #: Run least squares.
+    enabled: bool = True
+    #: 2: solve x, y with the tag height known (``tag.height_m``); 3: solve x, y, z.
+    dimensions: Literal[2, 3] = 2
+    #: Gauss-Newton iterations at most per frame.
+    max_iterations: int = Field(default=20, ge=1)
+
+
 class LeastSquares(Estimator):
     """Multilateration per UWB epoch, per tag, warm-started from the tag's previous fix."""
+
+    settings_model = LeastSquaresConfig
 
     name = NAME
     inputs = (UWB,)

@@ -5,14 +5,29 @@ from __future__ import annotations
 from collections import Counter, deque
 from typing import Any
 
-from augbot.config import MovingAverageConfig
+from pydantic import Field
+
+from augbot.core.settings import EstimatorSettings, PositiveFloat
 from augbot.estimators import STEP_BACK_NS, Common, Estimator
 from augbot.estimators.least_squares import NAME as LEAST_SQUARES
-from augbot.estimators.least_squares import LeastSquares
+from augbot.estimators.least_squares import LeastSquares, LeastSquaresConfig
 from augbot.messages import Estimate, Message, Point, UwbFrame
 from augbot.topics import UWB, Topic, estimate_topic
 
 NAME = "least_squares_ma"
+
+
+class MovingAverageConfig(EstimatorSettings):
+    """``least_squares_ma``: the mean of the last ``window`` least-squares fixes, within the last
+    ``window_s`` seconds of message time."""
+
+    #: Run the moving average of least squares.
+    enabled: bool = True
+    #: Estimates averaged at most (with ``window_s``).
+    window: int = Field(default=10, ge=1)
+    #: Fixes older than this (s, before the newest) leave the average, however few remain: at the
+    #: original's 10 Hz this is its 10 fixes; at 2 Hz it is 2 fixes, not a 5 s lag.
+    window_s: PositiveFloat = 1.0
 
 
 class LeastSquaresMovingAverage(Estimator):
@@ -23,6 +38,8 @@ class LeastSquaresMovingAverage(Estimator):
     by about half the window; that is the original's estimator, and the reason the EKF exists.
     """
 
+    settings_model = MovingAverageConfig
+
     name = NAME
     tunable = ("window", "window_s")
 
@@ -30,11 +47,12 @@ class LeastSquaresMovingAverage(Estimator):
         self.window = settings.window
         self.window_ns = round(settings.window_s * 1e9)
         self._solver: LeastSquares | None = None
-        if common.least_squares.enabled:
+        solver = common.section(LEAST_SQUARES, LeastSquaresConfig)
+        if solver.enabled:
             self.inputs: tuple[Topic[Any], ...] = (estimate_topic(LEAST_SQUARES),)
             self.rejected: Counter[str] = Counter()
         else:
-            self._solver = LeastSquares(common.least_squares, common, name=NAME)
+            self._solver = LeastSquares(solver, common, name=NAME)
             self.inputs = (UWB,)
             self.rejected = self._solver.rejected
         self._recent: dict[str, deque[tuple[int, Point]]] = {}

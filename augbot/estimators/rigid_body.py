@@ -33,15 +33,17 @@ import logging
 import math
 from collections import Counter
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
-from augbot.config import RigidBodyConfig
+from augbot.core.settings import NonNegative, PositiveFloat
 from augbot.estimators import Common, Estimator, time_break
 from augbot.estimators.kalman.range_lever_arm import lever_arm_rows
+from augbot.estimators.kalman.settings import FilterSettings
 from augbot.estimators.kalman.update import RobustGate
-from augbot.estimators.least_squares import LeastSquares
+from augbot.estimators.least_squares import NAME as LEAST_SQUARES
+from augbot.estimators.least_squares import LeastSquares, LeastSquaresConfig
 from augbot.geometry.angles import wrap_angle
 from augbot.geometry.multilateration import corrected_range, dilution
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
@@ -60,6 +62,34 @@ SLIP = 0.01
 INITIAL_SPEED_STD = 1.0
 INITIAL_TURN_STD = 1.0
 FloatArray = np.ndarray[Any, np.dtype[np.float64]]
+
+
+class RigidBodyConfig(FilterSettings):
+    """``rigid_body``: the body's position and heading from the ranges of every tag on it
+    (``body.lever_arms``), fused with the IMU's turn rate when it measures one; no compass.
+
+    On only when ``body.lever_arms`` names the body's tags.
+    """
+
+    #: Run it (when ``body.lever_arms`` is given).
+    enabled: bool = True
+    #: ``holonomic``: constant velocity in x, y and constant turn rate, heading apart from travel
+    #: (a trolley, a person); ``differential_drive``: the body moves along its heading (the
+    #: AlphaBot2), so travel tells the heading too.
+    motion_model: Literal["holonomic", "differential_drive"] = "holonomic"
+    #: Process noise of the turn rate (rad/s²/√Hz).
+    angular_accel_noise: PositiveFloat = 0.3
+    #: Fuse the IMU's turn rate (angular velocity z) when it has one (the micro:bit has none:
+    #: its samples carry zero rates and are counted ``no_turn_rate``).
+    use_gyro: bool = True
+    #: The turn rate's noise the filter assumes (deg/s).
+    gyro_std_deg_s: PositiveFloat = 1.0
+    #: The filter starts from the tags' least-squares fixes no further apart in time than this.
+    start_window_s: PositiveFloat = 0.2
+    #: A frame up to this much older than the filter (several tags on their own serial links
+    #: arrive a little out of order) is applied at the filter's time (counted ``applied_late``);
+    #: older, it is dropped (``out_of_order``).
+    max_late_s: NonNegative = 0.1
 
 
 class _Pose:
@@ -97,6 +127,8 @@ def align(
 class RigidBody(Estimator):
     """The body's pose filter; see the module docstring."""
 
+    settings_model = RigidBodyConfig
+
     name = NAME
     inputs = (UWB, IMU)
     tunable = ("gate_sigma", "accel_noise", "angular_accel_noise")
@@ -122,7 +154,9 @@ class RigidBody(Estimator):
         self.gate = RobustGate(settings.gate_sigma**2, math.inf, self.rejected)
         self._tune(settings)
         #: Each tag's own fixes, for the start.
-        self.solver = LeastSquares(common.least_squares, common, name=NAME)
+        self.solver = LeastSquares(
+            common.section(LEAST_SQUARES, LeastSquaresConfig), common, name=NAME
+        )
         self._fixes: dict[str, tuple[int, float, float, float]] = {}
         self._pose: _Pose | None = None
         self._said_no_gyro = False

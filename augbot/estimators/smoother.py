@@ -23,9 +23,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from augbot.config import SmootherConfig
+from augbot.core.settings import EstimatorSettings, PositiveFloat
 from augbot.estimators import Common, Estimator
-from augbot.estimators.ekf import Ekf
+from augbot.estimators.ekf import NAME as EKF
+from augbot.estimators.ekf import Ekf, EkfConfig
 from augbot.estimators.filter_bank import Step
 from augbot.geometry.angles import wrap_angle
 from augbot.messages import Estimate, Message, Point, UwbFrame
@@ -34,15 +35,34 @@ from augbot.topics import IMU, UWB
 NAME = "ekf_smoothed"
 
 
+class SmootherConfig(EstimatorSettings):
+    """``ekf_smoothed``: the ``ekf`` (its own settings) smoothed backwards, Rauch–Tung–Striebel,
+    ``lag_s`` behind its input: sim and replay only, never the robot."""
+
+    #: Run the fixed-lag smoother (simulation and replay only).
+    enabled: bool = True
+    #: Each estimate is smoothed with this much of the input after it (s) and published then; a
+    #: longer lag changes nothing once it exceeds the filter's memory (a few seconds), and the
+    #: smoother holds about twice this much input, so its memory is bounded on any recording.
+    lag_s: PositiveFloat = 10.0
+
+    @property
+    def held_back_s(self) -> float:
+        """Its estimates come ``lag_s`` after their input."""
+        return self.lag_s
+
+
 class EkfSmoothed(Estimator):
     """A forward EKF whose trace is smoothed backwards ``lag_s`` behind it."""
+
+    settings_model = SmootherConfig
 
     name = NAME
     inputs = (UWB, IMU)
     holds_back = True
 
     def __init__(self, settings: SmootherConfig, common: Common) -> None:
-        self.forward = Ekf(common.ekf, common)
+        self.forward = Ekf(common.section(EKF, EkfConfig), common)
         self.bank = self.forward.bank
         self.bank.name = NAME  # its log lines (its estimates stay its own, unpublished)
         self.bank.traces = {}

@@ -34,7 +34,8 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from augbot.config import Config, ControlPointSpec
+from augbot.config import Config
+from augbot.core.settings import ControlPointSpec
 from augbot.errors import AugbotError, RecordingError
 from augbot.importers import AnchorLayout
 from augbot.messages import (

@@ -41,7 +41,8 @@ from typing import Annotated, Any, Literal, Self
 
 from pydantic import BeforeValidator, Field, ValidationError, model_validator
 
-from augbot.config import XY, AnchorSpec, Config, Finite, PositiveFloat, Section
+from augbot.config import Config
+from augbot.core.settings import XY, AnchorSpec, Finite, PositiveFloat, Section
 from augbot.errors import ConfigError, RecordingError
 from augbot.geometry.angles import wrap_angle
 from augbot.messages import (

@@ -19,7 +19,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from augbot.config import Config, ObstacleConfig
+from augbot.core.settings import BaseConfig, ObstacleConfig
 from augbot.errors import ConfigError
 from augbot.messages import MAX_TRUTH_GAP_NS, AnchorConfig, Estimate, GroundTruth, UwbFrame
 from augbot.topics import ANCHOR_CONFIG
@@ -311,14 +311,16 @@ class Room:
     truth_window_ns: int = 70_000_000_000
 
     @classmethod
-    def of(cls, config: Config) -> Room:
+    def of(cls, config: BaseConfig) -> Room:
         """The room of ``config``."""
+        sections = config.estimators.sections().values()
+        held_back_s = max((section.held_back_s for section in sections), default=0.0)
         return cls(
             tuple(config.control_point_positions().items()),
             tuple(config.sim.obstacles),
             tuple(config.sim.track.points),
             config.tag.height_m,
-            round((config.estimators.ekf_smoothed.lag_s + 60.0) * 1e9),
+            round((held_back_s + 60.0) * 1e9),
         )
 
 
@@ -361,7 +363,7 @@ class FoxgloveView:
         self._started = False
 
     @classmethod
-    def of(cls, config: Config, ground_truth_hz: float) -> FoxgloveView:
+    def of(cls, config: BaseConfig, ground_truth_hz: float) -> FoxgloveView:
         """The view of a run of ``config`` (its room, and ``viz``'s scene rate and trail)."""
         return cls(Room.of(config), ground_truth_hz, config.viz.scene_hz, config.viz.trail_s)
 

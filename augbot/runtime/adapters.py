@@ -14,9 +14,10 @@ from collections import deque
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from augbot.config import Config, retuned
+from augbot.config import Config
 from augbot.core.bus import Publisher, Subscription
 from augbot.core.parts import Entry
+from augbot.core.settings import retuned
 from augbot.errors import ConfigError
 from augbot.estimators import Common, Estimator
 from augbot.messages import (

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from augbot.config import HolonomicConfig, SquareConfig
+from augbot.core.settings import HolonomicConfig, SquareConfig
 from augbot.drive.control import LineFollowPid, MotorPower
 from augbot.geometry.angles import wrap_angle
 from augbot.sim.sensors import ReflectanceArray

@@ -12,7 +12,7 @@ import math
 
 import pymunk
 
-from augbot.config import RobotModelConfig
+from augbot.core.settings import RobotModelConfig
 from augbot.drive.control import MotorPower
 from augbot.messages import VelocityCommand
 

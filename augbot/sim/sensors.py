@@ -16,9 +16,9 @@ import numpy as np
 import pymunk
 
 from augbot.codecs import microbit
-from augbot.config import (
+from augbot.core.settings import (
     AnchorNoiseConfig,
-    Config,
+    BaseConfig,
     NlosConfig,
     RobotModelConfig,
     SimConfig,
@@ -282,7 +282,7 @@ class ReflectanceArray:
 class ControlPointSensor:
     """Reports each control point once as the robot passes it, then waits out the hold-off."""
 
-    def __init__(self, config: Config, space: pymunk.Space, track: Track | None) -> None:
+    def __init__(self, config: BaseConfig, space: pymunk.Space, track: Track | None) -> None:
         sim = config.sim
         self.mode = sim.control_point_sensor
         self.reach = sim.control_point_reach_m

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import pymunk
 
-from augbot.config import Config, ObstacleConfig
+from augbot.core.settings import BaseConfig, ObstacleConfig
 from augbot.drive.control import LineFollowPid
 from augbot.geometry.angles import wrap_angle
 from augbot.messages import Anchor, AnchorConfig, GroundTruth, Point, SyncPoint
@@ -55,7 +55,7 @@ def add_obstacle(space: pymunk.Space, obstacle: ObstacleConfig) -> pymunk.Shape:
 class World:
     """One robot with a UWB tag and an IMU, driven by the configured controller."""
 
-    def __init__(self, config: Config, seed: int) -> None:
+    def __init__(self, config: BaseConfig, seed: int) -> None:
         sim = config.sim
         self.config = config
         self.tag_id = config.tag.id

@@ -17,9 +17,9 @@ import time
 from collections.abc import Awaitable, Callable
 from typing import Self
 
-from augbot.config import DriveConfig
 from augbot.core.bus import Publisher, Subscription
 from augbot.core.parts import RunContext
+from augbot.core.settings import DriveConfig
 from augbot.drive.alphabot2 import AlphaBot2, robot_of
 from augbot.drive.control import STOP, LineFollowPid, MotorPower
 from augbot.sinks import Sink

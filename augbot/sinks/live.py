@@ -25,10 +25,10 @@ from collections.abc import Mapping
 from typing import Any, Self, TypeVar
 
 from augbot import messages
-from augbot.config import Config, MqttConfig, VizConfig, retuned
 from augbot.core.bus import Overflow, Publisher, Subscription
 from augbot.core.clock import now_ns
 from augbot.core.parts import RunContext
+from augbot.core.settings import BaseConfig, MqttConfig, VizConfig, retuned
 from augbot.errors import ConfigError
 from augbot.estimators import enabled_estimators, tunable_values
 from augbot.messages import AnchorConfig, EstimatorSettings, Setting
@@ -115,11 +115,11 @@ def foxglove_sdk() -> Any:
 class Tunables:
     """The settings the run's estimators take while running, and the config they stand in."""
 
-    def __init__(self, config: Config, mode: str) -> None:
+    def __init__(self, config: BaseConfig, mode: str) -> None:
         self.mode = mode
         self.apply(config)
 
-    def check(self, requested: Mapping[str, Any]) -> tuple[dict[str, float], Config]:
+    def check(self, requested: Mapping[str, Any]) -> tuple[dict[str, float], BaseConfig]:
         """``requested`` as numbers, and the config with them laid over it, validated as a
         config file is; a :class:`ConfigError` naming the setting and the reason otherwise."""
         values: dict[str, float] = {}
@@ -132,7 +132,7 @@ class Tunables:
             values[name] = float(value)
         return values, retuned(self.config, values, "viz parameters")
 
-    def apply(self, config: Config) -> None:
+    def apply(self, config: BaseConfig) -> None:
         """Take a checked config's settings as the ones in force."""
         self.config = config
         self.values = tunable_values(config, self.mode)

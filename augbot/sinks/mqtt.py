@@ -38,10 +38,10 @@ from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from augbot.config import MqttConfig
 from augbot.core.bus import Overflow, Publisher, Subscription
 from augbot.core.clock import now_ns
 from augbot.core.parts import RunContext
+from augbot.core.settings import MqttConfig
 from augbot.errors import ConfigError
 from augbot.geometry.multilateration import FLAT_RATIO, MIN_RANGES, principal_axis
 from augbot.messages import Anchor, AnchorConfig, Point, encoder

@@ -16,10 +16,10 @@ from pathlib import Path
 from typing import Any, Self
 
 from augbot import __version__
-from augbot.config import Config, RecordConfig
 from augbot.core.bus import Publisher, Subscription
 from augbot.core.clock import anchor
 from augbot.core.parts import Options, RunContext
+from augbot.core.settings import BaseConfig, RecordConfig
 from augbot.errors import RecordingError, UnwritableMessageError
 from augbot.recording import RUN_METADATA, RecordingReader, RecordingWriter
 from augbot.recording.files import part_path
@@ -251,7 +251,7 @@ class Rotation:
         return self.max_bytes is not None and writer.size >= self.max_bytes
 
 
-def run_metadata(config: Config, options: Options) -> dict[str, str]:
+def run_metadata(config: BaseConfig, options: Options) -> dict[str, str]:
     """Provenance for the recording; a replay keeps the config that produced its sensor data."""
     effective = config.model_dump_json()
     data_config = effective

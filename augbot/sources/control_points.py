@@ -11,9 +11,9 @@ import logging
 from collections.abc import Awaitable, Callable, Sequence
 from typing import Any, Self
 
-from augbot.config import DriveConfig
 from augbot.core.clock import now_ns
 from augbot.core.parts import RunContext
+from augbot.core.settings import DriveConfig
 from augbot.drive.alphabot2 import AlphaBot2, robot_of
 from augbot.messages import SyncPoint
 from augbot.sources import Source

@@ -14,9 +14,9 @@ from collections.abc import Callable, Mapping
 from typing import Any, Self
 
 from augbot.codecs.dwm1001 import Limits, decode
-from augbot.config import UwbSerialConfig
 from augbot.core.clock import now_ns
 from augbot.core.parts import RunContext
+from augbot.core.settings import UwbSerialConfig
 from augbot.messages import AnchorRange, Point, UwbFrame
 from augbot.sources.serial_link import Opener, SerialLineSource, SerialLink, serial_opener
 from augbot.topics import DIAGNOSTICS, UWB, Topic

@@ -6,9 +6,9 @@ from collections.abc import Callable
 from typing import Any, Self
 
 from augbot.codecs.microbit import parse_line, to_sample
-from augbot.config import ImuSerialConfig
 from augbot.core.clock import now_ns
 from augbot.core.parts import RunContext
+from augbot.core.settings import ImuSerialConfig
 from augbot.sources.serial_link import Opener, SerialLineSource, SerialLink, serial_opener
 from augbot.topics import DIAGNOSTICS, IMU, Topic
 

@@ -8,11 +8,11 @@ import math
 from collections import deque
 from typing import Self
 
-from augbot.config import Config, SimConfig
 from augbot.core.bus import Subscription
 from augbot.core.pacing import Pacer
 from augbot.core.parts import RunContext
 from augbot.core.progress import Progress
+from augbot.core.settings import BaseConfig, SimConfig
 from augbot.sim.world import Output, World
 from augbot.sources import Source
 from augbot.topics import (
@@ -61,7 +61,7 @@ class SimSource(Source):
 
     def __init__(
         self,
-        config: Config,
+        config: BaseConfig,
         *,
         seed: int,
         pacer: Pacer,
@@ -134,7 +134,7 @@ class SimSource(Source):
             self._pending.append((ANCHOR_CONFIG, layout))
 
 
-def expected_duration_s(config: Config, duration_s: float | None) -> float:
+def expected_duration_s(config: BaseConfig, duration_s: float | None) -> float:
     """Simulated seconds a run will last, roughly: ``duration_s``, or the laps' length."""
     sim = config.sim
     if sim.controller == "line_follow":
