@@ -71,13 +71,16 @@ def augbot_process(*args: str, **popen: Any) -> subprocess.Popen[str]:
     return subprocess.Popen([sys.executable, "-m", "augbot", *args], env=env, text=True, **popen)
 
 
-def copy_recording(source: Path, target: Path, change: Callable[[str, Any], Any | None]) -> None:
+def copy_recording(
+    source: Path, target: Path, change: Callable[[str, Any], Any | None], **options: Any
+) -> None:
     """A copy of ``source`` (its metadata included) with each message through ``change(topic,
-    message)``: what it returns is written, None leaves the message out."""
+    message)``: what it returns is written, None leaves the message out. ``options`` go to the
+    :class:`~augbot.recording.RecordingWriter` (``chunk_size``, say)."""
     from augbot.recording import RecordingReader, RecordingWriter  # noqa: PLC0415
 
     reader = RecordingReader(source)
-    with RecordingWriter(target) as writer:
+    with RecordingWriter(target, **options) as writer:
         first = True
         for item in reader.messages():
             if first:

@@ -17,8 +17,9 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 from augbot import messages
+from augbot.codecs.dwm1001 import plausible_frame
 from augbot.errors import RecordingError, UnwritableMessageError
-from augbot.messages import Estimate, GroundTruth, Point
+from augbot.messages import Estimate, GroundTruth, Point, UwbFrame
 from augbot.recording import RecordingReader, RecordingWriter, recording_to
 from augbot.topics import GROUND_TRUTH
 from tests.test_messages import STRATEGIES
@@ -56,7 +57,13 @@ def test_round_trip_every_type_in_write_order(
             writer.write(TOPIC_OF[type(message)], message)
     reader = RecordingReader(path, storage=read_with)
     back = [(item.topic, item.message) for item in reader.messages()]
-    assert back == [(TOPIC_OF[type(m)], m) for m in batch]
+    # every message comes back, a UWB frame held to the DWM1001's limits as the serial codec
+    # holds a line (what goes beyond them is dropped and counted)
+    expected = [(TOPIC_OF[type(m)], plausible_frame(m)[0] if isinstance(m, UwbFrame) else m)
+                for m in batch]  # fmt: skip
+    assert back == [(topic, m) for topic, m in expected if m is not None]
+    refused = sum(plausible_frame(m)[1] for m in batch if isinstance(m, UwbFrame))
+    assert sum(reader.implausible.values()) == refused
     assert not reader.truncated
 
 
@@ -243,10 +250,11 @@ def test_a_corrupt_chunk_is_skipped_and_reading_goes_on(
     assert stamps == list(range(10)) + list(range(20, 30))
 
 
-def test_a_chunk_claiming_a_terabyte_is_a_corrupt_chunk_not_a_memory_error(
+def test_a_chunk_claiming_a_terabyte_is_skipped_and_counted_not_a_memory_error(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Before: a chunk header claiming 2^40 bytes made replay and eval die with MemoryError."""
+    """Before: a chunk header claiming 2^40 bytes made replay and eval die with MemoryError;
+    over the reader's ceiling, it is skipped unread and counted."""
     import struct  # noqa: PLC0415
 
     from augbot.cli import main  # noqa: PLC0415
@@ -258,10 +266,12 @@ def test_a_chunk_claiming_a_terabyte_is_a_corrupt_chunk_not_a_memory_error(
     path.write_bytes(bytes(data))
     reader = RecordingReader(path)
     stamps = [item.message.stamp_ns for item in reader.messages()]
-    assert reader.corrupt_chunks == 1
+    assert (reader.corrupt_chunks, reader.skipped) == (0, 1)
     assert stamps == list(range(10)) + list(range(20, 30))
     assert main(["info", str(path)]) == 0
-    assert "MemoryError" not in capsys.readouterr().err
+    captured = capsys.readouterr()
+    assert "MemoryError" not in captured.err
+    assert "bytes skipped unread" in captured.out
 
 
 def test_the_fast_reader_agrees_with_the_mcap_package(tmp_path: Path) -> None:

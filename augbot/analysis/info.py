@@ -55,6 +55,10 @@ class Info:
     last_ns: int = 0
     truncated: bool = False
     corrupt_chunks: int = 0
+    #: Bytes passed over unread (records over the size ceiling, garbage between records).
+    skipped_bytes: int = 0
+    #: Ranges and fixes beyond the DWM1001's limits, dropped as they were read, by topic.
+    implausible: dict[str, int] = field(default_factory=dict)
     bad_messages: dict[str, int] = field(default_factory=dict)
     run: dict[str, str] = field(default_factory=dict)
     config: Config | None = None
@@ -77,6 +81,8 @@ class Info:
             "duration_s": self.duration_s,
             "truncated": self.truncated,
             "corrupt_chunks": self.corrupt_chunks,
+            "skipped_bytes": self.skipped_bytes,
+            "implausible": self.implausible,
             "bad_messages": self.bad_messages,
             "topics": {
                 name: {"count": t.count, "rate_hz": t.rate_hz}
@@ -112,6 +118,12 @@ class Info:
             + (
                 f", {self.corrupt_chunks} unreadable chunk(s) skipped"
                 if self.corrupt_chunks
+                else ""
+            )
+            + (f", {self.skipped_bytes} bytes skipped unread" if self.skipped_bytes else "")
+            + (
+                f", {sum(self.implausible.values())} implausible range(s) dropped"
+                if self.implausible
                 else ""
             )
         ]
@@ -165,6 +177,8 @@ def info(path: Path | str) -> Info:
             uwb_stamps[message.tag_id].append(stamp)
     result.truncated = reader.truncated
     result.corrupt_chunks = reader.corrupt_chunks
+    result.skipped_bytes = reader.skipped_bytes
+    result.implausible = dict(reader.implausible)
     result.bad_messages = dict(reader.bad_messages)
     result.run = reader.metadata.get(RUN_METADATA, {})
     text = result.run.get("data_config") or result.run.get("config", "")

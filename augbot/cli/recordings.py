@@ -56,6 +56,9 @@ def recover_command(args: argparse.Namespace) -> int:
         print(f"{result.corrupt_chunks} unreadable chunk(s) skipped", file=sys.stderr)
     if result.orphans:
         print(f"{result.orphans} message(s) left out: their channel was lost", file=sys.stderr)
+    if result.skipped_bytes:
+        print(f"{result.skipped_bytes} byte(s) skipped unread (records over the size ceiling, "
+              "garbage between records)", file=sys.stderr)  # fmt: skip
     return EXIT_OK
 
 

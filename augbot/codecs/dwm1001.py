@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import re
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from augbot.codecs import LineError
 from augbot.messages import AnchorRange, FirmwareEstimate, Point, UwbFrame
@@ -114,6 +114,19 @@ def _checked(parsed: Parsed, limits: Limits) -> Parsed:
     if not implausible:
         return parsed
     return Parsed(tuple(kept), firmware, parsed.dropped, implausible, parsed.tag_id)
+
+
+def plausible_frame(frame: UwbFrame, limits: Limits = LIMITS) -> tuple[UwbFrame | None, int]:
+    """``frame`` held to ``limits`` as a line from the module is (for frames read from a
+    recording or from outside): with its implausible ranges and fix dropped, and how many were;
+    (None, its range count) for a frame refused whole (an anchor twice, or out of any room)."""
+    try:
+        checked = _checked(Parsed(frame.ranges, frame.firmware, 0), limits)
+    except LineError:
+        return None, max(1, len(frame.ranges))
+    if not checked.implausible:
+        return frame, 0
+    return replace(frame, ranges=checked.ranges, firmware=checked.firmware), checked.implausible
 
 
 def _float(text: str, what: str) -> float:

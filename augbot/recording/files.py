@@ -21,6 +21,7 @@ from types import TracebackType
 from typing import IO, Any, NamedTuple, Self
 
 from augbot import messages
+from augbot.codecs.dwm1001 import plausible_frame
 from augbot.errors import RecordingError, UnwritableMessageError
 from augbot.recording.mcap_format import MAGIC
 from augbot.recording.mcap_reader import (
@@ -30,6 +31,7 @@ from augbot.recording.mcap_reader import (
     MessageRecord,
     MetadataRecord,
     SchemaRecord,
+    Skipped,
     TruncatedError,
 )
 from augbot.recording.storage import DEFAULT_BACKEND, StorageWriter, backend, summary_span_ns
@@ -207,8 +209,14 @@ class RecordingReader:
         self.truncated = False
         #: Messages that did not decode, by topic.
         self.bad_messages: Counter[str] = Counter()
+        #: Ranges (and firmware fixes) beyond what a DWM1001 line may hold, dropped as the serial
+        #: codec drops them (:func:`~augbot.codecs.dwm1001.plausible_frame`), by topic.
+        self.implausible: Counter[str] = Counter()
         #: Chunks skipped because they could not be read (bad CRC or compression).
         self.corrupt_chunks = 0
+        #: Stretches passed over unread (a record over the size ceiling, garbage), and their bytes.
+        self.skipped = 0
+        self.skipped_bytes = 0
         #: Metadata records met by the last read, by name.
         self.metadata: dict[str, dict[str, str]] = {}
 
@@ -244,6 +252,12 @@ class RecordingReader:
                                 "%s: skipped a bad message on %s: %s", self.path, topic, exc
                             )
                         continue
+                    if kind is messages.UwbFrame:
+                        decoded, refused = plausible_frame(decoded)
+                        if refused:
+                            self._implausible(topic, refused, record.log_time)
+                            if decoded is None:
+                                continue
                     yield Recorded(topic, decoded, record.log_time)
                 elif isinstance(record, SchemaRecord):
                     schemas[record.id] = record
@@ -259,6 +273,29 @@ class RecordingReader:
                         record.offset,
                         record.reason,
                     )
+                elif isinstance(record, Skipped):
+                    self.skipped += 1
+                    self.skipped_bytes += record.length
+                    if self.skipped <= 3:
+                        log.warning(
+                            "%s: skipped %d bytes at byte %d (%s); reading on",
+                            self.path,
+                            record.length,
+                            record.offset,
+                            record.reason,
+                        )
+
+    def _implausible(self, topic: str, count: int, stamp_ns: int) -> None:
+        self.implausible[topic] += count
+        if self.implausible[topic] == count:  # the first time: then counted only
+            log.warning(
+                "%s: dropped %d implausible range(s) or fix(es) on %s at %d ns (beyond the "
+                "DWM1001's limits); counting the rest",
+                self.path,
+                count,
+                topic,
+                stamp_ns,
+            )
 
     def _cut_short(self, exc: Exception | None) -> None:
         self.truncated = True

@@ -21,6 +21,7 @@ from augbot.recording.mcap_reader import (
     MessageRecord,
     MetadataRecord,
     SchemaRecord,
+    Skipped,
     TruncatedError,
     read_records,
 )
@@ -35,8 +36,11 @@ class Recovered:
     channels: int
     metadata: int
     corrupt_chunks: int
-    #: Messages on a channel whose definition was lost with a corrupt chunk.
+    #: Messages on a channel whose definition was lost with a corrupt chunk (and not in the
+    #: summary).
     orphans: int
+    #: Bytes passed over unread: records over the size ceiling, garbage between records.
+    skipped_bytes: int
     #: How the source ended: "" for a finished file, else where it was cut.
     cut: str
 
@@ -44,7 +48,7 @@ class Recovered:
 def recover(source: Path, target: Path) -> Recovered:
     """Rewrite ``source`` into ``target`` with a summary and index; RecordingError when
     ``source`` is not an MCAP file or ``target`` cannot be written."""
-    messages = metadata = corrupt = orphans = 0
+    messages = metadata = corrupt = orphans = skipped = 0
     cut = ""
     schemas: dict[int, int] = {}
     channels: dict[int, int] = {}
@@ -80,6 +84,8 @@ def recover(source: Path, target: Path) -> Recovered:
                         metadata += 1
                     elif isinstance(record, CorruptChunk):
                         corrupt += 1
+                    elif isinstance(record, Skipped):
+                        skipped += record.length
             except TruncatedError as exc:
                 cut = str(exc)
             except CorruptError as exc:
@@ -87,4 +93,4 @@ def recover(source: Path, target: Path) -> Recovered:
             writer.finish()
     except OSError as exc:
         raise RecordingError(f"cannot recover {source} into {target}: {exc}") from exc
-    return Recovered(messages, len(channels), metadata, corrupt, orphans, cut)
+    return Recovered(messages, len(channels), metadata, corrupt, orphans, skipped, cut)

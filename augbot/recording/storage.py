@@ -34,6 +34,7 @@ from augbot.recording.mcap_reader import (
     SchemaRecord,
     TruncatedError,
     read_records,
+    read_summary,
 )
 from augbot.recording.mcap_writer import McapWriter
 
@@ -164,21 +165,10 @@ DEFAULT_BACKEND: Final = "augbot"
 def summary_span_ns(stream: IO[bytes]) -> tuple[int, int] | None:
     """First and last message time from a file's summary; None without a readable one.
 
-    Both backends write the same summary, and the ``mcap`` package reads one without reading
-    the data, so this is shared.
+    Both backends write the same summary; it is read through the footer in bounded memory and
+    time (:func:`~augbot.recording.mcap_reader.read_summary`), whatever the file claims.
     """
-    from mcap.exceptions import McapError  # noqa: PLC0415 - the summary is read rarely
-    from mcap.reader import make_reader  # noqa: PLC0415
-    from zstandard import ZstdError  # noqa: PLC0415
-
-    try:
-        summary = make_reader(stream).get_summary()
-    except (McapError, EOFError, ValueError, struct.error, ZstdError, OSError):
-        return None
-    if summary is None or summary.statistics is None:
-        return None
-    stats = summary.statistics
-    return stats.message_start_time, stats.message_end_time
+    return read_summary(stream).span_ns
 
 
 def backend(name: str) -> Backend:

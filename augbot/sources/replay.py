@@ -8,7 +8,7 @@ by the estimators.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any, Self
 
@@ -16,9 +16,11 @@ from augbot.core.pacing import Pacer
 from augbot.core.parts import RunContext
 from augbot.core.progress import Progress
 from augbot.errors import ConfigError
+from augbot.messages import Counter as DiagnosticCounter
+from augbot.messages import Diagnostics
 from augbot.recording import Recorded, RecordingReader
 from augbot.sources import Source
-from augbot.topics import SENSOR_TOPICS, Topic
+from augbot.topics import DIAGNOSTICS, SENSOR_TOPICS, Topic
 
 
 class ReplaySource(Source):
@@ -48,6 +50,7 @@ class ReplaySource(Source):
         self._closed = False
         #: Messages replayed so far.
         self.count = 0
+        self._last_ns = 0
 
     async def aclose(self) -> None:
         """Stop replaying and close the file. Idempotent."""
@@ -70,8 +73,29 @@ class ReplaySource(Source):
         stamp = item.message.stamp_ns
         await self.pacer.wait_until(stamp)
         self.count += 1
+        self._last_ns = stamp
         if self.progress is not None:
             if self._first_ns is None:
                 self._first_ns = stamp
             self.progress.update((stamp - self._first_ns) / 1e9)
         return self._topics[item.topic], item.message
+
+    @property
+    def counters(self) -> Mapping[str, int]:
+        """What it replayed, and what it refused or could not read (each also logged)."""
+        reader = self.reader
+        counts = {
+            "messages": self.count,
+            "bad_messages": sum(reader.bad_messages.values()),
+            "implausible": sum(reader.implausible.values()),
+            "corrupt_chunks": reader.corrupt_chunks,
+            "skipped_bytes": reader.skipped_bytes,
+        }
+        return {key: value for key, value in counts.items() if value or key == "messages"}
+
+    def final(self) -> list[tuple[Topic[Any], Any]]:
+        """Its counters at the end, on ``/diagnostics`` (so in the new recording too)."""
+        counters = tuple(DiagnosticCounter(k, v) for k, v in sorted(self.counters.items()))
+        level = "warn" if len(counters) > 1 else "info"
+        note = f"replayed {self.reader.path.name}"
+        return [(DIAGNOSTICS, Diagnostics(self._last_ns, "source:replay", level, note, counters))]
