@@ -43,9 +43,21 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The slow modules first, the rest in their usual order (the sort is stable)."""
+    """The slow modules first, the rest in their usual order (the sort is stable); and the tests
+    that share a module's fixture (a simulated run built once, say) kept on one worker
+    (``--dist loadgroup``), every other test going to whichever worker is free."""
     rank = {name: k for k, name in enumerate(SLOW_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        module = item.nodeid.split("::")[0]
+        shared = info is not None and any(
+            definition.scope != "function" and definition.baseid == module
+            for definitions in info.name2fixturedefs.values()
+            for definition in definitions
+        )
+        if shared:
+            item.add_marker(pytest.mark.xdist_group(item.path.stem))
 
 
 @pytest.fixture(autouse=True)

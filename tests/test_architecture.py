@@ -238,12 +238,49 @@ def test_every_library_the_package_imports_is_declared() -> None:
     assert not missing, f"imported but not declared in pyproject.toml: {missing}"
 
 
+#: Run in a fresh interpreter: the third-party libraries imported once, then each augbot module
+#: imported first in a child forked from it (no augbot module loaded before), its failure printed.
+FORK_EACH = """
+import os, sys, traceback
+import asyncio, numpy, pydantic, pymunk, zstandard, lz4.frame  # not augbot's: loaded once
+
+class Warm(pydantic.BaseModel):  # pydantic's own machinery, loaded on a model's first use
+    x: tuple[float, float] = (0.0, 0.0)
+
+assert not [m for m in sys.modules if m == "augbot" or m.startswith("augbot.")]
+running = {}
+for name in sys.argv[1:] + [None, None]:
+    if len(running) == 2 or (name is None and running):
+        pid, status = os.wait()
+        if status:
+            print(running[pid] + ": exit status " + str(status), flush=True)
+        del running[pid]
+    if name is None:
+        continue
+    pid = os.fork()
+    if pid == 0:
+        try:
+            __import__(name)
+        except BaseException:
+            print(name + ": " + traceback.format_exc().strip().splitlines()[-1], flush=True)
+            os._exit(1)
+        os._exit(0)
+    running[pid] = name
+while running:
+    pid, status = os.wait()
+    if status:
+        print(running.pop(pid) + ": exit status " + str(status), flush=True)
+    else:
+        running.pop(pid)
+"""
+
+
 def test_every_module_imports_on_its_own() -> None:
     """Each module first in a fresh interpreter: an import cycle shows only in some orders
-    (``from augbot.estimators.ekf import Ekf`` alone used to fail through the runtime package)."""
+    (``from augbot.estimators.ekf import Ekf`` alone used to fail through the runtime package).
+    A child forked per module from an interpreter that holds no augbot module yet."""
     import subprocess  # noqa: PLC0415
     import sys  # noqa: PLC0415
-    from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
 
     names = sorted(
         ".".join(path.relative_to(PACKAGE.parent).with_suffix("").parts).removesuffix(".__init__")
@@ -251,17 +288,7 @@ def test_every_module_imports_on_its_own() -> None:
         if path.name != "__main__.py"
     )
     assert len(names) > 60
-
-    def failure(name: str) -> str | None:
-        done = subprocess.run(
-            [sys.executable, "-c", f"import {name}"],
-            capture_output=True,
-            text=True,
-            cwd=PACKAGE.parent,
-            check=False,
-        )
-        return None if done.returncode == 0 else f"{name}: {done.stderr.strip().splitlines()[-1]}"
-
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        failures = [f for f in pool.map(failure, names) if f is not None]
-    assert not failures, failures
+    done = subprocess.run([sys.executable, "-c", FORK_EACH, *names], capture_output=True,
+                          text=True, cwd=PACKAGE.parent, check=False, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert not done.stdout.splitlines(), done.stdout  # each failure, with its error

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import shutil
@@ -29,6 +31,20 @@ def eval_json(path: Path, capsys: pytest.CaptureFixture[str]) -> dict:  # type: 
     assert main(["eval", str(path), "--json"]) == 0
     result: dict = json.loads(capsys.readouterr().out)  # type: ignore[type-arg]
     return result
+
+
+@pytest.fixture(scope="module")
+def replayed_cut(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:  # type: ignore[type-arg]
+    """The cut imported with the shipped spec, replayed, and its ``eval --json``: built once for
+    the tests that score it."""
+    folder = tmp_path_factory.mktemp("cut")
+    replayed = folder / "replayed.mcap"
+    assert main(["replay", str(import_cut(folder)), "--record", str(replayed),
+                 "--no-progress"]) == 0  # fmt: skip
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert main(["eval", str(replayed), "--json"]) == 0
+    return replayed, json.loads(printed.getvalue())
 
 
 def test_the_dataset_imports_as_three_tags_each_with_its_own_truth(
@@ -59,12 +75,11 @@ def test_the_dataset_imports_as_three_tags_each_with_its_own_truth(
 
 
 def test_least_squares_scores_each_tag_within_a_quarter_metre_and_calibration_helps(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    replayed_cut: tuple[Path, dict],  # type: ignore[type-arg]
 ) -> None:
-    out = import_cut(tmp_path)
-    replayed = tmp_path / "replayed.mcap"
-    assert main(["replay", str(out), "--record", str(replayed), "--no-progress"]) == 0
-    result = eval_json(replayed, capsys)
+    result = json.loads(json.dumps(replayed_cut[1]))  # a copy: the test pops from it
     # real data: the bound takes each anchor's noise from its measured spread about its per-link
     # bias, never from the simulator's section (0.5 m there would give about 0.48 m)
     assert result["crlb_noise"] == "measured_residuals"
@@ -98,7 +113,9 @@ def test_least_squares_scores_each_tag_within_a_quarter_metre_and_calibration_he
 
 
 def test_invalid_ground_truth_rows_are_kept_and_not_scored(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    replayed_cut: tuple[Path, dict],  # type: ignore[type-arg]
 ) -> None:
     data = tmp_path / "data"
     shutil.copytree(CUT, data)
@@ -113,12 +130,7 @@ def test_invalid_ground_truth_rows_are_kept_and_not_scored(
     replayed = tmp_path / "replayed.mcap"
     assert main(["replay", str(out), "--record", str(replayed), "--no-progress"]) == 0
     gapped = eval_json(replayed, capsys)["estimators"]["least_squares"]
-    clean = tmp_path / "clean"
-    clean.mkdir()
-    replay_clean = clean / "replayed.mcap"
-    assert main(["replay", str(import_cut(clean)), "--record", str(replay_clean),
-                 "--no-progress"]) == 0  # fmt: skip
-    full = eval_json(replay_clean, capsys)["estimators"]["least_squares"]
+    full = replayed_cut[1]["estimators"]["least_squares"]  # the same cut, its truth whole
     missing = full["n"] - gapped["n"]
     assert 3 * 190 <= missing <= 3 * 215  # about 2 s of 100 Hz frames for 3 tags
 
