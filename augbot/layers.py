@@ -18,7 +18,7 @@ class Layer(NamedTuple):
 
 LAYERS: Final[tuple[Layer, ...]] = (
     Layer("pure: records, topics, errors, device codecs, geometry (no I/O, no asyncio)",
-          ("errors", "messages", "topics", "codecs", "geometry", "layers")),
+          ("errors", "ids", "messages", "topics", "codecs", "geometry", "layers")),
     Layer("the core every part uses: the settings models parts share, the bus, the part base "
           "class and the registries' entry type, the clock, pacing and progress", ("core",)),
     Layer("recordings (storage, reader, writer), the simulator's world, the drive (PID, "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -298,3 +299,53 @@ def test_a_body_must_carry_the_tag_the_imu_goes_with() -> None:
         load_config(None, ["body.lever_arms={left=[0.0, 0.1], right=[0.0, -0.1]}"])
     with pytest.raises(ConfigError, match=r"body\.id 'left' is also a tag"):
         load_config(None, ["tag.id='left'", "body.id='left'", "body.lever_arms={left=[0, 0.1]}"])
+
+
+RLO = "\u202e"  # RIGHT-TO-LEFT OVERRIDE: "tag\u202e0gat" displays as "tagtag0"
+
+
+@pytest.mark.parametrize(("override", "key"), [
+    (f'tag.id="tag{RLO}0gat"', "tag.id"),
+    (f'uwb.tag_id="tag{RLO}0gat"', "uwb.0.tag_id"),
+    (f"estimators.range_bias_m.tag{RLO}0gat=0.1", "estimators.range_bias_m"),
+    (f'body.id="tag{RLO}0gat"', "body.id"),
+])  # fmt: skip
+def test_an_id_with_a_bidirectional_control_is_refused_naming_the_character(
+    override: str, key: str
+) -> None:
+    """Before: any Unicode was taken, a right-to-left override included (only the robot id was
+    checked)."""
+    with pytest.raises(ConfigError) as raised:
+        load_config(None, [override])
+    message = str(raised.value)
+    assert key in message
+    if key != "body.id":  # body.id keeps its stricter pattern (it is a topic's tag too)
+        assert "U+202E (RIGHT-TO-LEFT OVERRIDE) at position 3 is not printable" in message
+
+
+def test_ids_follow_one_rule_in_files_set_and_mqtt(tmp_path: Path) -> None:
+    from augbot.core.settings import MqttConfig  # noqa: PLC0415
+    from augbot.sinks.mqtt import validate_layout  # noqa: PLC0415
+
+    config = tmp_path / "anchors.toml"
+    config.write_text(f'[[anchors]]\nid = "A{RLO}1"\nposition = [0, 0, 2]\n', encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"anchors\.0\.id: .*U\+202E"):
+        load_config(config)
+    for bad, what in ((f"A{RLO}1", "U+202E"), ("A\u200b1", "U+200B (ZERO WIDTH SPACE)"),
+                      ("A\n1", "U+000A"), (" A1", "start or end with a space"),
+                      ("A" * 65, "at most 64")):  # fmt: skip
+        layout = {"anchors": [{"id": bad, "position": [0, 0, 2]},
+                              {"id": "B", "position": [5, 0, 2]},
+                              {"id": "C", "position": [0, 5, 2]}]}  # fmt: skip
+        with pytest.raises(ValueError, match=re.escape(what)):
+            validate_layout(json.dumps(layout).encode(), MqttConfig())
+    # what the rule lets through: any printable id, in any script
+    good = {
+        "anchors": [
+            {"id": i, "position": p}
+            for i, p in (("Anker-1", [0, 0, 2]), ("مرساة.2", [5, 0, 2]), ("1151", [0, 5, 2]))
+        ]
+    }
+    assert [a.anchor_id for a in validate_layout(json.dumps(good).encode(), MqttConfig())] == [
+        "Anker-1", "مرساة.2", "1151"]  # fmt: skip
+    assert load_config(None, ["tag.id='Tag 7'"]).tag.id == "Tag 7"

@@ -91,3 +91,26 @@ def test_a_selection_that_leaves_nothing_says_so(
 ) -> None:
     assert main(["eval", str(trolley), *args]) == 2
     assert said in capsys.readouterr().err
+
+
+def test_every_row_of_the_table_lines_up_with_its_header(
+    trolley: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Positions in metres under one header, headings in degrees under their own (before: the
+    heading rows ran past the columns, under the metres' header)."""
+    capsys.readouterr()
+    assert main(["eval", str(trolley)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    heads = [k for k, line in enumerate(lines) if line.startswith(("estimator ", "heading "))]
+    assert [lines[k].split()[0] for k in heads] == ["estimator", "heading"]
+    assert "rmse °" in lines[heads[1]] and "rmse m" in lines[heads[0]]
+    for start in heads:
+        rows = []
+        for line in lines[start + 1 :]:
+            fields = line.split()
+            if len(fields) != 7 or not fields[1].isdigit():
+                break  # the block's end: a lap's or a tag's line, a refusal, the next header
+            rows.append(line)
+        assert rows, lines[start]
+        assert all(len(row) == len(lines[start]) for row in rows), rows
+        assert all(row.split()[1].isdigit() for row in rows)  # n, in its column

@@ -265,3 +265,17 @@ def test_imu_columns_import_in_si_units_beside_one_tags_wide_ranges(tmp_path: Pa
     assert first.angular_velocity.z == pytest.approx(math.pi / 2)
     assert (first.orientation.z, first.orientation.w) == pytest.approx((0.7071068, 0.7071068))
     assert samples[1].stamp_ns - samples[0].stamp_ns == 20_000_000
+
+
+def test_an_import_does_not_write_over_a_file_unless_told(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """As ``run`` and ``replay`` refuse an existing --record without --overwrite."""
+    out = tmp_path / "taken.mcap"
+    out.write_bytes(b"someone's file")
+    arguments = ["import-csv", str(SPEC), "--data", str(CUT), "--out", str(out), "--to", "2"]
+    assert main(arguments) == 2
+    assert "exists; pass --overwrite" in capsys.readouterr().err
+    assert out.read_bytes() == b"someone's file"
+    assert main([*arguments, "--overwrite"]) == 0
+    assert sum(1 for _ in RecordingReader(out).messages(["/uwb"])) > 100

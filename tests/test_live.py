@@ -428,6 +428,12 @@ def test_estimator_settings_from_the_viewer_are_taken_recorded_and_replayed(
     assert [(e, s) for e, s, _ in taken] == [
         ("least_squares_ma", [(window, 3.0)]), ("ekf", [("estimators.ekf.gate_sigma", 5.0)])
     ]  # fmt: skip
+    # the requests came from outside, stamped with the simulation's time (before: the wall's,
+    # and `augbot info` gave the run a duration of decades)
+    asked = RecordingReader(record).messages(["/estimator_config/set"])
+    requests = [item.message.stamp_ns for item in asked]
+    assert len(requests) == 2 and all(0 < s <= 20e9 for s in requests)
+    assert main(["info", str(record), "--json"]) == 0
     # the moving average averages 3 fixes from then on: each estimate after the change is the
     # mean of the last 3 least-squares fixes
     fixes = [item.message for item in RecordingReader(record).messages(["/estimate/least_squares"])]
@@ -451,3 +457,61 @@ def test_estimator_settings_from_the_viewer_are_taken_recorded_and_replayed(
     assert main(["replay", str(record), "--record", str(again), "--no-progress"]) == 0
 
     assert estimates_by_topic(again) == estimates_by_topic(record)
+
+
+async def probe(port: int, seconds: float) -> list[Any]:
+    """Connect, ask for every parameter, try to set one and to call service 1 (``set_anchors``
+    when there is one): every text message the server sends, and each binary op's code."""
+    connection = await connect(port)
+    seen: list[Any] = []
+    layout = json.dumps({"anchors": [{"id": f"X{k}", "position": [k * 3.0, k % 2 * 4.0, 2.0]}
+                                     for k in range(4)]}).encode()  # fmt: skip
+    async with connection:
+        await connection.send(json.dumps({"op": "getParameters", "parameterNames": [],
+                                          "id": "all"}))  # fmt: skip
+        await connection.send(json.dumps({"op": "setParameters", "id": "set", "parameters": [
+            {"name": "estimators.ekf.gate_sigma", "value": 0.1}]}))  # fmt: skip
+        await connection.send(struct.pack("<BIII", 0x02, 1, 1, 4) + b"json" + layout)
+        async for frame in frames(connection, seconds):
+            seen.append(json.loads(frame) if isinstance(frame, str) else frame[0])
+    return seen
+
+
+def test_off_loopback_the_view_is_read_only_unless_control_is_enabled(tmp_path: Path) -> None:
+    """Bound to 0.0.0.0 (reached here over loopback), a client can set neither the anchors nor
+    an estimator's setting; with ``viz.control`` it can, and a WARNING names the address."""
+    runs = {}
+    for control in (False, True):
+        port = free_port()
+        record = tmp_path / f"control_{control}.mcap"
+        process = serving(port, record, "run", "--mode", "sim", "--speed", "2", "--duration",
+                          "12", "--set", "viz.host='0.0.0.0'", "--set",
+                          f"viz.control={str(control).lower()}")  # fmt: skip
+        runs[control] = (port, record, process)
+
+    async def both() -> list[list[Any]]:
+        return list(await asyncio.gather(*(probe(port, 4.0) for port, _, _ in runs.values())))
+
+    try:
+        seen = dict(zip(runs, asyncio.run(both()), strict=True))
+    finally:
+        errors = {control: process.communicate(timeout=60)[1]
+                  for control, (_, _, process) in runs.items()}  # fmt: skip
+    for control, (port, record, process) in runs.items():
+        assert process.returncode == 0, errors[control]
+        ops = [m.get("op") for m in seen[control] if isinstance(m, dict)]
+        taken = {item.topic for item in RecordingReader(record).messages(
+            ["/anchor_config", "/estimator_config"])}  # fmt: skip
+        warned = f"the live view on 0.0.0.0:{port} lets any client" in errors[control]
+        if control:
+            assert "advertiseServices" in ops and "parameterValues" in ops
+            assert 0x03 in seen[control]  # the service call was answered
+            assert "/estimator_config" in taken  # the gate was set
+            assert warned and "WARNING" in errors[control]
+        else:
+            assert "advertiseServices" not in ops and "parameterValues" not in ops
+            assert 0x03 not in seen[control]
+            assert "/estimator_config" not in taken
+            layouts = [i.message for i in RecordingReader(record).messages(["/anchor_config"])]
+            assert all(not a.anchor_id.startswith("X") for m in layouts for a in m.anchors)
+            assert not warned and f"ws://0.0.0.0:{port}, read-only" in errors[control]

@@ -460,6 +460,12 @@ def test_10000_hostile_layouts_are_each_answered_and_a_good_one_applied(
     assert any("unique" in r for r in reasons)
     layouts = [i.message for i in RecordingReader(record).messages() if i.topic == "/anchor_config"]
     assert [a.anchor_id for a in layouts[-1].anchors] == ["N1", "N2", "N3"]
+    # the layouts arrived from outside, stamped with the simulation's time, not the wall's
+    stamps = [i.message.stamp_ns for i in RecordingReader(record).messages()]
+    requests = [i.message.stamp_ns for i in RecordingReader(record).messages(
+        ["/anchor_config/set"])]  # fmt: skip
+    assert requests and all(0 <= s <= max(stamps) for s in requests)
+    assert max(stamps) < 41e9
 
 
 def test_mqtt_3_1_1_and_the_v5_fallback(broker: Mosquitto, tmp_path: Path) -> None:

@@ -598,3 +598,67 @@ def test_anchor_positions_from_the_config_replace_the_modules(
     parsed = plain._parse(LEC.encode(), 1)
     assert parsed is not None
     assert parsed[1].ranges[0].position.x == 5.0
+
+
+@pytest.mark.parametrize(("kind", "reason"), [
+    ("file", "a regular file, not a serial device"),
+    ("directory", "a directory, not a serial device"),
+    ("/dev/null", "not a serial device (ENOTTY"),
+])  # fmt: skip
+def test_a_port_that_is_not_a_serial_device_is_exit_2_at_start_naming_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], kind: str, reason: str
+) -> None:
+    """Before: a regular file as uwb.port was retried every 5 s forever after one WARNING."""
+    from augbot.cli import main  # noqa: PLC0415
+
+    port = tmp_path / "port"
+    if kind == "file":
+        port.write_text("not a device\n")
+    elif kind == "directory":
+        port.mkdir()
+    else:
+        port = Path(kind)
+    code = main(["run", "--mode", "robot", "--duration", "1", "--no-progress",
+                 "--set", "drive.enabled=false", "--set", "imu.enabled=false",
+                 "--set", f"uwb.port='{port}'"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2
+    assert f"uwb.port = '{port}': {reason}" in err
+    assert "Traceback" not in err
+
+
+def test_a_missing_port_is_retried_counted_on_diagnostics_and_said_every_10_minutes(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """A port that is not there (the USB cable not plugged yet) stays retried: each failed open
+    is counted ``open_failures`` on /diagnostics, and the log says it again at most every 10
+    minutes."""
+    now = [0.0]
+    waited: list[float] = []
+
+    async def sleep(seconds: float) -> None:
+        waited.append(seconds)
+        now[0] += seconds
+
+    async def absent() -> Any:
+        raise FileNotFoundError(2, "No such file or directory", "/dev/augbot-imu")
+
+    source = MicrobitSource(Config().imu, opener=absent, clock=lambda: int(now[0] * 1e9))
+    source.link._sleep = sleep
+    source.link._monotonic = lambda: now[0]
+
+    async def scenario() -> list[Any]:
+        iterator = source.__aiter__()
+        return [await iterator.__anext__() for _ in range(400)]
+
+    with caplog.at_level(logging.WARNING):
+        reports = asyncio.run(scenario())
+    assert all(topic.name == "/diagnostics" for topic, _ in reports)
+    counters = [{c.name: c.value for c in m.counters} for _, m in reports]
+    tries = [c["open_failures"] for c in counters]
+    assert tries == sorted(tries) and tries[-1] == source.link.open_failures > 700
+    assert now[0] > 3600  # an hour and more of retrying, at most 5 s apart
+    assert max(waited) == 5.0
+    said = [r.getMessage() for r in caplog.records if "cannot open" in r.getMessage()]
+    assert said[0].startswith("imu /dev/ttyACM0: cannot open")
+    assert 6 <= len(said) <= 1 + now[0] // 600

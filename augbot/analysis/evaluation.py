@@ -162,8 +162,10 @@ class Evaluation:
             lines.append(f"tag {tag}: rmse m: {summary}")
         for name, s in sorted(self.estimators_3d.items()):
             lines.append(_row(name + " (3D)", s))
+        if self.heading:
+            lines.append(_HEADING_HEADER)
         for name, s in sorted(self.heading.items()):
-            lines.append(_row(name + " (heading °)", s))
+            lines.append(_row(name, s, digits=1))
         for tag, stats in sorted(self.tags_heading.items()):
             summary = ", ".join(f"{name} {st.rmse_m:.1f}" for name, st in sorted(stats.items()))
             lines.append(f"tag {tag}: heading rmse °: {summary}")
@@ -180,17 +182,19 @@ class Evaluation:
         return "\n".join(lines)
 
 
-_HEADER = (
-    f"{'estimator':<22}{'n':>8}{'rmse m':>10}{'median m':>10}{'mean m':>10}{'p95 m':>10}"
-    f"{'max m':>10}"
-)
+def _header(first: str, unit: str) -> str:
+    columns = "".join(f"{f'{c} {unit}':>10}" for c in ("rmse", "median", "mean", "p95", "max"))
+    return f"{first:<22}{'n':>8}{columns}"
 
 
-def _row(name: str, s: ErrorStats) -> str:
-    return (
-        f"{name:<22}{s.n:>8}{s.rmse_m:>10.3f}{s.median_m:>10.3f}{s.mean_m:>10.3f}"
-        f"{s.p95_m:>10.3f}{s.max_m:>10.3f}"
-    )
+_HEADER = _header("estimator", "m")
+#: The heading errors' own block: degrees, not metres, to a tenth.
+_HEADING_HEADER = _header("heading", "°")
+
+
+def _row(name: str, s: ErrorStats, digits: int = 3) -> str:
+    values = (s.rmse_m, s.median_m, s.mean_m, s.p95_m, s.max_m)
+    return f"{name:<22}{s.n:>8}" + "".join(f"{v:>10.{digits}f}" for v in values)
 
 
 def _stats_json(stats: dict[str, ErrorStats]) -> dict[str, dict[str, float | int]]:

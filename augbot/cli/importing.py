@@ -17,11 +17,27 @@ from augbot.errors import ConfigError, RecordingError
 
 
 def _source_and_out(parser: argparse.ArgumentParser, name: str, metavar: str, what: str) -> None:
-    """An import's input file, and ``--out``, the recording it writes."""
+    """An import's input file, ``--out``, the recording it writes, and ``--overwrite``."""
     parser.add_argument(name, type=Path, metavar=metavar, help=what)
     parser.add_argument(
         "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
     )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="write over an existing --out file (refused otherwise)",
+    )
+
+
+def _check_out(args: argparse.Namespace) -> None:
+    """``--out`` can be written, and is no existing file unless ``--overwrite`` says so."""
+    from augbot.runtime import check_writable  # noqa: PLC0415
+
+    check_writable(args.out, "--out")
+    if args.out.is_file() and not args.overwrite:
+        raise ConfigError(
+            f"--out {args.out}: exists; pass --overwrite to write over it, or choose another name"
+        )
 
 
 def import_rosbag_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,9 +50,8 @@ def import_rosbag_arguments(parser: argparse.ArgumentParser) -> None:
 def import_rosbag_command(args: argparse.Namespace) -> int:
     from augbot.config import load_config  # noqa: PLC0415
     from augbot.importers.rosbag import import_bag  # noqa: PLC0415
-    from augbot.runtime import check_writable  # noqa: PLC0415
 
-    check_writable(args.out, "--out")
+    _check_out(args)
     if not args.bag.is_file():
         raise RecordingError(f"{args.bag}: no such bag")
     config = load_config(args.config) if args.config else None
@@ -68,9 +83,8 @@ def import_csv_arguments(parser: argparse.ArgumentParser) -> None:
 
 def import_csv_command(args: argparse.Namespace) -> int:
     from augbot.importers.tabular import import_csv  # noqa: PLC0415
-    from augbot.runtime import check_writable  # noqa: PLC0415
 
-    check_writable(args.out, "--out")
+    _check_out(args)
     if args.start is not None and args.end is not None and args.end <= args.start:
         raise ConfigError(f"--to {args.end:g} must come after --from {args.start:g}")
     report = import_csv(args.spec, args.out, data_dir=args.data, start_s=args.start, end_s=args.end)
@@ -104,10 +118,9 @@ def import_uart_arguments(parser: argparse.ArgumentParser) -> None:
 def import_uart_command(args: argparse.Namespace) -> int:
     from augbot.config import load_config  # noqa: PLC0415
     from augbot.importers.uart import import_uart  # noqa: PLC0415
-    from augbot.runtime import check_writable  # noqa: PLC0415
 
     config = load_config(args.config, args.overrides)
-    check_writable(args.out, "--out")
+    _check_out(args)
     if not args.capture.is_file():
         raise RecordingError(f"{args.capture}: no such capture")
     report = import_uart(

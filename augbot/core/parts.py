@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final, Literal, Self, TypeVar
 
+from augbot.core.clock import MessageClock, now_ns
 from augbot.core.settings import BaseConfig
 from augbot.errors import ConfigError
 
@@ -135,6 +136,9 @@ class RunContext:
     config: BaseConfig
     #: Closed after every node has finished (hardware left safe: the motors off).
     closers: list[Callable[[], None]] = field(default_factory=list)
+    #: The run's time, for what arrives from outside (an MQTT layout, a viewer's setting): live
+    #: time on the robot; the messages' time in sim and replay (the sources advance it).
+    clock: Callable[[], int] = now_ns
     _shared: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -157,7 +161,13 @@ class RunContext:
             config.tag.height_m,
             config.control_point_positions(),
             config,
+            clock=now_ns if options.mode == "robot" else MessageClock(),
         )
+
+    @property
+    def message_clock(self) -> MessageClock | None:
+        """The clock its sources advance (None on the robot, whose time is live)."""
+        return self.clock if isinstance(self.clock, MessageClock) else None
 
     def shared(self, key: str, factory: Callable[[], T], close: Callable[[T], None]) -> T:
         """One object for every part that asks for ``key`` (the robot's hardware, say)."""

@@ -20,9 +20,18 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal, Self, TypeVar
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    model_validator,
+)
 
 from augbot.errors import ConfigError
+from augbot.ids import checked_id
 
 
 def _list_to_tuple(value: Any) -> Any:
@@ -36,6 +45,8 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 XY = Annotated[tuple[Finite, Finite], BeforeValidator(_list_to_tuple)]
 XYZ = Annotated[tuple[Finite, Finite, Finite], BeforeValidator(_list_to_tuple)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+#: An id (tag, anchor, control point): printable, no bidirectional controls (augbot.ids).
+Id = Annotated[str, AfterValidator(checked_id)]
 
 
 class Section(BaseModel):
@@ -48,7 +59,7 @@ class AnchorSpec(Section):
     """A surveyed UWB anchor."""
 
     #: Anchor id, as the DWM1001 names it (e.g. ``1151``) or as you like in sim.
-    id: str
+    id: Id
     #: Surveyed x, y, z (m).
     position: XYZ
 
@@ -57,7 +68,7 @@ class ControlPointSpec(Section):
     """A surveyed control point (the cardboard boxes of the original experiment)."""
 
     #: Its name (``A``, ``B``, ...), as the SyncPoint carries it.
-    name: str
+    name: Id
     #: Surveyed x, y (m).
     position: XY
 
@@ -66,7 +77,7 @@ class TagConfig(Section):
     """The tag carried by the robot."""
 
     #: The robot's UWB tag id, as its frames carry it.
-    id: str = "tag0"
+    id: Id = "tag0"
     #: Height of the tag's antenna above the floor; 2D estimators take it as known.
     height_m: Finite = 0.15
     #: How well that height is known (m): with anchors at about one height (a plane, where a
@@ -349,10 +360,10 @@ class EstimatorsShared(Section):
     #: Standard deviation of a UWB range (m): least squares' covariance, the EKF's range noise.
     range_std_m: PositiveFloat = 0.5
     #: Per-anchor range bias (m), subtracted from every range before it is used.
-    range_bias_m: dict[str, Finite] = Field(default_factory=dict)
+    range_bias_m: dict[Id, Finite] = Field(default_factory=dict)
     #: Per tag–anchor link range bias (m), ``[estimators.link_bias_m.<tag>] <anchor> = bias``;
     #: for that tag it replaces the anchor's ``range_bias_m`` (``augbot calibrate`` writes both).
-    link_bias_m: dict[str, dict[str, Finite]] = Field(default_factory=dict)
+    link_bias_m: dict[Id, dict[Id, Finite]] = Field(default_factory=dict)
     #: Added to the IMU yaw by the heading-using estimators (a compass offset calibration).
     heading_offset_deg: Finite = 0.0
     #: No input for longer than this (s of message time) and an estimator starts the tag afresh
@@ -375,9 +386,14 @@ class VizConfig(Section):
 
     #: Serve the live view (``--live`` on ``run`` and ``replay`` sets it).
     enabled: bool = False
-    #: Address to listen on: loopback by default; the protocol has no authentication, so bind
-    #: it beyond loopback only on a network you trust.
+    #: Address to listen on: loopback by default. The protocol has no authentication: bound
+    #: anywhere else, the view is read-only unless ``control`` says otherwise (reach a robot's
+    #: view through an SSH tunnel instead: docs/guide/live-view.md).
     host: str = "127.0.0.1"
+    #: Let viewers change the run (``set_anchors``, the estimators' settings) when ``host`` is
+    #: not loopback: anyone who reaches the port can, so a WARNING names the address at start.
+    #: On loopback they always may.
+    control: bool = False
     #: Port to listen on (0: any free one, logged).
     port: int = Field(default=8765, ge=0, le=65535)
     #: Ground-truth poses per second in the view.
@@ -471,7 +487,7 @@ class UwbSerialConfig(Section):
     port: str = "/dev/ttyACM1"
     #: The tag id its frames carry; unset: ``tag.id`` (one tag only: with several ``[[uwb]]``
     #: each names its own).
-    tag_id: str | None = None
+    tag_id: Id | None = None
     #: Its baud rate.
     baud: int = Field(default=115200, gt=0)
     #: The shell command that starts the stream: ``lec`` (CSV) or ``les``.
@@ -503,7 +519,7 @@ class BodyConfig(Section):
     id: str = Field(default="body", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
     #: Each tag on the body by id: its (x, y) in the body frame (m; x forward, y left). Empty:
     #: one tag, at the body's origin (no ``rigid_body``).
-    lever_arms: dict[str, XY] = Field(default_factory=dict)
+    lever_arms: dict[Id, XY] = Field(default_factory=dict)
 
 
 class ImuSerialConfig(Section):

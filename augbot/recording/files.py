@@ -336,6 +336,15 @@ class RecordingReader:
             return None
         return None if span is None else (span[1] - span[0]) / 1e9
 
+    def first_stamp_ns(self) -> int | None:
+        """The first message's time, from the summary; None without one."""
+        try:
+            with self.path.open("rb") as stream:
+                span = summary_span_ns(stream)
+        except OSError:
+            return None
+        return None if span is None else span[0]
+
     def topic_counts(self) -> Counter[str]:
         """How many decodable messages each topic holds."""
         return Counter(item.topic for item in self.messages())

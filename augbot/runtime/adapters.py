@@ -16,6 +16,7 @@ from typing import Any
 
 from augbot.config import Config
 from augbot.core.bus import Publisher, Subscription
+from augbot.core.clock import MessageClock
 from augbot.core.parts import Entry
 from augbot.core.settings import retuned
 from augbot.errors import ConfigError
@@ -80,13 +81,19 @@ def _described(estimate: Estimate) -> str:
     return f"{estimate.tag_id} ({p.x:.3f}, {p.y:.3f}){spread}"
 
 
-async def run_source(source: Source, publisher: Publisher) -> None:
-    """Pump a source into the bus until it ends or the task is cancelled."""
+async def run_source(
+    source: Source, publisher: Publisher, clock: MessageClock | None = None
+) -> None:
+    """Pump a source into the bus until it ends or the task is cancelled; in sim and replay,
+    each message's stamp advances the run's ``clock``."""
     tally = Tally(publisher.name) if log.isEnabledFor(logging.DEBUG) else None
+    saw = clock.saw if clock is not None else None
     with publisher:
         async with source:
             try:
                 async for topic, message in source:
+                    if saw is not None:
+                        saw(message.stamp_ns)
                     await publisher.publish(topic, message)
                     if tally is not None:
                         tally.add(topic.name, message.stamp_ns)

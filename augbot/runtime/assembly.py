@@ -71,7 +71,7 @@ def _add_nodes(graph: Graph, config: Config, options: Options, run: RunContext) 
     for name, entry in SOURCES.items():
         if options.mode in entry.modes:
             for source in entry.load().for_run(entry.settings(config), run):
-                _add_source(graph, source, name)
+                _add_source(graph, source, name, run)
 
     for name in enabled_estimators(config, options.mode):
         entry = ESTIMATORS[name]
@@ -101,7 +101,7 @@ def _add_nodes(graph: Graph, config: Config, options: Options, run: RunContext) 
                 _add_sink(graph, sink, name, policy, size)
 
 
-def _add_source(graph: Graph, source: Source, name: str) -> None:
+def _add_source(graph: Graph, source: Source, name: str, run: RunContext) -> None:
     node_name = f"source:{source.label or name}"
     if source.inputs:
         source.take_inputs(
@@ -114,7 +114,12 @@ def _add_source(graph: Graph, source: Source, name: str) -> None:
         )
     publisher = graph.publisher(*source.topics, name=node_name)
     graph.nodes.append(
-        Node(node_name, Role.SOURCE, _bind(run_source, source, publisher), stops_first=True)
+        Node(
+            node_name,
+            Role.SOURCE,
+            _bind(run_source, source, publisher, run.message_clock),
+            stops_first=True,
+        )
     )
 
 

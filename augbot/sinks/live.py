@@ -17,11 +17,12 @@ protocol has no authentication: bind it beyond loopback only on a network you tr
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import json
 import logging
 import threading
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, Self, TypeVar
 
 from augbot import messages
@@ -161,6 +162,16 @@ class _Listener:
         return self.view.set_parameters(parameters)
 
 
+def loopback(host: str) -> bool:
+    """Whether ``host`` (an address or ``localhost``) is this machine's loopback only."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a name: it may resolve to anything
+        return False
+
+
 class LiveView(Sink):
     """Serves every bus message, and its Foxglove records, to Foxglove clients."""
 
@@ -184,7 +195,18 @@ class LiveView(Sink):
         # a replay takes the settings that were changed while it was recorded, at the same
         # points: changing them again would leave the replay reproducing neither
         tunables = None if run.mode == "replay" else Tunables(run.config, run.mode)
-        live = cls(settings, view, layouts, tunables)
+        if not loopback(settings.host):
+            if not settings.control:
+                layouts = tunables = None  # no services, no parameters, nothing to publish
+            elif layouts is not None or tunables is not None:
+                log.warning(
+                    "viz: the live view on %s:%d lets any client that reaches it set the "
+                    "anchors and the estimators' settings (viz.control = true; the protocol has "
+                    "no authentication)",
+                    settings.host,
+                    settings.port,
+                )
+        live = cls(settings, view, layouts, tunables, clock=run.clock)
         # every channel of a bus topic the run will publish, before any client can connect: a
         # channel added while a client subscribes can lose that client's subscription in the
         # SDK ("Unknown channel ID"; seen under load, the estimates then never reached it)
@@ -204,8 +226,12 @@ class LiveView(Sink):
         view: FoxgloveView,
         layouts: MqttConfig | None = None,
         tunables: Tunables | None = None,
+        *,
+        clock: Callable[[], int] = now_ns,
     ) -> None:
         self.settings = settings
+        #: The run's time, for the requests it publishes (message time in sim and replay).
+        self._clock = clock
         self.view = view
         #: With the limits of inbound layouts (MQTT's, the same validation): the
         #: ``set_anchors`` service, publishing on ``/anchor_config/set``.
@@ -282,7 +308,8 @@ class LiveView(Sink):
         except Exception as exc:
             raise ConfigError(f"viz: cannot serve on {s.host}:{s.port}: {exc}") from exc
         self._port = int(self.server.port)
-        log.info("viz: Foxglove live view on ws://%s:%d", s.host, self.port)
+        read_only = "" if self.publishes else ", read-only"
+        log.info("viz: Foxglove live view on ws://%s:%d%s", s.host, self.port, read_only)
 
     async def run(
         self, subscription: Subscription | None = None, publisher: Publisher | None = None
@@ -317,7 +344,7 @@ class LiveView(Sink):
             self.counts["layouts_rejected"] += 1
             log.warning("viz: rejected anchor layout: %s", exc)
             raise
-        self._publish(ANCHOR_CONFIG_SET, AnchorConfig(now_ns(), anchors))
+        self._publish(ANCHOR_CONFIG_SET, AnchorConfig(self._clock(), anchors))
         self.counts["layouts_accepted"] += 1
         log.info("viz: anchor layout received: %s", ", ".join(a.anchor_id for a in anchors))
         return json.dumps({"applied": [a.anchor_id for a in anchors]}).encode()
@@ -359,7 +386,7 @@ class LiveView(Sink):
         try:
             values, config = tunables.check(requested)
             settings = tuple(Setting(k, v) for k, v in values.items())
-            self._publish(ESTIMATOR_CONFIG_SET, EstimatorSettings(now_ns(), settings))
+            self._publish(ESTIMATOR_CONFIG_SET, EstimatorSettings(self._clock(), settings))
         except ConfigError as exc:
             self.counts["parameters_rejected"] += 1
             log.warning("viz: parameters refused, nothing changed: %s", exc)

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Annotated, Any, Final, Literal, Self
 from urllib.parse import urlsplit
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
 
 from augbot.core.bus import Overflow, Publisher, Subscription
 from augbot.core.clock import now_ns
@@ -44,6 +44,7 @@ from augbot.core.parts import RunContext
 from augbot.core.settings import MqttConfig
 from augbot.errors import ConfigError
 from augbot.geometry.multilateration import FLAT_RATIO, MIN_RANGES, principal_axis
+from augbot.ids import checked_id
 from augbot.messages import Anchor, AnchorConfig, Point, encoder
 from augbot.sinks import Sink
 from augbot.topics import ANCHOR_CONFIG_SET, ESTIMATE_PREFIX, IMU, SYNC_POINT, UWB
@@ -70,24 +71,16 @@ class Outgoing:
     retain: bool = False
 
 
-def _anchor_id(value: str) -> str:
-    if not value or len(value) > 32 or not value.replace("_", "").replace("-", "").isalnum():
-        raise ValueError("anchor ids are 1-32 letters, digits, '-' or '_'")
-    return value
-
-
 class AnchorIn(BaseModel):
     """One anchor of an inbound layout."""
 
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
-    id: Annotated[str, Field(min_length=1, max_length=32)]
+    id: Annotated[str, AfterValidator(checked_id)]
     position: tuple[
         Annotated[float, Field(allow_inf_nan=False)],
         Annotated[float, Field(allow_inf_nan=False)],
         Annotated[float, Field(allow_inf_nan=False)],
     ]
-
-    _check_id = field_validator("id")(_anchor_id)
 
 
 class LayoutIn(BaseModel):
@@ -177,7 +170,7 @@ class MqttBridge(Sink):
         inbound = settings.inbound_anchor_config
         if inbound is None:
             inbound = run.mode == "sim"
-        return [cls(settings, robot_id=run.robot_id, inbound=inbound)]
+        return [cls(settings, robot_id=run.robot_id, inbound=inbound, clock=run.clock)]
 
     def __init__(
         self,

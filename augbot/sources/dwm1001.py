@@ -18,7 +18,13 @@ from augbot.core.clock import now_ns
 from augbot.core.parts import RunContext
 from augbot.core.settings import UwbSerialConfig
 from augbot.messages import AnchorRange, Point, UwbFrame
-from augbot.sources.serial_link import Opener, SerialLineSource, SerialLink, serial_opener
+from augbot.sources.serial_link import (
+    Opener,
+    SerialLineSource,
+    SerialLink,
+    check_port,
+    serial_opener,
+)
 from augbot.topics import DIAGNOSTICS, UWB, Topic
 
 log = logging.getLogger(__name__)
@@ -38,7 +44,11 @@ class Dwm1001Source(SerialLineSource):
 
     @classmethod
     def for_run(cls, settings: list[UwbSerialConfig], run: RunContext) -> list[Self]:
-        """One source per ``[[uwb]]`` entry that is enabled, each for its own tag."""
+        """One source per ``[[uwb]]`` entry that is enabled, each for its own tag; a port that
+        can never be a serial device is a :class:`ConfigError` now, naming it."""
+        for k, source in enumerate(settings):
+            if source.enabled:
+                check_port(source.port, "uwb.port" if len(settings) == 1 else f"uwb.{k}.port")
         placed = {a.id: Point(*a.position) for a in run.config.anchors}
         sources = [
             cls(

@@ -9,7 +9,13 @@ from augbot.codecs.microbit import parse_line, to_sample
 from augbot.core.clock import now_ns
 from augbot.core.parts import RunContext
 from augbot.core.settings import ImuSerialConfig
-from augbot.sources.serial_link import Opener, SerialLineSource, SerialLink, serial_opener
+from augbot.sources.serial_link import (
+    Opener,
+    SerialLineSource,
+    SerialLink,
+    check_port,
+    serial_opener,
+)
 from augbot.topics import DIAGNOSTICS, IMU, Topic
 
 
@@ -21,8 +27,12 @@ class MicrobitSource(SerialLineSource):
 
     @classmethod
     def for_run(cls, settings: ImuSerialConfig, run: RunContext) -> list[Self]:
-        """The micro:bit, unless ``imu.enabled`` is off."""
-        return [cls(settings, tag_id=run.tag_id)] if settings.enabled else []
+        """The micro:bit, unless ``imu.enabled`` is off; a port that can never be a serial
+        device is a :class:`ConfigError` now, naming it."""
+        if not settings.enabled:
+            return []
+        check_port(settings.port, "imu.port")
+        return [cls(settings, tag_id=run.tag_id)]
 
     def __init__(
         self,

@@ -35,6 +35,9 @@ class ReplaySource(Source):
         if path is None:
             raise ConfigError("replay needs a recording to read")
         source = cls(path, pacer=Pacer(run.options.speed))
+        first = source.reader.first_stamp_ns()
+        if run.message_clock is not None and first is not None:
+            run.message_clock.saw(first)  # a request before the first message: stamped there
         span = source.reader.span_s()
         if run.options.progress and span:
             source.progress = Progress(f"replay {path.name}", span)

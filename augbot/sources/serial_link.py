@@ -10,16 +10,21 @@ pyserial-asyncio is imported only when a real port is opened.
 from __future__ import annotations
 
 import asyncio
+import errno
 import importlib
 import logging
+import os
 import re
+import stat
+import termios
+import time
 from collections import Counter, deque
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Any
 
 from augbot.codecs import LineError
 from augbot.core.clock import now_ns
-from augbot.errors import DeviceError
+from augbot.errors import ConfigError, DeviceError
 from augbot.messages import Counter as DiagnosticCounter
 from augbot.messages import Diagnostics
 from augbot.sources import Source
@@ -32,6 +37,8 @@ Opener = Callable[[], Awaitable[Streams]]
 
 #: Longest line kept; a device spewing garbage without newlines cannot grow memory.
 MAX_LINE = 4096
+#: A port that stays unopenable is said again at most this often (s).
+REMIND_S = 600.0
 
 
 def serial_opener(port: str, baud: int) -> Opener:
@@ -48,6 +55,44 @@ def serial_opener(port: str, baud: int) -> Opener:
     return open_port
 
 
+def check_port(port: str, key: str) -> None:
+    """Refuse at start a port that can never be a serial device: a directory, a regular file, a
+    device that is not a terminal (``/dev/null``). A port that is not there yet passes (USB can
+    come later), as does a pyserial URL (``socket://``, ``rfc2217://``)."""
+    if "://" in port:
+        return
+    try:
+        mode = os.stat(port).st_mode
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise ConfigError(f"{key} = {port!r}: cannot be read ({exc.strerror})") from exc
+    kinds = {
+        stat.S_ISDIR: "a directory",
+        stat.S_ISREG: "a regular file",
+        stat.S_ISFIFO: "a pipe",
+        stat.S_ISSOCK: "a socket",
+        stat.S_ISBLK: "a block device",
+    }
+    for test, what in kinds.items():
+        if test(mode):
+            raise ConfigError(f"{key} = {port!r}: {what}, not a serial device")
+    if not stat.S_ISCHR(mode):
+        return
+    try:
+        fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except OSError:
+        return  # busy or not permitted now: the link says so when it opens, and retries
+    try:
+        termios.tcgetattr(fd)
+    except termios.error as exc:
+        if exc.args and exc.args[0] == errno.ENOTTY:
+            raise ConfigError(f"{key} = {port!r}: not a serial device (ENOTTY: it is a "
+                              "character device that is not a terminal)") from exc  # fmt: skip
+    finally:
+        os.close(fd)
+
+
 class Disconnected(Exception):  # noqa: N818 - a state, handled by reconnecting
     """The device went away; the link reconnects."""
 
@@ -62,6 +107,7 @@ class SerialLink:
         *,
         backoff_s: tuple[float, float] = (0.2, 5.0),
         sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+        monotonic: Callable[[], float] = time.monotonic,
     ) -> None:
         self.name = name
         self._opener = opener
@@ -71,28 +117,50 @@ class SerialLink:
         self._writer: asyncio.StreamWriter | None = None
         #: Times the device was lost and found again.
         self.reconnects = 0
+        #: Attempts to open it that failed, over the whole run.
+        self.open_failures = 0
         self.connected = False
+        self._monotonic = monotonic
+        self._delay = backoff_s[0]
+        self._failing = 0
+        self._reminded_at = 0.0
 
     async def connect(self) -> None:
         """Open the device, retrying with capped exponential backoff until it is there."""
-        delay, longest = self._backoff
-        failures = 0
-        while True:
-            try:
-                self._reader, self._writer = await self._opener()
-            except DeviceError:
-                raise  # a missing library, not a missing device
-            except Exception as exc:  # noqa: BLE001 - OSError, SerialException, ...: not there yet
-                failures += 1
-                if failures == 1:
-                    log.warning("%s: cannot open (%s); retrying", self.name, exc)
-                await self._sleep(delay)
-                delay = min(delay * 2, longest)
-                continue
-            if failures:
-                log.info("%s: open again after %d attempts", self.name, failures + 1)
-            self.connected = True
-            return
+        while not await self.try_open():
+            pass
+
+    async def try_open(self) -> bool:
+        """One attempt to open the device; on failure it is counted, said (the first time, then
+        at most every :data:`REMIND_S`), and the backoff waited before False is returned."""
+        try:
+            self._reader, self._writer = await self._opener()
+        except DeviceError:
+            raise  # a missing library, not a missing device
+        except Exception as exc:  # noqa: BLE001 - OSError, SerialException, ...: not there yet
+            self.open_failures += 1
+            self._failing += 1
+            now = self._monotonic()
+            if self._failing == 1:
+                log.warning("%s: cannot open (%s); retrying", self.name, exc)
+                self._reminded_at = now
+            elif now - self._reminded_at >= REMIND_S:
+                log.warning(
+                    "%s: still cannot open after %d attempts (%s); retrying",
+                    self.name,
+                    self._failing,
+                    exc,
+                )
+                self._reminded_at = now
+            await self._sleep(self._delay)
+            self._delay = min(self._delay * 2, self._backoff[1])
+            return False
+        if self._failing:
+            log.info("%s: open again after %d attempts", self.name, self._failing + 1)
+        self._failing = 0
+        self._delay = self._backoff[0]
+        self.connected = True
+        return True
 
     async def readline(self, wait_s: float | None = None) -> bytes | None:
         """The next line (without its end), or None when ``wait_s`` passed with none.
@@ -214,7 +282,9 @@ class SerialLineSource(Source):
                 raise StopAsyncIteration
             try:
                 if not self._ready:
-                    await self.link.connect()
+                    if not await self.link.try_open():
+                        self._open_failed()
+                        continue
                     await self._start()
                     self._ready = True
                     self._alive_at = loop.time()
@@ -236,6 +306,13 @@ class SerialLineSource(Source):
                     log.info("%s: data flowing again", self.link.name)
                     self._stalls_in_a_row = 0
         return self._pending.popleft()
+
+    def _open_failed(self) -> None:
+        """Counted (``open_failures``), and on /diagnostics every so often while it lasts."""
+        self.counts["open_failures"] = self.link.open_failures
+        stamp = self._clock()
+        if stamp >= self._next_report_ns:
+            self._report(stamp, f"cannot open {self.link.name} ({self.link.open_failures} tries)")
 
     async def _stalled(self, silent_s: float) -> None:
         """No message for :attr:`stall_s` with the port open. First (for a device that can be
