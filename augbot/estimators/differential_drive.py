@@ -38,7 +38,6 @@ from augbot.estimators import Common, time_break
 from augbot.estimators.filter_bank import (
     Filter,
     FilterBank,
-    robust_gate,
     start_covariance,
     trace_predict,
     trace_predicted,
@@ -140,21 +139,12 @@ class DifferentialDriveFilters(FilterBank):
     def __init__(
         self, settings: EkfConfig, common: Common, name: str, rejected: Counter[str]
     ) -> None:
-        self.name = name
         self.use_accel = settings.use_accel
         self.heading_offset = math.radians(common.heading_offset_deg)
         self._last_yaw: dict[str, float] = {}
         self._compass: dict[str, CompassCheck] = {}
-        super().__init__(
-            LeastSquares(common.section(LEAST_SQUARES, LeastSquaresConfig), common, name=name),
-            common.range_bias(),
-            settings.restart_after_bad_frames,
-            rejected,
-            range_var=common.range_std_m**2,
-            height=common.tag_height_m,
-            gate=robust_gate(settings, rejected),
-            max_gap_ns=common.max_gap_ns,
-        )
+        solver = LeastSquares(common.section(LEAST_SQUARES, LeastSquaresConfig), common, name=name)
+        super().__init__(settings, common, solver, name, rejected)
         self.retune(settings)
         self.angles = (HEADING,)
         #: With several tags on a body (``body.lever_arms``): an IMU sample of the body or of

@@ -22,10 +22,11 @@ from augbot.estimators import time_break
 from augbot.estimators.kalman.range import range_update
 from augbot.estimators.kalman.update import RobustGate
 from augbot.estimators.least_squares import LeastSquares
-from augbot.geometry.multilateration import Fix, RangeBias, corrected_range, dilution
+from augbot.geometry.multilateration import Fix, corrected_range, dilution
 from augbot.messages import Estimate, UwbFrame
 
 if TYPE_CHECKING:
+    from augbot.estimators import Common
     from augbot.estimators.ekf import EkfConfig
 
 #: A filter whose position variance grows beyond this (m²) is restarted from the next fix.
@@ -92,16 +93,21 @@ class FilterBank(ABC):
 
     def __init__(
         self,
+        settings: EkfConfig,
+        common: Common,
         init: LeastSquares,
-        bias: RangeBias,
-        restart_after: int,
+        name: str,
         rejected: Counter[str],
-        *,
-        range_var: float,
-        height: float,
-        gate: RobustGate,
-        max_gap_ns: int = 5_000_000_000,
     ) -> None:
+        """Filters as ``settings`` (the gate, the restart) and ``common`` (the range noise and
+        biases, the tag height, the longest gap) say, each started from ``init``'s fix."""
+        self.name = name
+        range_var = common.range_std_m**2
+        gate = robust_gate(settings, rejected)
+        height = common.tag_height_m
+        max_gap_ns = common.max_gap_ns
+        bias = common.range_bias()
+        restart_after = settings.restart_after_bad_frames
         self._init = init
         #: Every range's noise variance (m²), and its gate and robust weighting.
         self.range_var = range_var

@@ -30,7 +30,6 @@ from augbot.estimators.filter_bank import (
     Filter,
     FilterBank,
     Matrix,
-    robust_gate,
     start_covariance,
     trace_predict,
     trace_predicted,
@@ -58,18 +57,7 @@ class HolonomicFilters(FilterBank):
         solver = common.section(LEAST_SQUARES, LeastSquaresConfig)
         if self.dimensions == 3:
             solver = solver.model_copy(update={"dimensions": 3})
-        init = LeastSquares(solver, common, name=name)
-        super().__init__(
-            init,
-            common.range_bias(),
-            settings.restart_after_bad_frames,
-            rejected,
-            range_var=common.range_std_m**2,
-            height=common.tag_height_m,
-            gate=robust_gate(settings, rejected),
-            max_gap_ns=common.max_gap_ns,
-        )
-        self.name = name
+        super().__init__(settings, common, LeastSquares(solver, common, name=name), name, rejected)
         self.n = 6 if self.dimensions == 3 else 4
         #: (position, velocity) index pairs.
         self.pairs = ((X, VX), (Y, VY), (Z, VZ))[: self.dimensions]

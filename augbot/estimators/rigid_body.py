@@ -33,10 +33,9 @@ import logging
 import math
 from collections import Counter
 from collections.abc import Mapping
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-import numpy as np
-
+from augbot.core.lazy import lazy_module
 from augbot.core.settings import NonNegative, PositiveFloat
 from augbot.estimators import Common, Estimator, time_break
 from augbot.estimators.kalman.range_lever_arm import lever_arm_rows
@@ -48,6 +47,11 @@ from augbot.geometry.angles import wrap_angle
 from augbot.geometry.multilateration import corrected_range, dilution
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
 from augbot.topics import IMU, UWB
+
+if TYPE_CHECKING:
+    import numpy as np
+else:
+    np = lazy_module("numpy")  # loaded when the estimator first computes
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +65,8 @@ SLIP = 0.01
 #: Start-up uncertainty of the velocity and turn-rate states.
 INITIAL_SPEED_STD = 1.0
 INITIAL_TURN_STD = 1.0
-FloatArray = np.ndarray[Any, np.dtype[np.float64]]
+if TYPE_CHECKING:
+    FloatArray = np.ndarray[Any, np.dtype[np.float64]]
 
 
 class RigidBodyConfig(FilterSettings):

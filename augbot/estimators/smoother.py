@@ -20,9 +20,9 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
-import numpy as np
-
+from augbot.core.lazy import lazy_module
 from augbot.core.settings import EstimatorSettings, PositiveFloat
 from augbot.estimators import Common, Estimator
 from augbot.estimators.ekf import NAME as EKF
@@ -31,6 +31,11 @@ from augbot.estimators.filter_bank import Step
 from augbot.geometry.angles import wrap_angle
 from augbot.messages import Estimate, Message, Point, UwbFrame
 from augbot.topics import IMU, UWB
+
+if TYPE_CHECKING:
+    import numpy as np
+else:
+    np = lazy_module("numpy")  # loaded when the estimator first computes
 
 NAME = "ekf_smoothed"
 

@@ -327,22 +327,21 @@ class RecordingReader:
                 break
         return self.metadata.get(RUN_METADATA, {})
 
-    def span_s(self) -> float | None:
-        """Seconds from the first to the last message, from the summary; None without one."""
+    def _summary_span_ns(self) -> tuple[int, int] | None:
         try:
             with self.path.open("rb") as stream:
-                span = summary_span_ns(stream)
+                return summary_span_ns(stream)
         except OSError:
             return None
+
+    def span_s(self) -> float | None:
+        """Seconds from the first to the last message, from the summary; None without one."""
+        span = self._summary_span_ns()
         return None if span is None else (span[1] - span[0]) / 1e9
 
     def first_stamp_ns(self) -> int | None:
         """The first message's time, from the summary; None without one."""
-        try:
-            with self.path.open("rb") as stream:
-                span = summary_span_ns(stream)
-        except OSError:
-            return None
+        span = self._summary_span_ns()
         return None if span is None else span[0]
 
     def topic_counts(self) -> Counter[str]:
