@@ -33,6 +33,7 @@ BASELINES: dict[str, str] = {
     "bus_msgs_per_s": "bus_baseline_asyncio_queue_msgs_per_s",
     "sim_x_realtime": "sim_baseline_world_only_x_realtime",
     "replay_x_realtime": "replay_baseline_read_only_x_realtime",
+    "replay_many_x_realtime": "replay_x_realtime",
     "uwb_line_to_estimate_ms_p99": "uwb_baseline_parse_and_solve_ms_p99",
     "mqtt_latency_ms_p99": "mqtt_baseline_unbatched_latency_ms_p99",
     "mqtt_msgs_per_s": "mqtt_baseline_sequential_qos1_msgs_per_s",

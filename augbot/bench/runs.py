@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -84,6 +86,23 @@ def _read_x_realtime(recording: Path, seconds: float) -> float:
     return seconds / (time.perf_counter() - start)
 
 
+def _replay_many_x_realtime(recording: Path, seconds: float, folder: Path) -> float:
+    """Recorded seconds per wall second of ``augbot replay`` of two copies per core of the same
+    recording side by side (``--out-dir``, one process per core), each recorded as one alone."""
+    from augbot.runtime.batch import ReplayJob, timed_replay_all  # noqa: PLC0415
+
+    copies = []
+    for k in range(2 * (os.cpu_count() or 1)):
+        copy = folder / f"copy{k}.mcap"
+        shutil.copyfile(recording, copy)
+        copies.append(copy)
+    outs = folder / "replayed"
+    outs.mkdir(exist_ok=True)
+    with quiet():
+        elapsed = timed_replay_all([ReplayJob(c, outs / c.name) for c in copies])
+    return len(copies) * seconds / elapsed
+
+
 def replay_figures(seconds: float) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as folder:
         recording = Path(folder) / "hour.mcap"
@@ -91,6 +110,7 @@ def replay_figures(seconds: float) -> dict[str, float]:
         return {
             # best of two, as for the simulation: this machine is shared and noisy
             "replay_x_realtime": max(_replay_x_realtime(recording, seconds) for _ in range(2)),
+            "replay_many_x_realtime": _replay_many_x_realtime(recording, seconds, Path(folder)),
             "replay_baseline_read_only_x_realtime": max(
                 _read_x_realtime(recording, seconds) for _ in range(2)
             ),

@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import datetime
-import json
 import math
 from pathlib import Path
 
@@ -86,7 +85,25 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def replay_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to replay")
+    parser.add_argument(
+        "recordings",
+        type=Path,
+        nargs="+",
+        metavar="FILE.mcap",
+        help="recording(s) to replay; several are replayed side by side (--out-dir)",
+    )
+    parser.add_argument(
+        "--out-dir",
+        type=Path,
+        metavar="DIR",
+        help="record each replay to DIR/<its file name> (needed with several recordings)",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="with several recordings, replay N at a time (default: one per core)",
+    )
     config_arguments(parser)
     parser.add_argument(
         "--speed",
@@ -115,28 +132,20 @@ def replay_arguments(parser: argparse.ArgumentParser) -> None:
 
 def replay_command(args: argparse.Namespace) -> int:
     from augbot import runtime  # noqa: PLC0415
-    from augbot.config import load_config  # noqa: PLC0415
-    from augbot.recording import RecordingReader  # noqa: PLC0415
+    from augbot.runtime.batch import ReplayJob, replay_config, require_replayable  # noqa: PLC0415
 
-    if not args.recording.is_file():
-        raise RecordingError(f"{args.recording}: no such recording")
-    require_replayable(args.recording)
-    base = None
-    origin = f"{args.recording}'s stored config"
-    if args.stored_config:
-        stored = RecordingReader(args.recording).run_metadata().get("config", "")
-        if stored:
-            base = json.loads(stored)
-            base.pop("mqtt", None)  # a replay publishes only where this command says
-        else:
-            log.warning("%s holds no config; replaying with %s", args.recording,
-                        " + ".join(map(str, args.config)) or "the built-in defaults")  # fmt: skip
-    config = load_config(args.config, with_live(args), base=base, base_origin=origin)
-    used = [origin] if base is not None else []
-    used += [str(p) for p in args.config] + [f"--set {o}" for o in args.overrides]
-    log.info("replay: config from %s", " + ".join(used) or "the built-in defaults")
+    for path in args.recordings:
+        if not path.is_file():
+            raise RecordingError(f"{path}: no such recording")
+    if len(args.recordings) > 1 or args.out_dir is not None:
+        return replay_many(args)
+    (recording,) = args.recordings
+    require_replayable(recording)
+    job = ReplayJob(recording, args.record, tuple(args.config), tuple(with_live(args)),
+                    args.stored_config, args.speed)  # fmt: skip
+    config = replay_config(job)
     for flag, path in (("--record", args.record), ("--record-sensors", args.record_sensors)):
-        if path is not None and path.resolve() == args.recording.resolve():
+        if path is not None and path.resolve() == recording.resolve():
             raise ConfigError(f"{flag} {path}: would overwrite the recording being replayed")
     check_outputs(args)
     options = runtime.Options(
@@ -144,30 +153,69 @@ def replay_command(args: argparse.Namespace) -> int:
         record=args.record,
         record_sensors=args.record_sensors,
         speed=args.speed,
-        replay=args.recording,
+        replay=recording,
         progress=args.progress,
     )
     return asyncio.run(runtime.run(config, options))
 
 
+def replay_many(args: argparse.Namespace) -> int:
+    """Each recording replayed into ``--out-dir``, side by side, one per core; the worst exit
+    code of them (each failure named)."""
+    from augbot.core.progress import Progress  # noqa: PLC0415
+    from augbot.recording import RecordingReader  # noqa: PLC0415
+    from augbot.runtime.batch import ReplayDone, ReplayJob, replay_all  # noqa: PLC0415
+
+    folder = args.out_dir
+    if folder is None:
+        raise ConfigError("several recordings: say where their replays go with --out-dir DIR")
+    for flag, given in (("--record", args.record), ("--record-sensors", args.record_sensors),
+                        ("--live", args.live)):  # fmt: skip
+        if given:
+            raise ConfigError(f"{flag} replays one recording; with --out-dir each goes to DIR")
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers {args.workers}: at least 1")
+    if not folder.is_dir():
+        raise ConfigError(f"--out-dir {folder}: no such folder")
+    outs = [folder / path.name for path in args.recordings]
+    if len({o.resolve() for o in outs}) != len(outs):
+        raise ConfigError("--out-dir: two recordings share a file name; replay them apart")
+    for path, out in zip(args.recordings, outs, strict=True):
+        if out.resolve() == path.resolve():
+            raise ConfigError(f"--out-dir {folder}: would overwrite {path} with its own replay")
+        if out.exists() and not args.overwrite:
+            raise ConfigError(f"{out}: exists; pass --overwrite to write over it")
+    laid = (tuple(args.config), tuple(args.overrides), args.stored_config, args.speed)
+    jobs = [ReplayJob(path, out, *laid) for path, out in zip(args.recordings, outs, strict=True)]
+    spans = [RecordingReader(path).span_s() or 0.0 for path in args.recordings]
+    total = sum(spans)
+    progress = Progress(f"replay {len(jobs)} recordings", total) if args.progress else None
+    done_s = 0.0
+
+    def finished(result: ReplayDone, count: int) -> None:
+        nonlocal done_s
+        done_s += result.span_s
+        state = "done" if result.code == 0 else f"FAILED (exit {result.code}): {result.error}"
+        share = 100 * done_s / max(total, 1e-9)
+        log.info("replay %d/%d files, %.0f%% of %.0f s: %s %s", count, len(jobs), share, total,
+                 result.job.recording.name, state)  # fmt: skip
+        if progress is not None:
+            progress.update(done_s, detail=f"{count}/{len(jobs)} files")
+
+    results = replay_all(jobs, workers=args.workers, on_done=finished)
+    if progress is not None:
+        progress.close()
+    failed = [r for r in results if r.code != 0]
+    for result in failed:
+        log.error("replay of %s failed: %s", result.job.recording, result.error)
+    log.info("replayed %d of %d recordings into %s", len(results) - len(failed), len(results),
+             folder)  # fmt: skip
+    return max((r.code for r in results), default=0)
+
+
 def with_live(args: argparse.Namespace) -> list[str]:
     """The ``--set`` overrides, with ``viz.enabled=true`` first for ``--live``."""
     return ["viz.enabled=true", *args.overrides] if args.live else list(args.overrides)
-
-
-def require_replayable(path: Path) -> None:
-    """A recording with no sensor message is refused: a replay of it would do nothing."""
-    from augbot.recording import RecordingReader  # noqa: PLC0415
-    from augbot.topics import GROUND_TRUTH, IMU, SYNC_POINT, UWB  # noqa: PLC0415
-
-    reader = RecordingReader(path)
-    names = [t.name for t in (UWB, IMU, SYNC_POINT, GROUND_TRUTH)]  # an anchor layout alone: no
-    if next(iter(reader.messages(names)), None) is None:
-        counts = reader.topic_counts()
-        held = ", ".join(f"{t} ({n})" for t, n in sorted(counts.items())) or "no messages at all"
-        raise RecordingError(
-            f"{path}: nothing to replay: no {', '.join(names)} message; it holds {held}"
-        )
 
 
 def expand_time(path: Path | None) -> Path | None:

@@ -1,0 +1,79 @@
+"""``augbot replay A.mcap B.mcap ... --out-dir DIR``: side by side, one process per core, each
+output the replay of that file alone; a file that fails is named and stops nothing."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import pytest
+
+from augbot.cli import main
+from tests.conftest import estimates_by_topic
+
+
+def sim(path: Path, seed: int, seconds: int = 8) -> Path:
+    assert main(["run", "--mode", "sim", "--speed", "max", "--duration", str(seconds),
+                 "--seed", str(seed), "--record", str(path), "--no-progress"]) == 0  # fmt: skip
+    return path
+
+
+def test_several_recordings_replay_side_by_side_each_as_alone(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    sources = [sim(tmp_path / f"run{seed}.mcap", seed) for seed in (1, 2, 3)]
+    alone = []
+    for source in sources:
+        out = tmp_path / f"alone_{source.name}"
+        assert main(["replay", str(source), "--record", str(out), "--no-progress"]) == 0
+        alone.append(out)
+    folder = tmp_path / "many"
+    folder.mkdir()
+    with caplog.at_level(logging.INFO, logger="augbot"):
+        code = main(["replay", *map(str, sources), "--out-dir", str(folder), "--workers", "2",
+                     "--no-progress"])  # fmt: skip
+    assert code == 0
+    for source, out in zip(sources, alone, strict=True):
+        replayed = estimates_by_topic(folder / source.name)
+        assert replayed == estimates_by_topic(out)
+        assert sum(map(len, replayed.values())) > 300
+    said = [r.getMessage() for r in caplog.records if r.getMessage().startswith("replay ")]
+    assert [m.split(",")[0] for m in said if "files" in m] == [
+        "replay 1/3 files", "replay 2/3 files", "replay 3/3 files"]  # fmt: skip
+    assert said[-1].endswith(" done") and "100% of" in said[-1]
+
+
+def test_a_failing_recording_is_named_and_the_others_replay(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    good = sim(tmp_path / "good.mcap", 5, seconds=4)
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(good.read_bytes()[:8])  # the magic, then nothing
+    folder = tmp_path / "out"
+    folder.mkdir()
+    with caplog.at_level(logging.INFO, logger="augbot"):
+        code = main(["replay", str(good), str(broken), "--out-dir", str(folder),
+                     "--no-progress"])  # fmt: skip
+    assert code == 2
+    assert estimates_by_topic(folder / "good.mcap")
+    assert not (folder / "broken.mcap").exists()
+    failed = [r.getMessage() for r in caplog.records if r.levelno == logging.ERROR]
+    assert any("broken.mcap" in m and "nothing to replay" in m for m in failed), failed
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    ([], "say where their replays go with --out-dir DIR"),
+    (["--out-dir", "{tmp}", "--record", "{tmp}/x.mcap"], "--record replays one recording"),
+    (["--out-dir", "{tmp}/nowhere"], "no such folder"),
+    (["--out-dir", "{tmp}", "--workers", "0"], "--workers 0: at least 1"),
+])  # fmt: skip
+def test_replays_of_several_are_refused_when_they_cannot_go_anywhere(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], message: str
+) -> None:
+    a = sim(tmp_path / "a.mcap", 1, seconds=1)
+    b = sim(tmp_path / "b.mcap", 2, seconds=1)
+    out = tmp_path / "o"
+    out.mkdir()
+    args = [x.replace("{tmp}", str(out)) for x in extra]
+    assert main(["replay", str(a), str(b), *args, "--no-progress"]) == 2
+    assert message in capsys.readouterr().err
