@@ -22,6 +22,7 @@ from typing import NamedTuple
 import pytest
 import zstandard
 
+from augbot import messages
 from augbot.cli import main
 from augbot.messages import UwbFrame
 from augbot.recording import RecordingReader
@@ -40,6 +41,7 @@ from augbot.recording.mcap_reader import (
     MessageRecord,
     read_records,
 )
+from augbot.recording.mcap_writer import McapWriter
 from augbot.recording.recover import recover
 from augbot.topics import topic_for
 from tests.conftest import REPO, copy_recording
@@ -211,6 +213,7 @@ def rss_and_codes(path: Path, out: Path) -> tuple[int, list[int], str]:
     peak RSS (KB), their exit codes, and everything it printed to stderr."""
     script = f"""
 import resource, sys
+from augbot import messages
 from augbot.cli import main
 codes = [
     main(["replay", {str(path)!r}, "--speed", "max", "--no-progress", "--record", {str(out)!r}]),
@@ -336,3 +339,32 @@ def _info_json(path: Path) -> str:
 
 def test_the_ceiling_is_the_reader_s_default() -> None:
     assert 2**20 < MAX_RECORD_BYTES <= 2**27
+
+
+def test_a_stamp_no_clock_gives_is_refused_and_counted(base: Path, tmp_path: Path) -> None:
+    """A /uwb frame stamped 10^30 ns (its log time ordinary) is refused as it is read, counted
+    ``implausible``, and the replay goes on (before: its estimates could not be recorded)."""
+    reader = RecordingReader(base)
+    kept = list(reader.messages())
+    crafted = tmp_path / "stamp.mcap"
+    with crafted.open("wb") as out:
+        writer = McapWriter(out, profile="", library="test")
+        channels: dict[str, int] = {}
+        for k, item in enumerate(kept):
+            kind = type(item.message)
+            if item.topic not in channels:
+                schema = writer.register_schema(messages.schema_name(kind), "jsonschema",
+                                                messages.json_schema_bytes(kind))  # fmt: skip
+                channels[item.topic] = writer.register_channel(item.topic, "json", schema)
+            data = messages.encode(item.message)
+            if item.topic == "/uwb" and k == 200:
+                data = data.replace(b'"stamp_ns":%d' % item.message.stamp_ns, b'"stamp_ns":' +
+                                    str(10**30).encode(), 1)  # fmt: skip
+                assert str(10**30).encode() in data
+            writer.add_message(channels[item.topic], item.log_time_ns, data, item.log_time_ns)
+        writer.finish()
+    again = RecordingReader(crafted)
+    assert sum(1 for _ in again.messages()) == len(kept) - 1
+    assert again.implausible == {"/uwb": 1}
+    replayed = tmp_path / "replayed.mcap"
+    assert main(["replay", str(crafted), "--record", str(replayed), "--no-progress"]) == 0

@@ -41,6 +41,9 @@ log = logging.getLogger(__name__)
 
 PROFILE = ""  # no ROS profile: plain JSON channels
 CHUNK_SIZE = 512 * 1024
+#: A message stamped outside 0 .. 2^63 ns (an int64 of nanoseconds, year 2262) is refused as it
+#: is read (counted ``implausible``): no clock gives it, and a recording cannot hold its estimates.
+MAX_STAMP_NS = 2**63
 #: Metadata record describing the run: ``mode``, ``config`` (the effective config, JSON) and
 #: ``data_config`` (the config that produced the sensor data: a replay keeps its source's).
 RUN_METADATA = "augbot.run"
@@ -210,7 +213,8 @@ class RecordingReader:
         #: Messages that did not decode, by topic.
         self.bad_messages: Counter[str] = Counter()
         #: Ranges (and firmware fixes) beyond what a DWM1001 line may hold, dropped as the serial
-        #: codec drops them (:func:`~augbot.codecs.dwm1001.plausible_frame`), by topic.
+        #: codec drops them (:func:`~augbot.codecs.dwm1001.plausible_frame`), and messages
+        #: stamped beyond :data:`MAX_STAMP_NS`, by topic.
         self.implausible: Counter[str] = Counter()
         #: Chunks skipped because they could not be read (bad CRC or compression).
         self.corrupt_chunks = 0
@@ -252,13 +256,9 @@ class RecordingReader:
                                 "%s: skipped a bad message on %s: %s", self.path, topic, exc
                             )
                         continue
-                    if kind is messages.UwbFrame:
-                        decoded, refused = plausible_frame(decoded)
-                        if refused:
-                            self._implausible(topic, refused, record.log_time)
-                            if decoded is None:
-                                continue
-                    yield Recorded(topic, decoded, record.log_time)
+                    kept = self._plausible(topic, decoded, record.log_time)
+                    if kept is not None:
+                        yield Recorded(topic, kept, record.log_time)
                 elif isinstance(record, SchemaRecord):
                     schemas[record.id] = record
                 elif isinstance(record, ChannelRecord):
@@ -285,12 +285,25 @@ class RecordingReader:
                             record.reason,
                         )
 
+    def _plausible(self, topic: str, message: Any, log_time: int) -> Any | None:
+        """``message`` as the recording's edge lets it in, as the serial codec would: None for
+        one stamped beyond any clock; a UWB frame without its implausible ranges (or None)."""
+        if not 0 <= getattr(message, "stamp_ns", 0) < MAX_STAMP_NS:
+            self._implausible(topic, 1, log_time)
+            return None
+        if type(message) is messages.UwbFrame:
+            frame, refused = plausible_frame(message)
+            if refused:
+                self._implausible(topic, refused, log_time)
+            return frame
+        return message
+
     def _implausible(self, topic: str, count: int, stamp_ns: int) -> None:
         self.implausible[topic] += count
         if self.implausible[topic] == count:  # the first time: then counted only
             log.warning(
-                "%s: dropped %d implausible range(s) or fix(es) on %s at %d ns (beyond the "
-                "DWM1001's limits); counting the rest",
+                "%s: dropped %d implausible range(s), fix(es) or stamp(s) on %s at %d ns "
+                "(beyond the DWM1001's limits, or any clock's); counting the rest",
                 self.path,
                 count,
                 topic,
