@@ -34,6 +34,7 @@ BASELINES: dict[str, str] = {
     "sim_x_realtime": "sim_baseline_world_only_x_realtime",
     "replay_x_realtime": "replay_baseline_read_only_x_realtime",
     "replay_many_x_realtime": "replay_x_realtime",
+    "record_scene_us_per_msg": "record_us_per_msg",
     "uwb_line_to_estimate_ms_p99": "uwb_baseline_parse_and_solve_ms_p99",
     "mqtt_latency_ms_p99": "mqtt_baseline_unbatched_latency_ms_p99",
     "mqtt_msgs_per_s": "mqtt_baseline_sequential_qos1_msgs_per_s",
@@ -79,6 +80,7 @@ def steps(*, quick: bool = False) -> list[Step]:
             "sim_baseline_world_only_x_realtime":
                 max(runs.world_x_realtime(sim_s) for _ in range(2))}),
         Step("replay", lambda: dict(runs.replay_figures(runs.REPLAY_SECONDS * scale))),
+        Step("recorder and scene", lambda: dict(runs.scene_figures(max(sim_s, 30.0)))),
         Step("serial latency", lambda: dict(
             serial.latency_figures(max(int(serial.LATENCY_LINES * scale), 20)))),
         Step("MQTT", lambda: mqtt.mqtt_figures(
@@ -110,7 +112,8 @@ def run_benchmarks(
 def table(figures: Figures) -> str:
     """Each figure, its baseline beside it and their ratio; the baselines are not repeated."""
     shown = {v for v in BASELINES.values()
-             if "_baseline_" in v or v.endswith(("_no_sinks", "_laps_s"))}  # fmt: skip
+             if "_baseline_" in v or v.endswith(("_no_sinks", "_laps_s"))
+             or v == "record_us_per_msg"}  # fmt: skip
     rows = [f"{'figure':<34}{'value':>14}  {'compared with':<40}{'value':>14}{'ratio':>9}"]
     for key, value in figures.items():
         if key in shown:

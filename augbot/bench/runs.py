@@ -117,6 +117,43 @@ def replay_figures(seconds: float) -> dict[str, float]:
         }
 
 
+def scene_figures(seconds: float) -> dict[str, float]:
+    """The recorder's cost per bus message of a ``seconds`` simulation (its estimates
+    included): ``record_us_per_msg`` writes the messages alone, ``record_scene_us_per_msg``
+    also draws and writes their Foxglove scene, as the recorder does (best of two each)."""
+    from augbot import runtime  # noqa: PLC0415
+    from augbot.config import Config  # noqa: PLC0415
+    from augbot.recording import RecordingReader, RecordingWriter  # noqa: PLC0415
+    from augbot.recording.foxglove import FoxgloveView  # noqa: PLC0415
+
+    config = Config()
+    with tempfile.TemporaryDirectory() as name, quiet():
+        folder = Path(name)
+        source = folder / "run.mcap"
+        run = runtime.Options(mode="sim", record=source, speed=math.inf, duration_s=seconds,
+                              progress=False)  # fmt: skip
+        if asyncio.run(runtime.run(config, run)) != 0:
+            raise RuntimeError("the scene benchmark's run failed")
+        items = [(i.topic, i.message) for i in RecordingReader(source).messages()]
+
+        def us_per_message(scene: bool) -> float:
+            view = FoxgloveView.of(config, config.record.foxglove_ground_truth_hz)
+            with RecordingWriter(folder / f"scene_{scene}.mcap") as writer:
+                start = time.perf_counter()
+                for topic, message in items:
+                    writer.write(topic, message)
+                    if scene:
+                        for extra, record, stamp in view.convert(topic, message):
+                            writer.write_record(extra, record, stamp)
+                elapsed = time.perf_counter() - start
+            return elapsed / len(items) * 1e6
+
+        return {
+            "record_scene_us_per_msg": min(us_per_message(True) for _ in range(2)),
+            "record_us_per_msg": min(us_per_message(False) for _ in range(2)),
+        }
+
+
 SURVEY_LAPS = 5
 
 
