@@ -50,10 +50,13 @@ def estimators_model(models: Mapping[str, type[EstimatorSettings]]) -> type[Esti
     )
 
 
+#: The estimators' settings the root was built with, gathered once.
+_BUILT_WITH = tuple(settings_models(ESTIMATORS).items())
+
 if TYPE_CHECKING:
     EstimatorsConfig = EstimatorsShared
 else:
-    EstimatorsConfig = estimators_model(settings_models(ESTIMATORS))
+    EstimatorsConfig = estimators_model(dict(_BUILT_WITH))
 
 
 class Config(BaseConfig):
@@ -97,9 +100,6 @@ def _root(models: tuple[tuple[str, type[EstimatorSettings]], ...]) -> type[Confi
         __doc__=Config.__doc__,
         estimators=(estimators, estimators()),
     )
-
-
-_BUILT_WITH = tuple(settings_models(ESTIMATORS).items())
 
 
 def config_model() -> type[Config]:

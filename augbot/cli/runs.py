@@ -187,14 +187,14 @@ def replay_many(args: argparse.Namespace) -> int:
             raise ConfigError(f"{out}: exists; pass --overwrite to write over it")
     laid = (tuple(args.config), tuple(args.overrides), args.stored_config, args.speed)
     jobs = [ReplayJob(path, out, *laid) for path, out in zip(args.recordings, outs, strict=True)]
-    spans = [RecordingReader(path).span_s() or 0.0 for path in args.recordings]
-    total = sum(spans)
+    span_of = {path: RecordingReader(path).span_s() or 0.0 for path in args.recordings}
+    total = sum(span_of.values())
     progress = Progress(f"replay {len(jobs)} recordings", total) if args.progress else None
     done_s = 0.0
 
     def finished(result: ReplayDone, count: int) -> None:
         nonlocal done_s
-        done_s += result.span_s
+        done_s += span_of[result.job.recording]
         state = "done" if result.code == 0 else f"FAILED (exit {result.code}): {result.error}"
         share = 100 * done_s / max(total, 1e-9)
         log.info("replay %d/%d files, %.0f%% of %.0f s: %s %s", count, len(jobs), share, total,

@@ -340,7 +340,8 @@ class RecordingReader:
                 break
         return self.metadata.get(RUN_METADATA, {})
 
-    def _summary_span_ns(self) -> tuple[int, int] | None:
+    def span_ns(self) -> tuple[int, int] | None:
+        """The first and last message's time, from the summary; None without one."""
         try:
             with self.path.open("rb") as stream:
                 return summary_span_ns(stream)
@@ -349,13 +350,8 @@ class RecordingReader:
 
     def span_s(self) -> float | None:
         """Seconds from the first to the last message, from the summary; None without one."""
-        span = self._summary_span_ns()
+        span = self.span_ns()
         return None if span is None else (span[1] - span[0]) / 1e9
-
-    def first_stamp_ns(self) -> int | None:
-        """The first message's time, from the summary; None without one."""
-        span = self._summary_span_ns()
-        return None if span is None else span[0]
 
     def topic_counts(self) -> Counter[str]:
         """How many decodable messages each topic holds."""

@@ -49,13 +49,12 @@ class ReplayJob:
 
 @dataclass(frozen=True, slots=True)
 class ReplayDone:
-    """How one replay ended: its exit code (0 done, 1 failed while running, 2 refused), the
-    error when it did not finish, and the seconds of data it held."""
+    """How one replay ended: its exit code (0 done, 1 failed while running, 2 refused), and the
+    error when it did not finish."""
 
     job: ReplayJob
     code: int
     error: str = ""
-    span_s: float = 0.0
 
 
 def require_replayable(path: Path) -> None:
@@ -93,7 +92,6 @@ def replay_config(job: ReplayJob) -> Config:
 
 def replay_one(job: ReplayJob, *, progress: bool = False) -> ReplayDone:
     """Replay ``job`` in this process; what :class:`ReplayDone` says, never an exception."""
-    span = RecordingReader(job.recording).span_s() or 0.0
     try:
         require_replayable(job.recording)
         config = replay_config(job)
@@ -101,11 +99,11 @@ def replay_one(job: ReplayJob, *, progress: bool = False) -> ReplayDone:
                           replay=job.recording, progress=progress)  # fmt: skip
         code = asyncio.run(run(config, options))
     except AugbotError as exc:
-        return ReplayDone(job, 2, str(exc), span)
+        return ReplayDone(job, 2, str(exc))
     except Exception as exc:
         log.exception("replay of %s failed", job.recording)
-        return ReplayDone(job, 1, f"{type(exc).__name__}: {exc}", span)
-    return ReplayDone(job, code, "" if code == 0 else f"exit {code}", span)
+        return ReplayDone(job, 1, f"{type(exc).__name__}: {exc}")
+    return ReplayDone(job, code, "" if code == 0 else f"exit {code}")
 
 
 def _context() -> multiprocessing.context.BaseContext:

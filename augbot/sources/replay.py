@@ -35,12 +35,11 @@ class ReplaySource(Source):
         if path is None:
             raise ConfigError("replay needs a recording to read")
         source = cls(path, pacer=Pacer(run.options.speed))
-        first = source.reader.first_stamp_ns()
-        if run.message_clock is not None and first is not None:
-            run.message_clock.saw(first)  # a request before the first message: stamped there
-        span = source.reader.span_s()
-        if run.options.progress and span:
-            source.progress = Progress(f"replay {path.name}", span)
+        span = source.reader.span_ns()
+        if span is not None and run.message_clock is not None:
+            run.message_clock.saw(span[0])  # a request before the first message: stamped there
+        if run.options.progress and span is not None and span[1] > span[0]:
+            source.progress = Progress(f"replay {path.name}", (span[1] - span[0]) / 1e9)
         return [source]
 
     def __init__(self, path: Path | str, *, pacer: Pacer, progress: Progress | None = None) -> None:
