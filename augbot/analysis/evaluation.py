@@ -10,7 +10,7 @@ import bisect
 import logging
 import math
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -367,6 +367,8 @@ class RecordingData:
     data_mode: str = ""
     #: Component → its last /diagnostics counters (estimators: ``estimator:<name>``).
     diagnostics: dict[str, dict[str, int]] = field(default_factory=dict)
+    #: The run that wrote the recording: ``sim``, ``robot``, ``replay``, ``import``; "" unknown.
+    mode: str = ""
 
 
 def load(path: Path | str, config: Config | None = None) -> RecordingData:
@@ -397,6 +399,7 @@ def load(path: Path | str, config: Config | None = None) -> RecordingData:
     data.truncated = reader.truncated
     data.config = config if config is not None else _data_config(reader)
     run = reader.metadata.get(RUN_METADATA, {})
+    data.mode = run.get("mode", "")
     data.data_mode = run.get("data_mode", "") or (
         run.get("mode", "") if run.get("mode") in ("sim", "robot", "import") else ""
     )
@@ -516,6 +519,15 @@ def nothing_to_score(data: RecordingData) -> str:
     """Why a recording without estimates cannot be scored, and what to do about it."""
     sensors = sum(len(v) for held in (data.frames, data.imu, data.syncs, data.truth)
                   for v in held.values())  # fmt: skip
+    ran = {c.removeprefix("estimator:"): counts for c, counts in data.diagnostics.items()
+           if c.startswith("estimator:")}  # fmt: skip
+    if ran or data.mode in ("sim", "replay", "robot"):
+        why = "; ".join(f"{name}: {_why_nothing(counts)}" for name, counts in sorted(ran.items()))
+        return (
+            f"{data.path}: holds no /estimate/* topic to score, though it is the recording of a "
+            f"{data.mode or 'run'} (replaying it again gives the same): "
+            + (f"its estimators gave nothing: {why}" if ran else "no estimator counted anything")
+        )
     if sensors:
         return (
             f"{data.path}: holds no /estimate/* topic to score, only sensor data ({sensors} "
@@ -524,6 +536,15 @@ def nothing_to_score(data: RecordingData) -> str:
         )
     cut = " (it is cut short)" if data.truncated else ""
     return f"{data.path}: holds no messages{cut}: nothing to score"
+
+
+def _why_nothing(counts: Mapping[str, int]) -> str:
+    """An estimator's counters as the reasons it gave no estimate."""
+    frames = counts.get("frames_in", 0)
+    reasons = ", ".join(f"{k} {v}" for k, v in sorted(counts.items())
+                        if not k.startswith("frames_") and v)  # fmt: skip
+    seen = f"{frames} UWB frame(s) in" if frames else "no UWB frame in"
+    return f"{seen}, {reasons or 'no reason counted'}"
 
 
 def evaluate(

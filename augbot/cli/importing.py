@@ -90,9 +90,8 @@ def import_csv_command(args: argparse.Namespace) -> int:
     report = import_csv(args.spec, args.out, data_dir=args.data, start_s=args.start, end_s=args.end)
     for topic, count in sorted(report.written.items()):
         print(f"{topic}: {count}")
-    print(f"tags: {', '.join(report.tags)}; {report.span_s:.1f} s")
-    for reason, count in sorted(report.dropped.items()):
-        print(f"left out: {count} {reason}")
+    for line in report.lines():
+        print(line)
     return EXIT_OK
 
 
