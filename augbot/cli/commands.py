@@ -101,13 +101,22 @@ COMMANDS: dict[str, Command] = {
         scoring.compare_arguments,
         scoring.compare_command,
     ),
+    "import-bag": Command(
+        "convert a ROS 1 or ROS 2 bag (AugBot's, LinkTrack's, an IMU, motion capture)",
+        "Convert a ROS 1 bag or a ROS 2 bag (sqlite3 or MCAP storage) into a recording that "
+        "replays and evaluates like a native one: the original AugBot's topics (Augbot/tagFull, "
+        "synchPoint, position), Nooploop LinkTrack ranges (nlink_parser LinktrackTagframe0, "
+        "Nodeframe2/3, anchors from Nodeframe1), sensor_msgs/Imu, and ground truth from a pose, "
+        "transform, odometry or /tf topic; --map names what the types do not say. Every topic "
+        "not used is listed; a bag that gives no UWB frame is exit 2.",
+        importing.import_bag_arguments,
+        importing.import_bag_command,
+    ),
     "import-rosbag": Command(
-        "convert an original AugBot ROS1 bag to an augbot recording",
-        "Convert /UWB (Augbot/tagFull), /imu (sensor_msgs/Imu), /synchPoints "
-        "(Augbot/synchPoint) and the Augbot/position estimate topics of an original AugBot ROS1 "
-        "bag into an MCAP recording that replays and evaluates like a native one.",
-        importing.import_rosbag_arguments,
-        importing.import_rosbag_command,
+        "import-bag's old name (the same command)",
+        "The same as import-bag, kept for scripts written for the original AugBot's bags.",
+        importing.import_bag_arguments,
+        importing.import_bag_command,
     ),
     "import-csv": Command(
         "convert a tabular UWB log (CSV) and its ground truth to an augbot recording",

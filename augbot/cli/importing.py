@@ -1,5 +1,5 @@
-"""``augbot import-rosbag``, ``import-csv`` and ``import-uart``: other tools' data as augbot
-recordings."""
+"""``augbot import-bag`` (``import-rosbag``), ``import-csv`` and ``import-uart``: other tools'
+data as augbot recordings."""
 
 from __future__ import annotations
 
@@ -40,24 +40,33 @@ def _check_out(args: argparse.Namespace) -> None:
         )
 
 
-def import_rosbag_arguments(parser: argparse.ArgumentParser) -> None:
-    _source_and_out(parser, "bag", "FILE.bag", "ROS1 bag to read")
+def import_bag_arguments(parser: argparse.ArgumentParser) -> None:
+    _source_and_out(parser, "bag", "BAG", "a ROS 1 .bag file, or a ROS 2 bag's folder (sqlite3 "
+                    "or MCAP storage)")  # fmt: skip
+    parser.add_argument(
+        "--map",
+        type=Path,
+        metavar="MAP.toml",
+        help="what the bag's types do not say: the ground truth's topic, the IMU's, LinkTrack's "
+        "tag ids, the anchors, .msg files for types the bag does not embed",
+    )
     config_option(
         parser, "config for the recording (control points, tag id): default the original robot's"
     )
 
 
-def import_rosbag_command(args: argparse.Namespace) -> int:
+def import_bag_command(args: argparse.Namespace) -> int:
     from augbot.config import load_config  # noqa: PLC0415
-    from augbot.importers.rosbag import import_bag  # noqa: PLC0415
+    from augbot.importers.rosbag import import_bag, load_map  # noqa: PLC0415
 
     _check_out(args)
-    if not args.bag.is_file():
+    if not args.bag.exists():
         raise RecordingError(f"{args.bag}: no such bag")
     config = load_config(args.config) if args.config else None
-    counts = import_bag(args.bag, args.out, config)
-    for topic, count in sorted(counts.items()):
-        print(f"{topic}: {count}")
+    mapping, folder = load_map(args.map) if args.map is not None else (None, None)
+    report = import_bag(args.bag, args.out, config, mapping, folder)
+    for line in report.lines():
+        print(line)
     return EXIT_OK
 
 

@@ -11,6 +11,11 @@ class AnchorLayout:
     def __init__(self) -> None:
         self._seen: dict[str, Anchor] = {}
 
+    @property
+    def seen(self) -> dict[str, Anchor]:
+        """Every anchor the frames have named so far, where it was last."""
+        return dict(self._seen)
+
     def update(self, frame: UwbFrame) -> AnchorConfig | None:
         """The new layout if ``frame`` shows an anchor not seen before, or one that moved."""
         new = {r.anchor_id: Anchor(r.anchor_id, r.position) for r in frame.ranges}

@@ -1,0 +1,248 @@
+"""import-bag on bags written here with ``rosbags``: a ROS 1 bag from a Nooploop LinkTrack system
+(tag frames, the anchors' node frame, an IMU, motion capture) and ROS 2 bags (sqlite3 and MCAP
+storage) with per-node ranges, anchors from a YAML file and the truth on ``/tf``. Each imports,
+replays, and its least squares fixes equal a scipy solve of the same frames; a bag that cannot
+give a position is exit 2 with what is missing."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from augbot.cli import main
+from augbot.importers.rosbag import typestore
+from tests.test_import_layouts import DRONE_ANCHORS, drone_pose, fixes_and_frames, scipy_fix
+
+T0_NS = 1_700_000_000 * 10**9
+ANCHORS = {int(k): p for k, p in DRONE_ANCHORS.items()}
+CONFIG_3D = "[estimators.least_squares]\ndimensions = 3\nrobust = 'none'\n"
+
+
+def ranges_at(t: float) -> list[float]:
+    x, y, z = drone_pose(t)
+    return [math.dist(ANCHORS[k], (x, y, z)) for k in range(8)]
+
+
+def _imu(store: Any, ns: int) -> Any:
+    t = store.types
+    header = t["std_msgs/msg/Header"](0, t["builtin_interfaces/msg/Time"](ns // 10**9, ns % 10**9),
+                                      "imu")  # fmt: skip
+    q, v = t["geometry_msgs/msg/Quaternion"], t["geometry_msgs/msg/Vector3"]
+    zero = np.zeros(9)
+    return t["sensor_msgs/msg/Imu"](header, q(0.0, 0.0, 0.0, 1.0), zero, v(0.0, 0.0, 0.0), zero,
+                                    v(0.0, 0.0, 9.81), zero)  # fmt: skip
+
+
+def _pose(store: Any, ns: int, x: float, y: float, z: float) -> Any:
+    t = store.types
+    header = t["std_msgs/msg/Header"](0, t["builtin_interfaces/msg/Time"](ns // 10**9, ns % 10**9),
+                                      "world")  # fmt: skip
+    pose = t["geometry_msgs/msg/Pose"](
+        t["geometry_msgs/msg/Point"](x, y, z), t["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.0, 1.0)
+    )
+    return t["geometry_msgs/msg/PoseStamped"](header, pose)
+
+
+def write_linktrack_ros1(path: Path, seconds: float = 20.0, *, anchors: bool = True) -> None:
+    """LinkTrack's ROS 1 topics at their usual rates: tag frames at 10 Hz, the anchors' node
+    frame at 1 Hz, the IMU at 50 Hz, motion capture at 100 Hz, and a log topic not used."""
+    from rosbags.rosbag1 import Writer  # noqa: PLC0415
+
+    store = typestore()
+    t = store.types
+    tagframe, nodeframe1 = (t["nlink_parser/msg/LinktrackTagframe0"],
+                            t["nlink_parser/msg/LinktrackNodeframe1"])  # fmt: skip
+    node1 = t["nlink_parser/msg/LinktrackNode1"]
+    with Writer(path) as writer:
+        tags = writer.add_connection("/nlink_linktrack_tagframe0", tagframe.__msgtype__,
+                                     typestore=store)  # fmt: skip
+        nodes = writer.add_connection("/nlink_linktrack_nodeframe1", nodeframe1.__msgtype__,
+                                      typestore=store)  # fmt: skip
+        imu = writer.add_connection("/imu", "sensor_msgs/msg/Imu", typestore=store)
+        pose = writer.add_connection(
+            "/vrpn_client_node/drone/pose", "geometry_msgs/msg/PoseStamped", typestore=store
+        )
+        log = writer.add_connection("/diagnostics_text", "std_msgs/msg/String", typestore=store)
+        for k in range(int(seconds * 100)):
+            ns = T0_NS + k * 10_000_000
+            s = k / 100
+            if anchors and k % 100 == 0:
+                listed = [node1(1, a, np.array(p, dtype=np.float32)) for a, p in ANCHORS.items()]
+                message = nodeframe1(3, 0, 0, 0, 5.0, listed)
+                writer.write(nodes, ns, store.serialize_ros1(message, nodeframe1.__msgtype__))
+            if k % 10 == 0:
+                f32 = np.float32
+                message = tagframe(2, 0, k, k, 5.0, np.zeros(3, f32), np.zeros(3, f32),
+                                   np.zeros(3, f32), np.array(ranges_at(s), f32),
+                                   np.zeros(3, f32), np.zeros(4, f32), np.zeros(3, f32),
+                                   np.zeros(3, f32))  # fmt: skip
+                writer.write(tags, ns, store.serialize_ros1(message, tagframe.__msgtype__))
+            if k % 2 == 0:
+                writer.write(imu, ns, store.serialize_ros1(_imu(store, ns), "sensor_msgs/msg/Imu"))
+            x, y, z = drone_pose(s)
+            writer.write(
+                pose,
+                ns,
+                store.serialize_ros1(_pose(store, ns, x, y, z), "geometry_msgs/msg/PoseStamped"),
+            )
+            if k % 500 == 0:
+                writer.write(log, ns, store.serialize_ros1(t["std_msgs/msg/String"]("ok"),
+                                                           "std_msgs/msg/String"))  # fmt: skip
+
+
+def run_quietly(arguments: list[str]) -> tuple[int, str]:
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = main(arguments)
+    return code, printed.getvalue()
+
+
+def import_replay_eval(bag: Path, folder: Path, *extra: str) -> tuple[Path, str, dict]:  # type: ignore[type-arg]
+    config = folder / "config.toml"
+    config.write_text(CONFIG_3D)
+    imported, replayed = folder / "imported.mcap", folder / "replayed.mcap"
+    code, printed = run_quietly(["import-bag", str(bag), "--out", str(imported),
+                                 "--config", str(config), *extra])  # fmt: skip
+    assert code == 0
+    assert main(["replay", str(imported), "--record", str(replayed), "--no-progress"]) == 0
+    code, scored = run_quietly(["eval", str(replayed), "--json"])
+    assert code == 0
+    return replayed, printed, json.loads(scored)
+
+
+def assert_fixes_are_scipy_s(replayed: Path, expected: int) -> None:
+    fixes, frames = fixes_and_frames(replayed)
+    assert len(frames) == expected
+    assert len(fixes) >= expected - 5
+    for fix in fixes:
+        frame = frames[(fix.stamp_ns, fix.tag_id)]
+        assert len(frame.ranges) == 8
+        solved = scipy_fix(frame, np.array([3.0, 3.0, 1.0]))
+        found = np.array([fix.position.x, fix.position.y, fix.position.z])
+        assert np.linalg.norm(found - solved) < 0.001, fix.stamp_ns
+
+
+def test_a_linktrack_ros1_bag_imports_with_its_anchors_imu_and_motion_capture(
+    tmp_path: Path,
+) -> None:
+    bag = tmp_path / "linktrack.bag"
+    write_linktrack_ros1(bag)
+    replayed, printed, result = import_replay_eval(bag, tmp_path)
+    assert "/uwb: 200" in printed and "/imu: 1000" in printed and "/ground_truth: 2000" in printed
+    assert "not used: /diagnostics_text (std_msgs/msg/String): 4 messages" in printed
+    assert "read /nlink_linktrack_nodeframe1 (nlink_parser/msg/LinktrackNodeframe1)" in printed
+    assert_fixes_are_scipy_s(replayed, 200)
+    # float32 ranges (LinkTrack's own) and 3D truth kept: a 3D score within a few millimetres
+    assert result["estimators_3d"]["least_squares"]["rmse_m"] < 0.01
+    assert {tag for _, tag in fixes_and_frames(replayed)[1]} == {"T0"}  # LinkTrack's tag 0
+
+
+def test_a_linktrack_bag_without_the_anchors_positions_is_exit_2_saying_how_to_give_them(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bag = tmp_path / "no_anchors.bag"
+    write_linktrack_ros1(bag, 2.0, anchors=False)
+    out = tmp_path / "x.mcap"
+    capsys.readouterr()
+    assert main(["import-bag", str(bag), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "no UWB frame" in err and "give the anchors' positions in the map" in err
+    assert not out.exists()
+    # the same bag with the anchors in the map's YAML file imports
+    (tmp_path / "anchors.yaml").write_text(
+        "".join(f"A{k}: [{p[0]}, {p[1]}, {p[2]}]\n" for k, p in ANCHORS.items())
+    )
+    (tmp_path / "map.toml").write_text('anchors_file = "anchors.yaml"\n')
+    code, printed = run_quietly(["import-bag", str(bag), "--out", str(out),
+                                 "--map", str(tmp_path / "map.toml")])  # fmt: skip
+    assert code == 0 and "/uwb: 20" in printed
+
+
+def write_ros2(path: Path, storage: str, seconds: float = 20.0) -> None:
+    """A ROS 2 bag: per-node ranges (Nodeframe2) at 10 Hz, the truth on /tf at 50 Hz beside
+    another frame; no anchor positions in it."""
+    from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: PLC0415
+
+    store = typestore(ros2=True)
+    t = store.types
+    frame2, node2 = t["nlink_parser/msg/LinktrackNodeframe2"], t["nlink_parser/msg/LinktrackNode2"]
+    tf_type = "tf2_msgs/msg/TFMessage"
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    with Writer(path, version=9, storage_plugin=plugin) as writer:
+        ranges = writer.add_connection("/nlink_linktrack_nodeframe2", frame2.__msgtype__,
+                                       typestore=store)  # fmt: skip
+        tf = writer.add_connection("/tf", tf_type, typestore=store)
+        f32 = np.float32
+        for k in range(int(seconds * 50)):
+            ns = T0_NS + k * 20_000_000
+            s = k / 50
+            if k % 5 == 0:
+                nodes = [node2(1, a, f32(r), f32(-80), f32(-78))
+                         for a, r in enumerate(ranges_at(s))]  # fmt: skip
+                message = frame2(
+                    2,
+                    3,
+                    k,
+                    k,
+                    5.0,
+                    *(np.zeros(3, f32) for _ in range(4)),
+                    np.zeros(4, f32),
+                    np.zeros(3, f32),
+                    np.zeros(3, f32),
+                    nodes,
+                )
+                writer.write(ranges, ns, store.serialize_cdr(message, frame2.__msgtype__))
+            x, y, z = drone_pose(s)
+            header = t["std_msgs/msg/Header"](
+                t["builtin_interfaces/msg/Time"](ns // 10**9, ns % 10**9), "world"
+            )
+            vec, quat = t["geometry_msgs/msg/Vector3"], t["geometry_msgs/msg/Quaternion"]
+            transforms = [
+                t["geometry_msgs/msg/TransformStamped"](
+                    header, child, t["geometry_msgs/msg/Transform"](vec(*p), quat(0, 0, 0, 1))
+                )
+                for child, p in (("drone", (x, y, z)), ("camera", (0.0, 0.0, 3.0)))
+            ]
+            writer.write(tf, ns, store.serialize_cdr(t[tf_type](transforms), tf_type))
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_a_ros2_bag_imports_with_a_map_for_its_truth_frame_and_anchors(
+    tmp_path: Path, storage: str
+) -> None:
+    bag = tmp_path / "ros2"
+    write_ros2(bag, storage)
+    (tmp_path / "anchors.yaml").write_text(
+        "".join(f"A{k}: [{p[0]}, {p[1]}, {p[2]}]\n" for k, p in ANCHORS.items())
+    )
+    (tmp_path / "map.toml").write_text(
+        'anchors_file = "anchors.yaml"\n[tags]\n"3" = "drone"\n'
+        '[ground_truth]\ntopic = "/tf"\nchild_frame = "drone"\n'
+    )
+    mapping = str(tmp_path / "map.toml")
+    replayed, printed, result = import_replay_eval(bag, tmp_path, "--map", mapping)
+    assert "/uwb: 200" in printed and "/ground_truth: 1000" in printed  # the drone's frame only
+    assert_fixes_are_scipy_s(replayed, 200)
+    assert result["estimators_3d"]["least_squares"]["rmse_m"] < 0.01
+    assert {tag for _, tag in fixes_and_frames(replayed)[1]} == {"drone"}  # the map's name
+
+
+def test_a_map_naming_a_topic_the_bag_lacks_is_exit_2_listing_its_topics(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bag = tmp_path / "ros2"
+    write_ros2(bag, "sqlite3", 1.0)
+    (tmp_path / "map.toml").write_text('[ground_truth]\ntopic = "/vicon/drone"\n')
+    capsys.readouterr()
+    assert main(["import-bag", str(bag), "--out", str(tmp_path / "x.mcap"),
+                 "--map", str(tmp_path / "map.toml")]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert "'/vicon/drone' is not in the bag" in err
+    assert "/tf (tf2_msgs/msg/TFMessage)" in err and "Traceback" not in err
