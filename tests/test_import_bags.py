@@ -246,3 +246,58 @@ def test_a_map_naming_a_topic_the_bag_lacks_is_exit_2_listing_its_topics(
     err = capsys.readouterr().err
     assert "'/vicon/drone' is not in the bag" in err
     assert "/tf (tf2_msgs/msg/TFMessage)" in err and "Traceback" not in err
+
+
+def test_a_ros2_export_holds_every_estimate_with_its_covariance(tmp_path: Path) -> None:
+    from rosbags.rosbag2 import Reader  # noqa: PLC0415
+    from rosbags.typesys import Stores, get_typestore  # noqa: PLC0415
+
+    from augbot.recording import RecordingReader  # noqa: PLC0415
+    from tests.conftest import CONFIGS  # noqa: PLC0415
+
+    recording = tmp_path / "two_tags.mcap"
+    assert main(["run", "--mode", "sim", "--config", str(CONFIGS / "two_tags.toml"),
+                 "--duration", "10", "--record", str(recording), "--no-progress"]) == 0  # fmt: skip
+    items = list(RecordingReader(recording).messages())
+    estimates = [i.message for i in items if i.topic.startswith("/estimate/")]
+    tags = sorted({e.tag_id for e in estimates})
+    assert len(tags) > 1  # the topics carry the tag
+    assert any(e.pose_covariance is not None for e in estimates)  # rigid_body's heading
+    bag = tmp_path / "ros2"
+    code, printed = run_quietly(["export", str(recording), "--ros2", str(bag)])
+    assert code == 0 and f"{bag} /imu: " in printed
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    read: dict[str, list[Any]] = {}
+    with Reader(bag) as reader:
+        for connection, _, raw in reader.messages():
+            read.setdefault(connection.topic, []).append(
+                store.deserialize_cdr(raw, connection.msgtype)
+            )
+    for e in estimates:
+        read_back = read[f"/{e.tag_id}/estimate/{e.estimator}"].pop(0)
+        stamp = read_back.header.stamp
+        assert stamp.sec * 10**9 + stamp.nanosec == e.stamp_ns
+        assert read_back.header.frame_id == "map"
+        position = read_back.pose.pose.position
+        assert (position.x, position.y, position.z) == (e.position.x, e.position.y, e.position.z)
+        cov = np.reshape(read_back.pose.covariance, (6, 6))
+        if e.covariance is not None:
+            assert np.array_equal(cov[:3, :3], np.reshape(e.covariance, (3, 3)))
+        else:
+            assert cov[0, 0] == cov[1, 1] == 1e6
+        if e.pose_covariance is not None:
+            assert cov[5, 5] == e.pose_covariance[8] and cov[0, 5] == e.pose_covariance[2]
+        else:
+            assert cov[5, 5] == 1e6
+        if e.yaw_rad is not None:
+            q = read_back.pose.pose.orientation
+            assert math.atan2(2 * q.w * q.z, 1 - 2 * q.z * q.z) == pytest.approx(e.yaw_rad)
+    assert all(not left for topic, left in read.items() if "/estimate/" in topic)
+    imu = [i.message for i in items if i.topic == "/imu"]
+    assert len(read["/imu"]) == len(imu) > 0
+    truth = [i.message for i in items if i.topic == "/ground_truth" and i.message.valid]
+    assert sum(len(v) for k, v in read.items() if k.endswith("/ground_truth")) == len(truth)
+    layouts = [i.message for i in items if i.topic == "/anchor_config"]
+    assert [[m.text for m in a.markers] for a in read["/anchors"]] == [
+        [a.anchor_id for a in layout.anchors] for layout in layouts
+    ]

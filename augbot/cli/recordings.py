@@ -64,14 +64,27 @@ def recover_command(args: argparse.Namespace) -> int:
 
 def export_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="recording to export")
+    parser.add_argument("--csv", type=Path, metavar="DIR", help="folder for the CSVs")
     parser.add_argument(
-        "--csv", type=Path, required=True, metavar="DIR", help="folder for the CSVs"
+        "--ros2",
+        type=Path,
+        metavar="DIR",
+        help="a ROS 2 bag to write (a new folder): the estimates as PoseWithCovarianceStamped, "
+        "the IMU, the ground truth, the anchors",
     )
 
 
 def export_command(args: argparse.Namespace) -> int:
     from augbot.analysis.export import export_csv  # noqa: PLC0415
 
-    for path, rows in export_csv(args.recording, args.csv).items():
-        print(f"{path}: {rows} rows")
+    if args.csv is None and args.ros2 is None:
+        raise ConfigError("export: give --csv DIR, --ros2 DIR or both")
+    if args.csv is not None:
+        for path, rows in export_csv(args.recording, args.csv).items():
+            print(f"{path}: {rows} rows")
+    if args.ros2 is not None:
+        from augbot.analysis.ros2_export import export_ros2  # noqa: PLC0415
+
+        for topic, count in sorted(export_ros2(args.recording, args.ros2).items()):
+            print(f"{args.ros2} {topic}: {count} messages")
     return EXIT_OK
