@@ -31,6 +31,7 @@ nav:
       - Estimators: guide/estimators.md
       - Recordings and replay: guide/recordings.md
       - Importing your data: guide/importing.md
+      - Bring your own data: guide/your-data.md
       - Setting up anchors: guide/survey.md
       - Two tags for heading: guide/two-tags.md
       - Live view: guide/live-view.md

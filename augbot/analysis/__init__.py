@@ -1,1 +1,1 @@
-"""Analysis of recordings: evaluation, calibration, reports and CSV export."""
+"""Analysis of recordings: evaluation, calibration, reports, and CSV and ROS 2 export."""
