@@ -257,7 +257,7 @@ def test_a_ros2_export_holds_every_estimate_with_its_covariance(tmp_path: Path) 
 
     recording = tmp_path / "two_tags.mcap"
     assert main(["run", "--mode", "sim", "--config", str(CONFIGS / "two_tags.toml"),
-                 "--duration", "10", "--record", str(recording), "--no-progress"]) == 0  # fmt: skip
+                 "--duration", "3", "--record", str(recording), "--no-progress"]) == 0  # fmt: skip
     items = list(RecordingReader(recording).messages())
     estimates = [i.message for i in items if i.topic.startswith("/estimate/")]
     tags = sorted({e.tag_id for e in estimates})

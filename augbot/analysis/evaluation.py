@@ -521,12 +521,12 @@ def nothing_to_score(data: RecordingData) -> str:
                   for v in held.values())  # fmt: skip
     ran = {c.removeprefix("estimator:"): counts for c, counts in data.diagnostics.items()
            if c.startswith("estimator:")}  # fmt: skip
-    if ran or data.mode in ("sim", "replay", "robot"):
+    if ran:  # a run's whole recording (a sensors-only one has no estimator's counters)
         why = "; ".join(f"{name}: {_why_nothing(counts)}" for name, counts in sorted(ran.items()))
         return (
             f"{data.path}: holds no /estimate/* topic to score, though it is the recording of a "
-            f"{data.mode or 'run'} (replaying it again gives the same): "
-            + (f"its estimators gave nothing: {why}" if ran else "no estimator counted anything")
+            f"{data.mode or 'run'} whose estimators ran (replaying it again gives the same); "
+            f"they gave nothing: {why}"
         )
     if sensors:
         return (
