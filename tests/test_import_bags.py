@@ -50,6 +50,20 @@ def _pose(store: Any, ns: int, x: float, y: float, z: float) -> Any:
     return t["geometry_msgs/msg/PoseStamped"](header, pose)
 
 
+def _odometry(store: Any, ns: int, x: float, y: float) -> Any:
+    t = store.types
+    stamped = _pose(store, ns, x, y, 0.0)
+    covariance = np.zeros(36)
+    twist = t["geometry_msgs/msg/Twist"](
+        t["geometry_msgs/msg/Vector3"](0, 0, 0), t["geometry_msgs/msg/Vector3"](0, 0, 0)
+    )
+    return t["nav_msgs/msg/Odometry"](
+        stamped.header, "base_link",
+        t["geometry_msgs/msg/PoseWithCovariance"](stamped.pose, covariance),
+        t["geometry_msgs/msg/TwistWithCovariance"](twist, covariance),
+    )  # fmt: skip
+
+
 def write_linktrack_ros1(path: Path, seconds: float = 20.0, *, anchors: bool = True) -> None:
     """LinkTrack's ROS 1 topics at their usual rates: tag frames at 10 Hz, the anchors' node
     frame at 1 Hz, the IMU at 50 Hz, motion capture at 100 Hz, and a log topic not used."""
@@ -70,6 +84,7 @@ def write_linktrack_ros1(path: Path, seconds: float = 20.0, *, anchors: bool = T
             "/vrpn_client_node/drone/pose", "geometry_msgs/msg/PoseStamped", typestore=store
         )
         log = writer.add_connection("/diagnostics_text", "std_msgs/msg/String", typestore=store)
+        odom = writer.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=store)
         for k in range(int(seconds * 100)):
             ns = T0_NS + k * 10_000_000
             s = k / 100
@@ -92,6 +107,12 @@ def write_linktrack_ros1(path: Path, seconds: float = 20.0, *, anchors: bool = T
                 ns,
                 store.serialize_ros1(_pose(store, ns, x, y, z), "geometry_msgs/msg/PoseStamped"),
             )
+            if k % 10 == 0:  # a robot's own odometry: never taken as the reference unasked
+                writer.write(
+                    odom,
+                    ns,
+                    store.serialize_ros1(_odometry(store, ns, x + 1, y), "nav_msgs/msg/Odometry"),
+                )
             if k % 500 == 0:
                 writer.write(log, ns, store.serialize_ros1(t["std_msgs/msg/String"]("ok"),
                                                            "std_msgs/msg/String"))  # fmt: skip
@@ -137,11 +158,27 @@ def test_a_linktrack_ros1_bag_imports_with_its_anchors_imu_and_motion_capture(
     replayed, printed, result = import_replay_eval(bag, tmp_path)
     assert "/uwb: 200" in printed and "/imu: 1000" in printed and "/ground_truth: 2000" in printed
     assert "not used: /diagnostics_text (std_msgs/msg/String): 4 messages" in printed
+    assert "not used: /odom (nav_msgs/msg/Odometry): 200 messages" in printed
     assert "read /nlink_linktrack_nodeframe1 (nlink_parser/msg/LinktrackNodeframe1)" in printed
     assert_fixes_are_scipy_s(replayed, 200)
     # float32 ranges (LinkTrack's own) and 3D truth kept: a 3D score within a few millimetres
     assert result["estimators_3d"]["least_squares"]["rmse_m"] < 0.01
     assert {tag for _, tag in fixes_and_frames(replayed)[1]} == {"T0"}  # LinkTrack's tag 0
+
+
+def test_odometry_is_the_reference_only_when_the_map_names_it(tmp_path: Path) -> None:
+    from augbot.recording import RecordingReader  # noqa: PLC0415
+
+    bag = tmp_path / "linktrack.bag"
+    write_linktrack_ros1(bag, 2.0)
+    (tmp_path / "map.toml").write_text('[ground_truth]\ntopic = "/odom"\n')
+    out = tmp_path / "odom.mcap"
+    code, printed = run_quietly(["import-bag", str(bag), "--out", str(out),
+                                 "--map", str(tmp_path / "map.toml")])  # fmt: skip
+    assert code == 0 and "/ground_truth: 20" in printed
+    assert "not used: /vrpn_client_node/drone/pose" in printed
+    truth = [i.message for i in RecordingReader(out).messages() if i.topic == "/ground_truth"]
+    assert truth[3].x == pytest.approx(drone_pose(0.3)[0] + 1) and truth[3].tag_id == "T0"
 
 
 def test_a_linktrack_bag_without_the_anchors_positions_is_exit_2_saying_how_to_give_them(
@@ -301,3 +338,75 @@ def test_a_ros2_export_holds_every_estimate_with_its_covariance(tmp_path: Path) 
     assert [[m.text for m in a.markers] for a in read["/anchors"]] == [
         [a.anchor_id for a in layout.anchors] for layout in layouts
     ]
+
+
+#: The ROS 2 port's node frame: a header and a Unix stamp before the ROS 1 package's fields.
+NODEFRAME2_ROS2 = (
+    "std_msgs/Header header\nint64 unix_timestamp\nuint8 role\nuint8 id\nuint32 local_time\n"
+    "uint32 system_time\nfloat32 voltage\nfloat32[3] pos_3d\nfloat32[3] eop_3d\n"
+    "float32[3] vel_3d\nfloat32[3] angle_3d\nfloat32[4] quaternion\nfloat32[3] imu_gyro_3d\n"
+    "float32[3] imu_acc_3d\nLinktrackNode2[] nodes\n"
+)
+
+
+def write_ros2_port_bag(path: Path, seconds: float = 5.0) -> None:
+    """A sqlite3 bag of the ROS 2 port's node frames that does not embed their definitions."""
+    from rosbags.rosbag2 import Writer  # noqa: PLC0415
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: PLC0415
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    kind = "nlink_parser/msg/LinktrackNodeframe2"
+    types = get_types_from_msg(NODEFRAME2_ROS2, kind)
+    types.update(get_types_from_msg(
+        "uint8 role\nuint8 id\nfloat32 dis\nfloat32 fp_rssi\nfloat32 rx_rssi\n",
+        "nlink_parser/msg/LinktrackNode2",
+    ))  # fmt: skip
+    store.register(types)
+    t = store.types
+    f32 = np.float32
+    with Writer(path, version=8) as writer:
+        ranges = writer.add_connection("/nlink_linktrack_nodeframe2", kind, msgdef="",
+                                       rihs01="RIHS01_" + "0" * 64)  # fmt: skip
+        for k in range(int(seconds * 10)):
+            ns = T0_NS + k * 100_000_000
+            header = t["std_msgs/msg/Header"](
+                t["builtin_interfaces/msg/Time"](ns // 10**9, ns % 10**9), "uwb"
+            )
+            nodes = [t["nlink_parser/msg/LinktrackNode2"](1, a, f32(r), f32(-80), f32(-78))
+                     for a, r in enumerate(ranges_at(k / 10))]  # fmt: skip
+            message = t[kind](header, ns // 10**6, 2, 0, k, k, 5.0,
+                              *(np.zeros(3, f32) for _ in range(4)), np.zeros(4, f32),
+                              np.zeros(3, f32), np.zeros(3, f32), nodes)  # fmt: skip
+            writer.write(ranges, ns + 5_000_000, store.serialize_cdr(message, kind))
+
+
+def test_a_msg_file_in_the_map_reads_a_variant_the_bag_does_not_define(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bag = tmp_path / "port"
+    write_ros2_port_bag(bag)
+    (tmp_path / "anchors.yaml").write_text(
+        "".join(f"A{k}: [{p[0]}, {p[1]}, {p[2]}]\n" for k, p in ANCHORS.items())
+    )
+    (tmp_path / "plain.toml").write_text('anchors_file = "anchors.yaml"\n')
+    capsys.readouterr()
+    assert main(["import-bag", str(bag), "--out", str(tmp_path / "x.mcap"),
+                 "--map", str(tmp_path / "plain.toml")]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert "50 messages that do not decode" in err and "msg = [...]" in err
+    msgs = tmp_path / "msgs" / "nlink_parser" / "msg"
+    msgs.mkdir(parents=True)
+    (msgs / "LinktrackNodeframe2.msg").write_text(NODEFRAME2_ROS2)
+    (tmp_path / "map.toml").write_text(
+        'anchors_file = "anchors.yaml"\nmsg = ["msgs/nlink_parser/msg/LinktrackNodeframe2.msg"]\n'
+    )
+    out = tmp_path / "port.mcap"
+    code, printed = run_quietly(["import-bag", str(bag), "--out", str(out),
+                                 "--map", str(tmp_path / "map.toml")])  # fmt: skip
+    assert code == 0 and "/uwb: 50" in printed
+    from augbot.recording import RecordingReader  # noqa: PLC0415
+
+    frames = [i.message for i in RecordingReader(out).messages() if i.topic == "/uwb"]
+    # each frame at its header's stamp, not the bag's receive time 5 ms later
+    assert [f.stamp_ns for f in frames] == [T0_NS + k * 100_000_000 for k in range(50)]
+    assert [r.range_m for r in frames[7].ranges] == pytest.approx(ranges_at(0.7), abs=1e-5)

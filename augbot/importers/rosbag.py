@@ -132,6 +132,8 @@ POSE_TYPES = (
 #: none (what motion capture publishes); odometry, ``/tf`` and a pose with covariance (often a
 #: localiser's own estimate) are taken only when the map names them.
 AUTO_TRUTH_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/TransformStamped")
+#: How a message that does not decode is counted.
+DECODE = "messages that do not decode:"
 #: LinkTrack's node role of an anchor.
 LINKTRACK_ANCHOR = 1
 
@@ -579,7 +581,7 @@ def _convert_all(
         try:
             message = deserialize(raw, connection.msgtype)
         except Exception as exc:  # noqa: BLE001 - a corrupt message is counted, not fatal
-            work.skipped[f"{connection.topic}: {type(exc).__name__}: {exc}"] += 1
+            work.skipped[f"{DECODE} {connection.topic} ({type(exc).__name__}: {exc})"] += 1
             continue
         made = work.convert(connection.topic, connection.msgtype, bag_ns, message)
         if made or connection.msgtype == NODEFRAME1:
@@ -613,13 +615,19 @@ def _check(
 ) -> None:
     """No UWB frame, or nothing from a topic the map named: a :class:`RecordingError`."""
     if not any(topic == UWB.name for topic, _ in items):
-        missing = {r for r in work.skipped if "position is not known" in r}
-        hint = (
-            "; give the anchors' positions in the map ([[anchors]] or anchors_file)"
-            if missing else ""
-        )  # fmt: skip
+        hint = ""
+        if any("position is not known" in r for r in work.skipped):
+            hint = "; give the anchors' positions in the map ([[anchors]] or anchors_file)"
+        elif any(r.startswith(DECODE) for r in work.skipped):
+            hint = (
+                "; a message that does not decode is a definition that does not fit: give the "
+                "bag's .msg files in the map (msg = [...])"
+            )
+        why = "; ".join(f"{n} {r}" for r, n in work.skipped.most_common(2))
         raise RecordingError(
-            f"{bag}: no UWB frame: none of its topics gave ranges ({_listed(topics)}){hint}"
+            f"{bag}: no UWB frame: none of its topics gave ranges ({_listed(topics)})"
+            + (f"; left out: {why}" if why else "")
+            + hint
         )
     for choice, what in ((work.mapping.ground_truth, "ground truth"), (work.mapping.imu, "IMU")):
         if choice is not None and not produced[choice.topic]:
