@@ -275,11 +275,13 @@ def test_sigterm_during_a_recorded_run_exits_0_with_an_indexed_file(tmp_path: Pa
         stderr=subprocess.PIPE,
     )
     try:
-        deadline = time.monotonic() + 30
-        while not (record.exists() and record.stat().st_size > 0):
+        for _ in range(600):  # until it has started recording (30 s at most)
+            if record.exists() and record.stat().st_size > 0:
+                break
             assert process.poll() is None, process.communicate()
-            assert time.monotonic() < deadline
             time.sleep(0.05)
+        else:
+            raise AssertionError(f"{record} was not started within 30 s")
         time.sleep(0.5)  # let it record for a while
         process.send_signal(signal.SIGTERM)
         _, err = process.communicate(timeout=30)

@@ -48,11 +48,16 @@ async def frames(connection: Any, seconds: float) -> AsyncIterator[Any]:
 
 
 async def watch(
-    port: int, topics: set[str], seconds: float, late_s: float = 0.0
+    port: int,
+    topics: set[str],
+    seconds: float,
+    late_s: float = 0.0,
+    until: Callable[[list[Any]], bool] | None = None,
 ) -> tuple[dict[str, Any], list[Any]]:
     """Connect (retrying while the server starts; ``late_s`` after it has), subscribe to
-    ``topics``, collect for ``seconds`` (or until the server goes, at the end of the run): the
-    advertised channels by topic, and (topic, log time, payload) received."""
+    ``topics``, collect until the server goes (at the end of the run) or ``until(received)``
+    holds, for ``seconds`` at most (a guard, never the test's measure): the advertised channels
+    by topic, and (topic, log time, payload) received."""
     connection = await connect(port)
     if late_s:
         await connection.close()
@@ -79,6 +84,8 @@ async def watch(
             elif frame[0] == 0x01:  # message data: subscription id, log time, payload
                 sub, stamp = struct.unpack_from("<IQ", frame, 1)
                 received.append((by_subscription[sub], stamp, bytes(frame[13:])))
+                if until is not None and until(received):
+                    break
     return channels, received
 
 
@@ -113,7 +120,8 @@ def test_a_foxglove_client_sees_the_run_as_the_recording_has_it(tmp_path: Path) 
              "/foxglove/ranges", "/foxglove/error/ekf"}  # fmt: skip
     wanted = {"/estimate/ekf", "/foxglove/pose/ekf", "/uwb", *scene}
     try:
-        channels, received = asyncio.run(watch(port, wanted, 15.0, late_s=1.5))
+        # the whole 8 s run, until the server closes at its end
+        channels, received = asyncio.run(watch(port, wanted, 120.0, late_s=1.5))
     finally:
         _, err = process.communicate(timeout=60)
     assert process.returncode == 0, err
@@ -284,24 +292,23 @@ def test_a_client_that_stops_reading_changes_no_estimate_and_no_recording(
     process = serving(port, watched, "run", "--mode", "sim", "--speed", "2", "--duration", "64",
                    "--seed", "3", "--set", "viz.client_queue=64")  # fmt: skip
 
-    async def scenario() -> float:
+    async def scenario() -> bool:
         connected = asyncio.Event()
         client = asyncio.create_task(stalled_client(port, connected, 120.0))
         await asyncio.wait_for(connected.wait(), 20)
-        loop = asyncio.get_running_loop()
-        stalled_at = loop.time()
         await asyncio.to_thread(process.wait, 120)
+        still_stalled = not client.done()  # it read nothing until the run had ended
         client.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await client
-        return loop.time() - stalled_at
+        return still_stalled
 
     try:
-        stalled_s = asyncio.run(scenario())
+        stalled_to_the_end = asyncio.run(scenario())
     finally:
         _, err = process.communicate(timeout=60)
     assert process.returncode == 0, err
-    assert stalled_s >= 30.0
+    assert stalled_to_the_end
     assert "fell behind: its queue of 64 messages (viz.client_queue) is full" in err
     stopped = next(line for line in err.splitlines() if "live view stopped" in line)
     assert "0 dropped from its bus queue" in stopped
@@ -320,7 +327,7 @@ def test_a_replay_with_live_is_watched_as_it_replays(tmp_path: Path) -> None:
     again = tmp_path / "again.mcap"
     process = serving(port, again, "replay", str(source), "--speed", "1")
     try:
-        _, received = asyncio.run(watch(port, {"/estimate/ekf", "/ground_truth"}, 15.0))
+        _, received = asyncio.run(watch(port, {"/estimate/ekf", "/ground_truth"}, 120.0))
     finally:
         _, err = process.communicate(timeout=60)
     assert process.returncode == 0, err
@@ -348,17 +355,21 @@ def test_robot_mode_on_the_fake_devices_is_watched_as_it_runs(tmp_path: Path) ->
     topics = {"/uwb", "/imu", "/estimate/least_squares", "/foxglove/pose/least_squares",
               "/foxglove/estimate/least_squares", "/foxglove/ranges", "/foxglove/tf"}  # fmt: skip
 
+    wanted = {"/uwb": 30, "/imu": 150, "/estimate/least_squares": 30}  # 10 and 50 Hz, 3 s
+
+    def enough(received: list[Any]) -> bool:
+        counts = collections.Counter(r[0] for r in received)
+        return all(counts[t] >= n for t, n in wanted.items()) and set(counts) == topics
+
     async def scenario() -> tuple[int, list[Any]]:
         async with RobotRun(config, tmp_path, record) as robot:
-            _, received = await watch(port, topics, 6.0)
+            _, received = await watch(port, topics, 120.0, until=enough)
             return await robot.stop("watched"), received
 
     code, received = asyncio.run(scenario())
     assert code == 0
+    assert enough(received)
     assert_as_recorded(received, record, topics, json.loads)
-    counts = {t: sum(1 for r in received if r[0] == t) for t in topics}
-    assert counts["/uwb"] >= 30 and counts["/imu"] >= 150  # 10 and 50 Hz for about 5 s
-    assert counts["/estimate/least_squares"] >= 30
 
 
 async def tune(port: int, requests: list[list[dict[str, Any]]], seconds: float) -> list[Any]:

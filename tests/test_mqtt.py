@@ -7,6 +7,7 @@ import contextlib
 import json
 import random
 import ssl
+from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -602,7 +603,7 @@ def test_messages_within_the_flush_interval_go_out_together_and_none_is_lost(
     """``mqtt.flush_interval_s``: one send per interval on the robot (the CPU it saves is in
     ``augbot bench``'s ``robot_cpu_pct``), every message delivered, in order."""
 
-    async def scenario() -> list[tuple[int, float]]:
+    async def scenario() -> tuple[list[tuple[int, float]], Counter[str]]:
         loop = asyncio.get_running_loop()
         topic, publisher, subscription, bridge = paced_bridge(broker, "paced", 0.4)
         arrived: list[tuple[int, float]] = []
@@ -623,22 +624,21 @@ def test_messages_within_the_flush_interval_go_out_together_and_none_is_lost(
         await asyncio.wait_for(bridge.connected.wait(), 10)
         await publisher.publish(topic, Estimate(0, "t", "paced", Point(1.0, 2.0)))
         await asyncio.wait_for(first.wait(), 10)
-        for k in range(1, 5):
+        for k in range(1, 5):  # within the interval of the first send
             await publisher.publish(topic, Estimate(k, "t", "paced", Point(1.0, 2.0)))
-            await asyncio.sleep(0.01)
         publisher.close()
         await asyncio.wait_for(runner, 10)
         await asyncio.sleep(0.3)
         listener.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await listener
-        return arrived
+        return arrived, bridge.counts
 
-    arrived = asyncio.run(scenario())
+    arrived, counts = asyncio.run(scenario())
     assert [stamp for stamp, _ in arrived] == [0, 1, 2, 3, 4]
-    times = [t for _, t in arrived]
-    assert times[1] - times[0] >= 0.3  # held for the interval after the first send ...
-    assert times[4] - times[1] < 0.2  # ... and then sent as one batch
+    # the first alone, the next four held for the interval after it, then sent as one batch
+    assert counts["batches"] == 2 and counts["batches_held"] == 1
+    assert counts["published"] == 5
 
 
 def rss_mb(pid: int) -> float:
@@ -711,21 +711,18 @@ def test_a_backlog_goes_out_at_once_whatever_the_flush_interval(broker: Mosquitt
     outbox refilled after an outage) is sent at once. Before, 200 messages per interval was a
     ceiling (4,000 a second at 0.05 s), and a fast run overflowed the outbox."""
 
-    async def scenario() -> tuple[int, float]:
-        loop = asyncio.get_running_loop()
+    async def scenario() -> Counter[str]:
         topic, publisher, subscription, bridge = paced_bridge(broker, "burst", 5.0)
         runner = asyncio.create_task(bridge.run(subscription))
         await asyncio.wait_for(bridge.connected.wait(), 10)
-        start = loop.time()
         for k in range(1000):
             await publisher.publish(topic, Estimate(k, "t", "burst", Point(1.0, 2.0)))
-        while bridge.counts["published"] < 1000 and loop.time() - start < 30:  # noqa: ASYNC110
-            await asyncio.sleep(0.01)
-        took = loop.time() - start
         publisher.close()
-        await asyncio.wait_for(runner, 30)
-        return bridge.counts["published"], took
+        await asyncio.wait_for(runner, 60)  # the bus has ended: the bridge drains its outbox
+        return bridge.counts
 
-    published, took = asyncio.run(scenario())
-    assert published >= 1000
-    assert took < 4.0  # five batches of 200; paced, they would take 20 s
+    counts = asyncio.run(scenario())
+    assert counts["published"] == 1000
+    # five batches of 200 (or a few more, smaller, as they arrive), none held for the 5 s
+    # interval but, at most, the last partial one
+    assert counts["batches"] >= 5 and counts["batches_held"] <= 1

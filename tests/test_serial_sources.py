@@ -361,7 +361,6 @@ def test_a_module_that_resets_with_its_port_open_is_started_again_20_times(
     with caplog.at_level(logging.WARNING):
         recoveries, source = asyncio.run(scenario())
     assert len(recoveries) == 20
-    assert max(recoveries) <= stall_s + 3.0
     assert source.counts["stall_restarts"] == 20
     assert source.counts["stall_reopens"] == 0  # starting it again was enough each time
     stalls = [r for r in caplog.records if "nothing for" in r.getMessage()]

@@ -21,7 +21,7 @@ from typing import Any
 from augbot.config import Config
 from augbot.core.bus import Bus, Overflow
 from augbot.core.parts import Options, RunContext
-from augbot.errors import ConfigError
+from augbot.errors import AugbotError, ConfigError
 from augbot.estimators import ESTIMATORS, enabled_estimators
 from augbot.runtime.adapters import Tuning, run_estimator, run_sink, run_source
 from augbot.runtime.supervisor import Graph, Node, Role, Supervisor
@@ -32,6 +32,7 @@ from augbot.topics import (
     DIAGNOSTICS,
     ESTIMATOR_CONFIG,
     ESTIMATOR_CONFIG_SET,
+    GROUND_TRUTH,
     IMU,
     SYNC_POINT,
     UWB,
@@ -43,6 +44,8 @@ log = logging.getLogger(__name__)
 #: The topics estimators may read when they do not say: never ground truth, which only
 #: evaluation may see.
 ESTIMATOR_INPUTS = (UWB, IMU, SYNC_POINT, ANCHOR_CONFIG)
+#: Topics no estimator may read, whatever it declares: the reference it is scored against.
+REFERENCE_ONLY = frozenset({GROUND_TRUTH.name})
 #: A source's requests are few and must hold no one up: a small queue that drops the oldest.
 REQUEST_QUEUE = 64
 
@@ -79,6 +82,11 @@ def _add_nodes(graph: Graph, config: Config, options: Options, run: RunContext) 
         estimator = tuning.create()
         node_name = f"estimator:{name}"
         wanted = estimator.inputs or ESTIMATOR_INPUTS
+        if peeking := sorted(REFERENCE_ONLY & {t.name for t in wanted}):
+            raise AugbotError(
+                f"{node_name} declares {', '.join(peeking)} as an input: only evaluation may read "
+                "the ground truth, never an estimator"
+            )
         # settings changed while running come in beside the data and keep nothing going: the
         # requests, live (what was taken is published), or in a replay what was taken then
         replay = options.mode == "replay"

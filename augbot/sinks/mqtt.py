@@ -203,7 +203,9 @@ class MqttBridge(Sink):
 
     @property
     def counters(self) -> Mapping[str, int]:
-        """published, dropped, connections, connection_failures, layouts_accepted/_rejected."""
+        """published, dropped, connections, connection_failures, layouts_accepted/_rejected;
+        batches (sends to the broker) and batches_held (those that waited for the flush
+        interval)."""
         return self.counts
 
     async def aclose(self) -> None:
@@ -406,8 +408,10 @@ class MqttBridge(Sink):
             # full batch waiting (a backlog, a simulation at max speed) goes at once
             wait = last + self.settings.flush_interval_s - loop.time()
             if wait > 0 and len(self.outbox) < BATCH:
+                self.counts["batches_held"] += 1
                 await asyncio.sleep(wait)
             last = loop.time()
+            self.counts["batches"] += 1
             batch = [self.outbox[i] for i in range(min(BATCH, len(self.outbox)))]
             results = await asyncio.gather(
                 *(client.publish(m.topic, m.payload, qos=m.qos, retain=m.retain) for m in batch),
