@@ -303,8 +303,11 @@ def test_bench_reports_every_figure_beside_its_baseline(capsys: pytest.CaptureFi
     figures: dict[str, Any] = json.loads(capsys.readouterr().out)
     assert set(figures) == {
         "bus_msgs_per_s", "bus_baseline_asyncio_queue_msgs_per_s",
+        "bus_baseline_batched_msgs_per_s",
         "sim_x_realtime", "sim_baseline_world_only_x_realtime",
-        "ls_solve_us_p50", "ls_baseline_us_p50", "ekf_update_us_p50", "ekf3d_update_us_p50",
+        "ls_solve_us_p50", "ls_baseline_us_p50", "ls_baseline_tuned_us_p50",
+        "ls_update_us_p50", "ls_baseline_tuned_update_us_p50",
+        "ekf_update_us_p50", "ekf3d_update_us_p50",
         "rigid_body_update_us_p50", "multitag_epochs_per_s",
         "replay_x_realtime", "replay_baseline_read_only_x_realtime", "replay_many_x_realtime",
         "record_scene_us_per_msg", "record_us_per_msg",

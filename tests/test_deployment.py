@@ -39,9 +39,16 @@ def test_the_service_runs_unprivileged_hardened_and_restarts() -> None:
     assert unit()["Install"]["WantedBy"] == "multi-user.target"
 
 
+def test_the_unit_waits_for_the_clock() -> None:
+    """Live stamps anchor to the system clock: the service starts once it is synchronised."""
+    unit_section = unit()["Unit"]
+    assert "time-sync.target" in unit_section["After"]
+    assert "time-sync.target" in unit_section["Wants"]
+
+
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd-analyze here")
 def test_the_unit_is_rated_ok_by_systemd_analyze_security() -> None:
-    """Before: 7.6 EXPOSED. The unit also waits for the clock (live stamps anchor to it)."""
+    """Before: 7.6 EXPOSED."""
     result = subprocess.run(
         ["systemd-analyze", "security", "--offline=yes",
          str(CONFIGS / "systemd" / "augbot.service")],
@@ -50,7 +57,6 @@ def test_the_unit_is_rated_ok_by_systemd_analyze_security() -> None:
     found = re.search(r"Overall exposure level for augbot.service: ([0-9.]+)", result.stdout)
     assert found is not None, result.stdout + result.stderr
     assert float(found.group(1)) <= 2.0
-    assert "time-sync.target" in unit()["Unit"]["After"]
 
 
 def test_the_service_config_layers_load() -> None:

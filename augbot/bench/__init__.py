@@ -27,10 +27,11 @@ class Step(NamedTuple):
 
 #: Each figure beside the figure it is compared with (its baseline, or a sibling in the run).
 BASELINES: dict[str, str] = {
-    "ls_solve_us_p50": "ls_baseline_us_p50",
+    "ls_solve_us_p50": "ls_baseline_tuned_us_p50",
+    "ls_update_us_p50": "ls_baseline_tuned_update_us_p50",
     "ekf3d_update_us_p50": "ekf_update_us_p50",
     "rigid_body_update_us_p50": "ekf_update_us_p50",
-    "bus_msgs_per_s": "bus_baseline_asyncio_queue_msgs_per_s",
+    "bus_msgs_per_s": "bus_baseline_batched_msgs_per_s",
     "sim_x_realtime": "sim_baseline_world_only_x_realtime",
     "replay_x_realtime": "replay_baseline_read_only_x_realtime",
     "replay_many_x_realtime": "replay_x_realtime",
@@ -63,7 +64,10 @@ def steps(*, quick: bool = False) -> list[Step]:
     return [
         Step("least squares", with_frames(lambda f: {
             "ls_solve_us_p50": estimators.ls_solve_us(f),
-            "ls_baseline_us_p50": estimators.ls_baseline_us(f[:500])})),
+            "ls_baseline_us_p50": estimators.ls_baseline_us(f[:500]),
+            "ls_baseline_tuned_us_p50": estimators.ls_baseline_tuned_us(f[:500]),
+            "ls_update_us_p50": estimators.ls_update_us(f),
+            "ls_baseline_tuned_update_us_p50": estimators.ls_baseline_tuned_update_us(f[:500])})),
         Step("EKF", with_frames(lambda f: {
             "ekf_update_us_p50": estimators.ekf_update_us(f),
             "ekf3d_update_us_p50": estimators.ekf3d_update_us(max(int(2000 * scale), 50)),
@@ -74,7 +78,9 @@ def steps(*, quick: bool = False) -> list[Step]:
         Step("bus", lambda: {
             "bus_msgs_per_s": best_of(3, lambda: bus.bus_fanout(messages)),
             "bus_baseline_asyncio_queue_msgs_per_s":
-                best_of(3, lambda: bus.queue_fanout(messages))}),
+                best_of(3, lambda: bus.queue_fanout(messages)),
+            "bus_baseline_batched_msgs_per_s":
+                best_of(3, lambda: bus.queue_fanout(messages, batched=True))}),
         Step("simulation", lambda: {
             "sim_x_realtime": max(runs.sim_x_realtime(sim_s) for _ in range(2)),
             "sim_baseline_world_only_x_realtime":

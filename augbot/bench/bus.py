@@ -1,4 +1,5 @@
-"""The bus: deliveries per second, 1 publisher to 4 subscribers, beside ``asyncio.Queue``."""
+"""The bus: deliveries per second, 1 publisher to 4 subscribers, beside ``asyncio.Queue``
+consumed one ``get()`` at a time and, the fairer comparison, drained in batches."""
 
 from __future__ import annotations
 
@@ -50,8 +51,10 @@ async def bus_fanout(messages: int) -> float:
     return sum(received) / elapsed
 
 
-async def queue_fanout(messages: int) -> float:
-    """The baseline: the same fan-out over one ``asyncio.Queue`` per subscriber."""
+async def queue_fanout(messages: int, *, batched: bool = False) -> float:
+    """The baseline: the same fan-out over one ``asyncio.Queue`` per subscriber, each consumer
+    awaiting ``get()`` once per message or, ``batched``, awaiting one and then taking whatever
+    else waits (``get_nowait`` until empty), as augbot's consumers take their batches."""
     queues: list[asyncio.Queue[Point | None]] = [
         asyncio.Queue(BUS_QUEUE) for _ in range(BUS_SUBSCRIBERS)
     ]
@@ -59,8 +62,18 @@ async def queue_fanout(messages: int) -> float:
 
     async def consume(index: int) -> None:
         queue = queues[index]
-        while await queue.get() is not None:
-            received[index] += 1
+        if not batched:
+            while await queue.get() is not None:
+                received[index] += 1
+            return
+        while True:
+            batch = [await queue.get()]
+            while not queue.empty():
+                batch.append(queue.get_nowait())
+            if batch[-1] is None:
+                received[index] += len(batch) - 1
+                return
+            received[index] += len(batch)
 
     async def produce() -> None:
         message = Point(1.0, 2.0, 3.0)
@@ -75,4 +88,7 @@ async def queue_fanout(messages: int) -> float:
         for index in range(BUS_SUBSCRIBERS):
             group.create_task(consume(index))
         group.create_task(produce())
-    return sum(received) / (time.perf_counter() - start)
+    elapsed = time.perf_counter() - start
+    if received != [messages] * BUS_SUBSCRIBERS:
+        raise RuntimeError(f"queue benchmark lost messages: {received}")
+    return sum(received) / elapsed

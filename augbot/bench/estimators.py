@@ -73,6 +73,79 @@ def ls_baseline_us(frames: list[Any]) -> float:
     return p50_us(times)
 
 
+def _frame_arrays(frame: Any) -> tuple[Any, Any]:
+    import numpy as np  # noqa: PLC0415
+
+    anchors = np.array([(r.position.x, r.position.y, r.position.z) for r in frame.ranges])
+    return anchors, np.array([r.range_m for r in frame.ranges])
+
+
+def _tuned_solve(anchors: Any, ranges: Any, start: Any, z: float) -> Any:
+    """scipy's solve as a careful user tunes it: Levenberg–Marquardt (MINPACK) on the ranges
+    themselves, with the analytic Jacobian, from the last fix."""
+    import numpy as np  # noqa: PLC0415
+    from scipy.optimize import least_squares  # noqa: PLC0415
+
+    dz2 = (anchors[:, 2] - z) ** 2
+
+    def residuals(p: Any) -> Any:
+        return np.sqrt((anchors[:, 0] - p[0]) ** 2 + (anchors[:, 1] - p[1]) ** 2 + dz2) - ranges
+
+    def jacobian(p: Any) -> Any:
+        dx, dy = p[0] - anchors[:, 0], p[1] - anchors[:, 1]
+        d = np.sqrt(dx**2 + dy**2 + dz2)
+        return np.column_stack((dx / d, dy / d))
+
+    return least_squares(residuals, start, jac=jacobian, method="lm").x
+
+
+def ls_baseline_tuned_us(frames: list[Any]) -> float:
+    """The strongest fair baseline for the bare solve: :func:`_tuned_solve`, warm (median, µs)."""
+    import numpy as np  # noqa: PLC0415
+
+    z = 0.15
+    clock = time.perf_counter
+    arrays = [_frame_arrays(f) for f in frames]
+    last = np.mean(arrays[0][0][:, :2], axis=0)
+    times = []
+    for anchors, ranges in arrays:
+        start = clock()
+        last = _tuned_solve(anchors, ranges, last, z)
+        times.append(clock() - start)
+    return p50_us(times)
+
+
+def ls_update_us(frames: list[Any]) -> float:
+    """``LeastSquares.update`` on one frame, whole: its checks, the solve, the estimate."""
+    from augbot.config import Config  # noqa: PLC0415
+    from augbot.estimators.least_squares import LeastSquares  # noqa: PLC0415
+
+    return _update_p50_us(LeastSquares.from_config(Config()), frames)
+
+
+def ls_baseline_tuned_update_us(frames: list[Any]) -> float:
+    """The same bookkeeping around the tuned scipy solve: the frame's ranges into arrays, the
+    solve from the tag's last fix, an :class:`Estimate` made (median, µs)."""
+    import numpy as np  # noqa: PLC0415
+
+    from augbot.messages import Estimate, Point  # noqa: PLC0415
+
+    z = 0.15
+    clock = time.perf_counter
+    last: dict[str, Any] = {}
+    times = []
+    for frame in frames:
+        start = clock()
+        anchors, ranges = _frame_arrays(frame)
+        begin = last.get(frame.tag_id)
+        if begin is None:
+            begin = np.mean(anchors[:, :2], axis=0)
+        fix = last[frame.tag_id] = _tuned_solve(anchors, ranges, begin, z)
+        Estimate(frame.stamp_ns, frame.tag_id, "scipy", Point(float(fix[0]), float(fix[1]), z))
+        times.append(clock() - start)
+    return p50_us(times)
+
+
 def ekf_update_us(frames: list[Any]) -> float:
     """One EKF step on a frame of 5 ranges: predict to its stamp, gate and apply each range."""
     from augbot.config import Config  # noqa: PLC0415

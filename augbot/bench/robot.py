@@ -14,6 +14,7 @@ import importlib.util
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -73,7 +74,7 @@ def robot_footprint(
         ]  # fmt: skip
         for feeder in feeders:
             feeder.start()
-        command = [sys.executable, "-m", "augbot", "--log-level", "warning", "run",
+        command = [sys.executable, "-m", "augbot", "--log-level", "info", "run",
                    "--mode", "robot", "--duration", str(WARM_UP_S + seconds + 3.0),
                    "--no-progress", "--set", "drive.enabled=false",
                    "--set", f"uwb.port='{uwb_path}'",
@@ -87,8 +88,10 @@ def robot_footprint(
             port = free_port()
             command += ["--live", "--set", f"viz.port={port}"]
             client = FoxgloveClient(port)
+        log_path = folder / "robot.log"
+        log_file = log_path.open("wb")  # a file, not a pipe: a full pipe would stall the run
         process = subprocess.Popen(  # noqa: S603 - our own interpreter and module
-            command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+            command, stdout=subprocess.DEVNULL, stderr=log_file
         )
         if client is not None:
             client.start()
@@ -98,8 +101,9 @@ def robot_footprint(
             time.sleep(seconds)
             cpu, elapsed = _cpu_s(process.pid) - start_cpu, time.monotonic() - start
             rss = _rss_mb(process.pid)
-            _, errors = process.communicate(timeout=60)
+            process.wait(timeout=60)
         finally:
+            log_file.close()
             stop.set()
             if client is not None:
                 client.stop()
@@ -108,12 +112,39 @@ def robot_footprint(
                 process.wait()
         for feeder in feeders:
             feeder.join()
+    errors = log_path.read_text(errors="replace")
     if process.returncode != 0:
         raise RuntimeError(
-            f"robot benchmark run failed with exit code {process.returncode}: "
-            f"{errors.decode(errors='replace')[-2000:]}"
+            f"robot benchmark run failed with exit code {process.returncode}: {errors[-2000:]}"
         )
+    _check_flow(errors, WARM_UP_S + seconds)
     return 100.0 * cpu / elapsed, rss
+
+
+#: A CPU figure counts only if at least this share of the frames and samples the devices sent
+#: over the measurement became estimates and filter inputs.
+FLOW_SHARE = 0.9
+
+
+def _check_flow(log: str, seconds: float) -> None:
+    """The run's own end-of-run counts (``estimator:<name>: N estimates from M inputs``) say
+    the data flowed: least squares answered at least :data:`FLOW_SHARE` of the UWB frames of
+    ``seconds`` at :data:`UWB_HZ`, and the EKF took as many of its frames and IMU samples. A
+    figure measured on a run where they did not (a port that never opened, a parser that
+    refused every line) would be a figure of an idle process: the bench run fails instead."""
+    found = {m["name"]: (int(m["estimates"]), int(m["inputs"]))
+             for m in re.finditer(r"estimator:(?P<name>\w+): (?P<estimates>\d+) estimates "
+                                  r"from (?P<inputs>\d+) inputs", log)}  # fmt: skip
+    frames = FLOW_SHARE * UWB_HZ * seconds
+    samples = FLOW_SHARE * (UWB_HZ + IMU_HZ) * seconds
+    estimates = found.get("least_squares", (0, 0))[0]
+    inputs = found.get("ekf", (0, 0))[1]
+    if estimates < frames or inputs < samples:
+        raise RuntimeError(
+            f"robot benchmark: too little flowed to measure ({estimates} least_squares estimates, "
+            f"at least {frames:.0f} expected; {inputs} ekf inputs, at least {samples:.0f}): "
+            f"{log[-2000:]}"
+        )
 
 
 @contextlib.contextmanager

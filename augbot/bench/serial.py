@@ -38,19 +38,22 @@ def _line_to_estimate_ms(lines: int) -> tuple[float, float]:
                ("1150", 0.0, 0.0, 2.25)]  # fmt: skip
 
     def line(k: int) -> bytes:
+        """Line ``k``: its number in the firmware fix's x (cm), so that each estimate is paired
+        with the line it answers through its frame's stamp, not by its place in a list."""
         x, y = 2.0 + (k % 50) * 0.01, 3.0
         parts = [f"DIST,{len(anchors)}"]
         for i, (a, ax, ay, az) in enumerate(anchors):
             r = math.sqrt((ax - x) ** 2 + (ay - y) ** 2 + (az - 0.15) ** 2)
             parts.append(f"AN{i},{a},{ax:.2f},{ay:.2f},{az:.2f},{r:.2f}")
-        return (",".join(parts) + ",POS,2.00,3.00,0.15,99\r\n").encode()
+        return (",".join(parts) + f",POS,{k / 100:.2f},3.00,0.15,99\r\n").encode()
 
     master, slave = os.openpty()
     tty.setraw(slave)
     path = os.ttyname(slave)
     config = load_config(None, [f"uwb.port='{path}'", "drive.enabled=false"])
-    written: list[float] = []
-    received: list[float] = []
+    written: dict[int, float] = {}
+    line_of: dict[int, int] = {}  # a frame's stamp → the line it came from
+    received: dict[int, float] = {}  # an estimate's stamp → when it was on the bus
 
     async def scenario() -> None:
         bus_ = Bus()
@@ -59,22 +62,24 @@ def _line_to_estimate_ms(lines: int) -> tuple[float, float]:
         ls = LeastSquares.from_config(config)
         sub = bus_.subscribe(UWB.name, maxsize=4096, name="ls")
         out = bus_.publisher(estimate_topic(ls.name), DIAGNOSTICS, name="ls")
-        watch = bus_.subscribe(estimate_topic(ls.name).name, maxsize=4096, name="watch")
+        watch = bus_.subscribe(estimate_topic(ls.name).name, UWB.name, maxsize=4096,
+                               name="watch")  # fmt: skip
         bus_.start()
 
         async def listen() -> None:
             with watch:
-                async for _ in watch:
-                    received.append(time.perf_counter())  # noqa: PERF401 - the arrival time
+                async for topic, message in watch:
+                    if topic == UWB.name and message.firmware is not None:
+                        line_of[message.stamp_ns] = round(message.firmware.position.x * 100)
+                    elif topic != UWB.name:
+                        received[message.stamp_ns] = time.perf_counter()
 
         async def feed() -> None:
-            for k in range(60):  # frames already flowing: the source sends no command
+            for k in range(lines, lines + 60):  # frames already flowing: no command is sent
                 os.write(master, line(k))
                 await asyncio.sleep(0.005)
-            written.clear()
-            received.clear()
             for k in range(lines):
-                written.append(time.perf_counter())
+                written[k] = time.perf_counter()
                 os.write(master, line(k))
                 await asyncio.sleep(0.005)
             await asyncio.sleep(0.2)
@@ -94,9 +99,11 @@ def _line_to_estimate_ms(lines: int) -> tuple[float, float]:
         finally:
             os.close(master)
             os.close(slave)
-    if len(received) < lines:
-        raise RuntimeError(f"latency benchmark: {len(received)} of {lines} estimates arrived")
-    latencies = [(r - w) * 1000 for w, r in zip(written, received[-lines:], strict=True)]
+    paired = {line_of[stamp]: at for stamp, at in received.items() if stamp in line_of}
+    answered = [k for k in range(lines) if k in paired]
+    if len(answered) < lines:
+        raise RuntimeError(f"latency benchmark: {len(answered)} of {lines} lines were answered")
+    latencies = [(paired[k] - written[k]) * 1000 for k in answered]
 
     solver = LeastSquares.from_config(config)
     plain = []
