@@ -442,6 +442,7 @@ def mutated_lines(rng: random.Random, valid: list[str], n: int) -> list[bytes]:
     return out
 
 
+@pytest.mark.timeout(600)  # half a million lines through ptys: 1-2 minutes, more when loaded
 def test_250k_mutated_lines_per_device_into_robot_mode(tmp_path: Path) -> None:
     """Through real ptys into a running robot mode: it stays up, nothing non-finite or
     implausible reaches /uwb, /imu or an estimate, and every line is accounted for."""
