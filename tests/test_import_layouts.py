@@ -221,64 +221,38 @@ def one_line_error(arguments: list[str], capsys: pytest.CaptureFixture[str]) -> 
     return err
 
 
-def test_one_anchor_s_file_alone_is_exit_2_not_a_one_sided_recording(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize(
+    ("old", "new", "expected"),
+    [
+        # one file of a file-per-anchor set: not a one-sided recording
+        ('file = "anchor_*.csv"', 'file = "anchor_3.csv"',
+         ["ranges from 1 anchor(s) only (3)", "a list or a glob"]),
+        ('"anchor_*.csv"', '"uwb_*.csv"', ["ranges.file: 'uwb_*.csv' matches no file in"]),
+        # the tag column pointed at a number: every row is of a tag not listed
+        ('long = { range = "range"', 'long = { tag = "z", range = "range"',
+         ["no usable range", "range of a tag not in ranges.tags ('1.0000')"]),
+        ('position = ["x", "y", "z"]', "position = [10, 11, 12]",
+         ["ground_truth: no valid sample in anchor_*.csv", "240 row(s) read"]),
+        ('time = { column = "t", format = "s" }\nposition',
+         'time = { column = "t", format = "ms" }\nposition',
+         ["do not overlap in time", "time.offset_s"]),
+        ('position = ["x", "y", "z"]', 'position = ["x", "y", "z"]\nvalid_column = "nothing"',
+         ["has no column 'nothing'"]),
+    ],
+)  # fmt: skip
+def test_a_spec_that_cannot_make_a_recording_worth_replaying_is_exit_2_saying_why(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], old: str, new: str, expected: list[str]
 ) -> None:
     data = tmp_path / "drone"
     write_drone(data, seconds=3)
-    spec = tmp_path / "one.toml"
-    spec.write_text(DRONE_SPEC.replace('file = "anchor_*.csv"', 'file = "anchor_3.csv"', 1))
-    out = tmp_path / "one.mcap"
+    spec = tmp_path / "spec.toml"
+    assert old in DRONE_SPEC
+    spec.write_text(DRONE_SPEC.replace(old, new, 1))
+    out = tmp_path / "x.mcap"
     err = one_line_error(["import-csv", str(spec), "--data", str(data), "--out", str(out)], capsys)
-    assert "ranges from 1 anchor(s) only (3)" in err and "a list or a glob" in err
+    for text in expected:
+        assert text in err
     assert not out.exists()
-
-
-def test_a_glob_that_matches_nothing_names_itself(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    data = tmp_path / "drone"
-    write_drone(data, seconds=3)
-    spec = tmp_path / "glob.toml"
-    spec.write_text(DRONE_SPEC.replace('"anchor_*.csv"', '"uwb_*.csv"', 1))
-    err = one_line_error(["import-csv", str(spec), "--data", str(data),
-                          "--out", str(tmp_path / "x.mcap")], capsys)  # fmt: skip
-    assert "ranges.file: 'uwb_*.csv' matches no file in" in err
-
-
-def test_a_tag_column_pointed_at_the_ranges_is_exit_2_naming_the_tag(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    data = tmp_path / "drone"
-    write_drone(data, seconds=3)
-    spec = tmp_path / "tag.toml"
-    spec.write_text(DRONE_SPEC.replace('long = { range = "range"', 'long = { tag = "z", '
-                                       'range = "range"'))  # fmt: skip
-    err = one_line_error(["import-csv", str(spec), "--data", str(data),
-                          "--out", str(tmp_path / "x.mcap")], capsys)  # fmt: skip
-    assert "no usable range" in err and "range of a tag not in ranges.tags ('1.0000')" in err
-
-
-def test_truth_that_is_never_valid_or_never_overlaps_is_exit_2(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    data = tmp_path / "drone"
-    write_drone(data, seconds=3)
-    spec = tmp_path / "truth.toml"
-    spec.write_text(DRONE_SPEC.replace('position = ["x", "y", "z"]', 'position = ["range", "t"]'
-                                       '\nvalid_column = "nothing"'))  # fmt: skip
-    err = one_line_error(["import-csv", str(spec), "--data", str(data),
-                          "--out", str(tmp_path / "x.mcap")], capsys)  # fmt: skip
-    assert "has no column 'nothing'" in err
-    spec.write_text(
-        DRONE_SPEC.replace(
-            'time = { column = "t", format = "s" }\nposition',
-            'time = { column = "t", format = "ms" }\nposition',
-        )
-    )
-    err = one_line_error(["import-csv", str(spec), "--data", str(data),
-                          "--out", str(tmp_path / "x.mcap")], capsys)  # fmt: skip
-    assert "do not overlap in time" in err and "time.offset_s" in err
 
 
 @pytest.mark.parametrize(

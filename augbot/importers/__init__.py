@@ -2,7 +2,43 @@
 
 from __future__ import annotations
 
+import tomllib
+from pathlib import Path
+from typing import TYPE_CHECKING, TypeVar
+
+from pydantic import BaseModel, ValidationError
+
+from augbot.errors import ConfigError
 from augbot.messages import Anchor, AnchorConfig, UwbFrame
+
+if TYPE_CHECKING:
+    from augbot.config import Config
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def load_toml(path: Path, model: type[M], what: str) -> M:
+    """The ``what`` (an import spec, a bag map) at ``path``, as ``model``; a
+    :class:`ConfigError` naming the file and the key otherwise."""
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise ConfigError(f"{path}: no such {what}") from exc
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read the {what}: {exc}") from exc
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        key = ".".join(str(p) for p in first["loc"]) or "<top level>"
+        raise ConfigError(f"{path}: {key}: {first['msg']}") from None
+
+
+def import_metadata(config: Config, source: str, data_mode: str) -> dict[str, str]:
+    """An imported recording's run metadata: its config (the data's too) and its source."""
+    described = config.model_dump_json()
+    return {"mode": "import", "data_mode": data_mode, "config": described,
+            "data_config": described, "source": source}  # fmt: skip
 
 
 class AnchorLayout:

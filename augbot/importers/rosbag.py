@@ -41,20 +41,19 @@ from __future__ import annotations
 import importlib
 import logging
 import math
-import tomllib
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, ValidationError
+from pydantic import Field
 
 from augbot.config import Config
 from augbot.core.settings import AnchorSpec, ControlPointSpec, Id, Section
 from augbot.errors import AugbotError, ConfigError, RecordingError
 from augbot.geometry.angles import wrap_angle
-from augbot.importers import AnchorLayout
+from augbot.importers import AnchorLayout, import_metadata, load_toml
 from augbot.importers.tables import read_anchors_file
 from augbot.messages import (
     Anchor,
@@ -174,18 +173,7 @@ class BagMap(Section):
 def load_map(path: Path) -> tuple[BagMap, Path]:
     """The map at ``path`` and the folder its files are relative to; a :class:`ConfigError`
     naming the file and the key otherwise."""
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{path}: no such bag map") from exc
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read the bag map: {exc}") from exc
-    try:
-        return BagMap.model_validate(data), path.parent
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        key = ".".join(str(p) for p in first["loc"]) or "<top level>"
-        raise ConfigError(f"{path}: {key}: {first['msg']}") from None
+    return load_toml(path, BagMap, "bag map"), path.parent
 
 
 def _rosbags() -> Any:
@@ -642,13 +630,8 @@ def _write(
     items: list[tuple[str, Message]], config: Config, bag: Path, out: Path | str, report: BagReport
 ) -> None:
     items.sort(key=lambda item: item[1].stamp_ns)  # stable: a layout stays before its frame
-    described = config.model_dump_json()
     with recording_to(out) as writer:
-        writer.add_metadata(
-            RUN_METADATA,
-            {"mode": "import", "data_mode": "robot", "config": described,
-             "data_config": described, "source": str(bag)},
-        )  # fmt: skip
+        writer.add_metadata(RUN_METADATA, import_metadata(config, str(bag), "robot"))
         for topic, message in items:
             writer.write(topic, message)
             report.written[topic] += 1

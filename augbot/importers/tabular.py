@@ -31,7 +31,6 @@ from __future__ import annotations
 import logging
 import math
 import re
-import tomllib
 from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -44,6 +43,7 @@ from augbot.config import Config
 from augbot.core.settings import XY, AnchorSpec, Finite, Id, PositiveFloat, Section
 from augbot.errors import ConfigError, RecordingError
 from augbot.geometry.angles import wrap_angle
+from augbot.importers import import_metadata, load_toml
 from augbot.importers.tables import (
     WHITESPACE,
     Clock,
@@ -374,18 +374,7 @@ def _listed(counts: Counter[str]) -> str:
 
 def load_spec(path: Path) -> ImportSpec:
     """The spec at ``path``; a :class:`ConfigError` naming the file and the key otherwise."""
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{path}: no such import spec") from exc
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read the import spec: {exc}") from exc
-    try:
-        return ImportSpec.model_validate(data)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        key = ".".join(str(p) for p in first["loc"]) or "<top level>"
-        raise ConfigError(f"{path}: {key}: {first['msg']}") from None
+    return load_toml(path, ImportSpec, "import spec")
 
 
 # -- ranges -----------------------------------------------------------------------------------
@@ -887,14 +876,9 @@ def import_csv(
         config, items, report = read(spec, base, start_s=start_s, end_s=end_s)
     except ConfigError as exc:
         raise ConfigError(f"{spec_path}: {exc}") from None
-    described = config.model_dump_json()
+    source = f"{spec_path} ({spec.name or 'unnamed'})"
     with recording_to(out) as writer:
-        writer.add_metadata(
-            RUN_METADATA,
-            {"mode": "import", "data_mode": "import", "config": described,
-             "data_config": described,
-             "source": f"{spec_path} ({spec.name or 'unnamed'})"},
-        )  # fmt: skip
+        writer.add_metadata(RUN_METADATA, import_metadata(config, source, "import"))
         for topic, message in items:
             writer.write(topic, message)
             report.written[topic] += 1

@@ -30,7 +30,7 @@ from augbot.codecs import LineError
 from augbot.codecs.dwm1001 import Limits, decode
 from augbot.config import Config
 from augbot.errors import RecordingError
-from augbot.importers import AnchorLayout
+from augbot.importers import AnchorLayout, import_metadata
 from augbot.messages import Counter as DiagnosticCounter
 from augbot.messages import Diagnostics, UwbFrame
 from augbot.recording import RUN_METADATA, recording_to
@@ -118,13 +118,8 @@ def import_uart(
     anchors = AnchorLayout()
     timeline = _Timeline(round(1e9 / rate_hz), counts)
     number = 0
-    described = config.model_dump_json()
     with recording_to(out) as writer:
-        writer.add_metadata(
-            RUN_METADATA,
-            {"mode": "import", "data_mode": "robot", "config": described,
-             "data_config": described, "source": str(capture)},
-        )  # fmt: skip
+        writer.add_metadata(RUN_METADATA, import_metadata(config, str(capture), "robot"))
         for number, raw in enumerate(_split(data), start=1):
             stamp, how, line = _stamp(raw, tz)
             if stamp is not None:
