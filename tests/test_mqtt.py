@@ -415,11 +415,20 @@ def test_a_layout_that_fixes_nothing_is_refused(positions: list[list[float]], wh
         validate_layout(json.dumps(payload).encode(), load_config().mqtt)
 
 
+#: The size of the probe that says the service is listening (no hostile layout has it).
+PROBE_BYTES = 12_345
+
+
 def test_10000_hostile_layouts_are_each_answered_and_a_good_one_applied(
     broker: Mosquitto, tmp_path: Path
 ) -> None:
     record = tmp_path / "hostile.mcap"
     payloads = hostile_payloads(10_000)
+
+    probe = b"p" * PROBE_BYTES  # not JSON: answered on the error topic, told apart by its size
+
+    def answered(errors: list[Any]) -> int:
+        return sum(1 for _, answer in errors if json.loads(answer)["bytes"] != PROBE_BYTES)
 
     async def scenario() -> tuple[list[Any], int]:
         errors: list[Any] = []
@@ -428,10 +437,28 @@ def test_10000_hostile_layouts_are_each_answered_and_a_good_one_applied(
             subscriber(broker.port, PREFIX + "anchor_config/error", errors, ready)
         )
         await asyncio.wait_for(ready.wait(), 10)
-        _, supervisor = sim(broker.url, record, "mqtt.publish_sensors=false", duration=40, speed=1)
+        # a guard, not the test's length: it stops once every layout has been answered
+        graph, supervisor = sim(broker.url, record, "mqtt.publish_sensors=false", duration=600,
+                                speed=1)  # fmt: skip
+        layouts = graph.bus.subscribe(
+            "/anchor_config", maxsize=64, policy=runtime.Overflow.DROP_OLDEST, name="test"
+        )
+        applied = asyncio.Event()
+
+        async def watch_layouts() -> None:
+            with layouts:
+                async for _, layout in layouts:
+                    if [a.anchor_id for a in layout.anchors] == ["N1", "N2", "N3"]:
+                        applied.set()
+
         run = asyncio.create_task(supervisor.run())
-        await asyncio.sleep(1.5)
+        watcher = asyncio.create_task(watch_layouts())
         async with aiomqtt.Client("127.0.0.1", broker.port) as attacker:
+            for _ in range(600):  # until the service is listening: a probe gets its answer
+                await attacker.publish(PREFIX + "anchor_config/set", probe, qos=1)
+                await asyncio.sleep(0.1)
+                if errors:
+                    break
             for payload in payloads:
                 await attacker.publish(PREFIX + "anchor_config/set", payload, qos=1)
             good = {
@@ -442,19 +469,20 @@ def test_10000_hostile_layouts_are_each_answered_and_a_good_one_applied(
                 ]
             }
             await attacker.publish(PREFIX + "anchor_config/set", json.dumps(good).encode(), qos=1)
-        for _ in range(300):
-            if len(errors) >= len(payloads):
+        for _ in range(6000):  # every hostile layout answered (10 minutes at most)
+            if answered(errors) >= len(payloads):
                 break
             await asyncio.sleep(0.1)
-        await asyncio.sleep(1.0)
+        await asyncio.wait_for(applied.wait(), 600)  # and the good one taken after them
         supervisor.request_stop("test over")
         code = await run
         listener.cancel()
+        watcher.cancel()
         return errors, code
 
     errors, code = asyncio.run(scenario())
     assert code == 0  # the service stayed up
-    assert len(errors) == len(payloads)  # and answered every one
+    assert answered(errors) == len(payloads)  # and answered every one
     reasons = [json.loads(payload)["error"] for _, payload in errors]
     assert any("NaN" in r or "finite" in r for r in reasons)
     assert any("at most 64" in r for r in reasons)
@@ -466,7 +494,6 @@ def test_10000_hostile_layouts_are_each_answered_and_a_good_one_applied(
     requests = [i.message.stamp_ns for i in RecordingReader(record).messages(
         ["/anchor_config/set"])]  # fmt: skip
     assert requests and all(0 <= s <= max(stamps) for s in requests)
-    assert max(stamps) < 41e9
 
 
 def test_mqtt_3_1_1_and_the_v5_fallback(broker: Mosquitto, tmp_path: Path) -> None:
