@@ -283,6 +283,12 @@ def test_a_map_naming_a_topic_the_bag_lacks_is_exit_2_listing_its_topics(
     err = capsys.readouterr().err
     assert "'/vicon/drone' is not in the bag" in err
     assert "/tf (tf2_msgs/msg/TFMessage)" in err and "Traceback" not in err
+    # a topic of a type that is no pose: refused by name, not a crash in the middle
+    (tmp_path / "map.toml").write_text('[ground_truth]\ntopic = "/nlink_linktrack_nodeframe2"\n')
+    assert main(["import-bag", str(bag), "--out", str(tmp_path / "x.mcap"),
+                 "--map", str(tmp_path / "map.toml")]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert "is a nlink_parser/msg/LinktrackNodeframe2, not one of geometry_msgs" in err
 
 
 def test_a_ros2_export_holds_every_estimate_with_its_covariance(tmp_path: Path) -> None:

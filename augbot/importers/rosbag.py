@@ -276,13 +276,20 @@ class _Conversion:
     def choose(self, topics: dict[str, str]) -> None:
         """The ground truth's and the IMU's topics: the map's, or the only one of its kind."""
         m = self.mapping
-        for choice, kinds, what in ((m.ground_truth, AUTO_TRUTH_TYPES, "ground truth"),
-                                    (m.imu, (IMU_TYPE,), "IMU")):  # fmt: skip
+        for choice, kinds, allowed, what in (
+            (m.ground_truth, AUTO_TRUTH_TYPES, POSE_TYPES, "ground truth"),
+            (m.imu, (IMU_TYPE,), (IMU_TYPE,), "IMU"),
+        ):
             if choice is not None:
                 if choice.topic not in topics:
                     raise RecordingError(
                         f"the map's {what} topic {choice.topic!r} is not in the bag; its topics: "
                         + _listed(topics)
+                    )
+                if topics[choice.topic] not in allowed:
+                    raise RecordingError(
+                        f"the map's {what} topic {choice.topic!r} is a {topics[choice.topic]}, "
+                        f"not one of {', '.join(allowed)}"
                     )
                 chosen = choice.topic
             else:
