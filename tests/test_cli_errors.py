@@ -88,9 +88,20 @@ def test_ctrl_c_while_reading_exits_130_quietly(command: list[str], tmp_path: Pa
     args = [str(tmp_path / "out") if a == "OUT" else a for a in command[1:]]
     process = augbot_process(command[0], str(fifo), *args, stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE)  # fmt: skip
-    time.sleep(2.0)
-    process.send_signal(signal.SIGINT)
-    _, err = process.communicate(timeout=30)
+    writer = None
+    for _ in range(1200):  # until the command has opened the recording (60 s at most)
+        try:
+            writer = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)  # ENXIO while nobody reads
+            break
+        except OSError:
+            assert process.poll() is None, process.communicate()
+            time.sleep(0.05)
+    assert writer is not None, "the command never opened the recording"
+    try:
+        process.send_signal(signal.SIGINT)  # it is reading: blocked on the FIFO
+        _, err = process.communicate(timeout=30)
+    finally:
+        os.close(writer)
     assert process.returncode == 130
     assert not any(t in err for t in TRACEBACK), err
 
