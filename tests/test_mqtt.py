@@ -542,7 +542,9 @@ def bridge_against(
             publisher.close()
             run.cancel()
             with contextlib.suppress(asyncio.CancelledError):
-                await run
+                # bounded: once, with a second suite beside it, this test hung past its 120 s
+                # guard somewhere in here; a hang is then a failure that says where
+                await asyncio.wait_for(run, 30)
             return bridge
 
     bridge = asyncio.run(scenario())
