@@ -18,6 +18,7 @@ import pytest
 
 from augbot.cli import main
 from augbot.importers.rosbag import typestore
+from augbot.recording import RecordingReader
 from tests.test_import_layouts import DRONE_ANCHORS, drone_pose, fixes_and_frames, scipy_fix
 
 T0_NS = 1_700_000_000 * 10**9
@@ -92,7 +93,7 @@ def write_linktrack_ros1(path: Path, seconds: float = 20.0, *, anchors: bool = T
                 listed = [node1(1, a, np.array(p, dtype=np.float32)) for a, p in ANCHORS.items()]
                 message = nodeframe1(3, 0, 0, 0, 5.0, listed)
                 writer.write(nodes, ns, store.serialize_ros1(message, nodeframe1.__msgtype__))
-            if k % 10 == 0:
+            if k % 10 == 5:  # the IMU and the motion capture start before the first frame
                 f32 = np.float32
                 message = tagframe(2, 0, k, k, 5.0, np.zeros(3, f32), np.zeros(3, f32),
                                    np.zeros(3, f32), np.array(ranges_at(s), f32),
@@ -164,6 +165,9 @@ def test_a_linktrack_ros1_bag_imports_with_its_anchors_imu_and_motion_capture(
     # float32 ranges (LinkTrack's own) and 3D truth kept: a 3D score within a few millimetres
     assert result["estimators_3d"]["least_squares"]["rmse_m"] < 0.01
     assert {tag for _, tag in fixes_and_frames(replayed)[1]} == {"T0"}  # LinkTrack's tag 0
+    # the samples read before the first frame are the same tag's as those after it
+    items = list(RecordingReader(replayed).messages(["/imu", "/ground_truth"]))
+    assert {i.message.tag_id for i in items} == {"T0"}
 
 
 def test_odometry_is_the_reference_only_when_the_map_names_it(tmp_path: Path) -> None:

@@ -43,7 +43,7 @@ import logging
 import math
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -131,6 +131,8 @@ POSE_TYPES = (
 #: none (what motion capture publishes); odometry, ``/tf`` and a pose with covariance (often a
 #: localiser's own estimate) are taken only when the map names them.
 AUTO_TRUTH_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/TransformStamped")
+#: The tag of an IMU sample or a truth sample until every frame is read (then the only tag's).
+UNTAGGED = ""
 #: How a message that does not decode is counted.
 DECODE = "messages that do not decode:"
 #: LinkTrack's node role of an anchor.
@@ -321,7 +323,7 @@ class _Conversion:
         if kind in NODE_RANGES:
             return self._framed(self._nodeframe(message, bag_ns))
         if kind == IMU_TYPE and topic == self.imu_topic:
-            tag = (self.mapping.imu and self.mapping.imu.tag) or self._only_tag()
+            tag = (self.mapping.imu and self.mapping.imu.tag) or UNTAGGED
             return [(IMU.name, _imu(message, bag_ns, tag, self.skipped))]
         if topic == self.truth_topic:
             return self._truth(kind, message, bag_ns)
@@ -334,8 +336,22 @@ class _Conversion:
             return [(estimate_topic(name).name, estimate)]
         return []
 
-    def _only_tag(self) -> str:
+    def only_tag(self) -> str:
+        """The tag of IMU samples and truth the map gives none: the bag's only tag (known once
+        every frame is read), else ``tag.id``."""
         return next(iter(self.tags)) if len(self.tags) == 1 else self.config.tag.id
+
+    def tagged(self, items: list[tuple[str, Message]]) -> list[tuple[str, Message]]:
+        """``items`` with every :data:`UNTAGGED` message given :meth:`only_tag`: the same tag
+        for a sample read before the first frame as for one read after it."""
+        tag = self.only_tag()
+        out: list[tuple[str, Message]] = []
+        for topic, message in items:
+            if isinstance(message, ImuSample | GroundTruth) and message.tag_id == UNTAGGED:
+                out.append((topic, replace(message, tag_id=tag)))
+            else:
+                out.append((topic, message))
+        return out
 
     def _framed(self, frame: UwbFrame | None) -> list[tuple[str, Message]]:
         if frame is None:
@@ -388,7 +404,7 @@ class _Conversion:
 
     def _truth(self, kind: str, message: Any, bag_ns: int) -> list[tuple[str, Message]]:
         choice = self.mapping.ground_truth
-        tag = (choice and choice.tag) or self._only_tag()
+        tag = (choice and choice.tag) or UNTAGGED
         poses: list[tuple[int, Any, Any]] = []
         if kind == "tf2_msgs/msg/TFMessage":
             frame = choice.child_frame if choice else ""
@@ -582,6 +598,7 @@ def _convert_all(
         if made or connection.msgtype == NODEFRAME1:
             produced[connection.topic] += 1
         items += made
+    items = work.tagged(items)
     report = work.report
     for topic, kind in topics.items():
         target = report.used if produced[topic] else report.unused
