@@ -150,7 +150,8 @@ class Estimate:
 
     ``stamp_ns`` is the stamp of the input message the estimate answers. ``covariance`` is the
     row-major 3×3 position covariance (m²) when the estimator has one. ``yaw_rad`` is set by
-    estimators that track heading. ``anchors`` and ``gdop`` say what the estimate rests on.
+    estimators that track heading. ``anchors``, ``gdop``, ``z_from_prior`` and
+    ``model_probabilities`` say what the estimate rests on.
     """
 
     stamp_ns: int
@@ -168,6 +169,12 @@ class Estimate:
     #: The row-major 3×3 covariance of (x, y, yaw) (m², m·rad, rad²) from an estimator that
     #: tracks heading with its uncertainty (``rigid_body``); None otherwise.
     pose_covariance: tuple[float, ...] | None = None
+    #: True when the estimate's z is the tag-height prior (``tag.height_m``), not measured: a 2D
+    #: estimate, or a 3D one whose anchors could not tell its height.
+    z_from_prior: bool = False
+    #: The multiple-model EKF's (``motion_model = "auto"``) probability of each motion model at
+    #: this estimate, by model name; None from every other estimator.
+    model_probabilities: dict[str, float] | None = None
 
     __pydantic_config__ = _EDGE
 

@@ -143,14 +143,18 @@ def test_eval_json_shape(minute: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert main(["eval", str(minute), "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert set(result) == {"reference", "crlb_rmse_m", "crlb_noise", "estimators", "refused",
-                           "heading_deg"}  # fmt: skip
+                           "heading_deg", "motion_models"}  # fmt: skip
     assert result["reference"] == "ground_truth"
+    # the AlphaBot2 by default: the multiple-model EKF finds it a differential-drive platform
+    assert set(result["motion_models"]) == {"ekf", "ekf_smoothed"}
+    assert result["motion_models"]["ekf"]["differential_drive"] > 0.9
     # the estimators that give a heading are scored on it too, in degrees
     assert set(result["heading_deg"]) == {"ekf", "ekf_smoothed", "dead_reckoning",
                                           "dead_reckoning_sp", "dead_reckoning_acc"}  # fmt: skip
     ekf = result["heading_deg"]["ekf"]
     assert set(ekf) == {"n", "rmse_deg", "median_deg", "mean_deg", "p95_deg", "max_deg"}
-    assert ekf["n"] == 600 and 0.0 < ekf["rmse_deg"] < 10.0
+    # a heading while the differential-drive model leads: from the first frames that tell
+    assert 0.95 * 600 <= ekf["n"] <= 600 and 0.0 < ekf["rmse_deg"] < 10.0
     assert 0.3 < result["crlb_rmse_m"] < 0.7
     assert result["crlb_noise"] == "sim.uwb.noise_std"  # a simulation knows its true noise
     # every UWB frame of the minute is accounted for; least squares answered each one
@@ -307,7 +311,7 @@ def test_bench_reports_every_figure_beside_its_baseline(capsys: pytest.CaptureFi
         "sim_x_realtime", "sim_baseline_world_only_x_realtime",
         "ls_solve_us_p50", "ls_baseline_us_p50", "ls_baseline_tuned_us_p50",
         "ls_update_us_p50", "ls_baseline_tuned_update_us_p50",
-        "ekf_update_us_p50", "ekf3d_update_us_p50",
+        "ekf_update_us_p50", "ekf_baseline_dd_update_us_p50", "ekf3d_update_us_p50",
         "rigid_body_update_us_p50", "multitag_epochs_per_s",
         "replay_x_realtime", "replay_baseline_read_only_x_realtime", "replay_many_x_realtime",
         "record_scene_us_per_msg", "record_us_per_msg",

@@ -80,4 +80,10 @@ def test_the_shared_trolley_scores_as_before(
                  "--out", str(imported)]) == 0  # fmt: skip
     assert main(["--log-level", "warning", "replay", str(imported), "--no-progress",
                  "--record", str(replayed)]) == 0  # fmt: skip
-    check("trolley", evaluation(replayed, capsys))
+    got = evaluation(replayed, capsys)
+    check("trolley", got)
+    # uncalibrated, no motion model, dimensions or gate in the spec: the fused estimate is no
+    # worse than least squares on any tag (before the defaults found the noise: 0.28 m on t0)
+    for tag, stats in got["tags"].items():
+        if "least_squares" in stats:
+            assert stats["ekf"]["rmse_m"] <= stats["least_squares"]["rmse_m"], tag

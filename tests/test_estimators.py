@@ -78,6 +78,11 @@ def config(*overrides: str):  # type: ignore[no-untyped-def]
     return load_config(None, [f"tag.height_m={HEIGHT}", *overrides])
 
 
+#: The EKF's differential-drive model alone, every range at the configured noise: what the tests
+#: of its gate, its restarts and its counters drive (``auto`` runs it beside the holonomic one).
+DD = ("estimators.ekf.motion_model='differential_drive'", "estimators.ekf.learn_noise=false")
+
+
 def test_every_estimator_is_registered_enabled_and_named() -> None:
     assert set(ESTIMATORS) == {
         "decawave", "least_squares", "least_squares_ma", "dead_reckoning", "dead_reckoning_sp",
@@ -383,7 +388,7 @@ def test_ekf_converges_on_clean_data_and_publishes_its_covariance() -> None:
 
 
 def test_ekf_gates_an_nlos_anchor_and_counts_it() -> None:
-    ekf = Ekf.from_config(config("estimators.range_std_m=0.05"))
+    ekf = Ekf.from_config(config(*DD, "estimators.range_std_m=0.05"))
     drive(ekf, 5)
     start = 5.0  # keep going from 5 s on, with one anchor's ranges 2 m long
     out = []
@@ -399,7 +404,7 @@ def test_ekf_gates_an_nlos_anchor_and_counts_it() -> None:
 
 
 def test_ekf_drops_measurements_from_its_past() -> None:
-    ekf = Ekf.from_config(config())
+    ekf = Ekf.from_config(config(*DD))
     ekf.update(frame(0.0, -5.0, stamp=1_000 * MS))
     assert ekf.update(frame(0.0, -5.0, stamp=500 * MS)) == []
     ekf.update(imu(900 * MS, 0.0))
@@ -410,7 +415,7 @@ def test_ekf_restarts_after_frames_in_a_row_that_contradict_it() -> None:
     """Carried 6 m away unseen (a kidnapped tag): the gate rejects every range of the new place;
     after ``restart_after_bad_frames`` such frames the filter restarts from that frame's fix."""
     ekf = Ekf.from_config(
-        config("estimators.range_std_m=0.05", "estimators.ekf.restart_after_bad_frames=3")
+        config(*DD, "estimators.range_std_m=0.05", "estimators.ekf.restart_after_bad_frames=3")
     )
     drive(ekf, 5)  # ends near (-7.5, -5)
     assert ekf.rejected["filter_restarted"] == 0
@@ -430,7 +435,7 @@ def test_ekf_restarts_when_its_position_variance_passes_the_limit() -> None:
     """A frame after a long silence with no range to correct it: the prediction's variance is
     past the limit, so the filter is dropped and restarts at the next fix, never publishing a
     position it no longer knows."""
-    ekf = Ekf.from_config(config("estimators.range_std_m=0.05", "estimators.max_gap_s=10000"))
+    ekf = Ekf.from_config(config(*DD, "estimators.range_std_m=0.05", "estimators.max_gap_s=10000"))
     drive(ekf, 2)
     empty = UwbFrame(1_000_000 * MS, "t", ())  # 1,000 s later, no anchor heard
     assert ekf.update(empty) == []
@@ -492,6 +497,7 @@ def test_huber_down_weights_a_biased_range_instead_of_dropping_it() -> None:
         config(
             "estimators.range_std_m=0.05",
             "estimators.ekf.motion_model='holonomic'",
+            "estimators.ekf.learn_noise=false",
             "estimators.ekf.robust='huber'",
             "estimators.ekf.gate_sigma=10",
         )
@@ -500,6 +506,7 @@ def test_huber_down_weights_a_biased_range_instead_of_dropping_it() -> None:
         config(
             "estimators.range_std_m=0.05",
             "estimators.ekf.motion_model='holonomic'",
+            "estimators.ekf.learn_noise=false",
             "estimators.ekf.gate_sigma=10",
         )
     )
@@ -602,8 +609,10 @@ def test_ekf_rides_out_nlos(tmp_path: Path) -> None:
 
 def test_the_differential_drive_ekf_can_down_weight_instead_of_gating() -> None:
     """Huber in the AlphaBot2 model too: a biased range is used with less weight, not dropped."""
-    plain = Ekf.from_config(config("estimators.range_std_m=0.05"))
-    robust = Ekf.from_config(config("estimators.range_std_m=0.05", "estimators.ekf.robust='huber'"))
+    plain = Ekf.from_config(config(*DD, "estimators.range_std_m=0.05"))
+    robust = Ekf.from_config(
+        config(*DD, "estimators.range_std_m=0.05", "estimators.ekf.robust='huber'")
+    )
     for ekf in (plain, robust):
         drive(ekf, 2)
     biased = frame(-8.95, -5.0, stamp=2_100 * MS, errors={1: 0.12})  # about 2.4 sigma off

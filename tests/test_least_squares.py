@@ -40,7 +40,14 @@ def frame(
 
 def estimator(range_std: float = 0.5) -> LeastSquares:
     return LeastSquares.from_config(
-        load_config(None, [f"tag.height_m={HEIGHT}", f"estimators.range_std_m={range_std}"])
+        load_config(
+            None,
+            [
+                f"tag.height_m={HEIGHT}",
+                f"estimators.range_std_m={range_std}",
+                "estimators.least_squares.dimensions=2",
+            ],
+        )
     )
 
 

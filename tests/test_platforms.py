@@ -82,6 +82,8 @@ def test_handheld_the_holonomic_ekf_beats_least_squares(seed: int, tmp_path: Pat
     assert stats["ekf"]["rmse_m"] <= 0.6 * stats["least_squares"]["rmse_m"]
     assert stats["ekf_smoothed"]["rmse_m"] <= 0.8 * stats["ekf"]["rmse_m"]
     assert "dead_reckoning" not in stats  # nobody configured its speed and start here
+    # no motion model configured: the multiple-model EKF finds the walker holonomic
+    assert result["motion_models"]["ekf"]["holonomic"] > 0.95
 
 
 def test_handheld_the_differential_drive_model_stops_trusting_the_compass(
@@ -91,8 +93,11 @@ def test_handheld_the_differential_drive_model_stops_trusting_the_compass(
     squares' 0.26 m. The compass looks about; the walker does not walk where it looks."""
     with caplog.at_level(logging.WARNING):
         result = simulate_and_eval(
-            HANDHELD, 1, tmp_path, "--set", "estimators.ekf.motion_model='differential_drive'"
-        )
+            HANDHELD, 1, tmp_path, "--set", "estimators.ekf.motion_model='differential_drive'",
+            # the wrong model's innovations are its own error, not the ranges' noise: learnt,
+            # they would loosen it further (0.31 m)
+            "--set", "estimators.ekf.learn_noise=false",
+        )  # fmt: skip
     warned = [r.getMessage() for r in caplog.records if "the compass disagrees" in r.getMessage()]
     assert len(warned) == 2  # once for the ekf, once for its smoother's own forward filter
     assert warned[0].startswith(("ekf: tag person0", "ekf_smoothed: tag person0"))
@@ -111,6 +116,9 @@ def test_drone_a_fused_3d_estimate_beats_3d_least_squares(seed: int, tmp_path: P
     assert in_3d["ekf"]["n"] > 1500
     assert in_3d["ekf"]["rmse_m"] <= 0.8 * in_3d["least_squares"]["rmse_m"]
     assert in_3d["ekf_smoothed"]["rmse_m"] < in_3d["ekf"]["rmse_m"]
+    # nothing configured but the anchors: 3D (z measured, not the prior's), and holonomic
+    assert in_3d["ekf"]["z_from_prior"] < 0.05 and in_3d["least_squares"]["z_from_prior"] < 0.05
+    assert result["motion_models"]["ekf"]["holonomic"] > 0.95
     # anchors at one height: least squares holds z by the prior, and says so
     refused = result["refused"]
     assert refused["least_squares"]["z_prior"] == refused["least_squares"]["frames_in"]
@@ -121,7 +129,7 @@ def test_drone_a_fused_3d_estimate_beats_3d_least_squares(seed: int, tmp_path: P
 
 
 def test_a_3d_filter_that_drifts_above_level_anchors_is_reflected_back() -> None:
-    config = load_config(DRONE)
+    config = load_config(DRONE, ["estimators.ekf.motion_model='holonomic'"])
     ekf = Ekf.from_config(config)
     anchors = [(a.id, a.position) for a in config.anchors]
 

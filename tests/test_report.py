@@ -60,14 +60,15 @@ def test_each_figure_has_its_panels_and_lines(run: tuple[Path, int], tmp_path: P
         name = axes.get_title().split(":")[0]
         (estimates,) = data.estimates[name].values()
         quivers = [c for c in axes.collections if isinstance(c, Quiver)]
-        if estimates[0].yaw_rad is None:
+        with_yaw = [e for e in estimates if e.yaw_rad is not None]
+        if not with_yaw:
             assert not quivers
             continue
         (arrows,) = quivers
-        step = len(estimates) // HEADING_ARROWS
-        assert len(estimates[::step]) == arrows.N
+        step = len(with_yaw) // HEADING_ARROWS
+        assert len(with_yaw[::step]) == arrows.N
         drawn = np.arctan2(arrows.V, arrows.U)
-        wanted = [e.yaw_rad for e in estimates[::step]]
+        wanted = [e.yaw_rad for e in with_yaw[::step]]
         assert np.allclose(np.angle(np.exp(1j * (drawn - wanted))), 0.0, atol=1e-6)
     # error over time: raw points and a rolling median per estimator, and the bound
     (over_time,) = made["error_over_time"].axes

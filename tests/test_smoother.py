@@ -133,7 +133,10 @@ def test_a_fixed_lag_smoother_equals_the_whole_recording_one_and_holds_little(
     for message in inputs:
         assert whole.update(message) == []
         early += lagged.update(message)
-        held = sum(len(t) for ts in (lagged.bank.traces or {}).values() for t in ts)
+        held = max(  # each model's filters (auto: two of them) hold their own
+            sum(len(t) for ts in (smoother.bank.traces or {}).values() for t in ts)
+            for smoother in lagged.smoothers.values()
+        )
         longest = max(longest, held)
     everything = whole.finish()
     lagged_all = early + lagged.finish()

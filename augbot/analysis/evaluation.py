@@ -9,7 +9,7 @@ from __future__ import annotations
 import bisect
 import logging
 import math
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -101,6 +101,12 @@ class Evaluation:
     heading: dict[str, ErrorStats] = field(default_factory=dict)
     #: With several tags giving headings: each tag's heading statistics (degrees), on its own.
     tags_heading: dict[str, dict[str, ErrorStats]] = field(default_factory=dict)
+    #: The multiple-model estimators' (``ekf`` with ``motion_model = "auto"``): each model's
+    #: share of the estimates in which it was the more probable.
+    motion_models: dict[str, dict[str, float]] = field(default_factory=dict)
+    #: Estimator → the share of its estimates whose z is the tag-height prior's, not measured
+    #: (``z_from_prior``): its 3D figures score that prior, not the estimator.
+    z_from_prior: dict[str, float] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """The documented JSON object (with ``laps`` when scored against control points)."""
@@ -112,7 +118,12 @@ class Evaluation:
         if self.selection:
             out["selection"] = self.selection
         if self.estimators_3d:
-            out["estimators_3d"] = _stats_json(self.estimators_3d)
+            out["estimators_3d"] = {
+                name: {**fields, "z_from_prior": self.z_from_prior.get(name, 0.0)}
+                for name, fields in _stats_json(self.estimators_3d).items()
+            }
+        if self.motion_models:
+            out["motion_models"] = self.motion_models
         if self.crlb_noise:
             out["crlb_noise"] = self.crlb_noise
         if self.refused:
@@ -161,7 +172,12 @@ class Evaluation:
             summary = ", ".join(f"{name} {st.rmse_m:.3f}" for name, st in sorted(stats.items()))
             lines.append(f"tag {tag}: rmse m: {summary}")
         for name, s in sorted(self.estimators_3d.items()):
-            lines.append(_row(name + " (3D)", s))
+            share = self.z_from_prior.get(name, 0.0)
+            prior = f"   z from the height prior in {100 * share:.0f}%" if share else ""
+            lines.append(_row(name + " (3D)", s) + prior)
+        for name, shares in sorted(self.motion_models.items()):
+            summary = ", ".join(f"{m} {100 * v:.1f}%" for m, v in sorted(shares.items()))
+            lines.append(f"{name}: motion model (share of estimates): {summary}")
         if self.heading:
             lines.append(_HEADING_HEADER)
         for name, s in sorted(self.heading.items()):
@@ -733,7 +749,35 @@ def evaluate_data(data: RecordingData) -> Evaluation:
         refused=refused,
         heading=heading,
         tags_heading=dict(heading_by_tag) if len(heading_by_tag) > 1 else {},
-    )
+        motion_models=motion_model_shares(data),
+        z_from_prior={name: prior_share(per_tag) for name, per_tag in data.estimates.items()
+                      if name in in_3d},
+    )  # fmt: skip
+
+
+def motion_model_shares(data: RecordingData) -> dict[str, dict[str, float]]:
+    """Each multiple-model estimator's models: the share of its estimates in which each was the
+    more probable (``model_probabilities``)."""
+    out: dict[str, dict[str, float]] = {}
+    for name, per_tag in data.estimates.items():
+        leads: Counter[str] = Counter()
+        for items in per_tag.values():
+            for e in items:
+                if e.model_probabilities:
+                    leads[max(e.model_probabilities, key=e.model_probabilities.__getitem__)] += 1
+                    for model in e.model_probabilities:
+                        leads[model] += 0
+        total = sum(leads.values())
+        if total:
+            out[name] = {m: round(v / total, 4) for m, v in sorted(leads.items())}
+    return out
+
+
+def prior_share(per_tag: Mapping[str, list[Estimate]]) -> float:
+    """The share of the estimates whose z is the height prior's (``z_from_prior``)."""
+    n = sum(len(items) for items in per_tag.values())
+    held = sum(e.z_from_prior for items in per_tag.values() for e in items)
+    return round(held / n, 4) if n else 0.0
 
 
 def _range_noise(data: RecordingData) -> tuple[Callable[[str], float] | None, str, str]:

@@ -146,12 +146,14 @@ def ls_baseline_tuned_update_us(frames: list[Any]) -> float:
     return p50_us(times)
 
 
-def ekf_update_us(frames: list[Any]) -> float:
-    """One EKF step on a frame of 5 ranges: predict to its stamp, gate and apply each range."""
-    from augbot.config import Config  # noqa: PLC0415
+def ekf_update_us(frames: list[Any], motion_model: str = "auto") -> float:
+    """One EKF step on a frame of 5 ranges: predict to its stamp, gate and apply each range;
+    with the default ``auto`` model, in both models' filters, scored and mixed."""
+    from augbot.config import load_config  # noqa: PLC0415
     from augbot.estimators.ekf import Ekf  # noqa: PLC0415
 
-    return _update_p50_us(Ekf.from_config(Config()), frames)
+    config = load_config(None, [f"estimators.ekf.motion_model='{motion_model}'"])
+    return _update_p50_us(Ekf.from_config(config), frames)
 
 
 def _update_p50_us(estimator: Any, frames: list[Any]) -> float:

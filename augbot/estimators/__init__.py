@@ -19,11 +19,12 @@ from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Final, Self, TypeVar
+from typing import Any, ClassVar, Final, Literal, Self, TypeVar
 
 from augbot.core.parts import ALL_MODES, Entry, lookup
 from augbot.core.settings import BaseConfig, EstimatorSettings
 from augbot.errors import ConfigError
+from augbot.estimators.dimensions import Chooser
 from augbot.geometry.multilateration import RangeBias
 from augbot.messages import Estimate, Message
 from augbot.topics import Topic
@@ -73,6 +74,8 @@ class Common:
     #: The body carrying several tags: its id, and each tag's (x, y) on it (``[body]``).
     body_id: str = "body"
     lever_arms: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    #: The configured anchors' positions (``dimensions = "auto"`` decides from them).
+    anchors: tuple[tuple[float, float, float], ...] = ()
 
     @property
     def on_body(self) -> frozenset[str]:
@@ -88,6 +91,13 @@ class Common:
         if not isinstance(found, kind):
             raise TypeError(f"estimators.{name} is a {type(found).__name__}, not a {kind.__name__}")
         return found
+
+    def dimensions(self, setting: Literal["auto", 2, 3]) -> Chooser:
+        """An estimator's ``dimensions`` setting, ``auto`` decided from the anchors
+        (:mod:`augbot.estimators.dimensions`)."""
+        return Chooser(
+            setting, self.anchors, self.tag_height_m, self.tag_height_std_m, self.range_std_m
+        )
 
     def range_bias(self) -> RangeBias:
         """The biases to subtract from each tag's ranges."""
@@ -109,6 +119,7 @@ class Common:
             estimators.sections(),
             config.body.id,
             dict(config.body.lever_arms),
+            tuple((a.position[0], a.position[1], a.position[2]) for a in config.anchors),
         )
 
 

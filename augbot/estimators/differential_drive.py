@@ -137,13 +137,25 @@ class DifferentialDriveFilters(FilterBank):
     """One differential-drive filter per tag; :meth:`update` as an estimator's."""
 
     def __init__(
-        self, settings: EkfConfig, common: Common, name: str, rejected: Counter[str]
+        self,
+        settings: EkfConfig,
+        common: Common,
+        name: str,
+        rejected: Counter[str],
+        *,
+        advise: bool = True,
     ) -> None:
+        """``advise``: when the compass disagrees, suggest the holonomic model in the warning
+        (not when the multiple-model EKF already runs it beside this one)."""
+        self.advise = advise
         self.use_accel = settings.use_accel
         self.heading_offset = math.radians(common.heading_offset_deg)
         self._last_yaw: dict[str, float] = {}
         self._compass: dict[str, CompassCheck] = {}
-        solver = LeastSquares(common.section(LEAST_SQUARES, LeastSquaresConfig), common, name=name)
+        section = common.section(LEAST_SQUARES, LeastSquaresConfig)
+        if section.dimensions == "auto":  # a planar model starts from a planar fix
+            section = section.model_copy(update={"dimensions": 2})
+        solver = LeastSquares(section, common, name=name)
         super().__init__(settings, common, solver, name, rejected)
         self.retune(settings)
         self.angles = (HEADING,)
@@ -207,16 +219,19 @@ class DifferentialDriveFilters(FilterBank):
             and check.moved(f.state[X], f.state[Y], frame, self, self.range_var)
         ):
             self.rejected["compass_disagrees"] += 1
-            log.warning(
+            log.log(
+                logging.WARNING if self.advise else logging.INFO,
                 "%s: tag %s: the compass disagrees with the direction of travel (by %.0f° or "
-                "more on %d of the last %d stretches of %.1f m): it is no longer fused; is the "
-                "platform holonomic (estimators.ekf.motion_model = 'holonomic')?",
+                "more on %d of the last %d stretches of %.1f m): it is no longer fused%s",
                 self.name,
                 frame.tag_id,
                 math.degrees(DISAGREE_RAD),
                 DISAGREE_OF,
                 len(check.recent),
                 check.length,
+                "; is the platform holonomic (estimators.ekf.motion_model = 'holonomic')?"
+                if self.advise
+                else " by its differential-drive filter",
             )
         return [self._estimate(f, frame)]
 
@@ -244,6 +259,7 @@ class DifferentialDriveFilters(FilterBank):
             wrap_angle(f.state[HEADING]),
             anchors,
             gdop,
+            z_from_prior=True,
         )
 
     # -- the filter -----------------------------------------------------------------------

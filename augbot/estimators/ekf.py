@@ -2,6 +2,8 @@
 
 ``estimators.ekf.motion_model`` picks the model from :data:`MOTION_MODELS`:
 
+* ``auto``, the default (:mod:`augbot.estimators.multiple_model`): both below side by side,
+  weighted per tag by how well each predicts the ranges;
 * ``differential_drive`` (:mod:`augbot.estimators.differential_drive`): heading = direction of
   travel, the compass fused, the forward acceleration driving the speed: the AlphaBot2, any robot
   on two wheels;
@@ -16,6 +18,7 @@ gated and restarted alike, their ranges applied through the filter core
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Mapping
 from typing import Final, Literal, Self
 
 from pydantic import model_validator
@@ -25,6 +28,7 @@ from augbot.estimators import Common, Estimator
 from augbot.estimators.differential_drive import DifferentialDriveFilters
 from augbot.estimators.holonomic import HolonomicFilters
 from augbot.estimators.kalman.settings import FilterSettings
+from augbot.estimators.multiple_model import MultipleModelFilters
 from augbot.messages import Estimate, Message
 from augbot.topics import IMU, UWB
 
@@ -45,26 +49,31 @@ class EkfConfig(FilterSettings, RobustSettings):
     heading_std_deg: PositiveFloat = 4.0
     #: Drive the speed with the IMU's forward acceleration (off: speed is a random walk).
     use_accel: bool = True
-    #: ``differential_drive``: heading = direction of travel, compass fused (the AlphaBot2, any
-    #: robot on two wheels). ``holonomic``: constant velocity in x, y, heading left out (a pushed
-    #: trolley, a person carrying the tag, a drone): see augbot.estimators.holonomic.
-    motion_model: Literal["differential_drive", "holonomic"] = "differential_drive"
+    #: ``auto``: both models below side by side, weighted per tag by how well each predicts the
+    #: ranges (see augbot.estimators.multiple_model). ``differential_drive``: heading = direction
+    #: of travel, compass fused (the AlphaBot2, any robot on two wheels). ``holonomic``: constant
+    #: velocity in x, y, heading left out (a pushed trolley, a person carrying the tag, a drone).
+    motion_model: Literal["auto", "differential_drive", "holonomic"] = "auto"
     #: Holonomic model: 3 adds z and its velocity to the state (a drone, a tag that changes
-    #: height), started from a 3D least-squares fix; 2 takes ``tag.height_m`` as known.
-    dimensions: Literal[2, 3] = 2
+    #: height), started from a 3D least-squares fix; 2 takes ``tag.height_m`` as known; ``auto``:
+    #: 3 where the anchors determine height better than ``tag.height_std_m`` does (said at INFO).
+    #: The differential-drive model is always planar.
+    dimensions: Literal["auto", 2, 3] = "auto"
 
     @model_validator(mode="after")
     def _three_d_is_holonomic(self) -> Self:
-        if self.dimensions == 3 and self.motion_model != "holonomic":
+        if self.dimensions == 3 and self.motion_model == "differential_drive":
             raise ValueError(
-                "dimensions = 3 needs motion_model = 'holonomic' (the differential-drive model "
-                "is planar)"
+                "dimensions = 3 needs motion_model = 'holonomic' or 'auto' (the differential-"
+                "drive model is planar)"
             )
         return self
 
 
+Bank = DifferentialDriveFilters | HolonomicFilters | MultipleModelFilters
 #: ``motion_model`` → the filters that implement it.
-MOTION_MODELS: Final[dict[str, type[DifferentialDriveFilters | HolonomicFilters]]] = {
+MOTION_MODELS: Final[dict[str, type[Bank]]] = {
+    "auto": MultipleModelFilters,
     "differential_drive": DifferentialDriveFilters,
     "holonomic": HolonomicFilters,
 }
@@ -83,9 +92,14 @@ class Ekf(Estimator):
         self.rejected: Counter[str] = Counter()
         model = MOTION_MODELS[settings.motion_model]
         #: The per-tag filters of the configured motion model.
-        self.bank: DifferentialDriveFilters | HolonomicFilters = model(
-            settings, common, NAME, self.rejected
-        )
+        self.bank: Bank = model(settings, common, NAME, self.rejected)
+
+    @property
+    def counters(self) -> Mapping[str, int]:
+        """:attr:`rejected`; with ``auto``, each model's counters too, under its name."""
+        if isinstance(self.bank, MultipleModelFilters):
+            return self.bank.counters
+        return self.rejected
 
     def retune(self, settings: EkfConfig, common: Common) -> None:
         """The gate and the noise densities from now on; the filters go on."""

@@ -19,11 +19,12 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from augbot.estimators import time_break
+from augbot.estimators.kalman.noise import RangeNoises
 from augbot.estimators.kalman.range import range_update
 from augbot.estimators.kalman.update import RobustGate
 from augbot.estimators.least_squares import LeastSquares
 from augbot.geometry.multilateration import Fix, corrected_range, dilution
-from augbot.messages import Estimate, UwbFrame
+from augbot.messages import Estimate, Message, UwbFrame
 
 if TYPE_CHECKING:
     from augbot.estimators import Common
@@ -121,12 +122,22 @@ class FilterBank(ABC):
         self.restart_after = restart_after
         self.rejected = rejected
         self._filters: dict[str, Filter] = {}
+        #: Each tag's learnt range noise (None: the configured noise for every range).
+        self.noises = RangeNoises(range_var) if settings.learn_noise else None
         #: Traced filters (every filter started once :attr:`tracing` is set), by tag, in order.
         self.traces: dict[str, list[list[Step]]] | None = None
         #: State indices that are angles (wrapped when the smoother differences them).
         self.angles: tuple[int, ...] = ()
         #: State indices of x, y (and z, for a 3D model).
         self.position_index: tuple[int, ...] = (X, Y)
+
+    @abstractmethod
+    def update(self, message: Message) -> list[Estimate]:
+        """Predict and correct with one message; an estimate after each UWB frame."""
+
+    @abstractmethod
+    def retune(self, settings: EkfConfig) -> None:
+        """The gate and the noise densities from now on; the filters go on."""
 
     @abstractmethod
     def _initial(self, fix: Fix, frame: UwbFrame) -> Filter:
@@ -154,13 +165,14 @@ class FilterBank(ABC):
             ids: list[str] = []
             at: list[tuple[float, float, float]] = []
             bias = self.bias.of(frame.tag_id)
+            learnt = None if self.noises is None else self.noises.of(frame.tag_id)
             for r in frame.ranges:
                 measured = corrected_range(r, bias)
                 if measured is not None:
                     p = r.position
                     if range_update(f, (p.x, p.y, p.z), measured, noise=self.range_var,
-                                    gate=self.gate, height=self.height,
-                                    z_index=self.z_index):  # fmt: skip
+                                    gate=self.gate, height=self.height, z_index=self.z_index,
+                                    learnt=learnt):  # fmt: skip
                         ids.append(r.anchor_id)
                         at.append((p.x, p.y, p.z))
                     else:

@@ -3,7 +3,8 @@
 For a platform whose heading and direction of travel are independent — a pushed trolley, a tag
 carried by a person, a drone — the differential-drive model (heading = direction of travel,
 compass fused) is false, and fusing the compass makes the filter worse than least squares.
-State ``[x, y, vx, vy]``, or with ``estimators.ekf.dimensions = 3`` ``[x, y, vx, vy, z, vz]``;
+State ``[x, y, vx, vy]``, or in 3D (``estimators.ekf.dimensions``, by default decided from the
+anchors: :mod:`augbot.estimators.dimensions`) ``[x, y, vx, vy, z, vz]``;
 white-acceleration process noise (``estimators.ekf.accel_noise``), one scalar update per range.
 The IMU is not used (counted ``imu_unused``).
 
@@ -53,20 +54,32 @@ class HolonomicFilters(FilterBank):
     def __init__(
         self, settings: EkfConfig, common: Common, name: str, rejected: Counter[str]
     ) -> None:
-        self.dimensions = settings.dimensions
-        solver = common.section(LEAST_SQUARES, LeastSquaresConfig)
-        if self.dimensions == 3:
-            solver = solver.model_copy(update={"dimensions": 3})
-        super().__init__(settings, common, LeastSquares(solver, common, name=name), name, rejected)
-        self.n = 6 if self.dimensions == 3 else 4
-        #: (position, velocity) index pairs.
-        self.pairs = ((X, VX), (Y, VY), (Z, VZ))[: self.dimensions]
-        self.position_index = (X, Y, Z)[: self.dimensions]
-        self.z_index = Z if self.dimensions == 3 else None
+        self._solver_settings = common.section(LEAST_SQUARES, LeastSquaresConfig)
+        self._common = common
+        super().__init__(
+            settings, common, LeastSquares(self._solver_settings, common, name=name), name,
+            rejected,
+        )  # fmt: skip
         self.height_var = common.tag_height_std_m**2
         self.retune(settings)
         #: Anchor layout → the plane they lie in when level and thin (None when not).
         self._planes = LevelPlanes(THIN)
+        #: 2 or 3 (``auto``: decided from the anchors, once, by :meth:`_dimensions`).
+        self._chooser = common.dimensions(settings.dimensions)
+        self.dimensions: int = 0
+        if self._chooser.value is not None:
+            self._dimensions(self._chooser.value)
+
+    def _dimensions(self, dimensions: int) -> None:
+        """The state's size and the start's solver for ``dimensions``."""
+        self.dimensions = dimensions
+        solver = self._solver_settings.model_copy(update={"dimensions": dimensions})
+        self._init = LeastSquares(solver, self._common, name=self.name)
+        self.n = 6 if dimensions == 3 else 4
+        #: (position, velocity) index pairs.
+        self.pairs = ((X, VX), (Y, VY), (Z, VZ))[:dimensions]
+        self.position_index = (X, Y, Z)[:dimensions]
+        self.z_index = Z if dimensions == 3 else None
 
     def retune(self, settings: EkfConfig) -> None:
         """The gate and the acceleration noise from now on; the filters go on."""
@@ -76,6 +89,9 @@ class HolonomicFilters(FilterBank):
     def update(self, message: Message) -> list[Estimate]:
         """A prediction and a correction per UWB frame; the IMU is counted and left out."""
         if isinstance(message, UwbFrame):
+            if not self.dimensions:
+                layout = [(r.position.x, r.position.y, r.position.z) for r in message.ranges]
+                self._dimensions(self._chooser.decide(layout))
             f = self._frame(message)
             if f is None:
                 return []
@@ -86,13 +102,16 @@ class HolonomicFilters(FilterBank):
             if self.dimensions == 3:
                 covariance = tuple(c[i][j] for i in (X, Y, Z) for j in (X, Y, Z))
                 position = Point(s[X], s[Y], s[Z])
+                # the ranges have not narrowed z much below the prior's spread
+                from_prior = c[Z][Z] > 0.25 * self.height_var
             else:
                 covariance = (c[X][X], c[X][Y], 0.0, c[Y][X], c[Y][Y], 0.0, 0.0, 0.0, 0.0)
                 position = Point(s[X], s[Y], self.height)
+                from_prior = True
             anchors, gdop = self.quality(f, position.z)
             return [
                 Estimate(message.stamp_ns, message.tag_id, self.name, position, covariance,
-                         anchors=anchors, gdop=gdop)
+                         anchors=anchors, gdop=gdop, z_from_prior=from_prior)
             ]  # fmt: skip
         if isinstance(message, ImuSample):
             self.rejected["imu_unused"] += 1

@@ -67,8 +67,9 @@ class LeastSquaresConfig(RobustSettings):
 
     #: Run least squares.
     enabled: bool = True
-    #: 2: solve x, y with the tag height known (``tag.height_m``); 3: solve x, y, z.
-    dimensions: Literal[2, 3] = 2
+    #: 2: solve x, y with the tag height known (``tag.height_m``); 3: solve x, y, z; ``auto``:
+    #: 3 where the anchors determine height better than ``tag.height_std_m`` does (said at INFO).
+    dimensions: Literal["auto", 2, 3] = "auto"
     #: Gauss-Newton iterations at most per frame.
     max_iterations: int = Field(default=20, ge=1)
 
@@ -84,7 +85,9 @@ class LeastSquares(Estimator):
     def __init__(self, settings: LeastSquaresConfig, common: Common, *, name: str = NAME) -> None:
         self.name = name
         self.tag_height = common.tag_height_m
-        self.dimensions = settings.dimensions
+        #: 2 or 3 (``auto``: decided from the anchors, once).
+        self.dimensions = common.dimensions(settings.dimensions)
+        self.height_var = common.tag_height_std_m**2
         self.range_var = common.range_std_m**2
         self.max_iterations = settings.max_iterations
         self.robust = (
@@ -123,9 +126,11 @@ class LeastSquares(Estimator):
         used = tuple(r.anchor_id for r in message.ranges if corrected_range(r, bias) is not None)
         position = Point(fix.x, fix.y, fix.z)
         gdop = unit_dilution(fix.unit_covariance)
+        # z is the prior's in 2D, and in 3D where the ranges narrowed it less than by half
+        from_prior = self.dimensions.value == 2 or covariance[8] > 0.25 * self.height_var
         return [
             Estimate(message.stamp_ns, message.tag_id, self.name, position, covariance,
-                     anchors=used, gdop=gdop)
+                     anchors=used, gdop=gdop, z_from_prior=from_prior)
         ]  # fmt: skip
 
     def solve(self, frame: UwbFrame) -> Fix | None:
@@ -148,10 +153,11 @@ class LeastSquares(Estimator):
 
     def _fix(self, frame: UwbFrame) -> Fix:
         ranges = corrected_ranges(frame, self.bias.of(frame.tag_id))
-        if len(ranges) < MIN_RANGES[self.dimensions]:
+        dimensions = self.dimensions.value or self.dimensions.decide([r[:3] for r in ranges])
+        if len(ranges) < MIN_RANGES[dimensions]:
             raise NoFix("too_few_ranges")
         last = self._last.get(frame.tag_id)
-        if self.dimensions == 3:
+        if dimensions == 3:
             return self._solve_3d(ranges, last)
         axis = self._axis(tuple((r[0], r[1]) for r in ranges))
         if axis.thinness <= FLAT_RATIO:  # a line, or one point: no plane to fix a position in

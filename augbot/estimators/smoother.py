@@ -14,12 +14,17 @@ the ``ekf`` published one, and forgets that half. So every estimate is smoothed 
 lag exceeds the filter's memory — and its memory stays bounded on a recording of any length. The
 rest is smoothed when the input ends. A filter the EKF restarted is smoothed on its own (nothing
 is carried across a restart). Offline only: sim and replay, never the robot.
+
+With ``motion_model = "auto"`` each model's filters are smoothed on their own, and each smoothed
+estimate is the mixture of the models' smoothed positions with the probabilities the forward
+filter had at that frame (:func:`~augbot.estimators.multiple_model.mix`).
 """
 
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import replace
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 from augbot.core.lazy import lazy_module
@@ -27,7 +32,8 @@ from augbot.core.settings import EstimatorSettings, PositiveFloat
 from augbot.estimators import Common, Estimator
 from augbot.estimators.ekf import NAME as EKF
 from augbot.estimators.ekf import Ekf, EkfConfig
-from augbot.estimators.filter_bank import Step
+from augbot.estimators.filter_bank import FilterBank, Step
+from augbot.estimators.multiple_model import MultipleModelFilters, mix
 from augbot.geometry.angles import wrap_angle
 from augbot.messages import Estimate, Message, Point, UwbFrame
 from augbot.topics import IMU, UWB
@@ -69,33 +75,136 @@ class EkfSmoothed(Estimator):
     def __init__(self, settings: SmootherConfig, common: Common) -> None:
         self.forward = Ekf(common.section(EKF, EkfConfig), common)
         self.bank = self.forward.bank
-        self.bank.name = NAME  # its log lines (its estimates stay its own, unpublished)
-        self.bank.traces = {}
         self.lag_ns = round(settings.lag_s * 1e9)
-        self.height = common.tag_height_m
-        self.has_heading = bool(self.bank.angles)
+        height = common.tag_height_m
         #: Inputs that gave no smoothed estimate, by reason: the forward filter's own.
         self.rejected: Counter[str] = self.forward.rejected
+        bank = self.bank
+        if isinstance(bank, MultipleModelFilters):
+            bank.name = NAME
+            self.smoothers = {
+                model: Smoother(sub, height, self.rejected) for model, sub in bank.models.items()
+            }
+        else:
+            self.smoothers = {"": Smoother(bank, height, self.rejected)}
+        #: With ``auto``: each forward mixture waiting for its models' smoothed estimates, by the
+        #: id of each model's forward estimate: (stamp, probabilities, models' forward estimates,
+        #: models' smoothed ones so far).
+        self._mixtures: dict[int, Mixture] = {}
+
+    @property
+    def counters(self) -> Mapping[str, int]:
+        """The forward filter's counters, ``unsmoothed`` among them."""
+        return self.forward.counters
 
     def update(self, message: Message) -> list[Estimate]:
         """Filter forwards; note which step each published estimate belongs to; publish what is
         ``lag_s`` old once the trace spans twice that."""
         out: list[Estimate] = []
         for estimate in self.forward.update(message):
-            f = self.bank.current(estimate.tag_id)
-            if isinstance(message, UwbFrame) and f is not None and f.trace:
-                step = f.trace[-1]
-                step.published = [*(step.published or []), estimate]
-                out += self._flush(estimate.tag_id, estimate.stamp_ns)
+            if not isinstance(message, UwbFrame):
+                continue
+            bank = self.bank
+            if isinstance(bank, MultipleModelFilters):
+                models, probability = bank.last[estimate.tag_id]
+                mixture = Mixture(estimate, probability, dict(models), {})
+                for model, published in models.items():
+                    self.smoothers[model].note(published)
+                    self._mixtures[id(published)] = mixture
+                smoothers = [self.smoothers[model] for model in models]
+            else:
+                smoothers = [self.smoothers[""]]
+                smoothers[0].note(estimate)
+            # the models that published now: their traces reach now
+            out += self._emit(
+                pair
+                for smoother in smoothers
+                for pair in smoother.flush(estimate.tag_id, estimate.stamp_ns, self.lag_ns)
+            )
         return out
 
-    def _flush(self, tag_id: str, now_ns: int) -> list[Estimate]:
-        """Smooth what the tag's traces hold that is ``lag_s`` old, and forget it."""
-        segments = (self.bank.traces or {}).get(tag_id, [])
+    def finish(self) -> list[Estimate]:
+        """Smooth what every trace still holds; its estimates, in time order."""
+        self.bank.close_all()
+        out = self._emit(pair for s in self.smoothers.values() for pair in s.finish())
+        out += self._emit_waiting()
+        out.sort(key=lambda e: e.stamp_ns)
+        return out
+
+    def _emit(self, pairs: Iterable[tuple[Estimate, Estimate | None]]) -> list[Estimate]:
+        """The smoothed estimates of forward ones (None: unsmoothed, counted); with ``auto``,
+        each mixture once every model it mixed has its smoothed estimate."""
+        if not isinstance(self.bank, MultipleModelFilters):
+            return [smoothed for _, smoothed in pairs if smoothed is not None]
         out: list[Estimate] = []
+        for forward, smoothed in pairs:
+            mixture = self._mixtures.pop(id(forward), None)
+            if mixture is None:
+                continue
+            model = next(m for m, e in mixture.forward.items() if e is forward)
+            mixture.smoothed[model] = smoothed
+            if len(mixture.smoothed) == len(mixture.forward):
+                done = mixture.result(NAME)
+                if done is not None:
+                    out.append(done)
+        return out
+
+    def _emit_waiting(self) -> list[Estimate]:
+        """At the end: mixtures some of whose models were never smoothed, from those that were."""
+        out: list[Estimate] = []
+        for mixture in {id(m): m for m in self._mixtures.values()}.values():
+            done = mixture.result(NAME)
+            if done is not None:
+                out.append(done)
+        self._mixtures.clear()
+        return out
+
+
+@dataclass(slots=True)
+class Mixture:
+    """A forward ``auto`` estimate waiting for its models' smoothed estimates."""
+
+    estimate: Estimate
+    probability: dict[str, float]
+    forward: dict[str, Estimate]
+    smoothed: dict[str, Estimate | None]
+
+    def result(self, name: str) -> Estimate | None:
+        """The mixture of the smoothed estimates there are (None, counted by the smoother,
+        when none)."""
+        done = {m: e for m, e in self.smoothed.items() if e is not None}
+        if not done:
+            return None
+        total = sum(self.probability[m] for m in done)
+        probability = {m: self.probability[m] / total for m in done}
+        return mix(done, probability, name, self.estimate.stamp_ns)
+
+
+class Smoother:
+    """One bank's traces, smoothed ``lag`` behind: pairs of (forward, smoothed) estimates."""
+
+    def __init__(self, bank: FilterBank, height: float, rejected: Counter[str]) -> None:
+        self.bank = bank
+        bank.traces = {}
+        self.height = height
+        self.rejected = rejected
+
+    def note(self, estimate: Estimate) -> None:
+        """``estimate`` was published at the tag's filter's latest step."""
+        f = self.bank.current(estimate.tag_id)
+        if f is not None and f.trace:
+            step = f.trace[-1]
+            step.published = [*(step.published or []), estimate]
+
+    def flush(
+        self, tag_id: str, now_ns: int, lag_ns: int
+    ) -> list[tuple[Estimate, Estimate | None]]:
+        """Smooth what the tag's traces hold that is ``lag_ns`` old, and forget it."""
+        segments = (self.bank.traces or {}).get(tag_id, [])
+        out: list[tuple[Estimate, Estimate | None]] = []
         while len(segments) > 1:  # filters the EKF restarted: they will not grow any more
             out += self._smoothed(segments.pop(0))
-        if segments and now_ns - segments[0][0].stamp_ns >= 2 * self.lag_ns:
+        if segments and now_ns - segments[0][0].stamp_ns >= 2 * lag_ns:
             trace = segments[0]
             last = trace[-1]
             live = self.bank.current(tag_id)
@@ -103,36 +212,42 @@ class EkfSmoothed(Estimator):
             if not closed and live is not None:
                 # the step being filtered: its values so far (its next prediction closes it)
                 last.state, last.cov = list(live.state), live.cov
-            keep = next(k for k, s in enumerate(trace) if s.stamp_ns >= now_ns - self.lag_ns)
+            keep = next(
+                (k for k, s in enumerate(trace) if s.stamp_ns >= now_ns - lag_ns), len(trace)
+            )
             out += self._smoothed(trace, keep)
             del trace[:keep]  # the filter's own list: it goes on appending to what is left
             if not closed:
                 last.state = last.cov = None
         return out
 
-    def finish(self) -> list[Estimate]:
-        """Smooth what every trace still holds; its estimates, in time order."""
-        self.bank.close_all()
-        out: list[Estimate] = []
+    def finish(self) -> list[tuple[Estimate, Estimate | None]]:
+        """Smooth what every trace still holds."""
+        out: list[tuple[Estimate, Estimate | None]] = []
         for traces in (self.bank.traces or {}).values():
             for trace in traces:
                 out += self._smoothed(trace)
-        out.sort(key=lambda e: e.stamp_ns)
         self.bank.traces = {}
         return out
 
-    def _unsmoothed(self, trace: list[Step], emit: int | None) -> None:
-        """Count the forward estimates of ``trace[:emit]`` that get no smoothed one."""
-        self.rejected["unsmoothed"] += sum(len(s.published or ()) for s in trace[:emit])
+    def _unsmoothed(
+        self, trace: list[Step], emit: int | None
+    ) -> list[tuple[Estimate, Estimate | None]]:
+        """The forward estimates of ``trace[:emit]`` that get no smoothed one, counted."""
+        lost = [e for s in trace[:emit] for e in s.published or ()]
+        self.rejected["unsmoothed"] += len(lost)
+        return [(e, None) for e in lost]
 
-    def _smoothed(self, trace: list[Step], emit: int | None = None) -> list[Estimate]:
+    def _smoothed(
+        self, trace: list[Step], emit: int | None = None
+    ) -> list[tuple[Estimate, Estimate | None]]:
         """Smooth ``trace`` backwards from its end; the estimates of its first ``emit`` steps
-        (all, when None)."""
+        (all, when None), each beside the forward one it smooths."""
         steps = [s for s in trace if s.state is not None and s.cov is not None]
         if len(steps) != len(trace) or not trace:
-            self._unsmoothed(trace, emit)
-            return []
-        angles = list(self.bank.angles)
+            return self._unsmoothed(trace, emit)
+        bank = self.bank
+        angles = list(bank.angles)
         x = np.array([s.state for s in steps])
         p = np.array([s.cov for s in steps])
         smoothed: list[tuple[np.ndarray, np.ndarray]] = [(x[-1], p[-1])]
@@ -144,8 +259,7 @@ class EkfSmoothed(Estimator):
             try:
                 gains = p[:-1] @ np.transpose(f, (0, 2, 1)) @ np.linalg.inv(pred_p)
             except np.linalg.LinAlgError:
-                self._unsmoothed(trace, emit)
-                return []
+                return self._unsmoothed(trace, emit)
             xs, ps = x[-1], p[-1]
             for k in range(len(steps) - 2, -1, -1):
                 c = gains[k]
@@ -158,14 +272,14 @@ class EkfSmoothed(Estimator):
                 ps = p[k] + c @ (ps - pred_p[k]) @ c.T
                 smoothed.append((xs, ps))
         smoothed.reverse()
-        out: list[Estimate] = []
+        out: list[tuple[Estimate, Estimate | None]] = []
+        index = bank.position_index
         for step, (state, cov) in zip(steps[:emit], smoothed[:emit], strict=True):
             if not step.published:
                 continue
             if not np.all(np.isfinite(state)):
-                self.rejected["unsmoothed"] += len(step.published)
+                out += self._unsmoothed([step], None)
                 continue
-            index = self.bank.position_index
             block = [[float(cov[i, j]) for j in index] for i in index]
             covariance: tuple[float, ...]
             if len(index) == 3:
@@ -175,9 +289,10 @@ class EkfSmoothed(Estimator):
                 position = Point(float(state[0]), float(state[1]), self.height)
                 (a, b), (c, d) = block
                 covariance = (a, b, 0.0, c, d, 0.0, 0.0, 0.0, 0.0)
-            yaw = float(state[angles[0]]) if self.has_heading else None
+            yaw = float(state[angles[0]]) if angles else None
             out.extend(
-                replace(f, estimator=NAME, position=position, covariance=covariance, yaw_rad=yaw)
+                (f, replace(f, estimator=NAME, position=position, covariance=covariance,
+                            yaw_rad=yaw))
                 for f in step.published
-            )
+            )  # fmt: skip
         return out

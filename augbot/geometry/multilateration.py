@@ -470,3 +470,26 @@ def corrected_ranges(
             p = r.position
             out.append((p.x, p.y, p.z, value))
     return out
+
+
+def vertical_dilution(
+    anchors: Sequence[tuple[float, float, float]], at: tuple[float, float, float]
+) -> float:
+    """The vertical dilution of precision (VDOP) of ranges from ``anchors`` at ``at``:
+    ``sqrt(((HᵀH)⁻¹)_zz)`` with H the ranges' unit gradients in 3D; infinity when they fix no
+    3D position (anchors in one plane with the point, or fewer than three directions)."""
+    m = [[0.0] * 3 for _ in range(3)]
+    x, y, z = at
+    for ax, ay, az in anchors:
+        d = (x - ax, y - ay, z - az)
+        d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+        if d2 <= 0:
+            continue
+        for i in range(3):
+            for j in range(3):
+                m[i][j] += d[i] * d[j] / d2
+    try:
+        inverse = _inverse3(m)
+    except NoFix:
+        return math.inf
+    return math.sqrt(inverse[8]) if inverse[8] > 0 else math.inf

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+from augbot.estimators.kalman.noise import RangeNoise
 from augbot.estimators.kalman.update import RobustGate, State, scalar_update
 
 X, Y = 0, 1
@@ -25,8 +26,10 @@ def range_update(
     gate: RobustGate,
     height: float,
     z_index: int | None = None,
+    learnt: RangeNoise | None = None,
 ) -> bool:
-    """Apply one range (m) from ``anchor``; False when the gate rejected it."""
+    """Apply one range (m) from ``anchor``; False when the gate rejected it. With ``learnt``,
+    its noise replaces ``noise``, and the range teaches it (:mod:`.noise`)."""
     s = f.state
     ax, ay, az = anchor
     dx, dy = s[X] - ax, s[Y] - ay
@@ -43,6 +46,9 @@ def range_update(
         ph = [r[X] * h0 + r[Y] * h1 + r[z_index] * h2 for r in f.cov]
         spread = h0 * ph[X] + h1 * ph[Y] + h2 * ph[z_index]
     innovation = measured - predicted
+    if learnt is not None:
+        noise = learnt.var
+        learnt.observe(innovation, spread)
     weighted = gate.noise(innovation, spread, noise)  # the noise variance, Huber-inflated
     if weighted is None:
         return False

@@ -20,3 +20,8 @@ class FilterSettings(EstimatorSettings):
     #: Frames in a row in which most ranges fail the gate, after which the filter (not the
     #: anchors) is taken to be wrong and restarts from that frame's least-squares fix.
     restart_after_bad_frames: int = Field(default=3, ge=1)
+    #: Learn each tag's range noise from the filter's innovations, starting from
+    #: ``estimators.range_std_m`` (ranges biased by several configured sigmas are then weighted
+    #: down, not gated away); off: every range has the configured noise (see
+    #: augbot.estimators.kalman.noise).
+    learn_noise: bool = True

@@ -39,6 +39,20 @@ def scalar_update(f: State, ph: list[float], variance: float, innovation: float)
     ]
 
 
+#: The robust likelihood's outlier density (per metre of range error): a share of about 5% of
+#: ranges anywhere within about 2 m (NLoS), so that an outlier costs every model alike and
+#: cannot decide between models on its own.
+OUTLIER_DENSITY = 0.025
+_LOG_2PI = math.log(2 * math.pi)
+
+
+def robust_loglik(z2: float, variance: float) -> float:
+    """A measurement's log-likelihood from its squared normalised innovation ``z2`` and its
+    predicted variance: a Gaussian contaminated by a uniform outlier density
+    (:data:`OUTLIER_DENSITY`)."""
+    return math.log(math.exp(-0.5 * (z2 + _LOG_2PI)) / math.sqrt(variance) + OUTLIER_DENSITY)
+
+
 @dataclass(slots=True)
 class RobustGate:
     """A measurement's Mahalanobis gate and its Huber down-weighting.
@@ -52,11 +66,20 @@ class RobustGate:
     gate2: float
     huber_k: float
     rejected: Counter[str]
+    #: When scoring (the multiple-model EKF's): the measurements' robust log-likelihood since
+    #: it was last reset, and how many measurements it sums.
+    scoring: bool = False
+    loglik: float = 0.0
+    scored: int = 0
 
     def noise(self, innovation: float, spread: float, noise: float) -> float | None:
         """The variance to give a measurement with ``spread`` = H P Hᵀ and noise variance
         ``noise``; None (counted) when the gate rejects it."""
-        z2 = innovation * innovation / (spread + noise)
+        variance = spread + noise
+        z2 = innovation * innovation / variance
+        if self.scoring:
+            self.loglik += robust_loglik(z2, variance)
+            self.scored += 1
         if z2 > self.gate2:
             self.rejected["gated"] += 1
             return None

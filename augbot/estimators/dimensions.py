@@ -1,0 +1,87 @@
+"""``dimensions = "auto"``: solve the tag's height where the anchors determine it, take it as
+known where they do not.
+
+The decision is the ranges' height information against the prior's: at the anchors' centre seen
+from above, at the tag's configured height (``tag.height_m``), the vertical dilution of precision
+(VDOP, :func:`~augbot.geometry.multilateration.vertical_dilution`) times the range noise is the
+height's standard deviation the ranges alone would give. When that is under half the prior's
+(``tag.height_std_m``), the estimators solve z (3D); otherwise they keep the tag at its height
+(2D) and say so in every estimate (``z_from_prior``). So a drone under anchors at two heights, or
+well below anchors at one, is 3D; a trolley whose tags ride at the anchors' own height is 2D,
+and so is a robot whose tag height is known to a centimetre (``tag.height_std_m = 0.01``).
+
+It is decided once per estimator, from the configured anchors (from the first frame's when the
+configuration has none), and said once per process at INFO with the numbers behind it (every
+estimator decides alike from the same anchors).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from typing import Literal
+
+from augbot.geometry.multilateration import vertical_dilution
+
+log = logging.getLogger(__name__)
+#: The decisions said so far (each once per process).
+_said: set[str] = set()
+
+Dimensions = Literal[2, 3]
+#: 3D when the ranges' own height sigma is under this share of the prior's.
+BETTER_THAN_PRIOR = 0.5
+
+
+def choose(
+    anchors: Sequence[tuple[float, float, float]],
+    height_m: float,
+    height_std_m: float,
+    range_std_m: float,
+) -> tuple[Dimensions, str]:
+    """2 or 3, and the reason in words, for ``anchors`` and a tag at ``height_m`` (±
+    ``height_std_m``) ranging with noise ``range_std_m``."""
+    if len(anchors) < 4:
+        return 2, f"{len(anchors)} anchors (3D needs 4)"
+    cx = sum(a[0] for a in anchors) / len(anchors)
+    cy = sum(a[1] for a in anchors) / len(anchors)
+    vdop = vertical_dilution(anchors, (cx, cy, height_m))
+    spread = max(a[2] for a in anchors) - min(a[2] for a in anchors)
+    ranged = vdop * range_std_m
+    facts = (
+        f"anchors' heights spread {spread:.2f} m, vertical dilution {vdop:.1f} at the tag's "
+        f"height {height_m:.2f} m: ranges alone give z to ±{ranged:.2f} m, the prior "
+        f"(tag.height_std_m) to ±{height_std_m:.2f} m"
+    )
+    if math.isfinite(ranged) and ranged < BETTER_THAN_PRIOR * height_std_m:
+        return 3, facts
+    return 2, facts
+
+
+class Chooser:
+    """One estimator's ``dimensions`` (``auto``: decided once, from ``configured`` anchors when
+    there are 4 or more, else from the first frame's by :meth:`decide`)."""
+
+    def __init__(
+        self,
+        setting: Literal["auto", 2, 3],
+        configured: Sequence[tuple[float, float, float]],
+        height_m: float,
+        height_std_m: float,
+        range_std_m: float,
+    ) -> None:
+        self.setting = setting
+        self.height = (height_m, height_std_m, range_std_m)
+        self.value: Dimensions | None = None if setting == "auto" else setting
+        if self.value is None and len(configured) >= 4:
+            self.decide(configured)
+
+    def decide(self, anchors: Sequence[tuple[float, float, float]]) -> Dimensions:
+        """The decision (made now from ``anchors`` if not yet made)."""
+        if self.value is None:
+            self.value, why = choose(anchors, *self.height)
+            said = f"dimensions = {self.value} (auto): {why}"
+            if said not in _said:
+                _said.add(said)
+                log.info("%s", said)
+        return self.value

@@ -1,0 +1,225 @@
+"""The EKF's ``auto`` motion model: both models side by side, weighted by how well each predicts.
+
+A platform's motion model is rarely known to a new user, and the wrong one costs more than none:
+the differential-drive model (heading = direction of travel, compass fused) makes a filter on a
+drone, a trolley pushed sideways or a tag carried by a person worse than least squares, and the
+holonomic model (constant velocity, heading left out) leaves the AlphaBot2's compass and
+odometry-like prior unused. So by default (``estimators.ekf.motion_model = "auto"``) each tag
+runs one filter of each (:mod:`~augbot.estimators.differential_drive`,
+:mod:`~augbot.estimators.holonomic`), on the same inputs, and a multiple-model filter decides
+between them from the data, continuously:
+
+* every range each filter applies is scored by its robust predictive log-likelihood (Gaussian
+  within 3 σ, linear beyond, so one NLoS range cannot decide; see
+  :func:`~augbot.estimators.kalman.update.robust_loglik`); a frame's score is the sum;
+* the models' probabilities follow a Markov chain that switches with a rate of once per
+  :data:`SWITCH_S` seconds, then Bayes' rule with the frame's scores:
+  ``μ_j ∝ exp(ℓ_j) Σ_i π_ij(dt) μ_i``, never below :data:`FLOOR` (a model that was wrong for a
+  while can win again as soon as it predicts better);
+* the published estimate is the probabilities' mixture: the mean of the two positions and their
+  covariance with the spread between them (moment matching), the heading of the
+  differential-drive filter while it is the more probable, and the probabilities themselves
+  (``model_probabilities``), which ``augbot eval`` summarises as each model's share of time.
+
+The filters are not mixed into each other (no interaction step): each stays a whole filter of its
+model, started, gated and restarted on its own, so either one alone is exactly what
+``motion_model = "differential_drive"`` or ``"holonomic"`` would give. A frame in which one of them
+starts or restarts scores nothing (its filter saw no prediction to be scored), and the
+probabilities carry over unchanged. Each filter's counters are its own, under its model's name
+(``holonomic.gated``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+from augbot.estimators import Common
+from augbot.estimators.differential_drive import DifferentialDriveFilters
+from augbot.estimators.holonomic import HolonomicFilters
+from augbot.messages import Estimate, Message, Point, UwbFrame
+
+if TYPE_CHECKING:
+    from augbot.estimators.ekf import EkfConfig
+    from augbot.estimators.filter_bank import FilterBank
+
+DIFFERENTIAL_DRIVE = "differential_drive"
+HOLONOMIC = "holonomic"
+#: The models' probabilities switch at this mean interval (s) a priori: long beside a frame, so a
+#: few frames of evidence are needed to change the model, short beside a platform's behaviour.
+SWITCH_S = 300.0
+#: No model's probability goes below this: the loser can always come back.
+FLOOR = 1e-3
+#: Where the probabilities start: the holonomic model assumes the less (it is right, if loose,
+#: on every platform).
+PRIOR = {DIFFERENTIAL_DRIVE: 0.5, HOLONOMIC: 0.5}
+
+
+@dataclass(slots=True)
+class Belief:
+    """One tag's model probabilities and their time."""
+
+    probability: dict[str, float] = field(default_factory=lambda: dict(PRIOR))
+    stamp_ns: int | None = None
+
+
+class MultipleModelFilters:
+    """One filter of each model per tag, and their probabilities; see the module docstring.
+
+    The smoother (:mod:`augbot.estimators.smoother`) smooths each model's filters on their own
+    (:attr:`models`) and mixes the smoothed positions with the forward probabilities
+    (:meth:`mix`)."""
+
+    def __init__(
+        self, settings: EkfConfig, common: Common, name: str, rejected: Counter[str]
+    ) -> None:
+        self.name = name
+        self.rejected = rejected
+        #: Each model's counters (reported under the model's name).
+        self.model_counters: dict[str, Counter[str]] = {
+            DIFFERENTIAL_DRIVE: Counter(),
+            HOLONOMIC: Counter(),
+        }
+        self.models: dict[str, FilterBank] = {
+            DIFFERENTIAL_DRIVE: DifferentialDriveFilters(
+                settings, common, name, self.model_counters[DIFFERENTIAL_DRIVE], advise=False
+            ),
+            HOLONOMIC: HolonomicFilters(settings, common, name, self.model_counters[HOLONOMIC]),
+        }
+        for bank in self.models.values():
+            bank.gate.scoring = True
+        self.height = common.tag_height_m
+        self._beliefs: dict[str, Belief] = {}
+        #: The last published mixture of each model's estimates, by tag (the smoother's).
+        self.last: dict[str, tuple[dict[str, Estimate], dict[str, float]]] = {}
+
+    @property
+    def counters(self) -> Mapping[str, int]:
+        """The mixture's own counters, and each model's under its name."""
+        out: dict[str, int] = dict(self.rejected)
+        for model, counts in self.model_counters.items():
+            out.update({f"{model}.{k}": v for k, v in counts.items()})
+        return out
+
+    def retune(self, settings: EkfConfig) -> None:
+        """Both models' gates and noise densities from now on; the filters go on."""
+        for bank in self.models.values():
+            bank.retune(settings)
+
+    def update(self, message: Message) -> list[Estimate]:
+        """Both models' filters on ``message``; after a UWB frame, their mixture."""
+        if not isinstance(message, UwbFrame):
+            for bank in self.models.values():
+                bank.update(message)
+            return []
+        scores: dict[str, float | None] = {}
+        estimates: dict[str, Estimate] = {}
+        for model, bank in self.models.items():
+            gate = bank.gate
+            gate.loglik, gate.scored = 0.0, 0
+            out = bank.update(message)
+            if out:
+                estimates[model] = out[0]
+            scores[model] = gate.loglik if gate.scored else None
+        if not estimates:
+            return []
+        belief = self._beliefs.get(message.tag_id)
+        if belief is None:
+            belief = self._beliefs[message.tag_id] = Belief()
+        self._believe(belief, message.stamp_ns, scores)
+        probability = {m: p for m, p in belief.probability.items() if m in estimates}
+        total = sum(probability.values())
+        probability = {m: p / total for m, p in probability.items()}
+        self.last[message.tag_id] = (estimates, probability)
+        return [mix(estimates, probability, self.name, message.stamp_ns)]
+
+    def _believe(self, belief: Belief, stamp_ns: int, scores: Mapping[str, float | None]) -> None:
+        """The Markov prediction to ``stamp_ns``, then Bayes' rule with the frame's scores when
+        every model scored it."""
+        p = belief.probability
+        if belief.stamp_ns is not None and stamp_ns > belief.stamp_ns:
+            # two states: each keeps its probability with e^{-dt/τ}, the rest to the other
+            stay = math.exp(-(stamp_ns - belief.stamp_ns) / 1e9 / SWITCH_S)
+            a, b = p[DIFFERENTIAL_DRIVE], p[HOLONOMIC]
+            p[DIFFERENTIAL_DRIVE] = a * stay + b * (1 - stay)
+            p[HOLONOMIC] = b * stay + a * (1 - stay)
+        belief.stamp_ns = stamp_ns
+        values = [scores[m] for m in p]
+        if any(v is None for v in values):
+            return
+        top = max(v for v in values if v is not None)
+        weights = {m: p[m] * math.exp(scores[m] - top) for m in p}  # type: ignore[operator]
+        total = sum(weights.values())
+        for m, w in weights.items():
+            p[m] = max(w / total, FLOOR)
+        total = sum(p.values())
+        for m in p:
+            p[m] /= total
+
+    def forget(self, tag_id: str) -> None:
+        """Drop the tag's filters and probabilities."""
+        for bank in self.models.values():
+            bank.forget(tag_id)
+        self._beliefs.pop(tag_id, None)
+
+    def close_all(self) -> None:
+        """Every traced filter's present state as its last step's filtered one."""
+        for bank in self.models.values():
+            bank.close_all()
+
+
+def mix(
+    estimates: Mapping[str, Estimate], probability: Mapping[str, float], name: str, stamp_ns: int
+) -> Estimate:
+    """The mixture of each model's estimate with its probability: the mean position, the
+    covariance with the spread between the models (moment matching), the differential-drive
+    heading while that model is the more probable, and the probabilities."""
+    first = next(iter(estimates.values()))
+    if len(estimates) == 1:
+        (model,) = estimates
+        return Estimate(stamp_ns, first.tag_id, name, first.position, first.covariance,
+                        first.yaw_rad if model == DIFFERENTIAL_DRIVE else None, first.anchors,
+                        first.gdop, z_from_prior=first.z_from_prior,
+                        model_probabilities={model: 1.0})  # fmt: skip
+    mean = [0.0, 0.0, 0.0]
+    for model, e in estimates.items():
+        w = probability[model]
+        mean[0] += w * e.position.x
+        mean[1] += w * e.position.y
+        mean[2] += w * e.position.z
+    cov = [0.0] * 9
+    for model, e in estimates.items():
+        w = probability[model]
+        d = (e.position.x - mean[0], e.position.y - mean[1], e.position.z - mean[2])
+        c = e.covariance or (0.0,) * 9
+        for i in range(3):
+            for j in range(3):
+                cov[3 * i + j] += w * (c[3 * i + j] + d[i] * d[j])
+    best = max(estimates, key=lambda m: probability[m])
+    lead = estimates[best]
+    drive = estimates.get(DIFFERENTIAL_DRIVE)
+    yaw = drive.yaw_rad if drive is not None and best == DIFFERENTIAL_DRIVE else None
+    # z: the models that measure it (a planar model's z is the height prior)
+    measured = [e for e in estimates.values() if not e.z_from_prior]
+    z_from_prior = not measured
+    if measured and len(measured) < len(estimates):
+        z = measured[0]
+        mean[2] = z.position.z
+        c = z.covariance or (0.0,) * 9
+        for k in (2, 5, 6, 7, 8):
+            cov[k] = c[k]
+    return Estimate(
+        stamp_ns,
+        first.tag_id,
+        name,
+        Point(mean[0], mean[1], mean[2]),
+        tuple(cov),
+        yaw,
+        lead.anchors,
+        lead.gdop,
+        z_from_prior=z_from_prior,
+        model_probabilities={m: round(probability[m], 4) for m in estimates},
+    )

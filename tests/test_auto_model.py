@@ -1,0 +1,157 @@
+"""Right without being told: the EKF's motion model, the dimensions and the range noise found
+from the data (``motion_model = "auto"``, ``dimensions = "auto"``, ``learn_noise``)."""
+
+from __future__ import annotations
+
+import logging
+import math
+import random
+
+import pytest
+
+from augbot.config import load_config
+from augbot.estimators.dimensions import choose
+from augbot.estimators.ekf import Ekf
+from augbot.estimators.kalman.noise import RangeNoise
+from augbot.estimators.least_squares import LeastSquares
+from augbot.estimators.multiple_model import DIFFERENTIAL_DRIVE, HOLONOMIC
+from augbot.estimators.smoother import EkfSmoothed
+from augbot.messages import AnchorRange, Estimate, ImuSample, Point, Quaternion, UwbFrame, Vector3
+from tests.conftest import CONFIGS
+
+MS = 1_000_000
+ROOM = [(0.0, 0.0, 2.0), (12.0, 0.0, 2.2), (12.0, 10.0, 2.0), (0.0, 10.0, 2.4), (6.0, -1.0, 2.1)]
+HEIGHT = 0.15
+
+
+def frame(stamp: int, x: float, y: float, rng: random.Random, sigma: float = 0.05) -> UwbFrame:
+    ranges = tuple(
+        AnchorRange(f"A{i}", Point(*a), math.dist(a, (x, y, HEIGHT)) + rng.gauss(0.0, sigma))
+        for i, a in enumerate(ROOM)
+    )
+    return UwbFrame(stamp, "t", ranges)
+
+
+def compass(stamp: int, yaw: float) -> ImuSample:
+    q = Quaternion(0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+    return ImuSample(stamp, "t", q, Vector3(0.0, 0.0, 0.0), Vector3(0.0, 0.0, 9.80665))
+
+
+def run(
+    ekf: Ekf, facing: float, seconds: float = 40.0, seed: int = 1
+) -> list[tuple[Estimate, float]]:
+    """A tag driven round a circle of 3 m at 0.5 m/s, its compass ``facing`` off its travel
+    (0: a robot on two wheels; π/2: carried sideways); each estimate beside its error."""
+    rng = random.Random(seed)
+    out = []
+    for k in range(int(seconds * 50)):
+        t = k * 20 * MS
+        angle = 0.5 * t / 1e9 / 3.0
+        x, y = 6.0 + 3.0 * math.cos(angle), 5.0 + 3.0 * math.sin(angle)
+        travel = angle + math.pi / 2
+        ekf.update(compass(t, travel + facing + rng.gauss(0.0, math.radians(2))))
+        if k % 5 == 0:
+            for e in ekf.update(frame(t, x, y, rng)):
+                out.append((e, math.hypot(e.position.x - x, e.position.y - y)))
+    return out
+
+
+def rms(errors: list[float]) -> float:
+    return math.sqrt(sum(e * e for e in errors) / len(errors))
+
+
+def config(*overrides: str):  # type: ignore[no-untyped-def]
+    return load_config(None, [f"tag.height_m={HEIGHT}", "estimators.range_std_m=0.05",
+                              "tag.height_std_m=0.02", *overrides])  # fmt: skip
+
+
+@pytest.mark.parametrize(("facing", "right"), [(0.0, DIFFERENTIAL_DRIVE), (math.pi / 2, HOLONOMIC)])
+def test_auto_finds_the_platforms_model_and_is_as_good_as_it(facing: float, right: str) -> None:
+    auto = run(Ekf.from_config(config()), facing)
+    alone = run(Ekf.from_config(config(f"estimators.ekf.motion_model='{right}'")), facing)
+    settled = [e for e, _ in auto[100:]]
+    share = sum(max(e.model_probabilities or {}, key=(e.model_probabilities or {}).get) == right
+                for e in settled) / len(settled)  # fmt: skip
+    assert share > 0.9
+    assert all(e.model_probabilities is not None and
+               sum(e.model_probabilities.values()) == pytest.approx(1.0, abs=1e-3)
+               for e in settled)  # fmt: skip
+    assert rms([err for _, err in auto[100:]]) <= 1.1 * rms([err for _, err in alone[100:]])
+    # a heading only while the differential-drive model leads
+    assert all((e.yaw_rad is not None) == (right == DIFFERENTIAL_DRIVE) for e in settled[-50:])
+
+
+def test_each_models_counters_are_its_own() -> None:
+    ekf = Ekf.from_config(config())
+    ekf.update(frame(1_000 * MS, 3.0, 3.0, random.Random(1)))
+    assert ekf.update(frame(500 * MS, 3.0, 3.0, random.Random(1))) == []  # from its past
+    counts = ekf.counters
+    assert counts["differential_drive.out_of_order"] == counts["holonomic.out_of_order"] == 1
+
+
+def test_the_smoother_mixes_each_models_smoothed_estimate() -> None:
+    smoother = EkfSmoothed.from_config(config())
+    forward = Ekf.from_config(config())
+    rng = random.Random(2)
+    out: list[Estimate] = []
+    filtered: list[Estimate] = []
+    for k in range(400):
+        f = frame(k * 100 * MS, 3.0 + 0.05 * k, 3.0, rng)
+        out += smoother.update(f)
+        filtered += forward.update(f)
+    out += smoother.finish()
+    assert [e.stamp_ns for e in out] == [e.stamp_ns for e in filtered]
+    assert all(e.estimator == "ekf_smoothed" and e.model_probabilities for e in out)
+    truth = {e.stamp_ns: 3.0 + 0.05 * e.stamp_ns / (100 * MS) for e in filtered}
+    smoothed_error = rms([e.position.x - truth[e.stamp_ns] for e in out[20:]])
+    filtered_error = rms([e.position.x - truth[e.stamp_ns] for e in filtered[20:]])
+    assert smoothed_error < filtered_error
+
+
+def test_dimensions_follow_what_the_anchors_tell_of_height() -> None:
+    drone = load_config(CONFIGS / "sim_drone.toml")
+    anchors = [a.position for a in drone.anchors]
+    assert choose(anchors, 1.15, 0.6, 0.1)[0] == 3  # 1.5 m below the anchors: z is measured
+    # the trolley: tags 7 cm below the anchors' plane: ranges say nothing of height
+    level = [(x, y, 1.04) for x, y, _ in anchors]
+    dimensions, why = choose(level, 0.97, 0.5, 0.1)
+    assert dimensions == 2 and "vertical dilution" in why
+    # the AlphaBot2 of sim.toml: ranges of 0.5 m tell z worse than the prior
+    square = load_config(CONFIGS / "sim.toml")
+    assert choose([a.position for a in square.anchors], 0.15, 0.5, 0.5)[0] == 2
+    assert choose(anchors[:3], 1.15, 0.6, 0.1) == (2, "3 anchors (3D needs 4)")
+
+
+def test_least_squares_says_once_how_it_decided_and_marks_a_prior_height(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    import augbot.estimators.dimensions as dims  # noqa: PLC0415
+
+    dims._said.clear()
+    with caplog.at_level(logging.INFO, logger="augbot.estimators.dimensions"):
+        ls = LeastSquares.from_config(load_config(None, ["tag.height_m=0.15"]))
+        LeastSquares.from_config(load_config(None, ["tag.height_m=0.15"]))
+    said = [r.getMessage() for r in caplog.records]
+    assert len(said) == 1 and said[0].startswith("dimensions = 2 (auto): ")
+    [e] = ls.update(frame(1, 5.0, 5.0, random.Random(3)))
+    assert e.z_from_prior and e.position.z == 0.15
+    drone = load_config(CONFIGS / "sim_drone.toml")
+    ls3 = LeastSquares.from_config(drone)
+    anchors = [a.position for a in drone.anchors]
+    truth = (4.0, 3.0, 0.6)
+    ranges = tuple(
+        AnchorRange(f"A{i}", Point(*a), math.dist(a, truth)) for i, a in enumerate(anchors)
+    )
+    [e3] = ls3.update(UwbFrame(1, "d", ranges))
+    assert not e3.z_from_prior and e3.position.z == pytest.approx(0.6, abs=0.05)
+
+
+def test_the_learnt_noise_finds_the_ranges_spread_and_shrugs_off_an_outlier() -> None:
+    rng = random.Random(4)
+    noise = RangeNoise(0.05**2)  # configured 5 cm; the ranges spread 20 cm about the filter
+    for _ in range(2000):
+        noise.observe(rng.gauss(0.0, 0.2), 0.001)
+    assert math.sqrt(noise.var) == pytest.approx(0.2, rel=0.2)
+    before = noise.var
+    noise.observe(5.0, 0.001)  # one NLoS range, metres off
+    assert noise.var < 1.2 * before
