@@ -13,9 +13,13 @@ down with the rest, not gated away.
 It is one estimate per tag, pooled over its anchors, not one per link: learnt per link, the links
 that happen to agree with the filter's position are trusted more, which pulls the filter towards
 them, which makes them agree more (measured on the trolley: 0.29 m per link, 0.18 m pooled).
-Each squared innovation is clipped at :data:`CLIP` times its predicted variance first, so that
-one NLoS range (metres off) barely moves the estimate; the estimate stays between
-:data:`FLOOR_M`² and :data:`CEILING_M`² and starts at the configured noise.
+Each squared innovation is clipped first, at :data:`CLIP` times ``H P Hᵀ`` plus the larger of
+the configured variance and a quarter of the learnt one, so that one NLoS range (metres off)
+barely moves the estimate. (Clipped at 3 σ of the learnt variance itself, a share of 1 in 9 late
+ranges ratchets it up without end: each rise lets the next outliers count more. Measured on
+``sim_room.toml``, whose table shadows one anchor: 0.149 m learnt for 0.05 m ranges.) The
+estimate stays between :data:`FLOOR_M`² and :data:`CEILING_M`² and starts at the configured
+noise.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from dataclasses import dataclass
 #: The estimate's memory: about this many of the tag's ranges.
 MEMORY = 50
 ALPHA = 1.0 / MEMORY
-#: A squared innovation counts at most this many times its predicted variance (3 sigmas).
+#: A squared innovation counts at most this many times its clip's scale (3 sigmas).
 CLIP = 9.0
 #: The estimate's bounds (m): no UWB tag ranges better than about 2 cm.
 FLOOR_M = 0.02
@@ -37,10 +41,12 @@ class RangeNoise:
     """One tag's range noise variance (m²), learnt; see the module docstring."""
 
     var: float
+    #: The configured variance (the clip's least scale).
+    configured: float
 
     def observe(self, innovation: float, spread: float) -> None:
         """A range with ``innovation`` and predicted variance ``spread`` (= H P Hᵀ)."""
-        square = min(innovation * innovation, CLIP * (spread + self.var))
+        square = min(innovation * innovation, CLIP * (spread + max(self.configured, self.var / 4)))
         var = self.var + ALPHA * (square - spread - self.var)
         self.var = min(max(var, FLOOR_M * FLOOR_M), CEILING_M * CEILING_M)
 
@@ -56,7 +62,7 @@ class RangeNoises:
         """The tag's noise (a new one at the configured variance when first heard)."""
         noise = self._tags.get(tag_id)
         if noise is None:
-            noise = self._tags[tag_id] = RangeNoise(self.var)
+            noise = self._tags[tag_id] = RangeNoise(self.var, self.var)
         return noise
 
     def snapshot(self) -> dict[str, float]:
