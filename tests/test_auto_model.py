@@ -148,7 +148,7 @@ def test_least_squares_says_once_how_it_decided_and_marks_a_prior_height(
 
 def test_the_learnt_noise_finds_the_ranges_spread_and_shrugs_off_an_outlier() -> None:
     rng = random.Random(4)
-    noise = RangeNoise(0.05**2, 0.05**2)  # configured 5 cm; the ranges spread 20 cm about the filter
+    noise = RangeNoise(0.05**2, 0.05**2)  # configured 5 cm; the ranges spread 20 cm about it
     for _ in range(2000):
         noise.observe(rng.gauss(0.0, 0.2), 0.001)
     assert math.sqrt(noise.var) == pytest.approx(0.2, rel=0.2)

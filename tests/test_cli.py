@@ -153,8 +153,8 @@ def test_eval_json_shape(minute: Path, capsys: pytest.CaptureFixture[str]) -> No
                                           "dead_reckoning_sp", "dead_reckoning_acc"}  # fmt: skip
     ekf = result["heading_deg"]["ekf"]
     assert set(ekf) == {"n", "rmse_deg", "median_deg", "mean_deg", "p95_deg", "max_deg"}
-    # a heading while the differential-drive model leads: from the first frames that tell
-    assert 0.95 * 600 <= ekf["n"] <= 600 and 0.0 < ekf["rmse_deg"] < 10.0
+    # a heading once the differential-drive model is 90% probable: after the first seconds
+    assert 0.9 * 600 <= ekf["n"] <= 600 and 0.0 < ekf["rmse_deg"] < 10.0
     assert 0.3 < result["crlb_rmse_m"] < 0.7
     assert result["crlb_noise"] == "sim.uwb.noise_std"  # a simulation knows its true noise
     # every UWB frame of the minute is accounted for; least squares answered each one

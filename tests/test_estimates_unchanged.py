@@ -84,6 +84,10 @@ def test_the_shared_trolley_scores_as_before(
     check("trolley", got)
     # uncalibrated, no motion model, dimensions or gate in the spec: the fused estimate is no
     # worse than least squares on any tag (before the defaults found the noise: 0.28 m on t0)
-    for tag, stats in got["tags"].items():
-        if "least_squares" in stats:
-            assert stats["ekf"]["rmse_m"] <= stats["least_squares"]["rmse_m"], tag
+    tags = {tag: stats for tag, stats in got["tags"].items() if "least_squares" in stats}
+    for tag, stats in tags.items():
+        assert stats["ekf"]["rmse_m"] <= stats["least_squares"]["rmse_m"], tag
+    # and the body of three tags, its ranges' common offset a state: better than its best tag
+    # (before: 0.226 m, worse than every tag alone)
+    best = min(stats["least_squares"]["rmse_m"] for stats in tags.values())
+    assert got["estimators"]["rigid_body"]["rmse_m"] <= 0.9 * best

@@ -18,7 +18,7 @@ between them from the data, continuously:
   while can win again as soon as it predicts better);
 * the published estimate is the probabilities' mixture: the mean of the two positions and their
   covariance with the spread between them (moment matching), the heading of the
-  differential-drive filter while it is the more probable, and the probabilities themselves
+  differential-drive filter while it is at least 90% probable, and the probabilities themselves
   (``model_probabilities``), which ``augbot eval`` summarises as each model's share of time.
 
 The filters are not mixed into each other (no interaction step): each stays a whole filter of its
@@ -53,9 +53,12 @@ HOLONOMIC = "holonomic"
 SWITCH_S = 300.0
 #: No model's probability goes below this: the loser can always come back.
 FLOOR = 1e-3
-#: Where the probabilities start: the holonomic model assumes the less (it is right, if loose,
-#: on every platform).
+#: Where the probabilities start: no model preferred.
 PRIOR = {DIFFERENTIAL_DRIVE: 0.5, HOLONOMIC: 0.5}
+#: The mixture publishes the differential-drive heading (the direction of travel) only while
+#: that model is at least this probable: on a platform where neither model is clearly better
+#: (a trolley without IMU), the direction of travel is no claim on where it faces.
+HEADING_PROBABILITY = 0.9
 
 
 @dataclass(slots=True)
@@ -176,7 +179,8 @@ def mix(
 ) -> Estimate:
     """The mixture of each model's estimate with its probability: the mean position, the
     covariance with the spread between the models (moment matching), the differential-drive
-    heading while that model is the more probable, and the probabilities."""
+    heading while that model is at least :data:`HEADING_PROBABILITY` probable, and the
+    probabilities."""
     first = next(iter(estimates.values()))
     if len(estimates) == 1:
         (model,) = estimates
@@ -201,7 +205,8 @@ def mix(
     best = max(estimates, key=lambda m: probability[m])
     lead = estimates[best]
     drive = estimates.get(DIFFERENTIAL_DRIVE)
-    yaw = drive.yaw_rad if drive is not None and best == DIFFERENTIAL_DRIVE else None
+    sure = probability.get(DIFFERENTIAL_DRIVE, 0.0) >= HEADING_PROBABILITY
+    yaw = drive.yaw_rad if drive is not None and sure else None
     # z: the models that measure it (a planar model's z is the height prior)
     measured = [e for e in estimates.values() if not e.z_from_prior]
     z_from_prior = not measured

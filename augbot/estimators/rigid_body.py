@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from augbot.core.lazy import lazy_module
 from augbot.core.settings import NonNegative, PositiveFloat
 from augbot.estimators import Common, Estimator, time_break
+from augbot.estimators.kalman.noise import RangeNoise
 from augbot.estimators.kalman.range_lever_arm import lever_arm_rows
 from augbot.estimators.kalman.settings import FilterSettings
 from augbot.estimators.kalman.update import RobustGate
@@ -65,6 +66,9 @@ SLIP = 0.01
 #: Start-up uncertainty of the velocity and turn-rate states.
 INITIAL_SPEED_STD = 1.0
 INITIAL_TURN_STD = 1.0
+#: The ranges' common offset (m): its start-up uncertainty, and its drift (m/√s).
+INITIAL_OFFSET_STD = 0.3
+OFFSET_DRIFT = 0.01
 if TYPE_CHECKING:
     FloatArray = np.ndarray[Any, np.dtype[np.float64]]
 
@@ -78,6 +82,9 @@ class RigidBodyConfig(FilterSettings):
 
     #: Run it (when ``body.lever_arms`` is given).
     enabled: bool = True
+    #: Estimate the ranges' common offset (m) as a state: every uncalibrated range is long by
+    #: about the same amount (antenna delay), which a body among anchors on all sides tells.
+    range_offset: bool = True
     #: ``holonomic``: constant velocity in x, y and constant turn rate, heading apart from travel
     #: (a trolley, a person); ``differential_drive``: the body moves along its heading (the
     #: AlphaBot2), so travel tells the heading too.
@@ -148,6 +155,11 @@ class RigidBody(Estimator):
         self.holonomic = settings.motion_model == "holonomic"
         self.n = 6 if self.holonomic else 5
         self.turn = self.n - 1
+        #: Where the ranges' common offset is in the state (None: not estimated).
+        self.offset: int | None = None
+        if settings.range_offset:
+            self.offset = self.n
+            self.n += 1
         self.gyro_var = math.radians(settings.gyro_std_deg_s) ** 2 if settings.use_gyro else None
         self.restart_after = settings.restart_after_bad_frames
         self.max_gap_ns = common.max_gap_ns
@@ -157,6 +169,8 @@ class RigidBody(Estimator):
         self.rejected: Counter[str] = Counter()
         #: Each range's gate (no robust weighting: a frame's ranges are applied together).
         self.gate = RobustGate(settings.gate_sigma**2, math.inf, self.rejected)
+        #: The body's range noise learnt from its ranges' innovations (None: the configured).
+        self.noises = RangeNoise(self.range_var, self.range_var) if settings.learn_noise else None
         self._tune(settings)
         #: Each tag's own fixes, for the start.
         self.solver = LeastSquares(
@@ -313,6 +327,8 @@ class RigidBody(Estimator):
         for i in range(3, self.turn):
             cov[i, i] = INITIAL_SPEED_STD**2
         cov[self.turn, self.turn] = INITIAL_TURN_STD**2
+        if self.offset is not None:
+            cov[self.offset, self.offset] = INITIAL_OFFSET_STD**2
         self._pose = pose = _Pose(state, cov, frame.stamp_ns)
         self._fixes.clear()
         return [self._estimate(pose, frame, tuple(r[0] for r in self._usable(frame)))]
@@ -339,6 +355,8 @@ class RigidBody(Estimator):
         f = np.eye(n)
         q = np.zeros((n, n))
         qa, qt = self.accel_q, self.turn_q
+        if self.offset is not None:
+            q[self.offset, self.offset] = OFFSET_DRIFT**2 * dt
         if self.holonomic:
             f[X, 3] = f[Y, 4] = dt
             s[X] += s[3] * dt
@@ -377,10 +395,18 @@ class RigidBody(Estimator):
         )
         h = np.array(rows)
         nu = np.array(innovations)
+        if self.offset is not None:  # every range is its distance plus the common offset
+            h[:, self.offset] = 1.0
+            nu -= pose.state[self.offset]
         spread = np.einsum("ij,jk,ik->i", h, pose.cov, h)
+        noise = self.range_var
+        learnt = self.noises
+        if learnt is not None:
+            noise = learnt.var  # the body's learnt noise, as the frame found it
+            for v, w in zip(nu.tolist(), spread.tolist(), strict=True):
+                learnt.observe(v, w)
         noises = [
-            self.gate.noise(v, w, self.range_var)
-            for v, w in zip(nu.tolist(), spread.tolist(), strict=True)
+            self.gate.noise(v, w, noise) for v, w in zip(nu.tolist(), spread.tolist(), strict=True)
         ]
         keep = np.array([n is not None for n in noises])
         gated = int(keep.size - keep.sum())
