@@ -105,6 +105,7 @@ def test_each_estimator_has_its_trail_and_its_95_percent_ellipse(
     # two a second of message time (viz.scene_hz), from the first estimate on
     assert len(scenes) == pytest.approx(2 * 30, abs=2)
     drawn: list[tuple[float, float]] = []
+    unheaded = 0
     for stamp, scene in scenes:
         (entity,) = scene["entities"]
         assert entity["id"] == "ekf/tag0" and entity["frame_id"] == "room"
@@ -127,14 +128,19 @@ def test_each_estimator_has_its_trail_and_its_95_percent_ellipse(
         for axis, size in ((along, sphere["size"]["x"]), (across, sphere["size"]["y"])):
             end = axis * size / 2
             assert end @ np.linalg.solve(c, end) == pytest.approx(CHI2_95, rel=1e-9)
-        # the heading: an arrow from the estimate's position, turned by its yaw
+        # the heading: an arrow from the estimate's position, turned by its yaw (the auto EKF
+        # gives one while the differential-drive model is 90% probable: nearly always here)
+        if estimate.yaw_rad is None:
+            assert not entity["arrows"]
+            unheaded += 1
+            continue
         (arrow,) = entity["arrows"]
         start = arrow["pose"]["position"]
         assert (start["x"], start["y"]) == (estimate.position.x, estimate.position.y)
         q = arrow["pose"]["orientation"]
-        assert estimate.yaw_rad is not None
         turned = math.remainder(2 * math.atan2(q["z"], q["w"]) - estimate.yaw_rad, math.tau)
         assert turned == pytest.approx(0.0, abs=1e-9)
+    assert unheaded <= 0.2 * len(scenes)
     # an estimator without a heading draws none
     assert all(not scene["entities"][0]["arrows"]
                for _, scene in records["/foxglove/estimate/least_squares"])  # fmt: skip
