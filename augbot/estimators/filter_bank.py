@@ -130,6 +130,9 @@ class FilterBank(ABC):
         self.angles: tuple[int, ...] = ()
         #: State indices of x, y (and z, for a 3D model).
         self.position_index: tuple[int, ...] = (X, Y)
+        #: Whether estimates carry their dilution of precision (off: the multiple-model EKF
+        #: computes it once, for the mixture).
+        self.dilutions = True
 
     @abstractmethod
     def update(self, message: Message) -> list[Estimate]:
@@ -219,9 +222,9 @@ class FilterBank(ABC):
 
     def quality(self, f: Filter, z: float) -> tuple[tuple[str, ...], float | None]:
         """The anchors the filter's last frame applied, and their dilution of precision at the
-        filter's position (None when it applied none)."""
-        if not f.used:
-            return (), None
+        filter's position (None when it applied none, or when :attr:`dilutions` is off)."""
+        if not f.used or not self.dilutions:
+            return f.used, None
         gdop = dilution(f.used_at, (f.state[X], f.state[Y], z))
         return f.used, gdop if math.isfinite(gdop) else None
 

@@ -34,12 +34,13 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 from augbot.estimators import Common
 from augbot.estimators.differential_drive import DifferentialDriveFilters
 from augbot.estimators.holonomic import HolonomicFilters
+from augbot.geometry.multilateration import dilution
 from augbot.messages import Estimate, Message, Point, UwbFrame
 
 if TYPE_CHECKING:
@@ -94,6 +95,7 @@ class MultipleModelFilters:
         }
         for bank in self.models.values():
             bank.gate.scoring = True
+            bank.dilutions = False  # once, for the mixture
         self.height = common.tag_height_m
         self._beliefs: dict[str, Belief] = {}
         #: The last published mixture of each model's estimates, by tag (the smoother's).
@@ -137,7 +139,14 @@ class MultipleModelFilters:
         total = sum(probability.values())
         probability = {m: p / total for m, p in probability.items()}
         self.last[message.tag_id] = (estimates, probability)
-        return [mix(estimates, probability, self.name, message.stamp_ns)]
+        mixed = mix(estimates, probability, self.name, message.stamp_ns)
+        lead = max(estimates, key=probability.__getitem__)
+        f = self.models[lead].current(message.tag_id)
+        if f is not None and f.used:
+            gdop = dilution(f.used_at, (mixed.position.x, mixed.position.y, mixed.position.z))
+            if math.isfinite(gdop):
+                mixed = replace(mixed, gdop=gdop)
+        return [mixed]
 
     def _believe(self, belief: Belief, stamp_ns: int, scores: Mapping[str, float | None]) -> None:
         """The Markov prediction to ``stamp_ns``, then Bayes' rule with the frame's scores when
@@ -188,6 +197,8 @@ def mix(
                         first.yaw_rad if model == DIFFERENTIAL_DRIVE else None, first.anchors,
                         first.gdop, z_from_prior=first.z_from_prior,
                         model_probabilities={model: 1.0})  # fmt: skip
+    if all(e.z_from_prior for e in estimates.values()):
+        return _mix_planar(estimates, probability, name, stamp_ns)
     mean = [0.0, 0.0, 0.0]
     for model, e in estimates.items():
         w = probability[model]
@@ -226,5 +237,40 @@ def mix(
         lead.anchors,
         lead.gdop,
         z_from_prior=z_from_prior,
+        model_probabilities={m: round(probability[m], 4) for m in estimates},
+    )
+
+
+def _mix_planar(
+    estimates: Mapping[str, Estimate], probability: Mapping[str, float], name: str, stamp_ns: int
+) -> Estimate:
+    """:func:`mix` of estimates in the plane (z the height prior's in all): x, y only."""
+    mx = my = 0.0
+    for model, e in estimates.items():
+        w = probability[model]
+        mx += w * e.position.x
+        my += w * e.position.y
+    a = b = d = 0.0
+    for model, e in estimates.items():
+        w = probability[model]
+        dx, dy = e.position.x - mx, e.position.y - my
+        c = e.covariance or (0.0,) * 9
+        a += w * (c[0] + dx * dx)
+        b += w * (c[1] + dx * dy)
+        d += w * (c[4] + dy * dy)
+    best = max(estimates, key=probability.__getitem__)
+    lead = estimates[best]
+    drive = estimates.get(DIFFERENTIAL_DRIVE)
+    sure = probability.get(DIFFERENTIAL_DRIVE, 0.0) >= HEADING_PROBABILITY
+    return Estimate(
+        stamp_ns,
+        lead.tag_id,
+        name,
+        Point(mx, my, lead.position.z),
+        (a, b, 0.0, b, d, 0.0, 0.0, 0.0, 0.0),
+        drive.yaw_rad if drive is not None and sure else None,
+        lead.anchors,
+        lead.gdop,
+        z_from_prior=True,
         model_probabilities={m: round(probability[m], 4) for m in estimates},
     )

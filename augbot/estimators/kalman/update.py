@@ -22,8 +22,9 @@ def scalar_update(f: State, ph: list[float], variance: float, innovation: float)
     """The scalar Kalman update with ``ph`` = P Hᵀ and ``variance`` = H P Hᵀ + R:
     x += K ν and P -= K (P Hᵀ)ᵀ, with K = P Hᵀ / variance.
 
-    The five-state filter (differential drive, the robot's) takes an unrolled row, twice as fast
-    in plain Python and the same arithmetic, so the same result to the last bit."""
+    The five- and four-state filters (differential drive, planar holonomic) take an unrolled
+    row, twice as fast in plain Python and the same arithmetic, so the same result to the last
+    bit."""
     gain = [v / variance for v in ph]
     f.state = [x + g * innovation for x, g in zip(f.state, gain, strict=True)]
     if len(ph) == 5:
@@ -31,6 +32,13 @@ def scalar_update(f: State, ph: list[float], variance: float, innovation: float)
         f.cov = [
             [r0 - g * h0, r1 - g * h1, r2 - g * h2, r3 - g * h3, r4 - g * h4]
             for (r0, r1, r2, r3, r4), g in zip(f.cov, gain, strict=True)
+        ]
+        return
+    if len(ph) == 4:  # the planar holonomic model's
+        h0, h1, h2, h3 = ph
+        f.cov = [
+            [r0 - g * h0, r1 - g * h1, r2 - g * h2, r3 - g * h3]
+            for (r0, r1, r2, r3), g in zip(f.cov, gain, strict=True)
         ]
         return
     f.cov = [
