@@ -155,3 +155,27 @@ def test_the_learnt_noise_finds_the_ranges_spread_and_shrugs_off_an_outlier() ->
     before = noise.var
     noise.observe(5.0, 0.001)  # one NLoS range, metres off
     assert noise.var < 1.2 * before
+
+
+def test_the_planar_filter_learns_the_ranges_common_offset() -> None:
+    """Every range 0.25 m long (an uncalibrated antenna delay): with the offset a state the
+    holonomic filter finds it and the positions lose the bias; without, they keep it."""
+    rng = random.Random(5)
+    forced = ("estimators.ekf.motion_model='holonomic'",)
+    with_offset = Ekf.from_config(config(*forced))
+    without = Ekf.from_config(config(*forced, "estimators.ekf.range_offset=false"))
+    errors: dict[str, list[float]] = {"with": [], "without": []}
+    for k in range(600):
+        angle = 0.05 * k
+        x, y = 4.0 + 1.5 * math.cos(angle), 6.0 + 1.5 * math.sin(angle)
+        clean = frame(k * 100 * MS, x, y, rng)
+        long = tuple(AnchorRange(r.anchor_id, r.position, r.range_m + 0.25) for r in clean.ranges)
+        late = UwbFrame(clean.stamp_ns, "t", long)
+        for name, ekf in (("with", with_offset), ("without", without)):
+            for e in ekf.update(late):
+                if k >= 200:
+                    errors[name].append(math.hypot(e.position.x - x, e.position.y - y))
+    # measured: 0.035 m with it (5 anchors, 5 cm noise), 0.16 m without
+    assert rms(errors["with"]) < 0.05 and rms(errors["without"]) > 0.1
+    f = with_offset.bank.current("t")
+    assert f is not None and f.state[-1] == pytest.approx(0.25, abs=0.03)

@@ -117,6 +117,8 @@ class FilterBank(ABC):
         self.height = height
         #: Where z is in the state (None: in the plane, at :attr:`height`).
         self.z_index: int | None = None
+        #: Where the ranges' common offset is in the state (None: not estimated).
+        self.offset_index: int | None = None
         self.max_gap_ns = max_gap_ns
         self.bias = bias
         self.restart_after = restart_after
@@ -175,7 +177,8 @@ class FilterBank(ABC):
                     p = r.position
                     if range_update(f, (p.x, p.y, p.z), measured, noise=self.range_var,
                                     gate=self.gate, height=self.height, z_index=self.z_index,
-                                    learnt=learnt):  # fmt: skip
+                                    learnt=learnt,
+                                    offset_index=self.offset_index):  # fmt: skip
                         ids.append(r.anchor_id)
                         at.append((p.x, p.y, p.z))
                     else:

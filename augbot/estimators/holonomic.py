@@ -15,6 +15,13 @@ prior is applied once more (counted ``z_prior``), so z never wanders further tha
 allows. With anchors in a level plane a range cannot tell above it from below: the filter is kept
 on the prior's side, reflected back when it drifts across (counted ``mirror_side``).
 
+In the plane (``dimensions`` 2), the ranges' common offset is a state too
+(``estimators.ekf.range_offset``, on by default): uncalibrated ranges all run long by about the
+antenna delay, and a tag among anchors on every side tells that apart from its position (on the
+shared trolley, uncalibrated: 0.18/0.16/0.14 m without it, 0.09/0.09/0.09 m with it, against
+least squares' 0.18/0.16/0.15 m). Not in 3D: with anchors near one plane, a common offset and
+the height move every range alike (measured on ``sim_drone.toml``: 3D errors 0.11 → 0.22 m).
+
 Range updates are robust when ``estimators.ekf.robust = "huber"``: a range whose normalised
 innovation exceeds ``huber_k`` is down-weighted (its variance inflated by the ratio, one Huber
 IRLS step), not thrown away; only beyond ``gate_sigma`` is it rejected (``gated``). So biased
@@ -46,6 +53,9 @@ if TYPE_CHECKING:
 
 X, Y, VX, VY, Z, VZ = range(6)
 INITIAL_SPEED_STD = 1.0
+#: The ranges' common offset (m): its start-up uncertainty, and its drift (m/√s).
+INITIAL_OFFSET_STD = 0.3
+OFFSET_DRIFT = 0.01
 
 
 class HolonomicFilters(FilterBank):
@@ -61,6 +71,7 @@ class HolonomicFilters(FilterBank):
             rejected,
         )  # fmt: skip
         self.height_var = common.tag_height_std_m**2
+        self.range_offset = settings.range_offset
         self.retune(settings)
         #: Anchor layout → the plane they lie in when level and thin (None when not).
         self._planes = LevelPlanes(THIN)
@@ -80,6 +91,10 @@ class HolonomicFilters(FilterBank):
         self.pairs = ((X, VX), (Y, VY), (Z, VZ))[:dimensions]
         self.position_index = (X, Y, Z)[:dimensions]
         self.z_index = Z if dimensions == 3 else None
+        self.offset_index = None
+        if self.range_offset and dimensions == 2:
+            self.offset_index = self.n
+            self.n += 1
 
     def retune(self, settings: EkfConfig) -> None:
         """The gate and the acceleration noise from now on; the filters go on."""
@@ -128,6 +143,9 @@ class HolonomicFilters(FilterBank):
             cov[Y][Z] = cov[Z][Y] = u[5] * self.range_var
             cov[VZ][VZ] = INITIAL_SPEED_STD**2
             state += [fix.z, 0.0]
+        if self.offset_index is not None:
+            cov[self.offset_index][self.offset_index] = INITIAL_OFFSET_STD**2
+            state.append(0.0)
         return Filter(state, cov, frame.stamp_ns)
 
     def _predict_to(self, f: Filter, stamp_ns: int) -> bool:
@@ -163,6 +181,8 @@ class HolonomicFilters(FilterBank):
             rows[pos][vel] += q2
             rows[vel][pos] += q2
             rows[vel][vel] += q1
+        if self.offset_index is not None:
+            rows[self.offset_index][self.offset_index] += OFFSET_DRIFT**2 * dt
         f.cov = rows
         if f.trace is not None:
             trace_predicted(f)

@@ -82,9 +82,7 @@ class RigidBodyConfig(FilterSettings):
 
     #: Run it (when ``body.lever_arms`` is given).
     enabled: bool = True
-    #: Estimate the ranges' common offset (m) as a state: every uncalibrated range is long by
-    #: about the same amount (antenna delay), which a body among anchors on all sides tells.
-    range_offset: bool = True
+
     #: ``holonomic``: constant velocity in x, y and constant turn rate, heading apart from travel
     #: (a trolley, a person); ``differential_drive``: the body moves along its heading (the
     #: AlphaBot2), so travel tells the heading too.

@@ -27,6 +27,7 @@ def range_update(
     height: float,
     z_index: int | None = None,
     learnt: RangeNoise | None = None,
+    offset_index: int | None = None,
 ) -> bool:
     """Apply one range (m) from ``anchor``; False when the gate rejected it. With ``learnt``,
     its noise replaces ``noise``, and the range teaches it (:mod:`.noise`)."""
@@ -45,6 +46,12 @@ def range_update(
         h2 = dz / predicted
         ph = [r[X] * h0 + r[Y] * h1 + r[z_index] * h2 for r in f.cov]
         spread = h0 * ph[X] + h1 * ph[Y] + h2 * ph[z_index]
+    if offset_index is not None:  # every range is its distance plus the common offset
+        o = offset_index
+        column = [r[o] for r in f.cov]
+        spread += 2 * ph[o] + column[o]
+        ph = [v + c for v, c in zip(ph, column, strict=True)]
+        predicted += s[o]
     innovation = measured - predicted
     if learnt is not None:
         noise = learnt.var

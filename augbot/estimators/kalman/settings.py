@@ -25,3 +25,7 @@ class FilterSettings(EstimatorSettings):
     #: down, not gated away); off: every range has the configured noise (see
     #: augbot.estimators.kalman.noise).
     learn_noise: bool = True
+    #: Estimate the ranges' common offset (m) as a state: every uncalibrated range is long by
+    #: about the same amount (the antenna delay), which a tag among anchors on all sides tells
+    #: apart from its position (the EKF: its planar holonomic model; the rigid body).
+    range_offset: bool = True
