@@ -20,11 +20,11 @@ ROOM = str(CONFIGS / "sim_room.toml")
 pytestmark = pytest.mark.timeout(600)  # a simulated run and its report take a minute or two
 
 
-def room_run(folder: Path, laps: int, seed: int = 1) -> Path:
+def room_run(folder: Path, laps: int, seed: int = 1, *extra: str) -> Path:
     path = folder / f"room_{laps}_{seed}.mcap"
     assert main(["run", "--mode", "sim", "--config", ROOM, "--set", f"sim.laps={laps}",
                  "--speed", "max", "--seed", str(seed), "--record", str(path),
-                 "--no-progress"]) == 0  # fmt: skip
+                 "--no-progress", *extra]) == 0  # fmt: skip
     return path
 
 

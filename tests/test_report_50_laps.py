@@ -20,4 +20,7 @@ pytestmark = pytest.mark.timeout(600)  # the 50-lap run and its report take a mi
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
-    return room_run(tmp_path_factory.mktemp("room"), 50), 50
+    # the figures at scale, not the estimators: the EKF on one model (the AlphaBot2's) halves
+    # the run's time beside the default's two
+    folder = tmp_path_factory.mktemp("room")
+    return room_run(folder, 50, 1, "--set", "estimators.ekf.motion_model='differential_drive'"), 50
