@@ -92,6 +92,11 @@ class Common:
             raise TypeError(f"estimators.{name} is a {type(found).__name__}, not a {kind.__name__}")
         return found
 
+    @property
+    def calibrated(self) -> bool:
+        """Whether range biases are configured (``range_bias_m`` or ``link_bias_m``)."""
+        return bool(self.range_bias_m) or any(self.link_bias_m.values())
+
     def dimensions(self, setting: Literal["auto", 2, 3]) -> Chooser:
         """An estimator's ``dimensions`` setting, ``auto`` decided from the anchors
         (:mod:`augbot.estimators.dimensions`)."""

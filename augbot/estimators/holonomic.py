@@ -71,7 +71,8 @@ class HolonomicFilters(FilterBank):
             rejected,
         )  # fmt: skip
         self.height_var = common.tag_height_std_m**2
-        self.range_offset = settings.range_offset
+        # calibrated ranges (biases configured) have had their common part taken out already
+        self.range_offset = settings.range_offset and not common.calibrated
         self.retune(settings)
         #: Anchor layout → the plane they lie in when level and thin (None when not).
         self._planes = LevelPlanes(THIN)

@@ -155,7 +155,7 @@ class RigidBody(Estimator):
         self.turn = self.n - 1
         #: Where the ranges' common offset is in the state (None: not estimated).
         self.offset: int | None = None
-        if settings.range_offset:
+        if settings.range_offset and not common.calibrated:  # calibration took it out
             self.offset = self.n
             self.n += 1
         self.gyro_var = math.radians(settings.gyro_std_deg_s) ** 2 if settings.use_gyro else None
