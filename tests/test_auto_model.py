@@ -102,6 +102,9 @@ def test_the_smoother_mixes_each_models_smoothed_estimate() -> None:
     out += smoother.finish()
     assert [e.stamp_ns for e in out] == [e.stamp_ns for e in filtered]
     assert all(e.estimator == "ekf_smoothed" and e.model_probabilities for e in out)
+    # each carries its forward mixture's anchors' dilution (before: none, once the models left
+    # their own dilutions to the mixture)
+    assert all(e.gdop is not None and e.gdop > 0 for e in out)
     truth = {e.stamp_ns: 3.0 + 0.05 * e.stamp_ns / (100 * MS) for e in filtered}
     smoothed_error = rms([e.position.x - truth[e.stamp_ns] for e in out[20:]])
     filtered_error = rms([e.position.x - truth[e.stamp_ns] for e in filtered[20:]])

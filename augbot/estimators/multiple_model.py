@@ -33,8 +33,8 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from augbot.estimators import Common
@@ -96,7 +96,6 @@ class MultipleModelFilters:
         for bank in self.models.values():
             bank.gate.scoring = True
             bank.dilutions = False  # once, for the mixture
-        self.height = common.tag_height_m
         self._beliefs: dict[str, Belief] = {}
         #: The last published mixture of each model's estimates, by tag (the smoother's).
         self.last: dict[str, tuple[dict[str, Estimate], dict[str, float]]] = {}
@@ -139,14 +138,9 @@ class MultipleModelFilters:
         total = sum(probability.values())
         probability = {m: p / total for m, p in probability.items()}
         self.last[message.tag_id] = (estimates, probability)
-        mixed = mix(estimates, probability, self.name, message.stamp_ns)
-        lead = max(estimates, key=probability.__getitem__)
-        f = self.models[lead].current(message.tag_id)
-        if f is not None and f.used:
-            gdop = dilution(f.used_at, (mixed.position.x, mixed.position.y, mixed.position.z))
-            if math.isfinite(gdop):
-                mixed = replace(mixed, gdop=gdop)
-        return [mixed]
+        f = self.models[max(estimates, key=probability.__getitem__)].current(message.tag_id)
+        used_at = f.used_at if f is not None and f.used else None
+        return [mix(estimates, probability, self.name, message.stamp_ns, used_at=used_at)]
 
     def _believe(self, belief: Belief, stamp_ns: int, scores: Mapping[str, float | None]) -> None:
         """The Markov prediction to ``stamp_ns``, then Bayes' rule with the frame's scores when
@@ -184,21 +178,22 @@ class MultipleModelFilters:
 
 
 def mix(
-    estimates: Mapping[str, Estimate], probability: Mapping[str, float], name: str, stamp_ns: int
+    estimates: Mapping[str, Estimate],
+    probability: Mapping[str, float],
+    name: str,
+    stamp_ns: int,
+    gdop: float | None = None,
+    *,
+    used_at: Sequence[tuple[float, float, float]] | None = None,
 ) -> Estimate:
     """The mixture of each model's estimate with its probability: the mean position, the
     covariance with the spread between the models (moment matching), the differential-drive
-    heading while that model is at least :data:`HEADING_PROBABILITY` probable, and the
-    probabilities."""
-    first = next(iter(estimates.values()))
-    if len(estimates) == 1:
-        (model,) = estimates
-        return Estimate(stamp_ns, first.tag_id, name, first.position, first.covariance,
-                        first.yaw_rad if model == DIFFERENTIAL_DRIVE else None, first.anchors,
-                        first.gdop, z_from_prior=first.z_from_prior,
-                        model_probabilities={model: 1.0})  # fmt: skip
-    if all(e.z_from_prior for e in estimates.values()):
-        return _mix_planar(estimates, probability, name, stamp_ns)
+    heading while that model is at least :data:`HEADING_PROBABILITY` probable, the lead model's
+    anchors with ``gdop`` (or, given where they are, ``used_at``, their dilution of precision at
+    the mixture), and the probabilities. z is measured
+    by the models that measure it; when none does, it is the lead's (the height prior)."""
+    lead = estimates[max(estimates, key=probability.__getitem__)]
+    measured = [e for e in estimates.values() if not e.z_from_prior]
     mean = [0.0, 0.0, 0.0]
     for model, e in estimates.items():
         w = probability[model]
@@ -206,71 +201,36 @@ def mix(
         mean[1] += w * e.position.y
         mean[2] += w * e.position.z
     cov = [0.0] * 9
+    axes = range(3) if measured else range(2)  # in the plane: x, y only
     for model, e in estimates.items():
         w = probability[model]
         d = (e.position.x - mean[0], e.position.y - mean[1], e.position.z - mean[2])
         c = e.covariance or (0.0,) * 9
-        for i in range(3):
-            for j in range(3):
+        for i in axes:
+            for j in axes:
                 cov[3 * i + j] += w * (c[3 * i + j] + d[i] * d[j])
-    best = max(estimates, key=lambda m: probability[m])
-    lead = estimates[best]
-    drive = estimates.get(DIFFERENTIAL_DRIVE)
-    sure = probability.get(DIFFERENTIAL_DRIVE, 0.0) >= HEADING_PROBABILITY
-    yaw = drive.yaw_rad if drive is not None and sure else None
-    # z: the models that measure it (a planar model's z is the height prior)
-    measured = [e for e in estimates.values() if not e.z_from_prior]
-    z_from_prior = not measured
-    if measured and len(measured) < len(estimates):
+    if not measured:
+        mean[2] = lead.position.z
+    elif len(measured) < len(estimates):  # z from the model that measures it
         z = measured[0]
         mean[2] = z.position.z
         c = z.covariance or (0.0,) * 9
         for k in (2, 5, 6, 7, 8):
             cov[k] = c[k]
-    return Estimate(
-        stamp_ns,
-        first.tag_id,
-        name,
-        Point(mean[0], mean[1], mean[2]),
-        tuple(cov),
-        yaw,
-        lead.anchors,
-        lead.gdop,
-        z_from_prior=z_from_prior,
-        model_probabilities={m: round(probability[m], 4) for m in estimates},
-    )
-
-
-def _mix_planar(
-    estimates: Mapping[str, Estimate], probability: Mapping[str, float], name: str, stamp_ns: int
-) -> Estimate:
-    """:func:`mix` of estimates in the plane (z the height prior's in all): x, y only."""
-    mx = my = 0.0
-    for model, e in estimates.items():
-        w = probability[model]
-        mx += w * e.position.x
-        my += w * e.position.y
-    a = b = d = 0.0
-    for model, e in estimates.items():
-        w = probability[model]
-        dx, dy = e.position.x - mx, e.position.y - my
-        c = e.covariance or (0.0,) * 9
-        a += w * (c[0] + dx * dx)
-        b += w * (c[1] + dx * dy)
-        d += w * (c[4] + dy * dy)
-    best = max(estimates, key=probability.__getitem__)
-    lead = estimates[best]
+    if used_at is not None:
+        gdop = dilution(used_at, (mean[0], mean[1], mean[2]))
+        gdop = gdop if math.isfinite(gdop) else None
     drive = estimates.get(DIFFERENTIAL_DRIVE)
     sure = probability.get(DIFFERENTIAL_DRIVE, 0.0) >= HEADING_PROBABILITY
     return Estimate(
         stamp_ns,
         lead.tag_id,
         name,
-        Point(mx, my, lead.position.z),
-        (a, b, 0.0, b, d, 0.0, 0.0, 0.0, 0.0),
+        Point(mean[0], mean[1], mean[2]),
+        tuple(cov),
         drive.yaw_rad if drive is not None and sure else None,
         lead.anchors,
-        lead.gdop,
-        z_from_prior=True,
+        gdop,
+        z_from_prior=not measured,
         model_probabilities={m: round(probability[m], 4) for m in estimates},
     )

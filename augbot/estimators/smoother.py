@@ -177,7 +177,7 @@ class Mixture:
             return None
         total = sum(self.probability[m] for m in done)
         probability = {m: self.probability[m] / total for m in done}
-        return mix(done, probability, name, self.estimate.stamp_ns)
+        return mix(done, probability, name, self.estimate.stamp_ns, self.estimate.gdop)
 
 
 class Smoother:
