@@ -58,6 +58,17 @@ def choose(
     return 2, facts
 
 
+#: A 3D estimate's z counts as the prior's while its variance is above this share of the
+#: prior's: the ranges have not narrowed it to half the prior's spread.
+PRIOR_HELD = 0.25
+
+
+def prior_held(z_var: float, prior_var: float) -> bool:
+    """Whether a 3D estimate's z, of variance ``z_var``, is still the height prior's (variance
+    ``prior_var``) more than the ranges' (``z_from_prior``)."""
+    return z_var > PRIOR_HELD * prior_var
+
+
 class Chooser:
     """One estimator's ``dimensions`` (``auto``: decided once, from ``configured`` anchors when
     there are 4 or more, else from the first frame's by :meth:`decide`)."""

@@ -34,6 +34,7 @@ from collections import Counter
 from typing import TYPE_CHECKING
 
 from augbot.estimators import Common
+from augbot.estimators.dimensions import prior_held
 from augbot.estimators.filter_bank import (
     Filter,
     FilterBank,
@@ -119,7 +120,7 @@ class HolonomicFilters(FilterBank):
                 covariance = tuple(c[i][j] for i in (X, Y, Z) for j in (X, Y, Z))
                 position = Point(s[X], s[Y], s[Z])
                 # the ranges have not narrowed z much below the prior's spread
-                from_prior = c[Z][Z] > 0.25 * self.height_var
+                from_prior = prior_held(c[Z][Z], self.height_var)
             else:
                 covariance = (c[X][X], c[X][Y], 0.0, c[Y][X], c[Y][Y], 0.0, 0.0, 0.0, 0.0)
                 position = Point(s[X], s[Y], self.height)

@@ -24,6 +24,7 @@ from pydantic import Field
 
 from augbot.core.settings import RobustSettings
 from augbot.estimators import Common, Estimator
+from augbot.estimators.dimensions import prior_held
 from augbot.geometry.multilateration import (
     FLAT_RATIO,
     MIN_RANGES,
@@ -127,7 +128,7 @@ class LeastSquares(Estimator):
         position = Point(fix.x, fix.y, fix.z)
         gdop = unit_dilution(fix.unit_covariance)
         # z is the prior's in 2D, and in 3D where the ranges narrowed it less than by half
-        from_prior = self.dimensions.value == 2 or covariance[8] > 0.25 * self.height_var
+        from_prior = self.dimensions.value == 2 or prior_held(covariance[8], self.height_var)
         return [
             Estimate(message.stamp_ns, message.tag_id, self.name, position, covariance,
                      anchors=used, gdop=gdop, z_from_prior=from_prior)
