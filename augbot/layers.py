@@ -25,8 +25,8 @@ LAYERS: Final[tuple[Layer, ...]] = (
           "AlphaBot2)", ("recording", "sim", "drive")),
     Layer("parts: sources, estimators, sinks", ("sources", "estimators", "sinks")),
     Layer("the root config (gathered from the parts), a run's assembly and supervisor, "
-          "analysis, importers, the config reference",
-          ("config", "runtime", "analysis", "importers", "config_docs")),
+          "analysis, importers, studies, the config reference",
+          ("config", "runtime", "analysis", "importers", "study", "config_docs")),
     Layer("the command line and the benchmarks", ("cli", "bench", "__main__")),
 )  # fmt: skip
 

@@ -320,6 +320,7 @@ def test_bench_reports_every_figure_beside_its_baseline(capsys: pytest.CaptureFi
         "mqtt_baseline_sequential_qos1_msgs_per_s",
         "robot_cpu_pct", "robot_rss_mb", "robot_cpu_pct_no_sinks", "robot_rss_mb_no_sinks",
         "viz_cpu_pct", "survey_s", "survey_laps_s",
+        "study_cases_per_s", "study_baseline_1_worker_cases_per_s",
     }  # fmt: skip
     assert all(isinstance(v, float) and v > 0 for v in figures.values())  # mosquitto is installed
 

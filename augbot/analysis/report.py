@@ -344,6 +344,7 @@ def error_cdf(
     colours: dict[str, Any],
     *,
     title: str = "Error distribution",
+    runs_title: str = "recording",
 ) -> Any:
     """The errors' CDF, every estimator on one axes; several runs (``compare``) in line styles,
     with one legend for the estimators' colours and one for the runs' styles."""
@@ -369,7 +370,7 @@ def error_cdf(
         axes.add_artist(first)
         styled = [axes.plot([], [], color="k", ls=styles[k % len(styles)], lw=1.3)[0]
                   for k in range(len(runs))]  # fmt: skip
-        axes.legend(styled, list(runs), fontsize=7, loc="upper left", title="recording",
+        axes.legend(styled, list(runs), fontsize=7, loc="upper left", title=runs_title,
                     title_fontsize=7)  # fmt: skip
     else:
         axes.legend(fontsize=7, loc="lower right")

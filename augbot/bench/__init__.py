@@ -44,6 +44,7 @@ BASELINES: dict[str, str] = {
     "robot_rss_mb": "robot_rss_mb_no_sinks",
     "viz_cpu_pct": "robot_cpu_pct",
     "survey_s": "survey_laps_s",
+    "study_cases_per_s": "study_baseline_1_worker_cases_per_s",
 }
 
 
@@ -94,6 +95,9 @@ def steps(*, quick: bool = False) -> list[Step]:
         Step("MQTT", lambda: mqtt.mqtt_figures(
             max(int(mqtt.MQTT_MESSAGES * scale), 200),
             max(int(mqtt.MQTT_LATENCY_SAMPLES * scale), 20))),
+        Step("study, 1 and 2 workers", lambda: dict(runs.study_figures(
+            runs.STUDY_CASES if not quick else 2,
+            runs.STUDY_CASE_SECONDS if not quick else 6.0))),
         Step("survey", lambda: runs.survey_figures(1 if quick else runs.SURVEY_LAPS)),
         Step(f"robot mode, 3 x {robot.ROBOT_SECONDS * scale:.0f} s",
              lambda: robot.robot_figures(robot.ROBOT_SECONDS * scale)),

@@ -154,6 +154,34 @@ def scene_figures(seconds: float) -> dict[str, float]:
         }
 
 
+#: The benchmark study: this many simulated cases (sim.toml, one seed each) of this many seconds.
+STUDY_CASES = 6
+STUDY_CASE_SECONDS = 120.0
+
+
+def study_figures(cases: int, seconds: float) -> dict[str, float]:
+    """``study_cases_per_s`` of ``augbot study`` on 2 local workers, beside the same cases on
+    1 (each into an empty folder, so nothing comes from the cache; pools started inside)."""
+    from augbot.study import LocalEngine, load_study, run_study  # noqa: PLC0415
+
+    config = Path(__file__).resolve().parents[2] / "configs" / "sim.toml"
+    seeds = ", ".join(str(k) for k in range(1, cases + 1))
+    text = (f'name = "bench"\n[[scenarios]]\nname = "square"\nconfig = "{config}"\n'
+            f"seeds = [{seeds}]\nduration_s = {seconds}\n")  # fmt: skip
+    with tempfile.TemporaryDirectory() as name, quiet():
+        folder = Path(name)
+        (folder / "bench.toml").write_text(text, encoding="utf-8")
+        study = load_study(folder / "bench.toml")
+        rates = {}
+        for workers in (1, 2):
+            run = run_study(study, folder / f"out{workers}", LocalEngine(workers))
+            if run.count("computed") != cases:
+                failed = next((o.error for o in run.outcomes if o.error), "")
+                raise RuntimeError(f"the benchmark study did not run every case: {failed}")
+            rates[workers] = cases / run.seconds
+    return {"study_cases_per_s": rates[2], "study_baseline_1_worker_cases_per_s": rates[1]}
+
+
 SURVEY_LAPS = 5
 
 

@@ -8,7 +8,7 @@ import argparse
 from collections.abc import Callable
 from typing import NamedTuple
 
-from augbot.cli import bench, calibration, importing, recordings, runs, scoring
+from augbot.cli import bench, calibration, importing, recordings, runs, scoring, study
 
 
 class Command(NamedTuple):
@@ -100,6 +100,15 @@ COMMANDS: dict[str, Command] = {
         "one error CDF figure of them all.",
         scoring.compare_arguments,
         scoring.compare_command,
+    ),
+    "study": Command(
+        "recordings x settings x seeds in one command: cached, ranked and drawn",
+        "Run every case of STUDY.toml (each recording, import or simulated seed under each "
+        "variant and grid point: a replay or simulation, then eval) on every core or on a Dask "
+        "cluster (--cluster), each result cached by content, and write one table (Markdown, "
+        "CSV, JSON), a leaderboard across cases and the figures to --out.",
+        study.study_arguments,
+        study.study_command,
     ),
     "import-bag": Command(
         "convert a ROS 1 or ROS 2 bag (AugBot's, LinkTrack's, an IMU, motion capture)",

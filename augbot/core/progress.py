@@ -35,8 +35,11 @@ class Progress:
         stream: TextIO | None = None,
         interactive: bool | None = None,
         clock: Callable[[], float] = time.monotonic,
+        unit: str = "",
     ) -> None:
         self.what = what
+        #: What ``done`` counts, when not seconds of data (``cases``).
+        self.unit = unit
         self.total = max(total, 1e-9)
         self.stream = stream if stream is not None else sys.stderr
         self.interactive = self.stream.isatty() if interactive is None else interactive
@@ -104,6 +107,9 @@ class Progress:
         elapsed = max(now - self._start, 1e-9)
         rate = self._done / elapsed
         detail = f", {self._detail}" if self._detail else ""
+        if self.unit:
+            return (f"{self.what}: {self._fraction:4.0%} ({self._done:.0f} of {self.total:.0f} "
+                    f"{self.unit}{detail})")  # fmt: skip
         return (
             f"{self.what}: {self._fraction:4.0%} ({self._done:.1f} s of data{detail}), "
             f"{rate:.0f}x real time"

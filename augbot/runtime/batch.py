@@ -106,19 +106,20 @@ def replay_one(job: ReplayJob, *, progress: bool = False) -> ReplayDone:
     return ReplayDone(job, code, "" if code == 0 else f"exit {code}")
 
 
-def _context() -> multiprocessing.context.BaseContext:
-    """Workers forked from a server started clean (``forkserver``, augbot preloaded once), not
-    from this process: forking a process with threads (a test runner's, a live view's) can
+def pool_context(preload: Sequence[str] = ("augbot.runtime.batch",)
+                 ) -> multiprocessing.context.BaseContext:  # fmt: skip
+    """Workers forked from a server started clean (``forkserver``, ``preload`` imported once),
+    not from this process: forking a process with threads (a test runner's, a live view's) can
     deadlock; ``spawn`` where there is no fork."""
     if "forkserver" in multiprocessing.get_all_start_methods():
         context = multiprocessing.get_context("forkserver")
-        context.set_forkserver_preload(["augbot.runtime.batch"])
+        context.set_forkserver_preload(list(preload))
         return context
     return multiprocessing.get_context("spawn")
 
 
-def _worker_start(level: int) -> None:
-    """A worker logs what goes wrong, not each replay's closing lines (the parent says those)."""
+def quiet_worker(level: int = logging.WARNING) -> None:
+    """A worker logs what goes wrong, not each run's closing lines (the parent says those)."""
     logging.getLogger("augbot").setLevel(max(level, logging.WARNING))
 
 
@@ -133,7 +134,7 @@ def replay_all(
     count = min(workers or os.cpu_count() or 1, len(jobs)) or 1
     results: dict[int, ReplayDone] = {}
     level = logging.getLogger("augbot").getEffectiveLevel()
-    with ProcessPoolExecutor(count, mp_context=_context(), initializer=_worker_start,
+    with ProcessPoolExecutor(count, mp_context=pool_context(), initializer=quiet_worker,
                              initargs=(level,)) as pool:  # fmt: skip
         pending: dict[Future[ReplayDone], int] = {
             pool.submit(replay_one, job): k for k, job in enumerate(jobs)

@@ -1,0 +1,315 @@
+"""``augbot study``: every number in its table is ``eval --json`` of that case run alone; a rerun
+takes everything from the cache and a changed setting recomputes only its cases; a failing case
+stops nothing; the shipped studies expand and run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from augbot.cli import main
+from augbot.study import load_study
+from augbot.study.spec import cases
+from tests.conftest import CONFIGS
+
+SQUARE = CONFIGS / "sim.toml"
+GATE = "estimators.ekf.gate_sigma=3.0"
+
+
+def study_text(recording: Path, gate_variant: str = GATE) -> str:
+    return f"""
+name = "tiny"
+[[recordings]]
+path = "{recording}"
+name = "square"
+[[scenarios]]
+name = "room"
+config = "{CONFIGS / "sim_room.toml"}"
+seeds = [2]
+duration_s = 12
+[[variants]]
+name = "default"
+[[variants]]
+name = "gate3"
+set = ['{gate_variant}']
+[score]
+estimators = ["least_squares", "ekf", "ekf_smoothed"]
+from_s = 2
+"""
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    """A recording and a scenario under two variants (4 cases), run once into ``out``."""
+    folder = tmp_path_factory.mktemp("study")
+    recording = folder / "square.mcap"
+    assert (
+        main(
+            [
+                "run",
+                "--mode",
+                "sim",
+                "--config",
+                str(SQUARE),
+                "--duration",
+                "12",
+                "--seed",
+                "1",
+                "--speed",
+                "max",
+                "--record",
+                str(recording),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    path = folder / "tiny.toml"
+    path.write_text(study_text(recording))
+    out = folder / "out"
+    assert main(["study", str(path), "--out", str(out), "--workers", "2", "--no-progress"]) == 0
+    return path, out, recording
+
+
+def table(out: Path) -> list[dict[str, str]]:
+    with (out / "cases.csv").open() as stream:
+        return list(csv.DictReader(stream))
+
+
+def alone(command: list[str], record: Path, capsys: pytest.CaptureFixture[str]) -> Any:
+    assert main([*command, "--record", str(record), "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(record), "--json", "--from", "2"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_every_number_in_the_table_is_eval_of_that_case_alone(
+    study: tuple[Path, Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _, out, recording = study
+    rows = table(out)
+    by_case: dict[str, list[dict[str, str]]] = {}
+    for row in rows:
+        by_case.setdefault(row["case"], []).append(row)
+    assert sorted(by_case) == [
+        "room.seed2/default",
+        "room.seed2/gate3",
+        "square/default",
+        "square/gate3",
+    ]
+    room = [
+        "run",
+        "--mode",
+        "sim",
+        "--config",
+        str(CONFIGS / "sim_room.toml"),
+        "--seed",
+        "2",
+        "--duration",
+        "12",
+        "--speed",
+        "max",
+    ]
+    commands = {
+        "square/default": ["replay", str(recording)],
+        "square/gate3": ["replay", str(recording), "--set", GATE],
+        "room.seed2/default": room,
+        "room.seed2/gate3": [*room, "--set", GATE],
+    }
+    checked = 0
+    for case, command in commands.items():
+        result = alone(command, tmp_path / f"{case.replace('/', '_')}.mcap", capsys)
+        assert {r["estimator"] for r in by_case[case]} == {"least_squares", "ekf", "ekf_smoothed"}
+        for row in by_case[case]:
+            expected = result["estimators"][row["estimator"]]
+            for field in ("n", "rmse_m", "median_m", "mean_m", "p95_m", "max_m"):
+                assert float(row[field]) == expected[field], (case, row["estimator"], field)
+                checked += 1
+            refused = result.get("refused", {}).get(row["estimator"])
+            if refused and "frames_in" in refused:
+                assert int(row["refused"]) == refused["frames_without_estimate"]
+                assert int(row["frames_in"]) == refused["frames_in"]
+            assert row["study"] == "tiny" and row["augbot"].startswith("0.")
+    assert checked == 4 * 3 * 6
+    # the gate changed the EKF's figures, and nothing else's
+    square = {r["estimator"]: r for r in by_case["square/default"]}
+    gated = {r["estimator"]: r for r in by_case["square/gate3"]}
+    assert square["least_squares"]["rmse_m"] == gated["least_squares"]["rmse_m"]
+
+
+def test_the_leaderboard_ranks_within_each_input(study: tuple[Path, Path, Path]) -> None:
+    _, out, _ = study
+    rows = [r for r in table(out) if not r["tag"]]
+    with (out / "leaderboard.csv").open() as stream:
+        board = list(csv.DictReader(stream))
+    assert len(board) == 3 * 2  # each estimator under each variant
+    for standing in board:
+        mine = [
+            float(r["rmse_m"])
+            for r in rows
+            if (r["estimator"], r["variant"]) == (standing["estimator"], standing["variant"])
+        ]
+        assert int(standing["inputs"]) == 2
+        assert float(standing["worst_rmse_m"]) == max(mine)
+        assert math.isclose(float(standing["median_rmse_m"]), sum(mine) / 2)
+    wins = {}
+    for name in ("square", "room.seed2"):
+        best = min((r for r in rows if r["input"] == name), key=lambda r: float(r["rmse_m"]))
+        wins[(best["estimator"], best["variant"])] = (
+            wins.get((best["estimator"], best["variant"]), 0) + 1
+        )
+    assert {(s["estimator"], s["variant"]): int(s["wins"]) for s in board if int(s["wins"])} == wins
+    ranks = [float(s["mean_rank"]) for s in board]
+    assert ranks == sorted(ranks) and sum(ranks) == pytest.approx(2 * sum(range(1, 7)) / 2)
+    summary = (out / "study.md").read_text()
+    assert "## Leaderboard" in summary and "```toml" in summary and 'name = "tiny"' in summary
+    for name in ("grid", "cdf_square", "cdf_room_seed2"):
+        assert (out / f"{name}.png").stat().st_size > 10_000
+        assert (out / f"{name}.svg").read_text().lstrip().startswith("<?xml")
+    data = json.loads((out / "study.json").read_text())
+    assert data["study"]["text"] == (out.parent / "tiny.toml").read_text()
+    assert data["augbot"] == rows[0]["augbot"] and len(data["cases"]) == 4
+    assert all(len(c["cdf"]["ekf"]) == 201 for c in data["cases"])
+
+
+def test_a_rerun_is_all_cache_and_a_changed_setting_reruns_only_its_cases(
+    study: tuple[Path, Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, out, recording = study
+    before = table(out)
+    capsys.readouterr()
+    assert main(["study", str(path), "--out", str(out), "--no-figures", "--no-progress"]) == 0
+    assert "4 cases: 0 computed, 4 from the cache, 0 failed" in capsys.readouterr().out
+    assert [{**r, "cached": ""} for r in table(out)] == [{**r, "cached": ""} for r in before]
+
+    path.write_text(study_text(recording, "estimators.ekf.gate_sigma=4.0"))
+    assert (
+        main(["study", str(path), "--out", str(out), "--no-figures", "--no-progress", "--json"])
+        == 0
+    )
+    data = json.loads(capsys.readouterr().out)
+    assert data["counts"] == {"cases": 4, "computed": 2, "cached": 2, "failed": 0, "missing": 0}
+    assert {c["case"]: c["cached"] for c in data["cases"]} == {
+        "square/default": True,
+        "square/gate3": False,
+        "room.seed2/default": True,
+        "room.seed2/gate3": False,
+    }
+    path.write_text(study_text(recording))  # as the other tests of the module expect it
+
+
+def test_a_failing_case_is_reported_and_stops_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    good = tmp_path / "good.mcap"
+    assert (
+        main(
+            [
+                "run",
+                "--mode",
+                "sim",
+                "--duration",
+                "6",
+                "--speed",
+                "max",
+                "--record",
+                str(good),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(good.read_bytes()[:8])  # the magic, then nothing
+    path = tmp_path / "s.toml"
+    path.write_text(f'name = "s"\n[[recordings]]\npath = "{tmp_path}/*.mcap"\n')
+    capsys.readouterr()
+    code = main(
+        [
+            "study",
+            str(path),
+            "--out",
+            str(tmp_path / "out"),
+            "--no-figures",
+            "--no-progress",
+            "--json",
+        ]
+    )
+    assert code == 1
+    data = json.loads(capsys.readouterr().out)
+    assert data["counts"]["computed"] == 1 and data["counts"]["failed"] == 1
+    (failed,) = [c for c in data["cases"] if c["error"]]
+    assert failed["case"] == "broken/default" and "broken.mcap" in failed["error"]
+    rows = table(tmp_path / "out")
+    assert [r["error"] != "" for r in rows if r["case"] == "broken/default"] == [True]
+    assert {r["estimator"] for r in rows if r["case"] == "good/default"} >= {"ekf"}
+
+
+@pytest.mark.parametrize("name", ["platforms", "trolley"])
+def test_the_shipped_studies_expand_into_their_cases(name: str) -> None:
+    study = load_study(CONFIGS / "studies" / f"{name}.toml")
+    found = cases(study)
+    if name == "platforms":
+        assert len(found) == 3 * 3 * 3
+        assert {c.input.name for c in found} == {
+            f"{p}.seed{s}" for p in ("alphabot2", "handheld", "drone") for s in (1, 2, 3)
+        }
+    else:
+        assert [c.label for c in found] == ["trolley/uncalibrated", "trolley/calibrated"]
+        assert found[1].calibrate == "trolley_first_66s"
+
+
+def test_the_shipped_platform_study_runs_and_writes_its_outputs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    study = CONFIGS / "studies" / "platforms.toml"
+    code = main(
+        [
+            "study",
+            str(study),
+            "--out",
+            str(tmp_path),
+            "--only",
+            "*.seed1/default",
+            "--set",
+            "sim.laps=1",
+            "--no-progress",
+        ]
+    )
+    assert code == 0
+    rows = [r for r in table(tmp_path) if not r["tag"]]
+    assert {r["input"] for r in rows} == {"alphabot2.seed1", "handheld.seed1", "drone.seed1"}
+    ekf = {r["input"]: float(r["rmse_m"]) for r in rows if r["estimator"] == "ekf"}
+    ls = {r["input"]: float(r["rmse_m"]) for r in rows if r["estimator"] == "least_squares"}
+    assert all(ekf[k] < ls[k] for k in ekf)
+    for name in ("grid", "cdf_alphabot2_seed1", "cdf_drone_seed1"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 10_000
+
+
+def test_study_errors_name_the_file_and_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "bad.toml"
+    for text, said in [
+        ('name = "x"\n[[scenarios]]\nconfig = "nope.toml"\n', "nope.toml: no such config file"),
+        ('name = "x"\nscenario = 1\n', "scenario"),
+        ('name = "x"\n[[recordings]]\npath = "none/*.mcap"\n', "no such recording"),
+        (
+            f'name = "x"\n[[scenarios]]\nconfig = "{SQUARE}"\n[[variants]]\nname = "c"\n'
+            'calibrate = "nothing"\n',
+            "calibrate",
+        ),
+        (
+            f'name = "x"\n[[scenarios]]\nconfig = "{SQUARE}"\n[grid]\n"estimators.ekf.gate" = []\n',
+            "no values",
+        ),
+    ]:
+        path.write_text(text)
+        assert main(["study", str(path), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert said in err and "augbot: error:" in err, (text, err)
