@@ -7,6 +7,10 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import signal
+import subprocess
+import time
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +19,7 @@ import pytest
 from augbot.cli import main
 from augbot.study import load_study
 from augbot.study.spec import cases
-from tests.conftest import CONFIGS
+from tests.conftest import CONFIGS, augbot_process
 
 SQUARE = CONFIGS / "sim.toml"
 GATE = "estimators.ekf.gate_sigma=3.0"
@@ -313,3 +317,77 @@ def test_study_errors_name_the_file_and_key(
         assert main(["study", str(path), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
         err = capsys.readouterr().err
         assert said in err and "augbot: error:" in err, (text, err)
+
+
+def test_ctrl_c_keeps_what_was_done_and_a_rerun_finishes_the_rest(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "s.toml"
+    path.write_text(f'name = "s"\n[[scenarios]]\nconfig = "{SQUARE}"\nseeds = [1, 2, 3, 4, 5, 6, 7, 8]\n'
+                    'duration_s = 30\n[score]\nestimators = ["least_squares"]\n')  # fmt: skip
+    out = tmp_path / "out"
+    # its own session: the signal goes to its process group, workers included, as Ctrl-C does
+    process = augbot_process("study", str(path), "--out", str(out), "--workers", "2",
+                             "--no-progress", start_new_session=True,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    cases = out / "cache" / "cases"
+    deadline = time.monotonic() + 120
+    while not (cases.is_dir() and any(cases.glob("*.json"))) and process.poll() is None:
+        assert time.monotonic() < deadline, "no case finished in 2 minutes"
+        time.sleep(0.05)
+    os.killpg(process.pid, signal.SIGINT)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 130, err
+    kept = len(list(cases.glob("*.json")))
+    assert 1 <= kept < 8
+    assert f"{kept} of 8 cases have a result" in err and "the same command again" in err
+
+    capsys.readouterr()
+    assert main(["study", str(path), "--out", str(out), "--no-figures", "--no-progress",
+                 "--json"]) == 0  # fmt: skip
+    data = json.loads(capsys.readouterr().out)
+    assert data["counts"]["cached"] == kept and data["counts"]["computed"] == 8 - kept
+    # nothing cut short was kept: every case scored its whole 30 s
+    assert {c["eval"]["estimators"]["least_squares"]["n"] for c in data["cases"]} == {300}
+
+
+def children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def test_a_worker_stopped_alone_loses_its_case_not_the_study(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """SIGTERM to one worker (systemd, a user's kill): its case is not scored as if whole, the
+    pool is started again, and every case ends scored in full."""
+    path = tmp_path / "s.toml"
+    path.write_text(f'name = "s"\n[[scenarios]]\nconfig = "{SQUARE}"\nseeds = [1, 2, 3, 4, 5, 6]\n'
+                    'duration_s = 30\n[score]\nestimators = ["least_squares"]\n')  # fmt: skip
+    out = tmp_path / "out"
+    process = augbot_process("study", str(path), "--out", str(out), "--workers", "2", "--json",
+                             "--no-figures", "--no-progress", stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE)  # fmt: skip
+    cases = out / "cache" / "cases"
+    deadline = time.monotonic() + 120
+    workers: list[int] = []
+    while process.poll() is None and not workers:
+        assert time.monotonic() < deadline, "no worker running a case in 2 minutes"
+        if cases.is_dir() and any(cases.glob("*.json")):  # the pool is at work
+            workers = [w for server in children(process.pid) for w in children(server)]
+        time.sleep(0.05)
+    os.kill(workers[0], signal.SIGTERM)
+    stdout, err = process.communicate(timeout=180)
+    assert process.returncode == 0, err
+    assert "a worker process died" in err
+    data = json.loads(stdout)
+    assert data["counts"] == {"cases": 6, "computed": 6, "cached": 0, "failed": 0, "missing": 0}
+    assert {c["eval"]["estimators"]["least_squares"]["n"] for c in data["cases"]} == {300}

@@ -119,6 +119,10 @@ class Options:
     progress: bool = True
     #: gpiozero pin factory for the AlphaBot2 (None: gpiozero's default, the real pins).
     pin_factory: Any = None
+    #: SIGINT/SIGTERM stop the run cleanly, exit 0 (a command's own run). False for one replay
+    #: of many (a study's case, ``replay --out-dir``): the signal interrupts it, and the part
+    #: written is not taken for the whole.
+    stop_on_signals: bool = True
 
 
 @dataclass

@@ -170,7 +170,7 @@ def _bind(
 async def run(config: Config, options: Options) -> int:
     """Build the graph for ``options`` and supervise it; the process exit code."""
     graph = build_graph(config, options)
-    supervisor = Supervisor(graph)
+    supervisor = Supervisor(graph, signals=options.stop_on_signals)
     if options.duration_s is not None and options.mode == "robot":
         asyncio.get_running_loop().call_later(
             options.duration_s, supervisor.request_stop, f"--duration {options.duration_s:g} s"

@@ -96,7 +96,8 @@ def replay_one(job: ReplayJob, *, progress: bool = False) -> ReplayDone:
         require_replayable(job.recording)
         config = replay_config(job)
         options = Options(mode="replay", record=job.out, speed=job.speed,
-                          replay=job.recording, progress=progress)  # fmt: skip
+                          replay=job.recording, progress=progress,
+                          stop_on_signals=False)  # fmt: skip
         code = asyncio.run(run(config, options))
     except AugbotError as exc:
         return ReplayDone(job, 2, str(exc))

@@ -105,9 +105,12 @@ class NodeFailedError(AugbotError):
 class Supervisor:
     """Runs a :class:`Graph` to completion, to a stop request, or to the first failure."""
 
-    def __init__(self, graph: Graph, *, grace_s: float = 1.5) -> None:
+    def __init__(self, graph: Graph, *, grace_s: float = 1.5, signals: bool = True) -> None:
         self.graph = graph
         self.grace_s = grace_s
+        #: Stop cleanly on SIGINT/SIGTERM (a run's own process); False leaves them to Python
+        #: (a case of a study or batch, whose partial output must not pass for a whole one).
+        self.signals = signals
         self._stop = asyncio.Event()
         self._stop_reason = ""
         self._sources: list[asyncio.Task[None]] = []
@@ -122,7 +125,7 @@ class Supervisor:
         """Exit code: 0 on end of data or a requested stop, 1 when a node failed."""
         loop = asyncio.get_running_loop()
         installed = []
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM) if self.signals else ():
             try:
                 loop.add_signal_handler(sig, self.request_stop, sig.name)
                 installed.append(sig)

@@ -167,6 +167,7 @@ def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, 
                 speed=math.inf,
                 seed=task.seed,
                 progress=False,
+                stop_on_signals=False,
             )
         else:
             source = task.recording
@@ -179,7 +180,12 @@ def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, 
                     "(no shared filesystem? send the recordings as bytes)"
                 )
             options = Options(
-                mode="replay", record=out, speed=math.inf, replay=source, progress=False
+                mode="replay",
+                record=out,
+                speed=math.inf,
+                replay=source,
+                progress=False,
+                stop_on_signals=False,
             )
         code = asyncio.run(run(config, options))
         if code != 0:

@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import logging
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -21,6 +23,8 @@ from typing import Any, Protocol
 from augbot.errors import AugbotError, ConfigError
 from augbot.runtime.batch import pool_context, quiet_worker
 from augbot.study.cases import CaseTask, run_case
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,6 +53,11 @@ class Engine(Protocol):
         ...
 
 
+#: A pool whose worker died (killed, out of memory) is started again for the cases left
+#: unfinished, this many times; then they are reported as failed.
+POOL_RESTARTS = 2
+
+
 class LocalEngine:
     """A process pool on this machine: ``workers`` processes (default: one per core)."""
 
@@ -62,26 +71,46 @@ class LocalEngine:
         return self.workers
 
     def run(self, tasks: Sequence[CaseTask], done: Callable[[Done], None]) -> None:
+        left = list(tasks)
+        for attempt in range(POOL_RESTARTS + 1):
+            left = self._pool(left, done)
+            if not left:
+                return
+            if attempt < POOL_RESTARTS:
+                log.warning("a worker process died (killed, out of memory?); the %d cases it "
+                            "left unfinished run again in a new pool", len(left))  # fmt: skip
+        for task in left:
+            done(Done(task.key, task.label, error="its worker process died, "
+                      f"{POOL_RESTARTS + 1} times: killed, or out of memory?"))  # fmt: skip
+
+    def _pool(self, tasks: Sequence[CaseTask], done: Callable[[Done], None]) -> list[CaseTask]:
+        """Run ``tasks`` in one pool; those a dead worker left unfinished."""
         count = min(self.workers, len(tasks)) or 1
-        with ProcessPoolExecutor(
-            count, mp_context=pool_context(["augbot.study.cases"]), initializer=quiet_worker
-        ) as pool:
-            pending: dict[Future[dict[str, Any]], CaseTask] = {
-                pool.submit(run_case, task): task for task in tasks
-            }
-            try:
-                while pending:
-                    finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for future in finished:
-                        task = pending.pop(future)
-                        try:
-                            done(Done(task.key, task.label, future.result()))
-                        except Exception as exc:  # noqa: BLE001 - reported, the rest go on
-                            done(Done(task.key, task.label, error=_failure(exc)))
-            except KeyboardInterrupt:
-                for future in pending:
-                    future.cancel()
-                raise
+        context = pool_context(["augbot.study.cases"])
+        pool = ProcessPoolExecutor(count, mp_context=context, initializer=quiet_worker)
+        pending: dict[Future[dict[str, Any]], CaseTask] = {
+            pool.submit(run_case, task): task for task in tasks
+        }
+        unfinished: list[CaseTask] = []
+        try:
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    task = pending.pop(future)
+                    try:
+                        done(Done(task.key, task.label, future.result()))
+                    except BrokenProcessPool:
+                        unfinished.append(task)
+                    except Exception as exc:  # noqa: BLE001 - reported, the rest go on
+                        done(Done(task.key, task.label, error=_failure(exc)))
+        except KeyboardInterrupt:
+            # Ctrl-C reaches the workers too (one process group): their cases end unfinished,
+            # and nothing of them is kept; the queued cases are dropped
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
+        order = {task.key: k for k, task in enumerate(tasks)}
+        return sorted(unfinished, key=lambda task: order[task.key])
 
 
 def _given(data: bytes) -> bytes:
