@@ -30,6 +30,7 @@ nav:
       - Simulator: guide/simulator.md
       - Estimators: guide/estimators.md
       - Recordings and replay: guide/recordings.md
+      - Comparing algorithms: guide/studies.md
       - Importing your data: guide/importing.md
       - Bring your own data: guide/your-data.md
       - Setting up anchors: guide/survey.md

@@ -21,6 +21,7 @@ import logging
 import math
 import os
 import socket
+import sys
 import tempfile
 import time
 from collections.abc import Iterator
@@ -135,14 +136,19 @@ def case_key(
 
 
 @contextlib.contextmanager
-def _quiet() -> Iterator[None]:
-    """A case logs what goes wrong, not each run's closing lines (the study says those)."""
+def _quiet(label: str) -> Iterator[None]:
+    """A case logs what goes wrong, not each run's closing lines (the study says those), each
+    line naming the case (a worker's own logging, if any, is left as it is)."""
     logger = logging.getLogger("augbot")
     level = logger.level
     logger.setLevel(max(logger.getEffectiveLevel(), logging.WARNING))
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(f"%(levelname)s %(name)s [case {label}]: %(message)s"))
+    logger.addHandler(handler)
     try:
         yield
     finally:
+        logger.removeHandler(handler)
         logger.setLevel(level)
 
 
@@ -157,7 +163,7 @@ def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, 
             "workers (a result of other code would be cached as this one's)"
         )
     config = load_config(base=task.config, base_origin=f"case {task.label}'s config")
-    with tempfile.TemporaryDirectory(prefix="augbot-case-") as folder, _quiet():
+    with tempfile.TemporaryDirectory(prefix="augbot-case-") as folder, _quiet(task.label):
         out = Path(folder) / "case.mcap"
         if task.kind == "sim":
             options = Options(
