@@ -323,8 +323,9 @@ def test_ctrl_c_keeps_what_was_done_and_a_rerun_finishes_the_rest(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     path = tmp_path / "s.toml"
-    path.write_text(f'name = "s"\n[[scenarios]]\nconfig = "{SQUARE}"\nseeds = [1, 2, 3, 4, 5, 6, 7, 8]\n'
-                    'duration_s = 30\n[score]\nestimators = ["least_squares"]\n')  # fmt: skip
+    path.write_text(f'name = "s"\n[[scenarios]]\nconfig = "{SQUARE}"\n'
+                    "seeds = [1, 2, 3, 4, 5, 6, 7, 8]\nduration_s = 30\n"
+                    '[score]\nestimators = ["least_squares"]\n')  # fmt: skip
     out = tmp_path / "out"
     # its own session: the signal goes to its process group, workers included, as Ctrl-C does
     process = augbot_process("study", str(path), "--out", str(out), "--workers", "2",
