@@ -20,7 +20,10 @@ def trolley(tmp_path_factory: pytest.TempPathFactory) -> Path:
     folder = tmp_path_factory.mktemp("trolley")
     imported = import_cut(folder)
     replayed = folder / "replayed.mcap"
-    assert main(["replay", str(imported), "--record", str(replayed), "--no-progress"]) == 0
+    # what these tests score: ekf, least_squares and the rigid body's heading; the smoother
+    # (as costly as the rest together) left out
+    assert main(["replay", str(imported), "--record", str(replayed), "--no-progress",
+                 "--set", "estimators.ekf_smoothed.enabled=false"]) == 0  # fmt: skip
     return replayed
 
 

@@ -264,7 +264,10 @@ def test_calibrate_recovers_biases_and_heading_offset_and_helps(
     injected = {"A0": 0.25, "A1": -0.15, "A2": 0.0, "A3": 0.4, "A4": 0.1}
     sets = [f"--set=sim.uwb.anchors.{a}.bias_m={b}" for a, b in injected.items()]
     noise = ["--set", "sim.uwb.noise_std=0.2", "--set", "sim.imu.heading_offset_deg=6"]
-    assert run("--seed", "4", *noise, *sets, "--record", str(biased)) == 0
+    # what calibration is checked with: least squares and dead reckoning; the EKFs left out
+    light = ["--set", "estimators.ekf_smoothed.enabled=false", "--set",
+             "estimators.ekf.enabled=false"]  # fmt: skip
+    assert run("--seed", "4", *noise, *sets, *light, "--record", str(biased)) == 0
     fragment = tmp_path / "cal.toml"
     capsys.readouterr()
     assert main(["calibrate", str(biased), "--out", str(fragment)]) == 0
@@ -278,9 +281,10 @@ def test_calibrate_recovers_biases_and_heading_offset_and_helps(
     scenario = tmp_path / "scenario.toml"
     scenario.write_text("[estimators]\nrange_std_m = 0.2\n")
     assert main(["replay", str(biased), "--config", str(scenario), "--config", str(fragment),
-                 "--record", str(replayed)]) == 0  # fmt: skip
+                 *light, "--record", str(replayed)]) == 0  # fmt: skip
     plain = tmp_path / "plain.mcap"
-    assert main(["replay", str(biased), "--config", str(scenario), "--record", str(plain)]) == 0
+    assert main(["replay", str(biased), "--config", str(scenario), *light,
+                 "--record", str(plain)]) == 0  # fmt: skip
     before = evaluate(plain).estimators
     after = evaluate(replayed).estimators
     assert after["least_squares"].rmse_m < 0.8 * before["least_squares"].rmse_m
@@ -528,11 +532,14 @@ def test_the_fast_pose_encoding_is_the_records_encoding(yaw: float) -> None:
 def test_long_runs_rotate_into_complete_files_that_lose_nothing(tmp_path: Path) -> None:
     """Before: one file per run, its indexes held in memory for as long as the run lasted."""
     whole, rotated = tmp_path / "whole.mcap", tmp_path / "part.mcap"
-    assert run("--seed", "5", "--record", str(whole)) == 0
-    assert run("--seed", "5", "--record", str(rotated), "--set", "record.max_duration_s=60") == 0
+    # 100 s cut every 20 s (the smoother off: the files' rotation is checked, not estimates)
+    light = ["--duration", "100", "--set", "estimators.ekf_smoothed.enabled=false"]
+    assert run("--seed", "5", *light, "--record", str(whole)) == 0
+    assert run("--seed", "5", *light, "--record", str(rotated),
+               "--set", "record.max_duration_s=20") == 0  # fmt: skip
     parts = sorted(tmp_path.glob("part*.mcap"))
     assert [p.name for p in parts][:3] == ["part-0001.mcap", "part-0002.mcap", "part-0003.mcap"]
-    assert rotated in parts and len(parts) >= 5  # 5 laps of the square: about 343 s
+    assert rotated in parts and len(parts) >= 5
     totals: dict[str, int] = {}
     for part in parts:
         with part.open("rb") as stream:
@@ -543,7 +550,7 @@ def test_long_runs_rotate_into_complete_files_that_lose_nothing(tmp_path: Path) 
         assert counts["/anchor_config"] >= 1  # each file holds the layout in force
         assert reader.run_metadata()["config"]  # and replays on its own
         stamps = [i.message.stamp_ns for i in reader.messages() if i.topic == "/uwb"]
-        assert stamps and stamps[-1] - stamps[0] < 60 * 10**9
+        assert stamps and stamps[-1] - stamps[0] < 20 * 10**9
         for topic, n in counts.items():
             totals[topic] = totals.get(topic, 0) + n
     reference = RecordingReader(whole).topic_counts()

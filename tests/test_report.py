@@ -42,7 +42,9 @@ def test_each_figure_has_its_panels_and_lines(run: tuple[Path, int], tmp_path: P
     evaluation = evaluate_data(data)
     made = figures(plt, data, evaluation)
     names = sorted(data.estimates)
-    assert list(made) == list(FIGURES) and len(names) == 8
+    assert data.config is not None
+    smoothed = data.config.estimators.sections()["ekf_smoothed"].enabled  # off in 50 laps
+    assert list(made) == list(FIGURES) and len(names) == (8 if smoothed else 7)
     crlb = evaluation.crlb_rmse_m
     assert crlb is not None
 
@@ -53,7 +55,7 @@ def test_each_figure_has_its_panels_and_lines(run: tuple[Path, int], tmp_path: P
     for axes in panels:
         labels = {line.get_label() for line in axes.get_lines()}
         assert {"ground truth", "anchors", "control points", "taped track"} <= labels
-        tables = [o for o in data.config.sim.obstacles if len(o.points) > 2]  # type: ignore[union-attr]
+        tables = [o for o in data.config.sim.obstacles if len(o.points) > 2]
         assert len(axes.patches) == len(tables) == 2
         assert len(axes.texts) == 5 + 4  # anchors and control points, labelled
         # the estimators that give a heading draw it along their track, as arrows
@@ -72,7 +74,7 @@ def test_each_figure_has_its_panels_and_lines(run: tuple[Path, int], tmp_path: P
         assert np.allclose(np.angle(np.exp(1j * (drawn - wanted))), 0.0, atol=1e-6)
     # error over time: raw points and a rolling median per estimator, and the bound
     (over_time,) = made["error_over_time"].axes
-    assert len(over_time.collections) == 8
+    assert len(over_time.collections) == len(names)
     lines = {line.get_label(): line for line in over_time.get_lines()}
     assert {f"{n} (median)" for n in names} <= set(lines)
     bound = next(v for k, v in lines.items() if k.startswith("CRLB"))
@@ -80,12 +82,12 @@ def test_each_figure_has_its_panels_and_lines(run: tuple[Path, int], tmp_path: P
     # the CDF: every estimator, rising to 1, and the bound
     (cdf,) = made["error_cdf"].axes
     curves = [line for line in cdf.get_lines() if line.get_label() in names]
-    assert len(curves) == 8 and all(c.get_ydata()[-1] == 1.0 for c in curves)
+    assert len(curves) == len(names) and all(c.get_ydata()[-1] == 1.0 for c in curves)
     assert any(line.get_label().startswith("CRLB") for line in cdf.get_lines())
     # control points: one box per estimator at each of A-D, each over every lap
     (boxes,) = made["control_points"].axes
     assert [t.get_text() for t in boxes.get_xticklabels()] == ["B", "C", "D", "A"]
-    assert len(boxes.patches) == 8 * 4
+    assert len(boxes.patches) == len(names) * 4
     assert f"across {laps} laps" in boxes.get_title()
     # every figure names the recording and its config in its corner
     for figure in made.values():

@@ -21,6 +21,8 @@ pytestmark = pytest.mark.timeout(600)  # the 50-lap run and its report take a mi
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
     # the figures at scale, not the estimators: the EKF on one model (the AlphaBot2's) halves
-    # the run's time beside the default's two
+    # the run's time beside the default's two, and the smoother (as costly as the rest
+    # together) is left out: 7 panels, not 8
     folder = tmp_path_factory.mktemp("room")
-    return room_run(folder, 50, 1, "--set", "estimators.ekf.motion_model='differential_drive'"), 50
+    return room_run(folder, 50, 1, "--set", "estimators.ekf.motion_model='differential_drive'",
+                    "--set", "estimators.ekf_smoothed.enabled=false"), 50  # fmt: skip

@@ -23,6 +23,7 @@ from tests.conftest import CONFIGS, augbot_process
 
 SQUARE = CONFIGS / "sim.toml"
 GATE = "estimators.ekf.gate_sigma=3.0"
+STATS = ("n", "rmse_m", "median_m", "mean_m", "p95_m", "max_m")
 
 
 def study_text(recording: Path, gate_variant: str = GATE) -> str:
@@ -85,10 +86,16 @@ def table(out: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(stream))
 
 
-def alone(command: list[str], record: Path, capsys: pytest.CaptureFixture[str]) -> Any:
+def alone(
+    command: list[str],
+    record: Path,
+    capsys: pytest.CaptureFixture[str],
+    window: tuple[str, ...] | list[str] = ("--from", "2"),
+) -> Any:
+    """``eval --json`` of ``command`` run alone, recorded to ``record``."""
     assert main([*command, "--record", str(record), "--no-progress"]) == 0
     capsys.readouterr()
-    assert main(["eval", str(record), "--json", "--from", "2"]) == 0
+    assert main(["eval", str(record), "--json", *window]) == 0
     return json.loads(capsys.readouterr().out)
 
 
@@ -293,6 +300,12 @@ def test_the_shipped_platform_study_runs_and_writes_its_outputs(
     assert all(ekf[k] < ls[k] for k in ekf)
     for name in ("grid", "cdf_alphabot2_seed1", "cdf_drone_seed1"):
         assert (tmp_path / f"{name}.png").stat().st_size > 10_000
+    drone = ["run", "--mode", "sim", "--config", str(CONFIGS / "sim_drone.toml"), "--seed", "1",
+             "--set", "sim.laps=1", "--speed", "max"]  # fmt: skip
+    result = alone(drone, tmp_path / "drone.mcap", capsys, window=[])
+    for row in (r for r in rows if r["input"] == "drone.seed1"):
+        expected = result["estimators"][row["estimator"]]
+        assert [float(row[k]) for k in STATS] == [expected[k] for k in STATS], row["estimator"]
 
 
 def test_study_errors_name_the_file_and_key(

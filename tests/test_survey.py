@@ -29,8 +29,12 @@ NOISY = "sim.uwb.noise_std=0.1"
 
 
 def simulate(path: Path, seed: int) -> None:
+    """A run to survey: the survey reads its ranges and control-point passes, no estimate, so the
+    EKFs (the run's most costly part) are left out."""
     argv = ["run", "--mode", "sim", "--config", str(ROOM), "--speed", "max", "--seed", str(seed),
-            "--set", NOISY, "--no-progress", "--record", str(path)]  # fmt: skip
+            "--set", NOISY, "--set", "estimators.ekf.enabled=false",
+            "--set", "estimators.ekf_smoothed.enabled=false",
+            "--no-progress", "--record", str(path)]  # fmt: skip
     assert main(argv) == 0
 
 

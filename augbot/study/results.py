@@ -10,6 +10,7 @@ across inputs it gives each pair's mean rank, median RMSE, worst case and the in
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -109,16 +110,7 @@ class Standing:
     wins: int
 
     def to_json(self) -> dict[str, Any]:
-        return {
-            "estimator": self.estimator,
-            "variant": self.variant,
-            "inputs": self.inputs,
-            "mean_rank": self.mean_rank,
-            "median_rmse_m": self.median_rmse_m,
-            "worst_rmse_m": self.worst_rmse_m,
-            "worst_input": self.worst_input,
-            "wins": self.wins,
-        }
+        return dataclasses.asdict(self)
 
 
 def leaderboard(table: list[dict[str, Any]]) -> list[Standing]:
