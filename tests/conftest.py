@@ -22,7 +22,7 @@ CONFIGS = REPO / "configs"
 #: started first: the workers (pytest-xdist, one module each at a time) then finish together
 #: instead of one waiting on a long module picked up last.
 SLOW_FIRST = (
-    "test_report_50_laps",
+    "test_report_many_laps",
     "test_serial_sources",
     "test_live",
     "test_mqtt",

@@ -30,7 +30,7 @@ def room_run(folder: Path, laps: int, seed: int = 1, *extra: str) -> Path:
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
-    """5 laps; ``test_report_50_laps.py`` runs the same tests on 50 (a module of its own, so
+    """5 laps; ``test_report_many_laps.py`` runs the same tests on 20 (a module of its own, so
     that the suite's workers build the two recordings side by side)."""
     return room_run(tmp_path_factory.mktemp("room"), 5), 5
 
@@ -43,7 +43,7 @@ def test_each_figure_has_its_panels_and_lines(run: tuple[Path, int], tmp_path: P
     made = figures(plt, data, evaluation)
     names = sorted(data.estimates)
     assert data.config is not None
-    smoothed = data.config.estimators.sections()["ekf_smoothed"].enabled  # off in 50 laps
+    smoothed = data.config.estimators.sections()["ekf_smoothed"].enabled  # off in the many laps
     assert list(made) == list(FIGURES) and len(names) == (8 if smoothed else 7)
     crlb = evaluation.crlb_rmse_m
     assert crlb is not None

@@ -19,7 +19,7 @@ import pytest
 from augbot.cli import main
 from augbot.study import load_study
 from augbot.study.spec import cases
-from tests.conftest import CONFIGS, augbot_process
+from tests.conftest import CONFIGS, REPO, augbot_process
 
 SQUARE = CONFIGS / "sim.toml"
 GATE = "estimators.ekf.gate_sigma=3.0"
@@ -306,6 +306,34 @@ def test_the_shipped_platform_study_runs_and_writes_its_outputs(
     for row in (r for r in rows if r["input"] == "drone.seed1"):
         expected = result["estimators"][row["estimator"]]
         assert [float(row[k]) for k in STATS] == [expected[k] for k in STATS], row["estimator"]
+
+
+def test_the_shipped_trolley_study_runs_on_a_window_and_calibration_helps(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The shipped file on the first 20 s (calibrated on the first 10, scored on the rest)."""
+    text = (CONFIGS / "studies" / "trolley.toml").read_text()
+    text = text.replace(
+        '[[imports]]\nname = "trolley"\n', '[[imports]]\nname = "trolley"\nto_s = 20\n'
+    )
+    text = text.replace("to_s = 66", "to_s = 10").replace("from_s = 66", "from_s = 10")
+    text = text.replace('"../../tests/', f'"{REPO}/tests/').replace(
+        '"../import/', f'"{CONFIGS}/import/'
+    )
+    path = tmp_path / "trolley.toml"
+    path.write_text(text)
+    assert "to_s = 20" in text and "from_s = 10" in text
+    capsys.readouterr()
+    assert main(["study", str(path), "--out", str(tmp_path / "out"), "--no-figures",
+                 "--no-progress", "--json",
+                 "--set", "estimators.ekf_smoothed.enabled=false"]) == 0  # fmt: skip
+    data = json.loads(capsys.readouterr().out)
+    assert data["counts"]["computed"] == 2
+    rmse = {(r["variant"], r["estimator"]): float(r["rmse_m"]) for r in data["table"]
+            if not r["tag"]}  # fmt: skip
+    for name in ("least_squares", "ekf", "rigid_body"):
+        assert rmse[("calibrated", name)] < rmse[("uncalibrated", name)], name
+    assert rmse[("calibrated", "rigid_body")] < 0.06
 
 
 def test_study_errors_name_the_file_and_key(

@@ -121,13 +121,15 @@ def imported(study: StudyFile, source: Input, cache: Cache) -> Path:
     spec = source.imported
     if spec is None:
         raise ValueError(f"{source.name} is no import")
+    folders: list[Path] = []
     if spec.spec:
         spec_path = study.resolve(spec.spec)
-        data = study.resolve(spec.data) if spec.data else spec_path.parent
+        given = [spec.data] if isinstance(spec.data, str) else spec.data
+        folders = [study.resolve(d) for d in given if d] or [spec_path.parent]
         key = _digest(
             "csv",
             _tree_sha256(spec_path),
-            _tree_sha256(data),
+            *map(_tree_sha256, folders),
             str(spec.from_s),
             str(spec.to_s),
             fingerprint(),
@@ -146,6 +148,11 @@ def imported(study: StudyFile, source: Input, cache: Cache) -> Path:
     if spec.spec:
         from augbot.importers.tabular import import_csv  # noqa: PLC0415 - only when importing
 
+        data = (
+            folders[0]
+            if len(folders) == 1
+            else _joined(folders, cache.path("imports", key, ".data"))
+        )
         import_csv(spec_path, partial, data_dir=data, start_s=spec.from_s, end_s=spec.to_s)
     else:
         from augbot.importers.rosbag import import_bag, load_map  # noqa: PLC0415
@@ -156,13 +163,29 @@ def imported(study: StudyFile, source: Input, cache: Cache) -> Path:
     return out
 
 
-def calibration(recording: Path, cache: Cache) -> Path:
-    """The calibration fragment ``augbot calibrate`` finds in ``recording``, cached."""
+def _joined(folders: list[Path], into: Path) -> Path:
+    """One folder holding (as links) the files of ``folders``. A name in two of them with other
+    content is taken from the first, and said (the spec reads only the files it names)."""
+    into.mkdir(exist_ok=True)
+    for folder in folders:
+        for path in sorted(p for p in folder.iterdir() if p.is_file()):
+            link = into / path.name
+            if not link.is_symlink():
+                link.symlink_to(path.resolve())
+            elif link.resolve() != path.resolve() and file_sha256(link) != file_sha256(path):
+                log.info("study: %s is in %s and %s with other content; the import takes the "
+                         "first", path.name, link.resolve().parent, folder)  # fmt: skip
+    return into
+
+
+def calibration(recording: Path, cache: Cache, name: str) -> Path:
+    """The calibration fragment ``augbot calibrate`` finds in ``recording`` (input ``name``),
+    cached."""
     out = cache.path("calibrations", _digest(file_sha256(recording), fingerprint()), ".toml")
     if not out.is_file():
         from augbot.analysis.calibration import calibrate  # noqa: PLC0415
 
-        log.info("study: calibrating on %s", recording.name)
+        log.info("study: calibrating on %s", name)
         write_atomic(out, calibrate(recording).fragment())
     return out
 
@@ -226,7 +249,7 @@ def _task(
     source = case.input
     configs = case.configs
     if case.calibrate:
-        configs = (calibration(recording(by_name[case.calibrate]), cache), *configs)
+        configs = (calibration(recording(by_name[case.calibrate]), cache, case.calibrate), *configs)
     if source.kind == "sim":
         config = effective_config(
             "sim",

@@ -46,8 +46,9 @@ class ImportInput(Part):
 
     name: str = Field(pattern=NAME)
     spec: str = ""
-    #: The folder the spec's files are in (default: the spec's own folder).
-    data: str = ""
+    #: The folder the spec's files are in (default: the spec's own folder), or several folders
+    #: whose files are taken together (each file name once).
+    data: str | list[str] = ""
     bag: str = ""
     map: str = ""
     #: Keep only from/until this many seconds after the first range (``--from``/``--to``).
@@ -202,8 +203,9 @@ def inputs(study: StudyFile) -> list[Input]:
                 name = f"{item.name}.{p.stem}" if item.name else p.stem
             found.append(Input(name, "recording", path=p, cases=item.cases))
     for imported in study.study.imports:
-        for key in ("spec", "data", "bag", "map"):
-            value = getattr(imported, key)
+        data = [imported.data] if isinstance(imported.data, str) else imported.data
+        named = [("spec", imported.spec), ("bag", imported.bag), ("map", imported.map)]
+        for key, value in [*named, *(("data", d) for d in data)]:
             if value and not study.resolve(value).exists():
                 raise ConfigError(
                     f"{study.path}: imports {imported.name}: {key} {value}: no such file or folder"
