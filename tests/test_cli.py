@@ -7,6 +7,7 @@ import json
 import logging
 import signal
 import subprocess
+import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -370,3 +371,24 @@ def test_record_onto_an_existing_file_is_refused_unless_overwrite(
     replayed = tmp_path / "replayed.mcap"
     assert main(["replay", str(path), "--record", str(replayed), "--no-progress"]) == 0
     assert main(["replay", str(path), "--record", str(replayed), "--no-progress"]) == 2
+
+
+def test_the_process_exits_past_a_live_view_still_stopping(tmp_path: Path) -> None:
+    """A live view whose client stopped reading is still stopping (in the SDK's native code)
+    when the run ends; returning into Python after shutdown began aborted the process (SIGABRT,
+    "FATAL: exception not rethrown", seen in CI). The command line ends the process first."""
+    record = tmp_path / "a.mcap"
+    assert main(["run", "--mode", "sim", "--duration", "2", "--speed", "max", "--record",
+                 str(record), "--no-progress"]) == 0  # fmt: skip
+    script = (
+        "import atexit, sys, threading, time\n"
+        "atexit.register(lambda: print('finalised', flush=True))\n"
+        "threading.Thread(target=time.sleep, args=(600,), name='viz-stop', daemon=True).start()\n"
+        "from augbot.cli import main\n"
+        f"sys.argv = ['augbot', 'info', {str(record)!r}]\n"
+        "sys.exit(main())\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=120, check=False)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "a.mcap" in done.stdout and "finalised" not in done.stdout

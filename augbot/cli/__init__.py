@@ -13,6 +13,7 @@ import contextlib
 import logging
 import os
 import sys
+import threading
 from collections.abc import Sequence
 
 from augbot import __version__
@@ -133,7 +134,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # `augbot eval x.mcap | head`: the reader has gone; so do we
         _stdout_to_devnull()
         return EXIT_BROKEN_PIPE
+    if argv is None:  # the process's own command line, not a call from Python
+        _exit_past_native_threads(code)
     return code
+
+
+def _exit_past_native_threads(code: int) -> None:
+    """End the process now when the live view's server is still stopping (a client that stopped
+    reading holds it): that thread waits in the SDK's native code, and returning into Python
+    after the interpreter began to shut down aborts the process (SIGABRT, "exception not
+    rethrown") after a run that ended well. Everything of the run is closed by now."""
+    if not any(t.name == "viz-stop" and t.is_alive() for t in threading.enumerate()):
+        return
+    logging.getLogger("augbot").debug("exiting past the live view's stopping server")
+    with contextlib.suppress(OSError, ValueError):
+        sys.stdout.flush()
+    with contextlib.suppress(OSError, ValueError):
+        sys.stderr.flush()
+    os._exit(code)
 
 
 def _stdout_to_devnull() -> None:
