@@ -346,6 +346,24 @@ def test_rigid_body_on_the_trolley_beats_each_tag_s_least_squares(
     assert heading_rmse_deg(heading) <= 4.5
 
 
+def test_uncalibrated_on_the_trolley_a_burst_of_nlos_restarts_nothing(
+    trolley: tuple[Path, Path],
+) -> None:
+    """Before: three bad frames in a row restarted the body, and with three tags those were one
+    epoch of each: at 20.8 s a burst of NLoS restarted a body whose heading was 1° off, from
+    that burst's fixes, 132° off (heading RMSE 6.3°, asked ≤ 6; two restarts)."""
+    whole, _ = trolley
+    data = load(whole)
+    assert data.config is not None
+    frames = sorted((f for items in data.frames.values() for f in items), key=lambda f: f.stamp_ns)
+    estimator = create_estimator("rigid_body", data.config)
+    found = fed(estimator, frames)  # type: ignore[arg-type]
+    heading = np.abs(Track(data.truth["trolley"]).heading_errors(found))
+    assert estimator.counters.get("restarts", 0) == 0  # type: ignore[attr-defined]
+    assert heading_rmse_deg(heading) <= 6.0  # measured 4.5
+    assert float(np.max(heading)) < 30.0  # measured 20.0
+
+
 def test_eval_scores_each_tag_s_heading_on_its_own() -> None:
     """Pooled, a tag whose heading is wrong hides behind one whose heading is right."""
     from augbot.analysis.evaluation import RecordingData, evaluate_data  # noqa: PLC0415

@@ -13,8 +13,9 @@ filter over the body's pose:
   links are not synchronised) predicts to its stamp and updates with all its ranges at once, after
   a Mahalanobis gate on each range (NLoS, counted ``gated``). A frame up to ``max_late_s`` older
   than the filter is applied at the filter's time (``applied_late``); older ones are dropped
-  (``out_of_order``). After ``restart_after_bad_frames`` frames in a row in which most ranges
-  fail the gate, the filter is taken to be wrong and starts again (``restarts``).
+  (``out_of_order``). After ``restart_after_bad_frames`` frames in a row of each tag (that many
+  times the number of tags) in which most ranges fail the gate, the filter is taken to be wrong
+  and starts again (``restarts``).
 * An IMU sample of the body (its ``tag_id`` the body's or one of its tags') predicts and, when it
   measures a turn rate, updates the turn rate with it. The micro:bit has no gyroscope (its rates
   are exactly zero): such samples are counted ``no_turn_rate`` and only predict.
@@ -159,7 +160,10 @@ class RigidBody(Estimator):
             self.offset = self.n
             self.n += 1
         self.gyro_var = math.radians(settings.gyro_std_deg_s) ** 2 if settings.use_gyro else None
-        self.restart_after = settings.restart_after_bad_frames
+        # frames in a row of each tag: the body's frames interleave its tags', so with three tags
+        # three bad frames were one epoch of each, and a burst of NLoS restarted a body that was
+        # right (the trolley: a heading 1° off started again 132° off, from that burst's fixes)
+        self.restart_after = settings.restart_after_bad_frames * max(1, len(self.arms))
         self.max_gap_ns = common.max_gap_ns
         self.max_late_ns = round(settings.max_late_s * 1e9)
         self.start_window_ns = round(settings.start_window_s * 1e9)

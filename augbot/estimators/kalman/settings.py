@@ -18,7 +18,8 @@ class FilterSettings(EstimatorSettings):
     #: Process noise of the turn rate (rad/s²/√Hz).
     angular_accel_noise: PositiveFloat = 2.0
     #: Frames in a row in which most ranges fail the gate, after which the filter (not the
-    #: anchors) is taken to be wrong and restarts from that frame's least-squares fix.
+    #: anchors) is taken to be wrong and restarts from that frame's least-squares fix (the rigid
+    #: body: that many frames of each of its tags).
     restart_after_bad_frames: int = Field(default=3, ge=1)
     #: Learn each tag's range noise from the filter's innovations, starting from
     #: ``estimators.range_std_m`` (ranges biased by several configured sigmas are then weighted
