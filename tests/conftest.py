@@ -77,6 +77,15 @@ def _no_leaks() -> Iterator[None]:
     assert not stray, f"threads left running: {stray}"
 
 
+def only_estimators(*names: str) -> list[str]:
+    """``--set`` flags that turn off every estimator but ``names`` (for a run whose test reads
+    only those: the others, the EKFs above all, are most of a run's time)."""
+    from augbot.estimators import ESTIMATORS  # noqa: PLC0415
+
+    return [arg for name in ESTIMATORS if name not in names
+            for arg in ("--set", f"estimators.{name}.enabled=false")]  # fmt: skip
+
+
 def augbot_process(*args: str, **popen: Any) -> subprocess.Popen[str]:
     """``python -m augbot ARGS`` from this checkout as a real process (for signal tests)."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}

@@ -14,7 +14,7 @@ import pytest
 
 from augbot.cli import main
 from augbot.recording import RecordingReader
-from tests.conftest import CONFIGS
+from tests.conftest import CONFIGS, only_estimators
 
 CUT = Path(__file__).resolve().parent / "data" / "lias_planar_cut"
 SPEC = CONFIGS / "import" / "lias_planar.toml"
@@ -128,7 +128,8 @@ def test_invalid_ground_truth_rows_are_kept_and_not_scored(
     out = import_cut(tmp_path, data=data)
     assert "left out: 250 ground truth rows invalid (kept, not scored)" in capsys.readouterr().out
     replayed = tmp_path / "replayed.mcap"
-    assert main(["replay", str(out), "--record", str(replayed), "--no-progress"]) == 0
+    assert main(["replay", str(out), "--record", str(replayed), "--no-progress",
+                 *only_estimators("least_squares")]) == 0  # fmt: skip
     gapped = eval_json(replayed, capsys)["estimators"]["least_squares"]
     full = replayed_cut[1]["estimators"]["least_squares"]  # the same cut, its truth whole
     missing = full["n"] - gapped["n"]

@@ -20,7 +20,7 @@ from augbot.cli import main
 from augbot.config import Config, load_config
 from augbot.estimators.least_squares import LeastSquares
 from augbot.messages import AnchorRange, Point, UwbFrame
-from tests.conftest import CONFIGS, copy_recording
+from tests.conftest import CONFIGS, copy_recording, only_estimators
 
 ROOM = CONFIGS / "sim_room.toml"
 #: The trolley dataset's ranges, whole, without its motion capture (see its README).
@@ -30,10 +30,9 @@ NOISY = "sim.uwb.noise_std=0.1"
 
 def simulate(path: Path, seed: int) -> None:
     """A run to survey: the survey reads its ranges and control-point passes, no estimate, so the
-    EKFs (the run's most costly part) are left out."""
+    estimators but least squares (the EKFs above all: most of a run's time) are left out."""
     argv = ["run", "--mode", "sim", "--config", str(ROOM), "--speed", "max", "--seed", str(seed),
-            "--set", NOISY, "--set", "estimators.ekf.enabled=false",
-            "--set", "estimators.ekf_smoothed.enabled=false",
+            "--set", NOISY, *only_estimators("least_squares"),
             "--no-progress", "--record", str(path)]  # fmt: skip
     assert main(argv) == 0
 
