@@ -433,3 +433,24 @@ def test_a_worker_stopped_alone_loses_its_case_not_the_study(
     data = json.loads(stdout)
     assert data["counts"] == {"cases": 6, "computed": 6, "cached": 0, "failed": 0, "missing": 0}
     assert {c["eval"]["estimators"]["least_squares"]["n"] for c in data["cases"]} == {300}
+
+
+def test_a_glob_takes_nothing_from_the_study_s_own_output(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before: ``**/*.mcap`` over a folder holding ``--out`` took the imports cached there for
+    inputs, and a rerun had more cases than the first run."""
+    good = tmp_path / "good.mcap"
+    assert main(["run", "--mode", "sim", "--duration", "4", "--speed", "max", "--record",
+                 str(good), "--no-progress"]) == 0  # fmt: skip
+    out = tmp_path / "out"
+    (out / "cache" / "imports").mkdir(parents=True)
+    (out / "cache" / "imports" / "cached.mcap").write_bytes(good.read_bytes())
+    path = tmp_path / "s.toml"
+    path.write_text('name = "s"\n[[recordings]]\npath = "**/*.mcap"\n'
+                    '[score]\nestimators = ["least_squares"]\n')  # fmt: skip
+    capsys.readouterr()
+    assert main(["study", str(path), "--out", str(out), "--no-figures", "--no-progress",
+                 "--json"]) == 0  # fmt: skip
+    data = json.loads(capsys.readouterr().out)
+    assert [c["case"] for c in data["cases"]] == ["good/default"]

@@ -195,7 +195,7 @@ def prepare(
 ) -> list[Outcome]:
     """Every case of the study (those matching ``only``), with its task and key, or the error
     that stopped it."""
-    found = cases(study, tuple(extra), only)
+    found = cases(study, tuple(extra), only, outside=out)
     cache = Cache(out)
     score = study.study.score
     spec = ScoreSpec(tuple(score.estimators), score.from_s, score.to_s, score.tag)
@@ -216,7 +216,7 @@ def prepare(
         return found_path
 
     by_name = {c.input.name: c.input for c in found}
-    by_name.update({i.name: i for i in _calibration_inputs(study)})
+    by_name.update({i.name: i for i in _calibration_inputs(study, out)})
     outcomes = []
     for case in found:
         outcome = Outcome(case)
@@ -231,10 +231,10 @@ def prepare(
     return outcomes
 
 
-def _calibration_inputs(study: StudyFile) -> list[Input]:
+def _calibration_inputs(study: StudyFile, out: Path) -> list[Input]:
     from augbot.study.spec import inputs  # noqa: PLC0415 - the same expansion, all of it
 
-    return [i for i in inputs(study) if not i.cases]
+    return [i for i in inputs(study, out) if not i.cases]
 
 
 def _task(

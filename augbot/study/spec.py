@@ -12,6 +12,7 @@ import glob
 import hashlib
 import itertools
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -21,6 +22,8 @@ from pydantic import Field, model_validator
 from augbot.core.settings import Section, parse_override
 from augbot.errors import ConfigError
 from augbot.importers import load_toml
+
+log = logging.getLogger(__name__)
 
 #: A name a case's label and the outputs' file names are made of.
 NAME = r"^[A-Za-z0-9_.-]+$"
@@ -182,9 +185,12 @@ def load_study(path: Path) -> StudyFile:
     return StudyFile(study, path.resolve(), text)
 
 
-def inputs(study: StudyFile) -> list[Input]:
-    """Every input of the study, named uniquely; a missing file or an empty glob is an error."""
+def inputs(study: StudyFile, outside: Path | None = None) -> list[Input]:
+    """Every input of the study, named uniquely; a missing file or an empty glob is an error.
+    A glob takes nothing under ``outside`` (the study's output: its cached imports are
+    recordings too, and a rerun would take them for inputs)."""
     found: list[Input] = []
+    out = outside.resolve() if outside is not None else None
     for item in study.study.recordings:
         pattern = str(study.resolve(item.path))
         paths = (
@@ -192,6 +198,12 @@ def inputs(study: StudyFile) -> list[Input]:
             if glob.has_magic(pattern)
             else [Path(pattern)]
         )
+        if out is not None and glob.has_magic(pattern):
+            kept = [p for p in paths if not p.resolve().is_relative_to(out)]
+            if len(kept) < len(paths):
+                log.info("study: recordings %s: %d file(s) under the output folder %s left out",
+                         item.path, len(paths) - len(kept), out)  # fmt: skip
+            paths = kept
         if not paths or not all(p.is_file() for p in paths):
             missing = next((p for p in paths if not p.is_file()), pattern)
             raise ConfigError(
@@ -264,11 +276,13 @@ def _toml(value: bool | float | str) -> str:
     return repr(value)
 
 
-def cases(study: StudyFile, extra: tuple[str, ...] = (), only: str = "") -> list[Case]:
+def cases(
+    study: StudyFile, extra: tuple[str, ...] = (), only: str = "", outside: Path | None = None
+) -> list[Case]:
     """Every case: each input that makes cases, under each variant that applies to it, at every
     point of the grid; ``extra`` ``--set`` overrides laid over them all; with ``only``, the
     cases whose label (``input/variant``) matches that shell pattern."""
-    found = inputs(study)
+    found = inputs(study, outside)
     by_name = {i.name: i for i in found}
     variants = study.study.variants
     names = [v.name for v in variants]
