@@ -272,7 +272,7 @@ def test_the_shipped_studies_expand_into_their_cases(name: str) -> None:
         }
     else:
         assert [c.label for c in found] == ["trolley/uncalibrated", "trolley/calibrated"]
-        assert found[1].calibrate == "trolley_first_66s"
+        assert found[1].calibrate is not None and found[1].calibrate.name == "trolley_first_66s"
 
 
 def test_the_shipped_platform_study_runs_and_writes_its_outputs(

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from augbot.errors import AugbotError, ConfigError
-from augbot.runtime.batch import pool_context, quiet_worker
+from augbot.runtime.batch import pool_context
 from augbot.study.cases import CaseTask, run_case
 
 log = logging.getLogger(__name__)
@@ -87,7 +87,7 @@ class LocalEngine:
         """Run ``tasks`` in one pool; those a dead worker left unfinished."""
         count = min(self.workers, len(tasks)) or 1
         context = pool_context(["augbot.study.cases"])
-        pool = ProcessPoolExecutor(count, mp_context=context, initializer=quiet_worker)
+        pool = ProcessPoolExecutor(count, mp_context=context)  # run_case quiets its logging
         pending: dict[Future[dict[str, Any]], CaseTask] = {
             pool.submit(run_case, task): task for task in tasks
         }

@@ -178,10 +178,10 @@ def _joined(folders: list[Path], into: Path) -> Path:
     return into
 
 
-def calibration(recording: Path, cache: Cache, name: str) -> Path:
-    """The calibration fragment ``augbot calibrate`` finds in ``recording`` (input ``name``),
-    cached."""
-    out = cache.path("calibrations", _digest(file_sha256(recording), fingerprint()), ".toml")
+def calibration(recording: Path, recording_sha256: str, cache: Cache, name: str) -> Path:
+    """The calibration fragment ``augbot calibrate`` finds in ``recording`` (input ``name``, its
+    content's hash ``recording_sha256``), cached."""
+    out = cache.path("calibrations", _digest(recording_sha256, fingerprint()), ".toml")
     if not out.is_file():
         from augbot.analysis.calibration import calibrate  # noqa: PLC0415
 
@@ -191,16 +191,17 @@ def calibration(recording: Path, cache: Cache, name: str) -> Path:
 
 
 def prepare(
-    study: StudyFile, out: Path, extra: Sequence[str] = (), only: str = ""
+    study: StudyFile, cache: Cache, extra: Sequence[str] = (), only: str = ""
 ) -> list[Outcome]:
     """Every case of the study (those matching ``only``), with its task and key, or the error
-    that stopped it."""
-    found = cases(study, tuple(extra), only, outside=out)
-    cache = Cache(out)
+    that stopped it. Each import is converted, each recording hashed and each calibration found
+    once, however many cases share it."""
+    found = cases(study, tuple(extra), only, outside=cache.folder.parent)
     score = study.study.score
     spec = ScoreSpec(tuple(score.estimators), score.from_s, score.to_s, score.tag)
     paths: dict[str, Path | AugbotError] = {}
     sums: dict[Path, str] = {}
+    fragments: dict[str, Path] = {}
 
     def recording(source: Input) -> Path:
         if source.name not in paths:
@@ -215,60 +216,48 @@ def prepare(
             raise found_path
         return found_path
 
-    by_name = {c.input.name: c.input for c in found}
-    by_name.update({i.name: i for i in _calibration_inputs(study, out)})
+    def digest(path: Path) -> str:
+        if path not in sums:
+            sums[path] = file_sha256(path)
+        return sums[path]
+
+    def task(case: Case) -> CaseTask:
+        source = case.input
+        configs = case.configs
+        if case.calibrate is not None:
+            name = case.calibrate.name
+            if name not in fragments:
+                path = recording(case.calibrate)
+                fragments[name] = calibration(path, digest(path), cache, name)
+            configs = (fragments[name], *configs)
+        if source.kind == "sim":
+            config = effective_config(
+                "sim",
+                configs=(*source.configs, *configs),
+                overrides=(*source.overrides, *case.overrides),
+            )
+            seed = source.seed or 0
+            key = case_key("sim", config, spec, seed=seed, duration_s=source.duration_s)
+            return CaseTask(
+                key, case.label, "sim", config, spec, seed=seed, duration_s=source.duration_s
+            )
+        path = recording(source)
+        config = effective_config(
+            "recording", recording=path, configs=configs, overrides=case.overrides
+        )
+        key = case_key("recording", config, spec, recording_sha256=digest(path))
+        return CaseTask(key, case.label, "recording", config, spec, recording=path)
+
     outcomes = []
     for case in found:
         outcome = Outcome(case)
         outcomes.append(outcome)
         try:
-            outcome.task = _task(
-                case, spec, recording=recording, by_name=by_name, cache=cache, sums=sums
-            )
+            outcome.task = task(case)
         except AugbotError as exc:
             outcome.error = str(exc)
             log.error("study: case %s cannot run: %s", case.label, exc)  # noqa: TRY400 - said whole
     return outcomes
-
-
-def _calibration_inputs(study: StudyFile, out: Path) -> list[Input]:
-    from augbot.study.spec import inputs  # noqa: PLC0415 - the same expansion, all of it
-
-    return [i for i in inputs(study, out) if not i.cases]
-
-
-def _task(
-    case: Case,
-    spec: ScoreSpec,
-    *,
-    recording: Callable[[Input], Path],
-    by_name: dict[str, Input],
-    cache: Cache,
-    sums: dict[Path, str],
-) -> CaseTask:
-    source = case.input
-    configs = case.configs
-    if case.calibrate:
-        configs = (calibration(recording(by_name[case.calibrate]), cache, case.calibrate), *configs)
-    if source.kind == "sim":
-        config = effective_config(
-            "sim",
-            configs=(*source.configs, *configs),
-            overrides=(*source.overrides, *case.overrides),
-        )
-        seed = source.seed or 0
-        key = case_key("sim", config, spec, seed=seed, duration_s=source.duration_s)
-        return CaseTask(
-            key, case.label, "sim", config, spec, seed=seed, duration_s=source.duration_s
-        )
-    path = recording(source)
-    if path not in sums:
-        sums[path] = file_sha256(path)
-    config = effective_config(
-        "recording", recording=path, configs=configs, overrides=case.overrides
-    )
-    key = case_key("recording", config, spec, recording_sha256=sums[path])
-    return CaseTask(key, case.label, "recording", config, spec, recording=path)
 
 
 def run_study(
@@ -287,9 +276,9 @@ def run_study(
     except OSError as exc:
         raise ConfigError(f"--out {out}: cannot create the folder: {exc}") from exc
     start = time.perf_counter()
-    outcomes = prepare(study, out, extra, only)
-    run = StudyRun(study, outcomes, engine.name)
     cache = Cache(out)
+    outcomes = prepare(study, cache, extra, only)
+    run = StudyRun(study, outcomes, engine.name)
     waiting: dict[str, list[Outcome]] = {}
     for outcome in outcomes:
         if outcome.task is None:

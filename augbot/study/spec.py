@@ -151,7 +151,8 @@ class Case:
     variant: str
     configs: tuple[Path, ...]
     overrides: tuple[str, ...]
-    calibrate: str = ""
+    #: The input (a recording or import) the variant calibrates on, if any.
+    calibrate: Input | None = None
 
     @property
     def label(self) -> str:
@@ -290,6 +291,7 @@ def cases(
         raise ConfigError(f"{study.path}: variants: two are named alike")
     for text in extra:
         parse_override(text)
+    calibrated_on: dict[str, Input] = {}  # variant → the input it calibrates on
     for variant in variants:
         for name in variant.inputs:
             if name not in by_name:
@@ -305,6 +307,7 @@ def cases(
                     f"{variant.calibrate!r} is no recording or import of the "
                     "study"
                 )
+            calibrated_on[variant.name] = target
         for text in variant.set:
             parse_override(text)
         for config in variant.config:
@@ -327,7 +330,7 @@ def cases(
             for label, sets in grid_points(study.study):
                 name = f"{variant.name}[{label}]" if label else variant.name
                 overrides = (*variant.set, *sets, *extra)
-                out.append(Case(source, name, configs, overrides, variant.calibrate))
+                out.append(Case(source, name, configs, overrides, calibrated_on.get(variant.name)))
     if not out:
         raise ConfigError(f"{study.path}: no case to run: give recordings, imports or scenarios")
     if only:
