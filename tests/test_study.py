@@ -454,3 +454,31 @@ def test_a_glob_takes_nothing_from_the_study_s_own_output(
                  "--json"]) == 0  # fmt: skip
     data = json.loads(capsys.readouterr().out)
     assert [c["case"] for c in data["cases"]] == ["good/default"]
+
+
+def test_the_time_left_is_said_in_whole_minutes_and_seconds(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Before: 90 s left read "2 min 30 s" (the minutes rounded, not floored)."""
+    from augbot.cli import study as cli_study  # noqa: PLC0415
+
+    class Run:
+        outcomes = [object()] * 4
+
+        @staticmethod
+        def count(what: str) -> int:
+            return 0
+
+    class Engine:
+        @staticmethod
+        def slots() -> int:
+            return 2
+
+    now = [0.0]
+    monkeypatch.setattr(cli_study.time, "monotonic", lambda: now[0])
+    line = cli_study._progress("s", Engine())
+    line(Run(), 4)
+    now[0] = 90.0
+    line(Run(), 2)  # 2 finished in 90 s, 2 left
+    assert line.line._detail.endswith(", 1 min 30 s left")
+    line.close()

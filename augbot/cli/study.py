@@ -122,16 +122,15 @@ class _progress:  # noqa: N801 - a callable, named for what it is called for
             self.line = Progress(f"study {self.name}", total, unit="cases")
             self.first_left = left
             self.start = time.monotonic()
-        computed = (self.first_left or 0) - left
+        finished = (self.first_left or 0) - left  # run here, done or failed
         running = min(self.engine.slots(), left)
-        done = run.count("computed")
         detail = (
-            f"{done} done, {running} running, {run.count('failed')} failed, "
+            f"{run.count('computed')} done, {running} running, {run.count('failed')} failed, "
             f"{run.count('cached')} cached"
         )
-        if computed and left:
-            remaining = (time.monotonic() - self.start) / computed * left
-            detail += f", {remaining / 60:.0f} min {remaining % 60:02.0f} s left"
+        if finished and left:
+            minutes, seconds = divmod(round((time.monotonic() - self.start) / finished * left), 60)
+            detail += f", {minutes} min {seconds:02d} s left"
         self.line.update(total - left, detail=detail)
 
     def close(self) -> None:

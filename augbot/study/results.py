@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.stats import rankdata
 
 from augbot.study.runner import Outcome, StudyRun, write_atomic
 from augbot.study.spec import describe
@@ -123,13 +124,12 @@ def leaderboard(table: list[dict[str, Any]]) -> list[Standing]:
     errors: dict[tuple[str, str], list[tuple[float, str]]] = defaultdict(list)
     wins: dict[tuple[str, str], int] = defaultdict(int)
     for name, entries in contests.items():
-        ordered = sorted(entries.values())
-        for who, rmse in entries.items():
-            below = sum(1 for v in ordered if v < rmse)
-            tied = sum(1 for v in ordered if v == rmse)
-            ranks[who].append(below + (tied + 1) / 2)
+        best = min(entries.values())
+        ranked = rankdata(list(entries.values()))  # ties share the mean rank
+        for (who, rmse), rank in zip(entries.items(), ranked.tolist(), strict=True):
+            ranks[who].append(rank)
             errors[who].append((rmse, name))
-            if below == 0:
+            if rmse == best:
                 wins[who] += 1
     standings = []
     for who, got in ranks.items():
