@@ -80,10 +80,14 @@ def _no_leaks() -> Iterator[None]:
 def only_estimators(*names: str) -> list[str]:
     """``--set`` flags that turn off every estimator but ``names`` (for a run whose test reads
     only those: the others, the EKFs above all, are most of a run's time)."""
+    return [arg for setting in estimators_off_but(*names) for arg in ("--set", setting)]
+
+
+def estimators_off_but(*names: str) -> list[str]:
+    """The settings (``KEY=VALUE``, as ``load_config`` takes them) of :func:`only_estimators`."""
     from augbot.estimators import ESTIMATORS  # noqa: PLC0415
 
-    return [arg for name in ESTIMATORS if name not in names
-            for arg in ("--set", f"estimators.{name}.enabled=false")]  # fmt: skip
+    return [f"estimators.{name}.enabled=false" for name in ESTIMATORS if name not in names]
 
 
 def augbot_process(*args: str, **popen: Any) -> subprocess.Popen[str]:

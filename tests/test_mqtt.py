@@ -21,7 +21,7 @@ from augbot.messages import Estimate, Point
 from augbot.recording import RecordingReader
 from augbot.sinks.mqtt import MqttBridge, validate_layout
 from tests.broker import Mosquitto, make_certificates
-from tests.conftest import CONFIGS
+from tests.conftest import CONFIGS, estimators_off_but
 from tests.old_broker import OldBroker, v5_connack
 
 PREFIX = "augbot/augbot/"
@@ -438,7 +438,9 @@ def test_10000_hostile_layouts_are_each_answered_and_a_good_one_applied(
         )
         await asyncio.wait_for(ready.wait(), 10)
         # a guard, not the test's length: it stops once every layout has been answered
-        graph, supervisor = sim(broker.url, record, "mqtt.publish_sensors=false", duration=600,
+        # least squares only: the layouts are what is read, and the run is paced in real time
+        graph, supervisor = sim(broker.url, record, "mqtt.publish_sensors=false",
+                                *estimators_off_but("least_squares"), duration=600,
                                 speed=1)  # fmt: skip
         layouts = graph.bus.subscribe(
             "/anchor_config", maxsize=64, policy=runtime.Overflow.DROP_OLDEST, name="test"

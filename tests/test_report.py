@@ -30,7 +30,7 @@ def room_run(folder: Path, laps: int, seed: int = 1, *extra: str) -> Path:
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
-    """5 laps; ``test_report_many_laps.py`` runs the same tests on 20 (a module of its own, so
+    """5 laps; ``test_report_many_laps.py`` runs the same tests on 12 (a module of its own, so
     that the suite's workers build the two recordings side by side)."""
     return room_run(tmp_path_factory.mktemp("room"), 5), 5
 

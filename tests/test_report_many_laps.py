@@ -1,8 +1,8 @@
-"""The report's figure tests of ``test_report.py`` on a 20-lap run: boxes across every lap, every
+"""The report's figure tests of ``test_report.py`` on a 12-lap run: boxes across every lap, every
 track thinned to its arrows, the files within their size. What grows with the laps is drawn
 rasterised at a fixed size (points, tracks) or in fixed numbers (arrows, median bins, boxes), so
-20 laps check what 50 would; 50 took a third of the suite's CPU (docs/guide/recordings.md has
-the 50-lap figures, measured)."""
+12 laps (more than twice the 5 of ``test_report.py``) check what 50 would; 50 took a third of
+the suite's CPU (docs/guide/recordings.md has the 50-lap figures, measured)."""
 
 from __future__ import annotations
 
@@ -18,8 +18,8 @@ from tests.test_report import (
 
 __all__ = ["test_each_figure_has_its_panels_and_lines", "test_report_writes_png_and_svg_of_each"]
 
-LAPS = 20
-pytestmark = pytest.mark.timeout(600)  # the 20-lap run and its report take a minute or two
+LAPS = 12
+pytestmark = pytest.mark.timeout(600)  # the 12-lap run and its report take a minute or two
 
 
 @pytest.fixture(scope="module")

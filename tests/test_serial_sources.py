@@ -21,6 +21,7 @@ from augbot.recording import RecordingReader
 from augbot.sources.dwm1001 import Dwm1001Source
 from augbot.sources.microbit import MicrobitSource
 from augbot.topics import IMU, UWB
+from tests.conftest import estimators_off_but
 from tests.devices import FakeDwm1001, FakeMicrobit, RobotRun
 
 LES = ("1151[5.00,8.00,2.25]=6.48 0CA8[0.00,8.00,2.25]=6.51 111C[5.00,0.00,2.25]=3.18 "
@@ -157,7 +158,7 @@ def test_100k_random_and_mutated_lines_never_escape_and_valid_ones_still_parse()
     outcomes = {"parsed": 0, "skipped": 0, "rejected": 0}
     for n in range(100_000):
         if n % 3 == 0:
-            line = "".join(chr(rng.randrange(0, 256)) for _ in range(rng.randrange(0, 80)))
+            line = rng.randbytes(rng.randrange(0, 80)).decode("latin-1")
         else:
             line = mutate(rng, rng.choice(valid))
         try:
@@ -435,7 +436,7 @@ def mutated_lines(rng: random.Random, valid: list[str], n: int) -> list[bytes]:
     out = []
     for k in range(n):
         if k % 3 == 0:
-            line = "".join(chr(rng.randrange(0, 256)) for _ in range(rng.randrange(0, 80)))
+            line = rng.randbytes(rng.randrange(0, 80)).decode("latin-1")
         else:
             line = mutate(rng, rng.choice(valid))
         out.append(line.replace("\r", " ").replace("\n", " ").encode("latin-1") + b"\r\n")
@@ -451,7 +452,10 @@ def test_250k_mutated_lines_per_device_into_robot_mode(tmp_path: Path) -> None:
     uwb_lines = mutated_lines(rng, [LES, LEC, LEP], MUTATED_LINES)
     imu_lines = mutated_lines(rng, [good_imu], MUTATED_LINES)
     record = tmp_path / "fuzz.mcap"
-    config = config_for(tmp_path / "uwb", tmp_path / "imu", "uwb.stall_s=30", "imu.stall_s=30")
+    # least squares and the firmware's fix only: every estimator is fuzzed on its own
+    # (tests/test_estimator_guard.py); here it is the lines' way into them that is
+    config = config_for(tmp_path / "uwb", tmp_path / "imu", "uwb.stall_s=30", "imu.stall_s=30",
+                        *estimators_off_but("least_squares", "decawave"))  # fmt: skip
 
     async def scenario() -> int:
         async with RobotRun(config, tmp_path, record, uwb_hz=20) as robot:

@@ -28,6 +28,8 @@ from typing import Any
 from augbot.bench.broker import Mosquitto, free_port, mosquitto_binary
 
 ROBOT_SECONDS = 60.0
+#: The start-up left out of the window (imports, opening ports: 2-3 s on a Pi), at most this
+#: long and never longer than the window itself (``bench --quick``: 3 s).
 WARM_UP_S = 5.0
 UWB_HZ = 10.0
 IMU_HZ = 50.0
@@ -74,8 +76,10 @@ def robot_footprint(
         ]  # fmt: skip
         for feeder in feeders:
             feeder.start()
+        warm_up = min(WARM_UP_S, max(seconds, 2.0))
+        # stopped by SIGTERM once measured (as systemd stops it); the duration only bounds it
         command = [sys.executable, "-m", "augbot", "--log-level", "info", "run",
-                   "--mode", "robot", "--duration", str(WARM_UP_S + seconds + 3.0),
+                   "--mode", "robot", "--duration", str(warm_up + seconds + 60.0),
                    "--no-progress", "--set", "drive.enabled=false",
                    "--set", f"uwb.port='{uwb_path}'",
                    "--set", f"imu.port='{imu_path}'"]  # fmt: skip
@@ -96,11 +100,12 @@ def robot_footprint(
         if client is not None:
             client.start()
         try:
-            time.sleep(WARM_UP_S)
+            time.sleep(warm_up)
             start_cpu, start = _cpu_s(process.pid), time.monotonic()
             time.sleep(seconds)
             cpu, elapsed = _cpu_s(process.pid) - start_cpu, time.monotonic() - start
             rss = _rss_mb(process.pid)
+            process.terminate()
             process.wait(timeout=60)
         finally:
             log_file.close()
@@ -117,7 +122,7 @@ def robot_footprint(
         raise RuntimeError(
             f"robot benchmark run failed with exit code {process.returncode}: {errors[-2000:]}"
         )
-    _check_flow(errors, WARM_UP_S + seconds)
+    _check_flow(errors, elapsed)
     return 100.0 * cpu / elapsed, rss
 
 
