@@ -27,6 +27,7 @@ from augbot.errors import ConfigError
 from augbot.estimators.dimensions import Chooser
 from augbot.geometry.multilateration import RangeBias
 from augbot.messages import Estimate, Message
+from augbot.messages import EstimatorSettings as SettingsMessage
 from augbot.topics import Topic
 
 S = TypeVar("S", bound=EstimatorSettings)
@@ -162,6 +163,11 @@ class Estimator(ABC):
     def finish(self) -> list[Estimate]:
         """The estimates it holds back until its input ends (an offline smoother's); none."""
         return []
+
+    def settings_arrived(self, message: SettingsMessage) -> None:  # noqa: B027 - a hook
+        """Settings for any estimator came in its input here, before they are taken (by the
+        estimator they name, through :meth:`retune`) or not; most ignore it (the ``ekf`` and
+        ``ekf_smoothed`` sharing one filter part there: :mod:`.shared_forward`)."""
 
     @property
     def counters(self) -> Mapping[str, int]:

@@ -1,7 +1,8 @@
 """``ekf_smoothed``: the EKF's best estimate in hindsight, a Rauch–Tung–Striebel smoother.
 
 It runs its own copy of the ``ekf`` (the same ``[estimators.ekf]`` settings, so the same motion
-model and forward estimates) and traces every prediction: the transition Jacobian ``F``, the
+model and forward estimates; in a run beside the ``ekf`` the two share that one filter, see
+:mod:`~augbot.estimators.shared_forward`) and traces every prediction: the transition Jacobian ``F``, the
 predicted state and covariance, and the filtered ones after the updates at that time. Once its
 trace spans twice ``estimators.ekf_smoothed.lag_s``, it runs backwards over it,
 
@@ -25,6 +26,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
+from itertools import chain
 from typing import TYPE_CHECKING
 
 from augbot.core.lazy import lazy_module
@@ -77,11 +79,11 @@ class EkfSmoothed(Estimator):
         self.bank = self.forward.bank
         self.lag_ns = round(settings.lag_s * 1e9)
         height = common.tag_height_m
-        #: Inputs that gave no smoothed estimate, by reason: the forward filter's own.
-        self.rejected: Counter[str] = self.forward.rejected
+        #: Forward estimates that got no smoothed one (``unsmoothed``); the forward filter's
+        #: own reasons are in its counters (:attr:`counters` has both).
+        self.rejected: Counter[str] = Counter()
         bank = self.bank
         if isinstance(bank, MultipleModelFilters):
-            bank.name = NAME
             self.smoothers = {
                 model: Smoother(sub, height, self.rejected) for model, sub in bank.models.items()
             }
@@ -94,14 +96,20 @@ class EkfSmoothed(Estimator):
 
     @property
     def counters(self) -> Mapping[str, int]:
-        """The forward filter's counters, ``unsmoothed`` among them."""
-        return self.forward.counters
+        """The forward filter's counters, and ``unsmoothed``."""
+        return {**self.forward.counters, **self.rejected}
 
     def update(self, message: Message) -> list[Estimate]:
         """Filter forwards; note which step each published estimate belongs to; publish what is
         ``lag_s`` old once the trace spans twice that."""
+        return self.step(message)[1]
+
+    def step(self, message: Message) -> tuple[list[Estimate], list[Estimate]]:
+        """:meth:`update`'s work: the forward filter's estimates of ``message`` (the ``ekf``'s,
+        named so), and the smoothed ones it releases."""
+        forward = self.forward.update(message)
         out: list[Estimate] = []
-        for estimate in self.forward.update(message):
+        for estimate in forward:
             if not isinstance(message, UwbFrame):
                 continue
             bank = self.bank
@@ -121,7 +129,7 @@ class EkfSmoothed(Estimator):
                 for smoother in smoothers
                 for pair in smoother.flush(estimate.tag_id, estimate.stamp_ns, self.lag_ns)
             )
-        return out
+        return forward, out
 
     def finish(self) -> list[Estimate]:
         """Smooth what every trace still holds; its estimates, in time order."""
@@ -248,14 +256,14 @@ class Smoother:
             return self._unsmoothed(trace, emit)
         bank = self.bank
         angles = list(bank.angles)
-        x = np.array([s.state for s in steps])
-        p = np.array([s.cov for s in steps])
+        x = _vectors([s.state for s in steps if s.state is not None])  # every one: see above
+        p = _matrices([s.cov for s in steps if s.cov is not None])
         smoothed: list[tuple[np.ndarray, np.ndarray]] = [(x[-1], p[-1])]
         if len(steps) > 1:
             # the gains C_k = P_k|k F_k+1ᵀ P_k+1|k⁻¹ need no smoothed value: all at once
-            f = np.array([s.transition for s in steps[1:]])
-            pred_x = np.array([s.predicted_state for s in steps[1:]])
-            pred_p = np.array([s.predicted_cov for s in steps[1:]])
+            f = _matrices([s.transition for s in steps[1:] if s.transition is not None])
+            pred_x = _vectors([s.predicted_state for s in steps[1:]])
+            pred_p = _matrices([s.predicted_cov for s in steps[1:]])
             try:
                 gains = p[:-1] @ np.transpose(f, (0, 2, 1)) @ np.linalg.inv(pred_p)
             except np.linalg.LinAlgError:
@@ -296,3 +304,18 @@ class Smoother:
                 for f in step.published
             )  # fmt: skip
         return out
+
+
+def _vectors(rows: list[list[float]]) -> np.ndarray:
+    """``rows`` (each of one length) as a 2-D array: from one flat run of floats, twice as fast
+    as numpy reading the nested lists, and the same values."""
+    return np.fromiter(chain.from_iterable(rows), float, len(rows) * len(rows[0])).reshape(
+        len(rows), -1
+    )
+
+
+def _matrices(matrices: list[list[list[float]]]) -> np.ndarray:
+    """``matrices`` (each n×n) as a 3-D array, as :func:`_vectors` does."""
+    n = len(matrices[0])
+    flat = chain.from_iterable(chain.from_iterable(matrices))
+    return np.fromiter(flat, float, len(matrices) * n * n).reshape(len(matrices), n, n)

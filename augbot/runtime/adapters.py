@@ -240,7 +240,9 @@ class _Settings:
     def arrived(
         self, topic: str, message: EstimatorSettings, estimator: Estimator, last_stamp: int
     ) -> EstimatorSettings | None:
-        """A request is taken now (what was taken is the answer); a replay's is held."""
+        """A request is taken now (what was taken is the answer); a replay's is held. The
+        estimator is told of it first, whichever estimator it names."""
+        estimator.settings_arrived(message)
         if topic == ESTIMATOR_CONFIG.name:
             if message.estimator == estimator.name:
                 self.replayed.append(message)

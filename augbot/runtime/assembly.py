@@ -15,14 +15,15 @@ import logging
 import os
 from collections.abc import Callable, Coroutine
 from contextlib import suppress
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from augbot.config import Config
-from augbot.core.bus import Bus, Overflow
+from augbot.core.bus import Bus, Overflow, Publisher, Subscription
 from augbot.core.parts import Options, RunContext
 from augbot.errors import AugbotError, ConfigError
-from augbot.estimators import ESTIMATORS, enabled_estimators
+from augbot.estimators import ESTIMATORS, Common, Estimator, enabled_estimators
 from augbot.runtime.adapters import Tuning, run_estimator, run_sink, run_source
 from augbot.runtime.supervisor import Graph, Node, Role, Supervisor
 from augbot.sinks import SINKS, Sink
@@ -36,6 +37,7 @@ from augbot.topics import (
     IMU,
     SYNC_POINT,
     UWB,
+    Topic,
     estimate_topic,
 )
 
@@ -76,6 +78,11 @@ def _add_nodes(graph: Graph, config: Config, options: Options, run: RunContext) 
             for source in entry.load().for_run(entry.settings(config), run):
                 _add_source(graph, source, name, run)
 
+    # settings changed while running come in beside the data and keep nothing going: the
+    # requests, live (what was taken is published), or in a replay what was taken then
+    replay = options.mode == "replay"
+    settings = ESTIMATOR_CONFIG if replay else ESTIMATOR_CONFIG_SET
+    made: list[_Made] = []
     for name in enabled_estimators(config, options.mode):
         entry = ESTIMATORS[name]
         tuning = Tuning(entry, config)
@@ -87,26 +94,60 @@ def _add_nodes(graph: Graph, config: Config, options: Options, run: RunContext) 
                 f"{node_name} declares {', '.join(peeking)} as an input: only evaluation may read "
                 "the ground truth, never an estimator"
             )
-        # settings changed while running come in beside the data and keep nothing going: the
-        # requests, live (what was taken is published), or in a replay what was taken then
-        replay = options.mode == "replay"
-        settings = ESTIMATOR_CONFIG if replay else ESTIMATOR_CONFIG_SET
         subscription = graph.subscribe(*(t.name for t in wanted), maxsize=size, policy=policy,
                                        name=node_name, side=(settings.name,))  # fmt: skip
         answers = () if replay else (ESTIMATOR_CONFIG,)
         publisher = graph.publisher(estimate_topic(name), DIAGNOSTICS, *answers, name=node_name)
-        graph.nodes.append(
-            Node(
-                node_name,
-                Role.ESTIMATOR,
-                _bind(run_estimator, estimator, subscription, publisher, tuning.create, tuning),
-            )
-        )
+        made.append(_Made(name, estimator, subscription, publisher, tuning))
+    at = len(graph.nodes)
 
     for name, entry in SINKS.items():
         if options.mode in entry.modes:
             for sink in entry.load().for_run(entry.settings(config), run):
                 _add_sink(graph, sink, name, policy, size)
+
+    if not run.live:
+        _share_forward(graph, made, config, settings)
+    graph.nodes[at:at] = [
+        Node(f"estimator:{m.name}", Role.ESTIMATOR,
+             _bind(run_estimator, m.estimator, m.subscription, m.publisher, m.tuning.create,
+                   m.tuning))
+        for m in made
+    ]  # fmt: skip
+
+
+@dataclass(slots=True)
+class _Made:
+    """An estimator node's parts, before the node is made."""
+
+    name: str
+    estimator: Estimator
+    subscription: Subscription
+    publisher: Publisher
+    tuning: Tuning
+
+
+def _share_forward(graph: Graph, made: list[_Made], config: Config, settings: Topic[Any]) -> None:
+    """``ekf`` and ``ekf_smoothed`` on one filter (:mod:`augbot.estimators.shared_forward`)
+    where both run and read the same inputs in the same order: one source publishes the UWB
+    and IMU they read, and any settings message they read comes from it too."""
+    by_name = {m.name: m for m in made}
+    ekf, smoothed = by_name.get("ekf"), by_name.get("ekf_smoothed")
+    if ekf is None or smoothed is None:
+        return
+    if ekf.subscription.patterns != smoothed.subscription.patterns:
+        return
+    inputs = set(ekf.subscription.patterns)
+    feeding = [p for p in graph.publishers if inputs & p.topics]
+    if len(feeding) != 1:
+        return
+    if any(settings.name in p.topics for p in graph.publishers if p is not feeding[0]):
+        return  # a viewer's or MQTT's settings could fall at different places in each input
+    from augbot.estimators.shared_forward import SharedForward  # noqa: PLC0415 - when shared
+
+    shared = SharedForward.of(ESTIMATORS["ekf_smoothed"].settings(config), Common.of(config))
+    ekf.estimator, smoothed.estimator = shared.ports()
+    log.debug("ekf and ekf_smoothed share one forward filter")
 
 
 def _add_source(graph: Graph, source: Source, name: str, run: RunContext) -> None:
