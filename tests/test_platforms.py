@@ -99,8 +99,8 @@ def test_handheld_the_differential_drive_model_stops_trusting_the_compass(
             "--set", "estimators.ekf.learn_noise=false",
         )  # fmt: skip
     warned = [r.getMessage() for r in caplog.records if "the compass disagrees" in r.getMessage()]
-    assert len(warned) == 2  # once for the ekf, once for its smoother's own forward filter
-    assert warned[0].startswith(("ekf: tag person0", "ekf_smoothed: tag person0"))
+    assert len(warned) == 1  # once: the ekf and its smoother share one forward filter
+    assert warned[0].startswith("ekf: tag person0")
     counts = result["refused"]["ekf"]
     assert counts["compass_disagrees"] == 1
     assert counts["compass_unused"] > 0.9 * 50 * 147  # nearly all of the run's compass samples
