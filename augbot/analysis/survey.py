@@ -3,9 +3,10 @@
 A batch nonlinear least squares over the whole recording: the unknowns are each anchor's x, y
 (their heights, and the tags', are given: a tape measure does that well) and every tag's
 position at each epoch; the residuals are every range and a smoothness prior on each tag's path
-(a bounded acceleration; no IMU needed). It is robust the way UWB errs: a range blocked by
-something (NLoS) can only come out longer than the straight line, so ranges longer than the fit
-are weighted down, iteratively, and shorter ones not.
+(a bounded acceleration; no IMU needed). It models the way UWB errs: a range blocked by
+something (NLoS) is the straight line plus a delay, and whether it is blocked depends on where
+the tag is, so for stretches of its path; an expectation-maximisation fits the ranges less
+their expected delay (:class:`_Delays`).
 ``scipy.optimize.least_squares`` with the Jacobian's sparsity (each range touches one epoch and
 one anchor) solves a 5-lap run in seconds.
 
@@ -40,6 +41,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix, csc_matrix
 from scipy.sparse.linalg import splu
+from scipy.special import expit, log_ndtr
+from scipy.stats import exponnorm, norm
 
 from augbot.analysis.evaluation import RecordingData
 from augbot.config import Config
@@ -57,15 +60,24 @@ ACCEL_STD = 1.0
 MAX_PRIOR_GAP_S = 3.0
 #: How well the tag is at a control point when the sensor says it passed it (m).
 CONTROL_POINT_STD_M = 0.05
-#: Ranges longer than the fit by more than this many standard deviations are taken as late
-#: (NLoS) and weighted down (one-sided: a range cannot be shorter than the straight line).
-LATE_K = 1.0
+#: The NLoS model (:class:`_Delays`): a range's chance of being late is decided by this many
+#: ranges of its link around it (about a second at 10 Hz), taken as blocked or clear together;
+LOS_WINDOW = 11
+#: ... each anchor's share of clear ranges starts here and stays within these bounds;
+INITIAL_LOS_SHARE = 0.7
+MIN_LOS_SHARE = 0.1
+MAX_LOS_SHARE = 0.98
+#: ... its mean delay starts at this many range deviations, and never goes below this many.
+INITIAL_DELAY_SIGMAS = 3.0
+MIN_DELAY_SIGMAS = 0.5
+#: The survey is done when no anchor moves more than this between rounds (m) ...
+CONVERGED_M = 2e-4
+#: ... or after this many.
+EM_ROUNDS = 25
 #: With link biases solved for: their prior (m), loose: biases of a few tenths are common.
 BIAS_PRIOR_STD_M = 0.5
 #: ... and a link's own part beside its anchor's (the same anchor differs a little by tag).
 LINK_BIAS_STD_M = 0.05
-#: Reweighting rounds at most.
-IRLS_ROUNDS = 12
 #: An anchor whose standard deviation (the larger of x and y) passes this is poorly determined.
 POOR_STD_M = 0.05
 #: An anchor whose median residual moves by more than this many range standard deviations (and
@@ -406,31 +418,98 @@ def _compare_halves(
 
 
 def _solve(problem: _Problem, init: FloatArray) -> Any:
-    """Iteratively reweighted least squares, one-sided: a range longer than the fit by more
-    than :data:`LATE_K` σ is taken as late (NLoS: the first path blocked, a range can only be
-    longer) and weighted down by (k/e)⁴; a shorter one is noise and keeps its weight."""
+    """Expectation-maximisation over the ranges' NLoS delays (see :class:`_Delays`): each round
+    a least squares of the ranges less their expected delay, then each range's chance of being
+    late and its expected delay at that fit, until the anchors move less than
+    :data:`CONVERGED_M` (or :data:`EM_ROUNDS`)."""
     n_ranges = len(problem.r_value)
-    weights = np.ones(n_ranges)
     sparsity = problem.sparsity()
+    delays = _Delays(problem)
+    shift = np.zeros(n_ranges)
     x = init
     result: Any = None
-    for _ in range(IRLS_ROUNDS):
-        root = np.sqrt(weights)
+    for _ in range(EM_ROUNDS):
 
-        def weighted(p: FloatArray, root: FloatArray = root) -> FloatArray:
+        def shifted(p: FloatArray, shift: FloatArray = shift) -> FloatArray:
             r = problem.residuals(p)
-            r[:n_ranges] *= root
+            r[:n_ranges] += shift / problem.range_std  # the ranges less their expected delay
             return r
 
-        result = least_squares(weighted, x, jac_sparsity=sparsity, method="trf",
+        result = least_squares(shifted, x, jac_sparsity=sparsity, method="trf",
                                tr_solver="lsmr", max_nfev=50)  # fmt: skip
+        k = problem.n_anchor_params
+        moved = float(np.max(np.abs(result.x[:k] - x[:k]))) if k else 0.0
         x = result.x
-        late = problem.misfit(x) / problem.range_std
-        new = np.where(late > LATE_K, (LATE_K / np.maximum(late, LATE_K)) ** 4, 1.0)
-        if np.max(np.abs(new - weights)) < 0.01:
+        shift = delays.expected(problem.misfit(x))
+        if moved < CONVERGED_M:
             break
-        weights = new
     return result
+
+
+class _Delays:
+    """What each range's NLoS delay is expected to be, given the fit's misfits.
+
+    A range is the distance plus noise N(0, σ²) when the line of sight is clear, and plus a delay
+    too when something blocks it: exponential, of mean μ (one per anchor), so the misfit is
+    exponentially-modified Gaussian. Whether the line is blocked depends on where the tag is, so
+    it holds for stretches of the tag's path: a range's chance of being late is decided by the
+    two models' likelihood ratio over the :data:`LOS_WINDOW` ranges around it on the same link,
+    in time, as if they were all blocked or all clear (one range with a small delay is noise on
+    its own; a stretch of them is NLoS). Each anchor's share of clear ranges π and mean delay μ
+    are re-estimated from those chances (π at least :data:`MIN_LOS_SHARE`: an anchor never in
+    sight is one whose distance and a constant delay cannot be told apart). The expected delay
+    of a range is then ``(1 − P(LoS)) · E[delay | misfit, NLoS]``, the last a truncated normal's
+    mean."""
+
+    def __init__(self, problem: _Problem) -> None:
+        self.sigma = problem.range_std
+        key = problem.r_link if len(problem.r_link) == len(problem.r_anchor) else problem.r_anchor
+        t = problem.epoch_t[problem.r_epoch]
+        #: Per anchor: its ranges, and their order along each of its links in time.
+        self.anchors: list[tuple[np.ndarray, list[np.ndarray]]] = []
+        for a in range(len(problem.anchor_ids)):
+            mine = np.flatnonzero(problem.r_anchor == a)
+            runs = []
+            for link in np.unique(key[mine]):
+                idx = np.flatnonzero(key[mine] == link)
+                runs.append(idx[np.argsort(t[mine][idx], kind="stable")])
+            self.anchors.append((mine, runs))
+        self.share = [INITIAL_LOS_SHARE] * len(self.anchors)
+        self.mean = [INITIAL_DELAY_SIGMAS * self.sigma] * len(self.anchors)
+
+    def expected(self, misfit: FloatArray) -> FloatArray:
+        """Each range's expected delay (m) at ``misfit`` (measured minus fitted)."""
+        sigma = self.sigma
+        out = np.zeros_like(misfit)
+        kernel = np.ones(LOS_WINDOW)
+        for a, (mine, runs) in enumerate(self.anchors):
+            e = misfit[mine]
+            share, mean = self.share[a], self.mean[a]
+            for _ in range(3):  # the anchor's share and mean delay, with the chances they give
+                ratio = norm.logpdf(e, 0.0, sigma) - exponnorm.logpdf(e, mean / sigma,
+                                                                      scale=sigma)  # fmt: skip
+                local = np.empty_like(ratio)
+                for run in runs:
+                    padded = np.pad(ratio[run], LOS_WINDOW // 2, mode="edge")
+                    local[run] = np.convolve(padded, kernel, mode="valid")
+                clear = expit(local + math.log(share / (1.0 - share)))
+                late = 1.0 - clear
+                delay = _delay_given(e, sigma, mean)
+                share = float(np.clip(clear.mean(), MIN_LOS_SHARE, MAX_LOS_SHARE))
+                if late.sum() > 1.0:
+                    mean = max(float(np.sum(late * delay) / late.sum()), MIN_DELAY_SIGMAS * sigma)
+            self.share[a], self.mean[a] = share, mean
+            out[mine] = late * delay
+        return out
+
+
+def _delay_given(misfit: FloatArray, sigma: float, mean: float) -> FloatArray:
+    """E[delay | misfit] for misfit = delay + N(0, σ²), delay exponential of ``mean``: the
+    normal N(misfit − σ²/mean, σ²) truncated at 0, its mean."""
+    m = misfit - sigma * sigma / mean
+    z = m / sigma
+    delay: FloatArray = np.maximum(m + sigma * np.exp(norm.logpdf(z) - log_ndtr(z)), 0.0)
+    return delay
 
 
 def _range_std(config: Config) -> float:

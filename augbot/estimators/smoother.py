@@ -2,9 +2,9 @@
 
 It runs its own copy of the ``ekf`` (the same ``[estimators.ekf]`` settings, so the same motion
 model and forward estimates; in a run beside the ``ekf`` the two share that one filter, see
-:mod:`~augbot.estimators.shared_forward`) and traces every prediction: the transition Jacobian ``F``, the
-predicted state and covariance, and the filtered ones after the updates at that time. Once its
-trace spans twice ``estimators.ekf_smoothed.lag_s``, it runs backwards over it,
+:mod:`~augbot.estimators.shared_forward`) and traces every prediction: the transition Jacobian
+``F``, the predicted state and covariance, and the filtered ones after the updates at that
+time. Once its trace spans twice ``estimators.ekf_smoothed.lag_s``, it runs backwards over it,
 
     C_k = P_k|k F_k+1ᵀ P_k+1|k⁻¹,  x_k|N = x_k|k + C_k (x_k+1|N − x_k+1|k),
     P_k|N = P_k|k + C_k (P_k+1|N − P_k+1|k) C_kᵀ,
