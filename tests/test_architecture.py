@@ -243,6 +243,7 @@ def test_every_library_the_package_imports_is_declared() -> None:
 FORK_EACH = """
 import os, sys, traceback
 import asyncio, numpy, pydantic, pymunk, zstandard, lz4.frame  # not augbot's: loaded once
+import scipy.optimize, scipy.sparse.linalg, scipy.special
 
 class Warm(pydantic.BaseModel):  # pydantic's own machinery, loaded on a model's first use
     x: tuple[float, float] = (0.0, 0.0)

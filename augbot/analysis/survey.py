@@ -42,7 +42,6 @@ from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix, csc_matrix
 from scipy.sparse.linalg import splu
 from scipy.special import expit, log_ndtr
-from scipy.stats import exponnorm, norm
 
 from augbot.analysis.evaluation import RecordingData
 from augbot.config import Config
@@ -486,8 +485,7 @@ class _Delays:
             e = misfit[mine]
             share, mean = self.share[a], self.mean[a]
             for _ in range(3):  # the anchor's share and mean delay, with the chances they give
-                ratio = norm.logpdf(e, 0.0, sigma) - exponnorm.logpdf(e, mean / sigma,
-                                                                      scale=sigma)  # fmt: skip
+                ratio = _log_clear(e, sigma) - _log_late(e, sigma, mean)
                 local = np.empty_like(ratio)
                 for run in runs:
                     padded = np.pad(ratio[run], LOS_WINDOW // 2, mode="edge")
@@ -503,12 +501,34 @@ class _Delays:
         return out
 
 
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def _log_clear(misfit: FloatArray, sigma: float) -> FloatArray:
+    """log N(misfit; 0, σ²): a range in sight."""
+    z = misfit / sigma
+    out: FloatArray = -0.5 * z * z - math.log(sigma) - _HALF_LOG_2PI
+    return out
+
+
+def _log_late(misfit: FloatArray, sigma: float, mean: float) -> FloatArray:
+    """The log density of misfit = delay + N(0, σ²), the delay exponential of ``mean`` (an
+    exponentially-modified Gaussian; scipy.stats' ``exponnorm``, whose import alone takes most of
+    a second)."""
+    rate = 1.0 / mean
+    out: FloatArray = (math.log(rate) + 0.5 * (rate * sigma) ** 2 - rate * misfit
+                       + log_ndtr(misfit / sigma - rate * sigma))  # fmt: skip
+    return out
+
+
 def _delay_given(misfit: FloatArray, sigma: float, mean: float) -> FloatArray:
     """E[delay | misfit] for misfit = delay + N(0, σ²), delay exponential of ``mean``: the
     normal N(misfit − σ²/mean, σ²) truncated at 0, its mean."""
     m = misfit - sigma * sigma / mean
     z = m / sigma
-    delay: FloatArray = np.maximum(m + sigma * np.exp(norm.logpdf(z) - log_ndtr(z)), 0.0)
+    delay: FloatArray = np.maximum(
+        m + sigma * np.exp(-0.5 * z * z - _HALF_LOG_2PI - log_ndtr(z)), 0.0
+    )
     return delay
 
 

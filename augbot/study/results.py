@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import rankdata
 
 from augbot.study.runner import Outcome, StudyRun, write_atomic
 from augbot.study.spec import describe
@@ -123,6 +122,8 @@ def leaderboard(table: list[dict[str, Any]]) -> list[Standing]:
     ranks: dict[tuple[str, str], list[float]] = defaultdict(list)
     errors: dict[tuple[str, str], list[tuple[float, str]]] = defaultdict(list)
     wins: dict[tuple[str, str], int] = defaultdict(int)
+    from scipy.stats import rankdata  # noqa: PLC0415 - scipy.stats alone takes 0.8 s to import
+
     for name, entries in contests.items():
         best = min(entries.values())
         ranked = rankdata(list(entries.values()))  # ties share the mean rank
