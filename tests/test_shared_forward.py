@@ -178,11 +178,17 @@ def estimators_of(
 
 
 def test_a_run_shares_only_where_both_nodes_read_one_source_s_inputs(
-    monkeypatch: pytest.MonkeyPatch,
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
+    recording = tmp_path / "short.mcap"
+    assert main(["run", "--mode", "sim", "--duration", "2", "--speed", "max", "--record",
+                 str(recording), "--no-progress"]) == 0  # fmt: skip
     sim = estimators_of(monkeypatch, load_config(None), "sim", duration_s=1.0)
     assert isinstance(sim["ekf"], EkfPort) and isinstance(sim["ekf_smoothed"], SmootherPort)
     assert sim["ekf"].shared is sim["ekf_smoothed"].shared
+    # a replay too: its recorded settings come from the source of its inputs, in their order
+    replay = estimators_of(monkeypatch, load_config(None), "replay", replay=recording)
+    assert isinstance(replay["ekf"], EkfPort) and isinstance(replay["ekf_smoothed"], SmootherPort)
     # a viewer may send settings: they would fall at different places in the two inputs
     watched = load_config(None, ["viz.enabled=true", "viz.port=0"])
     apart = estimators_of(monkeypatch, watched, "sim", duration_s=1.0)
