@@ -14,7 +14,7 @@ from matplotlib.quiver import Quiver
 from augbot.analysis.evaluation import evaluate_data, load
 from augbot.analysis.report import FIGURES, HEADING_ARROWS, figures, pyplot
 from augbot.cli import main
-from tests.conftest import CONFIGS
+from tests.conftest import CONFIGS, only_estimators
 
 ROOM = str(CONFIGS / "sim_room.toml")
 pytestmark = pytest.mark.timeout(600)  # a simulated run and its report take a minute or two
@@ -114,7 +114,8 @@ def test_report_writes_png_and_svg_of_each(run: tuple[Path, int], tmp_path: Path
 def test_compare_three_seeds_prints_the_table_and_writes_the_cdf(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    paths = [room_run(tmp_path, 1, seed) for seed in (1, 2, 3)]
+    # the EKF alone: the comparison is of one estimator over the seeds
+    paths = [room_run(tmp_path, 1, seed, *only_estimators("ekf")) for seed in (1, 2, 3)]
     capsys.readouterr()
     out = tmp_path / "compare"
     assert main(["compare", *map(str, paths), "--out", str(out)]) == 0
@@ -137,6 +138,6 @@ def test_compare_three_seeds_prints_the_table_and_writes_the_cdf(
 def test_compare_refuses_the_same_recording_twice(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = room_run(tmp_path, 1)
+    path = room_run(tmp_path, 1, 1, *only_estimators("least_squares"))
     assert main(["compare", str(path), str(path)]) == 2
     assert "named twice" in capsys.readouterr().err
