@@ -22,7 +22,7 @@ from augbot.config import Config
 from augbot.estimators import ESTIMATORS, Estimator
 from augbot.messages import Estimate, Message
 from augbot.recording import RecordingReader
-from tests.conftest import CONFIGS, augbot_process
+from tests.conftest import CONFIGS, augbot_process, only_estimators
 
 
 def estimates(path: Path, estimator: str | None = None) -> list[Estimate]:
@@ -179,6 +179,7 @@ def test_an_estimator_that_refuses_most_frames_says_so_once_and_eval_counts_it(
     with caplog.at_level(logging.WARNING):
         assert main(["run", "--mode", "sim", "--duration", "60", "--speed", "max", "--seed", "1",
                      "--set", "sim.uwb.firmware_estimate=false", "--record", str(path),
+                     *only_estimators("decawave", "least_squares"),
                      "--no-progress"]) == 0  # fmt: skip
     warnings = [r.getMessage() for r in caplog.records if "gave no estimate" in r.getMessage()]
     assert len(warnings) == 1, warnings
@@ -201,7 +202,8 @@ def test_an_estimator_that_refuses_most_frames_says_so_once_and_eval_counts_it(
 def test_eval_with_zero_noise_is_exact(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "clean.mcap"
     assert main(["run", "--mode", "sim", "--duration", "60", "--speed", "max", "--seed", "1",
-                 "--set", "sim.uwb.noise_std=0", "--record", str(path)]) == 0  # fmt: skip
+                 "--set", "sim.uwb.noise_std=0", *only_estimators("least_squares"),
+                 "--record", str(path)]) == 0  # fmt: skip
     capsys.readouterr()
     assert main(["eval", str(path), "--json"]) == 0
     stats = json.loads(capsys.readouterr().out)["estimators"]["least_squares"]
