@@ -36,8 +36,7 @@ def inputs(tmp_path_factory: pytest.TempPathFactory) -> list[Message]:
 
 
 def shared_ports(config: Config) -> tuple[EkfPort, SmootherPort]:
-    smoothed = ESTIMATORS["ekf_smoothed"].settings(config)
-    return SharedForward.of(smoothed, Common.of(config)).ports()
+    return SharedForward(EkfSmoothed.from_config(config)).ports()
 
 
 def interleave(n: int, order: str, seed: int = 0) -> list[str]:

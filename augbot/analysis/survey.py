@@ -462,7 +462,7 @@ class _Delays:
 
     def __init__(self, problem: _Problem) -> None:
         self.sigma = problem.range_std
-        key = problem.r_link if len(problem.r_link) == len(problem.r_anchor) else problem.r_anchor
+        key = problem.r_link
         t = problem.epoch_t[problem.r_epoch]
         #: Per anchor: its ranges, and their order along each of its links in time.
         self.anchors: list[tuple[np.ndarray, list[np.ndarray]]] = []
@@ -526,9 +526,7 @@ def _delay_given(misfit: FloatArray, sigma: float, mean: float) -> FloatArray:
     normal N(misfit − σ²/mean, σ²) truncated at 0, its mean."""
     m = misfit - sigma * sigma / mean
     z = m / sigma
-    delay: FloatArray = np.maximum(
-        m + sigma * np.exp(-0.5 * z * z - _HALF_LOG_2PI - log_ndtr(z)), 0.0
-    )
+    delay: FloatArray = np.maximum(m + sigma * np.exp(_log_clear(z, 1.0) - log_ndtr(z)), 0.0)
     return delay
 
 

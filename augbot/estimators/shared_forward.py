@@ -30,6 +30,7 @@ from collections import deque
 from collections.abc import Mapping
 from typing import Any
 
+from augbot.errors import ConfigError
 from augbot.estimators import Common, Estimator
 from augbot.estimators.ekf import NAME as EKF
 from augbot.estimators.ekf import Ekf, EkfConfig
@@ -71,11 +72,6 @@ class SharedForward:
         #: The EKF went on alone: nothing is queued for it any more.
         self._split = False
 
-    @classmethod
-    def of(cls, smoothed: SmootherConfig, common: Common) -> SharedForward:
-        """A shared filter for the smoother's ``smoothed`` settings and the run's ``common``."""
-        return cls(EkfSmoothed(smoothed, common))
-
     def ports(self) -> tuple[EkfPort, SmootherPort]:
         """The two nodes' estimators."""
         ekf, smoother = EkfPort(self), SmootherPort(self)
@@ -90,7 +86,6 @@ class SharedForward:
             if kind == "error":
                 raise SharingError(f"the shared filter raised on this input: {result!r}")
             if kind != "step" or seen is not message:
-                self.let_go(port)
                 raise SharingError(f"{port}: its inputs differ from the other node's")
             out: Result = result
             return out
@@ -110,7 +105,6 @@ class SharedForward:
         if queue:  # the other node came here first and split here
             kind, _, own = queue.popleft()
             if kind != "split":
-                self.let_go(port)
                 raise SharingError(f"{port}: its inputs differ from the other node's")
             result: Ekf | None = own
             return result
@@ -147,30 +141,61 @@ def untraced_copy(ekf: Ekf) -> Ekf:
     bank = ekf.bank
     banks = list(bank.models.values()) if isinstance(bank, MultipleModelFilters) else [bank]
     memo: dict[int, Any] = {}
-    for each in banks:
+    for each in banks:  # every live filter's trace is among its bank's (see FilterBank._start)
+        for segments in (each.traces or {}).values():
+            memo.update((id(trace), None) for trace in segments)
         if each.traces is not None:
             memo[id(each.traces)] = None
-        for f in each._filters.values():
-            if f.trace is not None:
-                memo[id(f.trace)] = None
     copied: Ekf = copy.deepcopy(ekf, memo)
     return copied
 
 
-class EkfPort(Estimator):
+class _Port(Estimator):
+    """What both nodes' estimators do with the shared filter: a node that raised (or whose
+    inputs parted from the other's) is let go, and raises at its next input, where the runtime
+    rebuilds it on its own."""
+
+    port: Port
+
+    def __init__(self, shared: SharedForward) -> None:
+        self.shared = shared
+        #: Why the next input raises, if it must.
+        self.broken: SharingError | None = None
+
+    def _step(self, message: Message) -> Result:
+        if self.broken is not None:
+            raise self.broken
+        try:
+            return self.shared.step(self.port, message)
+        except BaseException:
+            self.shared.let_go(self.port)
+            raise
+
+    def _split(self, message: EstimatorSettings) -> Ekf | None:
+        """At settings that may change the EKF's: :meth:`SharedForward.split` (the EKF's own
+        filter, or None)."""
+        if self.broken is not None or not names_ekf_settings(message):
+            return None
+        try:
+            return self.shared.split(self.port)
+        except SharingError as exc:
+            self.shared.let_go(self.port)
+            self.broken = exc  # raised at the next input, where the runtime takes it
+            return None
+
+
+class EkfPort(_Port):
     """The ``ekf`` node's estimator when it shares its filter with ``ekf_smoothed``."""
 
-    name = EKF
+    name = port = EKF
     settings_model = EkfConfig
     inputs = Ekf.inputs
     tunable = Ekf.tunable
 
     def __init__(self, shared: SharedForward) -> None:
-        self.shared = shared
+        super().__init__(shared)
         #: Its own filter, once it went on alone (:meth:`SharedForward.split`).
         self.alone: Ekf | None = None
-        #: Why the next input raises (the runtime then rebuilds it on its own), if it must.
-        self.broken: SharingError | None = None
 
     @property
     def counters(self) -> Mapping[str, int]:
@@ -186,41 +211,28 @@ class EkfPort(Estimator):
         """The ``ekf``'s estimates of ``message``."""
         if self.alone is not None:
             return self.alone.update(message)
-        if self.broken is not None:
-            raise self.broken
-        try:
-            return self.shared.step(EKF, message)[0]
-        except BaseException:
-            self.shared.let_go(EKF)
-            raise
+        return self._step(message)[0]
 
     def settings_arrived(self, message: EstimatorSettings) -> None:
         """Settings that may change the EKF's: it goes on alone from here."""
-        if self.alone is None and self.broken is None and names_ekf_settings(message):
-            try:
-                self.alone = self.shared.split(EKF)
-            except SharingError as exc:
-                self.broken = exc  # raised at the next input, where the runtime takes it
+        if self.alone is None:
+            self.alone = self._split(message)
 
     def retune(self, settings: EkfConfig, common: Common) -> None:
-        """As :meth:`Ekf.retune`, on its own filter."""
-        if self.alone is None:  # cannot happen: the message that carries them split it
-            self.alone = self.shared.split(EKF) or untraced_copy(self.shared.engine.forward)
+        """As :meth:`Ekf.retune`, on its own filter (split off at the message that carries the
+        settings, which :meth:`settings_arrived` saw first)."""
+        if self.alone is None:  # cannot happen: refused (counted) rather than applied to both
+            raise ConfigError("the ekf shares its filter with ekf_smoothed here")
         self.alone.retune(settings, common)
 
 
-class SmootherPort(Estimator):
+class SmootherPort(_Port):
     """The ``ekf_smoothed`` node's estimator when it shares its filter with ``ekf``."""
 
-    name = SMOOTHED
+    name = port = SMOOTHED
     settings_model = SmootherConfig
     inputs = EkfSmoothed.inputs
     holds_back = True
-
-    def __init__(self, shared: SharedForward) -> None:
-        self.shared = shared
-        #: Why the next input raises (the runtime then rebuilds it on its own), if it must.
-        self.broken: SharingError | None = None
 
     @property
     def counters(self) -> Mapping[str, int]:
@@ -234,21 +246,11 @@ class SmootherPort(Estimator):
 
     def update(self, message: Message) -> list[Estimate]:
         """The smoothed estimates ``message`` releases."""
-        if self.broken is not None:
-            raise self.broken
-        try:
-            return self.shared.step(SMOOTHED, message)[1]
-        except BaseException:
-            self.shared.let_go(SMOOTHED)
-            raise
+        return self._step(message)[1]
 
     def settings_arrived(self, message: EstimatorSettings) -> None:
         """Settings that may change the EKF's: the EKF goes on alone from here."""
-        if self.broken is None and names_ekf_settings(message):
-            try:
-                self.shared.split(SMOOTHED)
-            except SharingError as exc:
-                self.broken = exc
+        self._split(message)
 
     def finish(self) -> list[Estimate]:
         """What the traces still hold, smoothed."""

@@ -23,7 +23,7 @@ from augbot.config import Config
 from augbot.core.bus import Bus, Overflow, Publisher, Subscription
 from augbot.core.parts import Options, RunContext
 from augbot.errors import AugbotError, ConfigError
-from augbot.estimators import ESTIMATORS, Common, Estimator, enabled_estimators
+from augbot.estimators import ESTIMATORS, Estimator, enabled_estimators
 from augbot.runtime.adapters import Tuning, run_estimator, run_sink, run_source
 from augbot.runtime.supervisor import Graph, Node, Role, Supervisor
 from augbot.sinks import SINKS, Sink
@@ -107,7 +107,7 @@ def _add_nodes(graph: Graph, config: Config, options: Options, run: RunContext) 
                 _add_sink(graph, sink, name, policy, size)
 
     if not run.live:
-        _share_forward(graph, made, config, settings)
+        _share_forward(graph, made, settings)
     graph.nodes[at:at] = [
         Node(f"estimator:{m.name}", Role.ESTIMATOR,
              _bind(run_estimator, m.estimator, m.subscription, m.publisher, m.tuning.create,
@@ -127,7 +127,7 @@ class _Made:
     tuning: Tuning
 
 
-def _share_forward(graph: Graph, made: list[_Made], config: Config, settings: Topic[Any]) -> None:
+def _share_forward(graph: Graph, made: list[_Made], settings: Topic[Any]) -> None:
     """``ekf`` and ``ekf_smoothed`` on one filter (:mod:`augbot.estimators.shared_forward`)
     where both run and read the same inputs in the same order: one source publishes the UWB
     and IMU they read, and any settings message they read comes from it too."""
@@ -144,9 +144,12 @@ def _share_forward(graph: Graph, made: list[_Made], config: Config, settings: To
     if any(settings.name in p.topics for p in graph.publishers if p is not feeding[0]):
         return  # a viewer's or MQTT's settings could fall at different places in each input
     from augbot.estimators.shared_forward import SharedForward  # noqa: PLC0415 - when shared
+    from augbot.estimators.smoother import EkfSmoothed  # noqa: PLC0415
 
-    shared = SharedForward.of(ESTIMATORS["ekf_smoothed"].settings(config), Common.of(config))
-    ekf.estimator, smoothed.estimator = shared.ports()
+    if not isinstance(smoothed.estimator, EkfSmoothed):
+        return
+    # the smoother built for the node computes for both; the ekf built for its node is unused
+    ekf.estimator, smoothed.estimator = SharedForward(smoothed.estimator).ports()
     log.debug("ekf and ekf_smoothed share one forward filter")
 
 
