@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 from augbot.estimators import time_break
 from augbot.estimators.kalman.noise import RangeNoises
-from augbot.estimators.kalman.range import range_update
+from augbot.estimators.kalman.range import apply_ranges
 from augbot.estimators.kalman.update import RobustGate
 from augbot.estimators.least_squares import LeastSquares
 from augbot.geometry.multilateration import Fix, corrected_range, dilution
@@ -166,25 +166,29 @@ class FilterBank(ABC):
         elif not self._predict_to(f, frame.stamp_ns):
             return None
         else:
-            gated = 0
-            ids: list[str] = []
-            at: list[tuple[float, float, float]] = []
             bias = self.bias.of(frame.tag_id)
-            learnt = None if self.noises is None else self.noises.of(frame.tag_id)
+            ids: list[str] = []
+            usable: list[tuple[float, float, float, float]] = []
             for r in frame.ranges:
                 measured = corrected_range(r, bias)
                 if measured is not None:
                     p = r.position
-                    if range_update(f, (p.x, p.y, p.z), measured, noise=self.range_var,
-                                    gate=self.gate, height=self.height, z_index=self.z_index,
-                                    learnt=learnt,
-                                    offset_index=self.offset_index):  # fmt: skip
-                        ids.append(r.anchor_id)
-                        at.append((p.x, p.y, p.z))
-                    else:
-                        gated += 1
-            f.used, f.used_at = tuple(ids), tuple(at)
-            f.bad_frames = f.bad_frames + 1 if gated > len(ids) else 0
+                    ids.append(r.anchor_id)
+                    usable.append((p.x, p.y, p.z, measured))
+            applied = apply_ranges(
+                f,
+                usable,
+                noise=self.range_var,
+                gate=self.gate,
+                height=self.height,
+                z_index=self.z_index,
+                learnt=None if self.noises is None else self.noises.of(frame.tag_id),
+                offset_index=self.offset_index,
+            )
+            f.used = tuple(i for i, ok in zip(ids, applied, strict=True) if ok)
+            f.used_at = tuple(u[:3] for u, ok in zip(usable, applied, strict=True) if ok)
+            gated = len(applied) - len(f.used)
+            f.bad_frames = f.bad_frames + 1 if gated > len(f.used) else 0
             if f.bad_frames >= self.restart_after:
                 f = self._restart(frame)
                 if f is None:

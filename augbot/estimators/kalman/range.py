@@ -3,24 +3,36 @@
 The position is the state's first two entries, x and y; z is a third state (``z_index``) or,
 in the plane, the tag's known height. H is the unit vector from the anchor to the tag on those
 entries, zero elsewhere.
+
+A frame's ranges are applied one after another, each linearised at the state the one before
+left (:func:`apply_ranges`). That loop is the EKF's hot path (ten times a frame under the
+``auto`` model), so it is written as one function over local variables: the gate, the robust
+score, the learnt noise and the scalar update of :mod:`.update` and :mod:`.noise` inlined, in
+the same operations in the same order, so the same result to the last bit as applying
+:meth:`.RobustGate.noise`, :meth:`.RangeNoise.observe` and :func:`.scalar_update` range by
+range. The state and covariance are still replaced, never changed in place (the smoother's
+trace keeps the ones it saw).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
-from augbot.estimators.kalman.noise import RangeNoise
-from augbot.estimators.kalman.update import RobustGate, State, scalar_update
+from augbot.estimators.kalman.noise import ALPHA, CEILING_M, CLIP, FLOOR_M, RangeNoise
+from augbot.estimators.kalman.update import OUTLIER_DENSITY, Matrix, RobustGate, State
 
 X, Y = 0, 1
 #: Closer than this (m) to an anchor the direction to it is undefined: the range is skipped.
 TOO_CLOSE_M = 1e-6
+_LOG_2PI = math.log(2 * math.pi)
+_FLOOR_VAR = FLOOR_M * FLOOR_M
+_CEILING_VAR = CEILING_M * CEILING_M
 
 
-def range_update(
+def apply_ranges(
     f: State,
-    anchor: tuple[float, float, float],
-    measured: float,
+    ranges: Sequence[tuple[float, float, float, float]],
     *,
     noise: float,
     gate: RobustGate,
@@ -28,36 +40,168 @@ def range_update(
     z_index: int | None = None,
     learnt: RangeNoise | None = None,
     offset_index: int | None = None,
-) -> bool:
-    """Apply one range (m) from ``anchor``; False when the gate rejected it. With ``learnt``,
-    its noise replaces ``noise``, and the range teaches it (:mod:`.noise`)."""
-    s = f.state
-    ax, ay, az = anchor
-    dx, dy = s[X] - ax, s[Y] - ay
-    dz = (height if z_index is None else s[z_index]) - az
-    predicted = math.sqrt(dx * dx + dy * dy + dz * dz)
-    if predicted < TOO_CLOSE_M:
-        return True
-    h0, h1 = dx / predicted, dy / predicted
-    if z_index is None:
-        ph = [r[X] * h0 + r[Y] * h1 for r in f.cov]
+) -> list[bool]:
+    """Apply each range (anchor x, y, z, range in m), in order; for each, False when the gate
+    rejected it. With ``learnt``, its noise replaces ``noise``, and every range teaches it
+    (:mod:`.noise`). A range from an anchor the tag is on is skipped (True: not rejected)."""
+    sqrt, log, exp = math.sqrt, math.log, math.exp
+    s, cov = f.state, f.cov
+    gate2, k = gate.gate2, gate.huber_k
+    k2 = k * k
+    scoring, loglik, scored, rejected = gate.scoring, gate.loglik, gate.scored, gate.rejected
+    applied: list[bool] = []
+    ph_of, update = _ph, _update  # unrolled for the planar five- and four-state filters
+    if z_index is None and len(s) in (4, 5):
+        ph_of, update = (_ph4, _update4) if len(s) == 4 else (_ph5, _update5)
+    for ax, ay, az, measured in ranges:
+        dx, dy = s[X] - ax, s[Y] - ay
+        dz = (height if z_index is None else s[z_index]) - az
+        predicted = sqrt(dx * dx + dy * dy + dz * dz)
+        if predicted < TOO_CLOSE_M:
+            applied.append(True)
+            continue
+        direction = (dx / predicted, dy / predicted, dz / predicted)
+        ph, spread = ph_of(cov, direction, z_index, offset_index)
+        if offset_index is not None:  # every range is its distance plus the common offset
+            predicted += s[offset_index]
+        innovation = measured - predicted
+        var = noise
+        if learnt is not None:  # RangeNoise.observe
+            var, least = learnt.var, learnt.configured
+            # min() and max() written out (the same on floats and on NaN), as they are slower
+            quarter = var / 4
+            clip = CLIP * (spread + (quarter if quarter > least else least))
+            square = innovation * innovation
+            taught = var + ALPHA * ((clip if clip < square else square) - spread - var)
+            if taught < _FLOOR_VAR:
+                taught = _FLOOR_VAR
+            elif taught > _CEILING_VAR:
+                taught = _CEILING_VAR
+            learnt.var = taught
+        variance = spread + var  # RobustGate.noise
+        z2 = innovation * innovation / variance
+        if scoring:
+            loglik += log(exp(-0.5 * (z2 + _LOG_2PI)) / sqrt(variance) + OUTLIER_DENSITY)
+            scored += 1
+        if z2 > gate2:
+            rejected["gated"] += 1
+            applied.append(False)
+            continue
+        if z2 > k2:
+            rejected["downweighted"] += 1
+            var = var * sqrt(z2) / k
+        total = spread + var  # scalar_update
+        s, cov = update(s, cov, [v / total for v in ph], ph, innovation)
+        applied.append(True)
+    f.state, f.cov = s, cov
+    gate.loglik, gate.scored = loglik, scored
+    return applied
+
+
+def _ph(
+    cov: Matrix, h: tuple[float, float, float], z: int | None, o: int | None
+) -> tuple[list[float], float]:
+    """P Hᵀ and H P Hᵀ of a range with direction ``h``, z at ``z`` in the state (None:
+    in the plane), and the ranges' common offset at ``o`` when there is one."""
+    h0, h1, h2 = h
+    if z is None:
+        ph = [r[X] * h0 + r[Y] * h1 for r in cov]
         spread = h0 * ph[X] + h1 * ph[Y]
     else:
-        h2 = dz / predicted
-        ph = [r[X] * h0 + r[Y] * h1 + r[z_index] * h2 for r in f.cov]
-        spread = h0 * ph[X] + h1 * ph[Y] + h2 * ph[z_index]
-    if offset_index is not None:  # every range is its distance plus the common offset
-        o = offset_index
-        column = [r[o] for r in f.cov]
+        ph = [r[X] * h0 + r[Y] * h1 + r[z] * h2 for r in cov]
+        spread = h0 * ph[X] + h1 * ph[Y] + h2 * ph[z]
+    if o is not None:
+        column = [r[o] for r in cov]
         spread += 2 * ph[o] + column[o]
         ph = [v + c for v, c in zip(ph, column, strict=True)]
-        predicted += s[o]
-    innovation = measured - predicted
-    if learnt is not None:
-        noise = learnt.var
-        learnt.observe(innovation, spread)
-    weighted = gate.noise(innovation, spread, noise)  # the noise variance, Huber-inflated
-    if weighted is None:
-        return False
-    scalar_update(f, ph, spread + weighted, innovation)
-    return True
+    return ph, spread
+
+
+def _update(
+    s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
+) -> tuple[list[float], Matrix]:
+    """x + K ν and P − K (P Hᵀ)ᵀ, with K the ``gain``."""
+    state = [x + g * innovation for x, g in zip(s, gain, strict=True)]
+    return state, [
+        [v - g * w for v, w in zip(row, ph, strict=True)] for row, g in zip(cov, gain, strict=True)
+    ]
+
+
+def _ph5(
+    cov: Matrix, h: tuple[float, float, float], z: int | None, o: int | None
+) -> tuple[list[float], float]:
+    """:func:`_ph` of a planar range in a five-state filter, unrolled (the same arithmetic, term
+    by term)."""
+    h0, h1, _ = h
+    r0, r1, r2, r3, r4 = cov
+    p0 = r0[0] * h0 + r0[1] * h1
+    p1 = r1[0] * h0 + r1[1] * h1
+    p2 = r2[0] * h0 + r2[1] * h1
+    p3 = r3[0] * h0 + r3[1] * h1
+    p4 = r4[0] * h0 + r4[1] * h1
+    spread = h0 * p0 + h1 * p1
+    if o is None:
+        return [p0, p1, p2, p3, p4], spread
+    c0, c1, c2, c3, c4 = r0[o], r1[o], r2[o], r3[o], r4[o]
+    spread += 2 * (p0, p1, p2, p3, p4)[o] + (c0, c1, c2, c3, c4)[o]
+    return [p0 + c0, p1 + c1, p2 + c2, p3 + c3, p4 + c4], spread
+
+
+def _ph4(
+    cov: Matrix, h: tuple[float, float, float], z: int | None, o: int | None
+) -> tuple[list[float], float]:
+    """:func:`_ph5` for a four-state filter."""
+    h0, h1, _ = h
+    r0, r1, r2, r3 = cov
+    p0 = r0[0] * h0 + r0[1] * h1
+    p1 = r1[0] * h0 + r1[1] * h1
+    p2 = r2[0] * h0 + r2[1] * h1
+    p3 = r3[0] * h0 + r3[1] * h1
+    spread = h0 * p0 + h1 * p1
+    if o is None:
+        return [p0, p1, p2, p3], spread
+    c0, c1, c2, c3 = r0[o], r1[o], r2[o], r3[o]
+    spread += 2 * (p0, p1, p2, p3)[o] + (c0, c1, c2, c3)[o]
+    return [p0 + c0, p1 + c1, p2 + c2, p3 + c3], spread
+
+
+def _update5(
+    s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
+) -> tuple[list[float], Matrix]:
+    """x + K ν and P − K (P Hᵀ)ᵀ for a five-state filter, unrolled."""
+    g0, g1, g2, g3, g4 = gain
+    p0, p1, p2, p3, p4 = ph
+    x0, x1, x2, x3, x4 = s
+    state = [
+        x0 + g0 * innovation,
+        x1 + g1 * innovation,
+        x2 + g2 * innovation,
+        x3 + g3 * innovation,
+        x4 + g4 * innovation,
+    ]
+    (a00, a01, a02, a03, a04), (a10, a11, a12, a13, a14), (a20, a21, a22, a23, a24) = cov[:3]
+    (a30, a31, a32, a33, a34), (a40, a41, a42, a43, a44) = cov[3:]
+    return state, [
+        [a00 - g0 * p0, a01 - g0 * p1, a02 - g0 * p2, a03 - g0 * p3, a04 - g0 * p4],
+        [a10 - g1 * p0, a11 - g1 * p1, a12 - g1 * p2, a13 - g1 * p3, a14 - g1 * p4],
+        [a20 - g2 * p0, a21 - g2 * p1, a22 - g2 * p2, a23 - g2 * p3, a24 - g2 * p4],
+        [a30 - g3 * p0, a31 - g3 * p1, a32 - g3 * p2, a33 - g3 * p3, a34 - g3 * p4],
+        [a40 - g4 * p0, a41 - g4 * p1, a42 - g4 * p2, a43 - g4 * p3, a44 - g4 * p4],
+    ]
+
+
+def _update4(
+    s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
+) -> tuple[list[float], Matrix]:
+    """:func:`_update5` for a four-state filter."""
+    g0, g1, g2, g3 = gain
+    p0, p1, p2, p3 = ph
+    x0, x1, x2, x3 = s
+    state = [x0 + g0 * innovation, x1 + g1 * innovation, x2 + g2 * innovation, x3 + g3 * innovation]
+    (a00, a01, a02, a03), (a10, a11, a12, a13), (a20, a21, a22, a23), (a30, a31, a32, a33) = cov
+    return state, [
+        [a00 - g0 * p0, a01 - g0 * p1, a02 - g0 * p2, a03 - g0 * p3],
+        [a10 - g1 * p0, a11 - g1 * p1, a12 - g1 * p2, a13 - g1 * p3],
+        [a20 - g2 * p0, a21 - g2 * p1, a22 - g2 * p2, a23 - g2 * p3],
+        [a30 - g3 * p0, a31 - g3 * p1, a32 - g3 * p2, a33 - g3 * p3],
+    ]

@@ -1,0 +1,117 @@
+"""The EKF's range loop, written out for speed, is the same to the last bit as its parts.
+
+:func:`augbot.estimators.kalman.range.apply_ranges` inlines the gate
+(:meth:`RobustGate.noise`), the learnt noise (:meth:`RangeNoise.observe`) and the scalar update
+(:func:`scalar_update`), and unrolls the planar five- and four-state filters. Here each random
+frame goes through both it and those parts range by range, and every number must be equal.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import random
+from collections import Counter
+from dataclasses import dataclass
+
+import pytest
+
+from augbot.estimators.kalman.noise import RangeNoise
+from augbot.estimators.kalman.range import apply_ranges
+from augbot.estimators.kalman.update import RobustGate, scalar_update
+
+
+@dataclass
+class Filter:
+    state: list[float]
+    cov: list[list[float]]
+
+
+def reference(f, ranges, *, noise, gate, height, z_index, learnt, offset_index):
+    """The range model as it was, one range at a time through the gate, the noise and the
+    scalar update."""
+    applied = []
+    for ax, ay, az, measured in ranges:
+        s = f.state
+        dx, dy = s[0] - ax, s[1] - ay
+        dz = (height if z_index is None else s[z_index]) - az
+        predicted = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if predicted < 1e-6:
+            applied.append(True)
+            continue
+        h0, h1 = dx / predicted, dy / predicted
+        if z_index is None:
+            ph = [r[0] * h0 + r[1] * h1 for r in f.cov]
+            spread = h0 * ph[0] + h1 * ph[1]
+        else:
+            h2 = dz / predicted
+            ph = [r[0] * h0 + r[1] * h1 + r[z_index] * h2 for r in f.cov]
+            spread = h0 * ph[0] + h1 * ph[1] + h2 * ph[z_index]
+        if offset_index is not None:
+            o = offset_index
+            column = [r[o] for r in f.cov]
+            spread += 2 * ph[o] + column[o]
+            ph = [v + c for v, c in zip(ph, column, strict=True)]
+            predicted += s[o]
+        innovation = measured - predicted
+        var = noise
+        if learnt is not None:
+            var = learnt.var
+            learnt.observe(innovation, spread)
+        weighted = gate.noise(innovation, spread, var)
+        if weighted is None:
+            applied.append(False)
+            continue
+        scalar_update(f, ph, spread + weighted, innovation)
+        applied.append(True)
+    return applied
+
+
+def random_filter(rng: random.Random, n: int) -> Filter:
+    a = [[rng.gauss(0, 0.3) for _ in range(n)] for _ in range(n)]
+    cov = [[sum(a[i][k] * a[j][k] for k in range(n)) + (0.05 if i == j else 0.0) for j in range(n)]
+           for i in range(n)]  # fmt: skip
+    position = [rng.uniform(-5, 5), rng.uniform(-5, 5)]
+    return Filter(position + [rng.gauss(0, 1) for _ in range(n - 2)], cov)
+
+
+@pytest.mark.parametrize(
+    ("n", "z_index", "offset_index"),
+    [(5, None, None), (4, None, None), (5, None, 4), (6, 2, None), (7, None, 6), (7, 2, 6)],
+)
+@pytest.mark.parametrize("learn", [False, True])
+def test_the_written_out_loop_is_its_parts_to_the_last_bit(n, z_index, offset_index, learn):
+    rng = random.Random(n * 100 + (z_index or 0) * 10 + (offset_index or 0) + learn)
+    counts = Counter[str]()
+    for trial in range(300):
+        f = random_filter(rng, n)
+        g = copy.deepcopy(f)
+        ranges = []
+        for _ in range(rng.randint(0, 8)):
+            ax, ay, az = rng.uniform(-8, 8), rng.uniform(-8, 8), rng.uniform(0, 3)
+            if rng.random() < 0.05:  # on the anchor
+                ax, ay, az = f.state[0], f.state[1], 0.3 if z_index is None else f.state[z_index]
+            true = math.dist((ax, ay, az), (f.state[0], f.state[1], 0.3))
+            error = rng.choice([rng.gauss(0, 0.1), rng.gauss(0, 0.5), rng.expovariate(0.5)])
+            ranges.append((ax, ay, az, true + error))
+        gates = [RobustGate(rng.choice([9.0, 16.0, 100.0]), rng.choice([1.5, 3.0, math.inf]),
+                            Counter(), scoring=trial % 2 == 0) for _ in range(2)]  # fmt: skip
+        gates[1] = copy.deepcopy(gates[0])
+        var = rng.choice([0.01, 0.25])
+        learnt = [RangeNoise(var * rng.uniform(0.1, 10), var) if learn else None for _ in range(2)]
+        learnt[1] = copy.deepcopy(learnt[0])
+        settings = {"noise": var, "height": 0.3, "z_index": z_index, "offset_index": offset_index}
+        got = apply_ranges(f, ranges, gate=gates[0], learnt=learnt[0], **settings)
+        want = reference(g, ranges, gate=gates[1], learnt=learnt[1], **settings)
+        assert got == want
+        assert f.state == g.state
+        assert f.cov == g.cov
+        assert (gates[0].loglik, gates[0].scored) == (gates[1].loglik, gates[1].scored)
+        assert list(gates[0].rejected.items()) == list(gates[1].rejected.items())
+        assert learnt[0] == learnt[1]
+        counts.update(gates[0].rejected)
+        counts["applied"] += sum(got)
+    # every branch was taken: applied, gated, down-weighted
+    assert counts["applied"] > 300
+    assert counts["gated"] > 30
+    assert counts["downweighted"] > 30
