@@ -123,6 +123,15 @@ def test_dimensions_follow_what_the_anchors_tell_of_height() -> None:
     square = load_config(CONFIGS / "sim.toml")
     assert choose([a.position for a in square.anchors], 0.15, 0.5, 0.5)[0] == 2
     assert choose(anchors[:3], 1.15, 0.6, 0.1) == (2, "3 anchors (3D needs 4)")
+    # anchors at two heights are a 3D installation: the default 0.5 m (the filters' margin for
+    # NLoS) is not what the geometry can fix, a line-of-sight tag's 0.1 m is
+    two = [(x, y, 2.2 * (i % 2)) for i, (x, y, _) in enumerate(anchors)]
+    dimensions, why = choose(two, 0.15, 0.5, 0.5)
+    assert dimensions == 3 and "ranges of ±0.10 m (a line-of-sight tag's" in why
+    assert choose(two, 0.15, 0.5, 0.05)[1].count("±0.05 m (estimators.range_std_m)") == 1
+    # a 20 m hall: z from its middle is worse than the prior's even so
+    wide = [(2 * x, 2 * y, z) for x, y, z in two]
+    assert choose(wide, 1.0, 0.5, 0.5)[0] == 2
 
 
 def test_least_squares_says_once_how_it_decided_and_marks_a_prior_height(

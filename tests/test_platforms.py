@@ -22,7 +22,7 @@ from augbot.estimators.ekf import Ekf
 from augbot.messages import AnchorRange, Point, UwbFrame
 from augbot.sim.world import World
 from augbot.topics import GROUND_TRUTH, IMU
-from tests.conftest import CONFIGS
+from tests.conftest import CONFIGS, only_estimators
 
 HANDHELD = CONFIGS / "sim_handheld.toml"
 DRONE = CONFIGS / "sim_drone.toml"
@@ -126,6 +126,44 @@ def test_drone_a_fused_3d_estimate_beats_3d_least_squares(seed: int, tmp_path: P
         if "frames_in" in counts:
             assert counts["frames_without_estimate"] <= 0.01 * counts["frames_in"], name
     assert "estimators_3d" in result and "crlb_noise" in result
+
+
+def two_height_drone(folder: Path) -> Path:
+    """``sim_drone.toml`` as a new user would have it: its anchors at two heights (0 and 2.2 m,
+    alternately round the hall), and nothing of the tag's height or the range noise said."""
+    text = DRONE.read_text()
+    text = text.replace("height_m = 1.15\nheight_std_m = 0.6\n", "")
+    text = text[: text.index("[estimators]")]
+    heights = itertools.cycle(["0.0", "2.2"])
+    lines = [
+        line[: line.rindex(",")] + f", {next(heights)}]"
+        if line.startswith("position = [")
+        else line
+        for line in text.splitlines()
+    ]
+    path = folder / "drone_two_heights.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_drone_under_anchors_at_two_heights_is_3d_with_the_default_range_noise(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Before: the default range_std_m (0.5 m) made z look unmeasurable (±0.67 m against ±0.25
+    asked), so every estimator stayed 2D: 3D errors of 1.16 m, the prior's height."""
+    config = two_height_drone(tmp_path)
+    assert {a.position[2] for a in load_config(config).anchors} == {0.0, 2.2}
+    with caplog.at_level(logging.INFO, logger="augbot.estimators.dimensions"):
+        result = simulate_and_eval(config, 1, tmp_path, "--duration", "80",
+                                   *only_estimators("least_squares", "ekf"))  # fmt: skip
+    said = [r.getMessage() for r in caplog.records if r.getMessage().startswith("dimensions")]
+    assert said == [said[0]] and said[0].startswith("dimensions = 3 (auto)")
+    assert "a line-of-sight tag's, the anchors being a 3D installation" in said[0]
+    in_3d = result["estimators_3d"]
+    assert in_3d["ekf"]["z_from_prior"] < 0.05 and in_3d["least_squares"]["z_from_prior"] < 0.05
+    assert in_3d["least_squares"]["rmse_m"] < 0.25
+    assert in_3d["ekf"]["rmse_m"] <= 0.8 * in_3d["least_squares"]["rmse_m"]
+    assert result["estimators"]["ekf"]["rmse_m"] < result["estimators"]["least_squares"]["rmse_m"]
 
 
 def test_a_3d_filter_that_drifts_above_level_anchors_is_reflected_back() -> None:

@@ -6,9 +6,21 @@ from above, at the tag's configured height (``tag.height_m``), the vertical dilu
 (VDOP, :func:`~augbot.geometry.multilateration.vertical_dilution`) times the range noise is the
 height's standard deviation the ranges alone would give. When that is under half the prior's
 (``tag.height_std_m``), the estimators solve z (3D); otherwise they keep the tag at its height
-(2D) and say so in every estimate (``z_from_prior``). So a drone under anchors at two heights, or
-well below anchors at one, is 3D; a trolley whose tags ride at the anchors' own height is 2D,
-and so is a robot whose tag height is known to a centimetre (``tag.height_std_m = 0.01``).
+(2D) and say so in every estimate (``z_from_prior``).
+
+Which range noise: the configured ``range_std_m``, except where the anchors' heights spread by
+:data:`INSTALLED_3D_M` or more. Anchors put at different heights were put there to measure
+height, and the configured noise (0.5 m by default) is the filters' margin for NLoS ranges and
+biased links, which they weight down and learn (:mod:`.kalman.noise`), not what the geometry can
+fix; so there the ranges are taken as good as a UWB tag's in line of sight (:data:`LOS_STD_M`),
+or the configured noise when that is smaller. (Taken as configured, the default made every drone
+under anchors at two heights 2D: ±0.4–1.2 m from the ranges against ±0.25 m asked.) Under anchors
+at about one height a range cannot tell above their plane from below, z can only come from the
+ranges' size with the prior choosing the side, and the configured noise decides.
+
+So a drone under anchors at two heights, or well below anchors at one with ranges as precise as
+configured, is 3D; a trolley whose tags ride at the anchors' own height is 2D, and so is a robot
+whose tag height is known to a centimetre (``tag.height_std_m = 0.01``).
 
 It is decided once per estimator, from the configured anchors (from the first frame's when the
 configuration has none), and said once per process at INFO with the numbers behind it (every
@@ -31,6 +43,11 @@ _said: set[str] = set()
 Dimensions = Literal[2, 3]
 #: 3D when the ranges' own height sigma is under this share of the prior's.
 BETTER_THAN_PRIOR = 0.5
+#: Anchors whose heights spread by this much (m) or more are a 3D installation: the decision
+#: takes their ranges as a line-of-sight tag's (:data:`LOS_STD_M`) at most.
+INSTALLED_3D_M = 1.0
+#: A UWB tag's range sigma in line of sight (m): the DW1000's ±0.1 m.
+LOS_STD_M = 0.1
 
 
 def choose(
@@ -47,11 +64,14 @@ def choose(
     cy = sum(a[1] for a in anchors) / len(anchors)
     vdop = vertical_dilution(anchors, (cx, cy, height_m))
     spread = max(a[2] for a in anchors) - min(a[2] for a in anchors)
-    ranged = vdop * range_std_m
+    sigma, which = range_std_m, "estimators.range_std_m"
+    if spread >= INSTALLED_3D_M and range_std_m > LOS_STD_M:
+        sigma, which = LOS_STD_M, "a line-of-sight tag's, the anchors being a 3D installation"
+    ranged = vdop * sigma
     facts = (
         f"anchors' heights spread {spread:.2f} m, vertical dilution {vdop:.1f} at the tag's "
-        f"height {height_m:.2f} m: ranges alone give z to ±{ranged:.2f} m, the prior "
-        f"(tag.height_std_m) to ±{height_std_m:.2f} m"
+        f"height {height_m:.2f} m: ranges of ±{sigma:.2f} m ({which}) alone give z to "
+        f"±{ranged:.2f} m, the prior (tag.height_std_m) to ±{height_std_m:.2f} m"
     )
     if math.isfinite(ranged) and ranged < BETTER_THAN_PRIOR * height_std_m:
         return 3, facts

@@ -118,17 +118,23 @@ class LeastSquares(Estimator):
         """A fix for each UWB frame that allows one; nothing for any other message."""
         if not isinstance(message, UwbFrame):
             return []
+        held = self.used_prior
         fix = self.solve(message)
         if fix is None:
             return []
+        held = self.used_prior > held  # the prior was in this fix's solve
         var = self.range_var
         covariance = tuple(v * var for v in fix.unit_covariance)
         bias = self.bias.of(message.tag_id)
         used = tuple(r.anchor_id for r in message.ranges if corrected_range(r, bias) is not None)
         position = Point(fix.x, fix.y, fix.z)
         gdop = unit_dilution(fix.unit_covariance)
-        # z is the prior's in 2D, and in 3D where the ranges narrowed it less than by half
-        from_prior = self.dimensions.value == 2 or prior_held(covariance[8], self.height_var)
+        # z is the prior's in 2D, and in 3D where the prior was in the solve and the ranges
+        # narrowed it less than by half (without the prior in the solve, z is the ranges' alone,
+        # however loose the configured range noise says it is)
+        from_prior = self.dimensions.value == 2 or (
+            held and prior_held(covariance[8], self.height_var)
+        )
         return [
             Estimate(message.stamp_ns, message.tag_id, self.name, position, covariance,
                      anchors=used, gdop=gdop, z_from_prior=from_prior)
