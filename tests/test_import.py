@@ -104,8 +104,10 @@ def test_least_squares_scores_each_tag_within_a_quarter_metre_and_calibration_he
     fragment = tmp_path / "h1.calibration.toml"
     assert main(["calibrate", str(first), "--out", str(fragment)]) == 0
     calibrated = tmp_path / "h2_calibrated.mcap"
+    # the two it scores: the EKFs (the costly part) are held to least squares above
+    scored = only_estimators("least_squares", "rigid_body")
     assert main(["replay", str(second), "--config", str(fragment), "--record", str(calibrated),
-                 "--no-progress"]) == 0  # fmt: skip
+                 "--no-progress", *scored]) == 0  # fmt: skip
     after = eval_json(calibrated, capsys)
     assert after["tags"].pop("trolley")["rigid_body"]["rmse_m"] < 0.10
     for tag, stats in after["tags"].items():

@@ -6,7 +6,9 @@ import asyncio
 import json
 import logging
 import math
+import os
 import random
+import tty
 from pathlib import Path
 from typing import Any
 
@@ -425,6 +427,58 @@ def test_a_parser_that_raises_costs_one_line_not_the_process(tmp_path: Path) -> 
     got, source = asyncio.run(scenario())
     assert got == 30
     assert source.counts["parser_errors"] >= 14 and source.counts["rejected"] >= 14
+
+
+def test_the_link_hands_on_every_line_of_a_burst_a_runaway_and_a_line_split_by_a_timeout() -> None:
+    """Through a real pty: the port is read in chunks and split into lines by the link."""
+    from augbot.sources.serial_link import MAX_LINE, READ_LIMIT, SerialLink, serial_opener  # noqa: PLC0415
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    name = os.ttyname(slave)
+
+    def write_all(data: bytes) -> None:  # in a thread: the pty holds a few kB, then blocks
+        view = memoryview(data)
+        while view:
+            view = view[os.write(master, view) :]
+
+    async def scenario() -> list[bytes | None]:
+        loop = asyncio.get_running_loop()
+
+        def send(data: bytes) -> asyncio.Future[None]:
+            return loop.run_in_executor(None, write_all, data)
+
+        link = SerialLink("test", serial_opener(name, 115200))
+        await link.connect()
+        got: list[bytes | None] = []
+        sent = send(b"".join(b"line %d\r\n" % k for k in range(2000)))  # one burst
+        got += [await link.readline(5.0) for _ in range(2000)]
+        await sent
+        await send(b"half a li")  # the rest comes after a stall
+        got.append(await link.readline(0.2))
+        sent = send(b"ne\r\nnext\n")
+        got += [await link.readline(5.0), await link.readline(5.0)]
+        await sent
+        sent = send(b"x" * (READ_LIMIT + 10) + b"\r\nafter\r\n")  # a runaway: no line end
+        got.append(await link.readline(5.0))
+        while got[-1] != b"after" and len(got) < 2010:
+            got.append(await link.readline(5.0))
+        await sent
+        await link.close()
+        return got
+
+    try:
+        got = asyncio.run(scenario())
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert got[:2000] == [b"line %d" % k for k in range(2000)]
+    assert got[2000] is None  # the stall: nothing whole yet, and nothing lost
+    assert got[2001:2003] == [b"half a line", b"next"]
+    # handed on as far as it came, cut; its tail (however the reads fell) a line of its own
+    assert got[2003] == b"x" * MAX_LINE
+    assert got[-1] == b"after" and len(got) <= 2006
+    assert all(set(line) == {ord("x")} for line in got[2004:-1])
 
 
 MUTATED_LINES = 250_000

@@ -37,6 +37,9 @@ Opener = Callable[[], Awaitable[Streams]]
 
 #: Longest line kept; a device spewing garbage without newlines cannot grow memory.
 MAX_LINE = 4096
+#: The most read from the port at once (the stream's own buffer limit): a line this long with
+#: no end in it is handed on as it is.
+READ_LIMIT = 65_536
 #: A port that stays unopenable is said again at most this often (s).
 REMIND_S = 600.0
 
@@ -115,6 +118,9 @@ class SerialLink:
         self._sleep = sleep
         self._reader: asyncio.StreamReader | None = None
         self._writer: asyncio.StreamWriter | None = None
+        #: Lines read ahead of the caller, and the start of the next one.
+        self._lines: deque[bytes] = deque()
+        self._partial = b""
         #: Times the device was lost and found again.
         self.reconnects = 0
         #: Attempts to open it that failed, over the whole run.
@@ -166,23 +172,43 @@ class SerialLink:
         """The next line (without its end), or None when ``wait_s`` passed with none.
 
         Raises :class:`Disconnected` when the device went away.
+
+        The port is read in chunks of what has arrived, split into lines here: a burst of many
+        lines (a backlog after a reconnection, a fast device) costs one read and one timeout,
+        not one of each per line. A line longer than :data:`READ_LIMIT` without its end is
+        handed on as far as it came (cut to :data:`MAX_LINE`); it will not parse.
         """
+        lines = self._lines
+        if lines:
+            return lines.popleft()
         reader = self._reader
         if reader is None:
             raise Disconnected(self.name)
+        deadline = None if wait_s is None else asyncio.get_running_loop().time() + wait_s
+        chunk = b""
         try:
-            async with asyncio.timeout(wait_s):  # no extra task per line, as wait_for makes
-                line = await reader.readuntil(b"\n")
+            async with asyncio.timeout_at(deadline):  # no extra task per read, as wait_for makes
+                while not lines:
+                    chunk = await reader.read(READ_LIMIT)
+                    if not chunk:
+                        break
+                    self._split(chunk)
         except TimeoutError:
             return None
-        except asyncio.IncompleteReadError as exc:
-            raise Disconnected(f"{self.name}: the device closed") from exc
-        except asyncio.LimitOverrunError as exc:
-            # no line end within the stream's buffer: hand on what there is; it will not parse
-            return (await reader.readexactly(exc.consumed))[:MAX_LINE]
         except Exception as exc:
             raise Disconnected(f"{self.name}: {exc}") from exc
-        return line[:MAX_LINE].rstrip(b"\r\n")
+        if not chunk:
+            raise Disconnected(f"{self.name}: the device closed")
+        return lines.popleft()
+
+    def _split(self, chunk: bytes) -> None:
+        """``chunk``'s complete lines into :attr:`_lines`, the rest kept for the next."""
+        *complete, rest = (self._partial + chunk).split(b"\n")
+        self._lines.extend(line[:MAX_LINE].rstrip(b"\r\n") for line in complete)
+        if len(rest) >= READ_LIMIT:  # no line end in sight: hand on what there is
+            self._lines.append(rest[:MAX_LINE])
+            rest = b""
+        self._partial = rest
 
     async def write(self, data: bytes, *, pace_s: float = 0.0) -> None:
         """Write ``data``, one byte at a time ``pace_s`` apart when the device needs it."""
@@ -210,6 +236,8 @@ class SerialLink:
     async def close(self) -> None:
         """Close the port. Idempotent."""
         writer, self._writer, self._reader = self._writer, None, None
+        self._lines.clear()
+        self._partial = b""
         self.connected = False
         if writer is None:
             return
