@@ -191,3 +191,82 @@ def test_the_planar_filter_learns_the_ranges_common_offset() -> None:
     assert rms(errors["with"]) < 0.05 and rms(errors["without"]) > 0.1
     f = with_offset.bank.current("t")
     assert f is not None and f.state[-1] == pytest.approx(0.25, abs=0.03)
+
+
+def test_the_smoothed_model_probabilities_are_the_exact_posterior_given_every_frame() -> None:
+    """Against every model sequence enumerated: P(model at t | all frames) of a two-state
+    Markov chain with the forward pass's switching, each frame's scores its likelihoods."""
+    import itertools  # noqa: PLC0415
+
+    from augbot.estimators.multiple_model import (  # noqa: PLC0415
+        PRIOR,
+        SWITCH_S,
+        Evidence,
+        smoothed_probabilities,
+    )
+
+    rng = random.Random(3)
+    models = list(PRIOR)
+    stamps = [0, 1_000_000_000, 40_000_000_000, 41_000_000_000, 300_000_000_000]
+    scores = [{m: rng.uniform(-3, 1) for m in models} for _ in stamps]
+    scores[2] = {models[0]: None, models[1]: -1.0}  # a model that scored nothing: no say
+
+    def likelihood(k: int, m: str) -> float:
+        s = scores[k]
+        return 1.0 if any(v is None for v in s.values()) else math.exp(s[m])  # type: ignore[arg-type]
+
+    def moves(k: int, a: str, b: str) -> float:
+        stay = math.exp(-(stamps[k] - stamps[k - 1]) / 1e9 / SWITCH_S)
+        return stay if a == b else 1 - stay
+
+    joint = {}
+    for path in itertools.product(models, repeat=len(stamps)):
+        p = PRIOR[path[0]] * likelihood(0, path[0])
+        for k in range(1, len(stamps)):
+            p *= moves(k, path[k - 1], path[k]) * likelihood(k, path[k])
+        joint[path] = p
+    total = sum(joint.values())
+    exact = [{m: sum(p for path, p in joint.items() if path[k] == m) / total for m in models}
+             for k in range(len(stamps))]  # fmt: skip
+    # the forward probabilities, as the filter carries them (no floor reached here)
+    forward, belief = [], dict(PRIOR)
+    for k in range(len(stamps)):
+        if k:
+            belief = {b: sum(belief[a] * moves(k, a, b) for a in models) for b in models}
+        belief = {m: belief[m] * likelihood(k, m) for m in models}
+        norm = sum(belief.values())
+        belief = {m: v / norm for m, v in belief.items()}
+        forward.append(Evidence(stamps[k], belief, scores[k]))
+    got = smoothed_probabilities(forward)
+    for want, have in zip(exact, got, strict=True):
+        assert have == pytest.approx(want, rel=1e-12)
+    assert got[-1] == pytest.approx(forward[-1].probability)  # nothing after the last frame
+
+
+def test_the_smoothed_mixture_weights_the_model_the_whole_run_favours_from_its_start() -> None:
+    """Before: a walker's smoothed estimate mixed the models with the forward probabilities,
+    about even at the start, so the differential-drive model's smoothed track, bent to a
+    heading the walker did not walk, was half of its first seconds (``sim_handheld.toml`` with
+    3 cm ranges: 0.46 m off, where the forward estimate was 0.08 m)."""
+    config = load_config(None, [f"estimators.range_std_m={0.05}"])
+    smoother = EkfSmoothed.from_config(config)
+    rng = random.Random(4)
+    truth: dict[int, tuple[float, float]] = {}
+    smoothed: list[Estimate] = []
+    for k in range(40 * 50):  # 40 s: carried sideways round the circle, looking about
+        t = k * 20 * MS
+        angle = 0.5 * t / 1e9 / 3.0
+        x, y = 6.0 + 3.0 * math.cos(angle), 5.0 + 3.0 * math.sin(angle)
+        look = angle + math.pi / 2 + 1.2 * math.sin(t / 1e9)
+        smoother.update(compass(t, look))
+        if k % 5 == 0:
+            truth[t] = (x, y)
+            mine = frame(t, x, y, rng, sigma=0.03)
+            smoothed += smoother.update(mine)
+    smoothed += smoother.finish()
+    errors = [math.dist((e.position.x, e.position.y), truth[e.stamp_ns]) for e in smoothed]
+    start = [d for e, d in zip(smoothed, errors, strict=True) if e.stamp_ns < 2_000_000_000]
+    assert len(smoothed) == len(truth)
+    assert max(start) < 0.05  # 0.018 (0.10 before)
+    first = smoothed[0].model_probabilities
+    assert first is not None and first[HOLONOMIC] > 0.95

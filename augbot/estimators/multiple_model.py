@@ -74,8 +74,8 @@ class MultipleModelFilters:
     """One filter of each model per tag, and their probabilities; see the module docstring.
 
     The smoother (:mod:`augbot.estimators.smoother`) smooths each model's filters on their own
-    (:attr:`models`) and mixes the smoothed positions with the forward probabilities
-    (:meth:`mix`)."""
+    (:attr:`models`) and mixes the smoothed positions (:func:`mix`) with the probabilities
+    smoothed from each frame's :class:`Evidence` (:func:`smoothed_probabilities`)."""
 
     def __init__(
         self, settings: EkfConfig, common: Common, name: str, rejected: Counter[str]
@@ -97,8 +97,9 @@ class MultipleModelFilters:
             bank.gate.scoring = True
             bank.dilutions = False  # once, for the mixture
         self._beliefs: dict[str, Belief] = {}
-        #: The last published mixture of each model's estimates, by tag (the smoother's).
-        self.last: dict[str, tuple[dict[str, Estimate], dict[str, float]]] = {}
+        #: The last published mixture of each model's estimates, by tag (the smoother's): the
+        #: models' estimates, their probabilities, and the frame's evidence.
+        self.last: dict[str, tuple[dict[str, Estimate], dict[str, float], Evidence]] = {}
 
     @property
     def counters(self) -> Mapping[str, int]:
@@ -137,7 +138,8 @@ class MultipleModelFilters:
         probability = {m: p for m, p in belief.probability.items() if m in estimates}
         total = sum(probability.values())
         probability = {m: p / total for m, p in probability.items()}
-        self.last[message.tag_id] = (estimates, probability)
+        evidence = Evidence(message.stamp_ns, dict(belief.probability), scores)
+        self.last[message.tag_id] = (estimates, probability, evidence)
         f = self.models[max(estimates, key=probability.__getitem__)].current(message.tag_id)
         used_at = f.used_at if f is not None and f.used else None
         return [mix(estimates, probability, self.name, message.stamp_ns, used_at=used_at)]
@@ -175,6 +177,59 @@ class MultipleModelFilters:
         """Every traced filter's present state as its last step's filtered one."""
         for bank in self.models.values():
             bank.close_all()
+
+
+@dataclass(slots=True, frozen=True)
+class Evidence:
+    """One frame's say in the models' probabilities: its time, every model's probability once
+    it was taken in (forward), and each model's score of it (None: that model scored nothing)."""
+
+    stamp_ns: int
+    probability: dict[str, float]
+    scores: Mapping[str, float | None]
+
+
+def smoothed_probabilities(frames: Sequence[Evidence]) -> list[dict[str, float]]:
+    """Each frame's model probabilities given every frame of ``frames`` (in time order), the
+    later ones included: the forward probabilities times the backward likelihood of what came
+    after, through the same Markov chain and scores (forward–backward), ``P(model_t | all)``.
+
+    A forward probability knows only the past: at a filter's start both models are about even,
+    however clearly the rest of the run favours one, and the smoother would mix the wrong model's
+    smoothed track (whose start it bends to its own motion) at half weight."""
+    out: list[dict[str, float]] = []
+    backward = dict.fromkeys(PRIOR, 1.0)
+    later: Evidence | None = None
+    for frame in reversed(frames):
+        if later is not None:
+            likely = _likelihoods(later.scores)
+            after = {m: likely[m] * backward[m] for m in backward}
+            stay = 1.0
+            if later.stamp_ns > frame.stamp_ns:
+                stay = math.exp(-(later.stamp_ns - frame.stamp_ns) / 1e9 / SWITCH_S)
+            a, b = after[DIFFERENTIAL_DRIVE], after[HOLONOMIC]
+            backward = {
+                DIFFERENTIAL_DRIVE: stay * a + (1 - stay) * b,
+                HOLONOMIC: stay * b + (1 - stay) * a,
+            }
+            total = sum(backward.values())
+            backward = {m: v / total for m, v in backward.items()}
+        weights = {m: frame.probability[m] * backward[m] for m in backward}
+        total = sum(weights.values())
+        out.append({m: w / total for m, w in weights.items()})
+        later = frame
+    out.reverse()
+    return out
+
+
+def _likelihoods(scores: Mapping[str, float | None]) -> dict[str, float]:
+    """Each model's likelihood of a frame, relative to the best's (all 1 when a model scored
+    nothing: the frame then told them nothing apart, as in the forward pass)."""
+    values = [scores.get(m) for m in PRIOR]
+    if any(v is None for v in values):
+        return dict.fromkeys(PRIOR, 1.0)
+    top = max(v for v in values if v is not None)
+    return {m: math.exp(v - top) for m, v in zip(PRIOR, values, strict=True) if v is not None}
 
 
 def mix(

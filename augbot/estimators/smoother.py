@@ -17,8 +17,14 @@ rest is smoothed when the input ends. A filter the EKF restarted is smoothed on 
 is carried across a restart). Offline only: sim and replay, never the robot.
 
 With ``motion_model = "auto"`` each model's filters are smoothed on their own, and each smoothed
-estimate is the mixture of the models' smoothed positions with the probabilities the forward
-filter had at that frame (:func:`~augbot.estimators.multiple_model.mix`).
+estimate is the mixture of the models' smoothed positions
+(:func:`~augbot.estimators.multiple_model.mix`) with the models' probabilities smoothed too: at
+each frame, given the frames after it as well as those before
+(:func:`~augbot.estimators.multiple_model.smoothed_probabilities`, over the frames the smoother
+holds, at least ``lag_s`` past it). (With the forward probabilities, about even where a filter
+starts, a walker's first second mixed in the differential-drive model's smoothed track, bent to a
+heading it did not walk: 0.46 m off where the forward estimate was 0.08, and the smoothed RMSE
+0.059 m against the forward 0.022 on ``sim_handheld.toml`` with 3 cm ranges.)
 """
 
 from __future__ import annotations
@@ -35,7 +41,12 @@ from augbot.estimators import Common, Estimator
 from augbot.estimators.ekf import NAME as EKF
 from augbot.estimators.ekf import Ekf, EkfConfig
 from augbot.estimators.filter_bank import FilterBank, Step
-from augbot.estimators.multiple_model import MultipleModelFilters, mix
+from augbot.estimators.multiple_model import (
+    Evidence,
+    MultipleModelFilters,
+    mix,
+    smoothed_probabilities,
+)
 from augbot.geometry.angles import wrap_angle
 from augbot.messages import Estimate, Message, Point, UwbFrame
 from augbot.topics import IMU, UWB
@@ -90,9 +101,10 @@ class EkfSmoothed(Estimator):
         else:
             self.smoothers = {"": Smoother(bank, height, self.rejected)}
         #: With ``auto``: each forward mixture waiting for its models' smoothed estimates, by the
-        #: id of each model's forward estimate: (stamp, probabilities, models' forward estimates,
-        #: models' smoothed ones so far).
+        #: id of each model's forward estimate, and each tag's in time order (their evidence, for
+        #: the smoothed probabilities).
         self._mixtures: dict[int, Mixture] = {}
+        self._waiting: dict[str, list[Mixture]] = {}
 
     @property
     def counters(self) -> Mapping[str, int]:
@@ -114,8 +126,9 @@ class EkfSmoothed(Estimator):
                 continue
             bank = self.bank
             if isinstance(bank, MultipleModelFilters):
-                models, probability = bank.last[estimate.tag_id]
-                mixture = Mixture(estimate, probability, dict(models), {})
+                models, probability, evidence = bank.last[estimate.tag_id]
+                mixture = Mixture(estimate, probability, dict(models), {}, evidence)
+                self._waiting.setdefault(estimate.tag_id, []).append(mixture)
                 for model, published in models.items():
                     self.smoothers[model].note(published)
                     self._mixtures[id(published)] = mixture
@@ -144,7 +157,7 @@ class EkfSmoothed(Estimator):
         each mixture once every model it mixed has its smoothed estimate."""
         if not isinstance(self.bank, MultipleModelFilters):
             return [smoothed for _, smoothed in pairs if smoothed is not None]
-        out: list[Estimate] = []
+        done: list[Mixture] = []
         for forward, smoothed in pairs:
             mixture = self._mixtures.pop(id(forward), None)
             if mixture is None:
@@ -152,19 +165,36 @@ class EkfSmoothed(Estimator):
             model = next(m for m, e in mixture.forward.items() if e is forward)
             mixture.smoothed[model] = smoothed
             if len(mixture.smoothed) == len(mixture.forward):
-                done = mixture.result(NAME)
-                if done is not None:
-                    out.append(done)
-        return out
+                done.append(mixture)
+        return self._mixed(done)
 
     def _emit_waiting(self) -> list[Estimate]:
         """At the end: mixtures some of whose models were never smoothed, from those that were."""
-        out: list[Estimate] = []
-        for mixture in {id(m): m for m in self._mixtures.values()}.values():
-            done = mixture.result(NAME)
-            if done is not None:
-                out.append(done)
         self._mixtures.clear()
+        return self._mixed([m for waiting in self._waiting.values() for m in waiting])
+
+    def _mixed(self, done: list[Mixture]) -> list[Estimate]:
+        """``done``'s mixtures, each with the models' probabilities smoothed over every frame
+        its tag's waiting mixtures hold (from its own to the latest); those leave the wait."""
+        if not done:
+            return []
+        leaving = {id(m) for m in done}
+        probabilities: dict[int, dict[str, float]] = {}
+        for tag in {m.estimate.tag_id for m in done}:
+            waiting = self._waiting.get(tag, [])
+            first = min(k for k, m in enumerate(waiting) if id(m) in leaving)
+            later = waiting[first:]
+            for mixture, smoothed in zip(
+                later, smoothed_probabilities([m.evidence for m in later]), strict=True
+            ):
+                if id(mixture) in leaving:
+                    probabilities[id(mixture)] = smoothed
+            self._waiting[tag] = [m for m in waiting if id(m) not in leaving]
+        out: list[Estimate] = []
+        for mixture in done:
+            result = mixture.result(NAME, probabilities[id(mixture)])
+            if result is not None:
+                out.append(result)
         return out
 
 
@@ -176,16 +206,20 @@ class Mixture:
     probability: dict[str, float]
     forward: dict[str, Estimate]
     smoothed: dict[str, Estimate | None]
+    #: Its frame's evidence for the models' probabilities.
+    evidence: Evidence
 
-    def result(self, name: str) -> Estimate | None:
-        """The mixture of the smoothed estimates there are (None, counted by the smoother,
-        when none)."""
+    def result(self, name: str, probability: Mapping[str, float]) -> Estimate | None:
+        """The mixture of the smoothed estimates there are with the models' ``probability``
+        (None, counted by the smoother, when none)."""
         done = {m: e for m, e in self.smoothed.items() if e is not None}
         if not done:
             return None
-        total = sum(self.probability[m] for m in done)
-        probability = {m: self.probability[m] / total for m in done}
-        return mix(done, probability, name, self.estimate.stamp_ns, self.estimate.gdop)
+        total = sum(probability[m] for m in done)
+        if not total > 0:  # every model it has out of the question: the forward weights
+            probability, total = self.probability, sum(self.probability[m] for m in done)
+        share = {m: probability[m] / total for m in done}
+        return mix(done, share, name, self.estimate.stamp_ns, self.estimate.gdop)
 
 
 class Smoother:
