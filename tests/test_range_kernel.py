@@ -2,7 +2,8 @@
 
 :func:`augbot.estimators.kalman.range.apply_ranges` inlines the gate
 (:meth:`RobustGate.noise`), the learnt noise (:meth:`RangeNoise.observe`) and the scalar update
-(:func:`scalar_update`), and unrolls the planar five- and four-state filters. Here each random
+(:func:`scalar_update`), and unrolls the planar five- and four-state filters and the six-state 3D
+one. Here each random
 frame goes through both it and those parts range by range, and every number must be equal.
 """
 
@@ -77,7 +78,15 @@ def random_filter(rng: random.Random, n: int) -> Filter:
 
 @pytest.mark.parametrize(
     ("n", "z_index", "offset_index"),
-    [(5, None, None), (4, None, None), (5, None, 4), (6, 2, None), (7, None, 6), (7, 2, 6)],
+    [
+        (5, None, None),
+        (4, None, None),
+        (5, None, 4),
+        (6, 2, None),
+        (6, 4, None),
+        (7, None, 6),
+        (7, 2, 6),
+    ],
 )
 @pytest.mark.parametrize("learn", [False, True])
 def test_the_written_out_loop_is_its_parts_to_the_last_bit(n, z_index, offset_index, learn):

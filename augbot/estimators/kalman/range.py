@@ -17,7 +17,7 @@ trace keeps the ones it saw).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from augbot.estimators.kalman.noise import ALPHA, CEILING_M, CLIP, FLOOR_M, RangeNoise
 from augbot.estimators.kalman.update import OUTLIER_DENSITY, Matrix, RobustGate, State
@@ -50,9 +50,7 @@ def apply_ranges(
     k2 = k * k
     scoring, loglik, scored, rejected = gate.scoring, gate.loglik, gate.scored, gate.rejected
     applied: list[bool] = []
-    ph_of, update = _ph, _update  # unrolled for the planar five- and four-state filters
-    if z_index is None and len(s) in (4, 5):
-        ph_of, update = (_ph4, _update4) if len(s) == 4 else (_ph5, _update5)
+    ph_of, update = _kernels(len(s), z_index, offset_index)
     for ax, ay, az, measured in ranges:
         dx, dy = s[X] - ax, s[Y] - ay
         dz = (height if z_index is None else s[z_index]) - az
@@ -96,6 +94,20 @@ def apply_ranges(
     f.state, f.cov = s, cov
     gate.loglik, gate.scored = loglik, scored
     return applied
+
+
+def _kernels(
+    n: int, z: int | None, o: int | None
+) -> tuple[Callable[..., tuple[list[float], float]], Callable[..., tuple[list[float], Matrix]]]:
+    """P Hᵀ's and the update's functions for an ``n``-state filter: unrolled for the planar
+    five- and four-state filters and the six-state 3D one, general otherwise."""
+    if z is None and n == 5:
+        return _ph5, _update5
+    if z is None and n == 4:
+        return _ph4, _update4
+    if z is not None and o is None and n == 6:
+        return _ph6, _update6
+    return _ph, _update
 
 
 def _ph(
@@ -204,4 +216,44 @@ def _update4(
         [a10 - g1 * p0, a11 - g1 * p1, a12 - g1 * p2, a13 - g1 * p3],
         [a20 - g2 * p0, a21 - g2 * p1, a22 - g2 * p2, a23 - g2 * p3],
         [a30 - g3 * p0, a31 - g3 * p1, a32 - g3 * p2, a33 - g3 * p3],
+    ]
+
+
+def _ph6(
+    cov: Matrix, h: tuple[float, float, float], z: int | None, o: int | None
+) -> tuple[list[float], float]:
+    """:func:`_ph` of a range in a six-state filter with z at ``z`` and no offset, unrolled."""
+    assert z is not None
+    assert o is None
+    h0, h1, h2 = h
+    r0, r1, r2, r3, r4, r5 = cov
+    ph = [
+        r0[0] * h0 + r0[1] * h1 + r0[z] * h2,
+        r1[0] * h0 + r1[1] * h1 + r1[z] * h2,
+        r2[0] * h0 + r2[1] * h1 + r2[z] * h2,
+        r3[0] * h0 + r3[1] * h1 + r3[z] * h2,
+        r4[0] * h0 + r4[1] * h1 + r4[z] * h2,
+        r5[0] * h0 + r5[1] * h1 + r5[z] * h2,
+    ]
+    return ph, h0 * ph[0] + h1 * ph[1] + h2 * ph[z]
+
+
+def _update6(
+    s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
+) -> tuple[list[float], Matrix]:
+    """:func:`_update5` for a six-state filter."""
+    g0, g1, g2, g3, g4, g5 = gain
+    p0, p1, p2, p3, p4, p5 = ph
+    x0, x1, x2, x3, x4, x5 = s
+    state = [
+        x0 + g0 * innovation,
+        x1 + g1 * innovation,
+        x2 + g2 * innovation,
+        x3 + g3 * innovation,
+        x4 + g4 * innovation,
+        x5 + g5 * innovation,
+    ]
+    return state, [
+        [r0 - g * p0, r1 - g * p1, r2 - g * p2, r3 - g * p3, r4 - g * p4, r5 - g * p5]
+        for (r0, r1, r2, r3, r4, r5), g in zip(cov, gain, strict=True)
     ]
