@@ -382,7 +382,11 @@ def hostile_payloads(n: int) -> list[bytes]:
         lambda: b"x" * 70_000,
         lambda: bytes(rng.randrange(256) for _ in range(rng.randrange(1, 200))),
     ]
-    return [makers[i % len(makers)]() for i in range(n)]
+    # every kind but the random bytes is the same each time: made once (the 5,000 anchors took
+    # a tenth of the 10,000's run when made again for each)
+    fixed = [make() for make in makers[:-1]]
+    return [fixed[i % len(makers)] if i % len(makers) < len(fixed) else makers[-1]()
+            for i in range(n)]  # fmt: skip
 
 
 def test_the_validator_refuses_each_kind_of_hostile_payload() -> None:
@@ -427,8 +431,14 @@ def test_10000_hostile_layouts_are_each_answered_and_a_good_one_applied(
 
     probe = b"p" * PROBE_BYTES  # not JSON: answered on the error topic, told apart by its size
 
+    counted = [0, 0]  # answers read so far, and how many of them were not the probe's
+
     def answered(errors: list[Any]) -> int:
-        return sum(1 for _, answer in errors if json.loads(answer)["bytes"] != PROBE_BYTES)
+        """How many hostile layouts were answered (each answer read once, as the test polls)."""
+        for _, answer in errors[counted[0] :]:
+            counted[1] += json.loads(answer)["bytes"] != PROBE_BYTES
+        counted[0] = len(errors)
+        return counted[1]
 
     async def scenario() -> tuple[list[Any], int]:
         errors: list[Any] = []
@@ -461,8 +471,11 @@ def test_10000_hostile_layouts_are_each_answered_and_a_good_one_applied(
                 await asyncio.sleep(0.1)
                 if errors:
                     break
-            for payload in payloads:
-                await attacker.publish(PREFIX + "anchor_config/set", payload, qos=1)
+            # in flight together, a hundred at a time: the broker and the service take them
+            # as fast as they come, and the test does not wait out 10,000 round trips
+            for k in range(0, len(payloads), 100):
+                await asyncio.gather(*(attacker.publish(PREFIX + "anchor_config/set", p, qos=1)
+                                       for p in payloads[k : k + 100]))  # fmt: skip
             good = {
                 "anchors": [
                     {"id": "N1", "position": [3.0, 3.0, 2.0]},
