@@ -16,7 +16,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from augbot.analysis.calibration import calibrate
-from augbot.analysis.evaluation import Track, evaluate, load
+from augbot.analysis.evaluation import RecordingData, Track, evaluate, load
 from augbot.cli import main
 from augbot.config import Config, load_config
 from augbot.estimators import create_estimator
@@ -306,8 +306,14 @@ def trolley(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     return whole, fragment
 
 
-def test_the_import_gives_the_trolley_s_own_truth_and_body(trolley: tuple[Path, Path]) -> None:
-    data = load(trolley[0])
+@pytest.fixture(scope="module")
+def trolley_data(trolley: tuple[Path, Path]) -> RecordingData:
+    """The whole import, read once (each test only reads it)."""
+    return load(trolley[0])
+
+
+def test_the_import_gives_the_trolley_s_own_truth_and_body(trolley_data: RecordingData) -> None:
+    data = trolley_data
     assert data.config is not None
     assert data.config.body.id == "trolley"
     assert data.config.body.lever_arms["t2"] == (0.2034, 0.1451)
@@ -319,10 +325,10 @@ def test_the_import_gives_the_trolley_s_own_truth_and_body(trolley: tuple[Path, 
 
 
 def test_rigid_body_on_the_trolley_beats_each_tag_s_least_squares(
-    trolley: tuple[Path, Path],
+    trolley: tuple[Path, Path], trolley_data: RecordingData
 ) -> None:
-    whole, fragment = trolley
-    data = load(whole)
+    _, fragment = trolley
+    data = trolley_data
     assert data.config is not None
     config = load_config([fragment], base=data.config.model_dump(mode="json"))
     frames = sorted((f for items in data.frames.values() for f in items), key=lambda f: f.stamp_ns)
@@ -347,13 +353,12 @@ def test_rigid_body_on_the_trolley_beats_each_tag_s_least_squares(
 
 
 def test_uncalibrated_on_the_trolley_a_burst_of_nlos_restarts_nothing(
-    trolley: tuple[Path, Path],
+    trolley_data: RecordingData,
 ) -> None:
     """Before: three bad frames in a row restarted the body, and with three tags those were one
     epoch of each: at 20.8 s a burst of NLoS restarted a body whose heading was 1° off, from
     that burst's fixes, 132° off (heading RMSE 6.3°, asked ≤ 6; two restarts)."""
-    whole, _ = trolley
-    data = load(whole)
+    data = trolley_data
     assert data.config is not None
     frames = sorted((f for items in data.frames.values() for f in items), key=lambda f: f.stamp_ns)
     estimator = create_estimator("rigid_body", data.config)
@@ -366,7 +371,7 @@ def test_uncalibrated_on_the_trolley_a_burst_of_nlos_restarts_nothing(
 
 def test_eval_scores_each_tag_s_heading_on_its_own() -> None:
     """Pooled, a tag whose heading is wrong hides behind one whose heading is right."""
-    from augbot.analysis.evaluation import RecordingData, evaluate_data  # noqa: PLC0415
+    from augbot.analysis.evaluation import evaluate_data  # noqa: PLC0415
 
     stamps = range(0, 10_000_000_000, 100_000_000)
     truth = {tag: [GroundTruth(s, tag, 1.0, 2.0, 0.5) for s in stamps] for tag in ("a", "b")}

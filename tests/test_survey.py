@@ -186,10 +186,12 @@ def test_the_trolley_s_anchors_within_15_cm_of_the_dataset_s_table(tmp_path: Pat
     recording = tmp_path / "lias.mcap"
     assert main(["import-csv", str(ranges_only), "--data", str(RANGES_ONLY),
                  "--out", str(recording)]) == 0  # fmt: skip
-    assert not load(recording).truth
-    table = {a.id: a.position for a in load(recording).config.anchors}  # type: ignore[union-attr]
+    data = load(recording)  # once: it is 155,000 messages
+    assert not data.truth
+    assert data.config is not None
+    table = {a.id: a.position for a in data.config.anchors}
     # first guesses half a metre off: no survey needs the table it is scored against
-    guesses = rough_guesses(load(recording).config, tmp_path / "plan.toml", 0.5)  # type: ignore[arg-type]
+    guesses = rough_guesses(data.config, tmp_path / "plan.toml", 0.5)
     result = surveyed([str(recording), "--config", str(guesses), "--frame-anchors", "a1,a0,a5",
                        "--biases", "--out", str(tmp_path / "a.toml")])  # fmt: skip
     anchors = {a: tuple(f["position"]) for a, f in result["anchors"].items()}
