@@ -126,3 +126,41 @@ def estimates_by_topic(path: Path) -> dict[str, list[Any]]:
         if item.topic.startswith("/estimate/"):
             out.setdefault(item.topic, []).append(item.message)
     return out
+
+
+@pytest.fixture(scope="session")
+def trolley_cut_replayed(
+    tmp_path_factory: pytest.TempPathFactory, worker_id: str
+) -> tuple[Path, dict[str, Any]]:
+    """The repository's cut of the shared trolley (``tests/data/lias_planar_cut``) imported with
+    the shipped spec, replayed with every default estimator, and its ``eval --json``: made once
+    per test run, whichever worker asks first (the others wait on a lock and read it), for the
+    modules that score it (``test_import``, ``test_estimates_unchanged``)."""
+    import contextlib  # noqa: PLC0415
+    import fcntl  # noqa: PLC0415
+    import io  # noqa: PLC0415
+    import json  # noqa: PLC0415
+
+    from augbot.cli import main  # noqa: PLC0415
+
+    root = tmp_path_factory.getbasetemp()
+    if worker_id != "master":  # every worker's folder is in the run's own
+        root = root.parent
+    folder = root / "trolley_cut"
+    done = folder / "eval.json"
+    with (root / "trolley_cut.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            folder.mkdir(exist_ok=True)
+            imported, replayed = folder / "imported.mcap", folder / "replayed.mcap"
+            assert main(["--log-level", "warning", "import-csv",
+                         str(CONFIGS / "import" / "lias_planar.toml"),
+                         "--data", str(REPO / "tests" / "data" / "lias_planar_cut"),
+                         "--out", str(imported)]) == 0  # fmt: skip
+            assert main(["--log-level", "warning", "replay", str(imported), "--no-progress",
+                         "--record", str(replayed)]) == 0  # fmt: skip
+            printed = io.StringIO()
+            with contextlib.redirect_stdout(printed):
+                assert main(["--log-level", "warning", "eval", str(replayed), "--json"]) == 0
+            done.write_text(printed.getvalue())  # last: its being there says the rest is
+    return folder / "replayed.mcap", json.loads(done.read_text())

@@ -8,6 +8,7 @@ estimates (say so in its commit)."""
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 from pathlib import Path
@@ -20,7 +21,6 @@ from tests.conftest import CONFIGS, REPO
 
 GOLDEN = REPO / "tests" / "data" / "golden"
 #: The first 30 s of the shared trolley dataset (tests/data/lias_planar_cut/README.md).
-TROLLEY = REPO / "tests" / "data" / "lias_planar_cut"
 SCENARIOS = ("sim", "sim_room", "sim_drone", "sim_handheld")
 #: Relative (to 1, for figures under 1) difference allowed between two evaluations.
 TOLERANCE = 1e-9
@@ -72,15 +72,11 @@ def test_each_simulated_platform_scores_as_before(
 
 
 def test_the_shared_trolley_scores_as_before(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    trolley_cut_replayed: tuple[Path, dict[str, Any]],
 ) -> None:
-    imported, replayed = tmp_path / "trolley_in.mcap", tmp_path / "trolley.mcap"
-    assert main(["--log-level", "warning", "import-csv",
-                 str(CONFIGS / "import" / "lias_planar.toml"), "--data", str(TROLLEY),
-                 "--out", str(imported)]) == 0  # fmt: skip
-    assert main(["--log-level", "warning", "replay", str(imported), "--no-progress",
-                 "--record", str(replayed)]) == 0  # fmt: skip
-    got = evaluation(replayed, capsys)
+    """The cut imported with the shipped spec, replayed and evaluated
+    (:func:`tests.conftest.trolley_cut_replayed`, made once per run)."""
+    got = copy.deepcopy(trolley_cut_replayed[1])
     check("trolley", got)
     # uncalibrated, no motion model, dimensions or gate in the spec: the fused estimate is no
     # worse than least squares on any tag (before the defaults found the noise: 0.28 m on t0)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
 import shutil
@@ -33,18 +31,11 @@ def eval_json(path: Path, capsys: pytest.CaptureFixture[str]) -> dict:  # type: 
     return result
 
 
-@pytest.fixture(scope="module")
-def replayed_cut(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:  # type: ignore[type-arg]
-    """The cut imported with the shipped spec, replayed, and its ``eval --json``: built once for
-    the tests that score it."""
-    folder = tmp_path_factory.mktemp("cut")
-    replayed = folder / "replayed.mcap"
-    assert main(["replay", str(import_cut(folder)), "--record", str(replayed),
-                 "--no-progress"]) == 0  # fmt: skip
-    printed = io.StringIO()
-    with contextlib.redirect_stdout(printed):
-        assert main(["eval", str(replayed), "--json"]) == 0
-    return replayed, json.loads(printed.getvalue())
+@pytest.fixture
+def replayed_cut(trolley_cut_replayed: tuple[Path, dict]) -> tuple[Path, dict]:  # type: ignore[type-arg]
+    """The cut imported with the shipped spec, replayed, and its ``eval --json`` (made once per
+    run: :func:`tests.conftest.trolley_cut_replayed`)."""
+    return trolley_cut_replayed
 
 
 def test_the_dataset_imports_as_three_tags_each_with_its_own_truth(
