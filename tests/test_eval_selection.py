@@ -11,20 +11,13 @@ import pytest
 
 from augbot.analysis.evaluation import Track, load
 from augbot.cli import main
-from tests.test_import import import_cut
 
 
-@pytest.fixture(scope="module")
-def trolley(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The trolley cut (3 tags), imported and replayed: estimates against motion capture."""
-    folder = tmp_path_factory.mktemp("trolley")
-    imported = import_cut(folder)
-    replayed = folder / "replayed.mcap"
-    # what these tests score: ekf, least_squares and the rigid body's heading; the smoother
-    # (as costly as the rest together) left out
-    assert main(["replay", str(imported), "--record", str(replayed), "--no-progress",
-                 "--set", "estimators.ekf_smoothed.enabled=false"]) == 0  # fmt: skip
-    return replayed
+@pytest.fixture
+def trolley(trolley_cut_replayed: tuple[Path, dict[str, Any]]) -> Path:
+    """The trolley cut (3 tags), imported and replayed: estimates against motion capture (made
+    once per run, :func:`tests.conftest.trolley_cut_replayed`; read only here)."""
+    return trolley_cut_replayed[0]
 
 
 def scored(capsys: pytest.CaptureFixture[str], *args: str) -> dict[str, Any]:
