@@ -22,6 +22,16 @@ class Track:
             self._segments.append((ax, ay, bx - ax, by - ay, length, start))
             start += length
         self.length = start
+        n = len(self._segments)
+        #: Each segment with its index and squared length, and, for each segment found last
+        #: time, the ones :meth:`nearest` searches next (it runs five times a physics step).
+        self._indexed = tuple(
+            (k, ax, ay, dx, dy, length * length, length, start)
+            for k, (ax, ay, dx, dy, length, start) in enumerate(self._segments)
+        )
+        self._around = [
+            tuple(self._indexed[(hint + k) % n] for k in range(-2, 4)) for hint in range(n)
+        ]
 
     def __len__(self) -> int:
         return len(self._segments)
@@ -32,22 +42,19 @@ class Track:
         With ``hint`` (the segment found last time), only its neighbours are searched, unless
         the point is far from all of them.
         """
-        segments = self._segments
-        n = len(segments)
-        candidates: Sequence[int] = range(n)
-        if hint is not None and n > 8:
-            candidates = [(hint + k) % n for k in range(-2, 4)]
+        n = len(self._indexed)
+        near = hint is not None and n > 8
+        candidates = self._around[hint] if hint is not None and n > 8 else self._indexed
         index, d2, s = 0, math.inf, 0.0
-        for k in candidates:  # _on_segment, inlined: this runs five times a physics step
-            ax, ay, dx, dy, length, start = segments[k]
-            t = ((x - ax) * dx + (y - ay) * dy) / (length * length)
+        for k, ax, ay, dx, dy, squared, length, start in candidates:  # _on_segment, inlined
+            t = ((x - ax) * dx + (y - ay) * dy) / squared
             t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
             px = ax + t * dx - x
             py = ay + t * dy - y
             e2 = px * px + py * py
             if e2 < d2:
                 index, d2, s = k, e2, start + t * length
-        if hint is not None and n > 8 and d2 > 0.04:
+        if near and d2 > 0.04:
             return self.nearest(x, y, None)
         return index, math.sqrt(d2), s
 
