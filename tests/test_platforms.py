@@ -26,6 +26,8 @@ from tests.conftest import CONFIGS, only_estimators
 
 HANDHELD = CONFIGS / "sim_handheld.toml"
 DRONE = CONFIGS / "sim_drone.toml"
+#: sim_drone.toml's drone under anchors at two heights, nothing of its height or noise said.
+DRONE_TWO_HEIGHTS = CONFIGS / "sim_drone_two_heights.toml"
 
 
 def simulate_and_eval(config: Path, seed: int, folder: Path, *extra: str) -> dict[str, Any]:
@@ -128,30 +130,12 @@ def test_drone_a_fused_3d_estimate_beats_3d_least_squares(seed: int, tmp_path: P
     assert "estimators_3d" in result and "crlb_noise" in result
 
 
-def two_height_drone(folder: Path) -> Path:
-    """``sim_drone.toml`` as a new user would have it: its anchors at two heights (0 and 2.2 m,
-    alternately round the hall), and nothing of the tag's height or the range noise said."""
-    text = DRONE.read_text()
-    text = text.replace("height_m = 1.15\nheight_std_m = 0.6\n", "")
-    text = text[: text.index("[estimators]")]
-    heights = itertools.cycle(["0.0", "2.2"])
-    lines = [
-        line[: line.rindex(",")] + f", {next(heights)}]"
-        if line.startswith("position = [")
-        else line
-        for line in text.splitlines()
-    ]
-    path = folder / "drone_two_heights.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return path
-
-
 def test_drone_under_anchors_at_two_heights_is_3d_with_the_default_range_noise(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     """Before: the default range_std_m (0.5 m) made z look unmeasurable (±0.67 m against ±0.25
     asked), so every estimator stayed 2D: 3D errors of 1.16 m, the prior's height."""
-    config = two_height_drone(tmp_path)
+    config = DRONE_TWO_HEIGHTS
     assert {a.position[2] for a in load_config(config).anchors} == {0.0, 2.2}
     with caplog.at_level(logging.INFO, logger="augbot.estimators.dimensions"):
         result = simulate_and_eval(config, 1, tmp_path, "--duration", "80",

@@ -261,11 +261,17 @@ def test_a_failing_case_is_reported_and_stops_nothing(
     assert {r["estimator"] for r in rows if r["case"] == "good/default"} >= {"ekf"}
 
 
-@pytest.mark.parametrize("name", ["platforms", "trolley"])
+@pytest.mark.parametrize("name", ["platforms", "trolley", "defaults"])
 def test_the_shipped_studies_expand_into_their_cases(name: str) -> None:
     study = load_study(CONFIGS / "studies" / f"{name}.toml")
     found = cases(study)
-    if name == "platforms":
+    if name == "defaults":
+        assert len(found) == 8 * 3
+        assert {c.input.name for c in found} == {
+            "alphabot2.seed4", "alphabot2.seed5", "room.seed4", "two_tags.seed4",
+            "handheld.seed4", "handheld.seed5", "drone.seed4", "drone_two_heights.seed4",
+        }  # fmt: skip
+    elif name == "platforms":
         assert len(found) == 3 * 3 * 3
         assert {c.input.name for c in found} == {
             f"{p}.seed{s}" for p in ("alphabot2", "handheld", "drone") for s in (1, 2, 3)
