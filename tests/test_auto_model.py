@@ -129,6 +129,8 @@ def test_dimensions_follow_what_the_anchors_tell_of_height() -> None:
     dimensions, why = choose(two, 0.15, 0.5, 0.5)
     assert dimensions == 3 and "ranges of ±0.10 m (a line-of-sight tag's" in why
     assert choose(two, 0.15, 0.5, 0.05)[1].count("±0.05 m (estimators.range_std_m)") == 1
+    # four anchors keep the configured noise: a 3D fix from them has no range to spare
+    assert choose(two[:4], 0.15, 0.5, 0.5)[0] == 2
     # a 20 m hall: z from its middle is worse than the prior's even so
     wide = [(2 * x, 2 * y, z) for x, y, z in two]
     assert choose(wide, 1.0, 0.5, 0.5)[0] == 2

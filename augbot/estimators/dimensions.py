@@ -9,14 +9,15 @@ height's standard deviation the ranges alone would give. When that is under half
 (2D) and say so in every estimate (``z_from_prior``).
 
 Which range noise: the configured ``range_std_m``, except where the anchors' heights spread by
-:data:`INSTALLED_3D_M` or more. Anchors put at different heights were put there to measure
-height, and the configured noise (0.5 m by default) is the filters' margin for NLoS ranges and
-biased links, which they weight down and learn (:mod:`.kalman.noise`), not what the geometry can
-fix; so there the ranges are taken as good as a UWB tag's in line of sight (:data:`LOS_STD_M`),
-or the configured noise when that is smaller. (Taken as configured, the default made every drone
-under anchors at two heights 2D: ±0.4–1.2 m from the ranges against ±0.25 m asked.) Under anchors
-at about one height a range cannot tell above their plane from below, z can only come from the
-ranges' size with the prior choosing the side, and the configured noise decides.
+:data:`INSTALLED_3D_M` or more and there are :data:`SPARE_3D` or more of them. Anchors put at
+different heights were put there to measure height, and the configured noise (0.5 m by default)
+is the filters' margin for NLoS ranges and biased links, which they weight down and learn
+(:mod:`.kalman.noise`), not what the geometry can fix; so there the ranges are taken as good as
+a UWB tag's in line of sight (:data:`LOS_STD_M`), or the configured noise when that is smaller.
+(Taken as configured, the default made every drone under anchors at two heights 2D: ±0.4–1.2 m
+from the ranges against ±0.25 m asked.) Under anchors at about one height a range cannot tell
+above their plane from below, z can only come from the ranges' size with the prior choosing the
+side, and the configured noise decides.
 
 So a drone under anchors at two heights, or well below anchors at one with ranges as precise as
 configured, is 3D; a trolley whose tags ride at the anchors' own height is 2D, and so is a robot
@@ -48,6 +49,9 @@ BETTER_THAN_PRIOR = 0.5
 INSTALLED_3D_M = 1.0
 #: A UWB tag's range sigma in line of sight (m): the DW1000's ±0.1 m.
 LOS_STD_M = 0.1
+#: ... and only with this many anchors or more: a 3D fix from 4 has no range to spare (one
+#: missing from a frame, and the frame gives none), so 4 anchors keep the configured noise.
+SPARE_3D = 5
 
 
 def choose(
@@ -65,7 +69,7 @@ def choose(
     vdop = vertical_dilution(anchors, (cx, cy, height_m))
     spread = max(a[2] for a in anchors) - min(a[2] for a in anchors)
     sigma, which = range_std_m, "estimators.range_std_m"
-    if spread >= INSTALLED_3D_M and range_std_m > LOS_STD_M:
+    if spread >= INSTALLED_3D_M and len(anchors) >= SPARE_3D and range_std_m > LOS_STD_M:
         sigma, which = LOS_STD_M, "a line-of-sight tag's, the anchors being a 3D installation"
     ranged = vdop * sigma
     facts = (
