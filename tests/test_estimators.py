@@ -32,6 +32,7 @@ from augbot.messages import (
     UwbFrame,
     Vector3,
 )
+from tests.conftest import only_estimators
 
 HEIGHT = 0.15
 ANCHORS_3D = [
@@ -601,6 +602,7 @@ def test_ekf_rides_out_nlos(tmp_path: Path) -> None:
         *("run", "--mode", "sim", "--speed", "max", "--seed", "2", "--no-progress"),
         *("--record", str(path), "--set", "sim.uwb.nlos.delay_m=1.0"),
         *("--set", "sim.obstacles=[{name='metal cabinet', points=[[1.0, -9.0], [1.0, -3.0]]}]"),
+        *only_estimators("ekf", "least_squares"),  # the two it compares
     ]
     assert main(argv) == 0
     stats = _eval(path)["estimators"]
