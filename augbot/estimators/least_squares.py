@@ -118,11 +118,11 @@ class LeastSquares(Estimator):
         """A fix for each UWB frame that allows one; nothing for any other message."""
         if not isinstance(message, UwbFrame):
             return []
-        held = self.used_prior
+        before = self.used_prior
         fix = self.solve(message)
         if fix is None:
             return []
-        held = self.used_prior > held  # the prior was in this fix's solve
+        held = self.used_prior > before  # the prior was in this fix's solve
         var = self.range_var
         covariance = tuple(v * var for v in fix.unit_covariance)
         bias = self.bias.of(message.tag_id)

@@ -148,18 +148,13 @@ class MultipleModelFilters:
         """The Markov prediction to ``stamp_ns``, then Bayes' rule with the frame's scores when
         every model scored it."""
         p = belief.probability
-        if belief.stamp_ns is not None and stamp_ns > belief.stamp_ns:
-            # two states: each keeps its probability with e^{-dt/τ}, the rest to the other
-            stay = math.exp(-(stamp_ns - belief.stamp_ns) / 1e9 / SWITCH_S)
-            a, b = p[DIFFERENTIAL_DRIVE], p[HOLONOMIC]
-            p[DIFFERENTIAL_DRIVE] = a * stay + b * (1 - stay)
-            p[HOLONOMIC] = b * stay + a * (1 - stay)
+        if belief.stamp_ns is not None:
+            p.update(_switched(p, belief.stamp_ns, stamp_ns))
         belief.stamp_ns = stamp_ns
-        values = [scores[m] for m in p]
-        if any(v is None for v in values):
+        likely = _likelihoods(scores)
+        if likely is None:
             return
-        top = max(v for v in values if v is not None)
-        weights = {m: p[m] * math.exp(scores[m] - top) for m in p}  # type: ignore[operator]
+        weights = {m: p[m] * likely[m] for m in p}
         total = sum(weights.values())
         for m, w in weights.items():
             p[m] = max(w / total, FLOOR)
@@ -203,15 +198,8 @@ def smoothed_probabilities(frames: Sequence[Evidence]) -> list[dict[str, float]]
     for frame in reversed(frames):
         if later is not None:
             likely = _likelihoods(later.scores)
-            after = {m: likely[m] * backward[m] for m in backward}
-            stay = 1.0
-            if later.stamp_ns > frame.stamp_ns:
-                stay = math.exp(-(later.stamp_ns - frame.stamp_ns) / 1e9 / SWITCH_S)
-            a, b = after[DIFFERENTIAL_DRIVE], after[HOLONOMIC]
-            backward = {
-                DIFFERENTIAL_DRIVE: stay * a + (1 - stay) * b,
-                HOLONOMIC: stay * b + (1 - stay) * a,
-            }
+            after = backward if likely is None else {m: likely[m] * backward[m] for m in backward}
+            backward = _switched(after, frame.stamp_ns, later.stamp_ns)  # symmetric: either way
             total = sum(backward.values())
             backward = {m: v / total for m, v in backward.items()}
         weights = {m: frame.probability[m] * backward[m] for m in backward}
@@ -222,12 +210,22 @@ def smoothed_probabilities(frames: Sequence[Evidence]) -> list[dict[str, float]]
     return out
 
 
-def _likelihoods(scores: Mapping[str, float | None]) -> dict[str, float]:
-    """Each model's likelihood of a frame, relative to the best's (all 1 when a model scored
-    nothing: the frame then told them nothing apart, as in the forward pass)."""
+def _switched(p: Mapping[str, float], from_ns: int, to_ns: int) -> dict[str, float]:
+    """The Markov chain's step from ``from_ns`` to ``to_ns`` (none when not later): each model
+    keeps its weight with e^{-dt/τ}, τ = :data:`SWITCH_S`, the rest going to the other."""
+    a, b = p[DIFFERENTIAL_DRIVE], p[HOLONOMIC]
+    if to_ns <= from_ns:
+        return {DIFFERENTIAL_DRIVE: a, HOLONOMIC: b}
+    stay = math.exp(-(to_ns - from_ns) / 1e9 / SWITCH_S)
+    return {DIFFERENTIAL_DRIVE: a * stay + b * (1 - stay), HOLONOMIC: b * stay + a * (1 - stay)}
+
+
+def _likelihoods(scores: Mapping[str, float | None]) -> dict[str, float] | None:
+    """Each model's likelihood of a frame, relative to the best's; None when a model scored
+    nothing (the frame then tells them nothing apart)."""
     values = [scores.get(m) for m in PRIOR]
     if any(v is None for v in values):
-        return dict.fromkeys(PRIOR, 1.0)
+        return None
     top = max(v for v in values if v is not None)
     return {m: math.exp(v - top) for m, v in zip(PRIOR, values, strict=True) if v is not None}
 

@@ -42,9 +42,8 @@ class Track:
         With ``hint`` (the segment found last time), only its neighbours are searched, unless
         the point is far from all of them.
         """
-        n = len(self._indexed)
-        near = hint is not None and n > 8
-        candidates = self._around[hint] if hint is not None and n > 8 else self._indexed
+        near = self._around[hint] if hint is not None and len(self._around) > 8 else None
+        candidates = near or self._indexed
         index, d2, s = 0, math.inf, 0.0
         for k, ax, ay, dx, dy, squared, length, start in candidates:  # _on_segment, inlined
             t = ((x - ax) * dx + (y - ay) * dy) / squared

@@ -122,11 +122,14 @@ def _ph(
     else:
         ph = [r[X] * h0 + r[Y] * h1 + r[z] * h2 for r in cov]
         spread = h0 * ph[X] + h1 * ph[Y] + h2 * ph[z]
-    if o is not None:
-        column = [r[o] for r in cov]
-        spread += 2 * ph[o] + column[o]
-        ph = [v + c for v, c in zip(ph, column, strict=True)]
-    return ph, spread
+    return (ph, spread) if o is None else _with_offset(ph, spread, cov, o)
+
+
+def _with_offset(ph: list[float], spread: float, cov: Matrix, o: int) -> tuple[list[float], float]:
+    """``ph`` and ``spread`` of a range that is its distance plus the common offset at ``o``:
+    H gains a 1 there."""
+    column = [r[o] for r in cov]
+    return [v + c for v, c in zip(ph, column, strict=True)], spread + (2 * ph[o] + column[o])
 
 
 def _update(
@@ -151,12 +154,9 @@ def _ph5(
     p2 = r2[0] * h0 + r2[1] * h1
     p3 = r3[0] * h0 + r3[1] * h1
     p4 = r4[0] * h0 + r4[1] * h1
+    ph = [p0, p1, p2, p3, p4]
     spread = h0 * p0 + h1 * p1
-    if o is None:
-        return [p0, p1, p2, p3, p4], spread
-    c0, c1, c2, c3, c4 = r0[o], r1[o], r2[o], r3[o], r4[o]
-    spread += 2 * (p0, p1, p2, p3, p4)[o] + (c0, c1, c2, c3, c4)[o]
-    return [p0 + c0, p1 + c1, p2 + c2, p3 + c3, p4 + c4], spread
+    return (ph, spread) if o is None else _with_offset(ph, spread, cov, o)
 
 
 def _ph4(
@@ -169,12 +169,9 @@ def _ph4(
     p1 = r1[0] * h0 + r1[1] * h1
     p2 = r2[0] * h0 + r2[1] * h1
     p3 = r3[0] * h0 + r3[1] * h1
+    ph = [p0, p1, p2, p3]
     spread = h0 * p0 + h1 * p1
-    if o is None:
-        return [p0, p1, p2, p3], spread
-    c0, c1, c2, c3 = r0[o], r1[o], r2[o], r3[o]
-    spread += 2 * (p0, p1, p2, p3)[o] + (c0, c1, c2, c3)[o]
-    return [p0 + c0, p1 + c1, p2 + c2, p3 + c3], spread
+    return (ph, spread) if o is None else _with_offset(ph, spread, cov, o)
 
 
 def _update5(
