@@ -24,10 +24,21 @@ ROOM = [(0.0, 0.0, 2.0), (12.0, 0.0, 2.2), (12.0, 10.0, 2.0), (0.0, 10.0, 2.4), 
 HEIGHT = 0.15
 
 
-def frame(stamp: int, x: float, y: float, rng: random.Random, sigma: float = 0.05) -> UwbFrame:
+#: Uncalibrated links: each anchor's ranges this much long (m), about an antenna delay.
+LONG = (0.12, 0.28, 0.20, 0.15, 0.25)
+
+
+def frame(
+    stamp: int,
+    x: float,
+    y: float,
+    rng: random.Random,
+    sigma: float = 0.05,
+    long: tuple[float, ...] = (0.0,) * len(ROOM),
+) -> UwbFrame:
     ranges = tuple(
-        AnchorRange(f"A{i}", Point(*a), math.dist(a, (x, y, HEIGHT)) + rng.gauss(0.0, sigma))
-        for i, a in enumerate(ROOM)
+        AnchorRange(f"A{i}", Point(*a), math.dist(a, (x, y, HEIGHT)) + b + rng.gauss(0.0, sigma))
+        for i, (a, b) in enumerate(zip(ROOM, long, strict=True))
     )
     return UwbFrame(stamp, "t", ranges)
 
@@ -38,10 +49,15 @@ def compass(stamp: int, yaw: float) -> ImuSample:
 
 
 def run(
-    ekf: Ekf, facing: float, seconds: float = 40.0, seed: int = 1
+    ekf: Ekf,
+    facing: float | None,
+    seconds: float = 40.0,
+    seed: int = 1,
+    long: tuple[float, ...] = (0.0,) * len(ROOM),
 ) -> list[tuple[Estimate, float]]:
     """A tag driven round a circle of 3 m at 0.5 m/s, its compass ``facing`` off its travel
-    (0: a robot on two wheels; π/2: carried sideways); each estimate beside its error."""
+    (0: a robot on two wheels; π/2: carried sideways; None: no IMU), its ranges ``long``; each
+    estimate beside its error."""
     rng = random.Random(seed)
     out = []
     for k in range(int(seconds * 50)):
@@ -49,9 +65,10 @@ def run(
         angle = 0.5 * t / 1e9 / 3.0
         x, y = 6.0 + 3.0 * math.cos(angle), 5.0 + 3.0 * math.sin(angle)
         travel = angle + math.pi / 2
-        ekf.update(compass(t, travel + facing + rng.gauss(0.0, math.radians(2))))
+        if facing is not None:
+            ekf.update(compass(t, travel + facing + rng.gauss(0.0, math.radians(2))))
         if k % 5 == 0:
-            for e in ekf.update(frame(t, x, y, rng)):
+            for e in ekf.update(frame(t, x, y, rng, long=long)):
                 out.append((e, math.hypot(e.position.x - x, e.position.y - y)))
     return out
 
@@ -79,6 +96,53 @@ def test_auto_finds_the_platforms_model_and_is_as_good_as_it(facing: float, righ
     assert rms([err for _, err in auto[100:]]) <= 1.1 * rms([err for _, err in alone[100:]])
     # a heading only while the differential-drive model leads
     assert all((e.yaw_rad is not None) == (right == DIFFERENTIAL_DRIVE) for e in settled[-50:])
+
+
+def test_a_robot_with_uncalibrated_ranges_is_still_taken_for_what_it_is() -> None:
+    """Ranges 0.12-0.28 m long, as an uncalibrated tag's: both models carry the ranges' common
+    offset, so the odds are of the motion. Before, only the holonomic model had the offset, and
+    a robot on two wheels was taken as holonomic (and published no heading)."""
+    auto = run(Ekf.from_config(config()), 0.0, long=LONG)
+    settled = [e for e, _ in auto[100:]]
+    share = sum((e.model_probabilities or {}).get(DIFFERENTIAL_DRIVE, 0.0) > 0.5
+                for e in settled) / len(settled)  # fmt: skip
+    assert share > 0.9
+    assert sum(e.yaw_rad is not None for e in settled) > 0.9 * len(settled)
+    # the common part learnt by the differential-drive filter too (their mean is 0.2 m)
+    ekf = Ekf.from_config(config("estimators.ekf.motion_model='differential_drive'"))
+    alone = run(ekf, 0.0, long=LONG)
+    f = ekf.bank.current("t")
+    assert f is not None and f.state[-1] == pytest.approx(0.2, abs=0.05)
+    plain = config("estimators.ekf.motion_model='differential_drive'",
+                   "estimators.ekf.range_offset=false")  # fmt: skip
+    without = run(Ekf.from_config(plain), 0.0, long=LONG)
+    # measured: 0.085 m with it (what is left is each link's own bias), 0.148 m without
+    assert rms([err for _, err in alone[100:]]) < 0.7 * rms([err for _, err in without[100:]])
+
+
+def test_without_a_compass_the_differential_drive_heading_is_not_published() -> None:
+    """No IMU, a tag standing still: the differential-drive model is the likelier (no speed
+    across its heading to allow for), but its heading is then anything, and in motion only the
+    direction of travel (a trolley pushed sideways or back faces elsewhere): the mixture does
+    not publish it, forward or smoothed. Forced to that model, the user says it is the way the
+    platform faces. Before, the mixture published it: a random heading for a tag at rest."""
+
+    def still(estimator: Ekf | EkfSmoothed) -> list[Estimate]:
+        rng = random.Random(3)
+        return [e for k in range(400) for e in estimator.update(frame(k * 100 * MS, 5, 4, rng))]
+
+    auto = still(Ekf.from_config(config()))[50:]
+    assert sum((e.model_probabilities or {}).get(DIFFERENTIAL_DRIVE, 0.0) > 0.9
+               for e in auto) > 0.9 * len(auto)  # fmt: skip
+    assert all(e.yaw_rad is None for e in auto)
+    smoother = EkfSmoothed.from_config(config())
+    smoothed = still(smoother) + smoother.finish()
+    assert len(smoothed) == 400 and all(e.yaw_rad is None for e in smoothed)
+    forced = still(Ekf.from_config(config("estimators.ekf.motion_model='differential_drive'")))
+    assert all(e.yaw_rad is not None for e in forced)
+    # with a compass the heading is published as before (the circle above: a robot)
+    driven = [e for e, _ in run(Ekf.from_config(config()), 0.0)[100:]]
+    assert all(e.yaw_rad is not None for e in driven[-50:])
 
 
 def test_each_models_counters_are_its_own() -> None:

@@ -105,10 +105,21 @@ def test_handheld_the_differential_drive_model_stops_trusting_the_compass(
     assert warned[0].startswith("ekf: tag person0")
     counts = result["refused"]["ekf"]
     assert counts["compass_disagrees"] == 1
-    assert counts["compass_unused"] > 0.9 * 50 * 147  # nearly all of the run's compass samples
-    # the wrong model without its wrong compass: about least squares, not 2.7 times worse
+    # nearly all of the run's compass samples: 4 stretches of 2.1 m disagree within the first
+    # 15-21 s of 147 (where the stretches start follows the filter's track: 86% of the samples
+    # since the ranges' common offset is a state of this model too, more than 90% before)
+    assert counts["compass_unused"] > 0.85 * 50 * 147
+    # the wrong model without its wrong compass: once it is dropped (from 30 s), better than
+    # least squares (measured 0.17 against 0.26 m); over the whole run, with the 15-21 s of the
+    # wrong compass before the check is sure (0.52-0.72 m), 1.0-1.3 times, not 2.7
     stats = result["estimators"]
-    assert stats["ekf"]["rmse_m"] < 1.1 * stats["least_squares"]["rmse_m"]
+    assert stats["ekf"]["rmse_m"] < 1.4 * stats["least_squares"]["rmse_m"]
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["eval", str(tmp_path / f"{HANDHELD.stem}_1.mcap"), "--from", "30",
+                     "--json"]) == 0  # fmt: skip
+    later = json.loads(out.getvalue())["estimators"]
+    assert later["ekf"]["rmse_m"] < 0.8 * later["least_squares"]["rmse_m"]
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])

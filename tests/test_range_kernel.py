@@ -82,6 +82,8 @@ def random_filter(rng: random.Random, n: int) -> Filter:
         (5, None, None),
         (4, None, None),
         (5, None, 4),
+        (6, None, 5),  # the differential-drive filter with the offset
+        (6, None, None),
         (6, 2, None),
         (6, 4, None),
         (7, None, 6),

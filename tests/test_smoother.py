@@ -150,7 +150,9 @@ def test_a_fixed_lag_smoother_equals_the_whole_recording_one_and_holds_little(
                    e.position.y - by_stamp[e.stamp_ns].position.y)
         for e in lagged_all
     )  # fmt: skip
-    assert worst < 0.01
+    # 1.2 cm (0.95 cm before the differential-drive model carried the ranges' common offset:
+    # a state that barely drifts, which input past the lag still tells of)
+    assert worst < 0.015
     assert longest <= 2 * 10 * 60 + 60  # 2 lags of 50 Hz IMU + 10 Hz UWB steps, and a margin
 
 

@@ -1,6 +1,12 @@
 """The EKF's differential-drive motion model: heading = direction of travel, compass fused.
 
-State ``[x, y, heading, speed, turn rate]``, a constant-speed, constant-turn-rate motion model.
+State ``[x, y, heading, speed, turn rate]``, a constant-speed, constant-turn-rate motion model,
+and the ranges' common offset after them (``estimators.ekf.range_offset``, on by default, off when
+the ranges are calibrated), as in :mod:`~augbot.estimators.holonomic`: uncalibrated ranges all run
+long by about the antenna delay, and a filter without that state predicts them worse than one
+with it. Under the ``auto`` model the two would then be told apart by the offset, not by the
+motion: an AlphaBot2 with ranges 0.12–0.28 m long was taken as holonomic 99.97% of the time,
+and published no heading.
 
 * Each IMU sample predicts the state to its stamp (its forward acceleration drives the speed when
   ``use_accel`` is on) and then corrects the heading with the compass yaw.
@@ -42,6 +48,7 @@ from augbot.estimators.filter_bank import (
     trace_predict,
     trace_predicted,
 )
+from augbot.estimators.holonomic import INITIAL_OFFSET_STD
 from augbot.estimators.kalman.heading import heading_update
 from augbot.estimators.least_squares import NAME as LEAST_SQUARES
 from augbot.estimators.least_squares import LeastSquares, LeastSquaresConfig
@@ -56,6 +63,13 @@ log = logging.getLogger(__name__)
 
 N = 5
 X, Y, HEADING, SPEED, TURN = range(N)
+#: The ranges' common offset's index in the state, when it is one, and its drift (m/√s): a
+#: tenth of the holonomic model's. The antenna delay does not wander; a freer offset soaks up
+#: range noise, measured on ``sim.toml`` seed 1 (5 anchors, σ 0.5 m, no offset): ``ekf`` 0.1641 m
+#: without the state, 0.1668 with a drift of 0.01, 0.1656 with 0.001 (and, with ranges 0.12–0.28 m
+#: long, σ 0.1 m: 0.064 and 0.059 m).
+OFFSET = N
+OFFSET_DRIFT = 0.001
 #: Start-up uncertainty of the states the first fix does not give.
 INITIAL_HEADING_STD = math.radians(30)
 INITIAL_SPEED_STD = 1.0
@@ -122,15 +136,20 @@ class CompassCheck:
         return False
 
 
-def _jacobian(c: float, s: float, speed: float, dt: float) -> Matrix:
-    """The motion model's transition Jacobian at heading (cos c, sin s) and ``speed``."""
-    return [
+def _jacobian(c: float, s: float, speed: float, dt: float, n: int = N) -> Matrix:
+    """The motion model's transition Jacobian at heading (cos c, sin s) and ``speed``, for a
+    state of ``n`` (the offset, when there, is carried as it is)."""
+    rows: Matrix = [
         [1, 0, -speed * s * dt, c * dt, 0],
         [0, 1, speed * c * dt, s * dt, 0],
         [0, 0, 1, 0, dt],
         [0, 0, 0, 1, 0],
         [0, 0, 0, 0, 1],
     ]
+    if n > N:
+        rows = [r + [0.0] * (n - N) for r in rows]
+        rows += [[1.0 if j == k else 0.0 for j in range(n)] for k in range(N, n)]
+    return rows
 
 
 class DifferentialDriveFilters(FilterBank):
@@ -159,10 +178,20 @@ class DifferentialDriveFilters(FilterBank):
         super().__init__(settings, common, solver, name, rejected)
         self.retune(settings)
         self.angles = (HEADING,)
+        # calibrated ranges (biases configured) have had their common part taken out already
+        if settings.range_offset and not common.calibrated:
+            self.offset_index = OFFSET
+        self.n = N if self.offset_index is None else N + 1
         #: With several tags on a body (``body.lever_arms``): an IMU sample of the body or of
         #: any of its tags is every tag's (one compass turns them all).
         self._body_tags = tuple(common.lever_arms)
         self._on_body = common.on_body
+
+    def compass_fused(self, tag_id: str) -> bool:
+        """Whether the tag's compass is being fused: it has one, and it agrees with the direction
+        of travel. Without, the filter's heading is only its direction of travel."""
+        check = self._compass.get(tag_id)
+        return check is not None and check.trusted
 
     def retune(self, settings: EkfConfig) -> None:
         """The gate and the noise densities from now on; the filters go on."""
@@ -237,11 +266,15 @@ class DifferentialDriveFilters(FilterBank):
 
     def _initial(self, fix: Fix, frame: UwbFrame) -> Filter:
         heading = self._last_yaw.get(frame.tag_id)
-        cov = start_covariance(fix, self.range_var, N)
+        cov = start_covariance(fix, self.range_var, self.n)
         cov[HEADING][HEADING] = self.heading_var if heading is not None else math.pi**2
         cov[SPEED][SPEED] = INITIAL_SPEED_STD**2
         cov[TURN][TURN] = INITIAL_TURN_STD**2
-        return Filter([fix.x, fix.y, heading or 0.0, 0.0, 0.0], cov, frame.stamp_ns)
+        state = [fix.x, fix.y, heading or 0.0, 0.0, 0.0]
+        if self.offset_index is not None:
+            cov[OFFSET][OFFSET] = INITIAL_OFFSET_STD**2
+            state.append(0.0)
+        return Filter(state, cov, frame.stamp_ns)
 
     def _predict_to(self, f: Filter, stamp_ns: int) -> bool:
         return self._predict(f, stamp_ns, None)
@@ -277,23 +310,24 @@ class DifferentialDriveFilters(FilterBank):
         heading, speed = s[HEADING], s[SPEED]
         c, si = math.cos(heading), math.sin(heading)
         if f.trace is not None:
-            trace_predict(f, _jacobian(c, si, speed, dt))
+            trace_predict(f, _jacobian(c, si, speed, dt, self.n))
         s[X] += speed * c * dt
         s[Y] += speed * si * dt
         s[HEADING] = wrap_angle(heading + s[TURN] * dt)
         if self.use_accel and accel is not None:
             s[SPEED] = speed + accel * dt
         # P = F P Fᵀ + Q, with F = I + G and G non-zero only at (0,2) (0,3) (1,2) (1,3) (2,4):
-        # F P changes rows 0-2, (F P) Fᵀ then columns 0-2 of every row
+        # F P changes rows 0-2, (F P) Fᵀ then columns 0-2 of every row (the offset's row and
+        # column, when there, only there)
         g02, g03 = -speed * si * dt, c * dt
         g12, g13 = speed * c * dt, si * dt
-        p0, p1, p2, p3, p4 = f.cov
+        p0, p1, p2, p3, p4, *offset = f.cov
         a0 = [x0 + g02 * x2 + g03 * x3 for x0, x2, x3 in zip(p0, p2, p3, strict=True)]
         a1 = [x1 + g12 * x2 + g13 * x3 for x1, x2, x3 in zip(p1, p2, p3, strict=True)]
         a2 = [x2 + dt * x4 for x2, x4 in zip(p2, p4, strict=True)]
         rows = [
-            [r0 + g02 * r2 + g03 * r3, r1 + g12 * r2 + g13 * r3, r2 + dt * r4, r3, r4]
-            for r0, r1, r2, r3, r4 in (a0, a1, a2, p3, p4)
+            [r0 + g02 * r2 + g03 * r3, r1 + g12 * r2 + g13 * r3, r2 + dt * r4, r3, r4, *rest]
+            for r0, r1, r2, r3, r4, *rest in (a0, a1, a2, p3, p4, *offset)
         ]
         qa = self.accel_q
         qt = self.turn_q
@@ -304,6 +338,8 @@ class DifferentialDriveFilters(FilterBank):
         rows[HEADING][TURN] += qt * dt**2 / 2
         rows[TURN][HEADING] += qt * dt**2 / 2
         rows[TURN][TURN] += qt * dt
+        if offset:
+            rows[OFFSET][OFFSET] += OFFSET_DRIFT**2 * dt
         f.cov = rows
         if f.trace is not None:
             trace_predicted(f)

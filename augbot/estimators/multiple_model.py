@@ -18,8 +18,12 @@ between them from the data, continuously:
   while can win again as soon as it predicts better);
 * the published estimate is the probabilities' mixture: the mean of the two positions and their
   covariance with the spread between them (moment matching), the heading of the
-  differential-drive filter while it is at least 90% probable, and the probabilities themselves
-  (``model_probabilities``), which ``augbot eval`` summarises as each model's share of time.
+  differential-drive filter while it is at least 90% probable and fuses the tag's compass, and
+  the probabilities themselves (``model_probabilities``), which ``augbot eval`` summarises as
+  each model's share of time. Without a compass (none, or one that disagrees with the direction
+  of travel) that heading is only the direction of travel, and the models' odds do not make it
+  the way the platform faces: on the shared trolley, pushed sideways and back, it was 100° off
+  in the 11% of estimates it would have been published with.
 
 The filters are not mixed into each other (no interaction step): each stays a whole filter of its
 model, started, gated and restarted on its own, so either one alone is exactly what
@@ -34,7 +38,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 from augbot.estimators import Common
@@ -87,10 +91,11 @@ class MultipleModelFilters:
             DIFFERENTIAL_DRIVE: Counter(),
             HOLONOMIC: Counter(),
         }
+        self._drive = DifferentialDriveFilters(
+            settings, common, name, self.model_counters[DIFFERENTIAL_DRIVE], advise=False
+        )
         self.models: dict[str, FilterBank] = {
-            DIFFERENTIAL_DRIVE: DifferentialDriveFilters(
-                settings, common, name, self.model_counters[DIFFERENTIAL_DRIVE], advise=False
-            ),
+            DIFFERENTIAL_DRIVE: self._drive,
             HOLONOMIC: HolonomicFilters(settings, common, name, self.model_counters[HOLONOMIC]),
         }
         for bank in self.models.values():
@@ -131,6 +136,11 @@ class MultipleModelFilters:
             scores[model] = gate.loglik if gate.scored else None
         if not estimates:
             return []
+        drive = estimates.get(DIFFERENTIAL_DRIVE)
+        if drive is not None and not self._drive.compass_fused(message.tag_id):
+            # without a compass its heading is the direction of travel, which the models'
+            # odds do not make the way the platform faces (a trolley pushed sideways or back)
+            estimates[DIFFERENTIAL_DRIVE] = replace(drive, yaw_rad=None)
         belief = self._beliefs.get(message.tag_id)
         if belief is None:
             belief = self._beliefs[message.tag_id] = Belief()

@@ -334,7 +334,7 @@ class Smoother:
             yaw = float(state[angles[0]]) if angles else None
             out.extend(
                 (f, replace(f, estimator=NAME, position=position, covariance=covariance,
-                            yaw_rad=yaw))
+                            yaw_rad=None if f.yaw_rad is None else yaw))
                 for f in step.published
             )  # fmt: skip
         return out

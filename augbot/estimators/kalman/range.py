@@ -100,11 +100,13 @@ def _kernels(
     n: int, z: int | None, o: int | None
 ) -> tuple[Callable[..., tuple[list[float], float]], Callable[..., tuple[list[float], Matrix]]]:
     """P Hᵀ's and the update's functions for an ``n``-state filter: unrolled for the planar
-    five- and four-state filters and the six-state 3D one, general otherwise."""
+    four-, five- and six-state filters and the six-state 3D one, general otherwise."""
     if z is None and n == 5:
         return _ph5, _update5
     if z is None and n == 4:
         return _ph4, _update4
+    if z is None and n == 6:
+        return _ph6_planar, _update6
     if z is not None and o is None and n == 6:
         return _ph6, _update6
     return _ph, _update
@@ -214,6 +216,23 @@ def _update4(
         [a20 - g2 * p0, a21 - g2 * p1, a22 - g2 * p2, a23 - g2 * p3],
         [a30 - g3 * p0, a31 - g3 * p1, a32 - g3 * p2, a33 - g3 * p3],
     ]
+
+
+def _ph6_planar(
+    cov: Matrix, h: tuple[float, float, float], z: int | None, o: int | None
+) -> tuple[list[float], float]:
+    """:func:`_ph5` for a six-state filter (the differential-drive one with the offset)."""
+    h0, h1, _ = h
+    r0, r1, r2, r3, r4, r5 = cov
+    p0 = r0[0] * h0 + r0[1] * h1
+    p1 = r1[0] * h0 + r1[1] * h1
+    p2 = r2[0] * h0 + r2[1] * h1
+    p3 = r3[0] * h0 + r3[1] * h1
+    p4 = r4[0] * h0 + r4[1] * h1
+    p5 = r5[0] * h0 + r5[1] * h1
+    ph = [p0, p1, p2, p3, p4, p5]
+    spread = h0 * p0 + h1 * p1
+    return (ph, spread) if o is None else _with_offset(ph, spread, cov, o)
 
 
 def _ph6(

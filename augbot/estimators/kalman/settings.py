@@ -28,6 +28,6 @@ class FilterSettings(EstimatorSettings):
     learn_noise: bool = True
     #: Estimate the ranges' common offset (m) as a state: every uncalibrated range is long by
     #: about the same amount (the antenna delay), which a tag among anchors on all sides tells
-    #: apart from its position (the EKF: its planar holonomic model; the rigid body). Not with
+    #: apart from its position (the EKF: both its planar models; the rigid body). Not with
     #: calibrated ranges (``range_bias_m`` or ``link_bias_m`` set): calibration took it out.
     range_offset: bool = True
