@@ -325,10 +325,16 @@ class DifferentialDriveFilters(FilterBank):
         a0 = [x0 + g02 * x2 + g03 * x3 for x0, x2, x3 in zip(p0, p2, p3, strict=True)]
         a1 = [x1 + g12 * x2 + g13 * x3 for x1, x2, x3 in zip(p1, p2, p3, strict=True)]
         a2 = [x2 + dt * x4 for x2, x4 in zip(p2, p4, strict=True)]
-        rows = [
-            [r0 + g02 * r2 + g03 * r3, r1 + g12 * r2 + g13 * r3, r2 + dt * r4, r3, r4, *rest]
-            for r0, r1, r2, r3, r4, *rest in (a0, a1, a2, p3, p4, *offset)
-        ]
+        if offset:
+            rows = [
+                [r0 + g02 * r2 + g03 * r3, r1 + g12 * r2 + g13 * r3, r2 + dt * r4, r3, r4, r5]
+                for r0, r1, r2, r3, r4, r5 in (a0, a1, a2, p3, p4, offset[0])
+            ]
+        else:
+            rows = [
+                [r0 + g02 * r2 + g03 * r3, r1 + g12 * r2 + g13 * r3, r2 + dt * r4, r3, r4]
+                for r0, r1, r2, r3, r4 in (a0, a1, a2, p3, p4)
+            ]
         qa = self.accel_q
         qt = self.turn_q
         rows[0][0] += qa * dt**3 / 3

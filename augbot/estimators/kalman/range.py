@@ -102,11 +102,11 @@ def _kernels(
     """P Hᵀ's and the update's functions for an ``n``-state filter: unrolled for the planar
     four-, five- and six-state filters and the six-state 3D one, general otherwise."""
     if z is None and n == 5:
-        return _ph5, _update5
+        return (_ph5 if o != 4 else _ph5_offset), _update5
     if z is None and n == 4:
         return _ph4, _update4
     if z is None and n == 6:
-        return _ph6_planar, _update6
+        return (_ph6_planar if o != 5 else _ph6_offset), _update6
     if z is not None and o is None and n == 6:
         return _ph6, _update6
     return _ph, _update
@@ -218,6 +218,37 @@ def _update4(
     ]
 
 
+def _ph5_offset(
+    cov: Matrix, h: tuple[float, float, float], z: int | None, o: int | None
+) -> tuple[list[float], float]:
+    """:func:`_ph5` and :func:`_with_offset` of a planar five-state filter with the offset last
+    (the holonomic one), unrolled: the same operations in the same order."""
+    h0, h1, _ = h
+    r0, r1, r2, r3, r4 = cov
+    p0 = r0[0] * h0 + r0[1] * h1
+    p1 = r1[0] * h0 + r1[1] * h1
+    p4 = r4[0] * h0 + r4[1] * h1
+    c4 = r4[4]
+    ph = [p0 + r0[4], p1 + r1[4], r2[0] * h0 + r2[1] * h1 + r2[4], r3[0] * h0 + r3[1] * h1 + r3[4],
+          p4 + c4]  # fmt: skip
+    return ph, h0 * p0 + h1 * p1 + (2 * p4 + c4)
+
+
+def _ph6_offset(
+    cov: Matrix, h: tuple[float, float, float], z: int | None, o: int | None
+) -> tuple[list[float], float]:
+    """:func:`_ph5_offset` for the six-state differential-drive filter with the offset last."""
+    h0, h1, _ = h
+    r0, r1, r2, r3, r4, r5 = cov
+    p0 = r0[0] * h0 + r0[1] * h1
+    p1 = r1[0] * h0 + r1[1] * h1
+    p5 = r5[0] * h0 + r5[1] * h1
+    c5 = r5[5]
+    ph = [p0 + r0[5], p1 + r1[5], r2[0] * h0 + r2[1] * h1 + r2[5], r3[0] * h0 + r3[1] * h1 + r3[5],
+          r4[0] * h0 + r4[1] * h1 + r4[5], p5 + c5]  # fmt: skip
+    return ph, h0 * p0 + h1 * p1 + (2 * p5 + c5)
+
+
 def _ph6_planar(
     cov: Matrix, h: tuple[float, float, float], z: int | None, o: int | None
 ) -> tuple[list[float], float]:
@@ -269,7 +300,14 @@ def _update6(
         x4 + g4 * innovation,
         x5 + g5 * innovation,
     ]
+    (a00, a01, a02, a03, a04, a05), (a10, a11, a12, a13, a14, a15) = cov[:2]
+    (a20, a21, a22, a23, a24, a25), (a30, a31, a32, a33, a34, a35) = cov[2:4]
+    (a40, a41, a42, a43, a44, a45), (a50, a51, a52, a53, a54, a55) = cov[4:]
     return state, [
-        [r0 - g * p0, r1 - g * p1, r2 - g * p2, r3 - g * p3, r4 - g * p4, r5 - g * p5]
-        for (r0, r1, r2, r3, r4, r5), g in zip(cov, gain, strict=True)
+        [a00 - g0 * p0, a01 - g0 * p1, a02 - g0 * p2, a03 - g0 * p3, a04 - g0 * p4, a05 - g0 * p5],
+        [a10 - g1 * p0, a11 - g1 * p1, a12 - g1 * p2, a13 - g1 * p3, a14 - g1 * p4, a15 - g1 * p5],
+        [a20 - g2 * p0, a21 - g2 * p1, a22 - g2 * p2, a23 - g2 * p3, a24 - g2 * p4, a25 - g2 * p5],
+        [a30 - g3 * p0, a31 - g3 * p1, a32 - g3 * p2, a33 - g3 * p3, a34 - g3 * p4, a35 - g3 * p5],
+        [a40 - g4 * p0, a41 - g4 * p1, a42 - g4 * p2, a43 - g4 * p3, a44 - g4 * p4, a45 - g4 * p5],
+        [a50 - g5 * p0, a51 - g5 * p1, a52 - g5 * p2, a53 - g5 * p3, a54 - g5 * p4, a55 - g5 * p5],
     ]
