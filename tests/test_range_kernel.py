@@ -28,6 +28,14 @@ class Filter:
     cov: list[list[float]]
 
 
+def plain_update(f: Filter, ph: list[float], variance: float, innovation: float) -> None:
+    """The scalar update as written before any unrolling: x + K ν, P − K (P Hᵀ)ᵀ."""
+    gain = [v / variance for v in ph]
+    f.state = [x + g * innovation for x, g in zip(f.state, gain, strict=True)]
+    f.cov = [[v - g * w for v, w in zip(row, ph, strict=True)]
+             for row, g in zip(f.cov, gain, strict=True)]  # fmt: skip
+
+
 def reference(f, ranges, *, noise, gate, height, z_index, learnt, offset_index):
     """The range model as it was, one range at a time through the gate, the noise and the
     scalar update."""
@@ -63,7 +71,7 @@ def reference(f, ranges, *, noise, gate, height, z_index, learnt, offset_index):
         if weighted is None:
             applied.append(False)
             continue
-        scalar_update(f, ph, spread + weighted, innovation)
+        plain_update(f, ph, spread + weighted, innovation)
         applied.append(True)
     return applied
 
@@ -126,3 +134,18 @@ def test_the_written_out_loop_is_its_parts_to_the_last_bit(n, z_index, offset_in
     assert counts["applied"] > 300
     assert counts["gated"] > 30
     assert counts["downweighted"] > 30
+
+
+@pytest.mark.parametrize("n", [3, 4, 5, 6, 7])
+def test_the_unrolled_scalar_update_is_the_plain_one_to_the_last_bit(n: int) -> None:
+    """:func:`scalar_update` (the compass, the height prior) through the unrolled updates."""
+    rng = random.Random(n)
+    for _ in range(200):
+        f = random_filter(rng, n)
+        g = copy.deepcopy(f)
+        index = rng.randrange(n)
+        ph = [r[index] for r in f.cov]
+        variance, innovation = ph[index] + rng.uniform(0.01, 1), rng.gauss(0, 1)
+        scalar_update(f, ph, variance, innovation)
+        plain_update(g, ph, variance, innovation)
+        assert f.state == g.state and f.cov == g.cov

@@ -138,18 +138,23 @@ class CompassCheck:
 
 def _jacobian(c: float, s: float, speed: float, dt: float, n: int = N) -> Matrix:
     """The motion model's transition Jacobian at heading (cos c, sin s) and ``speed``, for a
-    state of ``n`` (the offset, when there, is carried as it is)."""
-    rows: Matrix = [
-        [1, 0, -speed * s * dt, c * dt, 0],
-        [0, 1, speed * c * dt, s * dt, 0],
-        [0, 0, 1, 0, dt],
-        [0, 0, 0, 1, 0],
-        [0, 0, 0, 0, 1],
+    state of ``n`` (with the offset, a sixth, carried as it is)."""
+    if n == N:
+        return [
+            [1, 0, -speed * s * dt, c * dt, 0],
+            [0, 1, speed * c * dt, s * dt, 0],
+            [0, 0, 1, 0, dt],
+            [0, 0, 0, 1, 0],
+            [0, 0, 0, 0, 1],
+        ]
+    return [
+        [1, 0, -speed * s * dt, c * dt, 0, 0],
+        [0, 1, speed * c * dt, s * dt, 0, 0],
+        [0, 0, 1, 0, dt, 0],
+        [0, 0, 0, 1, 0, 0],
+        [0, 0, 0, 0, 1, 0],
+        [0, 0, 0, 0, 0, 1],
     ]
-    if n > N:
-        rows = [r + [0.0] * (n - N) for r in rows]
-        rows += [[1.0 if j == k else 0.0 for j in range(n)] for k in range(N, n)]
-    return rows
 
 
 class DifferentialDriveFilters(FilterBank):

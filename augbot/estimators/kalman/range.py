@@ -20,7 +20,16 @@ import math
 from collections.abc import Callable, Sequence
 
 from augbot.estimators.kalman.noise import ALPHA, CEILING_M, CLIP, FLOOR_M, RangeNoise
-from augbot.estimators.kalman.update import OUTLIER_DENSITY, Matrix, RobustGate, State
+from augbot.estimators.kalman.update import (
+    OUTLIER_DENSITY,
+    Matrix,
+    RobustGate,
+    State,
+    updated,
+    updated4,
+    updated5,
+    updated6,
+)
 
 X, Y = 0, 1
 #: Closer than this (m) to an anchor the direction to it is undefined: the range is skipped.
@@ -102,14 +111,14 @@ def _kernels(
     """P Hᵀ's and the update's functions for an ``n``-state filter: unrolled for the planar
     four-, five- and six-state filters and the six-state 3D one, general otherwise."""
     if z is None and n == 5:
-        return (_ph5 if o != 4 else _ph5_offset), _update5
+        return (_ph5 if o != 4 else _ph5_offset), updated5
     if z is None and n == 4:
-        return _ph4, _update4
+        return _ph4, updated4
     if z is None and n == 6:
-        return (_ph6_planar if o != 5 else _ph6_offset), _update6
+        return (_ph6_planar if o != 5 else _ph6_offset), updated6
     if z is not None and o is None and n == 6:
-        return _ph6, _update6
-    return _ph, _update
+        return _ph6, updated6
+    return _ph, updated
 
 
 def _ph(
@@ -132,16 +141,6 @@ def _with_offset(ph: list[float], spread: float, cov: Matrix, o: int) -> tuple[l
     H gains a 1 there."""
     column = [r[o] for r in cov]
     return [v + c for v, c in zip(ph, column, strict=True)], spread + (2 * ph[o] + column[o])
-
-
-def _update(
-    s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
-) -> tuple[list[float], Matrix]:
-    """x + K ν and P − K (P Hᵀ)ᵀ, with K the ``gain``."""
-    state = [x + g * innovation for x, g in zip(s, gain, strict=True)]
-    return state, [
-        [v - g * w for v, w in zip(row, ph, strict=True)] for row, g in zip(cov, gain, strict=True)
-    ]
 
 
 def _ph5(
@@ -174,48 +173,6 @@ def _ph4(
     ph = [p0, p1, p2, p3]
     spread = h0 * p0 + h1 * p1
     return (ph, spread) if o is None else _with_offset(ph, spread, cov, o)
-
-
-def _update5(
-    s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
-) -> tuple[list[float], Matrix]:
-    """x + K ν and P − K (P Hᵀ)ᵀ for a five-state filter, unrolled."""
-    g0, g1, g2, g3, g4 = gain
-    p0, p1, p2, p3, p4 = ph
-    x0, x1, x2, x3, x4 = s
-    state = [
-        x0 + g0 * innovation,
-        x1 + g1 * innovation,
-        x2 + g2 * innovation,
-        x3 + g3 * innovation,
-        x4 + g4 * innovation,
-    ]
-    (a00, a01, a02, a03, a04), (a10, a11, a12, a13, a14), (a20, a21, a22, a23, a24) = cov[:3]
-    (a30, a31, a32, a33, a34), (a40, a41, a42, a43, a44) = cov[3:]
-    return state, [
-        [a00 - g0 * p0, a01 - g0 * p1, a02 - g0 * p2, a03 - g0 * p3, a04 - g0 * p4],
-        [a10 - g1 * p0, a11 - g1 * p1, a12 - g1 * p2, a13 - g1 * p3, a14 - g1 * p4],
-        [a20 - g2 * p0, a21 - g2 * p1, a22 - g2 * p2, a23 - g2 * p3, a24 - g2 * p4],
-        [a30 - g3 * p0, a31 - g3 * p1, a32 - g3 * p2, a33 - g3 * p3, a34 - g3 * p4],
-        [a40 - g4 * p0, a41 - g4 * p1, a42 - g4 * p2, a43 - g4 * p3, a44 - g4 * p4],
-    ]
-
-
-def _update4(
-    s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
-) -> tuple[list[float], Matrix]:
-    """:func:`_update5` for a four-state filter."""
-    g0, g1, g2, g3 = gain
-    p0, p1, p2, p3 = ph
-    x0, x1, x2, x3 = s
-    state = [x0 + g0 * innovation, x1 + g1 * innovation, x2 + g2 * innovation, x3 + g3 * innovation]
-    (a00, a01, a02, a03), (a10, a11, a12, a13), (a20, a21, a22, a23), (a30, a31, a32, a33) = cov
-    return state, [
-        [a00 - g0 * p0, a01 - g0 * p1, a02 - g0 * p2, a03 - g0 * p3],
-        [a10 - g1 * p0, a11 - g1 * p1, a12 - g1 * p2, a13 - g1 * p3],
-        [a20 - g2 * p0, a21 - g2 * p1, a22 - g2 * p2, a23 - g2 * p3],
-        [a30 - g3 * p0, a31 - g3 * p1, a32 - g3 * p2, a33 - g3 * p3],
-    ]
 
 
 def _ph5_offset(
@@ -283,31 +240,3 @@ def _ph6(
         r5[0] * h0 + r5[1] * h1 + r5[z] * h2,
     ]
     return ph, h0 * ph[0] + h1 * ph[1] + h2 * ph[z]
-
-
-def _update6(
-    s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
-) -> tuple[list[float], Matrix]:
-    """:func:`_update5` for a six-state filter."""
-    g0, g1, g2, g3, g4, g5 = gain
-    p0, p1, p2, p3, p4, p5 = ph
-    x0, x1, x2, x3, x4, x5 = s
-    state = [
-        x0 + g0 * innovation,
-        x1 + g1 * innovation,
-        x2 + g2 * innovation,
-        x3 + g3 * innovation,
-        x4 + g4 * innovation,
-        x5 + g5 * innovation,
-    ]
-    (a00, a01, a02, a03, a04, a05), (a10, a11, a12, a13, a14, a15) = cov[:2]
-    (a20, a21, a22, a23, a24, a25), (a30, a31, a32, a33, a34, a35) = cov[2:4]
-    (a40, a41, a42, a43, a44, a45), (a50, a51, a52, a53, a54, a55) = cov[4:]
-    return state, [
-        [a00 - g0 * p0, a01 - g0 * p1, a02 - g0 * p2, a03 - g0 * p3, a04 - g0 * p4, a05 - g0 * p5],
-        [a10 - g1 * p0, a11 - g1 * p1, a12 - g1 * p2, a13 - g1 * p3, a14 - g1 * p4, a15 - g1 * p5],
-        [a20 - g2 * p0, a21 - g2 * p1, a22 - g2 * p2, a23 - g2 * p3, a24 - g2 * p4, a25 - g2 * p5],
-        [a30 - g3 * p0, a31 - g3 * p1, a32 - g3 * p2, a33 - g3 * p3, a34 - g3 * p4, a35 - g3 * p5],
-        [a40 - g4 * p0, a41 - g4 * p1, a42 - g4 * p2, a43 - g4 * p3, a44 - g4 * p4, a45 - g4 * p5],
-        [a50 - g5 * p0, a51 - g5 * p1, a52 - g5 * p2, a53 - g5 * p3, a54 - g5 * p4, a55 - g5 * p5],
-    ]

@@ -22,29 +22,94 @@ def scalar_update(f: State, ph: list[float], variance: float, innovation: float)
     """The scalar Kalman update with ``ph`` = P Hᵀ and ``variance`` = H P Hᵀ + R:
     x += K ν and P -= K (P Hᵀ)ᵀ, with K = P Hᵀ / variance.
 
-    The five- and four-state filters (differential drive, planar holonomic) take an unrolled
-    row, twice as fast in plain Python and the same arithmetic, so the same result to the last
-    bit."""
+    The four-, five- and six-state filters take an unrolled update (:func:`updated5`), twice as
+    fast in plain Python and the same arithmetic, so the same result to the last bit."""
     gain = [v / variance for v in ph]
-    f.state = [x + g * innovation for x, g in zip(f.state, gain, strict=True)]
-    if len(ph) == 5:
-        h0, h1, h2, h3, h4 = ph
-        f.cov = [
-            [r0 - g * h0, r1 - g * h1, r2 - g * h2, r3 - g * h3, r4 - g * h4]
-            for (r0, r1, r2, r3, r4), g in zip(f.cov, gain, strict=True)
-        ]
-        return
-    if len(ph) == 4:  # the planar holonomic model's
-        h0, h1, h2, h3 = ph
-        f.cov = [
-            [r0 - g * h0, r1 - g * h1, r2 - g * h2, r3 - g * h3]
-            for (r0, r1, r2, r3), g in zip(f.cov, gain, strict=True)
-        ]
-        return
-    f.cov = [
-        [v - g * w for v, w in zip(row, ph, strict=True)]
-        for row, g in zip(f.cov, gain, strict=True)
+    f.state, f.cov = _UNROLLED.get(len(ph), updated)(f.state, f.cov, gain, ph, innovation)
+
+
+def updated(
+    s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
+) -> tuple[list[float], Matrix]:
+    """x + K ν and P − K (P Hᵀ)ᵀ, with K the ``gain``."""
+    state = [x + g * innovation for x, g in zip(s, gain, strict=True)]
+    return state, [
+        [v - g * w for v, w in zip(row, ph, strict=True)] for row, g in zip(cov, gain, strict=True)
     ]
+
+
+def updated4(
+    s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
+) -> tuple[list[float], Matrix]:
+    """:func:`updated5` for a four-state filter."""
+    g0, g1, g2, g3 = gain
+    p0, p1, p2, p3 = ph
+    x0, x1, x2, x3 = s
+    state = [x0 + g0 * innovation, x1 + g1 * innovation, x2 + g2 * innovation, x3 + g3 * innovation]
+    (a00, a01, a02, a03), (a10, a11, a12, a13), (a20, a21, a22, a23), (a30, a31, a32, a33) = cov
+    return state, [
+        [a00 - g0 * p0, a01 - g0 * p1, a02 - g0 * p2, a03 - g0 * p3],
+        [a10 - g1 * p0, a11 - g1 * p1, a12 - g1 * p2, a13 - g1 * p3],
+        [a20 - g2 * p0, a21 - g2 * p1, a22 - g2 * p2, a23 - g2 * p3],
+        [a30 - g3 * p0, a31 - g3 * p1, a32 - g3 * p2, a33 - g3 * p3],
+    ]
+
+
+def updated5(
+    s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
+) -> tuple[list[float], Matrix]:
+    """x + K ν and P − K (P Hᵀ)ᵀ for a five-state filter, unrolled."""
+    g0, g1, g2, g3, g4 = gain
+    p0, p1, p2, p3, p4 = ph
+    x0, x1, x2, x3, x4 = s
+    state = [
+        x0 + g0 * innovation,
+        x1 + g1 * innovation,
+        x2 + g2 * innovation,
+        x3 + g3 * innovation,
+        x4 + g4 * innovation,
+    ]
+    (a00, a01, a02, a03, a04), (a10, a11, a12, a13, a14), (a20, a21, a22, a23, a24) = cov[:3]
+    (a30, a31, a32, a33, a34), (a40, a41, a42, a43, a44) = cov[3:]
+    return state, [
+        [a00 - g0 * p0, a01 - g0 * p1, a02 - g0 * p2, a03 - g0 * p3, a04 - g0 * p4],
+        [a10 - g1 * p0, a11 - g1 * p1, a12 - g1 * p2, a13 - g1 * p3, a14 - g1 * p4],
+        [a20 - g2 * p0, a21 - g2 * p1, a22 - g2 * p2, a23 - g2 * p3, a24 - g2 * p4],
+        [a30 - g3 * p0, a31 - g3 * p1, a32 - g3 * p2, a33 - g3 * p3, a34 - g3 * p4],
+        [a40 - g4 * p0, a41 - g4 * p1, a42 - g4 * p2, a43 - g4 * p3, a44 - g4 * p4],
+    ]
+
+
+def updated6(
+    s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
+) -> tuple[list[float], Matrix]:
+    """:func:`updated5` for a six-state filter."""
+    g0, g1, g2, g3, g4, g5 = gain
+    p0, p1, p2, p3, p4, p5 = ph
+    x0, x1, x2, x3, x4, x5 = s
+    state = [
+        x0 + g0 * innovation,
+        x1 + g1 * innovation,
+        x2 + g2 * innovation,
+        x3 + g3 * innovation,
+        x4 + g4 * innovation,
+        x5 + g5 * innovation,
+    ]
+    (a00, a01, a02, a03, a04, a05), (a10, a11, a12, a13, a14, a15) = cov[:2]
+    (a20, a21, a22, a23, a24, a25), (a30, a31, a32, a33, a34, a35) = cov[2:4]
+    (a40, a41, a42, a43, a44, a45), (a50, a51, a52, a53, a54, a55) = cov[4:]
+    return state, [
+        [a00 - g0 * p0, a01 - g0 * p1, a02 - g0 * p2, a03 - g0 * p3, a04 - g0 * p4, a05 - g0 * p5],
+        [a10 - g1 * p0, a11 - g1 * p1, a12 - g1 * p2, a13 - g1 * p3, a14 - g1 * p4, a15 - g1 * p5],
+        [a20 - g2 * p0, a21 - g2 * p1, a22 - g2 * p2, a23 - g2 * p3, a24 - g2 * p4, a25 - g2 * p5],
+        [a30 - g3 * p0, a31 - g3 * p1, a32 - g3 * p2, a33 - g3 * p3, a34 - g3 * p4, a35 - g3 * p5],
+        [a40 - g4 * p0, a41 - g4 * p1, a42 - g4 * p2, a43 - g4 * p3, a44 - g4 * p4, a45 - g4 * p5],
+        [a50 - g5 * p0, a51 - g5 * p1, a52 - g5 * p2, a53 - g5 * p3, a54 - g5 * p4, a55 - g5 * p5],
+    ]
+
+
+#: The unrolled :func:`updated` by the state's size.
+_UNROLLED = {4: updated4, 5: updated5, 6: updated6}
 
 
 #: The robust likelihood's outlier density (per metre of range error): a share of about 5% of
