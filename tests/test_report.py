@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from matplotlib.quiver import Quiver
 
-from augbot.analysis.evaluation import evaluate_data, load
+from augbot.analysis.evaluation import Evaluation, RecordingData, evaluate_data, load
 from augbot.analysis.report import FIGURES, HEADING_ARROWS, figures, pyplot
 from augbot.cli import main
 from tests.conftest import CONFIGS, only_estimators
@@ -35,11 +35,19 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
     return room_run(tmp_path_factory.mktemp("room"), 5), 5
 
 
-def test_each_figure_has_its_panels_and_lines(run: tuple[Path, int], tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def scored(run: tuple[Path, int]) -> tuple[RecordingData, Evaluation]:
+    """The run read and scored once for the module's tests (the report reads it on its own)."""
+    data = load(run[0])
+    return data, evaluate_data(data)
+
+
+def test_each_figure_has_its_panels_and_lines(
+    run: tuple[Path, int], scored: tuple[RecordingData, Evaluation]
+) -> None:
     path, laps = run
     plt = pyplot()
-    data = load(path)
-    evaluation = evaluate_data(data)
+    data, evaluation = scored
     made = figures(plt, data, evaluation)
     names = sorted(data.estimates)
     assert data.config is not None
@@ -96,7 +104,9 @@ def test_each_figure_has_its_panels_and_lines(run: tuple[Path, int], tmp_path: P
         plt.close(figure)
 
 
-def test_report_writes_png_and_svg_of_each(run: tuple[Path, int], tmp_path: Path) -> None:
+def test_report_writes_png_and_svg_of_each(
+    run: tuple[Path, int], scored: tuple[RecordingData, Evaluation], tmp_path: Path
+) -> None:
     path, _ = run
     out = tmp_path / "report"
     assert main(["report", str(path), "--out", str(out)]) == 0
@@ -107,7 +117,7 @@ def test_report_writes_png_and_svg_of_each(run: tuple[Path, int], tmp_path: Path
     # the heading errors, in their own table
     summary = (out / "summary.md").read_text()
     assert "Heading error (degrees)" in summary
-    ekf = evaluate_data(load(path)).heading["ekf"]
+    ekf = scored[1].heading["ekf"]
     assert f"| ekf | {ekf.n} | {ekf.rmse_m:.1f} |" in summary
 
 

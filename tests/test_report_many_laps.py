@@ -12,11 +12,16 @@ import pytest
 
 from tests.test_report import (
     room_run,
+    scored,
     test_each_figure_has_its_panels_and_lines,
     test_report_writes_png_and_svg_of_each,
 )
 
-__all__ = ["test_each_figure_has_its_panels_and_lines", "test_report_writes_png_and_svg_of_each"]
+__all__ = [
+    "scored",
+    "test_each_figure_has_its_panels_and_lines",
+    "test_report_writes_png_and_svg_of_each",
+]
 
 LAPS = 12
 pytestmark = pytest.mark.timeout(600)  # the 12-lap run and its report take a minute or two

@@ -140,17 +140,25 @@ def test_decawave_passes_a_fix_of_unknown_quality_unless_a_minimum_is_set() -> N
     assert strict.rejected["quality_unknown"] == 1
 
 
+INSERTED = ",.[]=-0123456789eEnaNxDISTPOS \x00\xff"
+REPLACED = "0123456789,.[]"
+
+
 def mutate(rng: random.Random, line: str) -> str:
+    """1-4 deletions, insertions or replacements at random places. Every draw is one
+    ``rng.random()`` scaled (``randrange`` and ``choice`` cost ten times as much: half a million
+    lines took 8 s to make)."""
+    draw = rng.random
     chars = list(line)
-    for _ in range(rng.randint(1, 4)):
-        op = rng.random()
-        i = rng.randrange(len(chars) + 1)
+    for _ in range(1 + int(draw() * 4)):
+        op = draw()
+        i = int(draw() * (len(chars) + 1))
         if op < 0.3 and chars:
             del chars[min(i, len(chars) - 1)]
         elif op < 0.6:
-            chars.insert(i, rng.choice(",.[]=-0123456789eEnaNxDISTPOS \x00\xff"))
+            chars.insert(i, INSERTED[int(draw() * len(INSERTED))])
         elif chars:
-            chars[min(i, len(chars) - 1)] = rng.choice("0123456789,.[]")
+            chars[min(i, len(chars) - 1)] = REPLACED[int(draw() * len(REPLACED))]
     return "".join(chars)
 
 
@@ -490,9 +498,9 @@ def mutated_lines(rng: random.Random, valid: list[str], n: int) -> list[bytes]:
     out = []
     for k in range(n):
         if k % 3 == 0:
-            line = rng.randbytes(rng.randrange(0, 80)).decode("latin-1")
+            line = rng.randbytes(int(rng.random() * 80)).decode("latin-1")
         else:
-            line = mutate(rng, rng.choice(valid))
+            line = mutate(rng, valid[int(rng.random() * len(valid))])
         out.append(line.replace("\r", " ").replace("\n", " ").encode("latin-1") + b"\r\n")
     return out
 
