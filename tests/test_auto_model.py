@@ -10,6 +10,7 @@ import random
 import pytest
 
 from augbot.config import load_config
+from augbot.estimators.differential_drive import OFFSET
 from augbot.estimators.dimensions import choose
 from augbot.estimators.ekf import Ekf
 from augbot.estimators.kalman.noise import RangeNoise
@@ -112,12 +113,35 @@ def test_a_robot_with_uncalibrated_ranges_is_still_taken_for_what_it_is() -> Non
     ekf = Ekf.from_config(config("estimators.ekf.motion_model='differential_drive'"))
     alone = run(ekf, 0.0, long=LONG)
     f = ekf.bank.current("t")
-    assert f is not None and f.state[-1] == pytest.approx(0.2, abs=0.05)
+    assert f is not None and f.state[OFFSET] == pytest.approx(0.2, abs=0.05)
     plain = config("estimators.ekf.motion_model='differential_drive'",
                    "estimators.ekf.range_offset=false")  # fmt: skip
     without = run(Ekf.from_config(plain), 0.0, long=LONG)
     # measured: 0.085 m with it (what is left is each link's own bias), 0.148 m without
     assert rms([err for _, err in alone[100:]]) < 0.7 * rms([err for _, err in without[100:]])
+
+
+def test_a_compass_mounted_off_is_learnt_and_the_robot_still_found() -> None:
+    """A compass that reads 12° more than the heading (mounted turned, a field bent indoors):
+    the differential-drive filter carries the compass's offset as a state and finds it from the
+    direction of travel the ranges give. Before, the compass pulled its heading 12° off the
+    travel, its ranges fitted worse than the holonomic model's, and the robot was taken as
+    holonomic (``sim.toml`` with ``sim.imu.heading_offset_deg=10``: 98% of the time, ``ekf``
+    0.166 -> 0.232 m)."""
+    turned = math.radians(12)
+    auto = run(Ekf.from_config(config()), turned, seconds=60)
+    settled = [e for e, _ in auto[150:]]
+    share = sum((e.model_probabilities or {}).get(DIFFERENTIAL_DRIVE, 0.0) > 0.5
+                for e in settled) / len(settled)  # fmt: skip
+    assert share > 0.9
+    travel = [0.5 * e.stamp_ns / 1e9 / 3.0 + math.pi / 2 for e in settled]
+    off = [abs(math.remainder(e.yaw_rad - t, math.tau))
+           for e, t in zip(settled, travel, strict=True) if e.yaw_rad is not None]  # fmt: skip
+    assert len(off) > 0.9 * len(settled) and max(off) < math.radians(4)
+    forced = Ekf.from_config(config("estimators.ekf.motion_model='differential_drive'"))
+    run(forced, turned, seconds=60)
+    f = forced.bank.current("t")
+    assert f is not None and f.state[-1] == pytest.approx(turned, abs=math.radians(2))
 
 
 def test_without_a_compass_the_differential_drive_heading_is_not_published() -> None:

@@ -91,6 +91,7 @@ def random_filter(rng: random.Random, n: int) -> Filter:
         (4, None, None),
         (5, None, 4),
         (6, None, 5),  # the differential-drive filter with the offset
+        (7, None, 5),  # ... and the compass's offset
         (6, None, None),
         (6, 2, None),
         (6, 4, None),
@@ -136,7 +137,7 @@ def test_the_written_out_loop_is_its_parts_to_the_last_bit(n, z_index, offset_in
     assert counts["downweighted"] > 30
 
 
-@pytest.mark.parametrize("n", [3, 4, 5, 6, 7])
+@pytest.mark.parametrize("n", [3, 4, 5, 6, 7, 8])
 def test_the_unrolled_scalar_update_is_the_plain_one_to_the_last_bit(n: int) -> None:
     """:func:`scalar_update` (the compass, the height prior) through the unrolled updates."""
     rng = random.Random(n)

@@ -145,14 +145,17 @@ def test_a_fixed_lag_smoother_equals_the_whole_recording_one_and_holds_little(
         e.stamp_ns for e in everything
     ]
     by_stamp = {e.stamp_ns: e for e in everything}
-    worst = max(
-        math.hypot(e.position.x - by_stamp[e.stamp_ns].position.x,
-                   e.position.y - by_stamp[e.stamp_ns].position.y)
+    start = everything[0].stamp_ns
+    apart = [
+        (math.hypot(e.position.x - by_stamp[e.stamp_ns].position.x,
+                    e.position.y - by_stamp[e.stamp_ns].position.y), e.stamp_ns - start)
         for e in lagged_all
-    )  # fmt: skip
-    # 1.2 cm (0.95 cm before the differential-drive model carried the ranges' common offset:
-    # a state that barely drifts, which input past the lag still tells of)
-    assert worst < 0.015
+    ]  # fmt: skip
+    # the differential-drive filter's states that barely drift (the ranges' common offset, the
+    # compass's own) are what input past the lag still tells of: measured 1.2 cm apart once the
+    # compass's offset is learnt, 3.1 cm in the first 40 s (0.95 cm before both were states)
+    assert max(d for d, t in apart if t > 40e9) < 0.015
+    assert max(d for d, _ in apart) < 0.04
     assert longest <= 2 * 10 * 60 + 60  # 2 lags of 50 Hz IMU + 10 Hz UWB steps, and a margin
 
 

@@ -6,7 +6,11 @@ the ranges are calibrated), as in :mod:`~augbot.estimators.holonomic`: uncalibra
 long by about the antenna delay, and a filter without that state predicts them worse than one
 with it. Under the ``auto`` model the two would then be told apart by the offset, not by the
 motion: an AlphaBot2 with ranges 0.12–0.28 m long was taken as holonomic 99.97% of the time,
-and published no heading.
+and published no heading. Last, the compass's own offset (``estimators.ekf.compass_bias``, on
+by default): the compass reads heading plus that offset, a mounting turned a little or a field
+bent indoors, which the ranges tell apart from the heading through the motion. Without it, a
+compass 10° off (``sim.toml`` seed 1) made ``ekf`` 0.166 → 0.232 m, the model holonomic 98% of
+the time and the heading 9.9° off; with it 0.167 m, differential drive, 2.2°.
 
 * Each IMU sample predicts the state to its stamp (its forward acceleration drives the speed when
   ``use_accel`` is on) and then corrects the heading with the compass yaw.
@@ -63,6 +67,11 @@ log = logging.getLogger(__name__)
 
 N = 5
 X, Y, HEADING, SPEED, TURN = range(N)
+#: The compass offset's start-up uncertainty (a mounting error, a bent field) and its drift.
+INITIAL_COMPASS_BIAS_STD = math.radians(10.0)
+COMPASS_BIAS_DRIFT = math.radians(0.01)  # rad/√s
+#: ... and its bound: an offset larger than this is no mounting error (see :class:`CompassCheck`).
+COMPASS_BIAS_MAX = math.radians(20.0)
 #: The ranges' common offset's index in the state, when it is one, and its drift (m/√s): a
 #: tenth of the holonomic model's. The antenna delay does not wander; a freer offset soaks up
 #: range noise, measured on ``sim.toml`` seed 1 (5 anchors, σ 0.5 m, no offset): ``ekf`` 0.1641 m
@@ -138,22 +147,19 @@ class CompassCheck:
 
 def _jacobian(c: float, s: float, speed: float, dt: float, n: int = N) -> Matrix:
     """The motion model's transition Jacobian at heading (cos c, sin s) and ``speed``, for a
-    state of ``n`` (with the offset, a sixth, carried as it is)."""
+    state of ``n`` (the offsets after the fifth carried as they are)."""
+    rows: Matrix = [
+        [1, 0, -speed * s * dt, c * dt, 0],
+        [0, 1, speed * c * dt, s * dt, 0],
+        [0, 0, 1, 0, dt],
+        [0, 0, 0, 1, 0],
+        [0, 0, 0, 0, 1],
+    ]
     if n == N:
-        return [
-            [1, 0, -speed * s * dt, c * dt, 0],
-            [0, 1, speed * c * dt, s * dt, 0],
-            [0, 0, 1, 0, dt],
-            [0, 0, 0, 1, 0],
-            [0, 0, 0, 0, 1],
-        ]
-    return [
-        [1, 0, -speed * s * dt, c * dt, 0, 0],
-        [0, 1, speed * c * dt, s * dt, 0, 0],
-        [0, 0, 1, 0, dt, 0],
-        [0, 0, 0, 1, 0, 0],
-        [0, 0, 0, 0, 1, 0],
-        [0, 0, 0, 0, 0, 1],
+        return rows
+    rest = [0.0] * (n - N)
+    return [r + rest for r in rows] + [
+        [1.0 if j == k else 0.0 for j in range(n)] for k in range(N, n)
     ]
 
 
@@ -187,6 +193,11 @@ class DifferentialDriveFilters(FilterBank):
         if settings.range_offset and not common.calibrated:
             self.offset_index = OFFSET
         self.n = N if self.offset_index is None else N + 1
+        #: The compass offset's index in the state (last), when it is one.
+        self.bias_index: int | None = None
+        if settings.compass_bias:
+            self.bias_index = self.n
+            self.n += 1
         #: With several tags on a body (``body.lever_arms``): an IMU sample of the body or of
         #: any of its tags is every tag's (one compass turns them all).
         self._body_tags = tuple(common.lever_arms)
@@ -225,10 +236,13 @@ class DifferentialDriveFilters(FilterBank):
         check = self._compass.get(sample.tag_id)
         if check is None:
             check = self._compass[sample.tag_id] = CompassCheck()
+        # the check reads the compass as it is: a compass turned far against the direction of
+        # travel and a body moving sideways look alike, and the offset learnt is kept small
         check.reading(yaw)
+        f = self._filters.get(sample.tag_id)
+        b = self.bias_index
         if check.trusted:
             self._last_yaw[sample.tag_id] = yaw
-        f = self._filters.get(sample.tag_id)
         if f is None:
             return
         if why := time_break(f.stamp_ns, sample.stamp_ns, self.max_gap_ns):
@@ -238,7 +252,11 @@ class DifferentialDriveFilters(FilterBank):
         if not self._predict(f, sample.stamp_ns, sample.linear_acceleration.x):
             return
         if check.trusted:
-            heading_update(f, yaw, index=HEADING, noise=self.heading_var)
+            heading_update(f, yaw, index=HEADING, noise=self.heading_var, bias=b)
+            if b is not None and abs(f.state[b]) > COMPASS_BIAS_MAX:
+                # beyond a mounting error: held at the bound (a body carried sideways is not a
+                # compass turned 90°, and this model is not to fit it by turning its compass)
+                f.state[b] = math.copysign(COMPASS_BIAS_MAX, f.state[b])
         else:
             self.rejected["compass_unused"] += 1
 
@@ -278,6 +296,14 @@ class DifferentialDriveFilters(FilterBank):
         state = [fix.x, fix.y, heading or 0.0, 0.0, 0.0]
         if self.offset_index is not None:
             cov[OFFSET][OFFSET] = INITIAL_OFFSET_STD**2
+            state.append(0.0)
+        if (b := self.bias_index) is not None:
+            # the heading is the compass's less its offset: as uncertain, and against it
+            v = INITIAL_COMPASS_BIAS_STD**2
+            cov[b][b] = v
+            if heading is not None:
+                cov[HEADING][HEADING] += v
+                cov[HEADING][b] = cov[b][HEADING] = -v
             state.append(0.0)
         return Filter(state, cov, frame.stamp_ns)
 
@@ -330,7 +356,12 @@ class DifferentialDriveFilters(FilterBank):
         a0 = [x0 + g02 * x2 + g03 * x3 for x0, x2, x3 in zip(p0, p2, p3, strict=True)]
         a1 = [x1 + g12 * x2 + g13 * x3 for x1, x2, x3 in zip(p1, p2, p3, strict=True)]
         a2 = [x2 + dt * x4 for x2, x4 in zip(p2, p4, strict=True)]
-        if offset:
+        if len(offset) == 2:  # the ranges' offset and the compass's
+            rows = [
+                [r0 + g02 * r2 + g03 * r3, r1 + g12 * r2 + g13 * r3, r2 + dt * r4, r3, r4, r5, r6]
+                for r0, r1, r2, r3, r4, r5, r6 in (a0, a1, a2, p3, p4, *offset)
+            ]
+        elif offset:
             rows = [
                 [r0 + g02 * r2 + g03 * r3, r1 + g12 * r2 + g13 * r3, r2 + dt * r4, r3, r4, r5]
                 for r0, r1, r2, r3, r4, r5 in (a0, a1, a2, p3, p4, offset[0])
@@ -349,8 +380,10 @@ class DifferentialDriveFilters(FilterBank):
         rows[HEADING][TURN] += qt * dt**2 / 2
         rows[TURN][HEADING] += qt * dt**2 / 2
         rows[TURN][TURN] += qt * dt
-        if offset:
+        if self.offset_index is not None:
             rows[OFFSET][OFFSET] += OFFSET_DRIFT**2 * dt
+        if self.bias_index is not None:
+            rows[self.bias_index][self.bias_index] += COMPASS_BIAS_DRIFT**2 * dt
         f.cov = rows
         if f.trace is not None:
             trace_predicted(f)

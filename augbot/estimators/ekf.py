@@ -47,6 +47,11 @@ class EkfConfig(FilterSettings, RobustSettings):
     enabled: bool = True
     #: Compass heading noise the filter assumes (deg).
     heading_std_deg: PositiveFloat = 4.0
+    #: Differential-drive model: estimate the compass's own offset (a mounting turned a little,
+    #: a field bent indoors, what ``augbot calibrate`` measures) as a state, on top of
+    #: ``estimators.heading_offset_deg``: the ranges tell the direction of travel, the model says
+    #: it is the heading, and the compass is read against both.
+    compass_bias: bool = True
     #: Drive the speed with the IMU's forward acceleration (off: speed is a random walk).
     use_accel: bool = True
     #: ``auto``: both models below side by side, weighted per tag by how well each predicts the
