@@ -116,9 +116,9 @@ def _kernels(
     if z is None and n == 4:
         return _ph4, updated4
     if z is None and n == 6:
-        return (_ph6_planar if o != 5 else _ph6_offset), updated6
+        return (_ph6_planar if o != 5 else _ph_drive_offset), updated6
     if z is None and n == 7 and o == 5:
-        return _ph7_offset, updated7
+        return _ph_drive_offset, updated7
     if z is not None and o is None and n == 6:
         return _ph6, updated6
     return _ph, updated
@@ -194,34 +194,22 @@ def _ph5_offset(
     return ph, h0 * p0 + h1 * p1 + (2 * p4 + c4)
 
 
-def _ph6_offset(
+def _ph_drive_offset(
     cov: Matrix, h: tuple[float, float, float], z: int | None, o: int | None
 ) -> tuple[list[float], float]:
-    """:func:`_ph5_offset` for the six-state differential-drive filter with the offset last."""
+    """:func:`_ph5_offset` for the differential-drive filter: the ranges' offset sixth, and the
+    compass's last when it is a state (six or seven states)."""
     h0, h1, _ = h
-    r0, r1, r2, r3, r4, r5 = cov
+    r0, r1, r2, r3, r4, r5, *compass = cov
     p0 = r0[0] * h0 + r0[1] * h1
     p1 = r1[0] * h0 + r1[1] * h1
     p5 = r5[0] * h0 + r5[1] * h1
     c5 = r5[5]
     ph = [p0 + r0[5], p1 + r1[5], r2[0] * h0 + r2[1] * h1 + r2[5], r3[0] * h0 + r3[1] * h1 + r3[5],
           r4[0] * h0 + r4[1] * h1 + r4[5], p5 + c5]  # fmt: skip
-    return ph, h0 * p0 + h1 * p1 + (2 * p5 + c5)
-
-
-def _ph7_offset(
-    cov: Matrix, h: tuple[float, float, float], z: int | None, o: int | None
-) -> tuple[list[float], float]:
-    """:func:`_ph5_offset` for the seven-state differential-drive filter: the ranges' offset
-    sixth, the compass's last."""
-    h0, h1, _ = h
-    r0, r1, r2, r3, r4, r5, r6 = cov
-    p0 = r0[0] * h0 + r0[1] * h1
-    p1 = r1[0] * h0 + r1[1] * h1
-    p5 = r5[0] * h0 + r5[1] * h1
-    c5 = r5[5]
-    ph = [p0 + r0[5], p1 + r1[5], r2[0] * h0 + r2[1] * h1 + r2[5], r3[0] * h0 + r3[1] * h1 + r3[5],
-          r4[0] * h0 + r4[1] * h1 + r4[5], p5 + c5, r6[0] * h0 + r6[1] * h1 + r6[5]]  # fmt: skip
+    if compass:
+        (r6,) = compass
+        ph.append(r6[0] * h0 + r6[1] * h1 + r6[5])
     return ph, h0 * p0 + h1 * p1 + (2 * p5 + c5)
 
 

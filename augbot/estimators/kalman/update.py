@@ -112,18 +112,8 @@ def updated7(
     s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
 ) -> tuple[list[float], Matrix]:
     """:func:`updated5` for a seven-state filter (a row at a time: the same arithmetic)."""
-    g0, g1, g2, g3, g4, g5, g6 = gain
     p0, p1, p2, p3, p4, p5, p6 = ph
-    x0, x1, x2, x3, x4, x5, x6 = s
-    state = [
-        x0 + g0 * innovation,
-        x1 + g1 * innovation,
-        x2 + g2 * innovation,
-        x3 + g3 * innovation,
-        x4 + g4 * innovation,
-        x5 + g5 * innovation,
-        x6 + g6 * innovation,
-    ]
+    state = [x + g * innovation for x, g in zip(s, gain, strict=True)]
     return state, [
         [a0 - g * p0, a1 - g * p1, a2 - g * p2, a3 - g * p3, a4 - g * p4, a5 - g * p5, a6 - g * p6]
         for (a0, a1, a2, a3, a4, a5, a6), g in zip(cov, gain, strict=True)
