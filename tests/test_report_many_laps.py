@@ -1,8 +1,9 @@
-"""The report's figure tests of ``test_report.py`` on a 12-lap run: boxes across every lap, every
+"""The report's figure tests of ``test_report.py`` on an 8-lap run: boxes across every lap, every
 track thinned to its arrows, the files within their size. What grows with the laps is drawn
 rasterised at a fixed size (points, tracks) or in fixed numbers (arrows, median bins, boxes), so
-12 laps (more than twice the 5 of ``test_report.py``) check what 50 would; 50 took a third of
-the suite's CPU (docs/guide/recordings.md has the 50-lap figures, measured)."""
+8 laps (over half as many again as the 5 of ``test_report.py``: what grows shows) check what 50
+would; 50 took a third of the suite's CPU, 12 a fifteenth (docs/guide/recordings.md has the
+50-lap figures, measured). The 5-lap report's SVGs are 0.1-0.5 MB against the 3 MB allowed."""
 
 from __future__ import annotations
 
@@ -23,8 +24,8 @@ __all__ = [
     "test_report_writes_png_and_svg_of_each",
 ]
 
-LAPS = 12
-pytestmark = pytest.mark.timeout(600)  # the 12-lap run and its report take a minute or two
+LAPS = 8
+pytestmark = pytest.mark.timeout(600)  # the 8-lap run and its report take a minute or two
 
 
 @pytest.fixture(scope="module")
