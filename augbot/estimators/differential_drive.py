@@ -178,6 +178,10 @@ class DifferentialDriveFilters(FilterBank):
         """``advise``: when the compass disagrees, suggest the holonomic model in the warning
         (not when the multiple-model EKF already runs it beside this one)."""
         self.advise = advise
+        #: Publish the heading only while the tag's compass is fused (the multiple-model EKF's
+        #: choice: without one the heading is only the direction of travel; see
+        #: :meth:`compass_fused`).
+        self.heading_needs_compass = False
         self.use_accel = settings.use_accel
         self.heading_offset = math.radians(common.heading_offset_deg)
         self._last_yaw: dict[str, float] = {}
@@ -320,7 +324,9 @@ class DifferentialDriveFilters(FilterBank):
             self.name,
             Point(f.state[X], f.state[Y], self.height),
             covariance,
-            wrap_angle(f.state[HEADING]),
+            wrap_angle(f.state[HEADING])
+            if not self.heading_needs_compass or self.compass_fused(frame.tag_id)
+            else None,
             anchors,
             gdop,
             z_from_prior=True,

@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from augbot.estimators import Common
@@ -94,6 +94,9 @@ class MultipleModelFilters:
         self._drive = DifferentialDriveFilters(
             settings, common, name, self.model_counters[DIFFERENTIAL_DRIVE], advise=False
         )
+        # without a compass its heading is the direction of travel, which the models' odds do
+        # not make the way the platform faces (a trolley pushed sideways or back)
+        self._drive.heading_needs_compass = True
         self.models: dict[str, FilterBank] = {
             DIFFERENTIAL_DRIVE: self._drive,
             HOLONOMIC: HolonomicFilters(settings, common, name, self.model_counters[HOLONOMIC]),
@@ -136,11 +139,6 @@ class MultipleModelFilters:
             scores[model] = gate.loglik if gate.scored else None
         if not estimates:
             return []
-        drive = estimates.get(DIFFERENTIAL_DRIVE)
-        if drive is not None and not self._drive.compass_fused(message.tag_id):
-            # without a compass its heading is the direction of travel, which the models'
-            # odds do not make the way the platform faces (a trolley pushed sideways or back)
-            estimates[DIFFERENTIAL_DRIVE] = replace(drive, yaw_rad=None)
         belief = self._beliefs.get(message.tag_id)
         if belief is None:
             belief = self._beliefs[message.tag_id] = Belief()

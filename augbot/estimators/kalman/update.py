@@ -111,12 +111,81 @@ def updated6(
 def updated7(
     s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
 ) -> tuple[list[float], Matrix]:
-    """:func:`updated5` for a seven-state filter (a row at a time: the same arithmetic)."""
+    """:func:`updated5` for a seven-state filter (the differential-drive one with both offsets)."""
     p0, p1, p2, p3, p4, p5, p6 = ph
+    g0, g1, g2, g3, g4, g5, g6 = gain
     state = [x + g * innovation for x, g in zip(s, gain, strict=True)]
+    a00, a01, a02, a03, a04, a05, a06 = cov[0]
+    a10, a11, a12, a13, a14, a15, a16 = cov[1]
+    a20, a21, a22, a23, a24, a25, a26 = cov[2]
+    a30, a31, a32, a33, a34, a35, a36 = cov[3]
+    a40, a41, a42, a43, a44, a45, a46 = cov[4]
+    a50, a51, a52, a53, a54, a55, a56 = cov[5]
+    a60, a61, a62, a63, a64, a65, a66 = cov[6]
     return state, [
-        [a0 - g * p0, a1 - g * p1, a2 - g * p2, a3 - g * p3, a4 - g * p4, a5 - g * p5, a6 - g * p6]
-        for (a0, a1, a2, a3, a4, a5, a6), g in zip(cov, gain, strict=True)
+        [
+            a00 - g0 * p0,
+            a01 - g0 * p1,
+            a02 - g0 * p2,
+            a03 - g0 * p3,
+            a04 - g0 * p4,
+            a05 - g0 * p5,
+            a06 - g0 * p6,
+        ],
+        [
+            a10 - g1 * p0,
+            a11 - g1 * p1,
+            a12 - g1 * p2,
+            a13 - g1 * p3,
+            a14 - g1 * p4,
+            a15 - g1 * p5,
+            a16 - g1 * p6,
+        ],
+        [
+            a20 - g2 * p0,
+            a21 - g2 * p1,
+            a22 - g2 * p2,
+            a23 - g2 * p3,
+            a24 - g2 * p4,
+            a25 - g2 * p5,
+            a26 - g2 * p6,
+        ],
+        [
+            a30 - g3 * p0,
+            a31 - g3 * p1,
+            a32 - g3 * p2,
+            a33 - g3 * p3,
+            a34 - g3 * p4,
+            a35 - g3 * p5,
+            a36 - g3 * p6,
+        ],
+        [
+            a40 - g4 * p0,
+            a41 - g4 * p1,
+            a42 - g4 * p2,
+            a43 - g4 * p3,
+            a44 - g4 * p4,
+            a45 - g4 * p5,
+            a46 - g4 * p6,
+        ],
+        [
+            a50 - g5 * p0,
+            a51 - g5 * p1,
+            a52 - g5 * p2,
+            a53 - g5 * p3,
+            a54 - g5 * p4,
+            a55 - g5 * p5,
+            a56 - g5 * p6,
+        ],
+        [
+            a60 - g6 * p0,
+            a61 - g6 * p1,
+            a62 - g6 * p2,
+            a63 - g6 * p3,
+            a64 - g6 * p4,
+            a65 - g6 * p5,
+            a66 - g6 * p6,
+        ],
     ]
 
 
