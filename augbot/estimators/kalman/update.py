@@ -86,15 +86,7 @@ def updated6(
     """:func:`updated5` for a six-state filter."""
     g0, g1, g2, g3, g4, g5 = gain
     p0, p1, p2, p3, p4, p5 = ph
-    x0, x1, x2, x3, x4, x5 = s
-    state = [
-        x0 + g0 * innovation,
-        x1 + g1 * innovation,
-        x2 + g2 * innovation,
-        x3 + g3 * innovation,
-        x4 + g4 * innovation,
-        x5 + g5 * innovation,
-    ]
+    state = [x + g * innovation for x, g in zip(s, gain, strict=True)]
     (a00, a01, a02, a03, a04, a05), (a10, a11, a12, a13, a14, a15) = cov[:2]
     (a20, a21, a22, a23, a24, a25), (a30, a31, a32, a33, a34, a35) = cov[2:4]
     (a40, a41, a42, a43, a44, a45), (a50, a51, a52, a53, a54, a55) = cov[4:]
