@@ -142,6 +142,13 @@ def test_a_compass_mounted_off_is_learnt_and_the_robot_still_found() -> None:
     run(forced, turned, seconds=60)
     f = forced.bank.current("t")
     assert f is not None and f.state[-1] == pytest.approx(turned, abs=math.radians(2))
+    # calibrated ranges carry no range offset: the compass's is the sixth state
+    calibrated = Ekf.from_config(config("estimators.ekf.motion_model='differential_drive'",
+                                        "estimators.range_bias_m={A0 = 0.0}"))  # fmt: skip
+    run(calibrated, turned, seconds=60)
+    f = calibrated.bank.current("t")
+    assert f is not None and len(f.state) == 6
+    assert f.state[-1] == pytest.approx(turned, abs=math.radians(2))
 
 
 def test_without_a_compass_the_differential_drive_heading_is_not_published() -> None:

@@ -354,8 +354,8 @@ class DifferentialDriveFilters(FilterBank):
         if self.use_accel and accel is not None:
             s[SPEED] = speed + accel * dt
         # P = F P Fᵀ + Q, with F = I + G and G non-zero only at (0,2) (0,3) (1,2) (1,3) (2,4):
-        # F P changes rows 0-2, (F P) Fᵀ then columns 0-2 of every row (the offset's row and
-        # column, when there, only there)
+        # F P changes rows 0-2, (F P) Fᵀ then columns 0-2 of every row (the offsets' rows and
+        # columns, when there, only there)
         g02, g03 = -speed * si * dt, c * dt
         g12, g13 = speed * c * dt, si * dt
         p0, p1, p2, p3, p4, *offset = f.cov
@@ -367,7 +367,7 @@ class DifferentialDriveFilters(FilterBank):
                 [r0 + g02 * r2 + g03 * r3, r1 + g12 * r2 + g13 * r3, r2 + dt * r4, r3, r4, r5, r6]
                 for r0, r1, r2, r3, r4, r5, r6 in (a0, a1, a2, p3, p4, *offset)
             ]
-        elif offset:
+        elif offset:  # one of them (calibrated ranges, or the compass's not estimated)
             rows = [
                 [r0 + g02 * r2 + g03 * r3, r1 + g12 * r2 + g13 * r3, r2 + dt * r4, r3, r4, r5]
                 for r0, r1, r2, r3, r4, r5 in (a0, a1, a2, p3, p4, offset[0])
