@@ -151,6 +151,36 @@ def test_a_compass_mounted_off_is_learnt_and_the_robot_still_found() -> None:
     assert f.state[-1] == pytest.approx(turned, abs=math.radians(2))
 
 
+def test_a_restart_keeps_what_the_filter_learnt_of_the_offsets() -> None:
+    """A burst of frames the filter must refuse (every range 3 m long) restarts it from a fix.
+    The ranges' common offset and the compass's are not in a fix: they go on (before, both
+    started again from zero, and the robot lost its heading's correction for a minute), and the
+    heading taken from the compass is the compass less its offset."""
+    turned = math.radians(12)
+    ekf = Ekf.from_config(config("estimators.ekf.motion_model='differential_drive'"))
+    run(ekf, turned, seconds=60, long=LONG)
+    before = ekf.bank.current("t")
+    assert before is not None
+    learnt = (before.state[OFFSET], before.state[-1])
+    assert learnt[1] == pytest.approx(turned, abs=math.radians(2))
+    rng = random.Random(9)
+    for k in range(3000, 3050):  # 50 Hz from 60 s, as run() goes on: 3 bad frames, 7 good
+        t = k * 20 * MS
+        angle = 0.5 * t / 1e9 / 3.0
+        x, y = 6.0 + 3.0 * math.cos(angle), 5.0 + 3.0 * math.sin(angle)
+        ekf.update(compass(t, angle + math.pi / 2 + turned))
+        if k % 5 == 0:
+            late = k < 3015
+            ekf.update(frame(t, x, y, rng, long=tuple(b + 3.0 * late for b in LONG)))
+    assert ekf.rejected["filter_restarted"] == 1
+    after = ekf.bank.current("t")
+    assert after is not None and after is not before
+    assert after.state[OFFSET] == pytest.approx(learnt[0], abs=0.02)
+    assert after.state[-1] == pytest.approx(learnt[1], abs=math.radians(1))
+    travel = 0.5 * after.stamp_ns / 1e9 / 3.0 + math.pi / 2
+    assert abs(math.remainder(after.state[2] - travel, math.tau)) < math.radians(5)
+
+
 def test_without_a_compass_the_differential_drive_heading_is_not_published() -> None:
     """No IMU, a tag standing still: the differential-drive model is the likelier (no speed
     across its heading to allow for), but its heading is then anything, and in motion only the

@@ -311,6 +311,22 @@ class DifferentialDriveFilters(FilterBank):
             state.append(0.0)
         return Filter(state, cov, frame.stamp_ns)
 
+    def _carry(self, old: Filter, new: Filter) -> None:
+        """The ranges' offset and the compass's go on; a heading taken from the compass is the
+        compass less the offset carried, as uncertain as both."""
+        if self.offset_index is not None:
+            self.carry_state(old, new, self.offset_index)
+        b = self.bias_index
+        if b is None:
+            return
+        had = new.cov[HEADING][b] != 0.0  # the new heading is the compass's
+        bias = self.carry_state(old, new, b)
+        if bias is not None and had:
+            v = new.cov[b][b]
+            new.state[HEADING] = wrap_angle(new.state[HEADING] - bias)
+            new.cov[HEADING][HEADING] = self.heading_var + v
+            new.cov[HEADING][b] = new.cov[b][HEADING] = -v
+
     def _predict_to(self, f: Filter, stamp_ns: int) -> bool:
         return self._predict(f, stamp_ns, None)
 

@@ -124,6 +124,8 @@ class FilterBank(ABC):
         self.restart_after = restart_after
         self.rejected = rejected
         self._filters: dict[str, Filter] = {}
+        #: A filter a restart replaced, by tag, until the new one starts (:meth:`_carry`).
+        self._carried: dict[str, Filter] = {}
         #: Each tag's learnt range noise (None: the configured noise for every range).
         self.noises = RangeNoises(range_var) if settings.learn_noise else None
         #: Traced filters (every filter started once :attr:`tracing` is set), by tag, in order.
@@ -190,7 +192,7 @@ class FilterBank(ABC):
             gated = len(applied) - len(f.used)
             f.bad_frames = f.bad_frames + 1 if gated > len(f.used) else 0
             if f.bad_frames >= self.restart_after:
-                f = self._restart(frame)
+                f = self._restart(frame, carry=True)
                 if f is None:
                     return None
         if f.cov[X][X] + f.cov[Y][Y] > LOST_VARIANCE or not all(map(math.isfinite, f.state)):
@@ -204,20 +206,50 @@ class FilterBank(ABC):
             self.rejected["ambiguous_geometry"] += 1
             return None
         if side == "other_side":
-            f = self._restart(frame)
+            f = self._restart(frame, carry=True)
         return f
 
-    def _restart(self, frame: UwbFrame) -> Filter | None:
+    def _restart(self, frame: UwbFrame, *, carry: bool = False) -> Filter | None:
+        """A new filter from ``frame``'s least-squares fix; with ``carry`` (a restart for a burst
+        of bad frames or the mirror side, not for a filter that diverged), what the old one had
+        learnt of the slow states (:meth:`_carry`) goes on in the new one."""
         self.rejected["filter_restarted"] += 1
-        close_step(self._filters.pop(frame.tag_id))
+        old = self._filters.pop(frame.tag_id)
+        close_step(old)
+        if carry:  # until a frame gives the new filter its fix
+            self._carried[frame.tag_id] = old
         return self._start(frame)
 
+    def _carry(self, old: Filter, new: Filter) -> None:  # noqa: B027 - a hook
+        """Put into ``new`` what ``old`` learnt of the states that change slowly and that a fix
+        does not give (the ranges' common offset and the like); none by default."""
+
+    @staticmethod
+    def carry_state(old: Filter, new: Filter, index: int) -> float | None:
+        """``old``'s estimate of state ``index`` into ``new``, with its variance and no
+        correlation with the rest (the new filter's other states are a fresh fix's), when it
+        is finite and learnt (less uncertain than ``new``'s start); the value carried, or None."""
+        value, variance = old.state[index], old.cov[index][index]
+        if not (math.isfinite(value) and 0.0 < variance < new.cov[index][index]):
+            return None
+        new.state[index] = value
+        for row in new.cov:
+            row[index] = 0.0
+        new.cov[index] = [0.0] * len(new.state)
+        new.cov[index][index] = variance
+        return value
+
     def _start(self, frame: UwbFrame) -> Filter | None:
+        """The tag's filter from ``frame``'s fix, with what the filter a restart replaced had
+        learnt (:meth:`_carry`)."""
         fix = self._init.solve(frame)
         if fix is None:
             self.rejected["waiting_for_first_fix"] += 1
             return None
         f = self._filters[frame.tag_id] = self._initial(fix, frame)
+        carried = self._carried.pop(frame.tag_id, None)
+        if carried is not None:
+            self._carry(carried, f)
         bias = self.bias.of(frame.tag_id)
         usable = [r for r in frame.ranges if corrected_range(r, bias) is not None]
         f.used = tuple(r.anchor_id for r in usable)
@@ -240,7 +272,9 @@ class FilterBank(ABC):
         return self._init.solve(frame)
 
     def forget(self, tag_id: str) -> None:
-        """Drop the tag's filter (its trace, if traced, ends there); the next frame starts one."""
+        """Drop the tag's filter (its trace, if traced, ends there); the next frame starts one,
+        afresh."""
+        self._carried.pop(tag_id, None)
         f = self._filters.pop(tag_id, None)
         if f is not None:
             close_step(f)
