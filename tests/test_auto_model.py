@@ -55,13 +55,15 @@ def run(
     seconds: float = 40.0,
     seed: int = 1,
     long: tuple[float, ...] = (0.0,) * len(ROOM),
+    start_s: float = 0.0,
 ) -> list[tuple[Estimate, float]]:
     """A tag driven round a circle of 3 m at 0.5 m/s, its compass ``facing`` off its travel
-    (0: a robot on two wheels; π/2: carried sideways; None: no IMU), its ranges ``long``; each
-    estimate beside its error."""
+    (0: a robot on two wheels; π/2: carried sideways; None: no IMU), its ranges ``long``, from
+    ``start_s`` for ``seconds``; each estimate beside its error."""
     rng = random.Random(seed)
     out = []
-    for k in range(int(seconds * 50)):
+    first = round(start_s * 50)
+    for k in range(first, first + int(seconds * 50)):
         t = k * 20 * MS
         angle = 0.5 * t / 1e9 / 3.0
         x, y = 6.0 + 3.0 * math.cos(angle), 5.0 + 3.0 * math.sin(angle)
@@ -163,15 +165,8 @@ def test_a_restart_keeps_what_the_filter_learnt_of_the_offsets() -> None:
     assert before is not None
     learnt = (before.state[OFFSET], before.state[-1])
     assert learnt[1] == pytest.approx(turned, abs=math.radians(2))
-    rng = random.Random(9)
-    for k in range(3000, 3050):  # 50 Hz from 60 s, as run() goes on: 3 bad frames, 7 good
-        t = k * 20 * MS
-        angle = 0.5 * t / 1e9 / 3.0
-        x, y = 6.0 + 3.0 * math.cos(angle), 5.0 + 3.0 * math.sin(angle)
-        ekf.update(compass(t, angle + math.pi / 2 + turned))
-        if k % 5 == 0:
-            late = k < 3015
-            ekf.update(frame(t, x, y, rng, long=tuple(b + 3.0 * late for b in LONG)))
+    run(ekf, turned, seconds=0.3, seed=9, long=tuple(b + 3.0 for b in LONG), start_s=60)  # 3 frames
+    run(ekf, turned, seconds=0.7, seed=10, long=LONG, start_s=60.3)
     assert ekf.rejected["filter_restarted"] == 1
     after = ekf.bank.current("t")
     assert after is not None and after is not before

@@ -2,9 +2,9 @@
 
 :func:`augbot.estimators.kalman.range.apply_ranges` inlines the gate
 (:meth:`RobustGate.noise`), the learnt noise (:meth:`RangeNoise.observe`) and the scalar update
-(:func:`scalar_update`), and unrolls the planar five- and four-state filters and the six-state 3D
-one. Here each random
-frame goes through both it and those parts range by range, and every number must be equal.
+(:func:`scalar_update`), and unrolls the planar four- to seven-state filters and the six-state 3D
+one. Here each random frame goes through both it and those parts range by range, and every
+number must be equal.
 """
 
 from __future__ import annotations

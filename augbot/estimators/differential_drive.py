@@ -314,8 +314,7 @@ class DifferentialDriveFilters(FilterBank):
     def _carry(self, old: Filter, new: Filter) -> None:
         """The ranges' offset and the compass's go on; a heading taken from the compass is the
         compass less the offset carried, as uncertain as both."""
-        if self.offset_index is not None:
-            self.carry_state(old, new, self.offset_index)
+        super()._carry(old, new)
         b = self.bias_index
         if b is None:
             return

@@ -220,9 +220,12 @@ class FilterBank(ABC):
             self._carried[frame.tag_id] = old
         return self._start(frame)
 
-    def _carry(self, old: Filter, new: Filter) -> None:  # noqa: B027 - a hook
+    def _carry(self, old: Filter, new: Filter) -> None:
         """Put into ``new`` what ``old`` learnt of the states that change slowly and that a fix
-        does not give (the ranges' common offset and the like); none by default."""
+        does not give: the ranges' common offset, when it is one (a model with more such states
+        adds its own)."""
+        if self.offset_index is not None:
+            self.carry_state(old, new, self.offset_index)
 
     @staticmethod
     def carry_state(old: Filter, new: Filter, index: int) -> float | None:

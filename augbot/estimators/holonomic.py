@@ -150,10 +150,6 @@ class HolonomicFilters(FilterBank):
             state.append(0.0)
         return Filter(state, cov, frame.stamp_ns)
 
-    def _carry(self, old: Filter, new: Filter) -> None:
-        if self.offset_index is not None:
-            self.carry_state(old, new, self.offset_index)
-
     def _predict_to(self, f: Filter, stamp_ns: int) -> bool:
         if stamp_ns < f.stamp_ns:
             self.rejected["out_of_order"] += 1

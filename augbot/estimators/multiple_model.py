@@ -91,14 +91,14 @@ class MultipleModelFilters:
             DIFFERENTIAL_DRIVE: Counter(),
             HOLONOMIC: Counter(),
         }
-        self._drive = DifferentialDriveFilters(
+        drive = DifferentialDriveFilters(
             settings, common, name, self.model_counters[DIFFERENTIAL_DRIVE], advise=False
         )
         # without a compass its heading is the direction of travel, which the models' odds do
         # not make the way the platform faces (a trolley pushed sideways or back)
-        self._drive.heading_needs_compass = True
+        drive.heading_needs_compass = True
         self.models: dict[str, FilterBank] = {
-            DIFFERENTIAL_DRIVE: self._drive,
+            DIFFERENTIAL_DRIVE: drive,
             HOLONOMIC: HolonomicFilters(settings, common, name, self.model_counters[HOLONOMIC]),
         }
         for bank in self.models.values():

@@ -110,7 +110,7 @@ def _kernels(
     n: int, z: int | None, o: int | None
 ) -> tuple[Callable[..., tuple[list[float], float]], Callable[..., tuple[list[float], Matrix]]]:
     """P Hᵀ's and the update's functions for an ``n``-state filter: unrolled for the planar
-    four-, five- and six-state filters and the six-state 3D one, general otherwise."""
+    four- to seven-state filters and the six-state 3D one, general otherwise."""
     if z is None and n == 5:
         return (_ph5 if o != 4 else _ph5_offset), updated5
     if z is None and n == 4:
@@ -216,7 +216,8 @@ def _ph_drive_offset(
 def _ph6_planar(
     cov: Matrix, h: tuple[float, float, float], z: int | None, o: int | None
 ) -> tuple[list[float], float]:
-    """:func:`_ph5` for a six-state filter (the differential-drive one with the offset)."""
+    """:func:`_ph5` for a planar six-state filter whose sixth state is not the ranges' offset
+    (the differential-drive one on calibrated ranges, with the compass's offset)."""
     h0, h1, _ = h
     r0, r1, r2, r3, r4, r5 = cov
     p0 = r0[0] * h0 + r0[1] * h1

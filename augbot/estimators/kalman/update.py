@@ -22,8 +22,8 @@ def scalar_update(f: State, ph: list[float], variance: float, innovation: float)
     """The scalar Kalman update with ``ph`` = P Hᵀ and ``variance`` = H P Hᵀ + R:
     x += K ν and P -= K (P Hᵀ)ᵀ, with K = P Hᵀ / variance.
 
-    The four-, five- and six-state filters take an unrolled update (:func:`updated5`), twice as
-    fast in plain Python and the same arithmetic, so the same result to the last bit."""
+    The four- to seven-state filters take an unrolled update (:func:`updated5`), twice as fast
+    in plain Python and the same arithmetic, so the same result to the last bit."""
     gain = [v / variance for v in ph]
     f.state, f.cov = _UNROLLED.get(len(ph), updated)(f.state, f.cov, gain, ph, innovation)
 
