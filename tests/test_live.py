@@ -492,8 +492,13 @@ def test_off_loopback_the_view_is_read_only_unless_control_is_enabled(tmp_path: 
     """Bound to 0.0.0.0 (reached here over loopback), a client can set neither the anchors nor
     an estimator's setting; with ``viz.control`` it can, and a WARNING names the address."""
     runs = {}
-    for control in (False, True):
-        port = free_port()
+    # two ports drawn before either server binds: the second draw may hand back the first port,
+    # free until its server starts (the second then failed: "Address already in use")
+    ports: list[int] = []
+    while len(ports) < 2:
+        if (port := free_port()) not in ports:
+            ports.append(port)
+    for control, port in zip((False, True), ports, strict=True):
         record = tmp_path / f"control_{control}.mcap"
         process = serving(port, record, "run", "--mode", "sim", "--speed", "2", "--duration",
                           "12", "--set", "viz.host='0.0.0.0'", "--set",
