@@ -21,6 +21,12 @@ grep -qs "Raspberry Pi" /proc/device-tree/model && on_pi=true
 if [ "$on_pi" = true ] && ! python3 -c 'import lgpio' 2>/dev/null; then
     missing="$missing python3-lgpio"
 fi
+# a C compiler and Python's headers build the EKF's compiled hot path (optional: without them
+# augbot runs the same arithmetic in Python, to the same bits, a few times slower)
+command -v cc >/dev/null 2>&1 || missing="$missing gcc libc6-dev"
+python3 -c 'import os, sys, sysconfig
+sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")))' \
+    2>/dev/null || missing="$missing python3-dev"
 if [ "$runtime" = false ] && ! command -v mosquitto >/dev/null 2>&1 \
         && [ ! -x /usr/sbin/mosquitto ]; then
     missing="$missing mosquitto"
@@ -41,5 +47,11 @@ if [ "$runtime" = true ]; then
     .venv/bin/python -m pip install -q '.[live]'
 else
     .venv/bin/python -m pip install -q -e '.[dev]'
+fi
+if [ "$(.venv/bin/python -c 'from augbot.estimators.kalman import compiled; print(compiled.KERNEL)')" = c ]; then
+    echo "install.sh: the EKF's compiled hot path is built"
+else
+    echo "install.sh: the EKF's compiled hot path did not build (no C compiler or Python headers?);" \
+        "augbot runs the same arithmetic in Python, slower" >&2
 fi
 echo "install.sh: done; the augbot command is .venv/bin/augbot"

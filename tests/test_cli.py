@@ -314,7 +314,8 @@ def test_bench_reports_every_figure_beside_its_baseline(capsys: pytest.CaptureFi
         "sim_x_realtime", "sim_baseline_world_only_x_realtime",
         "ls_solve_us_p50", "ls_baseline_us_p50", "ls_baseline_tuned_us_p50",
         "ls_update_us_p50", "ls_baseline_tuned_update_us_p50",
-        "ekf_update_us_p50", "ekf_baseline_dd_update_us_p50", "ekf3d_update_us_p50",
+        "ekf_kernel_compiled", "ekf_update_us_p50", "ekf_baseline_python_update_us_p50",
+        "ekf_dd_update_us_p50", "ekf_baseline_python_dd_update_us_p50", "ekf3d_update_us_p50",
         "rigid_body_update_us_p50", "multitag_epochs_per_s",
         "replay_x_realtime", "replay_baseline_read_only_x_realtime", "replay_many_x_realtime",
         "record_scene_us_per_msg", "record_us_per_msg",
@@ -326,6 +327,7 @@ def test_bench_reports_every_figure_beside_its_baseline(capsys: pytest.CaptureFi
         "study_cases_per_s", "study_baseline_1_worker_cases_per_s",
     }  # fmt: skip
     assert all(isinstance(v, float) and v > 0 for v in figures.values())  # mosquitto is installed
+    assert figures["ekf_kernel_compiled"] == 1.0  # the development install builds it
 
 
 def test_epochs_without_a_fix_are_counted_on_diagnostics(tmp_path: Path) -> None:

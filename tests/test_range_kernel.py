@@ -1,10 +1,12 @@
-"""The EKF's range loop, written out for speed, is the same to the last bit as its parts.
+"""The EKF's hot path, written out and compiled for speed, is the same to the last bit as its
+parts.
 
 :func:`augbot.estimators.kalman.range.apply_ranges` inlines the gate
 (:meth:`RobustGate.noise`), the learnt noise (:meth:`RangeNoise.observe`) and the scalar update
 (:func:`scalar_update`), and unrolls the planar four- to seven-state filters and the six-state 3D
 one. Here each random frame goes through both it and those parts range by range, and every
-number must be equal.
+number must be equal. The compiled loop (``_kernel.c``) is held to the same parts the same way,
+and the compiled predictions of both motion models to the Python ones.
 """
 
 from __future__ import annotations
@@ -17,8 +19,15 @@ from dataclasses import dataclass
 
 import pytest
 
+from augbot.config import load_config
+from augbot.estimators import Common
+from augbot.estimators.differential_drive import DifferentialDriveFilters
+from augbot.estimators.ekf import EkfConfig
+from augbot.estimators.filter_bank import Filter as BankFilter
+from augbot.estimators.holonomic import HolonomicFilters
+from augbot.estimators.kalman import compiled
+from augbot.estimators.kalman import range as range_model
 from augbot.estimators.kalman.noise import RangeNoise
-from augbot.estimators.kalman.range import apply_ranges
 from augbot.estimators.kalman.update import RobustGate, scalar_update
 
 
@@ -100,7 +109,11 @@ def random_filter(rng: random.Random, n: int) -> Filter:
     ],
 )
 @pytest.mark.parametrize("learn", [False, True])
-def test_the_written_out_loop_is_its_parts_to_the_last_bit(n, z_index, offset_index, learn):
+@pytest.mark.parametrize("kernel", ["python", "c"])
+def test_the_written_out_loop_is_its_parts_to_the_last_bit(
+    n, z_index, offset_index, learn, kernel, monkeypatch
+):
+    monkeypatch.setattr(compiled, "KERNEL", kernel)
     rng = random.Random(n * 100 + (z_index or 0) * 10 + (offset_index or 0) + learn)
     counts = Counter[str]()
     for trial in range(300):
@@ -121,7 +134,7 @@ def test_the_written_out_loop_is_its_parts_to_the_last_bit(n, z_index, offset_in
         learnt = [RangeNoise(var * rng.uniform(0.1, 10), var) if learn else None for _ in range(2)]
         learnt[1] = copy.deepcopy(learnt[0])
         settings = {"noise": var, "height": 0.3, "z_index": z_index, "offset_index": offset_index}
-        got = apply_ranges(f, ranges, gate=gates[0], learnt=learnt[0], **settings)
+        got = range_model.apply_ranges(f, ranges, gate=gates[0], learnt=learnt[0], **settings)
         want = reference(g, ranges, gate=gates[1], learnt=learnt[1], **settings)
         assert got == want
         assert f.state == g.state
@@ -137,6 +150,24 @@ def test_the_written_out_loop_is_its_parts_to_the_last_bit(n, z_index, offset_in
     assert counts["downweighted"] > 30
 
 
+def test_the_development_install_built_the_compiled_loop() -> None:
+    """``./install.sh`` installs a C compiler and Python's headers, so the suite holds the
+    compiled loop to the Python one above; a build that failed quietly fails here."""
+    assert compiled.kernel is not None
+    assert compiled.choice() == "c"
+
+
+def test_the_compiled_loop_raises_where_python_raises(monkeypatch) -> None:
+    """A zero variance is Python's ZeroDivisionError in both loops, not an infinity."""
+    for kernel in ("python", "c"):
+        monkeypatch.setattr(compiled, "KERNEL", kernel)
+        f = Filter([0.0, 0.0, 0.0, 0.0], [[0.0] * 4 for _ in range(4)])
+        gate = RobustGate(9.0, 3.0, Counter())
+        with pytest.raises(ZeroDivisionError):
+            range_model.apply_ranges(f, [(3.0, 4.0, 0.3, 5.5)], noise=0.0, gate=gate, height=0.3)
+        assert f.state == [0.0] * 4
+
+
 @pytest.mark.parametrize("n", [3, 4, 5, 6, 7, 8])
 def test_the_unrolled_scalar_update_is_the_plain_one_to_the_last_bit(n: int) -> None:
     """:func:`scalar_update` (the compass, the height prior) through the unrolled updates."""
@@ -150,3 +181,49 @@ def test_the_unrolled_scalar_update_is_the_plain_one_to_the_last_bit(n: int) -> 
         scalar_update(f, ph, variance, innovation)
         plain_update(g, ph, variance, innovation)
         assert f.state == g.state and f.cov == g.cov
+
+
+def _banks(kind: str, offset: bool, extra: bool):
+    """A differential-drive bank (``extra``: the compass's offset) or a holonomic one
+    (``extra``: 3D), with the ranges' offset when ``offset``."""
+
+    config = load_config(None, [])
+    settings = EkfConfig.model_validate(
+        {"range_offset": offset, "compass_bias": extra, "use_accel": True}
+    )
+    common = Common.of(config)
+    if kind == "drive":
+        return DifferentialDriveFilters(settings, common, "ekf", Counter())
+    bank = HolonomicFilters(settings, common, "ekf", Counter())
+    bank._dimensions(3 if extra else 2)
+    return bank
+
+
+@pytest.mark.parametrize("kind", ["drive", "holonomic"])
+@pytest.mark.parametrize("offset", [False, True])
+@pytest.mark.parametrize("extra", [False, True])
+def test_the_compiled_predictions_are_the_python_ones_to_the_last_bit(
+    kind, offset, extra, monkeypatch
+):
+
+    bank = _banks(kind, offset, extra)
+    # the holonomic model has no offset in 3D
+    expected_n = {"drive": 5 + offset + extra, "holonomic": 6 if extra else 4 + offset}[kind]
+    assert bank.n == expected_n
+    rng = random.Random(f"{kind}{offset}{extra}")
+    for _ in range(300):
+        start = random_filter(rng, bank.n)
+        start.state[2] = rng.uniform(-10, 10)  # a heading anywhere, wrapped by the prediction
+        dt_ns = rng.choice([1, 1000, 10_000_000, 100_000_000, 2_000_000_000])
+        accel = rng.choice([None, rng.gauss(0, 1)])
+        out = []
+        for kernel in ("python", "c"):
+            monkeypatch.setattr(compiled, "KERNEL", kernel)
+            f = BankFilter(list(start.state), [list(r) for r in start.cov], 1_000_000_000)
+            if kind == "drive":
+                assert bank._predict(f, f.stamp_ns + dt_ns, accel)
+            else:
+                bank._predict(f, f.stamp_ns + dt_ns)
+            out.append((f.state, f.cov, f.stamp_ns))
+        assert out[0] == out[1]
+        assert out[0][1] != start.cov  # it did predict

@@ -29,7 +29,8 @@ class Step(NamedTuple):
 BASELINES: dict[str, str] = {
     "ls_solve_us_p50": "ls_baseline_tuned_us_p50",
     "ls_update_us_p50": "ls_baseline_tuned_update_us_p50",
-    "ekf_update_us_p50": "ekf_baseline_dd_update_us_p50",
+    "ekf_update_us_p50": "ekf_baseline_python_update_us_p50",
+    "ekf_dd_update_us_p50": "ekf_baseline_python_dd_update_us_p50",
     "ekf3d_update_us_p50": "ekf_update_us_p50",
     "rigid_body_update_us_p50": "ekf_update_us_p50",
     "bus_msgs_per_s": "bus_baseline_batched_msgs_per_s",
@@ -71,8 +72,12 @@ def steps(*, quick: bool = False) -> list[Step]:
             "ls_update_us_p50": estimators.ls_update_us(f),
             "ls_baseline_tuned_update_us_p50": estimators.ls_baseline_tuned_update_us(f[:500])})),
         Step("EKF", with_frames(lambda f: {
+            "ekf_kernel_compiled": estimators.ekf_kernel_compiled(),
             "ekf_update_us_p50": estimators.ekf_update_us(f),
-            "ekf_baseline_dd_update_us_p50": estimators.ekf_update_us(f, "differential_drive"),
+            "ekf_baseline_python_update_us_p50": estimators.ekf_update_us(f, kernel="python"),
+            "ekf_dd_update_us_p50": estimators.ekf_update_us(f, "differential_drive"),
+            "ekf_baseline_python_dd_update_us_p50":
+                estimators.ekf_update_us(f, "differential_drive", kernel="python"),
             "ekf3d_update_us_p50": estimators.ekf3d_update_us(max(int(2000 * scale), 50)),
             "rigid_body_update_us_p50":
                 estimators.rigid_body_update_us(max(int(2000 * scale), 50))})),

@@ -146,14 +146,31 @@ def ls_baseline_tuned_update_us(frames: list[Any]) -> float:
     return p50_us(times)
 
 
-def ekf_update_us(frames: list[Any], motion_model: str = "auto") -> float:
+def ekf_update_us(
+    frames: list[Any], motion_model: str = "auto", kernel: str | None = None
+) -> float:
     """One EKF step on a frame of 5 ranges: predict to its stamp, gate and apply each range;
-    with the default ``auto`` model, in both models' filters, scored and mixed."""
+    with the default ``auto`` model, in both models' filters, scored and mixed. ``kernel``
+    ``"python"`` runs the Python hot path even where the compiled one is built (the baseline)."""
     from augbot.config import load_config  # noqa: PLC0415
     from augbot.estimators.ekf import Ekf  # noqa: PLC0415
+    from augbot.estimators.kalman import compiled  # noqa: PLC0415
 
     config = load_config(None, [f"estimators.ekf.motion_model='{motion_model}'"])
-    return _update_p50_us(Ekf.from_config(config), frames)
+    chosen = compiled.KERNEL
+    compiled.KERNEL = kernel or chosen
+    try:
+        return _update_p50_us(Ekf.from_config(config), frames)
+    finally:
+        compiled.KERNEL = chosen
+
+
+def ekf_kernel_compiled() -> float:
+    """1 when the EKF's compiled hot path runs, 0 when the Python one does (not built, or
+    ``AUGBOT_KERNEL=python``)."""
+    from augbot.estimators.kalman import compiled  # noqa: PLC0415
+
+    return 1.0 if compiled.KERNEL == "c" else 0.0
 
 
 def _update_p50_us(estimator: Any, frames: list[Any]) -> float:

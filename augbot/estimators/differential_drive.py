@@ -53,6 +53,7 @@ from augbot.estimators.filter_bank import (
     trace_predicted,
 )
 from augbot.estimators.holonomic import INITIAL_OFFSET_STD
+from augbot.estimators.kalman import compiled
 from augbot.estimators.kalman.heading import heading_update
 from augbot.estimators.least_squares import NAME as LEAST_SQUARES
 from augbot.estimators.least_squares import LeastSquares, LeastSquaresConfig
@@ -358,11 +359,28 @@ class DifferentialDriveFilters(FilterBank):
         f.stamp_ns = stamp_ns
         if dt == 0.0:
             return True
+        if f.trace is not None:
+            heading, speed = f.state[HEADING], f.state[SPEED]
+            trace_predict(f, _jacobian(math.cos(heading), math.sin(heading), speed, dt, self.n))
+        kernel = compiled.kernel
+        if compiled.KERNEL == "c" and kernel is not None:
+            o, b = self.offset_index, self.bias_index
+            f.cov = kernel.predict_drive(
+                f.state, f.cov, dt, self.use_accel and accel is not None, accel or 0.0,
+                self.accel_q, self.turn_q, -1 if o is None else o, OFFSET_DRIFT**2,
+                -1 if b is None else b, COMPASS_BIAS_DRIFT**2,
+            )  # fmt: skip
+        else:
+            self._predict_python(f, dt, accel)
+        if f.trace is not None:
+            trace_predicted(f)
+        return True
+
+    def _predict_python(self, f: Filter, dt: float, accel: float | None) -> None:
+        """The prediction by ``dt`` (s), in Python (as the compiled one computes it)."""
         s = f.state
         heading, speed = s[HEADING], s[SPEED]
         c, si = math.cos(heading), math.sin(heading)
-        if f.trace is not None:
-            trace_predict(f, _jacobian(c, si, speed, dt, self.n))
         s[X] += speed * c * dt
         s[Y] += speed * si * dt
         s[HEADING] = wrap_angle(heading + s[TURN] * dt)
@@ -406,6 +424,3 @@ class DifferentialDriveFilters(FilterBank):
         if self.bias_index is not None:
             rows[self.bias_index][self.bias_index] += COMPASS_BIAS_DRIFT**2 * dt
         f.cov = rows
-        if f.trace is not None:
-            trace_predicted(f)
-        return True

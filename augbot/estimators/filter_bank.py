@@ -16,14 +16,14 @@ import math
 from abc import ABC, abstractmethod
 from collections import Counter
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from augbot.estimators import time_break
 from augbot.estimators.kalman.noise import RangeNoises
 from augbot.estimators.kalman.range import apply_ranges
 from augbot.estimators.kalman.update import RobustGate
 from augbot.estimators.least_squares import LeastSquares
-from augbot.geometry.multilateration import Fix, corrected_range, dilution
+from augbot.geometry.multilateration import Fix, dilution
 from augbot.messages import Estimate, Message, UwbFrame
 
 if TYPE_CHECKING:
@@ -36,6 +36,7 @@ LOST_VARIANCE = 1e4
 X, Y = 0, 1
 
 Matrix = list[list[float]]
+Point3 = tuple[float, float, float]
 
 
 @dataclass(slots=True)
@@ -126,6 +127,8 @@ class FilterBank(ABC):
         self._filters: dict[str, Filter] = {}
         #: A filter a restart replaced, by tag, until the new one starts (:meth:`_carry`).
         self._carried: dict[str, Filter] = {}
+        #: The last frame's usable ranges (:meth:`usable`).
+        self.memo: list[Any] = [None, (), [], ()]
         #: Each tag's learnt range noise (None: the configured noise for every range).
         self.noises = RangeNoises(range_var) if settings.learn_noise else None
         #: Traced filters (every filter started once :attr:`tracing` is set), by tag, in order.
@@ -168,15 +171,7 @@ class FilterBank(ABC):
         elif not self._predict_to(f, frame.stamp_ns):
             return None
         else:
-            bias = self.bias.of(frame.tag_id)
-            ids: list[str] = []
-            usable: list[tuple[float, float, float, float]] = []
-            for r in frame.ranges:
-                measured = corrected_range(r, bias)
-                if measured is not None:
-                    p = r.position
-                    ids.append(r.anchor_id)
-                    usable.append((p.x, p.y, p.z, measured))
+            ids, usable, at = self.usable(frame)
             applied = apply_ranges(
                 f,
                 usable,
@@ -187,10 +182,14 @@ class FilterBank(ABC):
                 learnt=None if self.noises is None else self.noises.of(frame.tag_id),
                 offset_index=self.offset_index,
             )
-            f.used = tuple(i for i, ok in zip(ids, applied, strict=True) if ok)
-            f.used_at = tuple(u[:3] for u, ok in zip(usable, applied, strict=True) if ok)
-            gated = len(applied) - len(f.used)
-            f.bad_frames = f.bad_frames + 1 if gated > len(f.used) else 0
+            if all(applied):
+                f.used, f.used_at = ids, at
+                f.bad_frames = 0
+            else:
+                f.used = tuple(i for i, ok in zip(ids, applied, strict=True) if ok)
+                f.used_at = tuple(u for u, ok in zip(at, applied, strict=True) if ok)
+                gated = len(applied) - len(f.used)
+                f.bad_frames = f.bad_frames + 1 if gated > len(f.used) else 0
             if f.bad_frames >= self.restart_after:
                 f = self._restart(frame, carry=True)
                 if f is None:
@@ -208,6 +207,29 @@ class FilterBank(ABC):
         if side == "other_side":
             f = self._restart(frame, carry=True)
         return f
+
+    def usable(
+        self, frame: UwbFrame
+    ) -> tuple[tuple[str, ...], list[tuple[float, float, float, float]], tuple[Point3, ...]]:
+        """``frame``'s usable ranges (:func:`corrected_range`): their anchors, (anchor x, y, z,
+        corrected range) for each, and where the anchors are. Remembered for the last frame in
+        :attr:`memo`, which the multiple-model EKF's two banks share (their biases are one)."""
+        memo = self.memo
+        if memo[0] is frame:
+            return memo[1], memo[2], memo[3]
+        bias = self.bias.of(frame.tag_id)
+        isfinite = math.isfinite
+        ids: list[str] = []
+        usable: list[tuple[float, float, float, float]] = []
+        for r in frame.ranges:
+            value = r.range_m - bias.get(r.anchor_id, 0.0)  # corrected_range, inlined
+            if value > 0 and isfinite(value):
+                p = r.position
+                ids.append(r.anchor_id)
+                usable.append((p.x, p.y, p.z, value))
+        used, at = tuple(ids), tuple(u[:3] for u in usable)
+        memo[:] = [frame, used, usable, at]
+        return used, usable, at
 
     def _restart(self, frame: UwbFrame, *, carry: bool = False) -> Filter | None:
         """A new filter from ``frame``'s least-squares fix; with ``carry`` (a restart for a burst
@@ -253,10 +275,7 @@ class FilterBank(ABC):
         carried = self._carried.pop(frame.tag_id, None)
         if carried is not None:
             self._carry(carried, f)
-        bias = self.bias.of(frame.tag_id)
-        usable = [r for r in frame.ranges if corrected_range(r, bias) is not None]
-        f.used = tuple(r.anchor_id for r in usable)
-        f.used_at = tuple((r.position.x, r.position.y, r.position.z) for r in usable)
+        f.used, _, f.used_at = self.usable(frame)
         if self.traces is not None:
             f.trace = [Step(None, list(f.state), [list(r) for r in f.cov], f.stamp_ns)]
             self.traces.setdefault(frame.tag_id, []).append(f.trace)

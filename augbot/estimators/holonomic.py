@@ -43,6 +43,7 @@ from augbot.estimators.filter_bank import (
     trace_predict,
     trace_predicted,
 )
+from augbot.estimators.kalman import compiled
 from augbot.estimators.kalman.height import height_update
 from augbot.estimators.least_squares import NAME as LEAST_SQUARES
 from augbot.estimators.least_squares import THIN, LeastSquares, LeastSquaresConfig
@@ -166,6 +167,20 @@ class HolonomicFilters(FilterBank):
             return
         if f.trace is not None:
             trace_predict(f, self._transition(dt))
+        kernel = compiled.kernel
+        if compiled.KERNEL == "c" and kernel is not None:
+            o = self.offset_index
+            f.cov = kernel.predict_holonomic(
+                f.state, f.cov, dt, self.pairs, self.accel_q, -1 if o is None else o,
+                OFFSET_DRIFT**2,
+            )  # fmt: skip
+        else:
+            self._predict_python(f, dt)
+        if f.trace is not None:
+            trace_predicted(f)
+
+    def _predict_python(self, f: Filter, dt: float) -> None:
+        """The prediction by ``dt`` (s), in Python (as the compiled one computes it)."""
         s = f.state
         rows = [list(r) for r in f.cov]
         for pos, vel in self.pairs:
@@ -186,8 +201,6 @@ class HolonomicFilters(FilterBank):
         if self.offset_index is not None:
             rows[self.offset_index][self.offset_index] += OFFSET_DRIFT**2 * dt
         f.cov = rows
-        if f.trace is not None:
-            trace_predicted(f)
 
     def _transition(self, dt: float) -> Matrix:
         f = [[1.0 if i == j else 0.0 for j in range(self.n)] for i in range(self.n)]

@@ -64,6 +64,7 @@ PRIOR = {DIFFERENTIAL_DRIVE: 0.5, HOLONOMIC: 0.5}
 #: that model is at least this probable: on a platform where neither model is clearly better
 #: (a trolley without IMU), the direction of travel is no claim on where it faces.
 HEADING_PROBABILITY = 0.9
+_ZERO = (0.0,) * 9
 
 
 @dataclass(slots=True)
@@ -104,6 +105,7 @@ class MultipleModelFilters:
         for bank in self.models.values():
             bank.gate.scoring = True
             bank.dilutions = False  # once, for the mixture
+            bank.memo = drive.memo  # a frame's usable ranges, found once for both
         self._beliefs: dict[str, Belief] = {}
         #: The last published mixture of each model's estimates, by tag (the smoother's): the
         #: models' estimates, their probabilities, and the frame's evidence.
@@ -156,19 +158,21 @@ class MultipleModelFilters:
         """The Markov prediction to ``stamp_ns``, then Bayes' rule with the frame's scores when
         every model scored it."""
         p = belief.probability
-        if belief.stamp_ns is not None:
-            p.update(_switched(p, belief.stamp_ns, stamp_ns))
+        a, b = p[DIFFERENTIAL_DRIVE], p[HOLONOMIC]
+        if belief.stamp_ns is not None and stamp_ns > belief.stamp_ns:  # _switched, inlined
+            stay = math.exp(-(stamp_ns - belief.stamp_ns) / 1e9 / SWITCH_S)
+            a, b = a * stay + b * (1 - stay), b * stay + a * (1 - stay)
         belief.stamp_ns = stamp_ns
-        likely = _likelihoods(scores)
-        if likely is None:
-            return
-        weights = {m: p[m] * likely[m] for m in p}
-        total = sum(weights.values())
-        for m, w in weights.items():
-            p[m] = max(w / total, FLOOR)
-        total = sum(p.values())
-        for m in p:
-            p[m] /= total
+        drive, holonomic = scores.get(DIFFERENTIAL_DRIVE), scores.get(HOLONOMIC)
+        if drive is not None and holonomic is not None:  # _likelihoods, inlined
+            top = holonomic if holonomic > drive else drive
+            a, b = a * math.exp(drive - top), b * math.exp(holonomic - top)
+            total = 0.0 + a + b
+            a, b = a / total, b / total
+            a, b = (FLOOR if a < FLOOR else a), (FLOOR if b < FLOOR else b)  # max(), as it picks
+            total = 0.0 + a + b
+            a, b = a / total, b / total
+        p[DIFFERENTIAL_DRIVE], p[HOLONOMIC] = a, b
 
     def forget(self, tag_id: str) -> None:
         """Drop the tag's filters and probabilities."""
@@ -255,21 +259,30 @@ def mix(
     by the models that measure it; when none does, it is the lead's (the height prior)."""
     lead = estimates[max(estimates, key=probability.__getitem__)]
     measured = [e for e in estimates.values() if not e.z_from_prior]
-    mean = [0.0, 0.0, 0.0]
+    # written out, with the sums in the same order (model by model) as the loops they replace
+    mx = my = mz = 0.0
     for model, e in estimates.items():
-        w = probability[model]
-        mean[0] += w * e.position.x
-        mean[1] += w * e.position.y
-        mean[2] += w * e.position.z
-    cov = [0.0] * 9
-    axes = range(3) if measured else range(2)  # in the plane: x, y only
+        w, p = probability[model], e.position
+        mx += w * p.x
+        my += w * p.y
+        mz += w * p.z
+    c0 = c1 = c2 = c3 = c4 = c5 = c6 = c7 = c8 = 0.0
     for model, e in estimates.items():
-        w = probability[model]
-        d = (e.position.x - mean[0], e.position.y - mean[1], e.position.z - mean[2])
-        c = e.covariance or (0.0,) * 9
-        for i in axes:
-            for j in axes:
-                cov[3 * i + j] += w * (c[3 * i + j] + d[i] * d[j])
+        w, p = probability[model], e.position
+        dx, dy, dz = p.x - mx, p.y - my, p.z - mz
+        c = e.covariance or _ZERO
+        c0 += w * (c[0] + dx * dx)
+        c1 += w * (c[1] + dx * dy)
+        c3 += w * (c[3] + dy * dx)
+        c4 += w * (c[4] + dy * dy)
+        if measured:  # in 3D; in the plane, x and y only
+            c2 += w * (c[2] + dx * dz)
+            c5 += w * (c[5] + dy * dz)
+            c6 += w * (c[6] + dz * dx)
+            c7 += w * (c[7] + dz * dy)
+            c8 += w * (c[8] + dz * dz)
+    mean = [mx, my, mz]
+    cov = [c0, c1, c2, c3, c4, c5, c6, c7, c8]
     if not measured:
         mean[2] = lead.position.z
     elif len(measured) < len(estimates):  # z from the model that measures it

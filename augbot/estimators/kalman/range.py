@@ -12,6 +12,9 @@ the same operations in the same order, so the same result to the last bit as app
 :meth:`.RobustGate.noise`, :meth:`.RangeNoise.observe` and :func:`.scalar_update` range by
 range. The state and covariance are still replaced, never changed in place (the smoother's
 trace keeps the ones it saw).
+
+The same loop is compiled (:mod:`.compiled`): the same operations in the same order on C
+doubles, so again the same result to the last bit, about ten times faster.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 
+from augbot.estimators.kalman import compiled
 from augbot.estimators.kalman.noise import ALPHA, CEILING_M, CLIP, FLOOR_M, RangeNoise
 from augbot.estimators.kalman.update import (
     OUTLIER_DENSITY,
@@ -39,8 +43,67 @@ _LOG_2PI = math.log(2 * math.pi)
 _FLOOR_VAR = FLOOR_M * FLOOR_M
 _CEILING_VAR = CEILING_M * CEILING_M
 
+if compiled.kernel is not None:
+    compiled.kernel.configure(
+        TOO_CLOSE_M, _LOG_2PI, OUTLIER_DENSITY, ALPHA, CLIP, _FLOOR_VAR, _CEILING_VAR
+    )
+
 
 def apply_ranges(
+    f: State,
+    ranges: Sequence[tuple[float, float, float, float]],
+    *,
+    noise: float,
+    gate: RobustGate,
+    height: float,
+    z_index: int | None = None,
+    learnt: RangeNoise | None = None,
+    offset_index: int | None = None,
+) -> list[bool]:
+    """Apply each range (anchor x, y, z, range in m), in order; for each, False when the gate
+    rejected it. With ``learnt``, its noise replaces ``noise``, and every range teaches it
+    (:mod:`.noise`). A range from an anchor the tag is on is skipped (True: not rejected).
+
+    The compiled loop when it runs (:data:`.compiled.KERNEL`), else :func:`apply_ranges_python`."""
+    kernel = compiled.kernel
+    if compiled.KERNEL == "python" or kernel is None or len(f.state) > compiled.MAX_STATES:
+        return apply_ranges_python(
+            f, ranges, noise=noise, gate=gate, height=height, z_index=z_index, learnt=learnt,
+            offset_index=offset_index,
+        )  # fmt: skip
+    (state, cov, applied, gate.loglik, scored, gated, downweighted, var, gated_first) = (
+        kernel.apply_ranges(
+        f.state,
+        f.cov,
+        ranges if isinstance(ranges, list) else list(ranges),
+        noise,
+        gate.gate2,
+        gate.huber_k,
+        gate.scoring,
+        gate.loglik,
+        height,
+        -1 if z_index is None else z_index,
+        -1 if offset_index is None else offset_index,
+        learnt is not None,
+        0.0 if learnt is None else learnt.var,
+        0.0 if learnt is None else learnt.configured,
+        )
+    )  # fmt: skip
+    f.state, f.cov = state, cov
+    gate.scored += scored
+    rejected = gate.rejected
+    if gated_first:  # counted in the order the Python loop counts them
+        rejected["gated"] += gated
+    if downweighted:
+        rejected["downweighted"] += downweighted
+    if gated and not gated_first:
+        rejected["gated"] += gated
+    if learnt is not None:
+        learnt.var = var
+    return applied
+
+
+def apply_ranges_python(
     f: State,
     ranges: Sequence[tuple[float, float, float, float]],
     *,

@@ -1,0 +1,398 @@
+/* The EKF's hot path, compiled: the range loop (augbot.estimators.kalman.range.apply_ranges)
+ * and the two motion models' predictions (holonomic.py's and differential_drive.py's _predict).
+ *
+ * The same operations in the same order as the Python code (apply_ranges_python, and each
+ * model's _predict_python),
+ * so the same result to the last bit: IEEE doubles, each product and sum rounded on its own
+ * (built with -ffp-contract=off: no fused multiply-add, which aarch64 would otherwise use;
+ * -fno-builtin: pow(x, 2.0) is libm's pow, as in Python, not x * x), and the same libm sqrt, log,
+ * exp, pow, sin, cos and remainder. Where Python's float arithmetic raises (a division by zero,
+ * the square root of a negative number, exp overflowing), this raises the same exception.
+ *
+ * It takes the state and covariance as lists, works on C arrays, and returns new lists: the
+ * filter's state and covariance are replaced, never changed in place, as in Python.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+
+#define MAX_STATES 16
+
+/* range.py's constants, set once by configure() so that they are written in one place. */
+static double too_close_m, log_2pi, outlier_density, alpha, clip_times, floor_var, ceiling_var;
+
+static PyObject *configure(PyObject *self, PyObject *args) {
+    if (!PyArg_ParseTuple(args, "ddddddd", &too_close_m, &log_2pi, &outlier_density, &alpha,
+                          &clip_times, &floor_var, &ceiling_var))
+        return NULL;
+    Py_RETURN_NONE;
+}
+
+static int divide(double num, double den, double *out) {
+    if (den == 0.0) {
+        PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
+        return -1;
+    }
+    *out = num / den;
+    return 0;
+}
+
+static int checked_sqrt(double x, double *out) {
+    if (x < 0.0) {
+        PyErr_SetString(PyExc_ValueError, "math domain error");
+        return -1;
+    }
+    *out = sqrt(x);
+    return 0;
+}
+
+static int read_vector(PyObject *list, double *out, Py_ssize_t n) {
+    for (Py_ssize_t i = 0; i < n; i++) {
+        out[i] = PyFloat_AsDouble(PyList_GET_ITEM(list, i));
+        if (out[i] == -1.0 && PyErr_Occurred())
+            return -1;
+    }
+    return 0;
+}
+
+static PyObject *float_list(const double *values, Py_ssize_t n) {
+    PyObject *list = PyList_New(n);
+    if (list == NULL)
+        return NULL;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *v = PyFloat_FromDouble(values[i]);
+        if (v == NULL) {
+            Py_DECREF(list);
+            return NULL;
+        }
+        PyList_SET_ITEM(list, i, v);
+    }
+    return list;
+}
+
+/* apply_ranges(state, cov, ranges, noise, gate2, huber_k, scoring, loglik, height, z_index,
+ *              offset_index, learning, learnt_var, learnt_least)
+ *   -> (state, cov, applied, loglik, scored, gated, downweighted, learnt_var, gated_first)
+ * z_index, offset_index: -1 for none; learning: whether learnt_var is the noise, and taught;
+ * gated_first: whether a range was gated before any was down-weighted (the order in which the
+ * Python loop first counts them, which a Counter keeps). */
+static PyObject *apply_ranges(PyObject *self, PyObject *args) {
+    PyObject *state_in, *cov_in, *ranges;
+    double noise, gate2, k, loglik, height, learnt_var, least;
+    int scoring, learning;
+    Py_ssize_t z, o;
+    if (!PyArg_ParseTuple(args, "O!O!O!dddpddnnpdd", &PyList_Type, &state_in, &PyList_Type,
+                          &cov_in, &PyList_Type, &ranges, &noise, &gate2, &k, &scoring, &loglik,
+                          &height, &z, &o, &learning, &learnt_var, &least))
+        return NULL;
+    Py_ssize_t n = PyList_GET_SIZE(state_in);
+    if (n < 2 || n > MAX_STATES || PyList_GET_SIZE(cov_in) != n || z >= n || o >= n) {
+        PyErr_SetString(PyExc_ValueError, "apply_ranges: state and covariance do not agree");
+        return NULL;
+    }
+    double s[MAX_STATES], p[MAX_STATES][MAX_STATES], ph[MAX_STATES];
+    if (read_vector(state_in, s, n) < 0)
+        return NULL;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *row = PyList_GET_ITEM(cov_in, i);
+        if (!PyList_Check(row) || PyList_GET_SIZE(row) != n) {
+            PyErr_SetString(PyExc_ValueError, "apply_ranges: the covariance is not n by n");
+            return NULL;
+        }
+        if (read_vector(row, p[i], n) < 0)
+            return NULL;
+    }
+    double k2 = k * k;
+    long scored = 0, gated = 0, downweighted = 0;
+    int gated_first = 0;
+    Py_ssize_t count = PyList_GET_SIZE(ranges);
+    PyObject *applied = PyList_New(count);
+    if (applied == NULL)
+        return NULL;
+    for (Py_ssize_t r = 0; r < count; r++) {
+        PyObject *item = PyList_GET_ITEM(ranges, r);
+        double ax, ay, az, measured;
+        if (!PyArg_ParseTuple(item, "dddd", &ax, &ay, &az, &measured))
+            goto fail;
+        double dx = s[0] - ax, dy = s[1] - ay;
+        double dz = (z < 0 ? height : s[z]) - az;
+        double predicted = sqrt(dx * dx + dy * dy + dz * dz);
+        if (predicted < too_close_m) {
+            PyList_SET_ITEM(applied, r, Py_NewRef(Py_True));
+            continue;
+        }
+        double h0 = dx / predicted, h1 = dy / predicted, h2 = dz / predicted;
+        double spread;
+        for (Py_ssize_t i = 0; i < n; i++) /* P Hᵀ (range.py's _ph) */
+            ph[i] = z < 0 ? p[i][0] * h0 + p[i][1] * h1 : p[i][0] * h0 + p[i][1] * h1 + p[i][z] * h2;
+        spread = h0 * ph[0] + h1 * ph[1];
+        if (z >= 0)
+            spread = spread + h2 * ph[z];
+        if (o >= 0) { /* _with_offset: H gains a 1 at the offset */
+            spread = spread + (2 * ph[o] + p[o][o]);
+            for (Py_ssize_t i = 0; i < n; i++)
+                ph[i] = ph[i] + p[i][o];
+            predicted += s[o];
+        }
+        double innovation = measured - predicted;
+        double var = noise;
+        if (learning) { /* RangeNoise.observe */
+            var = learnt_var;
+            double quarter = var / 4;
+            double clip = clip_times * (spread + (quarter > least ? quarter : least));
+            double square = innovation * innovation;
+            double taught = var + alpha * ((clip < square ? clip : square) - spread - var);
+            if (taught < floor_var)
+                taught = floor_var;
+            else if (taught > ceiling_var)
+                taught = ceiling_var;
+            learnt_var = taught;
+        }
+        double variance = spread + var; /* RobustGate.noise */
+        double z2;
+        if (divide(innovation * innovation, variance, &z2) < 0)
+            goto fail;
+        if (scoring) {
+            double exponent = -0.5 * (z2 + log_2pi), e = exp(exponent), root, ratio;
+            if (isinf(e) && isfinite(exponent)) {
+                PyErr_SetString(PyExc_OverflowError, "math range error");
+                goto fail;
+            }
+            if (checked_sqrt(variance, &root) < 0 || divide(e, root, &ratio) < 0)
+                goto fail;
+            double density = ratio + outlier_density;
+            if (density <= 0.0) {
+                PyErr_SetString(PyExc_ValueError, "math domain error");
+                goto fail;
+            }
+            loglik += log(density);
+            scored += 1;
+        }
+        if (z2 > gate2) {
+            if (gated == 0 && downweighted == 0)
+                gated_first = 1;
+            gated += 1;
+            PyList_SET_ITEM(applied, r, Py_NewRef(Py_False));
+            continue;
+        }
+        if (z2 > k2) {
+            double root;
+            downweighted += 1;
+            if (checked_sqrt(z2, &root) < 0 || divide(var * root, k, &var) < 0)
+                goto fail;
+        }
+        double total = spread + var; /* scalar_update */
+        double gain[MAX_STATES];
+        for (Py_ssize_t i = 0; i < n; i++)
+            if (divide(ph[i], total, &gain[i]) < 0)
+                goto fail;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            s[i] = s[i] + gain[i] * innovation;
+            for (Py_ssize_t j = 0; j < n; j++)
+                p[i][j] = p[i][j] - gain[i] * ph[j];
+        }
+        PyList_SET_ITEM(applied, r, Py_NewRef(Py_True));
+    }
+    PyObject *state_out = float_list(s, n), *cov_out = PyList_New(n);
+    if (state_out == NULL || cov_out == NULL) {
+        Py_XDECREF(state_out);
+        Py_XDECREF(cov_out);
+        goto fail;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *row = float_list(p[i], n);
+        if (row == NULL) {
+            Py_DECREF(state_out);
+            Py_DECREF(cov_out);
+            goto fail;
+        }
+        PyList_SET_ITEM(cov_out, i, row);
+    }
+    return Py_BuildValue("(NNNdllldN)", state_out, cov_out, applied, loglik, scored, gated,
+                         downweighted, learnt_var, PyBool_FromLong(gated_first));
+fail:
+    /* the items not yet set are NULL, which list deallocation skips */
+    Py_DECREF(applied);
+    return NULL;
+}
+
+
+static int read_matrix(PyObject *cov_in, double p[MAX_STATES][MAX_STATES], Py_ssize_t n) {
+    if (!PyList_Check(cov_in) || PyList_GET_SIZE(cov_in) != n) {
+        PyErr_SetString(PyExc_ValueError, "the covariance is not n by n");
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *row = PyList_GET_ITEM(cov_in, i);
+        if (!PyList_Check(row) || PyList_GET_SIZE(row) != n) {
+            PyErr_SetString(PyExc_ValueError, "the covariance is not n by n");
+            return -1;
+        }
+        if (read_vector(row, p[i], n) < 0)
+            return -1;
+    }
+    return 0;
+}
+
+static PyObject *matrix_list(double p[MAX_STATES][MAX_STATES], Py_ssize_t n) {
+    PyObject *out = PyList_New(n);
+    if (out == NULL)
+        return NULL;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *row = float_list(p[i], n);
+        if (row == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyList_SET_ITEM(out, i, row);
+    }
+    return out;
+}
+
+/* The state back into its list, in place (as the Python prediction changes it). */
+static int write_vector(PyObject *list, const double *values, Py_ssize_t n) {
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *v = PyFloat_FromDouble(values[i]);
+        if (v == NULL || PyList_SetItem(list, i, v) < 0)
+            return -1;
+    }
+    return 0;
+}
+
+static int read_state(PyObject *state, double *s, Py_ssize_t *n) {
+    *n = PyList_GET_SIZE(state);
+    if (*n < 1 || *n > MAX_STATES) {
+        PyErr_SetString(PyExc_ValueError, "too many states for the compiled kernel");
+        return -1;
+    }
+    return read_vector(state, s, *n);
+}
+
+/* predict_holonomic(state, cov, dt, pairs, q, offset_index, offset_q) -> cov
+ * holonomic.py's prediction: constant velocity on each (position, velocity) pair of ``pairs``,
+ * white acceleration of density q, the offset (offset_index, -1: none) drifting by offset_q per
+ * second. The state is changed in place; the covariance is a new one. */
+static PyObject *predict_holonomic(PyObject *self, PyObject *args) {
+    PyObject *state, *cov_in, *pairs;
+    double dt, q, offset_q;
+    Py_ssize_t o, n;
+    if (!PyArg_ParseTuple(args, "O!OdO!dnd", &PyList_Type, &state, &cov_in, &dt, &PyTuple_Type,
+                          &pairs, &q, &o, &offset_q))
+        return NULL;
+    double s[MAX_STATES], p[MAX_STATES][MAX_STATES];
+    if (read_state(state, s, &n) < 0 || read_matrix(cov_in, p, n) < 0)
+        return NULL;
+    Py_ssize_t count = PyTuple_GET_SIZE(pairs), pos[3], vel[3];
+    if (count > 3 || o >= n) {
+        PyErr_SetString(PyExc_ValueError, "predict_holonomic: bad pairs or offset");
+        return NULL;
+    }
+    for (Py_ssize_t k = 0; k < count; k++) {
+        if (!PyArg_ParseTuple(PyTuple_GET_ITEM(pairs, k), "nn", &pos[k], &vel[k]))
+            return NULL;
+        if (pos[k] < 0 || pos[k] >= n || vel[k] < 0 || vel[k] >= n) {
+            PyErr_SetString(PyExc_ValueError, "predict_holonomic: a pair outside the state");
+            return NULL;
+        }
+    }
+    for (Py_ssize_t k = 0; k < count; k++) {
+        Py_ssize_t a = pos[k], v = vel[k];
+        s[a] += s[v] * dt;
+        for (Py_ssize_t j = 0; j < n; j++)
+            p[a][j] += dt * p[v][j];
+        for (Py_ssize_t i = 0; i < n; i++)
+            p[i][a] += dt * p[i][v];
+    }
+    double q3 = q * pow(dt, 3.0) / 3, q2 = q * pow(dt, 2.0) / 2, q1 = q * dt;
+    for (Py_ssize_t k = 0; k < count; k++) {
+        Py_ssize_t a = pos[k], v = vel[k];
+        p[a][a] += q3;
+        p[a][v] += q2;
+        p[v][a] += q2;
+        p[v][v] += q1;
+    }
+    if (o >= 0)
+        p[o][o] += offset_q * dt;
+    if (write_vector(state, s, n) < 0)
+        return NULL;
+    return matrix_list(p, n);
+}
+
+static double wrap_angle(double angle) { /* augbot.geometry.angles.wrap_angle */
+    double wrapped = remainder(angle, 2 * M_PI);
+    return wrapped == -M_PI ? M_PI : wrapped;
+}
+
+/* predict_drive(state, cov, dt, use_accel, accel, qa, qt, offset_index, offset_q, bias_index,
+ *               bias_q) -> cov
+ * differential_drive.py's prediction of (x, y, heading, speed, turn rate[, the ranges' offset]
+ * [, the compass's offset]): the unicycle, the speed taking the IMU's acceleration when
+ * use_accel, white acceleration (qa) and angular acceleration (qt), the offsets drifting. The
+ * state is changed in place; the covariance is a new one. */
+static PyObject *predict_drive(PyObject *self, PyObject *args) {
+    PyObject *state, *cov_in;
+    double dt, accel, qa, qt, offset_q, bias_q;
+    int use_accel;
+    Py_ssize_t o, b, n;
+    if (!PyArg_ParseTuple(args, "O!Odpdddndnd", &PyList_Type, &state, &cov_in, &dt, &use_accel,
+                          &accel, &qa, &qt, &o, &offset_q, &b, &bias_q))
+        return NULL;
+    double s[MAX_STATES], p[MAX_STATES][MAX_STATES], r[MAX_STATES][MAX_STATES];
+    if (read_state(state, s, &n) < 0 || read_matrix(cov_in, p, n) < 0)
+        return NULL;
+    if (n < 5 || o >= n || b >= n) {
+        PyErr_SetString(PyExc_ValueError, "predict_drive: not a differential-drive filter");
+        return NULL;
+    }
+    double heading = s[2], speed = s[3], c = cos(heading), si = sin(heading);
+    s[0] += speed * c * dt;
+    s[1] += speed * si * dt;
+    s[2] = wrap_angle(heading + s[4] * dt);
+    if (use_accel)
+        s[3] = speed + accel * dt;
+    double g02 = -speed * si * dt, g03 = c * dt, g12 = speed * c * dt, g13 = si * dt;
+    /* F P: rows 0-2 */
+    double a[3][MAX_STATES];
+    for (Py_ssize_t j = 0; j < n; j++) {
+        a[0][j] = p[0][j] + g02 * p[2][j] + g03 * p[3][j];
+        a[1][j] = p[1][j] + g12 * p[2][j] + g13 * p[3][j];
+        a[2][j] = p[2][j] + dt * p[4][j];
+    }
+    /* (F P) Fᵀ: columns 0-2 of every row */
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const double *x = i < 3 ? a[i] : p[i];
+        r[i][0] = x[0] + g02 * x[2] + g03 * x[3];
+        r[i][1] = x[1] + g12 * x[2] + g13 * x[3];
+        r[i][2] = x[2] + dt * x[4];
+        for (Py_ssize_t j = 3; j < n; j++)
+            r[i][j] = x[j];
+    }
+    r[0][0] += qa * pow(dt, 3.0) / 3;
+    r[1][1] += qa * pow(dt, 3.0) / 3;
+    r[3][3] += qa * dt;
+    r[2][2] += qt * pow(dt, 3.0) / 3;
+    r[2][4] += qt * pow(dt, 2.0) / 2;
+    r[4][2] += qt * pow(dt, 2.0) / 2;
+    r[4][4] += qt * dt;
+    if (o >= 0)
+        r[o][o] += offset_q * dt;
+    if (b >= 0)
+        r[b][b] += bias_q * dt;
+    if (write_vector(state, s, n) < 0)
+        return NULL;
+    return matrix_list(r, n);
+}
+
+static PyMethodDef methods[] = {
+    {"configure", configure, METH_VARARGS, "Set range.py's constants."},
+    {"apply_ranges", apply_ranges, METH_VARARGS, "range.py's apply_ranges loop, compiled."},
+    {"predict_holonomic", predict_holonomic, METH_VARARGS, "holonomic.py's prediction."},
+    {"predict_drive", predict_drive, METH_VARARGS, "differential_drive.py's prediction."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_kernel", "The EKF's hot path, compiled.", -1, methods,
+};
+
+PyMODINIT_FUNC PyInit__kernel(void) { return PyModule_Create(&module); }

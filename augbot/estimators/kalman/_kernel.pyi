@@ -1,0 +1,53 @@
+# The compiled hot path (_kernel.c); see augbot/estimators/kalman/compiled.py.
+
+def configure(
+    too_close_m: float,
+    log_2pi: float,
+    outlier_density: float,
+    alpha: float,
+    clip: float,
+    floor_var: float,
+    ceiling_var: float,
+    /,
+) -> None: ...
+def apply_ranges(
+    state: list[float],
+    cov: list[list[float]],
+    ranges: list[tuple[float, float, float, float]],
+    noise: float,
+    gate2: float,
+    huber_k: float,
+    scoring: bool,
+    loglik: float,
+    height: float,
+    z_index: int,
+    offset_index: int,
+    learning: bool,
+    learnt_var: float,
+    learnt_least: float,
+    /,
+) -> tuple[list[float], list[list[float]], list[bool], float, int, int, int, float, bool]: ...
+def predict_holonomic(
+    state: list[float],
+    cov: list[list[float]],
+    dt: float,
+    pairs: tuple[tuple[int, int], ...],
+    q: float,
+    offset_index: int,
+    offset_q: float,
+    /,
+) -> list[list[float]]: ...
+def predict_drive(
+    state: list[float],
+    cov: list[list[float]],
+    dt: float,
+    use_accel: bool,
+    accel: float,
+    qa: float,
+    qt: float,
+    offset_index: int,
+    offset_q: float,
+    bias_index: int,
+    bias_q: float,
+    /,
+) -> list[list[float]]: ...
