@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import pytest
 
+from augbot.cli import main
 from augbot.config import load_config
 from augbot.estimators import Common
 from augbot.estimators.differential_drive import DifferentialDriveFilters
@@ -29,6 +30,8 @@ from augbot.estimators.kalman import compiled
 from augbot.estimators.kalman import range as range_model
 from augbot.estimators.kalman.noise import RangeNoise
 from augbot.estimators.kalman.update import RobustGate, scalar_update
+from tests.conftest import CONFIGS
+from tests.test_cli import estimates
 
 
 @dataclass
@@ -227,3 +230,20 @@ def test_the_compiled_predictions_are_the_python_ones_to_the_last_bit(
             out.append((f.state, f.cov, f.stamp_ns))
         assert out[0] == out[1]
         assert out[0][1] != start.cov  # it did predict
+
+
+@pytest.mark.parametrize("config", ["sim.toml", "sim_drone.toml"])
+def test_a_run_gives_the_same_estimates_to_the_bit_with_either(config, tmp_path, monkeypatch):
+    """Every estimate of a simulated run (the auto EKF and its smoother; 3D for the drone),
+    compared as values, not to a tolerance: the compiled hot path changes nothing."""
+    runs = {}
+    for kernel in ("python", "c"):
+        monkeypatch.setattr(compiled, "KERNEL", kernel)
+        path = tmp_path / f"{kernel}.mcap"
+        assert main(["--log-level", "warning", "run", "--mode", "sim", "--config",
+                     str(CONFIGS / config), "--duration", "20", "--speed", "max", "--seed", "4",
+                     "--no-progress", "--record", str(path)]) == 0  # fmt: skip
+        runs[kernel] = estimates(path)
+    fused = [e for e in runs["c"] if e.estimator.startswith("ekf")]
+    assert len(fused) > 200
+    assert runs["python"] == runs["c"]
