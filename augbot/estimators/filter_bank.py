@@ -127,8 +127,9 @@ class FilterBank(ABC):
         self._filters: dict[str, Filter] = {}
         #: A filter a restart replaced, by tag, until the new one starts (:meth:`_carry`).
         self._carried: dict[str, Filter] = {}
-        #: The last frame's usable ranges (:meth:`usable`).
-        self.memo: list[Any] = [None, (), [], ()]
+        #: The last frame's usable ranges (:meth:`usable`), and whether its anchors are thin
+        #: (:meth:`thin`).
+        self.memo: list[Any] = [None, (), [], (), None, False]
         #: Each tag's learnt range noise (None: the configured noise for every range).
         self.noises = RangeNoises(range_var) if settings.learn_noise else None
         #: Traced filters (every filter started once :attr:`tracing` is set), by tag, in order.
@@ -200,7 +201,7 @@ class FilterBank(ABC):
                 return None
         # anchors near one line: publish only when the frame tells the line's sides apart, and
         # restart where least squares puts the tag when the filter drifted onto the mirror side
-        side = self._init.side_of(frame, f.state[X], f.state[Y])
+        side = self._init.side_of(frame, f.state[X], f.state[Y]) if self.thin(frame) else "ok"
         if side == "ambiguous":
             self.rejected["ambiguous_geometry"] += 1
             return None
@@ -228,8 +229,16 @@ class FilterBank(ABC):
                 ids.append(r.anchor_id)
                 usable.append((p.x, p.y, p.z, value))
         used, at = tuple(ids), tuple(u[:3] for u in usable)
-        memo[:] = [frame, used, usable, at]
+        memo[:4] = [frame, used, usable, at]
         return used, usable, at
+
+    def thin(self, frame: UwbFrame) -> bool:
+        """:meth:`LeastSquares.thin` of ``frame``, remembered with :meth:`usable`'s memo (the
+        anchor layout is the frame's, whichever bank asks)."""
+        memo = self.memo
+        if memo[4] is not frame:
+            memo[4], memo[5] = frame, self._init.thin(frame)
+        return bool(memo[5])
 
     def _restart(self, frame: UwbFrame, *, carry: bool = False) -> Filter | None:
         """A new filter from ``frame``'s least-squares fix; with ``carry`` (a restart for a burst
