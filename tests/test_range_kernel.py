@@ -21,8 +21,8 @@ import pytest
 
 from augbot.cli import main
 from augbot.config import load_config
-from augbot.estimators import Common
-from augbot.estimators.differential_drive import DifferentialDriveFilters
+from augbot.estimators import Common, smoother
+from augbot.estimators.differential_drive import DifferentialDriveFilters, _jacobian
 from augbot.estimators.ekf import EkfConfig
 from augbot.estimators.filter_bank import Filter as BankFilter
 from augbot.estimators.holonomic import HolonomicFilters
@@ -247,3 +247,24 @@ def test_a_run_gives_the_same_estimates_to_the_bit_with_either(config, tmp_path,
     fused = [e for e in runs["c"] if e.estimator.startswith("ekf")]
     assert len(fused) > 200
     assert runs["python"] == runs["c"]
+
+
+@pytest.mark.parametrize("n", [5, 6, 7])
+def test_the_compiled_jacobian_and_the_smoothers_arrays_are_the_python_ones(n, monkeypatch):
+    """The differential-drive transition the smoother's trace keeps, and the trace as arrays."""
+    assert compiled.kernel is not None
+    rng = random.Random(n)
+    for _ in range(200):
+        c, s, speed, dt = rng.uniform(-1, 1), rng.uniform(-1, 1), rng.gauss(0, 1), rng.random()
+        assert compiled.kernel.drive_jacobian(c, s, speed, dt, n) == _jacobian(c, s, speed, dt, n)
+    matrices = [random_filter(rng, n).cov for _ in range(50)]
+    matrices.append(_jacobian(0.5, 0.5, 1.0, 0.1, n))  # ints among the floats
+    vectors = [random_filter(rng, n).state for _ in range(50)]
+    arrays = {}
+    for kernel in ("python", "c"):
+        monkeypatch.setattr(compiled, "KERNEL", kernel)
+        arrays[kernel] = (smoother._vectors(vectors), smoother._matrices(matrices))
+    for python, c in zip(arrays["python"], arrays["c"], strict=True):
+        assert python.dtype == c.dtype and python.shape == c.shape
+        assert python.tobytes() == c.tobytes()
+        assert c.flags.writeable

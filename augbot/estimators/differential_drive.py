@@ -359,11 +359,14 @@ class DifferentialDriveFilters(FilterBank):
         f.stamp_ns = stamp_ns
         if dt == 0.0:
             return True
+        kernel = compiled.kernel
+        fast = compiled.KERNEL == "c" and kernel is not None
         if f.trace is not None:
             heading, speed = f.state[HEADING], f.state[SPEED]
-            trace_predict(f, _jacobian(math.cos(heading), math.sin(heading), speed, dt, self.n))
-        kernel = compiled.kernel
-        if compiled.KERNEL == "c" and kernel is not None:
+            c, s = math.cos(heading), math.sin(heading)
+            jacobian = kernel.drive_jacobian if fast and kernel is not None else _jacobian
+            trace_predict(f, jacobian(c, s, speed, dt, self.n))
+        if fast and kernel is not None:
             o, b = self.offset_index, self.bias_index
             f.cov = kernel.predict_drive(
                 f.state, f.cov, dt, self.use_accel and accel is not None, accel or 0.0,

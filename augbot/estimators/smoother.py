@@ -41,6 +41,7 @@ from augbot.estimators import Common, Estimator
 from augbot.estimators.ekf import NAME as EKF
 from augbot.estimators.ekf import Ekf, EkfConfig
 from augbot.estimators.filter_bank import FilterBank, Step
+from augbot.estimators.kalman import compiled
 from augbot.estimators.multiple_model import (
     Evidence,
     MultipleModelFilters,
@@ -341,15 +342,21 @@ class Smoother:
 
 
 def _vectors(rows: list[list[float]]) -> np.ndarray:
-    """``rows`` (each of one length) as a 2-D array: from one flat run of floats, twice as fast
-    as numpy reading the nested lists, and the same values."""
-    return np.fromiter(chain.from_iterable(rows), float, len(rows) * len(rows[0])).reshape(
-        len(rows), -1
-    )
+    """``rows`` (each of one length) as a 2-D array: packed as doubles by the compiled kernel
+    where it runs, else from one flat run of floats (twice as fast as numpy reading the nested
+    lists); the same values either way."""
+    n = len(rows[0])
+    kernel = compiled.kernel
+    if compiled.KERNEL == "c" and kernel is not None:
+        return np.frombuffer(kernel.pack(rows, n), float).reshape(len(rows), n)
+    return np.fromiter(chain.from_iterable(rows), float, len(rows) * n).reshape(len(rows), n)
 
 
 def _matrices(matrices: list[list[list[float]]]) -> np.ndarray:
     """``matrices`` (each n×n) as a 3-D array, as :func:`_vectors` does."""
     n = len(matrices[0])
+    kernel = compiled.kernel
+    if compiled.KERNEL == "c" and kernel is not None:
+        return np.frombuffer(kernel.pack(matrices, n), float).reshape(len(matrices), n, n)
     flat = chain.from_iterable(chain.from_iterable(matrices))
     return np.fromiter(flat, float, len(matrices) * n * n).reshape(len(matrices), n, n)

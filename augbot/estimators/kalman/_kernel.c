@@ -383,11 +383,78 @@ static PyObject *predict_drive(PyObject *self, PyObject *args) {
     return matrix_list(r, n);
 }
 
+/* drive_jacobian(c, s, speed, dt, n) -> the differential-drive transition Jacobian, n by n
+ * (differential_drive.py's _jacobian: the same products; floats where it has the ints 0 and 1,
+ * which are the same values to the smoother that reads it). */
+static PyObject *drive_jacobian(PyObject *self, PyObject *args) {
+    double c, s, speed, dt;
+    Py_ssize_t n;
+    if (!PyArg_ParseTuple(args, "ddddn", &c, &s, &speed, &dt, &n))
+        return NULL;
+    if (n < 5 || n > MAX_STATES) {
+        PyErr_SetString(PyExc_ValueError, "drive_jacobian: not a differential-drive filter");
+        return NULL;
+    }
+    double f[MAX_STATES][MAX_STATES] = {{0.0}};
+    for (Py_ssize_t i = 0; i < n; i++)
+        f[i][i] = 1.0;
+    f[0][2] = -speed * s * dt;
+    f[0][3] = c * dt;
+    f[1][2] = speed * c * dt;
+    f[1][3] = s * dt;
+    f[2][4] = dt;
+    return matrix_list(f, n);
+}
+
+/* pack(rows, width) -> bytearray: the floats of ``rows`` (a list of lists of ``width`` numbers,
+ * or of lists of such lists: vectors or matrices) as native doubles, in order, for
+ * numpy.frombuffer: the smoother's trace as arrays without numpy reading nested lists. */
+static PyObject *pack(PyObject *self, PyObject *args) {
+    PyObject *rows;
+    Py_ssize_t width;
+    if (!PyArg_ParseTuple(args, "O!n", &PyList_Type, &rows, &width))
+        return NULL;
+    Py_ssize_t count = PyList_GET_SIZE(rows);
+    if (count == 0)
+        return PyByteArray_FromStringAndSize("", 0);
+    PyObject *first = PyList_GET_ITEM(rows, 0);
+    int nested = PyList_Check(first) && PyList_GET_SIZE(first) > 0 &&
+                 PyList_Check(PyList_GET_ITEM(first, 0));
+    Py_ssize_t per = nested ? width * width : width;
+    PyObject *out = PyByteArray_FromStringAndSize(NULL, count * per * (Py_ssize_t)sizeof(double));
+    if (out == NULL)
+        return NULL;
+    double *v = (double *)PyByteArray_AS_STRING(out);
+    for (Py_ssize_t k = 0; k < count; k++) {
+        PyObject *item = PyList_GET_ITEM(rows, k);
+        Py_ssize_t lines = nested ? width : 1;
+        if (!PyList_Check(item) || PyList_GET_SIZE(item) != width)
+            goto bad;
+        for (Py_ssize_t i = 0; i < lines; i++) {
+            PyObject *row = nested ? PyList_GET_ITEM(item, i) : item;
+            if (!PyList_Check(row) || PyList_GET_SIZE(row) != width)
+                goto bad;
+            if (read_vector(row, v, width) < 0) {
+                Py_DECREF(out);
+                return NULL;
+            }
+            v += width;
+        }
+    }
+    return out;
+bad:
+    Py_DECREF(out);
+    PyErr_SetString(PyExc_ValueError, "pack: the rows are not all of the one width");
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"configure", configure, METH_VARARGS, "Set range.py's constants."},
     {"apply_ranges", apply_ranges, METH_VARARGS, "range.py's apply_ranges loop, compiled."},
     {"predict_holonomic", predict_holonomic, METH_VARARGS, "holonomic.py's prediction."},
     {"predict_drive", predict_drive, METH_VARARGS, "differential_drive.py's prediction."},
+    {"drive_jacobian", drive_jacobian, METH_VARARGS, "differential_drive.py's _jacobian."},
+    {"pack", pack, METH_VARARGS, "Vectors or matrices in lists as native doubles."},
     {NULL, NULL, 0, NULL},
 };
 
