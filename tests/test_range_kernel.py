@@ -172,8 +172,13 @@ def test_the_compiled_loop_raises_where_python_raises(monkeypatch) -> None:
 
 
 @pytest.mark.parametrize("n", [3, 4, 5, 6, 7, 8])
-def test_the_unrolled_scalar_update_is_the_plain_one_to_the_last_bit(n: int) -> None:
-    """:func:`scalar_update` (the compass, the height prior) through the unrolled updates."""
+@pytest.mark.parametrize("kernel", ["python", "c"])
+def test_the_unrolled_scalar_update_is_the_plain_one_to_the_last_bit(
+    n: int, kernel: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """:func:`scalar_update` (the compass, the height prior) through the unrolled updates, and
+    compiled."""
+    monkeypatch.setattr(compiled, "KERNEL", kernel)
     rng = random.Random(n)
     for _ in range(200):
         f = random_filter(rng, n)

@@ -383,6 +383,43 @@ static PyObject *predict_drive(PyObject *self, PyObject *args) {
     return matrix_list(r, n);
 }
 
+/* scalar_update(state, cov, ph, variance, innovation) -> (state, cov)
+ * update.py's scalar_update: K = P Hᵀ / variance, x + K ν, P − K (P Hᵀ)ᵀ, as new lists. */
+static PyObject *scalar_update(PyObject *self, PyObject *args) {
+    PyObject *state_in, *cov_in, *ph_in;
+    double variance, innovation;
+    Py_ssize_t n;
+    if (!PyArg_ParseTuple(args, "O!OO!dd", &PyList_Type, &state_in, &cov_in, &PyList_Type, &ph_in,
+                          &variance, &innovation))
+        return NULL;
+    double s[MAX_STATES], p[MAX_STATES][MAX_STATES], ph[MAX_STATES], gain[MAX_STATES];
+    if (read_state(state_in, s, &n) < 0 || read_matrix(cov_in, p, n) < 0)
+        return NULL;
+    if (PyList_GET_SIZE(ph_in) != n) {
+        PyErr_SetString(PyExc_ValueError, "scalar_update: P Hᵀ is not the state's length");
+        return NULL;
+    }
+    if (read_vector(ph_in, ph, n) < 0)
+        return NULL;
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (divide(ph[i], variance, &gain[i]) < 0)
+            return NULL;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        s[i] = s[i] + gain[i] * innovation;
+        for (Py_ssize_t j = 0; j < n; j++)
+            p[i][j] = p[i][j] - gain[i] * ph[j];
+    }
+    PyObject *state_out = float_list(s, n);
+    if (state_out == NULL)
+        return NULL;
+    PyObject *cov_out = matrix_list(p, n);
+    if (cov_out == NULL) {
+        Py_DECREF(state_out);
+        return NULL;
+    }
+    return Py_BuildValue("(NN)", state_out, cov_out);
+}
+
 /* drive_jacobian(c, s, speed, dt, n) -> the differential-drive transition Jacobian, n by n
  * (differential_drive.py's _jacobian: the same products; floats where it has the ints 0 and 1,
  * which are the same values to the smoother that reads it). */
@@ -453,6 +490,7 @@ static PyMethodDef methods[] = {
     {"apply_ranges", apply_ranges, METH_VARARGS, "range.py's apply_ranges loop, compiled."},
     {"predict_holonomic", predict_holonomic, METH_VARARGS, "holonomic.py's prediction."},
     {"predict_drive", predict_drive, METH_VARARGS, "differential_drive.py's prediction."},
+    {"scalar_update", scalar_update, METH_VARARGS, "update.py's scalar_update."},
     {"drive_jacobian", drive_jacobian, METH_VARARGS, "differential_drive.py's _jacobian."},
     {"pack", pack, METH_VARARGS, "Vectors or matrices in lists as native doubles."},
     {NULL, NULL, 0, NULL},

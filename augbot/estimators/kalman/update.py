@@ -7,6 +7,8 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Protocol
 
+from augbot.estimators.kalman import compiled
+
 Matrix = list[list[float]]
 
 
@@ -23,7 +25,12 @@ def scalar_update(f: State, ph: list[float], variance: float, innovation: float)
     x += K ν and P -= K (P Hᵀ)ᵀ, with K = P Hᵀ / variance.
 
     The four- to seven-state filters take an unrolled update (:func:`updated5`), twice as fast
-    in plain Python and the same arithmetic, so the same result to the last bit."""
+    in plain Python and the same arithmetic, so the same result to the last bit; the compiled
+    kernel (:mod:`.compiled`), where it runs, the same again in C."""
+    kernel = compiled.kernel
+    if compiled.KERNEL == "c" and kernel is not None and len(ph) <= compiled.MAX_STATES:
+        f.state, f.cov = kernel.scalar_update(f.state, f.cov, ph, variance, innovation)
+        return
     gain = [v / variance for v in ph]
     f.state, f.cov = _UNROLLED.get(len(ph), updated)(f.state, f.cov, gain, ph, innovation)
 
