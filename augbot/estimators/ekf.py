@@ -27,6 +27,7 @@ from augbot.core.settings import PositiveFloat, RobustSettings
 from augbot.estimators import Common, Estimator
 from augbot.estimators.differential_drive import DifferentialDriveFilters
 from augbot.estimators.holonomic import HolonomicFilters
+from augbot.estimators.kalman import compiled
 from augbot.estimators.kalman.settings import FilterSettings
 from augbot.estimators.multiple_model import MultipleModelFilters
 from augbot.messages import Estimate, Message
@@ -95,6 +96,7 @@ class Ekf(Estimator):
     def __init__(self, settings: EkfConfig, common: Common) -> None:
         #: Inputs or ranges not used, by reason (``gated`` are the NLoS rejections).
         self.rejected: Counter[str] = Counter()
+        compiled.say()
         model = MOTION_MODELS[settings.motion_model]
         #: The per-tag filters of the configured motion model.
         self.bank: Bank = model(settings, common, NAME, self.rejected)

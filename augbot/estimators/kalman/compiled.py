@@ -11,6 +11,7 @@ bench`` reports it (``ekf_kernel``).
 
 from __future__ import annotations
 
+import logging
 import os
 
 try:
@@ -31,3 +32,25 @@ def choice() -> str:
 
 #: Which runs in this process (:func:`choice` at import).
 KERNEL = choice()
+
+log = logging.getLogger(__name__)
+_said: set[str] = set()
+
+
+def say() -> str:
+    """Which runs, said once per process at INFO (the first EKF says it): the Python is the
+    same estimates, slower, and a user whose install did not build the C should know."""
+    if KERNEL == "c":
+        said = "the EKF's compiled hot path runs"
+    elif kernel is not None:
+        said = "the EKF's hot path runs in Python (AUGBOT_KERNEL=python): the same estimates"
+    else:
+        said = (
+            "the EKF's hot path runs in Python: its compiled one was not built (no C compiler or "
+            "Python headers when augbot was installed; ./install.sh installs them): the same "
+            "estimates, about 2.5 times slower"
+        )
+    if said not in _said:
+        _said.add(said)
+        log.info("%s", said)
+    return said
