@@ -90,9 +90,12 @@ def estimators_off_but(*names: str) -> list[str]:
     return [f"estimators.{name}.enabled=false" for name in ESTIMATORS if name not in names]
 
 
-def augbot_process(*args: str, **popen: Any) -> subprocess.Popen[str]:
-    """``python -m augbot ARGS`` from this checkout as a real process (for signal tests)."""
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+def augbot_process(
+    *args: str, extra_env: dict[str, str] | None = None, **popen: Any
+) -> subprocess.Popen[str]:
+    """``python -m augbot ARGS`` from this checkout as a real process (for signal tests), with
+    ``extra_env`` added to its environment."""
+    env = {**os.environ, "PYTHONPATH": str(REPO), **(extra_env or {})}
     return subprocess.Popen([sys.executable, "-m", "augbot", *args], env=env, text=True, **popen)
 
 

@@ -10,6 +10,7 @@ import math
 import os
 import signal
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ import pytest
 
 from augbot.cli import main
 from augbot.study import load_study
+from augbot.study.cases import CASE_FOLDER, sweep_case_folders
 from augbot.study.spec import cases
 from tests.conftest import CONFIGS, REPO, augbot_process
 
@@ -416,14 +418,18 @@ def test_a_worker_stopped_alone_loses_its_case_not_the_study(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """SIGTERM to one worker (systemd, a user's kill): its case is not scored as if whole, the
-    pool is started again, and every case ends scored in full."""
+    pool is started again, and every case ends scored in full; the stopped case's folder is
+    removed, not left in the temporary directory."""
     path = tmp_path / "s.toml"
     path.write_text(f'name = "s"\n[[scenarios]]\nconfig = "{SQUARE}"\nseeds = [1, 2, 3, 4, 5, 6]\n'
                     'duration_s = 30\n[score]\nestimators = ["least_squares"]\n')  # fmt: skip
     out = tmp_path / "out"
+    scratch = tmp_path / "tmp"  # the study's own temporary directory: nothing else in it
+    scratch.mkdir()
     process = augbot_process("study", str(path), "--out", str(out), "--workers", "2", "--json",
                              "--no-figures", "--no-progress", stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE)  # fmt: skip
+                             stderr=subprocess.PIPE,
+                             extra_env={"TMPDIR": str(scratch)})  # fmt: skip
     cases = out / "cache" / "cases"
     deadline = time.monotonic() + 120
     workers: list[int] = []
@@ -438,7 +444,27 @@ def test_a_worker_stopped_alone_loses_its_case_not_the_study(
     assert "a worker process died" in err
     data = json.loads(stdout)
     assert data["counts"] == {"cases": 6, "computed": 6, "cached": 0, "failed": 0, "missing": 0}
+    assert not [p.name for p in scratch.glob("augbot-case-*")]
     assert {c["eval"]["estimators"]["least_squares"]["n"] for c in data["cases"]} == {300}
+
+
+def test_the_folders_of_a_worker_killed_outright_are_removed_by_the_next_case(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SIGKILL leaves a worker no time to clean up: its case folder (a half-written recording)
+    is removed by the next case on the machine, once no process has its pid; a running
+    process's folder, and anything else, is left alone."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    dead = tmp_path / f"{CASE_FOLDER}{gone.pid}-abc"
+    alive = tmp_path / f"{CASE_FOLDER}{os.getppid()}-def"
+    other = tmp_path / "augbot-case-notapid"
+    for folder in (dead, alive, other):
+        folder.mkdir()
+        (folder / "case.mcap").write_bytes(b"half")
+    assert sweep_case_folders() == [dead]
+    assert not dead.exists() and alive.exists() and other.exists()
 
 
 def test_a_glob_takes_nothing_from_the_study_s_own_output(

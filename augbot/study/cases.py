@@ -20,13 +20,17 @@ import json
 import logging
 import math
 import os
+import shutil
+import signal
 import socket
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from types import FrameType
 from typing import Any, Literal
 
 import numpy as np
@@ -152,6 +156,64 @@ def _quiet(label: str) -> Iterator[None]:
         logger.setLevel(level)
 
 
+log = logging.getLogger(__name__)
+
+#: A case's scratch folder: ``augbot-case-<pid>-…`` in the temporary directory.
+CASE_FOLDER = "augbot-case-"
+
+
+@contextlib.contextmanager
+def _case_folder() -> Iterator[str]:
+    """A scratch folder for one case, removed afterwards, also when the process is stopped
+    mid-case by SIGTERM (systemd, a user's kill: the process then dies of the signal, as
+    before, so that its pool sees a dead worker). A process killed outright (SIGKILL, out of
+    memory) cannot clean up: its folders are removed by the next case on the same machine,
+    once no process has its pid (:func:`sweep_case_folders`)."""
+    sweep_case_folders()
+    with tempfile.TemporaryDirectory(prefix=f"{CASE_FOLDER}{os.getpid()}-") as folder:
+        if threading.current_thread() is not threading.main_thread():
+            yield folder  # a Dask worker's thread: no signal handlers there
+            return
+
+        def stopped(signum: int, frame: FrameType | None) -> None:
+            shutil.rmtree(folder, ignore_errors=True)
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+
+        previous = signal.signal(signal.SIGTERM, stopped)
+        try:
+            yield folder
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def sweep_case_folders() -> list[Path]:
+    """Remove the case folders in the temporary directory whose process is gone (killed
+    outright, mid-case); the folders removed."""
+    removed = []
+    for folder in Path(tempfile.gettempdir()).glob(f"{CASE_FOLDER}*-*"):
+        pid = folder.name[len(CASE_FOLDER) :].split("-", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid() or _alive(int(pid)):
+            continue
+        shutil.rmtree(folder, ignore_errors=True)
+        removed.append(folder)
+    if removed:
+        log.info("removed %d case folders left by stopped workers in %s", len(removed),
+                 tempfile.gettempdir())  # fmt: skip
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    """Whether a process with ``pid`` runs (another user's counts)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, Any]:
     """Run ``task`` here and score it: ``{"eval": <eval --json, its estimators>, "cdf":
     {estimator: quantiles}, "seconds", "host"}``. An :class:`AugbotError` says why it could not."""
@@ -163,7 +225,7 @@ def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, 
             "workers (a result of other code would be cached as this one's)"
         )
     config = load_config(base=task.config, base_origin=f"case {task.label}'s config")
-    with tempfile.TemporaryDirectory(prefix="augbot-case-") as folder, _quiet(task.label):
+    with _case_folder() as folder, _quiet(task.label):
         out = Path(folder) / "case.mcap"
         if task.kind == "sim":
             options = Options(

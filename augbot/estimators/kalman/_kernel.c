@@ -46,6 +46,22 @@ static int checked_sqrt(double x, double *out) {
     return 0;
 }
 
+/* The scalar Kalman update (update.py's scalar_update): K = P Hᵀ / variance, x + K ν,
+ * P − K (P Hᵀ)ᵀ, in place on the C arrays; -1 (ZeroDivisionError) for a zero variance. */
+static int update(double *s, double p[][MAX_STATES], const double *ph, Py_ssize_t n,
+                  double variance, double innovation) {
+    double gain[MAX_STATES];
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (divide(ph[i], variance, &gain[i]) < 0)
+            return -1;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        s[i] = s[i] + gain[i] * innovation;
+        for (Py_ssize_t j = 0; j < n; j++)
+            p[i][j] = p[i][j] - gain[i] * ph[j];
+    }
+    return 0;
+}
+
 static int read_vector(PyObject *list, double *out, Py_ssize_t n) {
     for (Py_ssize_t i = 0; i < n; i++) {
         out[i] = PyFloat_AsDouble(PyList_GET_ITEM(list, i));
@@ -70,6 +86,57 @@ static PyObject *float_list(const double *values, Py_ssize_t n) {
     return list;
 }
 
+static int read_matrix(PyObject *cov_in, double p[MAX_STATES][MAX_STATES], Py_ssize_t n) {
+    if (!PyList_Check(cov_in) || PyList_GET_SIZE(cov_in) != n) {
+        PyErr_SetString(PyExc_ValueError, "the covariance is not n by n");
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *row = PyList_GET_ITEM(cov_in, i);
+        if (!PyList_Check(row) || PyList_GET_SIZE(row) != n) {
+            PyErr_SetString(PyExc_ValueError, "the covariance is not n by n");
+            return -1;
+        }
+        if (read_vector(row, p[i], n) < 0)
+            return -1;
+    }
+    return 0;
+}
+
+static PyObject *matrix_list(double p[MAX_STATES][MAX_STATES], Py_ssize_t n) {
+    PyObject *out = PyList_New(n);
+    if (out == NULL)
+        return NULL;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *row = float_list(p[i], n);
+        if (row == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyList_SET_ITEM(out, i, row);
+    }
+    return out;
+}
+
+/* The state back into its list, in place (as the Python prediction changes it). */
+static int write_vector(PyObject *list, const double *values, Py_ssize_t n) {
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *v = PyFloat_FromDouble(values[i]);
+        if (v == NULL || PyList_SetItem(list, i, v) < 0)
+            return -1;
+    }
+    return 0;
+}
+
+static int read_state(PyObject *state, double *s, Py_ssize_t *n) {
+    *n = PyList_GET_SIZE(state);
+    if (*n < 1 || *n > MAX_STATES) {
+        PyErr_SetString(PyExc_ValueError, "too many states for the compiled kernel");
+        return -1;
+    }
+    return read_vector(state, s, *n);
+}
+
 /* apply_ranges(state, cov, ranges, noise, gate2, huber_k, scoring, loglik, height, z_index,
  *              offset_index, learning, learnt_var, learnt_least)
  *   -> (state, cov, applied, loglik, scored, gated, downweighted, learnt_var, gated_first)
@@ -81,26 +148,17 @@ static PyObject *apply_ranges(PyObject *self, PyObject *args) {
     double noise, gate2, k, loglik, height, learnt_var, least;
     int scoring, learning;
     Py_ssize_t z, o;
-    if (!PyArg_ParseTuple(args, "O!O!O!dddpddnnpdd", &PyList_Type, &state_in, &PyList_Type,
-                          &cov_in, &PyList_Type, &ranges, &noise, &gate2, &k, &scoring, &loglik,
+    if (!PyArg_ParseTuple(args, "O!OO!dddpddnnpdd", &PyList_Type, &state_in, &cov_in,
+                          &PyList_Type, &ranges, &noise, &gate2, &k, &scoring, &loglik,
                           &height, &z, &o, &learning, &learnt_var, &least))
         return NULL;
-    Py_ssize_t n = PyList_GET_SIZE(state_in);
-    if (n < 2 || n > MAX_STATES || PyList_GET_SIZE(cov_in) != n || z >= n || o >= n) {
-        PyErr_SetString(PyExc_ValueError, "apply_ranges: state and covariance do not agree");
-        return NULL;
-    }
+    Py_ssize_t n;
     double s[MAX_STATES], p[MAX_STATES][MAX_STATES], ph[MAX_STATES];
-    if (read_vector(state_in, s, n) < 0)
+    if (read_state(state_in, s, &n) < 0 || read_matrix(cov_in, p, n) < 0)
         return NULL;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        PyObject *row = PyList_GET_ITEM(cov_in, i);
-        if (!PyList_Check(row) || PyList_GET_SIZE(row) != n) {
-            PyErr_SetString(PyExc_ValueError, "apply_ranges: the covariance is not n by n");
-            return NULL;
-        }
-        if (read_vector(row, p[i], n) < 0)
-            return NULL;
+    if (n < 2 || z >= n || o >= n) {
+        PyErr_SetString(PyExc_ValueError, "apply_ranges: z or the offset outside the state");
+        return NULL;
     }
     double k2 = k * k;
     long scored = 0, gated = 0, downweighted = 0;
@@ -181,32 +239,15 @@ static PyObject *apply_ranges(PyObject *self, PyObject *args) {
             if (checked_sqrt(z2, &root) < 0 || divide(var * root, k, &var) < 0)
                 goto fail;
         }
-        double total = spread + var; /* scalar_update */
-        double gain[MAX_STATES];
-        for (Py_ssize_t i = 0; i < n; i++)
-            if (divide(ph[i], total, &gain[i]) < 0)
-                goto fail;
-        for (Py_ssize_t i = 0; i < n; i++) {
-            s[i] = s[i] + gain[i] * innovation;
-            for (Py_ssize_t j = 0; j < n; j++)
-                p[i][j] = p[i][j] - gain[i] * ph[j];
-        }
+        if (update(s, p, ph, n, spread + var, innovation) < 0)
+            goto fail;
         PyList_SET_ITEM(applied, r, Py_NewRef(Py_True));
     }
-    PyObject *state_out = float_list(s, n), *cov_out = PyList_New(n);
+    PyObject *state_out = float_list(s, n), *cov_out = matrix_list(p, n);
     if (state_out == NULL || cov_out == NULL) {
         Py_XDECREF(state_out);
         Py_XDECREF(cov_out);
         goto fail;
-    }
-    for (Py_ssize_t i = 0; i < n; i++) {
-        PyObject *row = float_list(p[i], n);
-        if (row == NULL) {
-            Py_DECREF(state_out);
-            Py_DECREF(cov_out);
-            goto fail;
-        }
-        PyList_SET_ITEM(cov_out, i, row);
     }
     return Py_BuildValue("(NNNdllldN)", state_out, cov_out, applied, loglik, scored, gated,
                          downweighted, learnt_var, PyBool_FromLong(gated_first));
@@ -216,57 +257,6 @@ fail:
     return NULL;
 }
 
-
-static int read_matrix(PyObject *cov_in, double p[MAX_STATES][MAX_STATES], Py_ssize_t n) {
-    if (!PyList_Check(cov_in) || PyList_GET_SIZE(cov_in) != n) {
-        PyErr_SetString(PyExc_ValueError, "the covariance is not n by n");
-        return -1;
-    }
-    for (Py_ssize_t i = 0; i < n; i++) {
-        PyObject *row = PyList_GET_ITEM(cov_in, i);
-        if (!PyList_Check(row) || PyList_GET_SIZE(row) != n) {
-            PyErr_SetString(PyExc_ValueError, "the covariance is not n by n");
-            return -1;
-        }
-        if (read_vector(row, p[i], n) < 0)
-            return -1;
-    }
-    return 0;
-}
-
-static PyObject *matrix_list(double p[MAX_STATES][MAX_STATES], Py_ssize_t n) {
-    PyObject *out = PyList_New(n);
-    if (out == NULL)
-        return NULL;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        PyObject *row = float_list(p[i], n);
-        if (row == NULL) {
-            Py_DECREF(out);
-            return NULL;
-        }
-        PyList_SET_ITEM(out, i, row);
-    }
-    return out;
-}
-
-/* The state back into its list, in place (as the Python prediction changes it). */
-static int write_vector(PyObject *list, const double *values, Py_ssize_t n) {
-    for (Py_ssize_t i = 0; i < n; i++) {
-        PyObject *v = PyFloat_FromDouble(values[i]);
-        if (v == NULL || PyList_SetItem(list, i, v) < 0)
-            return -1;
-    }
-    return 0;
-}
-
-static int read_state(PyObject *state, double *s, Py_ssize_t *n) {
-    *n = PyList_GET_SIZE(state);
-    if (*n < 1 || *n > MAX_STATES) {
-        PyErr_SetString(PyExc_ValueError, "too many states for the compiled kernel");
-        return -1;
-    }
-    return read_vector(state, s, *n);
-}
 
 /* predict_holonomic(state, cov, dt, pairs, q, offset_index, offset_q) -> cov
  * holonomic.py's prediction: constant velocity on each (position, velocity) pair of ``pairs``,
@@ -392,7 +382,7 @@ static PyObject *scalar_update(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "O!OO!dd", &PyList_Type, &state_in, &cov_in, &PyList_Type, &ph_in,
                           &variance, &innovation))
         return NULL;
-    double s[MAX_STATES], p[MAX_STATES][MAX_STATES], ph[MAX_STATES], gain[MAX_STATES];
+    double s[MAX_STATES], p[MAX_STATES][MAX_STATES], ph[MAX_STATES];
     if (read_state(state_in, s, &n) < 0 || read_matrix(cov_in, p, n) < 0)
         return NULL;
     if (PyList_GET_SIZE(ph_in) != n) {
@@ -401,14 +391,8 @@ static PyObject *scalar_update(PyObject *self, PyObject *args) {
     }
     if (read_vector(ph_in, ph, n) < 0)
         return NULL;
-    for (Py_ssize_t i = 0; i < n; i++)
-        if (divide(ph[i], variance, &gain[i]) < 0)
-            return NULL;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        s[i] = s[i] + gain[i] * innovation;
-        for (Py_ssize_t j = 0; j < n; j++)
-            p[i][j] = p[i][j] - gain[i] * ph[j];
-    }
+    if (update(s, p, ph, n, variance, innovation) < 0)
+        return NULL;
     PyObject *state_out = float_list(s, n);
     if (state_out == NULL)
         return NULL;
