@@ -287,3 +287,92 @@ def test_which_hot_path_runs_is_said_once(monkeypatch, caplog):
     said = [r.getMessage() for r in caplog.records if r.name.endswith("compiled")]
     assert len(said) == 1
     assert "was not built" in said[0] and "install.sh" in said[0]
+
+
+WEIRD = [0.0, -0.0, math.inf, -math.inf, math.nan, 1e308, -1e308, 5e-324]
+
+
+def _same(a, b) -> bool:
+    """Equal to the bit: NaN as NaN, -0.0 apart from 0.0."""
+    if isinstance(a, float) and isinstance(b, float):
+        if math.isnan(a) or math.isnan(b):
+            return math.isnan(a) and math.isnan(b)
+        return a == b and math.copysign(1, a) == math.copysign(1, b)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+def _both(monkeypatch, call, *args):
+    """``call(*args)`` with the Python and with the compiled kernel: what each returned (or the
+    exception's type)."""
+    out = []
+    for kernel in ("python", "c"):
+        monkeypatch.setattr(compiled, "KERNEL", kernel)
+        try:
+            out.append(("returned", *call(*args)))
+        except (ArithmeticError, ValueError) as exc:
+            out.append(("raised", type(exc).__name__))
+    return out
+
+
+def _fresh(state, cov) -> BankFilter:
+    return BankFilter(list(state), [list(r) for r in cov], 0)
+
+
+def _predicted(bank, state, cov, dt, accel) -> tuple:
+    f = _fresh(state, cov)
+    if isinstance(bank, DifferentialDriveFilters):
+        bank._predict(f, dt, accel)
+    else:
+        bank._predict(f, dt)
+    return f.state, f.cov
+
+
+def _applied(bank, state, cov, ranges, gate2, learn) -> tuple:
+    f = _fresh(state, cov)
+    gate = RobustGate(gate2, 3.0, Counter(), scoring=True)
+    learnt = RangeNoise(0.04, 0.01) if learn else None
+    applied = range_model.apply_ranges(f, ranges, noise=0.01, gate=gate, height=0.3,
+                                       z_index=bank.z_index, learnt=learnt,
+                                       offset_index=bank.offset_index)  # fmt: skip
+    learnt_var = None if learnt is None else learnt.var
+    return applied, f.state, f.cov, gate.loglik, gate.scored, dict(gate.rejected), learnt_var
+
+
+def _updated(state, cov, ph, variance, innovation) -> tuple:
+    f = _fresh(state, cov)
+    scalar_update(f, ph, variance, innovation)
+    return f.state, f.cov
+
+
+def test_on_non_finite_and_extreme_values_the_compiled_kernel_is_the_python_one(monkeypatch):
+    """Infinities, NaN, the largest and the smallest doubles in the state, the covariance and
+    the ranges: the same numbers, or the same exception (Python's math refuses cos(inf), a
+    zero variance, an overflowing **), in the range loop, both predictions and the update."""
+    rng = random.Random(11)
+
+    def value() -> float:
+        return rng.choice(WEIRD) if rng.random() < 0.05 else rng.gauss(0, 3)
+
+    banks = [_banks(kind, offset, extra) for kind in ("drive", "holonomic")
+             for offset in (False, True) for extra in (False, True)]  # fmt: skip
+    outcomes = Counter[str]()
+    for trial in range(3000):
+        bank = banks[trial % len(banks)]
+        n = bank.n
+        state = [value() for _ in range(n)]
+        cov = [[value() for _ in range(n)] for _ in range(n)]
+        dt, accel = rng.choice([1, 10**8, 10**9, 10**30]), rng.choice([None, value()])
+        ranges = [(value(), value(), value(), value()) for _ in range(rng.randint(0, 5))]
+        ph, variance = [value() for _ in range(n)], rng.choice([0.0, value()])
+        for call, args in (
+            (_predicted, (bank, state, cov, dt, accel)),
+            (_applied, (bank, state, cov, ranges, rng.choice([9.0, math.inf]), trial % 2 == 0)),
+            (_updated, (state, cov, ph, variance, value())),
+        ):
+            python, c = _both(monkeypatch, call, *args)
+            assert _same(python, c), (call.__name__, python[:2], c[:2])
+            outcomes[python[0]] += 1
+    assert outcomes["raised"] > 100  # the exceptions were reached, not only the numbers
+    assert outcomes["returned"] > 5000

@@ -7,7 +7,8 @@
  * (built with -ffp-contract=off: no fused multiply-add, which aarch64 would otherwise use;
  * -fno-builtin: pow(x, 2.0) is libm's pow, as in Python, not x * x), and the same libm sqrt, log,
  * exp, pow, sin, cos and remainder. Where Python's float arithmetic raises (a division by zero,
- * the square root of a negative number, exp overflowing), this raises the same exception.
+ * the square root of a negative number, exp or ** overflowing, cos, sin or remainder of an
+ * infinite angle), this raises the same exception.
  *
  * It takes the state and covariance as lists, works on C arrays, and returns new lists: the
  * filter's state and covariance are replaced, never changed in place, as in Python.
@@ -58,6 +59,25 @@ static int update(double *s, double p[][MAX_STATES], const double *ph, Py_ssize_
         s[i] = s[i] + gain[i] * innovation;
         for (Py_ssize_t j = 0; j < n; j++)
             p[i][j] = p[i][j] - gain[i] * ph[j];
+    }
+    return 0;
+}
+
+/* pow(x, y), raising OverflowError where Python's float ** overflows. */
+static int checked_pow(double x, double y, double *out) {
+    *out = pow(x, y);
+    if (isinf(*out) && isfinite(x)) {
+        PyErr_SetString(PyExc_OverflowError, "(34, 'Numerical result out of range')");
+        return -1;
+    }
+    return 0;
+}
+
+/* Python's math.cos, math.sin and math.remainder refuse an infinite argument. */
+static int finite_angle(double x) {
+    if (isinf(x)) {
+        PyErr_SetString(PyExc_ValueError, "math domain error");
+        return -1;
     }
     return 0;
 }
@@ -293,7 +313,10 @@ static PyObject *predict_holonomic(PyObject *self, PyObject *args) {
         for (Py_ssize_t i = 0; i < n; i++)
             p[i][a] += dt * p[i][v];
     }
-    double q3 = q * pow(dt, 3.0) / 3, q2 = q * pow(dt, 2.0) / 2, q1 = q * dt;
+    double cube, square;
+    if (checked_pow(dt, 3.0, &cube) < 0 || checked_pow(dt, 2.0, &square) < 0)
+        return NULL;
+    double q3 = q * cube / 3, q2 = q * square / 2, q1 = q * dt;
     for (Py_ssize_t k = 0; k < count; k++) {
         Py_ssize_t a = pos[k], v = vel[k];
         p[a][a] += q3;
@@ -334,7 +357,11 @@ static PyObject *predict_drive(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "predict_drive: not a differential-drive filter");
         return NULL;
     }
-    double heading = s[2], speed = s[3], c = cos(heading), si = sin(heading);
+    double heading = s[2], speed = s[3], cube, square;
+    if (finite_angle(heading) < 0 || finite_angle(heading + s[4] * dt) < 0 ||
+        checked_pow(dt, 3.0, &cube) < 0 || checked_pow(dt, 2.0, &square) < 0)
+        return NULL;
+    double c = cos(heading), si = sin(heading);
     s[0] += speed * c * dt;
     s[1] += speed * si * dt;
     s[2] = wrap_angle(heading + s[4] * dt);
@@ -357,12 +384,12 @@ static PyObject *predict_drive(PyObject *self, PyObject *args) {
         for (Py_ssize_t j = 3; j < n; j++)
             r[i][j] = x[j];
     }
-    r[0][0] += qa * pow(dt, 3.0) / 3;
-    r[1][1] += qa * pow(dt, 3.0) / 3;
+    r[0][0] += qa * cube / 3;
+    r[1][1] += qa * cube / 3;
     r[3][3] += qa * dt;
-    r[2][2] += qt * pow(dt, 3.0) / 3;
-    r[2][4] += qt * pow(dt, 2.0) / 2;
-    r[4][2] += qt * pow(dt, 2.0) / 2;
+    r[2][2] += qt * cube / 3;
+    r[2][4] += qt * square / 2;
+    r[4][2] += qt * square / 2;
     r[4][4] += qt * dt;
     if (o >= 0)
         r[o][o] += offset_q * dt;
