@@ -401,19 +401,6 @@ def test_ctrl_c_keeps_what_was_done_and_a_rerun_finishes_the_rest(
     assert {c["eval"]["estimators"]["least_squares"]["n"] for c in data["cases"]} == {300}
 
 
-def children(pid: int) -> list[int]:
-    """The processes whose parent is ``pid`` (from /proc)."""
-    found = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            found.append(int(stat.parent.name))
-    return found
-
-
 def test_a_worker_stopped_alone_loses_its_case_not_the_study(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -430,15 +417,16 @@ def test_a_worker_stopped_alone_loses_its_case_not_the_study(
                              "--no-figures", "--no-progress", stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE,
                              extra_env={"TMPDIR": str(scratch)})  # fmt: skip
-    cases = out / "cache" / "cases"
     deadline = time.monotonic() + 120
-    workers: list[int] = []
-    while process.poll() is None and not workers:
+    running: list[Path] = []
+    while process.poll() is None and not running:
         assert time.monotonic() < deadline, "no worker running a case in 2 minutes"
-        if cases.is_dir() and any(cases.glob("*.json")):  # the pool is at work
-            workers = [w for server in children(process.pid) for w in children(server)]
+        # a case's folder is named by its worker's pid; its recording there: the case runs
+        running = list(scratch.glob(f"{CASE_FOLDER}*-*/case.mcap"))
         time.sleep(0.05)
-    os.kill(workers[0], signal.SIGTERM)
+    assert running, f"the study ended before a case was seen running: {process.stderr.read()}"
+    worker = int(running[0].parent.name[len(CASE_FOLDER) :].split("-")[0])
+    os.kill(worker, signal.SIGTERM)
     stdout, err = process.communicate(timeout=180)
     assert process.returncode == 0, err
     assert "a worker process died" in err

@@ -170,20 +170,23 @@ def _case_folder() -> Iterator[str]:
     memory) cannot clean up: its folders are removed by the next case on the same machine,
     once no process has its pid (:func:`sweep_case_folders`)."""
     sweep_case_folders()
-    with tempfile.TemporaryDirectory(prefix=f"{CASE_FOLDER}{os.getpid()}-") as folder:
-        if threading.current_thread() is not threading.main_thread():
-            yield folder  # a Dask worker's thread: no signal handlers there
-            return
+    made: list[str] = []
 
-        def stopped(signum: int, frame: FrameType | None) -> None:
+    def stopped(signum: int, frame: FrameType | None) -> None:
+        for folder in made:
             shutil.rmtree(folder, ignore_errors=True)
-            signal.signal(signum, signal.SIG_DFL)
-            os.kill(os.getpid(), signum)
+        signal.signal(signum, signal.SIG_DFL)
+        os.kill(os.getpid(), signum)
 
-        previous = signal.signal(signal.SIGTERM, stopped)
-        try:
+    # a Dask worker runs cases in threads, which cannot take signals: no handler there
+    handles = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, stopped) if handles else None
+    try:  # the handler covers the folder from its making to its removal
+        with tempfile.TemporaryDirectory(prefix=f"{CASE_FOLDER}{os.getpid()}-") as folder:
+            made.append(folder)
             yield folder
-        finally:
+    finally:
+        if handles:
             signal.signal(signal.SIGTERM, previous)
 
 
