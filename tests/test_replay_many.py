@@ -4,11 +4,13 @@ output the replay of that file alone; a file that fails is named and stops nothi
 from __future__ import annotations
 
 import logging
+import tempfile
 from pathlib import Path
 
 import pytest
 
 from augbot.cli import main
+from augbot.runtime import batch
 from tests.conftest import estimates_by_topic
 
 
@@ -77,3 +79,28 @@ def test_replays_of_several_are_refused_when_they_cannot_go_anywhere(
     args = [x.replace("{tmp}", str(out)) for x in extra]
     assert main(["replay", str(a), str(b), *args, "--no-progress"]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_temporary_directory_too_long_for_the_forkserver_spawns_the_workers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The forkserver's socket lives in the temporary directory; past about 75 bytes of path
+    (a deep CI or container TMPDIR) it cannot bind ("AF_UNIX path too long") and no worker
+    starts. Then the workers are spawned instead, said once, and the replays run."""
+    deep = tmp_path / ("d" * 40) / ("e" * 40)
+    deep.mkdir(parents=True)
+    monkeypatch.setattr(tempfile, "tempdir", str(deep))
+    monkeypatch.setattr(batch, "_said", set())
+    sources = [sim(tmp_path / f"run{seed}.mcap", seed, seconds=4) for seed in (1, 2)]
+    folder = tmp_path / "many"
+    folder.mkdir()
+    with caplog.at_level(logging.INFO, logger="augbot"):
+        assert batch.pool_context().get_start_method() == "spawn"
+        code = main(["replay", *map(str, sources), "--out-dir", str(folder), "--workers", "2",
+                     "--no-progress"])  # fmt: skip
+    assert code == 0
+    assert all(estimates_by_topic(folder / source.name) for source in sources)
+    said = [r.getMessage() for r in caplog.records if "too long" in r.getMessage()]
+    assert len(said) == 1 and str(deep) in said[0]
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path.anchor) + "tmp")
+    assert batch.pool_context().get_start_method() == "forkserver"

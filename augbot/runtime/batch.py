@@ -17,6 +17,7 @@ import math
 import multiprocessing
 import multiprocessing.context
 import os
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -107,16 +108,36 @@ def replay_one(job: ReplayJob, *, progress: bool = False) -> ReplayDone:
     return ReplayDone(job, code, "" if code == 0 else f"exit {code}")
 
 
+#: The forkserver listens on a Unix socket at ``$TMPDIR/pymp-XXXXXXXX/listener-XXXXXXXX``:
+#: this many bytes after the temporary directory's own path, and at most
+#: :data:`UNIX_SOCKET_PATH_MAX` in all (the kernel's limit, less its terminating NUL).
+FORKSERVER_SOCKET_SUFFIX = len("/pymp-12345678/listener-12345678")
+UNIX_SOCKET_PATH_MAX = 107
+
+
 def pool_context(preload: Sequence[str] = ("augbot.runtime.batch",)
                  ) -> multiprocessing.context.BaseContext:  # fmt: skip
     """Workers forked from a server started clean (``forkserver``, ``preload`` imported once),
     not from this process: forking a process with threads (a test runner's, a live view's) can
-    deadlock; ``spawn`` where there is no fork."""
+    deadlock; ``spawn`` where there is no fork, or where the temporary directory's path is too
+    long for the forkserver's socket (said once at INFO: ``AF_UNIX path too long`` otherwise,
+    and no worker starts)."""
     if "forkserver" in multiprocessing.get_all_start_methods():
-        context = multiprocessing.get_context("forkserver")
-        context.set_forkserver_preload(list(preload))
-        return context
+        folder = tempfile.gettempdir()
+        if len(os.fsencode(folder)) + FORKSERVER_SOCKET_SUFFIX <= UNIX_SOCKET_PATH_MAX:
+            context = multiprocessing.get_context("forkserver")
+            context.set_forkserver_preload(list(preload))
+            return context
+        said = (f"worker processes are spawned, not forked from a server: the temporary "
+                f"directory's path ({folder}, {len(os.fsencode(folder))} bytes) is too long "
+                f"for the server's socket; a shorter TMPDIR starts them faster")  # fmt: skip
+        if said not in _said:
+            _said.add(said)
+            log.info("%s", said)
     return multiprocessing.get_context("spawn")
+
+
+_said: set[str] = set()
 
 
 def quiet_worker(level: int = logging.WARNING) -> None:
