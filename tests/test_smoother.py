@@ -166,7 +166,7 @@ def test_a_trace_that_cannot_be_smoothed_is_counted_not_dropped_quietly() -> Non
     for f, _ in frames:
         assert smoother.update(f) == []
     (trace,) = (smoother.bank.traces or {})["t"]
-    n = len(trace[10].predicted_cov)
-    trace[10].predicted_cov = [[0.0] * n for _ in range(n)]  # singular: no gain to compute
+    # singular (all zeros, as packed doubles): no gain to compute
+    trace[10].predicted_cov = bytes(len(trace[10].predicted_cov))
     assert smoother.finish() == []
     assert smoother.rejected["unsmoothed"] == 50  # every forward estimate, said

@@ -14,11 +14,14 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from array import array
 from collections import Counter
 from dataclasses import dataclass
+from itertools import chain
 from typing import TYPE_CHECKING, Any
 
 from augbot.estimators import time_break
+from augbot.estimators.kalman import compiled
 from augbot.estimators.kalman.noise import RangeNoises
 from augbot.estimators.kalman.range import apply_ranges
 from augbot.estimators.kalman.update import RobustGate
@@ -61,15 +64,21 @@ class Filter:
 class Step:
     """One prediction of a traced filter, for the Rauch–Tung–Striebel smoother: the transition
     Jacobian from the previous step, the predicted state and covariance, and (once the filter
-    moves on) the filtered ones after every update at this time."""
+    moves on) the filtered ones after every update at this time.
 
-    transition: Matrix | None
-    predicted_state: list[float]
-    predicted_cov: Matrix
+    Each vector and matrix is kept packed (:func:`packed`, :func:`packed_matrix`: its doubles,
+    row by row): a trace
+    holds two lags of steps (over a thousand at 60 Hz), and as lists of lists of floats its
+    matrices took six times the memory, out of the cache, and slowed every allocation of the
+    filter they were traced from."""
+
+    transition: bytes | None
+    predicted_state: bytes
+    predicted_cov: bytes
     #: The filter's time at this step.
     stamp_ns: int = 0
-    state: list[float] | None = None
-    cov: Matrix | None = None
+    state: bytes | None = None
+    cov: bytes | None = None
     #: The estimates the forward filter published at this step.
     published: list[Estimate] | None = None
 
@@ -286,7 +295,7 @@ class FilterBank(ABC):
             self._carry(carried, f)
         f.used, _, f.used_at = self.usable(frame)
         if self.traces is not None:
-            f.trace = [Step(None, list(f.state), [list(r) for r in f.cov], f.stamp_ns)]
+            f.trace = [Step(None, packed(f.state), packed_matrix(f.cov), f.stamp_ns)]
             self.traces.setdefault(frame.tag_id, []).append(f.trace)
         return f
 
@@ -320,12 +329,25 @@ class FilterBank(ABC):
             close_step(f)
 
 
+def packed(values: list[float]) -> bytes:
+    """A vector's doubles, exactly, as ``numpy.frombuffer`` reads them."""
+    return array("d", values).tobytes()
+
+
+def packed_matrix(matrix: Matrix) -> bytes:
+    """A matrix's doubles, row by row, exactly: by the compiled kernel where it runs."""
+    kernel = compiled.kernel
+    if compiled.KERNEL == "c" and kernel is not None and matrix:
+        return bytes(kernel.pack(matrix, len(matrix)))
+    return array("d", chain.from_iterable(matrix)).tobytes()
+
+
 def trace_predict(f: Filter, transition: Matrix) -> None:
     """Before ``f`` is predicted with ``transition``: close its step; open the next one (its
     predicted values are filled in by :func:`trace_predicted`)."""
     assert f.trace is not None
     close_step(f)
-    f.trace.append(Step(transition, [], []))
+    f.trace.append(Step(packed_matrix(transition), b"", b""))
 
 
 def trace_predicted(f: Filter) -> None:
@@ -333,13 +355,13 @@ def trace_predicted(f: Filter) -> None:
     assert f.trace is not None
     step = f.trace[-1]
     step.stamp_ns = f.stamp_ns
-    step.predicted_state = list(f.state)
-    step.predicted_cov = f.cov  # never changed in place: every step builds a new one
+    step.predicted_state = packed(f.state)
+    step.predicted_cov = packed_matrix(f.cov)
 
 
 def close_step(f: Filter) -> None:
     """``f``'s present state and covariance as the filtered values of its latest step."""
     if f.trace:
         step = f.trace[-1]
-        step.state = list(f.state)
-        step.cov = f.cov
+        step.state = packed(f.state)
+        step.cov = packed_matrix(f.cov)

@@ -32,7 +32,6 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
-from itertools import chain
 from typing import TYPE_CHECKING
 
 from augbot.core.lazy import lazy_module
@@ -40,8 +39,7 @@ from augbot.core.settings import EstimatorSettings, PositiveFloat
 from augbot.estimators import Common, Estimator
 from augbot.estimators.ekf import NAME as EKF
 from augbot.estimators.ekf import Ekf, EkfConfig
-from augbot.estimators.filter_bank import FilterBank, Step
-from augbot.estimators.kalman import compiled
+from augbot.estimators.filter_bank import FilterBank, Step, packed, packed_matrix
 from augbot.estimators.multiple_model import (
     Evidence,
     MultipleModelFilters,
@@ -254,7 +252,7 @@ class Smoother:
             closed = last.state is not None
             if not closed and live is not None:
                 # the step being filtered: its values so far (its next prediction closes it)
-                last.state, last.cov = list(live.state), live.cov
+                last.state, last.cov = packed(live.state), packed_matrix(live.cov)
             keep = next(
                 (k for k, s in enumerate(trace) if s.stamp_ns >= now_ns - lag_ns), len(trace)
             )
@@ -291,14 +289,15 @@ class Smoother:
             return self._unsmoothed(trace, emit)
         bank = self.bank
         angles = list(bank.angles)
-        x = _vectors([s.state for s in steps if s.state is not None])  # every one: see above
-        p = _matrices([s.cov for s in steps if s.cov is not None])
+        n = len(steps[0].predicted_state) // 8
+        x = _vectors([s.state for s in steps if s.state is not None], n)  # every one: see above
+        p = _matrices([s.cov for s in steps if s.cov is not None], n)
         smoothed: list[tuple[np.ndarray, np.ndarray]] = [(x[-1], p[-1])]
         if len(steps) > 1:
             # the gains C_k = P_k|k F_k+1ᵀ P_k+1|k⁻¹ need no smoothed value: all at once
-            f = _matrices([s.transition for s in steps[1:] if s.transition is not None])
-            pred_x = _vectors([s.predicted_state for s in steps[1:]])
-            pred_p = _matrices([s.predicted_cov for s in steps[1:]])
+            f = _matrices([s.transition for s in steps[1:] if s.transition is not None], n)
+            pred_x = _vectors([s.predicted_state for s in steps[1:]], n)
+            pred_p = _matrices([s.predicted_cov for s in steps[1:]], n)
             try:
                 gains = p[:-1] @ np.transpose(f, (0, 2, 1)) @ np.linalg.inv(pred_p)
             except np.linalg.LinAlgError:
@@ -341,22 +340,12 @@ class Smoother:
         return out
 
 
-def _vectors(rows: list[list[float]]) -> np.ndarray:
-    """``rows`` (each of one length) as a 2-D array: packed as doubles by the compiled kernel
-    where it runs, else from one flat run of floats (twice as fast as numpy reading the nested
-    lists); the same values either way."""
-    n = len(rows[0])
-    kernel = compiled.kernel
-    if compiled.KERNEL == "c" and kernel is not None:
-        return np.frombuffer(kernel.pack(rows, n), float).reshape(len(rows), n)
-    return np.fromiter(chain.from_iterable(rows), float, len(rows) * n).reshape(len(rows), n)
+def _vectors(rows: list[bytes], n: int) -> np.ndarray:
+    """Packed vectors of ``n`` (:func:`~augbot.estimators.filter_bank.packed`) as a 2-D array,
+    writable."""
+    return np.frombuffer(bytearray(b"".join(rows)), float).reshape(len(rows), n)
 
 
-def _matrices(matrices: list[list[list[float]]]) -> np.ndarray:
-    """``matrices`` (each n×n) as a 3-D array, as :func:`_vectors` does."""
-    n = len(matrices[0])
-    kernel = compiled.kernel
-    if compiled.KERNEL == "c" and kernel is not None:
-        return np.frombuffer(kernel.pack(matrices, n), float).reshape(len(matrices), n, n)
-    flat = chain.from_iterable(chain.from_iterable(matrices))
-    return np.fromiter(flat, float, len(matrices) * n * n).reshape(len(matrices), n, n)
+def _matrices(matrices: list[bytes], n: int) -> np.ndarray:
+    """Packed ``n``×``n`` matrices as a 3-D array, writable."""
+    return np.frombuffer(bytearray(b"".join(matrices)), float).reshape(len(matrices), n, n)
