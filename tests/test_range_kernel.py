@@ -23,7 +23,7 @@ from augbot.cli import main
 from augbot.config import load_config
 from augbot.estimators import Common, smoother
 from augbot.estimators.differential_drive import DifferentialDriveFilters, _jacobian
-from augbot.estimators.ekf import EkfConfig
+from augbot.estimators.ekf import Ekf, EkfConfig
 from augbot.estimators.filter_bank import Filter as BankFilter
 from augbot.estimators.filter_bank import packed_matrix
 from augbot.estimators.holonomic import HolonomicFilters
@@ -273,6 +273,20 @@ def test_the_compiled_jacobian_and_the_smoothers_arrays_are_the_python_ones(n, m
     arrays = smoother._matrices(packs["c"], n)
     assert arrays.flags.writeable
     assert arrays.tolist() == [[[float(v) for v in row] for row in m] for m in matrices]
+
+
+def test_which_hot_path_runs_is_said_once(monkeypatch, caplog):
+    """A user whose install built no C is told so, once: the estimates are the same, slower."""
+    monkeypatch.setattr(compiled, "_said", set())
+    monkeypatch.setattr(compiled, "kernel", None)
+    monkeypatch.setattr(compiled, "KERNEL", "python")
+    config = load_config(None, [])
+    with caplog.at_level("INFO", logger="augbot.estimators.kalman.compiled"):
+        Ekf.from_config(config)
+        Ekf.from_config(config)
+    said = [r.getMessage() for r in caplog.records if r.name.endswith("compiled")]
+    assert len(said) == 1
+    assert "was not built" in said[0] and "install.sh" in said[0]
 
 
 WEIRD = [0.0, -0.0, math.inf, -math.inf, math.nan, 1e308, -1e308, 5e-324]
