@@ -86,8 +86,10 @@ def test_ctrl_c_while_reading_exits_130_quietly(command: list[str], tmp_path: Pa
     fifo = tmp_path / "slow.mcap"
     os.mkfifo(fifo)
     args = [str(tmp_path / "out") if a == "OUT" else a for a in command[1:]]
+    # faulthandler: a command that does not stop is made to print where it is (below)
     process = augbot_process(command[0], str(fifo), *args, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE)  # fmt: skip
+                             stderr=subprocess.PIPE,
+                             extra_env={"PYTHONFAULTHANDLER": "1"})  # fmt: skip
     writer = None
     for _ in range(1200):  # until the command has opened the recording (60 s at most)
         try:
@@ -99,7 +101,12 @@ def test_ctrl_c_while_reading_exits_130_quietly(command: list[str], tmp_path: Pa
     assert writer is not None, "the command never opened the recording"
     try:
         process.send_signal(signal.SIGINT)  # it is reading: blocked on the FIFO
-        _, err = process.communicate(timeout=30)
+        try:
+            _, err = process.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            process.send_signal(signal.SIGABRT)  # every thread's stack, on its stderr
+            _, err = process.communicate(timeout=30)
+            pytest.fail(f"still running 30 s after Ctrl-C; where it was:\n{err[-4000:]}")
     finally:
         os.close(writer)
     assert process.returncode == 130
