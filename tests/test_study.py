@@ -390,7 +390,8 @@ def test_ctrl_c_keeps_what_was_done_and_a_rerun_finishes_the_rest(
     assert process.returncode == 130, err
     kept = len(list(cases.glob("*.json")))
     assert 1 <= kept < 8
-    assert f"{kept} of 8 cases have a result" in err and "the same command again" in err
+    # what it says is what is on disk: the cached results a rerun takes
+    assert f"{kept} of 8 cases have a result" in err and "the same command again" in err, err
 
     capsys.readouterr()
     assert main(["study", str(path), "--out", str(out), "--no-figures", "--no-progress",

@@ -299,13 +299,13 @@ def run_study(
     tasks = [group[0].task for group in waiting.values() if group[0].task is not None]
 
     def done(finished: Done) -> None:
+        if finished.result is not None:  # cached first: a Ctrl-C here leaves neither
+            cache.put(finished.key, finished.result)
         for outcome in waiting.pop(finished.key, []):
             if finished.error:
                 outcome.error = finished.error
             else:
                 outcome.result = finished.result
-        if finished.result is not None:
-            cache.put(finished.key, finished.result)
         state = (
             f"FAILED: {finished.error}"
             if finished.error
@@ -322,14 +322,21 @@ def run_study(
             engine.run(tasks, done)
     except KeyboardInterrupt:
         run.interrupted = True
+        # what is on disk, which is what the same command again will take (a Ctrl-C can come
+        # between a result's arrival and its caching)
+        kept = sum(
+            1
+            for o in outcomes
+            if o.task is not None and cache.path("cases", o.task.key, ".json").is_file()
+        )
         log.warning(
             "study %s interrupted: %d of %d cases have a result (cached in %s); "
             "the same command again runs the other %d",
             study.study.name,
-            len(outcomes) - run.count("missing") - run.count("failed"),
+            kept,
             len(outcomes),
             cache.folder,
-            run.count("missing"),
+            len(outcomes) - kept,
         )
     run.seconds = time.perf_counter() - start
     return run
