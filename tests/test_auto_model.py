@@ -10,6 +10,7 @@ import random
 import pytest
 
 from augbot.config import load_config
+from augbot.core import once
 from augbot.estimators.differential_drive import OFFSET
 from augbot.estimators.dimensions import choose
 from augbot.estimators.ekf import Ekf
@@ -259,9 +260,7 @@ def test_dimensions_follow_what_the_anchors_tell_of_height() -> None:
 def test_least_squares_says_once_how_it_decided_and_marks_a_prior_height(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
-    import augbot.estimators.dimensions as dims  # noqa: PLC0415
-
-    dims._said.clear()
+    once._said.clear()
     with caplog.at_level(logging.INFO, logger="augbot.estimators.dimensions"):
         ls = LeastSquares.from_config(load_config(None, ["tag.height_m=0.15"]))
         LeastSquares.from_config(load_config(None, ["tag.height_m=0.15"]))

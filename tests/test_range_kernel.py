@@ -21,6 +21,7 @@ import pytest
 
 from augbot.cli import main
 from augbot.config import load_config
+from augbot.core import once
 from augbot.estimators import Common, smoother
 from augbot.estimators.differential_drive import DifferentialDriveFilters, _jacobian
 from augbot.estimators.ekf import Ekf, EkfConfig
@@ -277,7 +278,7 @@ def test_the_compiled_jacobian_and_the_smoothers_arrays_are_the_python_ones(n, m
 
 def test_which_hot_path_runs_is_said_once(monkeypatch, caplog):
     """A user whose install built no C is told so, once: the estimates are the same, slower."""
-    monkeypatch.setattr(compiled, "_said", set())
+    monkeypatch.setattr(once, "_said", set())
     monkeypatch.setattr(compiled, "kernel", None)
     monkeypatch.setattr(compiled, "KERNEL", "python")
     config = load_config(None, [])

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from augbot.cli import main
+from augbot.core import once
 from augbot.runtime import batch
 from tests.conftest import estimates_by_topic
 
@@ -90,7 +91,7 @@ def test_a_temporary_directory_too_long_for_the_forkserver_spawns_the_workers(
     deep = tmp_path / ("d" * 40) / ("e" * 40)
     deep.mkdir(parents=True)
     monkeypatch.setattr(tempfile, "tempdir", str(deep))
-    monkeypatch.setattr(batch, "_said", set())
+    monkeypatch.setattr(once, "_said", set())
     sources = [sim(tmp_path / f"run{seed}.mcap", seed, seconds=4) for seed in (1, 2)]
     folder = tmp_path / "many"
     folder.mkdir()

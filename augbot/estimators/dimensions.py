@@ -35,11 +35,10 @@ import math
 from collections.abc import Sequence
 from typing import Literal
 
+from augbot.core.once import info_once
 from augbot.geometry.multilateration import vertical_dilution
 
 log = logging.getLogger(__name__)
-#: The decisions said so far (each once per process).
-_said: set[str] = set()
 
 Dimensions = Literal[2, 3]
 #: 3D when the ranges' own height sigma is under this share of the prior's.
@@ -115,8 +114,5 @@ class Chooser:
         """The decision (made now from ``anchors`` if not yet made)."""
         if self.value is None:
             self.value, why = choose(anchors, *self.height)
-            said = f"dimensions = {self.value} (auto): {why}"
-            if said not in _said:
-                _said.add(said)
-                log.info("%s", said)
+            info_once(log, f"dimensions = {self.value} (auto): {why}")
         return self.value

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from augbot.config import Config, load_config
+from augbot.core.once import info_once
 from augbot.core.parts import Options
 from augbot.errors import AugbotError, RecordingError
 from augbot.recording import RecordingReader
@@ -128,16 +129,11 @@ def pool_context(preload: Sequence[str] = ("augbot.runtime.batch",)
             context = multiprocessing.get_context("forkserver")
             context.set_forkserver_preload(list(preload))
             return context
-        said = (f"worker processes are spawned, not forked from a server: the temporary "
-                f"directory's path ({folder}, {len(os.fsencode(folder))} bytes) is too long "
-                f"for the server's socket; a shorter TMPDIR starts them faster")  # fmt: skip
-        if said not in _said:
-            _said.add(said)
-            log.info("%s", said)
+        size = len(os.fsencode(folder))
+        info_once(log, f"worker processes are spawned, not forked from a server: the temporary "
+                       f"directory's path ({folder}, {size} bytes) is too long for the "
+                       f"server's socket; a shorter TMPDIR starts them faster")  # fmt: skip
     return multiprocessing.get_context("spawn")
-
-
-_said: set[str] = set()
 
 
 def quiet_worker(level: int = logging.WARNING) -> None:

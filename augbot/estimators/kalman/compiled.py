@@ -3,16 +3,18 @@ predictions, where ``pip install`` found a C compiler to build it.
 
 Each compiled function does the same operations in the same order as the Python it stands for,
 on IEEE doubles rounded one operation at a time, with the same libm functions: the same results
-to the last bit (``tests/test_range_kernel.py`` and ``tests/test_compiled_predictions.py`` hold
-them to it), several times faster. Where it was not built, the Python runs; with
-``AUGBOT_KERNEL=python`` in the environment too. :data:`KERNEL` says which runs, and ``augbot
-bench`` reports it (``ekf_kernel``).
+to the last bit (``tests/test_range_kernel.py`` holds them to it), several times faster. Where
+it was not built, the Python runs; with ``AUGBOT_KERNEL=python`` in the environment too.
+:data:`KERNEL` says which runs, the first EKF of a process says it at INFO (:func:`say`), and
+``augbot bench`` reports it (``ekf_kernel_compiled``).
 """
 
 from __future__ import annotations
 
 import logging
 import os
+
+from augbot.core.once import info_once
 
 try:
     from augbot.estimators.kalman import _kernel
@@ -34,7 +36,6 @@ def choice() -> str:
 KERNEL = choice()
 
 log = logging.getLogger(__name__)
-_said: set[str] = set()
 
 
 def say() -> str:
@@ -50,7 +51,5 @@ def say() -> str:
             "Python headers when augbot was installed; ./install.sh installs them): the same "
             "estimates, about 2.5 times slower"
         )
-    if said not in _said:
-        _said.add(said)
-        log.info("%s", said)
+    info_once(log, said)
     return said
