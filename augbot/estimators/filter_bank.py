@@ -16,9 +16,9 @@ import math
 from abc import ABC, abstractmethod
 from array import array
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import chain
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from augbot.estimators import time_break
 from augbot.estimators.kalman import compiled
@@ -26,7 +26,7 @@ from augbot.estimators.kalman.noise import RangeNoises
 from augbot.estimators.kalman.range import apply_ranges
 from augbot.estimators.kalman.update import RobustGate
 from augbot.estimators.least_squares import LeastSquares
-from augbot.geometry.multilateration import Fix, dilution
+from augbot.geometry.multilateration import Fix, corrected_range, dilution
 from augbot.messages import Estimate, Message, UwbFrame
 
 if TYPE_CHECKING:
@@ -48,7 +48,7 @@ class Filter:
 
     state: list[float]
     #: Replaced, never changed in place, by every prediction and update (the smoother's trace
-    #: keeps references to the old ones).
+    #: keeps packed copies; whatever else takes a reference keeps what it saw).
     cov: Matrix
     stamp_ns: int
     #: Consecutive frames in which most ranges failed the gate.
@@ -61,16 +61,28 @@ class Filter:
 
 
 @dataclass(slots=True)
+class FrameMemo:
+    """What :meth:`FilterBank.usable` and :meth:`FilterBank.thin` found of the last frame they
+    were asked about (each its own frame: a bank may ask one and not the other)."""
+
+    frame: UwbFrame | None = None
+    ids: tuple[str, ...] = ()
+    ranges: list[tuple[float, float, float, float]] = field(default_factory=list)
+    at: tuple[Point3, ...] = ()
+    thin_frame: UwbFrame | None = None
+    thin: bool = False
+
+
+@dataclass(slots=True)
 class Step:
     """One prediction of a traced filter, for the Rauch–Tung–Striebel smoother: the transition
     Jacobian from the previous step, the predicted state and covariance, and (once the filter
     moves on) the filtered ones after every update at this time.
 
     Each vector and matrix is kept packed (:func:`packed`, :func:`packed_matrix`: its doubles,
-    row by row): a trace
-    holds two lags of steps (over a thousand at 60 Hz), and as lists of lists of floats its
-    matrices took six times the memory, out of the cache, and slowed every allocation of the
-    filter they were traced from."""
+    row by row): a trace holds two lags of steps (over a thousand at 60 Hz), and as lists of
+    lists of floats its matrices took six times the memory, out of the cache, and slowed every
+    allocation of the filter they were traced from."""
 
     transition: bytes | None
     predicted_state: bytes
@@ -136,9 +148,8 @@ class FilterBank(ABC):
         self._filters: dict[str, Filter] = {}
         #: A filter a restart replaced, by tag, until the new one starts (:meth:`_carry`).
         self._carried: dict[str, Filter] = {}
-        #: The last frame's usable ranges (:meth:`usable`), and whether its anchors are thin
-        #: (:meth:`thin`).
-        self.memo: list[Any] = [None, (), [], (), None, False]
+        #: The last frame's usable ranges and whether its anchors are thin.
+        self.memo = FrameMemo()
         #: Each tag's learnt range noise (None: the configured noise for every range).
         self.noises = RangeNoises(range_var) if settings.learn_noise else None
         #: Traced filters (every filter started once :attr:`tracing` is set), by tag, in order.
@@ -225,29 +236,27 @@ class FilterBank(ABC):
         corrected range) for each, and where the anchors are. Remembered for the last frame in
         :attr:`memo`, which the multiple-model EKF's two banks share (their biases are one)."""
         memo = self.memo
-        if memo[0] is frame:
-            return memo[1], memo[2], memo[3]
-        bias = self.bias.of(frame.tag_id)
-        isfinite = math.isfinite
-        ids: list[str] = []
-        usable: list[tuple[float, float, float, float]] = []
-        for r in frame.ranges:
-            value = r.range_m - bias.get(r.anchor_id, 0.0)  # corrected_range, inlined
-            if value > 0 and isfinite(value):
-                p = r.position
-                ids.append(r.anchor_id)
-                usable.append((p.x, p.y, p.z, value))
-        used, at = tuple(ids), tuple(u[:3] for u in usable)
-        memo[:4] = [frame, used, usable, at]
-        return used, usable, at
+        if memo.frame is not frame:
+            bias = self.bias.of(frame.tag_id)
+            ids: list[str] = []
+            usable: list[tuple[float, float, float, float]] = []
+            for r in frame.ranges:
+                value = corrected_range(r, bias)
+                if value is not None:
+                    p = r.position
+                    ids.append(r.anchor_id)
+                    usable.append((p.x, p.y, p.z, value))
+            memo.frame, memo.ids, memo.ranges = frame, tuple(ids), usable
+            memo.at = tuple(u[:3] for u in usable)
+        return memo.ids, memo.ranges, memo.at
 
     def thin(self, frame: UwbFrame) -> bool:
-        """:meth:`LeastSquares.thin` of ``frame``, remembered with :meth:`usable`'s memo (the
+        """:meth:`LeastSquares.thin` of ``frame``, remembered in :meth:`usable`'s memo (the
         anchor layout is the frame's, whichever bank asks)."""
         memo = self.memo
-        if memo[4] is not frame:
-            memo[4], memo[5] = frame, self._init.thin(frame)
-        return bool(memo[5])
+        if memo.thin_frame is not frame:
+            memo.thin_frame, memo.thin = frame, self._init.thin(frame)
+        return memo.thin
 
     def _restart(self, frame: UwbFrame, *, carry: bool = False) -> Filter | None:
         """A new filter from ``frame``'s least-squares fix; with ``carry`` (a restart for a burst

@@ -10,8 +10,8 @@ left (:func:`apply_ranges`). That loop is the EKF's hot path (ten times a frame 
 score, the learnt noise and the scalar update of :mod:`.update` and :mod:`.noise` inlined, in
 the same operations in the same order, so the same result to the last bit as applying
 :meth:`.RobustGate.noise`, :meth:`.RangeNoise.observe` and :func:`.scalar_update` range by
-range. The state and covariance are still replaced, never changed in place (the smoother's
-trace keeps the ones it saw).
+range. The state and covariance are still replaced, never changed in place, as every update
+does (:class:`.update.State`).
 
 The same loop is compiled (:mod:`.compiled`): the same operations in the same order on C
 doubles, so again the same result to the last bit, about ten times faster.

@@ -14,7 +14,7 @@ Matrix = list[list[float]]
 
 class State(Protocol):
     """What an update changes: a state vector and its covariance, replaced, never changed in
-    place (the smoother's trace keeps references to the old ones)."""
+    place (whatever took a reference to the old ones keeps them as they were)."""
 
     state: list[float]
     cov: Matrix
