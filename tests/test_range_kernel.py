@@ -271,7 +271,7 @@ def test_the_compiled_jacobian_and_the_smoothers_arrays_are_the_python_ones(n, m
         monkeypatch.setattr(compiled, "KERNEL", kernel)
         packs[kernel] = [packed_matrix(m) for m in matrices]
     assert packs["python"] == packs["c"]
-    arrays = smoother._matrices(packs["c"], n)
+    arrays = smoother._stacked(packs["c"], n, n)
     assert arrays.flags.writeable
     assert arrays.tolist() == [[[float(v) for v in row] for row in m] for m in matrices]
 

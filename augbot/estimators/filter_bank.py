@@ -346,8 +346,8 @@ def packed(values: list[float]) -> bytes:
 def packed_matrix(matrix: Matrix) -> bytes:
     """A matrix's doubles, row by row, exactly: by the compiled kernel where it runs."""
     kernel = compiled.kernel
-    if compiled.KERNEL == "c" and kernel is not None and matrix:
-        return bytes(kernel.pack(matrix, len(matrix)))
+    if compiled.KERNEL == "c" and kernel is not None:
+        return kernel.pack(matrix, len(matrix))
     return array("d", chain.from_iterable(matrix)).tobytes()
 
 

@@ -290,14 +290,14 @@ class Smoother:
         bank = self.bank
         angles = list(bank.angles)
         n = len(steps[0].predicted_state) // 8
-        x = _vectors([s.state for s in steps if s.state is not None], n)  # every one: see above
-        p = _matrices([s.cov for s in steps if s.cov is not None], n)
+        x = _stacked([s.state for s in steps if s.state is not None], n)  # every one: see above
+        p = _stacked([s.cov for s in steps if s.cov is not None], n, n)
         smoothed: list[tuple[np.ndarray, np.ndarray]] = [(x[-1], p[-1])]
         if len(steps) > 1:
             # the gains C_k = P_k|k F_k+1ᵀ P_k+1|k⁻¹ need no smoothed value: all at once
-            f = _matrices([s.transition for s in steps[1:] if s.transition is not None], n)
-            pred_x = _vectors([s.predicted_state for s in steps[1:]], n)
-            pred_p = _matrices([s.predicted_cov for s in steps[1:]], n)
+            f = _stacked([s.transition for s in steps[1:] if s.transition is not None], n, n)
+            pred_x = _stacked([s.predicted_state for s in steps[1:]], n)
+            pred_p = _stacked([s.predicted_cov for s in steps[1:]], n, n)
             try:
                 gains = p[:-1] @ np.transpose(f, (0, 2, 1)) @ np.linalg.inv(pred_p)
             except np.linalg.LinAlgError:
@@ -340,12 +340,8 @@ class Smoother:
         return out
 
 
-def _vectors(rows: list[bytes], n: int) -> np.ndarray:
-    """Packed vectors of ``n`` (:func:`~augbot.estimators.filter_bank.packed`) as a 2-D array,
-    writable."""
-    return np.frombuffer(bytearray(b"".join(rows)), float).reshape(len(rows), n)
-
-
-def _matrices(matrices: list[bytes], n: int) -> np.ndarray:
-    """Packed ``n``×``n`` matrices as a 3-D array, writable."""
-    return np.frombuffer(bytearray(b"".join(matrices)), float).reshape(len(matrices), n, n)
+def _stacked(parts: list[bytes], *shape: int) -> np.ndarray:
+    """Packed vectors or matrices (:func:`~augbot.estimators.filter_bank.packed`,
+    :func:`~augbot.estimators.filter_bank.packed_matrix`) of ``shape`` as one writable array,
+    stacked along a first axis (one copy: the bytes joined into it)."""
+    return np.frombuffer(bytearray().join(parts), float).reshape(len(parts), *shape)

@@ -454,46 +454,32 @@ static PyObject *drive_jacobian(PyObject *self, PyObject *args) {
     return matrix_list(f, n);
 }
 
-/* pack(rows, width) -> bytearray: the floats of ``rows`` (a list of lists of ``width`` numbers,
- * or of lists of such lists: vectors or matrices) as native doubles, in order, for
- * numpy.frombuffer: the smoother's trace as arrays without numpy reading nested lists. */
+/* pack(rows, width) -> bytes: the numbers of ``rows`` (a list of lists of ``width``: a
+ * matrix's rows) as native doubles, in order, for numpy.frombuffer (filter_bank.packed_matrix:
+ * the smoother's trace kept compact). */
 static PyObject *pack(PyObject *self, PyObject *args) {
     PyObject *rows;
     Py_ssize_t width;
     if (!PyArg_ParseTuple(args, "O!n", &PyList_Type, &rows, &width))
         return NULL;
     Py_ssize_t count = PyList_GET_SIZE(rows);
-    if (count == 0)
-        return PyByteArray_FromStringAndSize("", 0);
-    PyObject *first = PyList_GET_ITEM(rows, 0);
-    int nested = PyList_Check(first) && PyList_GET_SIZE(first) > 0 &&
-                 PyList_Check(PyList_GET_ITEM(first, 0));
-    Py_ssize_t per = nested ? width * width : width;
-    PyObject *out = PyByteArray_FromStringAndSize(NULL, count * per * (Py_ssize_t)sizeof(double));
+    PyObject *out = PyBytes_FromStringAndSize(NULL, count * width * (Py_ssize_t)sizeof(double));
     if (out == NULL)
         return NULL;
-    double *v = (double *)PyByteArray_AS_STRING(out);
-    for (Py_ssize_t k = 0; k < count; k++) {
-        PyObject *item = PyList_GET_ITEM(rows, k);
-        Py_ssize_t lines = nested ? width : 1;
-        if (!PyList_Check(item) || PyList_GET_SIZE(item) != width)
-            goto bad;
-        for (Py_ssize_t i = 0; i < lines; i++) {
-            PyObject *row = nested ? PyList_GET_ITEM(item, i) : item;
-            if (!PyList_Check(row) || PyList_GET_SIZE(row) != width)
-                goto bad;
-            if (read_vector(row, v, width) < 0) {
-                Py_DECREF(out);
-                return NULL;
-            }
-            v += width;
+    double *v = (double *)PyBytes_AS_STRING(out);
+    for (Py_ssize_t k = 0; k < count; k++, v += width) {
+        PyObject *row = PyList_GET_ITEM(rows, k);
+        if (!PyList_Check(row) || PyList_GET_SIZE(row) != width) {
+            Py_DECREF(out);
+            PyErr_SetString(PyExc_ValueError, "pack: the rows are not all of the one width");
+            return NULL;
+        }
+        if (read_vector(row, v, width) < 0) {
+            Py_DECREF(out);
+            return NULL;
         }
     }
     return out;
-bad:
-    Py_DECREF(out);
-    PyErr_SetString(PyExc_ValueError, "pack: the rows are not all of the one width");
-    return NULL;
 }
 
 static PyMethodDef methods[] = {
@@ -503,7 +489,7 @@ static PyMethodDef methods[] = {
     {"predict_drive", predict_drive, METH_VARARGS, "differential_drive.py's prediction."},
     {"scalar_update", scalar_update, METH_VARARGS, "update.py's scalar_update."},
     {"drive_jacobian", drive_jacobian, METH_VARARGS, "differential_drive.py's _jacobian."},
-    {"pack", pack, METH_VARARGS, "Vectors or matrices in lists as native doubles."},
+    {"pack", pack, METH_VARARGS, "A matrix's rows as native doubles."},
     {NULL, NULL, 0, NULL},
 };
 
