@@ -359,14 +359,13 @@ class DifferentialDriveFilters(FilterBank):
         f.stamp_ns = stamp_ns
         if dt == 0.0:
             return True
-        kernel = compiled.kernel
-        fast = compiled.KERNEL == "c" and kernel is not None
+        kernel = compiled.kernel if compiled.KERNEL == "c" else None
         if f.trace is not None:
             heading, speed = f.state[HEADING], f.state[SPEED]
             c, s = math.cos(heading), math.sin(heading)
-            jacobian = kernel.drive_jacobian if fast and kernel is not None else _jacobian
+            jacobian = _jacobian if kernel is None else kernel.drive_jacobian
             trace_predict(f, jacobian(c, s, speed, dt, self.n))
-        if fast and kernel is not None:
+        if kernel is not None:
             o, b = self.offset_index, self.bias_index
             f.cov = kernel.predict_drive(
                 f.state, f.cov, dt, self.use_accel and accel is not None, accel or 0.0,
