@@ -92,6 +92,10 @@ class Cache:
             return None
         return data
 
+    def has(self, key: str) -> bool:
+        """Whether a result for ``key`` is cached (readable or not: :meth:`get` says)."""
+        return self.path("cases", key, ".json").is_file()
+
     def put(self, key: str, result: dict[str, Any]) -> None:
         write_atomic(self.path("cases", key, ".json"), json.dumps(result, sort_keys=True))
 
@@ -324,11 +328,7 @@ def run_study(
         run.interrupted = True
         # what is on disk, which is what the same command again will take (a Ctrl-C can come
         # between a result's arrival and its caching)
-        kept = sum(
-            1
-            for o in outcomes
-            if o.task is not None and cache.path("cases", o.task.key, ".json").is_file()
-        )
+        kept = sum(1 for o in outcomes if o.task is not None and cache.has(o.task.key))
         log.warning(
             "study %s interrupted: %d of %d cases have a result (cached in %s); "
             "the same command again runs the other %d",
