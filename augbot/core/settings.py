@@ -421,6 +421,11 @@ class RecordConfig(Section):
     max_size_mb: PositiveFloat | None = None
     #: Start the next file after this much message time (unset: never).
     max_duration_s: PositiveFloat | None = None
+    #: Write the recording (and its Foxglove scene) in a process of its own, on another core:
+    #: ``auto`` does at full speed (``--speed max``) on a machine of more than one core, unless
+    #: the run is itself a pool's worker (a study, ``replay --out-dir``: every core is taken);
+    #: live, the recorder stays in the run's process (less CPU in all). The file is the same.
+    process: Literal["auto", "on", "off"] = "auto"
 
 
 class MqttConfig(Section):

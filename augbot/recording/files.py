@@ -53,14 +53,17 @@ class RecordingWriter:
     """Writes bus messages to an MCAP file; :meth:`close` writes the index and summary."""
 
     def __init__(
-        self, path: Path | str, *, chunk_size: int = CHUNK_SIZE, storage: str = DEFAULT_BACKEND
+        self,
+        path: Path | str,
+        *,
+        chunk_size: int = CHUNK_SIZE,
+        storage: str = DEFAULT_BACKEND,
+        stream: IO[bytes] | None = None,
     ) -> None:
+        """Create ``path``, or write to ``stream``, already open on it (from :func:`create`)."""
         self.path = Path(path)
         make_writer = backend(storage).writer
-        try:
-            self._stream: IO[bytes] = self.path.open("wb")
-        except OSError as exc:
-            raise RecordingError(f"{self.path}: cannot create recording: {exc}") from exc
+        self._stream: IO[bytes] = create(self.path) if stream is None else stream
         try:
             self._writer: StorageWriter = make_writer(
                 self._stream, PROFILE, library_name(), chunk_size
@@ -103,9 +106,15 @@ class RecordingWriter:
         except OSError as exc:
             raise RecordingError(f"{self.path}: write failed: {exc}") from exc
         except (struct.error, OverflowError, TypeError) as exc:
-            raise _unwritable(self.path, topic, stamp) from exc
+            raise unwritable(self.path, topic, stamp) from exc
         channel[1] += 1
         self.count += 1
+
+    def write_encoded(self, topic: str, kind: type[Any], data: bytes, stamp: int) -> None:
+        """Append a message of ``kind`` on ``topic`` already encoded (``data``, its JSON), as
+        :meth:`write` would have written it."""
+        channel = self._channels.get(topic) or self._channel_for(topic, kind)
+        self._append(channel, topic, stamp, data)
 
     def write_record(self, topic: str, message: Any, stamp: int) -> None:
         """Append any record with a JSON Schema (a Foxglove one, say) on ``topic`` at ``stamp``.
@@ -113,15 +122,20 @@ class RecordingWriter:
         A ``bytes`` subclass with a ``SCHEMA`` (:class:`~augbot.recording.foxglove.EncodedPose`) is
         written as it is: already encoded.
         """
-        channel = self._channels.get(topic)
-        if channel is None:
-            channel = self._channel_for(topic, type(message))
+        channel = self._channels.get(topic) or self._channel_for(topic, type(message))
         try:
-            self._writer.add_message(channel[0], stamp, channel[2](message), stamp, channel[1] + 1)
+            data = channel[2](message)
+        except TypeError as exc:
+            raise unwritable(self.path, topic, stamp) from exc
+        self._append(channel, topic, stamp, data)
+
+    def _append(self, channel: list[Any], topic: str, stamp: int, data: bytes) -> None:
+        try:
+            self._writer.add_message(channel[0], stamp, data, stamp, channel[1] + 1)
         except OSError as exc:
             raise RecordingError(f"{self.path}: write failed: {exc}") from exc
         except (struct.error, OverflowError, TypeError) as exc:
-            raise _unwritable(self.path, topic, stamp) from exc
+            raise unwritable(self.path, topic, stamp) from exc
         channel[1] += 1
         self.count += 1
 
@@ -358,7 +372,15 @@ class RecordingReader:
         return Counter(item.topic for item in self.messages())
 
 
-def _unwritable(path: Path, topic: str, stamp: Any) -> UnwritableMessageError:
+def create(path: Path) -> IO[bytes]:
+    """``path`` opened for a new recording; :class:`RecordingError` naming it if it cannot be."""
+    try:
+        return path.open("wb")
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot create recording: {exc}") from exc
+
+
+def unwritable(path: Path, topic: str, stamp: Any) -> UnwritableMessageError:
     return UnwritableMessageError(
         f"{path}: cannot write a message on {topic}: its stamp {stamp!r} ns is outside "
         f"0..{2**64 - 1} ns (a time in the wrong unit?)"

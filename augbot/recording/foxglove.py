@@ -375,6 +375,16 @@ class FoxgloveView:
         for trail in self._trails.values():
             trail.next_ns = -(2**63)
 
+    @property
+    def started(self) -> bool:
+        """Whether it has drawn the frame and room yet (the first message of a file does)."""
+        return self._started
+
+    @staticmethod
+    def shows(kind: type[Any]) -> bool:
+        """Whether messages of ``kind`` are drawn (the first message of a file always is)."""
+        return kind in _SHOWN
+
     def convert(self, topic: str, message: Any) -> list[tuple[str, Any, int]]:
         """The Foxglove records that show ``message`` (often none)."""
         kind = type(message)

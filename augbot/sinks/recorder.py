@@ -8,12 +8,15 @@ reason, and stops; it unsubscribes, so nothing waits on it, and the rest of augb
 from __future__ import annotations
 
 import logging
+import math
+import multiprocessing
+import os
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Self
+from typing import IO, TYPE_CHECKING, Any, Self
 
 from augbot import __version__
 from augbot.core.bus import Publisher, Subscription
@@ -22,10 +25,13 @@ from augbot.core.parts import Options, RunContext
 from augbot.core.settings import BaseConfig, RecordConfig
 from augbot.errors import RecordingError, UnwritableMessageError
 from augbot.recording import RUN_METADATA, RecordingReader, RecordingWriter
-from augbot.recording.files import part_path
+from augbot.recording.files import create, part_path
 from augbot.recording.foxglove import FoxgloveView
 from augbot.sinks import Sink
 from augbot.topics import ANCHOR_CONFIG, SENSOR_TOPICS
+
+if TYPE_CHECKING:
+    from augbot.sinks.recorder_process import Piped
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +58,7 @@ class Recorder(Sink):
         options = run.options
         clock = time.monotonic if run.live else None
         metadata = {RUN_METADATA: run_metadata(run.config, options)}
+        process = in_process_of_its_own(settings.process, options.speed)
         recorders = []
         if options.record is not None:
             view = None
@@ -59,7 +66,7 @@ class Recorder(Sink):
                 view = FoxgloveView.of(run.config, settings.foxglove_ground_truth_hz)
             recorders.append(
                 cls(options.record, ("*",), clock=clock, metadata=metadata, view=view,
-                    label="mcap", rotation=Rotation.of(settings))
+                    label="mcap", rotation=Rotation.of(settings), process=process)
             )  # fmt: skip
         if options.record_sensors is not None:
             sensors = tuple(t.name for t in SENSOR_TOPICS)
@@ -71,6 +78,7 @@ class Recorder(Sink):
                     metadata=metadata,
                     label="mcap-sensors",
                     rotation=Rotation.of(settings),
+                    process=process,
                 )
             )
         return recorders
@@ -85,6 +93,7 @@ class Recorder(Sink):
         view: FoxgloveView | None = None,
         label: str = "mcap",
         rotation: Rotation | None = None,
+        process: bool = False,
     ) -> None:
         self.path = Path(path)
         self.first_path = self.path
@@ -105,19 +114,42 @@ class Recorder(Sink):
         #: Messages that could not be written (a stamp out of range), by topic.
         self.rejected: Counter[str] = Counter()
         self._written = 0
+        #: When the file was last flushed (the clock's time, or message time without one).
+        self._last_flush: float | None = None
+        self._flush_interval = FLUSH_INTERVAL_S if clock is not None else FLUSH_INTERVAL_S * 1e9
+        #: Write in a process of its own (:mod:`~augbot.sinks.recorder_process`).
+        self.process = process
+        self._piped: Piped | None = None
 
     async def __aenter__(self) -> Self:
-        self._writer = RecordingWriter(self.path)
-        log.info("recording to %s", self.path)
+        if not self.process:
+            self.open()
+            return self
+        from augbot.sinks.recorder_process import Piped  # noqa: PLC0415 - only when asked
+
+        stream = create(self.path)  # a path that cannot be written fails here, as inline
+        log.info("recording to %s (in a process of its own)", self.path)
+        self._piped = Piped.start(self, stream)
+        return self
+
+    def open(self, stream: IO[bytes] | None = None) -> None:
+        """Create the file (or write to ``stream``, open on it) and its metadata."""
+        self._writer = RecordingWriter(self.path, stream=stream)
+        if not self.process:
+            log.info("recording to %s", self.path)
         try:
             for name, data in self.metadata.items():
                 self._writer.add_metadata(name, data)
         except RecordingError as exc:
             self._fail(exc)
-        return self
 
     async def aclose(self) -> None:
         """Finish the file (summary and index). Idempotent."""
+        piped = self._piped
+        if piped is not None:
+            await piped.close()
+            self._piped = None
+            self._written += piped.written
         self.close()
 
     def close(self) -> None:
@@ -135,10 +167,12 @@ class Recorder(Sink):
             return
         log.info("recorded %d messages to %s", writer.count, self.path)
 
-    def _fail(self, exc: RecordingError) -> None:
+    def _fail(self, exc: RecordingError, *, said: bool = False) -> None:
+        """Stop recording for ``exc`` (logged, unless the recorder's process ``said`` it)."""
         if self.failure is None:
             self.failure = exc
-            log.error("recording stopped: %s; augbot keeps running without it", exc)
+            if not said:
+                log.error("recording stopped: %s; augbot keeps running without it", exc)
         if self._subscription is not None:
             self._subscription.close()
         writer, self._writer = self._writer, None
@@ -150,6 +184,7 @@ class Recorder(Sink):
     def counters(self) -> Mapping[str, int]:
         """``written``, and ``rejected:<topic>`` for messages that could not be written."""
         written = self._written + (0 if self._writer is None else self._writer.count)
+        written += 0 if self._piped is None else self._piped.written
         return {"written": written, **{f"rejected:{t}": n for t, n in self.rejected.items()}}
 
     def _reject(self, topic: str, exc: UnwritableMessageError) -> None:
@@ -162,45 +197,71 @@ class Recorder(Sink):
         self, subscription: Subscription | None = None, publisher: Publisher | None = None
     ) -> None:
         """Write until the subscription ends, or until writing fails."""
-        writer = self._writer
         if subscription is None:
             raise RecordingError(f"{self.path}: a recorder needs a subscription")
         self._subscription = subscription
-        if writer is None:
+        if self._writer is None and self._piped is None:
             subscription.close()  # failed before the first message: hold no one up
             return
-        clock = self._clock
-        view = self.view
-        interval = FLUSH_INTERVAL_S if clock is not None else FLUSH_INTERVAL_S * 1e9
-        last_flush: float | None = None
         # live, nothing waits for the recorder: it takes what came in batches, fewer wake-ups
-        every_s = LIVE_BATCH_S if clock is not None else 0.0
+        every_s = LIVE_BATCH_S if self._clock is not None else 0.0
+        if self._piped is not None:
+            await self._piped.run(subscription, every_s)
+            return
+        take = self.take
         try:
             while batch := await subscription.next_batch(every_s=every_s):
                 for topic, message in batch:
-                    if self.rotation.due(writer, self._started_ns, message.stamp_ns):
-                        writer = self._rotate(writer)
-                        last_flush = None
-                    if self._started_ns is None:
-                        self._started_ns = message.stamp_ns
-                    if topic == ANCHOR_CONFIG.name:
-                        self._layout = (topic, message)
-                    try:
-                        writer.write(topic, message)
-                        if view is not None:
-                            for extra_topic, record, stamp in view.convert(topic, message):
-                                writer.write_record(extra_topic, record, stamp)
-                    except UnwritableMessageError as exc:
-                        self._reject(topic, exc)
-                        continue
-                    now = clock() if clock is not None else message.stamp_ns
-                    if last_flush is None:
-                        last_flush = now
-                    elif now - last_flush >= interval:
-                        writer.flush()
-                        last_flush = now
+                    take(topic, message.stamp_ns, message)
         except RecordingError as exc:
             self._fail(exc)
+
+    @property
+    def clock_is_live(self) -> bool:
+        """Whether it flushes by the wall clock (live) rather than by message time."""
+        return self._clock is not None
+
+    def take(
+        self,
+        topic: str,
+        stamp: int,
+        message: Any,
+        kind: type[Any] | None = None,
+        data: bytes | None = None,
+    ) -> None:
+        """Write one message (its JSON ``data`` of ``kind`` as it is, when given; then
+        ``message`` may be None, for a type the Foxglove view does not show), with its Foxglove
+        records; start the next file when one is due, flush when a second has passed.
+        Raises :class:`RecordingError` when the file cannot be written."""
+        writer = self._writer
+        if writer is None:
+            raise RecordingError(f"{self.path}: the recording is closed")
+        if self.rotation.due(writer, self._started_ns, stamp):
+            writer = self._rotate(writer)
+            self._last_flush = None
+        if self._started_ns is None:
+            self._started_ns = stamp
+        if topic == ANCHOR_CONFIG.name:
+            self._layout = (topic, message)
+        view = self.view
+        try:
+            if data is None:
+                writer.write(topic, message)
+            else:
+                writer.write_encoded(topic, kind or type(message), data, stamp)
+            if view is not None and message is not None:
+                for extra_topic, record, extra_stamp in view.convert(topic, message):
+                    writer.write_record(extra_topic, record, extra_stamp)
+        except UnwritableMessageError as exc:
+            self._reject(topic, exc)
+            return
+        clock = self._clock
+        now = clock() if clock is not None else stamp
+        if self._last_flush is None:
+            self._last_flush = now
+        elif now - self._last_flush >= self._flush_interval:
+            writer.flush()
+            self._last_flush = now
 
     def _rotate(self, writer: RecordingWriter) -> RecordingWriter:
         """Finish this file; the next one, with the metadata and the anchor layout in force."""
@@ -222,6 +283,15 @@ class Recorder(Sink):
                 fresh.write_record(extra_topic, record, stamp)
         self._started_ns = None
         return fresh
+
+
+def in_process_of_its_own(setting: str, speed: float) -> bool:
+    """``record.process``: ``on``, ``off``, or ``auto``, which writes in a process of its own
+    at full speed on more than one core, unless this process is a pool's worker."""
+    if setting != "auto":
+        return setting == "on"
+    worker = multiprocessing.parent_process() is not None
+    return math.isinf(speed) and (os.cpu_count() or 1) > 1 and not worker
 
 
 @dataclass(frozen=True, slots=True)
