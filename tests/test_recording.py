@@ -329,8 +329,9 @@ def test_a_failed_import_leaves_no_file_that_looks_valid(tmp_path: Path) -> None
     assert RecordingReader(path).topic_counts() == {GROUND_TRUTH.name: 1}
 
 
+@pytest.mark.parametrize("process", [False, True], ids=["inline", "own-process"])
 def test_the_recorder_counts_an_unwritable_message_and_records_on(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, process: bool
 ) -> None:
     from augbot.core.bus import Bus, Overflow  # noqa: PLC0415
     from augbot.sinks.recorder import Recorder  # noqa: PLC0415
@@ -342,7 +343,7 @@ def test_the_recorder_counts_an_unwritable_message_and_records_on(
         publisher = bus.publisher(GROUND_TRUTH, name="test")
         subscription = bus.subscribe("*", policy=Overflow.BLOCK, name="sink:mcap")
         bus.start()
-        recorder = Recorder(path, clock=None)
+        recorder = Recorder(path, clock=None, process=process)
         async with recorder:
             task = asyncio.create_task(recorder.run(subscription))
             with publisher:

@@ -17,12 +17,14 @@ import importlib
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 
-from augbot.core.settings import BaseConfig, ObstacleConfig
 from augbot.errors import ConfigError
 from augbot.messages import MAX_TRUTH_GAP_NS, AnchorConfig, Estimate, GroundTruth, UwbFrame
 from augbot.topics import ANCHOR_CONFIG
+
+if TYPE_CHECKING:
+    from augbot.core.settings import BaseConfig
 
 FRAME = "room"
 ROOT_FRAME = "world"
@@ -303,7 +305,7 @@ class Room:
     walls and tables, the taped track, and the tag's height (the range circles are cut there)."""
 
     control_points: tuple[tuple[str, tuple[float, float]], ...] = ()
-    obstacles: tuple[ObstacleConfig, ...] = ()
+    obstacles: tuple[Obstacle, ...] = ()
     track: tuple[tuple[float, float], ...] = ()
     tag_height_m: float = 0.0
     #: Ground truth kept this long to score late estimates against (ns): the smoother's lag,
@@ -315,13 +317,27 @@ class Room:
         """The room of ``config``."""
         sections = config.estimators.sections().values()
         held_back_s = max((section.held_back_s for section in sections), default=0.0)
+        obstacles = tuple(
+            Obstacle(o.name, tuple(o.points), o.blocks_uwb, o.thickness_m)
+            for o in config.sim.obstacles
+        )
         return cls(
             tuple(config.control_point_positions().items()),
-            tuple(config.sim.obstacles),
+            obstacles,
             tuple(config.sim.track.points),
             config.tag.height_m,
             round((held_back_s + 60.0) * 1e9),
         )
+
+
+class Obstacle(NamedTuple):
+    """A wall, table or box as the scene draws it (``sim.obstacles``' fields, no more: the
+    recorder's own process draws it without importing the config)."""
+
+    name: str
+    points: tuple[tuple[float, float], ...]
+    blocks_uwb: bool
+    thickness_m: float
 
 
 @dataclass(slots=True)

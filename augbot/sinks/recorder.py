@@ -14,32 +14,33 @@ import os
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any, Self
+from typing import TYPE_CHECKING, Self
 
 from augbot import __version__
 from augbot.core.bus import Publisher, Subscription
 from augbot.core.clock import anchor
 from augbot.core.parts import Options, RunContext
 from augbot.core.settings import BaseConfig, RecordConfig
-from augbot.errors import RecordingError, UnwritableMessageError
-from augbot.recording import RUN_METADATA, RecordingReader, RecordingWriter
-from augbot.recording.files import create, part_path
+from augbot.errors import RecordingError
+from augbot.recording import RUN_METADATA, RecordingReader
+from augbot.recording.files import create
 from augbot.recording.foxglove import FoxgloveView
+from augbot.recording.session import RecordingSession, Rotation
 from augbot.sinks import Sink
-from augbot.topics import ANCHOR_CONFIG, SENSOR_TOPICS
+from augbot.topics import SENSOR_TOPICS
 
 if TYPE_CHECKING:
     from augbot.sinks.recorder_process import Piped
 
 log = logging.getLogger(__name__)
 
-#: The longest the recorder keeps messages in memory before pushing them to the file.
-FLUSH_INTERVAL_S = 1.0
 #: Live, messages reach the recorder at most this often, in batches (a bus queue holds
 #: thousands, so nothing is dropped for it): fewer wake-ups on the robot.
 LIVE_BATCH_S = 0.1
+
+
+__all__ = ["LIVE_BATCH_S", "Recorder", "Rotation", "in_process_of_its_own", "run_metadata"]
 
 
 class Recorder(Sink):
@@ -95,103 +96,73 @@ class Recorder(Sink):
         rotation: Rotation | None = None,
         process: bool = False,
     ) -> None:
-        self.path = Path(path)
-        self.first_path = self.path
-        self.rotation = rotation or Rotation()
-        #: The files written so far, in order.
-        self.paths: list[Path] = [self.path]
-        self._started_ns: int | None = None
-        self._layout: tuple[str, Any] | None = None
+        #: The files, as they are written (here, or by the recorder's process: as it reports).
+        self.session = RecordingSession(Path(path), clock=clock, metadata=metadata or {},
+                                        view=view, rotation=rotation or Rotation())  # fmt: skip
         self.subscribes = patterns
         self.label = label
-        self.metadata = dict(metadata or {})
-        self.view = view
-        self._clock = clock
-        self._writer: RecordingWriter | None = None
         self._subscription: Subscription | None = None
-        #: The error that stopped this recorder, if one did.
-        self.failure: RecordingError | None = None
-        #: Messages that could not be written (a stamp out of range), by topic.
-        self.rejected: Counter[str] = Counter()
-        self._written = 0
-        #: When the file was last flushed (the clock's time, or message time without one).
-        self._last_flush: float | None = None
-        self._flush_interval = FLUSH_INTERVAL_S if clock is not None else FLUSH_INTERVAL_S * 1e9
         #: Write in a process of its own (:mod:`~augbot.sinks.recorder_process`).
         self.process = process
         self._piped: Piped | None = None
 
+    @property
+    def path(self) -> Path:
+        """The file being written (the last one, once rotated)."""
+        return self.session.path
+
+    @property
+    def paths(self) -> list[Path]:
+        """The files written so far, in order."""
+        return self.session.paths
+
+    @property
+    def failure(self) -> RecordingError | None:  # type: ignore[override]
+        """The error that stopped this recorder, if one did."""
+        return self.session.failure
+
+    @property
+    def rejected(self) -> Counter[str]:
+        """Messages that could not be written (a stamp out of range), by topic."""
+        return self.session.rejected
+
     async def __aenter__(self) -> Self:
+        session = self.session
         if not self.process:
-            self.open()
+            session.open()
+            log.info("recording to %s", session.path)
             return self
         from augbot.sinks.recorder_process import Piped  # noqa: PLC0415 - only when asked
 
-        stream = create(self.path)  # a path that cannot be written fails here, as inline
-        log.info("recording to %s (in a process of its own)", self.path)
-        self._piped = Piped.start(self, stream)
+        stream = create(session.path)  # a path that cannot be written fails here, as inline
+        log.info("recording to %s (in a process of its own)", session.path)
+        self._piped = Piped.start(session, stream)
         return self
-
-    def open(self, stream: IO[bytes] | None = None) -> None:
-        """Create the file (or write to ``stream``, open on it) and its metadata."""
-        self._writer = RecordingWriter(self.path, stream=stream)
-        if not self.process:
-            log.info("recording to %s", self.path)
-        try:
-            for name, data in self.metadata.items():
-                self._writer.add_metadata(name, data)
-        except RecordingError as exc:
-            self._fail(exc)
 
     async def aclose(self) -> None:
         """Finish the file (summary and index). Idempotent."""
-        piped = self._piped
-        if piped is not None:
-            await piped.close()
-            self._piped = None
-            self._written += piped.written
+        if self._piped is not None:
+            await self._piped.close()
         self.close()
 
     def close(self) -> None:
         """Finish the file (summary and index) and unsubscribe. Idempotent."""
         if self._subscription is not None:
             self._subscription.close()
-        writer, self._writer = self._writer, None
-        if writer is None:
-            return
-        self._written += writer.count
-        try:
-            writer.close()
-        except RecordingError as exc:
-            self._fail(exc)
-            return
-        log.info("recorded %d messages to %s", writer.count, self.path)
+        self.session.close()
 
     def _fail(self, exc: RecordingError, *, said: bool = False) -> None:
-        """Stop recording for ``exc`` (logged, unless the recorder's process ``said`` it)."""
-        if self.failure is None:
-            self.failure = exc
-            if not said:
-                log.error("recording stopped: %s; augbot keeps running without it", exc)
+        """Stop recording for ``exc``; unsubscribe, so that nothing waits on it."""
+        self.session.fail(exc, said=said)
         if self._subscription is not None:
             self._subscription.close()
-        writer, self._writer = self._writer, None
-        if writer is not None:
-            self._written += writer.count
-            writer.abandon()
 
     @property
     def counters(self) -> Mapping[str, int]:
         """``written``, and ``rejected:<topic>`` for messages that could not be written."""
-        written = self._written + (0 if self._writer is None else self._writer.count)
-        written += 0 if self._piped is None else self._piped.written
-        return {"written": written, **{f"rejected:{t}": n for t, n in self.rejected.items()}}
-
-    def _reject(self, topic: str, exc: UnwritableMessageError) -> None:
-        self.rejected[topic] += 1
-        count = self.rejected[topic]
-        if count in (1, 10, 100) or count % 10_000 == 0:
-            log.warning("%s (%d on %s so far; the recording goes on)", exc, count, topic)
+        written = self.session.written + (0 if self._piped is None else self._piped.written)
+        rejected = {f"rejected:{t}": n for t, n in self.session.rejected.items()}
+        return {"written": written, **rejected}
 
     async def run(
         self, subscription: Subscription | None = None, publisher: Publisher | None = None
@@ -200,89 +171,24 @@ class Recorder(Sink):
         if subscription is None:
             raise RecordingError(f"{self.path}: a recorder needs a subscription")
         self._subscription = subscription
-        if self._writer is None and self._piped is None:
+        session = self.session
+        if not session.writing and (self._piped is None or self._piped.closed):
             subscription.close()  # failed before the first message: hold no one up
             return
         # live, nothing waits for the recorder: it takes what came in batches, fewer wake-ups
-        every_s = LIVE_BATCH_S if self._clock is not None else 0.0
+        every_s = LIVE_BATCH_S if session.clock is not None else 0.0
         if self._piped is not None:
             await self._piped.run(subscription, every_s)
+            if session.failure is not None:
+                subscription.close()
             return
-        take = self.take
+        take = session.take
         try:
             while batch := await subscription.next_batch(every_s=every_s):
                 for topic, message in batch:
                     take(topic, message.stamp_ns, message)
         except RecordingError as exc:
             self._fail(exc)
-
-    @property
-    def clock_is_live(self) -> bool:
-        """Whether it flushes by the wall clock (live) rather than by message time."""
-        return self._clock is not None
-
-    def take(
-        self,
-        topic: str,
-        stamp: int,
-        message: Any,
-        kind: type[Any] | None = None,
-        data: bytes | None = None,
-    ) -> None:
-        """Write one message (its JSON ``data`` of ``kind`` as it is, when given; then
-        ``message`` may be None, for a type the Foxglove view does not show), with its Foxglove
-        records; start the next file when one is due, flush when a second has passed.
-        Raises :class:`RecordingError` when the file cannot be written."""
-        writer = self._writer
-        if writer is None:
-            raise RecordingError(f"{self.path}: the recording is closed")
-        if self.rotation.due(writer, self._started_ns, stamp):
-            writer = self._rotate(writer)
-            self._last_flush = None
-        if self._started_ns is None:
-            self._started_ns = stamp
-        if topic == ANCHOR_CONFIG.name:
-            self._layout = (topic, message)
-        view = self.view
-        try:
-            if data is None:
-                writer.write(topic, message)
-            else:
-                writer.write_encoded(topic, kind or type(message), data, stamp)
-            if view is not None and message is not None:
-                for extra_topic, record, extra_stamp in view.convert(topic, message):
-                    writer.write_record(extra_topic, record, extra_stamp)
-        except UnwritableMessageError as exc:
-            self._reject(topic, exc)
-            return
-        clock = self._clock
-        now = clock() if clock is not None else stamp
-        if self._last_flush is None:
-            self._last_flush = now
-        elif now - self._last_flush >= self._flush_interval:
-            writer.flush()
-            self._last_flush = now
-
-    def _rotate(self, writer: RecordingWriter) -> RecordingWriter:
-        """Finish this file; the next one, with the metadata and the anchor layout in force."""
-        writer.close()
-        log.info("recorded %d messages to %s; going on in the next file", writer.count, self.path)
-        self._written += writer.count
-        part = len(self.paths)
-        self.path = part_path(self.first_path, part)
-        self.paths.append(self.path)
-        fresh = self._writer = RecordingWriter(self.path)
-        for name, data in self.metadata.items():
-            fresh.add_metadata(name, {**data, "part": str(part)})
-        if self.view is not None:
-            self.view.restart()
-        if self._layout is not None:
-            topic, layout = self._layout
-            fresh.write(topic, layout)
-            for extra_topic, record, stamp in self.view.convert(topic, layout) if self.view else []:
-                fresh.write_record(extra_topic, record, stamp)
-        self._started_ns = None
-        return fresh
 
 
 def in_process_of_its_own(setting: str, speed: float) -> bool:
@@ -292,33 +198,6 @@ def in_process_of_its_own(setting: str, speed: float) -> bool:
         return setting == "on"
     worker = multiprocessing.parent_process() is not None
     return math.isinf(speed) and (os.cpu_count() or 1) > 1 and not worker
-
-
-@dataclass(frozen=True, slots=True)
-class Rotation:
-    """When the recorder starts its next file (never, by default)."""
-
-    max_bytes: int | None = None
-    max_duration_ns: int | None = None
-
-    @classmethod
-    def of(cls, settings: RecordConfig) -> Rotation:
-        """From ``record.max_size_mb`` and ``record.max_duration_s``."""
-        size, duration = settings.max_size_mb, settings.max_duration_s
-        return cls(
-            None if size is None else round(size * 1e6),
-            None if duration is None else round(duration * 1e9),
-        )
-
-    def due(self, writer: RecordingWriter, started_ns: int | None, stamp_ns: int) -> bool:
-        """Whether the message at ``stamp_ns`` should open the next file."""
-        if (
-            self.max_duration_ns is not None
-            and started_ns is not None
-            and stamp_ns - started_ns >= self.max_duration_ns
-        ):
-            return True
-        return self.max_bytes is not None and writer.size >= self.max_bytes
 
 
 def run_metadata(config: BaseConfig, options: Options) -> dict[str, str]:
