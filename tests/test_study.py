@@ -503,3 +503,36 @@ def test_the_time_left_is_said_in_whole_minutes_and_seconds(
     line(Run(), 2)  # 2 finished in 90 s, 2 left
     assert line.line._detail.endswith(", 1 min 30 s left")
     line.close()
+
+
+def test_a_case_records_no_foxglove_scene_for_its_score_alone(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A case's recording is scratch, read once for its score: the scene would cost a quarter
+    of a simulation's time, and change nothing the study reports."""
+    import importlib  # noqa: PLC0415
+
+    from mcap.reader import make_reader  # noqa: PLC0415
+
+    case_module = importlib.import_module("augbot.study.cases")  # augbot.study.cases: a function
+
+    seen: list[set[str]] = []
+    score = case_module.score
+
+    def spying(path: Path, spec: Any) -> dict[str, Any]:
+        with path.open("rb") as stream:
+            summary = make_reader(stream).get_summary()
+        assert summary is not None
+        seen.append({c.topic for c in summary.channels.values()})
+        return score(path, spec)
+
+    monkeypatch.setattr(case_module, "score", spying)
+    config = case_module.effective_config("sim", configs=(CONFIGS / "sim.toml",))
+    assert config["record"]["foxglove"] is True  # the scenario's own: the key is unchanged
+    task = case_module.CaseTask("key", "square", "sim", config, case_module.ScoreSpec(),
+                                seed=1, duration_s=8.0)  # fmt: skip
+    result = case_module.run_case(task)
+    assert result["eval"]["estimators"]["ekf"]["n"] > 50
+    (topics,) = seen
+    assert "/estimate/ekf" in topics
+    assert not [t for t in topics if t.startswith("/foxglove")]

@@ -217,6 +217,10 @@ def _alive(pid: int) -> bool:
     return True
 
 
+#: What a case's own recording leaves out (it changes no score: the key does not hold it).
+SCRATCH_RECORDING = ("record.foxglove=false",)
+
+
 def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, Any]:
     """Run ``task`` here and score it: ``{"eval": <eval --json, its estimators>, "cdf":
     {estimator: quantiles}, "seconds", "host"}``. An :class:`AugbotError` says why it could not."""
@@ -227,7 +231,11 @@ def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, 
             f"{task.augbot}: install the same augbot there and restart its "
             "workers (a result of other code would be cached as this one's)"
         )
-    config = load_config(base=task.config, base_origin=f"case {task.label}'s config")
+    # the case's recording is scratch, read once for its score: no Foxglove scene (a quarter
+    # of a simulation's time), which no one would open
+    config = load_config(
+        overrides=SCRATCH_RECORDING, base=task.config, base_origin=f"case {task.label}'s config"
+    )
     with _case_folder() as folder, _quiet(task.label):
         out = Path(folder) / "case.mcap"
         if task.kind == "sim":
