@@ -37,6 +37,8 @@ BASELINES: dict[str, str] = {
     "sim_x_realtime": "sim_baseline_world_only_x_realtime",
     "replay_x_realtime": "replay_baseline_read_only_x_realtime",
     "replay_many_x_realtime": "replay_x_realtime",
+    "replay_one_core_x_realtime": "replay_x_realtime",
+    "sim_one_core_x_realtime": "sim_x_realtime",
     "record_scene_us_per_msg": "record_us_per_msg",
     "uwb_line_to_estimate_ms_p99": "uwb_baseline_parse_and_solve_ms_p99",
     "mqtt_latency_ms_p99": "mqtt_baseline_unbatched_latency_ms_p99",
@@ -91,6 +93,8 @@ def steps(*, quick: bool = False) -> list[Step]:
                 best_of(3, lambda: bus.queue_fanout(messages, batched=True))}),
         Step("simulation", lambda: {
             "sim_x_realtime": max(runs.sim_x_realtime(sim_s) for _ in range(2)),
+            "sim_one_core_x_realtime":
+                max(runs.sim_x_realtime(sim_s, one_core=True) for _ in range(2)),
             "sim_baseline_world_only_x_realtime":
                 max(runs.world_x_realtime(sim_s) for _ in range(2))}),
         # quick: a minute of recording (enough to see each replay run, a third of the time)

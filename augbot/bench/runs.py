@@ -16,26 +16,29 @@ from augbot.bench.harness import quiet
 SIM_SECONDS = 120.0
 
 
-def _run_x_realtime(seconds: float, **options: Any) -> float:
-    """Data seconds per wall second of a whole augbot run at max speed, recording to MCAP."""
+def _run_x_realtime(seconds: float, *, one_core: bool = False, **options: Any) -> float:
+    """Data seconds per wall second of a whole augbot run at max speed, recording to MCAP
+    (``one_core``: with the recorder in the run's process, ``record.process = "off"``)."""
     from augbot import runtime  # noqa: PLC0415 - the simulator is heavy; import it when asked
-    from augbot.config import Config  # noqa: PLC0415
+    from augbot.config import load_config  # noqa: PLC0415
 
+    config = load_config(None, ["record.process=off"] if one_core else [])
     with tempfile.TemporaryDirectory() as folder, quiet():
         run = runtime.Options(
             record=Path(folder) / "bench.mcap", speed=math.inf, progress=False, **options
         )
         start = time.perf_counter()
-        code = asyncio.run(runtime.run(Config(), run))
+        code = asyncio.run(runtime.run(config, run))
         elapsed = time.perf_counter() - start
     if code != 0:
         raise RuntimeError(f"{run.mode} benchmark run failed with exit code {code}")
     return seconds / elapsed
 
 
-def sim_x_realtime(seconds: float) -> float:
-    """Simulated seconds per wall second: the square, every estimator, recording to MCAP."""
-    return _run_x_realtime(seconds, mode="sim", duration_s=seconds)
+def sim_x_realtime(seconds: float, *, one_core: bool = False) -> float:
+    """Simulated seconds per wall second: the square, every estimator, recording to MCAP (the
+    recorder in a process of its own, as ``auto`` has it here, unless ``one_core``)."""
+    return _run_x_realtime(seconds, one_core=one_core, mode="sim", duration_s=seconds)
 
 
 def world_x_realtime(seconds: float) -> float:
@@ -71,9 +74,9 @@ def _sim_recording(path: Path, seconds: float) -> None:
                 writer.write(topic.name, message)
 
 
-def _replay_x_realtime(recording: Path, seconds: float) -> float:
+def _replay_x_realtime(recording: Path, seconds: float, *, one_core: bool = False) -> float:
     """Recorded seconds per wall second: replay at max speed, every estimator, recording on."""
-    return _run_x_realtime(seconds, mode="replay", replay=recording)
+    return _run_x_realtime(seconds, one_core=one_core, mode="replay", replay=recording)
 
 
 def _read_x_realtime(recording: Path, seconds: float) -> float:
@@ -110,6 +113,10 @@ def replay_figures(seconds: float) -> dict[str, float]:
         return {
             # best of two, as for the simulation: this machine is shared and noisy
             "replay_x_realtime": max(_replay_x_realtime(recording, seconds) for _ in range(2)),
+            # what each worker of replay --out-dir runs: one core, the recorder inline
+            "replay_one_core_x_realtime": max(
+                _replay_x_realtime(recording, seconds, one_core=True) for _ in range(2)
+            ),
             "replay_many_x_realtime": _replay_many_x_realtime(recording, seconds, Path(folder)),
             "replay_baseline_read_only_x_realtime": max(
                 _read_x_realtime(recording, seconds) for _ in range(2)
