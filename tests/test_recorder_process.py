@@ -145,6 +145,7 @@ def test_a_recorder_process_that_dies_is_said_and_the_run_goes_on(
     assert "recording stopped" in caplog.text
     assert recorder.counters["written"] < sent
     assert batches.closed  # the recorder let go of its subscription: nothing waits on it
+    assert batches.at < len(batches.items) / 2  # at once, not at the end
 
 
 def test_a_recorder_process_counts_says_and_writes_what_inline_writes(

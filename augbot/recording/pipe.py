@@ -73,7 +73,10 @@ class _Reports(logging.Handler):
         self.out = out
 
     def emit(self, record: logging.LogRecord) -> None:
-        _report(self.out, log=[record.levelno, record.name, record.getMessage()])
+        text = record.getMessage()
+        if record.exc_info:
+            text += "\n" + logging.Formatter().formatException(record.exc_info)
+        _report(self.out, log=[record.levelno, record.name, text])
 
 
 def _report(out: IO[str], **fields: Any) -> None:

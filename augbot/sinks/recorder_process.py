@@ -79,7 +79,7 @@ class Piped:
             os.set_blocking(fd, False)
             with contextlib.suppress(OSError):  # larger pipes, fewer system calls (Linux)
                 fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
-        #: What the child has not taken yet (it starts in about a third of a second).
+        #: What the child has not taken yet (it starts in about a fifth of a second).
         self._pending = bytearray()
         self._said = bytearray()
         self._topics: dict[str, tuple[int, Callable[[Any], bytes]]] = {}
@@ -128,8 +128,8 @@ class Piped:
                     return
                 select.select([], [self._in], [])
                 continue
-            except (BrokenPipeError, OSError):
-                self._gone = True  # the child is gone: close() says why
+            except OSError:  # a broken pipe: the child is gone
+                self._gone = True
                 break
             del pending[:sent]
         if self._gone:
@@ -201,10 +201,18 @@ class Piped:
                 frame = bytearray()
                 self._push()
                 self._listen()
+                if self._gone and session.failure is None:
+                    self._lost()
                 if session.failure is not None:
                     return
         if frame:
             self._send(MESSAGES, frame)
+
+    def _lost(self) -> None:
+        """The child took no more: say so now, with its exit code once it has one."""
+        code = self.process.poll()
+        ended = "stopped reading" if code is None else f"ended with exit code {code}"
+        self.session.fail(RecordingError(f"{self.session.path}: the recorder's process {ended}"))
 
     def _topic(
         self, topic: str, kind: type[Any], frame: bytearray
@@ -225,11 +233,8 @@ class Piped:
             return
         self.closed = True
         await asyncio.to_thread(self._finish)
-        session = self.session
-        code = self.process.returncode
-        if code != 0 and session.failure is None:
-            session.fail(RecordingError(
-                f"{session.path}: the recorder's process ended with exit code {code}"))  # fmt: skip
+        if self.process.returncode != 0 and self.session.failure is None:
+            self._lost()
 
     def _finish(self) -> None:
         self._push(wait=True)
