@@ -9,6 +9,7 @@ import multiprocessing
 import os
 import signal
 import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -199,3 +200,15 @@ def test_ctrl_c_at_full_speed_leaves_a_whole_recording(tmp_path: Path) -> None:
     stamps = [item.message.stamp_ns for item in reader.messages()]
     assert not reader.truncated  # summary and index written: the file is whole
     assert len(stamps) > 1000
+
+
+def test_a_recorder_process_that_cannot_start_leaves_the_recording_inline(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(sys, "executable", str(tmp_path / "no-python"))
+    path = tmp_path / "inline.mcap"
+    recorder = Recorder(path, clock=None, process=True)
+    sent = asyncio.run(feed(recorder, Batches(5.0)))
+    assert recorder.failure is None
+    assert "cannot start the recorder's process" in caplog.text
+    assert RecordingReader(path).topic_counts().total() == sent  # all of it, written here

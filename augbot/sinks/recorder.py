@@ -128,15 +128,21 @@ class Recorder(Sink):
 
     async def __aenter__(self) -> Self:
         session = self.session
-        if not self.process:
-            session.open()
-            log.info("recording to %s", session.path)
-            return self
-        from augbot.sinks.recorder_process import Piped  # noqa: PLC0415 - only when asked
+        if self.process:
+            from augbot.sinks.recorder_process import Piped  # noqa: PLC0415 - only when asked
 
-        stream = create(session.path)  # a path that cannot be written fails here, as inline
-        log.info("recording to %s (in a process of its own)", session.path)
-        self._piped = Piped.start(session, stream)
+            stream = create(session.path)  # a path that cannot be written fails here, as inline
+            try:
+                self._piped = Piped.start(session, stream)
+            except OSError as exc:
+                log.warning("%s: cannot start the recorder's process (%s); recording in this one",
+                            session.path, exc)  # fmt: skip
+                self.process = False
+            else:
+                log.info("recording to %s (in a process of its own)", session.path)
+                return self
+        session.open()
+        log.info("recording to %s", session.path)
         return self
 
     async def aclose(self) -> None:

@@ -91,7 +91,8 @@ class Piped:
 
     @classmethod
     def start(cls, session: RecordingSession, stream: IO[bytes]) -> Self:
-        """Start the child on ``stream`` (the recording, created), and send it its setup."""
+        """Start the child on ``stream`` (the recording, created), and send it its setup;
+        :class:`OSError` if it cannot be started (``stream`` is closed either way)."""
         fd = stream.fileno()
         path = os.pathsep.join(p for p in (PACKAGE_ROOT, os.environ.get("PYTHONPATH")) if p)
         try:
@@ -100,9 +101,6 @@ class Piped:
                 stdout=subprocess.PIPE, pass_fds=(fd,), env={**os.environ, "PYTHONPATH": path},
                 start_new_session=True,  # a terminal's Ctrl-C is the run's, not the child's
             )  # fmt: skip
-        except OSError as exc:
-            said = f"{session.path}: cannot start the recorder's process: {exc}"
-            raise RecordingError(said) from exc
         finally:
             stream.close()  # the child has its own copy
         piped = cls(session, process)
