@@ -770,3 +770,56 @@ def test_a_backlog_goes_out_at_once_whatever_the_flush_interval(broker: Mosquitt
     # five batches of 200 (or a few more, smaller, as they arrive), none held for the 5 s
     # interval but, at most, the last partial one
     assert counts["batches"] >= 5 and counts["batches_held"] <= 1
+
+
+def test_a_broker_that_stops_answering_is_left_and_found_again_and_nothing_is_lost(
+    broker: Mosquitto, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The connection up but the broker frozen (SIGSTOP): no batch is acknowledged, so after
+    ``PUBLISH_TIMEOUT_S`` the bridge says so, connects again once the broker answers, and
+    delivers what it held."""
+    import os  # noqa: PLC0415
+    import signal  # noqa: PLC0415
+
+    from augbot.sinks import mqtt as bridge_module  # noqa: PLC0415
+
+    monkeypatch.setattr(bridge_module, "PUBLISH_TIMEOUT_S", 1.0)
+    assert broker.process is not None
+    pid = broker.process.pid
+
+    async def scenario() -> tuple[list[int], Counter[str]]:
+        topic, publisher, subscription, bridge = paced_bridge(broker, "frozen", 0.0)
+        arrived: list[int] = []
+        ready = asyncio.Event()
+
+        async def listen() -> None:
+            async with aiomqtt.Client("127.0.0.1", broker.port, keepalive=600) as client:
+                await client.subscribe(PREFIX + "estimate/frozen", qos=1)
+                ready.set()
+                async for message in client.messages:
+                    arrived.append(json.loads(message.payload)["stamp_ns"])  # type: ignore[arg-type]
+
+        listener = asyncio.create_task(listen())
+        runner = asyncio.create_task(bridge.run(subscription))
+        await asyncio.wait_for(ready.wait(), 10)
+        await asyncio.wait_for(bridge.connected.wait(), 10)
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            await publisher.publish(topic, Estimate(1, "t", "frozen", Point(1.0, 2.0)))
+            await until(lambda: bridge.counts["connection_failures"] >= 1, "the timeout said")
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        await until(lambda: bridge.counts["connections"] >= 2, "connected again")
+        await publisher.publish(topic, Estimate(2, "t", "frozen", Point(1.0, 2.0)))
+        publisher.close()
+        await asyncio.wait_for(runner, 10)
+        await until(lambda: {1, 2} <= set(arrived), "both estimates at the subscriber")
+        listener.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await listener
+        return arrived, bridge.counts
+
+    arrived, counts = asyncio.run(scenario())
+    assert "did not acknowledge a batch of 1 messages within 1 s" in caplog.text
+    assert counts["connections"] >= 2
+    assert sorted(set(arrived)) == [1, 2]  # the one held through the freeze, and the next

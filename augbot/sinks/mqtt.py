@@ -59,6 +59,10 @@ MAX_PAYLOAD = 64 * 1024
 MAX_INBOUND_PACKET = 1024 * 1024
 #: Messages published together, acknowledged together.
 BATCH = 200
+#: A batch the broker has not acknowledged in this long (a broker that stopped answering, the
+#: connection still up) ends the connection, and the bridge connects again; one timer a batch,
+#: not one a message (aiomqtt's own, each a task and a timer, were half its cost per publish).
+PUBLISH_TIMEOUT_S = 10.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -413,10 +417,18 @@ class MqttBridge(Sink):
             last = loop.time()
             self.counts["batches"] += 1
             batch = [self.outbox[i] for i in range(min(BATCH, len(self.outbox)))]
-            results = await asyncio.gather(
-                *(client.publish(m.topic, m.payload, qos=m.qos, retain=m.retain) for m in batch),
+            sent = asyncio.gather(
+                *(client.publish(m.topic, m.payload, qos=m.qos, retain=m.retain, timeout=math.inf)
+                  for m in batch),
                 return_exceptions=True,
-            )
+            )  # fmt: skip
+            try:
+                results = await asyncio.wait_for(sent, PUBLISH_TIMEOUT_S)
+            except TimeoutError:
+                raise _aiomqtt().MqttError(
+                    f"the broker did not acknowledge a batch of {len(batch)} messages "
+                    f"within {PUBLISH_TIMEOUT_S:g} s"
+                ) from None
             # acknowledged: only now do they leave, and only up to the first that was not (the
             # outbox may have dropped some from its front meanwhile)
             for m, result in zip(batch, results, strict=True):
