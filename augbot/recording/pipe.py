@@ -101,10 +101,8 @@ def serve(fd: int, source: BinaryIO, out: IO[str]) -> int:
     if first is None or first[0] != SETUP:
         return 2
     child = _Child(fd, out, pickle.loads(first[1]))  # noqa: S301 - our parent, our pipe
-    try:
+    try:  # until the input ends, or the file cannot be written (said, then the child ends)
         for kind, payload in frames:
-            if child.session.failure is not None:
-                continue  # read to the end: the run's process never waits on a full pipe
             if kind == TOPIC:
                 child.topic(*pickle.loads(payload))  # noqa: S301
             else:
