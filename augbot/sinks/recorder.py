@@ -50,7 +50,9 @@ class Recorder(Sink):
     ``None`` and the second is one of message time, so that chunk boundaries — and with them the
     file's bytes — depend only on the data: the same seed gives the same file. With a
     :class:`~augbot.recording.foxglove.FoxgloveView`, the Foxglove records derived from each
-    message are written beside it.
+    message are written beside it. With ``process``, the file is written by a child process
+    (:mod:`~augbot.sinks.recorder_process`), the same file; the files themselves are its
+    :class:`~augbot.recording.session.RecordingSession`'s, here or there.
     """
 
     @classmethod
