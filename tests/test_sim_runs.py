@@ -101,3 +101,29 @@ def test_anchor_changes_from_the_bus_reach_the_simulated_ranges(tmp_path: Path) 
                 assert item.message.ranges[0].position == Point(3.0, 3.0, 2.0)
     requests = [i for i in items if i.topic == "/anchor_config/set"]
     assert len(requests) == 1
+
+
+def test_a_run_cancelled_from_outside_stops_its_nodes_before_their_bus_closes(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """A study's worker given Ctrl-C: asyncio cancels the run. Its nodes stop, none of them
+    fails publishing on a bus that closed under it, and nothing is left for the interpreter to
+    report at exit (it printed every node's traceback before)."""
+    config = load_config(None, [])
+    options = runtime.Options(mode="sim", duration_s=3600, speed=float("inf"), progress=False,
+                              stop_on_signals=False)  # fmt: skip
+    graph = runtime.build_graph(config, options)
+    supervisor = runtime.Supervisor(graph, signals=False)
+    left: list[asyncio.Task[object]] = []
+
+    async def scenario() -> None:
+        run = asyncio.create_task(supervisor.run())
+        await asyncio.sleep(0.5)  # well into the hour
+        run.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await run
+        left.extend(t for t in asyncio.all_tasks() if t is not asyncio.current_task())
+
+    asyncio.run(scenario())
+    assert left == []  # every node's task ended with the run
+    assert "failed" not in caplog.text and "closed; cannot publish" not in caplog.text

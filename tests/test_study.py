@@ -392,6 +392,7 @@ def test_ctrl_c_keeps_what_was_done_and_a_rerun_finishes_the_rest(
     assert 1 <= kept < 8
     # what it says is what is on disk: the cached results a rerun takes
     assert f"{kept} of 8 cases have a result" in err and "the same command again" in err, err
+    assert "Traceback" not in err, err  # the workers' runs stopped quietly too
 
     capsys.readouterr()
     assert main(["study", str(path), "--out", str(out), "--no-figures", "--no-progress",

@@ -150,6 +150,12 @@ class Supervisor:
             stop.cancel()
             for sig in installed:
                 loop.remove_signal_handler(sig)
+            if not group.done():
+                # cancelled from outside (a study's worker given Ctrl-C): the nodes stop before
+                # their bus closes, or each would fail publishing on it, and the failures come
+                # out as a traceback at the interpreter's exit
+                group.cancel()
+                await asyncio.gather(group, return_exceptions=True)
             self.graph.close()
 
     async def _run_group(self) -> None:
