@@ -180,4 +180,7 @@ def main() -> int:
     """The child's entry (``FD``, the recording's, its argument)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run's Ctrl-C: finish at the input's end
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    return serve(int(sys.argv[1]), sys.stdin.buffer, sys.stdout)
+    code = serve(int(sys.argv[1]), sys.stdin.buffer, sys.stdout)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)  # the file is closed and synced: the interpreter's teardown is only a wait
