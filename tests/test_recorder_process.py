@@ -212,3 +212,34 @@ def test_a_recorder_process_that_cannot_start_leaves_the_recording_inline(
     assert recorder.failure is None
     assert "cannot start the recorder's process" in caplog.text
     assert RecordingReader(path).topic_counts().total() == sent  # all of it, written here
+
+
+#: A child that says a great deal before it reads anything: 4.4 MB of reports, more than a
+#: pipe holds, then its whole input (and dies after 20 s: a run that never hears it fails the
+#: test then, instead of hanging it).
+TALKATIVE = """
+import json, signal, sys
+signal.alarm(20)
+line = json.dumps({"log": [10, "augbot.test", "x" * 200]}) + "\\n"
+for _ in range(20_000):
+    sys.stdout.write(line)
+sys.stdout.flush()
+sys.stdin.buffer.read()
+"""
+
+
+def test_the_run_hears_its_child_while_it_waits_for_room_in_the_pipe(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Past its buffer the run waits for the pipe to take more; a child that is itself
+    waiting for its reports to be read must be heard meanwhile, or each waits on the other."""
+    from augbot.sinks import recorder_process  # noqa: PLC0415
+
+    monkeypatch.setattr(recorder_process, "CHILD", TALKATIVE)
+    monkeypatch.setattr(recorder_process, "BUFFER_LIMIT", 64 * 1024)
+    monkeypatch.setattr(recorder_process, "PIPE_BYTES", 64 * 1024)  # the pipes as they come
+    recorder = Recorder(tmp_path / "talk.mcap", clock=None, process=True)
+    sent = asyncio.run(feed(recorder, Batches(60.0)))
+    assert sent > 6000  # about 1 MB: far past what the pipe and the buffer hold
+    assert recorder._piped is not None
+    assert recorder._piped.process.returncode == 0

@@ -124,7 +124,11 @@ class Piped:
             except BlockingIOError:
                 if not (wait or len(pending) > BUFFER_LIMIT):
                     return
-                select.select([], [self._in], [])
+                # wait for room, and hear the child meanwhile: a child whose own reports filled
+                # their pipe would stop reading, and each would wait on the other
+                readable, _, _ = select.select([self._out], [self._in], [])
+                if readable:
+                    self._listen()
                 continue
             except OSError:  # a broken pipe: the child is gone
                 self._gone = True
