@@ -15,7 +15,7 @@ import logging
 import os
 import struct
 from collections import Counter
-from collections.abc import Collection, Iterator
+from collections.abc import Callable, Collection, Iterator
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, NamedTuple, Self
@@ -89,8 +89,7 @@ class RecordingWriter:
             topic=topic, message_encoding="json", schema_id=schema_id
         )
         # [channel id, last sequence number, the type's encoder]
-        encode = bytes if issubclass(kind, bytes) else messages.encoder(kind)
-        channel = [channel_id, 0, encode]
+        channel = [channel_id, 0, record_encoder(kind)]
         self._channels[topic] = channel
         return channel
 
@@ -370,6 +369,13 @@ class RecordingReader:
     def topic_counts(self) -> Counter[str]:
         """How many decodable messages each topic holds."""
         return Counter(item.topic for item in self.messages())
+
+
+def record_encoder(kind: type[Any]) -> Callable[[Any], bytes]:
+    """How a record of ``kind`` becomes the bytes written: its JSON (:func:`messages.encoder`),
+    or itself for a ``bytes`` subclass already encoded
+    (:class:`~augbot.recording.foxglove.EncodedPose`)."""
+    return bytes if issubclass(kind, bytes) else messages.encoder(kind)
 
 
 def create(path: Path) -> IO[bytes]:

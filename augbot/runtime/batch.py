@@ -125,11 +125,11 @@ def pool_context(preload: Sequence[str] = ("augbot.runtime.batch",)
     and no worker starts)."""
     if "forkserver" in multiprocessing.get_all_start_methods():
         folder = tempfile.gettempdir()
-        if len(os.fsencode(folder)) + FORKSERVER_SOCKET_SUFFIX <= UNIX_SOCKET_PATH_MAX:
+        size = len(os.fsencode(folder))
+        if size + FORKSERVER_SOCKET_SUFFIX <= UNIX_SOCKET_PATH_MAX:
             context = multiprocessing.get_context("forkserver")
             context.set_forkserver_preload(list(preload))
             return context
-        size = len(os.fsencode(folder))
         info_once(log, f"worker processes are spawned, not forked from a server: the temporary "
                        f"directory's path ({folder}, {size} bytes) is too long for the "
                        f"server's socket; a shorter TMPDIR starts them faster")  # fmt: skip

@@ -33,6 +33,7 @@ from augbot.core.settings import BaseConfig, MqttConfig, VizConfig, retuned
 from augbot.errors import ConfigError
 from augbot.estimators import enabled_estimators, tunable_values
 from augbot.messages import AnchorConfig, EstimatorSettings, Setting
+from augbot.recording.files import record_encoder
 from augbot.recording.foxglove import (
     ANCHORS_TOPIC,
     ROOM_TOPIC,
@@ -420,9 +421,7 @@ class LiveView(Sink):
         channel = self.channel(topic, kind)
         encode = self._encoders.get(kind)
         if encode is None:
-            encode = self._encoders[kind] = (
-                bytes if issubclass(kind, bytes) else (messages.encoder(kind))
-            )
+            encode = self._encoders[kind] = record_encoder(kind)
         payload = encode(record)
         if topic in LATCHED:
             self._latched[topic] = (payload, max(stamp, 0))

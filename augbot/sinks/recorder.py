@@ -159,9 +159,9 @@ class Recorder(Sink):
             self._subscription.close()
         self.session.close()
 
-    def _fail(self, exc: RecordingError, *, said: bool = False) -> None:
+    def _fail(self, exc: RecordingError) -> None:
         """Stop recording for ``exc``; unsubscribe, so that nothing waits on it."""
-        self.session.fail(exc, said=said)
+        self.session.fail(exc)
         if self._subscription is not None:
             self._subscription.close()
 
@@ -180,7 +180,7 @@ class Recorder(Sink):
             raise RecordingError(f"{self.path}: a recorder needs a subscription")
         self._subscription = subscription
         session = self.session
-        if not session.writing and (self._piped is None or self._piped.closed):
+        if not session.writing and self._piped is None:
             subscription.close()  # failed before the first message: hold no one up
             return
         # live, nothing waits for the recorder: it takes what came in batches, fewer wake-ups

@@ -35,9 +35,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, Self
 
-from augbot import messages
 from augbot.errors import RecordingError
-from augbot.recording.files import unwritable
+from augbot.recording.files import record_encoder, unwritable
 from augbot.recording.pipe import (
     BUFFER_LIMIT,
     CHILD,
@@ -224,8 +223,7 @@ class Piped:
             self._send(MESSAGES, frame)
         number = len(self._topics)
         self._send(TOPIC, pickle.dumps((number, topic, kind)))
-        encode = bytes if issubclass(kind, bytes) else messages.encoder(kind)
-        known = self._topics[topic] = (number, encode)
+        known = self._topics[topic] = (number, record_encoder(kind))
         return known
 
     async def close(self) -> None:
