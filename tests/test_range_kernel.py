@@ -17,6 +17,7 @@ import random
 from collections import Counter
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 
 from augbot.cli import main
@@ -288,6 +289,75 @@ def test_which_hot_path_runs_is_said_once(monkeypatch, caplog):
     said = [r.getMessage() for r in caplog.records if r.name.endswith("compiled")]
     assert len(said) == 1
     assert "was not built" in said[0] and "install.sh" in said[0]
+
+
+def random_trace(rng: np.random.Generator, steps: int, n: int, angles: tuple[int, ...]):
+    """A trace of ``steps`` steps of an ``n``-state filter: random, covariances symmetric
+    positive definite, states (and so angles) well past pi."""
+
+    def spd(count):
+        a = rng.normal(0.0, 1.0, (count, n, n))
+        return a @ np.transpose(a, (0, 2, 1)) + np.eye(n)
+
+    x, p = rng.normal(0.0, 5.0, (steps, n)), spd(steps)
+    f = np.eye(n) + rng.normal(0.0, 0.1, (steps - 1, n, n))
+    # a filter's prediction: F P Fᵀ + Q, so the gains shrink what they carry
+    pred_x, pred_p = rng.normal(0.0, 5.0, (steps - 1, n)), f @ p[:-1] @ np.transpose(f, (0, 2, 1))
+    pred_p += spd(steps - 1)
+    gains = p[:-1] @ np.transpose(f, (0, 2, 1)) @ np.linalg.inv(pred_p)
+    return compiled.Trace(gains, x, p, pred_x, pred_p, angles)
+
+
+@pytest.mark.parametrize(("n", "angles"), [(4, ()), (5, (2,)), (6, ()), (7, (2,)), (7, (2, 5))])
+def test_the_compiled_backward_pass_is_numpys_to_the_last_bit(n, angles):
+    """The smoother's backward pass in C calls numpy's own BLAS as numpy's matmul does: the
+    same smoothed states and covariances, every bit, over long traces."""
+    backward = compiled.compiled_backward(smoother.backward_python)
+    assert backward is not None  # numpy's wheels carry an OpenBLAS augbot can call
+    rng = np.random.default_rng(n)
+    for steps in (1, 2, 3, 600):
+        trace = random_trace(rng, steps, n, angles)
+        expected, got = smoother.backward_python(trace), backward(trace)
+        assert [a.tobytes() for a in got] == [a.tobytes() for a in expected]
+        assert got[0].shape == (steps, n) and got[1].shape == (steps, n, n)
+
+
+def test_the_compiled_backward_pass_raises_where_numpy_raises_and_keeps_nan():
+    """An infinite angle: math.remainder's ValueError from both; NaN goes through both alike."""
+    backward = compiled.compiled_backward(smoother.backward_python)
+    assert backward is not None
+    rng = np.random.default_rng(1)
+    trace = random_trace(rng, 5, 7, (2,))
+    trace.x[1, 2] = math.inf
+    for run in (smoother.backward_python, backward):
+        with pytest.raises(ValueError, match="math domain error"):
+            run(trace)
+    trace.x[1, 2] = math.nan
+    got, expected = backward(trace), smoother.backward_python(trace)
+    assert [a.tobytes() for a in got] == [a.tobytes() for a in expected]
+    assert math.isnan(got[0][0, 0])
+
+
+def test_without_numpys_blas_the_backward_pass_stays_in_numpy_and_says_so(monkeypatch, caplog):
+    """Where numpy's BLAS cannot be found (a numpy built without one, another BLAS), or gives
+    other bits than numpy's matmul, the numpy pass runs, said once at INFO."""
+    monkeypatch.setattr(once, "_said", set())
+    compiled._checked.cache_clear()
+    monkeypatch.setattr(compiled, "numpy_blas", lambda: None)
+    try:
+        with caplog.at_level("INFO", logger="augbot.estimators.kalman.compiled"):
+            assert compiled.compiled_backward(smoother.backward_python) is None
+        assert any("backward pass runs in numpy" in r.getMessage() for r in caplog.records)
+        compiled._checked.cache_clear()
+        monkeypatch.undo()
+
+        def other_bits(trace):
+            states, covariances = smoother.backward_python(trace)
+            return states + 1e-16, covariances
+
+        assert compiled.compiled_backward(other_bits) is None
+    finally:
+        compiled._checked.cache_clear()
 
 
 WEIRD = [0.0, -0.0, math.inf, -math.inf, math.nan, 1e308, -1e308, 5e-324]

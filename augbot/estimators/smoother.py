@@ -40,6 +40,7 @@ from augbot.estimators import Common, Estimator
 from augbot.estimators.ekf import NAME as EKF
 from augbot.estimators.ekf import Ekf, EkfConfig
 from augbot.estimators.filter_bank import FilterBank, Step, packed, packed_matrix
+from augbot.estimators.kalman import compiled
 from augbot.estimators.multiple_model import (
     Evidence,
     MultipleModelFilters,
@@ -288,11 +289,11 @@ class Smoother:
         if len(steps) != len(trace) or not trace:
             return self._unsmoothed(trace, emit)
         bank = self.bank
-        angles = list(bank.angles)
+        angles = bank.angles
         n = len(steps[0].predicted_state) // 8
         x = _stacked([s.state for s in steps if s.state is not None], n)  # every one: see above
         p = _stacked([s.cov for s in steps if s.cov is not None], n, n)
-        smoothed: list[tuple[np.ndarray, np.ndarray]] = [(x[-1], p[-1])]
+        states, covariances = x, p
         if len(steps) > 1:
             # the gains C_k = P_k|k F_k+1ᵀ P_k+1|k⁻¹ need no smoothed value: all at once
             f = _stacked([s.transition for s in steps[1:] if s.transition is not None], n, n)
@@ -302,21 +303,11 @@ class Smoother:
                 gains = p[:-1] @ np.transpose(f, (0, 2, 1)) @ np.linalg.inv(pred_p)
             except np.linalg.LinAlgError:
                 return self._unsmoothed(trace, emit)
-            xs, ps = x[-1], p[-1]
-            for k in range(len(steps) - 2, -1, -1):
-                c = gains[k]
-                dx = xs - pred_x[k]
-                for i in angles:
-                    dx[i] = wrap_angle(dx[i])
-                xs = x[k] + c @ dx
-                for i in angles:
-                    xs[i] = wrap_angle(xs[i])
-                ps = p[k] + c @ (ps - pred_p[k]) @ c.T
-                smoothed.append((xs, ps))
-        smoothed.reverse()
+            backward = compiled.compiled_backward(backward_python) or backward_python
+            states, covariances = backward(compiled.Trace(gains, x, p, pred_x, pred_p, angles))
         out: list[tuple[Estimate, Estimate | None]] = []
         index = bank.position_index
-        for step, (state, cov) in zip(steps[:emit], smoothed[:emit], strict=True):
+        for step, state, cov in zip(steps[:emit], states[:emit], covariances[:emit], strict=True):
             if not step.published:
                 continue
             if not np.all(np.isfinite(state)):
@@ -338,6 +329,26 @@ class Smoother:
                 for f in step.published
             )  # fmt: skip
         return out
+
+
+def backward_python(trace: compiled.Trace) -> tuple[np.ndarray, np.ndarray]:
+    """The backward pass from the last step (its filtered values) to the first: each step's
+    smoothed state and covariance, in step order (``compiled.compiled_backward`` is the same
+    to the bit, in C)."""
+    gains, x, p, pred_x, pred_p, angles = trace
+    states, covariances = np.empty_like(x), np.empty_like(p)
+    xs, ps = states[-1], covariances[-1] = x[-1], p[-1]
+    for k in range(len(x) - 2, -1, -1):
+        c = gains[k]
+        dx = xs - pred_x[k]
+        for i in angles:
+            dx[i] = wrap_angle(dx[i])
+        xs = x[k] + c @ dx
+        for i in angles:
+            xs[i] = wrap_angle(xs[i])
+        ps = p[k] + c @ (ps - pred_p[k]) @ c.T
+        states[k], covariances[k] = xs, ps
+    return states, covariances
 
 
 def _stacked(parts: list[bytes], *shape: int) -> np.ndarray:

@@ -16,6 +16,8 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdint.h>
+#include <string.h>
 
 #define MAX_STATES 16
 
@@ -482,6 +484,148 @@ static PyObject *pack(PyObject *self, PyObject *args) {
     return out;
 }
 
+/* The smoother's backward pass (smoother.py's Smoother._backward_python), with the BLAS
+ * routines numpy's matmul calls for those products, called with the arguments numpy passes
+ * them (numpy/_core/src/umath/matmul.c.src: a C-ordered n-by-n matrix times a vector is
+ * gemv(ColMajor, Trans, n, n, 1, A, n, x, 1, 0, y, 1); times a C-ordered matrix,
+ * gemm(RowMajor, NoTrans, NoTrans, ...); times a C-ordered matrix's transpose, gemm(RowMajor,
+ * NoTrans, Trans, ...)), so the same results to the bit; the subtractions, sums and angle
+ * wraps are the same IEEE operations as numpy's and Python's. The addresses of the two routines
+ * come from blas.py (set_blas), which checks the result against numpy's before it is used.
+ * Every integer argument is passed as 64 bits: right for the 64-bit-integer BLAS numpy's wheels
+ * carry, and for a 32-bit one too (x86-64 and aarch64 read the low half of the register or of
+ * the 8-byte stack slot). */
+typedef void (*gemv_fn)(int, int, int64_t, int64_t, double, const double *, int64_t,
+                        const double *, int64_t, double, double *, int64_t);
+typedef void (*gemm_fn)(int, int, int, int64_t, int64_t, int64_t, double, const double *,
+                        int64_t, const double *, int64_t, double, double *, int64_t);
+static gemv_fn blas_gemv = NULL;
+static gemm_fn blas_gemm = NULL;
+enum { ROW_MAJOR = 101, COL_MAJOR = 102, NO_TRANS = 111, TRANS = 112 };
+
+static PyObject *set_blas(PyObject *self, PyObject *args) {
+    unsigned long long gemv, gemm;
+    if (!PyArg_ParseTuple(args, "KK", &gemv, &gemm))
+        return NULL;
+    blas_gemv = (gemv_fn)(uintptr_t)gemv;
+    blas_gemm = (gemm_fn)(uintptr_t)gemm;
+    Py_RETURN_NONE;
+}
+
+/* wrap_angle: math.remainder(a, tau), and pi for -pi (angles.py). */
+static int wrap(double *a) {
+    if (finite_angle(*a) < 0)
+        return -1;
+    double w = remainder(*a, 2.0 * M_PI);
+    *a = w == -M_PI ? M_PI : w;
+    return 0;
+}
+
+static int read_buffer(PyObject *obj, Py_buffer *view, Py_ssize_t doubles, const char *name) {
+    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS) < 0)
+        return -1;
+    if (view->len != doubles * (Py_ssize_t)sizeof(double)) {
+        PyErr_Format(PyExc_ValueError, "smooth_backward: %s holds %zd bytes, not %zd", name,
+                     view->len, doubles * (Py_ssize_t)sizeof(double));
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+/* smooth_backward(gains, x, p, pred_x, pred_p, steps, n, angles) -> (states, covariances):
+ * the smoothed state and covariance of each of ``steps`` steps, in step order, as native
+ * doubles (numpy.frombuffer), from the filtered states ``x`` and covariances ``p`` of every
+ * step, the gains C_k and the predictions of the steps after the first. */
+static PyObject *smooth_backward(PyObject *self, PyObject *args) {
+    PyObject *objects[5], *angles;
+    Py_ssize_t steps, n;
+    if (!PyArg_ParseTuple(args, "OOOOOnnO!", &objects[0], &objects[1], &objects[2],
+                          &objects[3], &objects[4], &steps, &n, &PyTuple_Type, &angles))
+        return NULL;
+    if (blas_gemv == NULL || blas_gemm == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "smooth_backward: no BLAS set (set_blas)");
+        return NULL;
+    }
+    if (n < 1 || n > MAX_STATES || steps < 1) {
+        PyErr_SetString(PyExc_ValueError, "smooth_backward: no steps, or too many states");
+        return NULL;
+    }
+    Py_ssize_t nn = n * n, k_count = steps - 1;
+    Py_ssize_t sizes[5] = {k_count * nn, steps * n, steps * nn, k_count * n, k_count * nn};
+    const char *names[5] = {"gains", "x", "p", "pred_x", "pred_p"};
+    Py_buffer views[5];
+    int held = 0;
+    PyObject *states = NULL, *covariances = NULL;
+    for (; held < 5; held++)
+        if (read_buffer(objects[held], &views[held], sizes[held], names[held]) < 0)
+            goto done;
+    Py_ssize_t angle_count = PyTuple_GET_SIZE(angles);
+    Py_ssize_t angle[MAX_STATES];
+    if (angle_count > MAX_STATES) {
+        PyErr_SetString(PyExc_ValueError, "smooth_backward: too many angles");
+        goto done;
+    }
+    for (Py_ssize_t a = 0; a < angle_count; a++) {
+        angle[a] = PyLong_AsSsize_t(PyTuple_GET_ITEM(angles, a));
+        if (angle[a] == -1 && PyErr_Occurred())
+            goto done;
+        if (angle[a] < 0 || angle[a] >= n) {
+            PyErr_SetString(PyExc_ValueError, "smooth_backward: an angle is not a state");
+            goto done;
+        }
+    }
+    states = PyBytes_FromStringAndSize(NULL, steps * n * (Py_ssize_t)sizeof(double));
+    covariances = PyBytes_FromStringAndSize(NULL, steps * nn * (Py_ssize_t)sizeof(double));
+    if (states == NULL || covariances == NULL)
+        goto done;
+    const double *gains = views[0].buf, *x = views[1].buf, *p = views[2].buf;
+    const double *pred_x = views[3].buf, *pred_p = views[4].buf;
+    double *xs = (double *)PyBytes_AS_STRING(states);
+    double *ps = (double *)PyBytes_AS_STRING(covariances);
+    /* numpy's temporaries are fresh arrays; these are as aligned */
+    _Alignas(64) double dx[MAX_STATES], cdx[MAX_STATES];
+    _Alignas(64) double d[MAX_STATES * MAX_STATES], cd[MAX_STATES * MAX_STATES];
+    _Alignas(64) double cdc[MAX_STATES * MAX_STATES];
+    memcpy(xs + k_count * n, x + k_count * n, n * sizeof(double));
+    memcpy(ps + k_count * nn, p + k_count * nn, nn * sizeof(double));
+    for (Py_ssize_t k = k_count - 1; k >= 0; k--) {
+        const double *c = gains + k * nn, *later_x = xs + (k + 1) * n;
+        const double *later_p = ps + (k + 1) * nn;
+        double *sx = xs + k * n, *sp = ps + k * nn;
+        for (Py_ssize_t i = 0; i < n; i++)
+            dx[i] = later_x[i] - pred_x[k * n + i];
+        for (Py_ssize_t a = 0; a < angle_count; a++)
+            if (wrap(&dx[angle[a]]) < 0)
+                goto fail;
+        blas_gemv(COL_MAJOR, TRANS, n, n, 1.0, c, n, dx, 1, 0.0, cdx, 1);
+        for (Py_ssize_t i = 0; i < n; i++)
+            sx[i] = x[k * n + i] + cdx[i];
+        for (Py_ssize_t a = 0; a < angle_count; a++)
+            if (wrap(&sx[angle[a]]) < 0)
+                goto fail;
+        for (Py_ssize_t i = 0; i < nn; i++)
+            d[i] = later_p[i] - pred_p[k * nn + i];
+        blas_gemm(ROW_MAJOR, NO_TRANS, NO_TRANS, n, n, n, 1.0, c, n, d, n, 0.0, cd, n);
+        blas_gemm(ROW_MAJOR, NO_TRANS, TRANS, n, n, n, 1.0, cd, n, c, n, 0.0, cdc, n);
+        for (Py_ssize_t i = 0; i < nn; i++)
+            sp[i] = p[k * nn + i] + cdc[i];
+    }
+    goto done;
+fail:
+    Py_CLEAR(states);
+    Py_CLEAR(covariances);
+done:
+    for (int i = 0; i < held; i++)
+        PyBuffer_Release(&views[i]);
+    if (states == NULL || covariances == NULL) {
+        Py_XDECREF(states);
+        Py_XDECREF(covariances);
+        return NULL;
+    }
+    return Py_BuildValue("(NN)", states, covariances);
+}
+
 static PyMethodDef methods[] = {
     {"configure", configure, METH_VARARGS, "Set range.py's constants."},
     {"apply_ranges", apply_ranges, METH_VARARGS, "range.py's apply_ranges loop, compiled."},
@@ -490,6 +634,8 @@ static PyMethodDef methods[] = {
     {"scalar_update", scalar_update, METH_VARARGS, "update.py's scalar_update."},
     {"drive_jacobian", drive_jacobian, METH_VARARGS, "differential_drive.py's _jacobian."},
     {"pack", pack, METH_VARARGS, "A matrix's rows as native doubles."},
+    {"set_blas", set_blas, METH_VARARGS, "The BLAS routines numpy's matmul calls."},
+    {"smooth_backward", smooth_backward, METH_VARARGS, "smoother.py's backward pass."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -61,3 +61,15 @@ def scalar_update(
     innovation: float,
     /,
 ) -> tuple[list[float], list[list[float]]]: ...
+def set_blas(gemv: int, gemm: int, /) -> None: ...
+def smooth_backward(
+    gains: object,
+    x: object,
+    p: object,
+    pred_x: object,
+    pred_p: object,
+    steps: int,
+    n: int,
+    angles: tuple[int, ...],
+    /,
+) -> tuple[bytes, bytes]: ...
