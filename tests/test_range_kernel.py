@@ -323,7 +323,8 @@ def test_the_compiled_backward_pass_is_numpys_to_the_last_bit(n, angles):
 
 
 def test_the_compiled_backward_pass_raises_where_numpy_raises_and_keeps_nan():
-    """An infinite angle: math.remainder's ValueError from both; NaN goes through both alike."""
+    """An infinite angle: math.remainder's ValueError from both; NaN goes through both alike;
+    arrays of another type or size are refused, never read past."""
     backward = compiled.compiled_backward(smoother.backward_python)
     assert backward is not None
     rng = np.random.default_rng(1)
@@ -336,6 +337,13 @@ def test_the_compiled_backward_pass_raises_where_numpy_raises_and_keeps_nan():
     got, expected = backward(trace), smoother.backward_python(trace)
     assert [a.tobytes() for a in got] == [a.tobytes() for a in expected]
     assert math.isnan(got[0][0, 0])
+    assert compiled.kernel is not None
+    with pytest.raises(TypeError, match="x is not of doubles"):
+        compiled.kernel.smooth_backward(
+            *trace[:1], trace.x.astype(np.float32), *trace[2:5], 5, 7, (2,)
+        )
+    with pytest.raises(ValueError, match="pred_x holds"):
+        compiled.kernel.smooth_backward(*trace[:3], trace.pred_x[1:], trace.pred_p, 5, 7, (2,))
 
 
 def test_without_numpys_blas_the_backward_pass_stays_in_numpy_and_says_so(monkeypatch, caplog):

@@ -8,8 +8,10 @@ import math
 import multiprocessing
 import os
 import signal
+import socket
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +24,7 @@ from augbot.messages import ImuSample
 from augbot.recording import RecordingReader
 from augbot.recording.foxglove import FoxgloveView
 from augbot.sim.world import World
+from augbot.sinks import recorder_process
 from augbot.sinks.recorder import Recorder, Rotation, in_process_of_its_own
 from tests.conftest import augbot_process
 
@@ -149,11 +152,14 @@ def test_a_recorder_process_that_dies_is_said_and_the_run_goes_on(
     assert batches.at < len(batches.items) / 2  # at once, not at the end
 
 
+@pytest.mark.parametrize("fork", [True, False], ids=["forked", "started afresh"])
 def test_a_recorder_process_counts_says_and_writes_what_inline_writes(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch, fork: bool
 ) -> None:
     """From a file's first message, whatever its type (an IMU sample here, which the scene
-    does not show: it still starts the scene), to each rotated file's layout."""
+    does not show: it still starts the scene), to each rotated file's layout; the child forked
+    from the run's process or started afresh."""
+    monkeypatch.setattr(recorder_process, "FORK", fork)
     caplog.set_level("INFO", "augbot")
 
     def recorder(path: Path, process: bool) -> Recorder:
@@ -167,6 +173,10 @@ def test_a_recorder_process_counts_says_and_writes_what_inline_writes(
         r.path.parent.mkdir()
         sent = asyncio.run(feed(r, Batches(20.0, first=ImuSample)))
         assert r.failure is None
+    assert piped._piped is not None
+    kind = recorder_process.Forked if fork else subprocess.Popen
+    assert isinstance(piped._piped.process, kind)
+    assert piped._piped.process.returncode == 0
     folder = tmp_path / "piped"
     assert piped.paths == [folder / "fed.mcap", folder / "fed-0001.mcap", folder / "fed-0002.mcap"]
     for a, b in zip(inline.paths, piped.paths, strict=True):
@@ -205,6 +215,7 @@ def test_ctrl_c_at_full_speed_leaves_a_whole_recording(tmp_path: Path) -> None:
 def test_a_recorder_process_that_cannot_start_leaves_the_recording_inline(
     tmp_path: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    monkeypatch.setattr(recorder_process, "FORK", False)  # started afresh, by no interpreter
     monkeypatch.setattr(sys, "executable", str(tmp_path / "no-python"))
     path = tmp_path / "inline.mcap"
     recorder = Recorder(path, clock=None, process=True)
@@ -233,8 +244,7 @@ def test_the_run_hears_its_child_while_it_waits_for_room_in_the_pipe(
 ) -> None:
     """Past its buffer the run waits for the pipe to take more; a child that is itself
     waiting for its reports to be read must be heard meanwhile, or each waits on the other."""
-    from augbot.sinks import recorder_process  # noqa: PLC0415
-
+    monkeypatch.setattr(recorder_process, "FORK", False)  # the child below, started afresh
     monkeypatch.setattr(recorder_process, "CHILD", TALKATIVE)
     monkeypatch.setattr(recorder_process, "BUFFER_LIMIT", 64 * 1024)
     monkeypatch.setattr(recorder_process, "PIPE_BYTES", 64 * 1024)  # the pipes as they come
@@ -243,3 +253,41 @@ def test_the_run_hears_its_child_while_it_waits_for_room_in_the_pipe(
     assert sent > 6000  # about 1 MB: far past what the pipe and the buffer hold
     assert recorder._piped is not None
     assert recorder._piped.process.returncode == 0
+
+
+def test_the_child_is_forked_only_from_a_process_of_one_thread(tmp_path: Path) -> None:
+    """Another thread might hold a lock the forked child would then wait on for ever: with one
+    alive, the child is started afresh; the recording is whole either way."""
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait)
+    other.start()
+    try:
+        recorder = Recorder(tmp_path / "threads.mcap", clock=None, process=True)
+        sent = asyncio.run(feed(recorder, Batches(5.0)))
+    finally:
+        stop.set()
+        other.join()
+    assert recorder._piped is not None
+    assert type(recorder._piped.process) is subprocess.Popen
+    assert RecordingReader(recorder.path).topic_counts().total() == sent
+
+
+def test_a_forked_child_keeps_nothing_of_the_run_open(tmp_path: Path) -> None:
+    """The run's sockets and files are not the child's: it holds the standard streams, the
+    recording and its two pipes, nothing else (a broker would otherwise not see the run's
+    connection close until the child ended)."""
+    held: list[set[int]] = []
+    recorder = Recorder(tmp_path / "fds.mcap", clock=None, process=True)
+
+    def look(stamp_ns: int) -> None:
+        piped = recorder._piped
+        if not held and stamp_ns > 1e9 and piped is not None:
+            assert isinstance(piped.process, recorder_process.Forked)
+            held.append({int(n) for n in os.listdir(f"/proc/{piped.process.pid}/fd")})
+
+    with socket.socket() as sock, (tmp_path / "other").open("wb") as other:
+        sent = asyncio.run(feed(recorder, Batches(5.0, look)))
+        mine = {sock.fileno(), other.fileno()}
+    assert held and len(held[0] - {0, 1, 2}) == 3, held
+    assert not held[0] & mine
+    assert RecordingReader(recorder.path).topic_counts().total() == sent

@@ -1,16 +1,19 @@
 """The recorder's own process: what the run hands down its pipe, and the child that writes it.
 
-The run's end is :class:`~augbot.sinks.recorder_process.Piped`. The child
-(``python -c "...; from augbot.recording.pipe import main; ..."``) imports this module and the
-recording's, not the config's, so it starts in about a fifth of a second. Frames, each its kind
-and length: SETUP (a pickled :class:`Setup`), TOPIC (a topic's number, name and record type,
-pickled), MESSAGES (messages, each its topic's number, stamp and JSON's length, then the JSON).
-The child answers on its standard output, one JSON object a line: ``log`` (a log record for the
-run to log), ``written`` with ``paths`` and ``rejected`` (its progress), ``failure``.
+The run's end is :class:`~augbot.sinks.recorder_process.Piped`. The child is forked from the
+run's process where that is safe (:func:`forked_main`: it starts at once, with everything
+imported), or started afresh (``python -c "...; from augbot.recording.pipe import main; ..."``:
+it imports this module and the recording's, not the config's, in about a fifth of a second).
+Frames, each its kind and length: SETUP (a pickled :class:`Setup`), TOPIC (a topic's number,
+name and record type, pickled), MESSAGES (messages, each its topic's number, stamp and JSON's
+length, then the JSON). The child answers on its standard output (forked: a pipe of its own),
+one JSON object a line: ``log`` (a log record for the run to log), ``written`` with ``paths``
+and ``rejected`` (its progress), ``failure``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -22,7 +25,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any, BinaryIO
+from typing import IO, TYPE_CHECKING, Any, BinaryIO, NoReturn
 
 from augbot import messages
 from augbot.errors import RecordingError
@@ -122,7 +125,7 @@ class _Child:
 
         self.out = out
         root = logging.getLogger("augbot")
-        root.addHandler(_Reports(out))
+        root.handlers[:] = [_Reports(out)]  # forked, it had the run's
         root.setLevel(setup.log_level)
         root.propagate = False
         clock = time.monotonic if setup.live else None
@@ -176,11 +179,39 @@ class _Child:
             _report(self.out, failure=str(session.failure))
 
 
-def main() -> int:
-    """The child's entry (``FD``, the recording's, its argument)."""
+def _ignore_stops() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run's Ctrl-C: finish at the input's end
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def main() -> int:
+    """The child's entry (``FD``, the recording's, its argument)."""
+    _ignore_stops()
     code = serve(int(sys.argv[1]), sys.stdin.buffer, sys.stdout)
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)  # the file is closed and synced: the interpreter's teardown is only a wait
+
+
+def forked_main(fd: int, source: int, reports: int) -> NoReturn:
+    """The child's entry when forked from the run's process (``recorder_process.forked``): the
+    recording open on ``fd``, its input on ``source``, its reports to ``reports``. It keeps
+    those three and the standard streams, and closes every other descriptor it inherited (the
+    run's sockets, its event loop's), so that nothing of the run stays open in it; it never
+    returns, and never runs the run's cleanup (``os._exit``)."""
+    code = 70
+    try:
+        os.setsid()  # a terminal's Ctrl-C is the run's, not the child's
+        _ignore_stops()
+        with contextlib.suppress(ValueError):
+            signal.set_wakeup_fd(-1)  # the run's event loop's, closed below
+        low = 3
+        for keep in sorted({fd, source, reports}):
+            os.closerange(low, keep)
+            low = keep + 1
+        os.closerange(low, os.sysconf("SC_OPEN_MAX"))
+        out = os.fdopen(reports, "w", encoding="utf-8")
+        code = serve(fd, os.fdopen(source, "rb"), out)
+        out.flush()
+    finally:
+        os._exit(code)

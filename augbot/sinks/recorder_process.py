@@ -23,17 +23,20 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import fcntl
+import gc
 import json
 import logging
 import os
 import pickle
 import select
+import signal
 import struct
 import subprocess
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any, Self
+from typing import IO, TYPE_CHECKING, Any, Protocol, Self
 
 from augbot.errors import RecordingError
 from augbot.recording.files import record_encoder, unwritable
@@ -49,6 +52,7 @@ from augbot.recording.pipe import (
     SETUP,
     TOPIC,
     Setup,
+    forked_main,
 )  # fmt: skip
 
 if TYPE_CHECKING:
@@ -66,7 +70,7 @@ class Piped:
     decides the order of the estimators' messages in the file).
     """
 
-    def __init__(self, session: RecordingSession, process: subprocess.Popen[bytes]) -> None:
+    def __init__(self, session: RecordingSession, process: Child) -> None:
         #: The run's view of the files: their names, refusals and failure, as reported.
         self.session = session
         self.process = process
@@ -93,13 +97,8 @@ class Piped:
         """Start the child on ``stream`` (the recording, created), and send it its setup;
         :class:`OSError` if it cannot be started (``stream`` is closed either way)."""
         fd = stream.fileno()
-        path = os.pathsep.join(p for p in (PACKAGE_ROOT, os.environ.get("PYTHONPATH")) if p)
         try:
-            process = subprocess.Popen(  # noqa: S603 - this interpreter, our own module
-                [sys.executable, "-c", CHILD, str(fd)], stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE, pass_fds=(fd,), env={**os.environ, "PYTHONPATH": path},
-                start_new_session=True,  # a terminal's Ctrl-C is the run's, not the child's
-            )  # fmt: skip
+            process = forked(fd) or _started(fd)
         finally:
             stream.close()  # the child has its own copy
         piped = cls(session, process)
@@ -245,3 +244,86 @@ class Piped:
         self.process.wait()
         assert self.process.stdout is not None
         self.process.stdout.close()
+
+
+class Child(Protocol):
+    """What the run uses of its child: a :class:`subprocess.Popen`, or a :class:`Forked`."""
+
+    @property
+    def pid(self) -> int: ...
+    @property
+    def stdin(self) -> IO[bytes] | None: ...
+    @property
+    def stdout(self) -> IO[bytes] | None: ...
+    @property
+    def returncode(self) -> int | Any: ...
+    def poll(self) -> int | None: ...
+    def wait(self) -> int: ...
+    def kill(self) -> None: ...
+
+
+#: Fork the child from the run's process where that is safe (False: always start it afresh).
+FORK = True
+
+
+class Forked:
+    """A child forked from the run's process: what :class:`Piped` uses of a ``Popen``."""
+
+    def __init__(self, pid: int, stdin: IO[bytes], stdout: IO[bytes]) -> None:
+        self.pid = pid
+        self.stdin: IO[bytes] | None = stdin
+        self.stdout: IO[bytes] | None = stdout
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self) -> int:
+        if self.returncode is None:
+            _, status = os.waitpid(self.pid, 0)
+            self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def kill(self) -> None:
+        if self.returncode is None:
+            os.kill(self.pid, signal.SIGKILL)
+
+
+def forked(fd: int) -> Forked | None:
+    """The child forked from this process, the recording open on ``fd``: it starts at once,
+    with everything imported (started afresh, it imports the recording's modules first: 0.15 s
+    on a quiet machine, 0.35 on a busy one, of a run of about a second). None where forking is
+    not safe: a process with other threads (a lock one of them holds would stay held in the
+    child), or no ``fork``; the child is then started afresh."""
+    if not FORK or not hasattr(os, "fork") or threading.active_count() > 1:
+        return None
+    source, feed = os.pipe()
+    answers, reports = os.pipe()
+    gc.freeze()  # the run's objects: never collected in the child, nor copied by it
+    try:
+        pid = os.fork()
+    except OSError:
+        gc.unfreeze()
+        for end in (source, feed, answers, reports):
+            os.close(end)
+        raise
+    if pid == 0:  # the child
+        forked_main(fd, source, reports)
+    gc.unfreeze()
+    os.close(source)
+    os.close(reports)
+    return Forked(pid, os.fdopen(feed, "wb"), os.fdopen(answers, "rb"))
+
+
+def _started(fd: int) -> subprocess.Popen[bytes]:
+    """The child started afresh: this interpreter, the recorder's module."""
+    path = os.pathsep.join(p for p in (PACKAGE_ROOT, os.environ.get("PYTHONPATH")) if p)
+    return subprocess.Popen(  # noqa: S603 - this interpreter, our own module
+        [sys.executable, "-c", CHILD, str(fd)], stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE, pass_fds=(fd,), env={**os.environ, "PYTHONPATH": path},
+        start_new_session=True,  # a terminal's Ctrl-C is the run's, not the child's
+    )  # fmt: skip

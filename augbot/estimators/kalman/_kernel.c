@@ -522,8 +522,13 @@ static int wrap(double *a) {
 }
 
 static int read_buffer(PyObject *obj, Py_buffer *view, Py_ssize_t doubles, const char *name) {
-    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS) < 0)
+    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
         return -1;
+    if (view->format == NULL || strcmp(view->format, "d") != 0) {
+        PyErr_Format(PyExc_TypeError, "smooth_backward: %s is not of doubles", name);
+        PyBuffer_Release(view);
+        return -1;
+    }
     if (view->len != doubles * (Py_ssize_t)sizeof(double)) {
         PyErr_Format(PyExc_ValueError, "smooth_backward: %s holds %zd bytes, not %zd", name,
                      view->len, doubles * (Py_ssize_t)sizeof(double));
