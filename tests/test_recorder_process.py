@@ -174,8 +174,9 @@ def test_a_recorder_process_counts_says_and_writes_what_inline_writes(
         sent = asyncio.run(feed(r, Batches(20.0, first=ImuSample)))
         assert r.failure is None
     assert piped._piped is not None
-    kind = recorder_process.Forked if fork else subprocess.Popen
-    assert isinstance(piped._piped.process, kind)
+    # forked only from a process of one thread: a test before this one may have left another
+    kind = recorder_process.Forked if fork and threading.active_count() == 1 else subprocess.Popen
+    assert type(piped._piped.process) is kind
     assert piped._piped.process.returncode == 0
     folder = tmp_path / "piped"
     assert piped.paths == [folder / "fed.mcap", folder / "fed-0001.mcap", folder / "fed-0002.mcap"]
@@ -275,9 +276,20 @@ def test_the_child_is_forked_only_from_a_process_of_one_thread(tmp_path: Path) -
 def test_a_forked_child_keeps_nothing_of_the_run_open(tmp_path: Path) -> None:
     """The run's sockets and files are not the child's: it holds the standard streams, the
     recording and its two pipes, nothing else (a broker would otherwise not see the run's
-    connection close until the child ended)."""
+    connection close until the child ended). In a process of its own, of one thread, as an
+    ``augbot run`` is (this one may hold threads other tests left)."""
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        held, mine, sent, written = pool.apply(_descriptors_of_a_forked_child, (tmp_path,))
+    assert len(held - {0, 1, 2}) == 3, held
+    assert not held & mine
+    assert written == sent > 400
+
+
+def _descriptors_of_a_forked_child(folder: Path) -> tuple[set[int], set[int], int, int]:
+    """The descriptors a forked child holds, those of the run's it must not, the messages sent
+    and those its recording holds."""
     held: list[set[int]] = []
-    recorder = Recorder(tmp_path / "fds.mcap", clock=None, process=True)
+    recorder = Recorder(folder / "fds.mcap", clock=None, process=True)
 
     def look(stamp_ns: int) -> None:
         piped = recorder._piped
@@ -285,9 +297,8 @@ def test_a_forked_child_keeps_nothing_of_the_run_open(tmp_path: Path) -> None:
             assert isinstance(piped.process, recorder_process.Forked)
             held.append({int(n) for n in os.listdir(f"/proc/{piped.process.pid}/fd")})
 
-    with socket.socket() as sock, (tmp_path / "other").open("wb") as other:
+    with socket.socket() as sock, (folder / "other").open("wb") as other:
         sent = asyncio.run(feed(recorder, Batches(5.0, look)))
         mine = {sock.fileno(), other.fileno()}
-    assert held and len(held[0] - {0, 1, 2}) == 3, held
-    assert not held[0] & mine
-    assert RecordingReader(recorder.path).topic_counts().total() == sent
+    written = RecordingReader(recorder.path).topic_counts().total()
+    return held[0], mine, sent, written
