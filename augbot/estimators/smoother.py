@@ -337,7 +337,8 @@ def backward_python(trace: compiled.Trace) -> tuple[np.ndarray, np.ndarray]:
     to the bit, in C)."""
     gains, x, p, pred_x, pred_p, angles = trace
     states, covariances = np.empty_like(x), np.empty_like(p)
-    xs, ps = states[-1], covariances[-1] = x[-1], p[-1]
+    xs, ps = x[-1], p[-1]  # the last step's smoothed values are its filtered ones
+    states[-1], covariances[-1] = xs, ps
     for k in range(len(x) - 2, -1, -1):
         c = gains[k]
         dx = xs - pred_x[k]
