@@ -302,3 +302,10 @@ def _descriptors_of_a_forked_child(folder: Path) -> tuple[set[int], set[int], in
         mine = {sock.fileno(), other.fileno()}
     written = RecordingReader(recorder.path).topic_counts().total()
     return held[0], mine, sent, written
+
+
+def test_the_child_is_forked_only_on_linux(monkeypatch: pytest.MonkeyPatch) -> None:
+    """macOS's own libraries are not safe to use after a fork without an exec: elsewhere the
+    child is started afresh (``forked`` says so by giving none, before it makes anything)."""
+    monkeypatch.setattr(sys, "platform", "darwin")
+    assert recorder_process.forked(0) is None

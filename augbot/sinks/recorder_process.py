@@ -300,8 +300,9 @@ def forked(fd: int) -> Forked | None:
     with everything imported (started afresh, it imports the recording's modules first: 0.15 s
     on a quiet machine, 0.35 on a busy one, of a run of about a second). None where forking is
     not safe: a process with other threads (a lock one of them holds would stay held in the
-    child), or no ``fork``; the child is then started afresh."""
-    if not FORK or not hasattr(os, "fork") or threading.active_count() > 1:
+    child), or a system other than Linux (macOS's own libraries are not safe to use after a
+    fork without an exec); the child is then started afresh."""
+    if not FORK or sys.platform != "linux" or threading.active_count() > 1:
         return None
     source, feed = os.pipe()
     answers, reports = os.pipe()
