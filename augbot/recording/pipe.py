@@ -205,6 +205,7 @@ def forked_main(fd: int, source: int, reports: int) -> NoReturn:
         _ignore_stops()
         with contextlib.suppress(ValueError):
             signal.set_wakeup_fd(-1)  # the run's event loop's, closed below
+        logging.getLogger().handlers.clear()  # the run's (its progress line): as started afresh
         low = 3
         for keep in sorted({fd, source, reports}):
             os.closerange(low, keep)
