@@ -111,6 +111,11 @@ class Subscription:
         """True once :meth:`close` has run."""
         return self._closed
 
+    @property
+    def ended(self) -> bool:
+        """True once nothing more can come: closed, or no publisher left, and its queue empty."""
+        return (self._ended or self._closed) and not self._queue
+
     def close(self) -> None:
         """Unsubscribe; pending messages are discarded. Safe to call more than once."""
         if self._closed:

@@ -298,6 +298,12 @@ class SimConfig(Section):
     obstacles: list[ObstacleConfig] = Field(default_factory=list)
     uwb: SimUwbConfig = SimUwbConfig()
     imu: SimImuConfig = SimImuConfig()
+    #: Step the world in a process of its own, on another core: ``auto`` does at full speed
+    #: (``--speed max``) on a machine of more than one core, unless the run is itself a pool's
+    #: worker (a study: every core is taken); ``on`` at any speed. Never where the anchors may
+    #: be moved while running (the MQTT bridge's or the live view's layouts) nor where a fork is
+    #: not safe (not Linux, or other threads). The messages are the same.
+    process: Literal["auto", "on", "off"] = "auto"
 
     @model_validator(mode="after")
     def _rates_divide_physics(self) -> Self:

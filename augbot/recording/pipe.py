@@ -1,7 +1,7 @@
 """The recorder's own process: what the run hands down its pipe, and the child that writes it.
 
 The run's end is :class:`~augbot.sinks.recorder_process.Piped`. The child is forked from the
-run's process where that is safe (:func:`forked_main`: it starts at once, with everything
+run's process where that is safe (:mod:`augbot.core.forking`: it starts at once, with everything
 imported), or started afresh (``python -c "...; from augbot.recording.pipe import main; ..."``:
 it imports this module and the recording's, not the config's, in about a fifth of a second).
 Frames, each its kind and length: SETUP (a pickled :class:`Setup`), TOPIC (a topic's number,
@@ -13,21 +13,20 @@ and ``rejected`` (its progress), ``failure``.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
 import pickle
-import signal
 import struct
 import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any, BinaryIO, NoReturn
+from typing import IO, TYPE_CHECKING, Any, BinaryIO
 
 from augbot import messages
+from augbot.core.forking import ignore_stops
 from augbot.errors import RecordingError
 from augbot.topics import ANCHOR_CONFIG
 
@@ -179,40 +178,20 @@ class _Child:
             _report(self.out, failure=str(session.failure))
 
 
-def _ignore_stops() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run's Ctrl-C: finish at the input's end
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-
-
 def main() -> int:
     """The child's entry (``FD``, the recording's, its argument)."""
-    _ignore_stops()
+    ignore_stops()  # the run's Ctrl-C: finish at the input's end
     code = serve(int(sys.argv[1]), sys.stdin.buffer, sys.stdout)
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)  # the file is closed and synced: the interpreter's teardown is only a wait
 
 
-def forked_main(fd: int, source: int, reports: int) -> NoReturn:
-    """The child's entry when forked from the run's process (``recorder_process.forked``): the
-    recording open on ``fd``, its input on ``source``, its reports to ``reports``. It keeps
-    those three and the standard streams, and closes every other descriptor it inherited (the
-    run's sockets, its event loop's), so that nothing of the run stays open in it; it never
-    returns, and never runs the run's cleanup (``os._exit``)."""
-    code = 70
-    try:
-        os.setsid()  # a terminal's Ctrl-C is the run's, not the child's
-        _ignore_stops()
-        with contextlib.suppress(ValueError):
-            signal.set_wakeup_fd(-1)  # the run's event loop's, closed below
-        logging.getLogger().handlers.clear()  # the run's (its progress line): as started afresh
-        low = 3
-        for keep in sorted({fd, source, reports}):
-            os.closerange(low, keep)
-            low = keep + 1
-        os.closerange(low, os.sysconf("SC_OPEN_MAX"))
-        out = os.fdopen(reports, "w", encoding="utf-8")
-        code = serve(fd, os.fdopen(source, "rb"), out)
-        out.flush()
-    finally:
-        os._exit(code)
+def forked_main(fd: int, source: int, reports: int) -> int:
+    """The child's work when forked from the run's process (``recorder_process.forked``, by
+    :func:`augbot.core.forking.fork`, which keeps these three descriptors): the recording open
+    on ``fd``, its input on ``source``, its reports to ``reports``; its exit code."""
+    out = os.fdopen(reports, "w", encoding="utf-8")
+    code = serve(fd, os.fdopen(source, "rb"), out)
+    out.flush()
+    return code

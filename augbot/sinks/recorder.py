@@ -8,9 +8,6 @@ reason, and stops; it unsubscribes, so nothing waits on it, and the rest of augb
 from __future__ import annotations
 
 import logging
-import math
-import multiprocessing
-import os
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
@@ -18,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Self
 
 from augbot import __version__
+from augbot.core import forking
 from augbot.core.bus import Publisher, Subscription
 from augbot.core.clock import anchor
 from augbot.core.parts import Options, RunContext
@@ -202,10 +200,7 @@ class Recorder(Sink):
 def in_process_of_its_own(setting: str, speed: float) -> bool:
     """``record.process``: ``on``, ``off``, or ``auto``, which writes in a process of its own
     at full speed on more than one core, unless this process is a pool's worker."""
-    if setting != "auto":
-        return setting == "on"
-    worker = multiprocessing.parent_process() is not None
-    return math.isinf(speed) and (os.cpu_count() or 1) > 1 and not worker
+    return forking.worth_a_child(setting, speed)
 
 
 def run_metadata(config: BaseConfig, options: Options) -> dict[str, str]:

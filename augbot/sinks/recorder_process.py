@@ -23,21 +23,20 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import fcntl
-import gc
 import json
 import logging
 import os
 import pickle
 import select
-import signal
 import struct
 import subprocess
 import sys
-import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, Protocol, Self
 
+from augbot.core import forking
+from augbot.core.forking import Forked
 from augbot.errors import RecordingError
 from augbot.recording.files import record_encoder, unwritable
 from augbot.recording.pipe import (
@@ -268,33 +267,6 @@ class Child(Protocol):
 FORK = True
 
 
-class Forked:
-    """A child forked from the run's process: what :class:`Piped` uses of a ``Popen``."""
-
-    def __init__(self, pid: int, stdin: IO[bytes], stdout: IO[bytes]) -> None:
-        self.pid = pid
-        self.stdin: IO[bytes] | None = stdin
-        self.stdout: IO[bytes] | None = stdout
-        self.returncode: int | None = None
-
-    def poll(self) -> int | None:
-        if self.returncode is None:
-            pid, status = os.waitpid(self.pid, os.WNOHANG)
-            if pid:
-                self.returncode = os.waitstatus_to_exitcode(status)
-        return self.returncode
-
-    def wait(self) -> int:
-        if self.returncode is None:
-            _, status = os.waitpid(self.pid, 0)
-            self.returncode = os.waitstatus_to_exitcode(status)
-        return self.returncode
-
-    def kill(self) -> None:
-        if self.returncode is None:
-            os.kill(self.pid, signal.SIGKILL)
-
-
 def forked(fd: int) -> Forked | None:
     """The child forked from this process, the recording open on ``fd``: it starts at once,
     with everything imported (started afresh, it imports the recording's modules first: 0.15 s
@@ -302,21 +274,16 @@ def forked(fd: int) -> Forked | None:
     not safe: a process with other threads (a lock one of them holds would stay held in the
     child), or a system other than Linux (macOS's own libraries are not safe to use after a
     fork without an exec); the child is then started afresh."""
-    if not FORK or sys.platform != "linux" or threading.active_count() > 1:
+    if not FORK or not forking.safe():
         return None
     source, feed = os.pipe()
     answers, reports = os.pipe()
-    gc.freeze()  # the run's objects: never collected in the child, nor copied by it
     try:
-        pid = os.fork()
+        pid = forking.fork(lambda: forked_main(fd, source, reports), keep=(fd, source, reports))
     except OSError:
-        gc.unfreeze()
         for end in (source, feed, answers, reports):
             os.close(end)
         raise
-    if pid == 0:  # the child
-        forked_main(fd, source, reports)
-    gc.unfreeze()
     os.close(source)
     os.close(reports)
     return Forked(pid, os.fdopen(feed, "wb"), os.fdopen(answers, "rb"))

@@ -8,6 +8,7 @@ import math
 from collections import deque
 from typing import Self
 
+from augbot.core import forking
 from augbot.core.bus import Subscription
 from augbot.core.pacing import Pacer
 from augbot.core.parts import RunContext
@@ -15,6 +16,7 @@ from augbot.core.progress import Progress
 from augbot.core.settings import BaseConfig, SimConfig
 from augbot.sim.world import Output, World
 from augbot.sources import Source
+from augbot.sources.world_process import WorldProcess
 from augbot.topics import (
     ANCHOR_CONFIG,
     ANCHOR_CONFIG_SET,
@@ -52,6 +54,7 @@ class SimSource(Source):
             pacer=Pacer(options.speed),
             duration_s=options.duration_s,
             progress=progress,
+            process=forking.worth_a_child(settings.process, options.speed),
         )
         return [source]
 
@@ -68,6 +71,7 @@ class SimSource(Source):
         duration_s: float | None = None,
         progress: Progress | None = None,
         requests: Subscription | None = None,
+        process: bool = False,
     ) -> None:
         self.world = World(config, seed)
         self.requests = requests
@@ -77,6 +81,13 @@ class SimSource(Source):
         self._next_report_ns = 0
         self._pending: deque[Output] = deque(self.world.start())
         self._closed = False
+        #: Step the world in a child (``sim.process``), where that is safe: decided at the
+        #: first message, once the run's graph is complete (whether anchors may move is known).
+        self._process: bool | None = process
+        #: The child stepping the world, while it does (:mod:`~augbot.sources.world_process`).
+        self.child: WorldProcess | None = None
+        #: The world's time and laps done, as of its last step taken.
+        self._at = (0, 0.0)
 
     async def aclose(self) -> None:
         """Stop the simulation; later iteration ends at once. Idempotent."""
@@ -84,6 +95,8 @@ class SimSource(Source):
             return
         self._closed = True
         self._pending.clear()
+        if self.child is not None:
+            self.child.close()
         if self.requests is not None:
             self.requests.close()
         if self.progress is not None:
@@ -93,7 +106,22 @@ class SimSource(Source):
     async def __anext__(self) -> Output:
         pending = self._pending
         world = self.world
+        if self._process is not None:  # decided once, at the first message
+            self.child, self._process = self._forked(), None
+        child = self.child
         while not pending:
+            if child is not None:  # the world stepped in a child: its steps, as they were
+                step = None if self._closed else child.next_step()
+                if step is None:
+                    raise StopAsyncIteration
+                stamp_ns, laps, out = step
+                await self.pacer.wait_until(stamp_ns)
+                pending.extend(out)
+                self._at = (stamp_ns, laps)
+                if self.progress is not None and stamp_ns >= self._next_report_ns:
+                    self._next_report_ns = stamp_ns + 100_000_000
+                    self._report(self.progress)
+                continue
             if (
                 self._closed
                 or world.finished
@@ -111,14 +139,31 @@ class SimSource(Source):
                     self._report(self.progress)
         return pending.popleft()
 
+    def _forked(self) -> WorldProcess | None:
+        """The world handed to a child, if asked (``sim.process``) and nothing can move its
+        anchors while running; None (the world stays here) otherwise."""
+        if not self._process:
+            return None
+        if self.requests is not None and not self.requests.ended:
+            log.debug("sim.process: the world stays in the run's process (anchors may move)")
+            return None
+        topics = {topic.name: topic for topic in self.topics}
+        child = WorldProcess.fork(self.world, self.end_ns, self.progress is not None, topics)
+        log.debug("sim.process: the world %s", "forked" if child else "stays here (no fork)")
+        return child
+
     def _report(self, progress: Progress) -> None:
         """The share of the run done: of its laps, or of its duration if that ends it first."""
         world = self.world
-        laps = world.laps_done
+        if self.child is None:
+            self._at = (world.time_ns, world.laps_done)
+        elif self.child.end is not None:
+            self._at = self.child.end
+        time_ns, laps = self._at
         share = laps / max(world.laps, 1)
         if self.end_ns is not None:
-            share = max(share, world.time_ns / self.end_ns)
-        progress.update(world.time_ns / 1e9, fraction=share,
+            share = max(share, time_ns / self.end_ns)
+        progress.update(time_ns / 1e9, fraction=share,
                         detail=f"lap {min(laps, world.laps):.1f} of {world.laps}")  # fmt: skip
 
     def _apply_requests(self, requests: Subscription) -> None:
