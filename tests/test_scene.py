@@ -16,10 +16,11 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from augbot import messages
 from augbot.analysis.evaluation import Track, load
 from augbot.cli import main
 from augbot.config import load_config
-from augbot.messages import Estimate, GroundTruth, Point
+from augbot.messages import AnchorRange, Estimate, GroundTruth, Point, UwbFrame
 from augbot.recording import RecordingReader
 from augbot.recording import foxglove as fx
 from tests.conftest import CONFIGS
@@ -185,7 +186,7 @@ def test_the_error_is_left_out_where_the_truth_does_not_cover_the_estimate() -> 
 
     def error(stamp: int) -> list[float]:
         estimate = Estimate(stamp, "t", "e", Point(0.0, 1.0, 0.0))
-        return [r.error_m for topic, r, _ in view.convert("/estimate/e", estimate)
+        return [json.loads(r)["error_m"] for topic, r, _ in view.convert("/estimate/e", estimate)
                 if topic == "/foxglove/error/e"]  # fmt: skip
 
     assert error(50) == [pytest.approx(math.hypot(0.5, 1.0))]
@@ -270,3 +271,67 @@ def test_the_layout_reads_topics_a_recording_has(recording: tuple[Path, Records]
 def records_names(records: Records) -> set[str]:
     return {t.removeprefix("/foxglove/estimate/") for t in records
             if t.startswith("/foxglove/estimate/")}  # fmt: skip
+
+
+def _frames(seed: int, count: int) -> list[UwbFrame]:
+    """Frames of every kind a recording may hold: anchors near and far, above and below the tag,
+    ranges short of the height, zero, huge, not finite; numpy's floats (as a simulation's);
+    tags with characters JSON escapes."""
+    rng = np.random.default_rng(seed)
+    odd = [0.0, 1e-9, 3e-5, 1e20, math.inf, math.nan, -1.0]
+    frames = []
+    for k in range(count):
+        ranges = []
+        for j in range(int(rng.integers(0, 7))):
+            x, y = rng.uniform(-25, 25, 2)  # numpy's
+            where = Point(x, y, float(rng.choice([0.0, 2.0, 9.5])))
+            if k % 3:
+                where = Point(float(x), float(y), where.z)
+            r = float(rng.uniform(0, 40)) if rng.random() < 0.8 else float(rng.choice(odd))
+            ranges.append(AnchorRange(f"a{j}", where, r))
+        tag = ["tag0", 'b\u00e9"\\n'][k % 2]
+        frames.append(UwbFrame(int(rng.integers(0, 10**13)), tag, tuple(ranges)))
+    return frames
+
+
+@pytest.mark.parametrize("height", [0.15, 0.0, 2.0, -0.5, 3e-5, 1e16])
+def test_the_range_circles_written_out_are_the_records_own_bytes(height: float) -> None:
+    """The scene writes the range circles' JSON out (the records cost five times as much): the
+    same bytes as the records it stands for, to the byte, whatever the frame."""
+    view = fx.FoxgloveView(fx.Room(tag_height_m=height), ground_truth_hz=10.0)
+    written = 0
+    for frame in _frames(int(height * 1000) % 97, 400):
+        fast = view._ranges(frame)
+        got = bytes(fast) if isinstance(fast, bytes) else messages.encode(fast)
+        assert got == messages.encode(view._ranges_records(frame))
+        written += isinstance(fast, fx.EncodedScene)
+    assert written > (300 if fx._plain(height) is not None else -1)
+
+
+def test_each_error_written_out_is_the_record_s_own_bytes(tmp_path: Path) -> None:
+    """One error record per estimate, written out: the bytes of :class:`EstimateError`; one
+    whose number takes an exponent is the record itself (and a file takes both on one topic)."""
+    view = fx.FoxgloveView(fx.Room(), ground_truth_hz=10.0)
+    for stamp in (0, 10**8):
+        view.convert("/ground_truth", GroundTruth(stamp, 'b\u00e9"', 0.0, 0.0, 0.0))
+    out = []
+    for dy in (0.3, 0.0, 2e-7, 1e16, 1234.5678):
+        estimate = Estimate(5 * 10**7, 'b\u00e9"', "e", Point(0.0, dy, 0.0))
+        [error] = [
+            r for t, r, _ in view.convert("/estimate/e", estimate) if t.startswith(fx.ERROR_PREFIX)
+        ]
+        record = fx.EstimateError(fx.Time.of(estimate.stamp_ns), estimate.tag_id, abs(dy))
+        if isinstance(error, bytes):
+            assert bytes(error) == messages.encode(record)
+        else:
+            assert error == record
+        out.append(error)
+    assert [isinstance(e, bytes) for e in out] == [True, True, False, False, True]
+    from augbot.recording import RecordingWriter  # noqa: PLC0415
+
+    with RecordingWriter(tmp_path / "both.mcap") as writer:
+        for first in (out[2], *out):  # the record first: the topic then takes both
+            writer.write_record(fx.ERROR_PREFIX + "e", first, 5 * 10**7)
+    with (tmp_path / "both.mcap").open("rb") as stream:
+        read = [json.loads(m.data)["error_m"] for _, _, m in make_reader(stream).iter_messages()]
+    assert read == [2e-7, 0.3, 0.0, 2e-7, 1e16, 1234.5678]

@@ -89,7 +89,8 @@ class RecordingWriter:
             topic=topic, message_encoding="json", schema_id=schema_id
         )
         # [channel id, last sequence number, the type's encoder]
-        channel = [channel_id, 0, record_encoder(kind)]
+        # a record already encoded is written as it is (write_record); its kind's others encoded
+        channel = [channel_id, 0, record_encoder(getattr(kind, "ENCODES", kind))]
         self._channels[topic] = channel
         return channel
 
@@ -119,13 +120,17 @@ class RecordingWriter:
         """Append any record with a JSON Schema (a Foxglove one, say) on ``topic`` at ``stamp``.
 
         A ``bytes`` subclass with a ``SCHEMA`` (:class:`~augbot.recording.foxglove.EncodedPose`) is
-        written as it is: already encoded.
+        written as it is: already encoded. A topic may carry both (the scene writes most of its
+        range circles out, and as records the few with a number JSON writes with an exponent).
         """
         channel = self._channels.get(topic) or self._channel_for(topic, type(message))
-        try:
-            data = channel[2](message)
-        except TypeError as exc:
-            raise unwritable(self.path, topic, stamp) from exc
+        if isinstance(message, bytes):
+            data = bytes(message)
+        else:
+            try:
+                data = channel[2](message)
+            except TypeError as exc:
+                raise unwritable(self.path, topic, stamp) from exc
         self._append(channel, topic, stamp, data)
 
     def _append(self, channel: list[Any], topic: str, stamp: int, data: bytes) -> None:

@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import bisect
 import importlib
+import json
 import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 
+from augbot import messages
 from augbot.errors import ConfigError
 from augbot.messages import MAX_TRUTH_GAP_NS, AnchorConfig, Estimate, GroundTruth, UwbFrame
 from augbot.topics import ANCHOR_CONFIG
@@ -299,6 +301,26 @@ _NOTHING: list[tuple[str, Any, int]] = []
 ORIGIN = Pose(Vector3(0.0, 0.0, 0.0), IDENTITY)
 
 
+def _range_templates() -> tuple[tuple[str, str], tuple[str, str, str, str]]:
+    """The JSON of a range circle around its points, and of the ranges' entity around its
+    time, its id and its circles: cut from the records' own encoding."""
+    line = messages.encode(LinePrimitive(1, ORIGIN, 0.02, False, (), RANGE_COLOR)).decode()
+    before, points, after = line.partition('"points":[]')
+    assert points, line
+    update = SceneUpdate((), (SceneEntity(Time(0, 0), FRAME, "@", lines=()),))
+    text = messages.encode(update).decode()
+    head, time, rest = text.partition('{"sec":0,"nsec":0}')
+    mid, ident, rest = rest.partition('"@"')
+    pre, lines, tail = rest.partition('"lines":[]')
+    assert time, text
+    assert ident, text
+    assert lines, text
+    return (before + '"points":[', "]" + after), (head, mid, pre + '"lines":[', "]" + tail)
+
+
+_RANGE_LINE, _RANGES_ENTITY = _range_templates()
+
+
 @dataclass(frozen=True, slots=True)
 class Room:
     """What the scene shows besides the data, from a run's config: the control points, the
@@ -376,6 +398,10 @@ class FoxgloveView:
         self._next_ranges_ns: dict[str, int] = {}
         self._trails: dict[tuple[str, str], _Trail] = {}
         self._truth: dict[str, list[GroundTruth]] = {}
+        #: Each tag's truth's stamps, beside it (bisected without a key: at C speed).
+        self._truth_ns: dict[str, list[int]] = {}
+        #: Each tag's JSON string, and its range circles' entity's id as JSON.
+        self._tag_json: dict[str, tuple[str, str]] = {}
         self._started = False
 
     @classmethod
@@ -484,8 +510,36 @@ class FoxgloveView:
         )  # fmt: skip
         return SceneUpdate((), (entity,))
 
-    def _ranges(self, frame: UwbFrame) -> SceneUpdate:
-        """The frame's ranges, each a circle about its anchor where it meets the tag's height."""
+    def _ranges(self, frame: UwbFrame) -> bytes | SceneUpdate:
+        """The frame's ranges, each a circle about its anchor where it meets the tag's height:
+        the JSON its :class:`SceneUpdate` encodes to, written out (the records themselves where
+        a number would take an exponent, which Python and the records' encoder write apart)."""
+        h = self.room.tag_height_m
+        z = _plain(h)
+        circles = []
+        for r in frame.ranges:
+            a = r.position
+            dz = a.z - h
+            radius = math.sqrt(r.range_m * r.range_m - dz * dz) if r.range_m > abs(dz) else 0.0
+            if not math.isfinite(radius):
+                continue
+            x, y = float(a.x), float(a.y)  # a numpy float's repr is not JSON
+            if z is None or not abs(x) + abs(y) + radius < _PLAIN_MAX:
+                return self._ranges_records(frame)
+            points = ",".join(  # to the mm: a third of the bytes
+                f'{{"x":{round(x + radius * c, 3)!r},"y":{round(y + radius * s, 3)!r},"z":{z}}}'
+                for c, s in _CIRCLE
+            )
+            circles.append(f"{_RANGE_LINE[0]}{points}{_RANGE_LINE[1]}")
+        sec, nsec = divmod(max(frame.stamp_ns, 0), 1_000_000_000)
+        ident = self._tag(frame.tag_id)[1]
+        return EncodedScene(
+            f'{_RANGES_ENTITY[0]}{{"sec":{sec},"nsec":{nsec}}}{_RANGES_ENTITY[1]}{ident}'
+            f"{_RANGES_ENTITY[2]}{','.join(circles)}{_RANGES_ENTITY[3]}".encode()
+        )
+
+    def _ranges_records(self, frame: UwbFrame) -> SceneUpdate:
+        """What :meth:`_ranges` writes out, as records."""
         h = self.room.tag_height_m
         circles = []
         for r in frame.ranges:
@@ -505,22 +559,30 @@ class FoxgloveView:
         return SceneUpdate((), (entity,))
 
     def _keep_truth(self, truth: GroundTruth) -> None:
-        samples = self._truth.setdefault(truth.tag_id, [])
-        if samples and truth.stamp_ns < samples[-1].stamp_ns:
+        samples = self._truth.get(truth.tag_id)
+        if samples is None:
+            samples = self._truth[truth.tag_id] = []
+            self._truth_ns[truth.tag_id] = []
+        stamps = self._truth_ns[truth.tag_id]
+        if stamps and truth.stamp_ns < stamps[-1]:
             samples.clear()  # the clock went back: the history is of another time
+            stamps.clear()
         samples.append(truth)
+        stamps.append(truth.stamp_ns)
         cut = truth.stamp_ns - self.room.truth_window_ns
-        if samples[0].stamp_ns < cut and len(samples) > 64:
-            del samples[: bisect.bisect_left(samples, cut, key=_stamp)]
+        if stamps[0] < cut and len(samples) > 64:
+            k = bisect.bisect_left(stamps, cut)
+            del samples[:k]
+            del stamps[:k]
 
-    def _error(self, estimate: Estimate) -> EstimateError | None:
+    def _error(self, estimate: Estimate) -> bytes | EstimateError | None:
         """The estimate's planar error against the truth interpolated at its stamp; None when
         the truth does not cover it (outside what is kept, a dropout, another tag)."""
         samples = self._truth.get(estimate.tag_id)
         if not samples:
             return None
         t = estimate.stamp_ns
-        k = bisect.bisect_left(samples, t, key=_stamp)
+        k = bisect.bisect_left(self._truth_ns[estimate.tag_id], t)
         if k < len(samples) and samples[k].stamp_ns == t:
             before = after = samples[k]
         elif 0 < k < len(samples):
@@ -534,7 +596,22 @@ class FoxgloveView:
         x = before.x + w * (after.x - before.x)
         y = before.y + w * (after.y - before.y)
         p = estimate.position
-        return EstimateError(Time.of(t), estimate.tag_id, math.hypot(p.x - x, p.y - y))
+        error = math.hypot(p.x - x, p.y - y)
+        if not (_PLAIN_MIN <= error < _PLAIN_MAX or error == 0.0):
+            return EstimateError(Time.of(t), estimate.tag_id, error)  # an exponent: as records
+        sec, nsec = divmod(max(t, 0), 1_000_000_000)
+        tag = self._tag(estimate.tag_id)[0]
+        return EncodedError(
+            f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"tag_id":{tag},"error_m":{error!r}}}'
+            .encode()
+        )  # fmt: skip
+
+    def _tag(self, tag_id: str) -> tuple[str, str]:
+        """The tag's id as a JSON string, and its range circles' entity's."""
+        known = self._tag_json.get(tag_id)
+        if known is None:
+            known = self._tag_json[tag_id] = (_string(tag_id), _string(f"ranges/{tag_id}"))
+        return known
 
     def _room_scene(self, stamp: int) -> SceneUpdate:
         t = Time.of(stamp)
@@ -615,8 +692,33 @@ def covariance_ellipse(covariance: tuple[float, ...] | None) -> tuple[float, flo
     return ELLIPSE_K * math.sqrt(major), ELLIPSE_K * math.sqrt(minor), angle
 
 
-def _stamp(truth: GroundTruth) -> int:
-    return truth.stamp_ns
+class EncodedScene(bytes):
+    """A ``foxglove.SceneUpdate`` already encoded as JSON (the range circles, drawn often)."""
+
+    SCHEMA: ClassVar[str] = SceneUpdate.SCHEMA
+    ENCODES: ClassVar[type[SceneUpdate]] = SceneUpdate
+
+
+class EncodedError(bytes):
+    """An :class:`EstimateError` already encoded as JSON (one for each estimate)."""
+
+    SCHEMA: ClassVar[str] = EstimateError.SCHEMA
+    ENCODES: ClassVar[type[EstimateError]] = EstimateError
+
+
+#: Floats that Python and the records' encoder both write without an exponent, the same.
+_PLAIN_MIN, _PLAIN_MAX = 1e-4, 1e15
+
+
+def _plain(value: float) -> str | None:
+    """``value`` as JSON, where it needs no exponent; None where it would."""
+    value = float(value)
+    return repr(value) if _PLAIN_MIN <= abs(value) < _PLAIN_MAX or value == 0.0 else None
+
+
+def _string(text: str) -> str:
+    """``text`` as a JSON string, as the records' encoder writes it (UTF-8, not escaped)."""
+    return json.dumps(text, ensure_ascii=False)
 
 
 class EncodedPose(bytes):
