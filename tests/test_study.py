@@ -10,6 +10,7 @@ import math
 import os
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -537,3 +538,35 @@ def test_a_case_records_no_foxglove_scene_for_its_score_alone(
     (topics,) = seen
     assert "/estimate/ekf" in topics
     assert not [t for t in topics if t.startswith("/foxglove")]
+
+
+INTERRUPTED_WORKER = """
+import asyncio, importlib, sys, types
+cases = importlib.import_module("augbot.study.cases")  # the package names a function so
+
+def interrupted(coroutine):
+    # Ctrl-C landing in the run's loop: a task left pending, the run's coroutine not awaited
+    loop = asyncio.new_event_loop()
+    loop.create_task(asyncio.sleep(3600))
+    raise KeyboardInterrupt
+
+cases.asyncio = types.SimpleNamespace(run=interrupted)
+config = cases.effective_config("sim", configs=(sys.argv[1],))
+task = cases.CaseTask("key", "square", "sim", config, cases.ScoreSpec(), seed=1, duration_s=1.0)
+try:
+    cases.run_case(task)
+except KeyboardInterrupt:
+    print("interrupted")
+"""
+
+
+def test_a_worker_interrupted_mid_case_ends_without_a_word() -> None:
+    """Ctrl-C reaches a study's workers too: one interrupted with a task of its run pending
+    and the run's coroutine not yet awaited says nothing of them as it ends (asyncio would
+    say each was destroyed pending, or never awaited: seen once on a loaded machine in
+    ``test_ctrl_c_keeps_what_was_done_and_a_rerun_finishes_the_rest``)."""
+    command = [sys.executable, "-c", INTERRUPTED_WORKER, str(CONFIGS / "sim.toml")]
+    done = subprocess.run(command, capture_output=True, text=True, cwd=REPO, timeout=120,
+                          check=False)  # fmt: skip
+    assert done.stdout.split() == ["interrupted"], done.stderr
+    assert "destroyed" not in done.stderr and "never awaited" not in done.stderr, done.stderr

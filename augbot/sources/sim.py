@@ -148,7 +148,11 @@ class SimSource(Source):
             log.debug("sim.process: the world stays in the run's process (anchors may move)")
             return None
         topics = {topic.name: topic for topic in self.topics}
-        child = WorldProcess.fork(self.world, self.end_ns, self.progress is not None, topics)
+        try:
+            child = WorldProcess.fork(self.world, self.end_ns, self.progress is not None, topics)
+        except OSError as exc:  # no process to be had (a limit reached): it steps here
+            log.warning("sim.process: cannot fork the world's process (%s); it steps here", exc)
+            return None
         log.debug("sim.process: the world %s", "forked" if child else "stays here (no fork)")
         return child
 

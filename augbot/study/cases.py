@@ -27,6 +27,7 @@ import sys
 import tempfile
 import threading
 import time
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -266,7 +267,11 @@ def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, 
                 progress=False,
                 stop_on_signals=False,
             )
-        code = asyncio.run(run(config, options))
+        try:
+            code = asyncio.run(run(config, options))
+        except KeyboardInterrupt:
+            _interrupted()
+            raise
         if code != 0:
             raise AugbotError(
                 f"the {'simulation' if task.kind == 'sim' else 'replay'} "
@@ -278,6 +283,15 @@ def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, 
         "seconds": time.perf_counter() - start,
         "host": f"{socket.gethostname()}:{os.getpid()}",
     }
+
+
+def _interrupted() -> None:
+    """Ctrl-C reached this worker mid-case (it is in the study's process group): the study
+    stops its pool and keeps nothing of the case. What the interrupted run left behind, its
+    tasks still pending and a coroutine not yet started, goes without a word: asyncio would
+    otherwise say each was destroyed pending, or never awaited, as the worker ends."""
+    logging.getLogger("asyncio").disabled = True
+    warnings.filterwarnings("ignore", "coroutine .* was never awaited", RuntimeWarning)
 
 
 def score(path: Path, spec: ScoreSpec) -> dict[str, Any]:
