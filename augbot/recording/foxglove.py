@@ -17,6 +17,7 @@ import importlib
 import json
 import math
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 
@@ -514,16 +515,9 @@ class FoxgloveView:
         """The frame's ranges, each a circle about its anchor where it meets the tag's height:
         the JSON its :class:`SceneUpdate` encodes to, written out (the records themselves where
         a number would take an exponent, which Python and the records' encoder write apart)."""
-        h = self.room.tag_height_m
-        z = _plain(h)
+        z = _plain(self.room.tag_height_m)
         circles = []
-        for r in frame.ranges:
-            a = r.position
-            dz = a.z - h
-            radius = math.sqrt(r.range_m * r.range_m - dz * dz) if r.range_m > abs(dz) else 0.0
-            if not math.isfinite(radius):
-                continue
-            x, y = float(a.x), float(a.y)  # a numpy float's repr is not JSON
+        for x, y, radius in self._circles(frame):
             if z is None or not abs(x) + abs(y) + radius < _PLAIN_MAX:
                 return self._ranges_records(frame)
             points = ",".join(  # to the mm: a third of the bytes
@@ -541,22 +535,26 @@ class FoxgloveView:
     def _ranges_records(self, frame: UwbFrame) -> SceneUpdate:
         """What :meth:`_ranges` writes out, as records."""
         h = self.room.tag_height_m
-        circles = []
+        circles = tuple(
+            LinePrimitive(1, ORIGIN, 0.02, False, tuple(  # to the mm: a third of the bytes
+                Point3(round(x + radius * c, 3), round(y + radius * s, 3), h) for c, s in _CIRCLE
+            ), RANGE_COLOR)
+            for x, y, radius in self._circles(frame)
+        )  # fmt: skip
+        ident = f"ranges/{frame.tag_id}"
+        entity = SceneEntity(Time.of(frame.stamp_ns), FRAME, ident, lines=circles)
+        return SceneUpdate((), (entity,))
+
+    def _circles(self, frame: UwbFrame) -> Iterator[tuple[float, float, float]]:
+        """Each range's circle where it meets the tag's height, those that are finite: its
+        anchor's x and y, and its radius (a numpy float made a float: its repr is not JSON)."""
+        h = self.room.tag_height_m
         for r in frame.ranges:
             a = r.position
             dz = a.z - h
             radius = math.sqrt(r.range_m * r.range_m - dz * dz) if r.range_m > abs(dz) else 0.0
-            if not math.isfinite(radius):
-                continue
-            points = tuple(  # to the mm: a third of the bytes
-                Point3(round(a.x + radius * c, 3), round(a.y + radius * s, 3), h)
-                for c, s in _CIRCLE
-            )
-            circles.append(LinePrimitive(1, ORIGIN, 0.02, False, points, RANGE_COLOR))
-        entity = SceneEntity(
-            Time.of(frame.stamp_ns), FRAME, f"ranges/{frame.tag_id}", lines=tuple(circles)
-        )
-        return SceneUpdate((), (entity,))
+            if math.isfinite(radius):
+                yield float(a.x), float(a.y), radius
 
     def _keep_truth(self, truth: GroundTruth) -> None:
         samples = self._truth.get(truth.tag_id)
