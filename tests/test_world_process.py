@@ -226,3 +226,16 @@ def test_an_unsafe_fork_is_none() -> None:
     finally:
         stop.set()
         other.join()
+
+
+def test_a_source_closed_before_its_first_message_forks_nothing() -> None:
+    source = SimSource(load_config(None, []), seed=1, pacer=Pacer(math.inf), duration_s=2.0,
+                       process=True)  # fmt: skip
+
+    async def closed_first() -> None:
+        await source.aclose()
+        with pytest.raises(StopAsyncIteration):
+            await anext(source)
+
+    asyncio.run(closed_first())
+    assert source.child is None

@@ -95,6 +95,7 @@ class SimSource(Source):
             return
         self._closed = True
         self._pending.clear()
+        self._process = None  # closed before its first message: no child to fork any more
         if self.child is not None:
             self.child.close()
         if self.requests is not None:
