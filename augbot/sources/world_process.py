@@ -7,7 +7,8 @@ world as built and started (:mod:`augbot.core.forking`, where that is safe); the
 to the end and hands each step's messages down a pipe, many steps to a frame. The run's source
 takes the steps where it would have stepped the world itself, and awaits its pacer at the same
 steps, so the run's tasks take turns as with the world in the run's process: the same messages,
-the same estimates and the same recording, to the byte (tested). A frame not there yet is
+the same estimates and the same recording, record for record (tested; only its metadata,
+which hold the setting, differ). A frame not there yet is
 waited for without yielding to the event loop, as a step computed in the run's process would
 be; the child is faster than the run, so that wait is rare and short.
 
@@ -51,7 +52,7 @@ _STEPS, _END, _ERROR = "steps", "end", "error"
 
 def _reducer(cls: type) -> Callable[[Any], tuple[type, tuple[Any, ...]]]:
     """A message pickled as its class and its fields in order: rebuilt by its constructor,
-    about three times as fast as a frozen dataclass's own pickling (its state, then setattr)."""
+    loaded 2.6 times as fast as a frozen dataclass's own pickling (its state, then setattr)."""
     names = [field.name for field in dataclasses.fields(cls)]
     if len(names) == 1:
         one = operator.attrgetter(names[0])
