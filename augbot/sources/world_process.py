@@ -8,9 +8,9 @@ to the end and hands each step's messages down a pipe, many steps to a frame. Th
 takes the steps where it would have stepped the world itself, and awaits its pacer at the same
 steps, so the run's tasks take turns as with the world in the run's process: the same messages,
 the same estimates and the same recording, record for record (tested; only its metadata,
-which hold the setting, differ). A frame not there yet is
-waited for without yielding to the event loop, as a step computed in the run's process would
-be; the child is faster than the run, so that wait is rare and short.
+which hold the setting, differ). A frame not there yet is waited for without yielding to the
+event loop, as a step computed in the run's process would be; the child is faster than the
+run, so that wait is rare and short.
 
 The world stays in the run's process where something may move the anchors while running (the
 MQTT bridge's or the live view's layouts, applied between physics steps), and where a fork is
