@@ -15,6 +15,7 @@ cleanup.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import gc
 import logging
 import math
@@ -43,6 +44,13 @@ def worth_a_child(setting: str, speed: float) -> bool:
         return setting == "on"
     worker = multiprocessing.parent_process() is not None
     return math.isinf(speed) and (os.cpu_count() or 1) > 1 and not worker
+
+
+def widen_pipe(fd: int, size: int) -> None:
+    """Ask for a pipe of ``size`` bytes (Linux): fewer system calls, and a child further
+    ahead; where the system's limit is lower, the pipe stays as it is."""
+    with contextlib.suppress(OSError):
+        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), size)
 
 
 def ignore_stops() -> None:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import fcntl
 import json
 import logging
 import os
@@ -79,8 +78,7 @@ class Piped:
         self._out = process.stdout.fileno()
         for fd in (self._in, self._out):
             os.set_blocking(fd, False)
-            with contextlib.suppress(OSError):  # larger pipes, fewer system calls (Linux)
-                fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+            forking.widen_pipe(fd, PIPE_BYTES)
         #: What the child has not taken yet (it starts in about a fifth of a second).
         self._pending = bytearray()
         self._said = bytearray()

@@ -29,6 +29,7 @@ import os
 import pickle
 import struct
 import traceback
+from collections import deque
 from collections.abc import Callable, Iterator
 from typing import IO, Any
 
@@ -124,8 +125,8 @@ class WorldProcess:
         assert process.stdout is not None
         self._in: IO[bytes] = process.stdout
         self._topics = topics
-        self._steps: list[Step] = []
-        self._next = 0
+        #: The steps of the last frame not taken yet.
+        self._steps: deque[Step] = deque()
         #: The world's time and laps at its end, once the child has said so.
         self.end: tuple[int, float] | None = None
 
@@ -137,12 +138,7 @@ class WorldProcess:
         if not forking.safe():
             return None
         source, feed = os.pipe()
-        try:
-            import fcntl  # noqa: PLC0415 - Linux only, as the fork
-
-            fcntl.fcntl(feed, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
-        except OSError:
-            pass  # the system's limit is lower: the child waits for room more often
+        forking.widen_pipe(feed, PIPE_BYTES)
         try:
             pid = forking.fork(lambda: _serve(world, end_ns, laps, feed), keep=(feed,))
         except OSError:
@@ -155,13 +151,11 @@ class WorldProcess:
     def next_step(self) -> Step | None:
         """The next step with messages (waiting for the child, without yielding); None after the
         last. A RuntimeError with the child's traceback if it failed, or if it ended unsaid."""
-        while self._next >= len(self._steps):
+        while not self._steps:
             if self.end is not None:
                 return None
             self._read_frame()
-        step = self._steps[self._next]
-        self._next += 1
-        return step
+        return self._steps.popleft()
 
     def _read_frame(self) -> None:
         header = self._in.read(_LENGTH.size)
@@ -178,8 +172,7 @@ class WorldProcess:
             self.process.wait()
             return
         topics = self._topics
-        self._steps = [(t, laps, [(topics[n], m) for n, m in out]) for t, laps, out in body]
-        self._next = 0
+        self._steps.extend((t, laps, [(topics[n], m) for n, m in out]) for t, laps, out in body)
 
     def close(self) -> None:
         """Stop the child (killed if it is still stepping) and close the pipe. Idempotent."""
