@@ -106,39 +106,40 @@ class SimSource(Source):
 
     async def __anext__(self) -> Output:
         pending = self._pending
-        world = self.world
         if self._process is not None:  # decided once, at the first message
             self.child, self._process = self._forked(), None
-        child = self.child
         while not pending:
-            if child is not None:  # the world stepped in a child: its steps, as they were
-                step = None if self._closed else child.next_step()
-                if step is None:
-                    raise StopAsyncIteration
-                stamp_ns, laps, out = step
+            stamp_ns, out = self._step()
+            if out:
                 await self.pacer.wait_until(stamp_ns)
                 pending.extend(out)
-                self._at = (stamp_ns, laps)
                 if self.progress is not None and stamp_ns >= self._next_report_ns:
-                    self._next_report_ns = stamp_ns + 100_000_000
-                    self._report(self.progress)
-                continue
-            if (
-                self._closed
-                or world.finished
-                or (self.end_ns is not None and world.time_ns >= self.end_ns)
-            ):
-                raise StopAsyncIteration
-            if self.requests is not None:
-                self._apply_requests(self.requests)
-            out = world.step()
-            if out:
-                await self.pacer.wait_until(world.time_ns)
-                pending.extend(out)
-                if self.progress is not None and world.time_ns >= self._next_report_ns:
-                    self._next_report_ns = world.time_ns + 100_000_000  # every 0.1 s simulated
+                    self._next_report_ns = stamp_ns + 100_000_000  # every 0.1 s simulated
                     self._report(self.progress)
         return pending.popleft()
+
+    def _step(self) -> tuple[int, list[Output]]:
+        """The world's next step: its time and its messages (often none); from the child that
+        steps it, if one does (only steps with messages). StopAsyncIteration at the end."""
+        child = self.child
+        if child is not None:
+            step = None if self._closed else child.next_step()
+            if step is None:
+                raise StopAsyncIteration
+            stamp_ns, laps, out = step
+            self._at = (stamp_ns, laps)
+            return stamp_ns, out
+        world = self.world
+        if (
+            self._closed
+            or world.finished
+            or (self.end_ns is not None and world.time_ns >= self.end_ns)
+        ):
+            raise StopAsyncIteration
+        if self.requests is not None:
+            self._apply_requests(self.requests)
+        out = world.step()
+        return world.time_ns, out
 
     def _forked(self) -> WorldProcess | None:
         """The world handed to a child, if asked (``sim.process``) and nothing can move its
