@@ -125,6 +125,9 @@ def test_a_foxglove_client_sees_the_run_as_the_recording_has_it(tmp_path: Path) 
     finally:
         _, err = process.communicate(timeout=60)
     assert process.returncode == 0, err
+    # every callback the SDK makes is answered (before: "Callback failed: AttributeError: ...
+    # 'on_unsubscribe'" once per channel as the client left)
+    assert "Callback failed" not in err, err[-2000:]
     # the channels advertised: augbot's topics and Foxglove's, with their schemas
     assert wanted <= set(channels)
     assert channels["/foxglove/pose/ekf"]["schemaName"] == "foxglove.PoseInFrame"

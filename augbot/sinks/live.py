@@ -141,7 +141,11 @@ class Tunables:
 
 
 class _Listener:
-    """The SDK's server listener: a client subscribing to a latched topic gets its latest."""
+    """The SDK's server listener: a client subscribing to a latched topic gets its latest.
+
+    Served as a subclass of the SDK's ``ServerListener`` (:func:`_listener`), whose defaults
+    answer every other callback: the SDK calls each it knows of (``on_unsubscribe`` whenever a
+    client leaves) and logs "Callback failed" for each one missing."""
 
     def __init__(self, view: LiveView) -> None:
         self.view = view
@@ -161,6 +165,11 @@ class _Listener:
     ) -> list[Any]:
         """Set them, or refuse them (the values returned are those in force either way)."""
         return self.view.set_parameters(parameters)
+
+
+def _listener(sdk: Any, view: LiveView) -> Any:
+    """:class:`_Listener` for ``view``, the SDK's own listener's defaults behind it."""
+    return type("_Listener", (_Listener, sdk.ServerListener), {})(view)
 
 
 def loopback(host: str) -> bool:
@@ -303,7 +312,7 @@ class LiveView(Sink):
             self.server = sdk.start_server(
                 name="augbot", host=s.host, port=s.port, context=self._context,
                 message_backlog_size=s.client_queue, services=services or None,
-                server_listener=_Listener(self), capabilities=capabilities or None,
+                server_listener=_listener(sdk, self), capabilities=capabilities or None,
                 supported_encodings=["json"] if services else None,
             )  # fmt: skip
         except Exception as exc:
