@@ -369,13 +369,16 @@ def test_a_module_that_resets_with_its_port_open_is_started_again_20_times(
         device.stop()
         return recoveries, source
 
-    with caplog.at_level(logging.WARNING):
+    with caplog.at_level(logging.INFO):
         recoveries, source = asyncio.run(scenario())
     assert len(recoveries) == 20
     assert source.counts["stall_restarts"] == 20
     assert source.counts["stall_reopens"] == 0  # starting it again was enough each time
     stalls = [r for r in caplog.records if "nothing for" in r.getMessage()]
     assert len(stalls) == 20  # each stall logged once
+    # the first data said once (what `augbot bench` waits for), each recovery once after it
+    assert sum(m.endswith(": data flowing") for m in caplog.messages) == 1
+    assert sum(m.endswith(": data flowing again") for m in caplog.messages) == 20
 
 
 def test_a_silent_microbit_port_is_reopened(tmp_path: Path) -> None:

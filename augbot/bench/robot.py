@@ -4,7 +4,8 @@ same run with neither.
 
 The devices are written from a thread of the benchmark process, so their cost is not the
 robot's; the robot's CPU is read from ``/proc/<pid>/stat`` over a window that starts after its
-start-up (imports, opening ports), and its RSS from ``/proc/<pid>/status`` at the window's end.
+start-up (imports, opening ports: until its log says data flows from both devices) and a short
+settling, and its RSS from ``/proc/<pid>/status`` at the window's end.
 """
 
 from __future__ import annotations
@@ -28,9 +29,12 @@ from typing import Any
 from augbot.bench.broker import Mosquitto, free_port, mosquitto_binary
 
 ROBOT_SECONDS = 60.0
-#: The start-up left out of the window (imports, opening ports: 2-3 s on a Pi), at most this
-#: long and never longer than the window itself (``bench --quick``: 3 s).
-WARM_UP_S = 5.0
+#: The start-up (imports, opening ports: 2-3 s on a Pi, far longer on a loaded machine) is left
+#: out of the window by waiting for both devices' ``data flowing``, at most this long.
+START_UP_S = 120.0
+#: After which the first connections (MQTT, the recorder's file) settle for this long, never
+#: longer than the window itself (``bench --quick``: 3 s).
+SETTLE_S = 2.0
 UWB_HZ = 10.0
 IMU_HZ = 50.0
 _ANCHORS = [("1151", 5.0, 8.0, 2.25), ("0CA8", 0.0, 8.0, 2.25), ("111C", 5.0, 0.0, 2.25),
@@ -76,10 +80,10 @@ def robot_footprint(
         ]  # fmt: skip
         for feeder in feeders:
             feeder.start()
-        warm_up = min(WARM_UP_S, max(seconds, 2.0))
+        warm_up = min(SETTLE_S, seconds)
         # stopped by SIGTERM once measured (as systemd stops it); the duration only bounds it
         command = [sys.executable, "-m", "augbot", "--log-level", "info", "run",
-                   "--mode", "robot", "--duration", str(warm_up + seconds + 60.0),
+                   "--mode", "robot", "--duration", str(START_UP_S + warm_up + seconds + 60.0),
                    "--no-progress", "--set", "drive.enabled=false",
                    "--set", f"uwb.port='{uwb_path}'",
                    "--set", f"imu.port='{imu_path}'"]  # fmt: skip
@@ -100,6 +104,7 @@ def robot_footprint(
         if client is not None:
             client.start()
         try:
+            _await_flow(log_path, process, (uwb_path, imu_path))
             time.sleep(warm_up)
             start_cpu, start = _cpu_s(process.pid), time.monotonic()
             time.sleep(seconds)
@@ -124,6 +129,21 @@ def robot_footprint(
         )
     _check_flow(errors, elapsed)
     return 100.0 * cpu / elapsed, rss
+
+
+def _await_flow(log_path: Path, process: subprocess.Popen[bytes], ports: tuple[str, ...]) -> None:
+    """Until robot mode's log says data flows from every one of ``ports``; a run that ends or
+    takes :data:`START_UP_S` first fails the benchmark with its log."""
+    deadline = time.monotonic() + START_UP_S
+    wanted = [f"{port}: data flowing" for port in ports]
+    while True:
+        log = log_path.read_text(errors="replace")
+        if all(line in log for line in wanted):
+            return
+        if process.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"robot benchmark: no data flowed from {', '.join(ports)}: "
+                               f"{log[-2000:]}")  # fmt: skip
+        time.sleep(0.05)  # the log is a file (a pipe could stall the run): read it again
 
 
 #: A CPU figure counts only if at least this share of the frames and samples the devices sent

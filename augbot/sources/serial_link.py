@@ -290,6 +290,7 @@ class SerialLineSource(Source):
         self._stalls_in_a_row = 0
         self._ready = False
         self._closed = False
+        self._flowing = False
         self._pending: deque[tuple[Topic[Any], Any]] = deque()
         self._next_report_ns = 0
         #: Rejection reason → (when it was last logged, how many since).
@@ -330,6 +331,9 @@ class SerialLineSource(Source):
             topic = self._take(line)
             if topic is not None and topic is not DIAGNOSTICS:
                 self._alive_at = loop.time()
+                if not self._flowing:
+                    log.info("%s: data flowing", self.link.name)
+                    self._flowing = True
                 if self._stalls_in_a_row:
                     log.info("%s: data flowing again", self.link.name)
                     self._stalls_in_a_row = 0
