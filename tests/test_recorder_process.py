@@ -20,12 +20,13 @@ from mcap.reader import make_reader
 
 from augbot.cli import main
 from augbot.config import Config
+from augbot.core.forking import worth_a_child
 from augbot.messages import ImuSample
 from augbot.recording import RecordingReader
 from augbot.recording.foxglove import FoxgloveView
 from augbot.sim.world import World
 from augbot.sinks import recorder_process
-from augbot.sinks.recorder import Recorder, Rotation, in_process_of_its_own
+from augbot.sinks.recorder import Recorder, Rotation
 from tests.conftest import augbot_process
 
 
@@ -80,19 +81,21 @@ def test_auto_takes_a_process_at_full_speed_on_more_than_one_core(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     monkeypatch.setattr(os, "cpu_count", lambda: 4)
-    assert in_process_of_its_own("auto", math.inf)
-    assert not in_process_of_its_own("auto", 1.0)  # paced: CPU matters more than time
-    assert not in_process_of_its_own("off", math.inf)
-    assert in_process_of_its_own("on", 1.0)
+    assert worth_a_child("auto", math.inf)
+    assert not worth_a_child("auto", 1.0)  # paced: CPU matters more than time
+    assert not worth_a_child("off", math.inf)
+    assert worth_a_child("on", 1.0)
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)  # this machine's: the world's child too
+    assert worth_a_child("auto", math.inf)
     monkeypatch.setattr(os, "cpu_count", lambda: 1)
-    assert not in_process_of_its_own("auto", math.inf)
+    assert not worth_a_child("auto", math.inf)
 
 
 def test_auto_stays_inline_in_a_pool_worker() -> None:
     """A study's or ``replay --out-dir``'s worker: the pool already takes every core."""
     with multiprocessing.get_context("spawn").Pool(1) as pool:
-        assert pool.apply(in_process_of_its_own, ("auto", math.inf)) is False
-        assert pool.apply(in_process_of_its_own, ("on", math.inf)) is True
+        assert pool.apply(worth_a_child, ("auto", math.inf)) is False
+        assert pool.apply(worth_a_child, ("on", math.inf)) is True
 
 
 class Batches:

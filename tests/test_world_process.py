@@ -21,7 +21,6 @@ from mcap.reader import make_reader
 from augbot.cli import main
 from augbot.config import Config, load_config
 from augbot.core.bus import Bus
-from augbot.core.forking import worth_a_child
 from augbot.core.pacing import Pacer
 from augbot.core.progress import Progress
 from augbot.messages import AnchorConfig, ImuSample
@@ -164,18 +163,6 @@ def test_the_world_stays_in_the_run_beside_another_thread() -> None:
     assert not held  # no child
     assert got == _messages(False, config, 2.0)[0]
     assert len(got) > 200
-
-
-def test_auto_takes_a_child_at_full_speed_on_more_than_one_core(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    monkeypatch.setattr(os, "cpu_count", lambda: 2)
-    assert worth_a_child("auto", math.inf)
-    assert not worth_a_child("auto", 1.0)
-    assert worth_a_child("on", 1.0)
-    assert not worth_a_child("off", math.inf)
-    monkeypatch.setattr(os, "cpu_count", lambda: 1)
-    assert not worth_a_child("auto", math.inf)
 
 
 def test_a_frame_holds_its_messages_to_the_bit() -> None:

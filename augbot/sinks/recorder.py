@@ -38,7 +38,7 @@ log = logging.getLogger(__name__)
 LIVE_BATCH_S = 0.1
 
 
-__all__ = ["LIVE_BATCH_S", "Recorder", "Rotation", "in_process_of_its_own", "run_metadata"]
+__all__ = ["LIVE_BATCH_S", "Recorder", "Rotation", "run_metadata"]
 
 
 class Recorder(Sink):
@@ -59,7 +59,7 @@ class Recorder(Sink):
         options = run.options
         clock = time.monotonic if run.live else None
         metadata = {RUN_METADATA: run_metadata(run.config, options)}
-        process = in_process_of_its_own(settings.process, options.speed)
+        process = forking.worth_a_child(settings.process, options.speed)
         recorders = []
         if options.record is not None:
             view = None
@@ -195,12 +195,6 @@ class Recorder(Sink):
                     take(topic, message.stamp_ns, message)
         except RecordingError as exc:
             self._fail(exc)
-
-
-def in_process_of_its_own(setting: str, speed: float) -> bool:
-    """``record.process``: ``on``, ``off``, or ``auto``, which writes in a process of its own
-    at full speed on more than one core, unless this process is a pool's worker."""
-    return forking.worth_a_child(setting, speed)
 
 
 def run_metadata(config: BaseConfig, options: Options) -> dict[str, str]:
