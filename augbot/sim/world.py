@@ -168,6 +168,10 @@ class World:
             return self.walker.finished
         return self.laps_done >= self._laps
 
+    def over(self, end_ns: int | None) -> bool:
+        """Whether a run to ``end_ns`` (None: to the laps' end) has no step left."""
+        return self.finished or (end_ns is not None and self.time_ns >= end_ns)
+
     def lateral_deviation(self) -> float:
         """Distance of the robot's centre from the tape (0 without a track)."""
         if self.track is None:

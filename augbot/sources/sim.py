@@ -130,11 +130,7 @@ class SimSource(Source):
             self._at = (stamp_ns, laps)
             return stamp_ns, out
         world = self.world
-        if (
-            self._closed
-            or world.finished
-            or (self.end_ns is not None and world.time_ns >= self.end_ns)
-        ):
+        if self._closed or world.over(self.end_ns):
             raise StopAsyncIteration
         if self.requests is not None:
             self._apply_requests(self.requests)

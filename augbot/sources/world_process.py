@@ -89,7 +89,7 @@ def encode(item: tuple[str, Any]) -> bytes:
 
 def _steps(world: World, end_ns: int | None, laps: bool) -> Iterator[Step]:
     """The world's steps that have messages, to its end (``laps``: with the laps done)."""
-    while not (world.finished or (end_ns is not None and world.time_ns >= end_ns)):
+    while not world.over(end_ns):
         out = world.step()
         if out:
             yield world.time_ns, world.laps_done if laps else 0.0, out
