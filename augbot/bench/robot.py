@@ -80,10 +80,10 @@ def robot_footprint(
         ]  # fmt: skip
         for feeder in feeders:
             feeder.start()
-        warm_up = min(SETTLE_S, seconds)
+        settle = min(SETTLE_S, seconds)
         # stopped by SIGTERM once measured (as systemd stops it); the duration only bounds it
         command = [sys.executable, "-m", "augbot", "--log-level", "info", "run",
-                   "--mode", "robot", "--duration", str(START_UP_S + warm_up + seconds + 60.0),
+                   "--mode", "robot", "--duration", str(START_UP_S + settle + seconds + 60.0),
                    "--no-progress", "--set", "drive.enabled=false",
                    "--set", f"uwb.port='{uwb_path}'",
                    "--set", f"imu.port='{imu_path}'"]  # fmt: skip
@@ -105,7 +105,7 @@ def robot_footprint(
             client.start()
         try:
             _await_flow(log_path, process, (uwb_path, imu_path))
-            time.sleep(warm_up)
+            time.sleep(settle)
             start_cpu, start = _cpu_s(process.pid), time.monotonic()
             time.sleep(seconds)
             cpu, elapsed = _cpu_s(process.pid) - start_cpu, time.monotonic() - start
