@@ -595,12 +595,13 @@ class FoxgloveView:
         y = before.y + w * (after.y - before.y)
         p = estimate.position
         error = math.hypot(p.x - x, p.y - y)
-        if not (_PLAIN_MIN <= error < _PLAIN_MAX or error == 0.0):
+        written = _plain(error)
+        if written is None:
             return EstimateError(Time.of(t), estimate.tag_id, error)  # an exponent: as records
         sec, nsec = divmod(max(t, 0), 1_000_000_000)
         tag = self._tag(estimate.tag_id)[0]
         return EncodedError(
-            f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"tag_id":{tag},"error_m":{error!r}}}'
+            f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"tag_id":{tag},"error_m":{written}}}'
             .encode()
         )  # fmt: skip
 
