@@ -226,3 +226,34 @@ def test_what_a_survey_cannot_do_is_one_line_and_exit_2(
     copy_recording(laps[0], no_passes, lambda topic, m: None if topic == "/sync_point" else m)
     assert main(["survey", str(no_passes), "--frame", "control_points", "--out", out]) == 2
     assert "0 control point pass(es)" in capsys.readouterr().err
+
+
+def test_the_survey_s_jacobian_is_its_residuals_derivative(laps: tuple[Path, Path]) -> None:
+    """The solver is given the residuals' Jacobian, written out (a finite-difference one was most
+    of a survey's time): every block of it (anchors, biases, the tag's path and its prior, the
+    control points) equals the residuals' central difference, at the first guesses and away."""
+    from augbot.analysis import survey as s  # noqa: PLC0415 - its private parts, on purpose
+
+    data = load(laps[0])
+    assert data.config is not None
+    ids = [a.id for a in data.config.anchors]
+    guesses = {a.id: a.position for a in data.config.anchors}
+    options = s._Options(guesses, "control_points", None, 0.1, True)
+    problem, init = s._problem(data, data.config, ids, options)
+    assert len(problem.triples) and len(problem.c_epoch) and problem.biases  # every block
+    rng = np.random.default_rng(3)
+    n = len(init)
+    # every anchor and bias column, and epochs' columns at the start, middle and end
+    columns = [*range(problem.base), *rng.choice(np.arange(problem.base, n), 60, replace=False)]
+    for p in (init, init + rng.normal(0.0, 0.3, n)):
+        jacobian = problem.jacobian(p).tocsc()
+        assert jacobian.shape == (len(problem.residuals(p)), n)
+        pattern = problem.sparsity().tocsc() != 0
+        assert jacobian.multiply(pattern).nnz == jacobian.nnz  # only where it may be non-zero
+        h = 1e-6
+        for j in columns:
+            step = np.zeros(n)
+            step[j] = h
+            central = (problem.residuals(p + step) - problem.residuals(p - step)) / (2 * h)
+            column = jacobian[:, [j]].toarray().ravel()
+            np.testing.assert_allclose(column, central, rtol=1e-5, atol=1e-5)

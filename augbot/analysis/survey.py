@@ -7,8 +7,8 @@ position at each epoch; the residuals are every range and a smoothness prior on 
 something (NLoS) is the straight line plus a delay, and whether it is blocked depends on where
 the tag is, so for stretches of its path; an expectation-maximisation fits the ranges less
 their expected delay (:class:`_Delays`).
-``scipy.optimize.least_squares`` with the Jacobian's sparsity (each range touches one epoch and
-one anchor) solves a 5-lap run in seconds.
+``scipy.optimize.least_squares`` with the residuals' Jacobian written out, sparse (each range
+touches one epoch and one anchor; :meth:`_Problem.jacobian`), solves a 5-lap run in seconds.
 
 The frame is fixed the way a user can fix it:
 
@@ -39,7 +39,7 @@ from typing import Any, Literal
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix, csc_matrix
+from scipy.sparse import coo_matrix, csc_matrix, csr_matrix
 from scipy.sparse.linalg import splu
 from scipy.special import expit, log_ndtr
 
@@ -210,6 +210,7 @@ class _Problem:
     biases: bool = False
     #: Each link's anchor (an index into ``anchor_ids``).
     link_anchor: np.ndarray[Any, np.dtype[np.int64]] = field(init=False)
+    _pattern: tuple[Any, Any, tuple[int, int]] | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         index = {a: k for k, a in enumerate(self.anchor_ids)}
@@ -277,6 +278,47 @@ class _Problem:
             parts.append(params[:n] / BIAS_PRIOR_STD_M)
             parts.append(params[n:] / LINK_BIAS_STD_M)
         return np.concatenate(parts)
+
+    def jacobian(self, p: FloatArray) -> csr_matrix:
+        """The residuals' Jacobian at ``p``, exactly (:meth:`residuals`' derivatives, row by
+        row as they are): where :meth:`sparsity` has its ones, the values. A finite-difference
+        one took one evaluation of every residual per group of columns (about fifty), most of
+        a survey's time."""
+        ax, ay, tx, ty = self.unpack(p)
+        e, a = self.r_epoch, self.r_anchor
+        dx, dy = ax[a] - tx[e], ay[a] - ty[e]
+        d = np.sqrt(dx**2 + dy**2 + (self.heights[a] - self.epoch_z[e]) ** 2)
+        # d/d(anchor x) of (d - range) / σ; 0 where tag and anchor coincide (no direction)
+        scale = np.divide(1.0, d * self.range_std, out=np.zeros_like(d), where=d > 0.0)
+        gx, gy = dx * scale, dy * scale
+        values: list[Any] = []
+        for columns, g in ((self.ax[a], gx), (self.ay[a], gy)):
+            values.append(g[columns >= 0])
+        n_r = len(self.r_value)
+        if self.biases:
+            values += [np.full(n_r, 1.0 / self.range_std)] * 2
+        values += [-gx, -gy]
+        if len(self.triples):
+            dt0, dt1 = self.triple_dt.T
+            w = 2.0 / ((dt0 + dt1) * ACCEL_STD)  # accel = w ((t2-t1)/dt1 - (t1-t0)/dt0)
+            per_k = (w / dt0, -w / dt1 - w / dt0, w / dt1)  # d/dt0, d/dt1, d/dt2
+            values += [*per_k, *per_k]  # x, then y
+        if len(self.c_epoch):
+            values += [np.full(len(self.c_epoch), 1.0 / CONTROL_POINT_STD_M)] * 2
+        if self.biases:
+            n = len(self.anchor_ids)
+            values += [np.full(n, 1.0 / BIAS_PRIOR_STD_M),
+                       np.full(len(self.links), 1.0 / LINK_BIAS_STD_M)]  # fmt: skip
+        rows, cols, shape = self._structure()
+        return csr_matrix((np.concatenate(values), (rows, cols)), shape=shape)
+
+    def _structure(self) -> tuple[FloatArray, FloatArray, tuple[int, int]]:
+        """:meth:`sparsity`'s rows and columns (in :meth:`jacobian`'s order), and its shape,
+        found once."""
+        if self._pattern is None:
+            pattern = self.sparsity()
+            self._pattern = (pattern.row, pattern.col, pattern.shape)
+        return self._pattern
 
     def sparsity(self) -> coo_matrix:
         """Which parameters each residual depends on."""
@@ -422,7 +464,6 @@ def _solve(problem: _Problem, init: FloatArray) -> Any:
     late and its expected delay at that fit, until the anchors move less than
     :data:`CONVERGED_M` (or :data:`EM_ROUNDS`)."""
     n_ranges = len(problem.r_value)
-    sparsity = problem.sparsity()
     delays = _Delays(problem)
     shift = np.zeros(n_ranges)
     x = init
@@ -434,7 +475,7 @@ def _solve(problem: _Problem, init: FloatArray) -> Any:
             r[:n_ranges] += shift / problem.range_std  # the ranges less their expected delay
             return r
 
-        result = least_squares(shifted, x, jac_sparsity=sparsity, method="trf",
+        result = least_squares(shifted, x, jac=problem.jacobian, method="trf",
                                tr_solver="lsmr", max_nfev=50)  # fmt: skip
         k = problem.n_anchor_params
         moved = float(np.max(np.abs(result.x[:k] - x[:k]))) if k else 0.0
