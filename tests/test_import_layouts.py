@@ -315,3 +315,56 @@ def test_eval_of_a_replay_without_estimates_says_why_each_estimator_gave_none(
     assert "it is the recording of a replay" in err
     assert "decawave: 30 UWB frame(s) in, no_firmware_estimate 30" in err
     assert "replay it to compute" not in err
+
+
+def test_a_log_s_date_times_read_as_strptime_reads_them() -> None:
+    """The date-times ISO 8601 does not take (``2022-08-15 9:37:27.039``, the trolley's) are read
+    without ``strptime`` (a fifth of a large import's time): every one of thousands, valid or not,
+    gives the datetime ``strptime`` gives, or the same refusal."""
+    import datetime  # noqa: PLC0415
+    import random  # noqa: PLC0415
+
+    from augbot.importers.tables import _datetime  # noqa: PLC0415 - the parser itself
+
+    def strptime(text: str) -> datetime.datetime | None:
+        for pattern in ("%Y-%m-%d %H:%M:%S.%f", "%Y-%m-%d %H:%M:%S", "%Y/%m/%d %H:%M:%S.%f"):
+            with contextlib.suppress(ValueError):
+                return datetime.datetime.strptime(text, pattern)
+        return None
+
+    rng = random.Random(7)
+
+    def field(low: int, high: int) -> str:
+        value = str(rng.randint(low, high))
+        return value.zfill(2) if rng.random() < 0.5 else value
+
+    texts = [
+        "2022-08-15 9:37:27.039", "2022-08-15 9:37:27", "2022-8-5 0:0:0.5",
+        "2024-02-29 23:59:59.999999", "2023-02-29 1:2:3", "2022-08-15 24:00:00",
+        "2022-08-15 9:60:00", "2022-08-15 9:37:60", "2022-08-15 9:37:27.1234567",
+        "2022-08-15  9:37:27", "2022-08-15 9:37:27.", "2022/08/15 9:37:27.5", "22-08-15 9:37:27",
+        "2022-13-01 1:00:00", "2022-00-10 1:00:00", "2022-08-00 1:00:00",
+    ]  # fmt: skip
+    for _ in range(4000):
+        fraction = (
+            "." + str(rng.randint(0, 10**6 - 1)).zfill(rng.randint(1, 7))
+            if rng.random() < 0.7
+            else ""
+        )
+        texts.append(f"{rng.randint(1990, 2040)}-{field(0, 13)}-{field(0, 32)} {field(0, 25)}:"
+                     f"{field(0, 61)}:{field(0, 62)}{fraction}")  # fmt: skip
+    read = 0
+    for text in texts:
+        expected = strptime(text)
+        refusal = ""
+        try:
+            got: datetime.datetime | None = _datetime(text)
+        except ValueError as exc:
+            got, refusal = None, str(exc)
+        assert got is not None or refusal == f"{text!r} is not a date-time"
+        if got is not None and expected is None:  # ISO 8601 where strptime refuses: its own way
+            assert got == datetime.datetime.fromisoformat(text), text
+            continue
+        assert got == expected, text
+        read += got is not None
+    assert read > 1000  # the valid ones are many

@@ -8,6 +8,7 @@ import csv
 import datetime
 import json
 import math
+import re
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -123,11 +124,31 @@ class Clock:
             ) from None
 
 
+#: ``%Y-%m-%d %H:%M:%S`` with an optional ``.%f``, as ``strptime`` reads them (1- or 2-digit
+#: fields past the year, 1 to 6 digits of fraction): a log's usual date-time that ISO 8601 is
+#: not (``9:37:27.039``), parsed without ``strptime``'s locale and regular-expression work per
+#: call (a fifth of a large import's time).
+_PLAIN_DATETIME = re.compile(
+    r"([0-9]{4})-([0-9]{1,2})-([0-9]{1,2}) "
+    r"([0-9]{1,2}):([0-9]{1,2}):([0-9]{1,2})(?:\.([0-9]{1,6}))?"
+)
+
+
 def _datetime(text: str) -> datetime.datetime:
     try:
         return datetime.datetime.fromisoformat(text)
     except ValueError:
         pass
+    plain = _PLAIN_DATETIME.fullmatch(text)
+    if plain is not None:
+        year, month, day, hour, minute, second, fraction = plain.groups()
+        try:
+            return datetime.datetime(
+                int(year), int(month), int(day), int(hour), int(minute), int(second),
+                int(fraction.ljust(6, "0")) if fraction else 0,
+            )  # fmt: skip
+        except ValueError:
+            pass  # out of range (month 13, second 60): strptime says why, below
     for pattern in ("%Y-%m-%d %H:%M:%S.%f", "%Y-%m-%d %H:%M:%S", "%Y/%m/%d %H:%M:%S.%f"):
         try:
             return datetime.datetime.strptime(text, pattern)
