@@ -49,6 +49,7 @@ from augbot.errors import ConfigError
 from augbot.messages import SyncPoint, UwbFrame
 
 FloatArray = np.ndarray[Any, np.dtype[np.float64]]
+IntArray = np.ndarray[Any, np.dtype[np.integer[Any]]]
 Frame = Literal["anchors", "control_points"]
 
 #: Epochs per second of each tag's path (its UWB frames nearest a grid of this rate).
@@ -210,7 +211,7 @@ class _Problem:
     biases: bool = False
     #: Each link's anchor (an index into ``anchor_ids``).
     link_anchor: np.ndarray[Any, np.dtype[np.int64]] = field(init=False)
-    _pattern: tuple[Any, Any, tuple[int, int]] | None = field(default=None, init=False)
+    _pattern: tuple[IntArray, IntArray, tuple[int, int]] | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         index = {a: k for k, a in enumerate(self.anchor_ids)}
@@ -312,7 +313,7 @@ class _Problem:
         rows, cols, shape = self._structure()
         return csr_matrix((np.concatenate(values), (rows, cols)), shape=shape)
 
-    def _structure(self) -> tuple[FloatArray, FloatArray, tuple[int, int]]:
+    def _structure(self) -> tuple[IntArray, IntArray, tuple[int, int]]:
         """:meth:`sparsity`'s rows and columns (in :meth:`jacobian`'s order), and its shape,
         found once."""
         if self._pattern is None:
