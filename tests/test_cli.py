@@ -318,7 +318,7 @@ def test_bench_reports_every_figure_beside_its_baseline(capsys: pytest.CaptureFi
         "ekf_dd_update_us_p50", "ekf_baseline_python_dd_update_us_p50", "ekf3d_update_us_p50",
         "rigid_body_update_us_p50", "multitag_epochs_per_s",
         "replay_x_realtime", "replay_baseline_read_only_x_realtime", "replay_many_x_realtime",
-        "replay_one_core_x_realtime",
+        "replay_one_core_x_realtime", "replay_many_baseline_parallel_x",
         "record_scene_us_per_msg", "record_us_per_msg",
         "uwb_line_to_estimate_ms_p99", "uwb_baseline_parse_and_solve_ms_p99",
         "mqtt_latency_ms_p99", "mqtt_baseline_unbatched_latency_ms_p99", "mqtt_msgs_per_s",

@@ -106,7 +106,47 @@ def _replay_many_x_realtime(recording: Path, seconds: float, folder: Path) -> fl
     return len(copies) * seconds / elapsed
 
 
-def replay_figures(seconds: float) -> dict[str, float]:
+#: The arithmetic each process of :func:`parallel_x` does: about a second of one core here.
+PARALLEL_LOOPS = 10_000_000
+
+
+def _arithmetic(loops: int, start_at: float) -> float:
+    """Seconds of ``loops`` of pure-Python arithmetic, begun at ``start_at`` (``time.time()``,
+    so that every process of :func:`parallel_x` runs at once)."""
+    while (wait := start_at - time.time()) > 0:
+        time.sleep(min(wait, 0.01))
+    start, total = time.perf_counter(), 0
+    for k in range(loops):
+        total += k * k
+    return time.perf_counter() - start
+
+
+def parallel_x(loops: int = PARALLEL_LOOPS) -> float:
+    """How many times one process's throughput a process per core gets on this machine, each
+    doing the same pure-Python arithmetic at once (the pool of ``replay --out-dir`` and of a
+    study): the ceiling of what any pool of processes can give here. On a shared virtual machine
+    it is below the number of cores (1.5-2.0 measured on this one's two, 2026-12-18)."""
+    from concurrent.futures import ProcessPoolExecutor  # noqa: PLC0415
+
+    from augbot.runtime.batch import pool_context  # noqa: PLC0415
+
+    workers = os.cpu_count() or 1
+    with ProcessPoolExecutor(workers, mp_context=pool_context(("augbot.bench.runs",))) as pool:
+        # every worker started first (each waits for the others), then one alone, then all
+        list(pool.map(_arithmetic, [0] * workers, [time.time() + 0.5] * workers))
+        alone, together = math.inf, math.inf
+        for _ in range(3):  # the best of each, alternated: this machine is shared and noisy
+            alone = min(alone, pool.submit(_arithmetic, loops, 0.0).result())
+            start_at = time.time() + 0.1
+            times = pool.map(_arithmetic, [loops] * workers, [start_at] * workers)
+            together = min(together, max(times))
+    return workers * alone / together
+
+
+def replay_figures(seconds: float, *, loops: int = PARALLEL_LOOPS) -> dict[str, float]:
+    """The replay's figures on a ``seconds`` recording of the square, beside reading alone, one
+    core, and many recordings at once (with the machine's own ceiling for those, ``loops`` of
+    arithmetic per process)."""
     with tempfile.TemporaryDirectory() as folder:
         recording = Path(folder) / "hour.mcap"
         _sim_recording(recording, seconds)
@@ -121,6 +161,7 @@ def replay_figures(seconds: float) -> dict[str, float]:
             "replay_baseline_read_only_x_realtime": max(
                 _read_x_realtime(recording, seconds) for _ in range(2)
             ),
+            "replay_many_baseline_parallel_x": parallel_x(loops),
         }
 
 
