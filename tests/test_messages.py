@@ -144,6 +144,24 @@ def test_float_round_trip_keeps_every_bit() -> None:
 def test_decode_names_the_bad_field(payload: bytes, field: str) -> None:
     with pytest.raises(DecodeError, match=field):
         messages.decode(GroundTruth, payload)
+    # a recording's reader decodes through decoder(): the same refusal, word for word
+    with pytest.raises(DecodeError) as direct:
+        messages.decode(GroundTruth, payload)
+    with pytest.raises(DecodeError) as through:
+        messages.decoder(GroundTruth)(payload)
+    assert str(through.value) == str(direct.value)
+
+
+@pytest.mark.parametrize("kind", messages.MESSAGE_TYPES, ids=lambda k: k.__name__)
+def test_a_decoder_gives_what_decode_gives(kind: type[Any]) -> None:
+    decode = messages.decoder(kind)
+
+    @given(STRATEGIES[kind])
+    def check(message: Any) -> None:
+        payload = messages.encode(message)
+        assert decode(payload) == messages.decode(kind, payload) == message
+
+    check()
 
 
 def test_schema_names_map_back_to_types() -> None:

@@ -244,9 +244,8 @@ class RecordingReader:
 
     def messages(self, topics: Collection[str] | None = None) -> Iterator[Recorded]:
         """Every decodable message (on ``topics``, if given), in the order it was written."""
-        kinds: dict[int, tuple[str, type[Any]] | None] = {}
+        kinds: dict[int, tuple[str, Callable[[bytes], Any]] | None] = {}
         schemas: dict[int, SchemaRecord] = {}
-        decode = messages.decode
         with self.path.open("rb") as stream:
             records = self._records(stream)
             while True:
@@ -264,9 +263,9 @@ class RecordingReader:
                     known = kinds.get(record.channel_id)
                     if known is None:
                         continue
-                    topic, kind = known
+                    topic, decode = known
                     try:
-                        decoded = decode(kind, record.data)
+                        decoded = decode(record.data)
                     except messages.DecodeError as exc:
                         self.bad_messages[topic] += 1
                         if self.bad_messages[topic] <= 3:
@@ -338,7 +337,9 @@ class RecordingReader:
     @staticmethod
     def _channel_kind(
         channel: ChannelRecord, schemas: dict[int, SchemaRecord], topics: Collection[str] | None
-    ) -> tuple[str, type[Any]] | None:
+    ) -> tuple[str, Callable[[bytes], Any]] | None:
+        """The channel's topic and the decoder of its messages; None for a channel not read
+        (not asked for, not JSON, or not of augbot's message set)."""
         if topics is not None and channel.topic not in topics:
             return None
         schema = schemas.get(channel.schema_id)
@@ -348,7 +349,7 @@ class RecordingReader:
         topic = topic_for(channel.topic)
         if kind is None or topic is None or topic.kind is not kind:
             return None
-        return channel.topic, kind
+        return channel.topic, messages.decoder(kind)
 
     def run_metadata(self) -> dict[str, str]:
         """The ``augbot.run`` metadata record (mode, config, data_config), or {} without one."""

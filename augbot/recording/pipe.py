@@ -20,7 +20,7 @@ import pickle
 import struct
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, BinaryIO
@@ -132,7 +132,7 @@ class _Child:
                                         view=setup.view, rotation=setup.rotation)  # fmt: skip
         self.session.open(os.fdopen(fd, "wb"))
         #: Each topic's name and type by its number, and whether its messages are decoded.
-        self.topics: dict[int, tuple[str, type[Any], bool]] = {}
+        self.topics: dict[int, tuple[str, type[Any], bool, Callable[[bytes], Any]]] = {}
         #: Messages written but not drawn (JSON that does not decode: not finite).
         self.undrawn = 0
 
@@ -140,23 +140,23 @@ class _Child:
         """Messages numbered ``number`` are ``kind`` on ``topic``."""
         view = self.session.view
         decoded = topic == ANCHOR_CONFIG.name or (view is not None and view.shows(kind))
-        self.topics[number] = (topic, kind, decoded)
+        self.topics[number] = (topic, kind, decoded, messages.decoder(kind))
 
     def messages(self, payload: bytes) -> None:
         """Write each message of a MESSAGES frame."""
         session, topics, view = self.session, self.topics, self.session.view
-        decode, unpack, head = messages.decode, RECORD.unpack_from, RECORD.size
+        unpack, head = RECORD.unpack_from, RECORD.size
         offset, end, data_of = 0, len(payload), memoryview(payload)
         while offset < end:
             number, stamp, size = unpack(payload, offset)
             offset += head
             data = bytes(data_of[offset : offset + size])
             offset += size
-            topic, kind, decoded = topics[number]
+            topic, kind, decoded, decode = topics[number]
             message = None
             if decoded or (view is not None and not view.started):
                 try:
-                    message = decode(kind, data)
+                    message = decode(data)
                 except messages.DecodeError:
                     self.undrawn += 1  # not finite (written as null): nothing the scene draws
             session.take(topic, stamp, message, kind, data)
