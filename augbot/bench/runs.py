@@ -124,8 +124,9 @@ def _arithmetic(loops: int, start_at: float) -> float:
 def parallel_x(loops: int = PARALLEL_LOOPS) -> float:
     """How many times one process's throughput a process per core gets on this machine, each
     doing the same pure-Python arithmetic at once (the pool of ``replay --out-dir`` and of a
-    study): the ceiling of what any pool of processes can give here. On a shared virtual machine
-    it is below the number of cores (1.5-2.0 measured on this one's two, 2026-12-18)."""
+    study): about the most any pool of processes can give here, measured with the same noise as
+    every figure. On a shared virtual machine it is below the number of cores (1.5-2.0 measured
+    on this one's two, 2026-12-18)."""
     from concurrent.futures import ProcessPoolExecutor  # noqa: PLC0415
 
     from augbot.runtime.batch import pool_context  # noqa: PLC0415
