@@ -322,30 +322,23 @@ def encoder(kind: type[Any]) -> Callable[[Any], bytes]:
 
 def decode(kind: type[M], payload: bytes | str) -> M:
     """Parse and validate ``payload`` as a ``kind``; raise :class:`DecodeError` naming the field."""
-    try:
-        return _adapter(kind).validate_json(payload)
-    except ValidationError as exc:
-        raise _decode_error(kind, exc) from exc
+    return decoder(kind)(payload)
 
 
 def decoder(kind: type[M]) -> Callable[[bytes | str], M]:
     """:func:`decode` for one record type, with the look-ups done once (for a recording's
-    reader): the same records, the same :class:`DecodeError`."""
+    reader, which decodes every message of a channel with it)."""
     validate: Callable[[bytes | str], M] = _adapter(kind).validator.validate_json
 
     def decode_one(payload: bytes | str) -> M:
         try:
             return validate(payload)
         except ValidationError as exc:
-            raise _decode_error(kind, exc) from exc
+            first = exc.errors()[0]
+            where = ".".join(str(part) for part in first["loc"]) or "<root>"
+            raise DecodeError(f"{kind.__name__}.{where}: {first['msg']}") from exc
 
     return decode_one
-
-
-def _decode_error(kind: type[Any], exc: ValidationError) -> DecodeError:
-    first = exc.errors()[0]
-    where = ".".join(str(part) for part in first["loc"]) or "<root>"
-    return DecodeError(f"{kind.__name__}.{where}: {first['msg']}")
 
 
 def schema_name(kind: type[Any]) -> str:
