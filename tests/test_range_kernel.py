@@ -32,7 +32,7 @@ from augbot.estimators.holonomic import HolonomicFilters
 from augbot.estimators.kalman import compiled
 from augbot.estimators.kalman import range as range_model
 from augbot.estimators.kalman.noise import RangeNoise
-from augbot.estimators.kalman.update import RobustGate, scalar_update
+from augbot.estimators.kalman.update import RobustGate, scalar_update, spreads, update_rows
 from tests.conftest import CONFIGS
 from tests.test_cli import estimates
 
@@ -192,6 +192,94 @@ def test_the_unrolled_scalar_update_is_the_plain_one_to_the_last_bit(
         scalar_update(f, ph, variance, innovation)
         plain_update(g, ph, variance, innovation)
         assert f.state == g.state and f.cov == g.cov
+
+
+def lever_arm_like_rows(rng: random.Random, n: int, m: int) -> list[list[float]]:
+    """``m`` rows as a tag on a body's lever arm gives them: x, y, yaw, and now and then the
+    ranges' common offset, zero elsewhere; a zero row now and then (a tag on its anchor)."""
+    rows = []
+    for _ in range(m):
+        row = [0.0] * n
+        if rng.random() > 0.1:
+            bearing = rng.uniform(-math.pi, math.pi)
+            row[0], row[1], row[2] = math.cos(bearing), math.sin(bearing), rng.gauss(0, 0.2)
+            if n > 6 and rng.random() < 0.5:
+                row[n - 1] = 1.0
+        rows.append(row)
+    return rows
+
+
+@pytest.mark.parametrize("n", [5, 6, 7])
+@pytest.mark.parametrize("kernel", ["python", "c"])
+def test_a_frame_s_rows_one_after_another_are_their_joint_update(
+    n: int, kernel: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The rigid body's update (:func:`update_rows`): each row in turn at the covariance the
+    last left, its innovation carried forward, against the joint update of them all with the
+    matrix inverse (numpy, as ``rigid_body`` did it before, in Joseph form)."""
+    monkeypatch.setattr(compiled, "KERNEL", kernel)
+    rng = random.Random(f"rows{n}")
+    for _ in range(200):
+        f = random_filter(rng, n)
+        m = rng.randint(1, 8)
+        rows = lever_arm_like_rows(rng, n, m)
+        innovations = [rng.gauss(0, 0.3) for _ in range(m)]
+        variances = [rng.uniform(0.001, 0.1) for _ in range(m)]
+        p, h, r = np.array(f.cov), np.array(rows), np.array(variances)
+        ph = p @ h.T
+        gain = np.linalg.solve(h @ ph + np.diag(r), ph.T).T
+        a = np.eye(n) - gain @ h
+        joint_state = np.array(f.state) + gain @ np.array(innovations)
+        joint_cov = a @ p @ a.T + (gain * r) @ gain.T
+        assert spreads(f.cov, rows) == pytest.approx(np.einsum("ij,jk,ik->i", h, p, h), abs=1e-12)
+        update_rows(f, rows, innovations, variances)
+        assert np.array(f.state) == pytest.approx(joint_state, abs=1e-9)
+        assert np.array(f.cov) == pytest.approx(joint_cov, abs=1e-9)
+
+
+def test_the_compiled_rows_update_is_the_python_one_to_the_last_bit(monkeypatch) -> None:
+    """:func:`update_rows` and :func:`spreads` compiled and in Python: the same numbers on
+    filters like the rigid body's, and on infinities, NaN and the extremes, or the same
+    exception (a zero variance, a row not the state's length)."""
+    rng = random.Random(12)
+
+    def value() -> float:
+        return rng.choice(WEIRD) if rng.random() < 0.05 else rng.gauss(0, 3)
+
+    def rows_updated(state, cov, rows, innovations, variances) -> tuple:
+        f = _fresh(state, cov)
+        update_rows(f, rows, innovations, variances)
+        return f.state, f.cov
+
+    def spread(cov, rows) -> tuple:
+        return (spreads(cov, rows),)
+
+    outcomes = Counter[str]()
+    for trial in range(3000):
+        n = rng.randint(3, 9)
+        m = rng.randint(0, 8)
+        if trial % 2:
+            f = random_filter(rng, n)
+            state, cov = f.state, f.cov
+            rows = lever_arm_like_rows(rng, n, m)
+            variances = [rng.uniform(0.001, 0.1) for _ in range(m)]
+        else:
+            state = [value() for _ in range(n)]
+            cov = [[value() for _ in range(n)] for _ in range(n)]
+            rows = [[value() if rng.random() < 0.5 else 0.0 for _ in range(n)] for _ in range(m)]
+            variances = [rng.choice([0.0, value()]) for _ in range(m)]
+        if m and rng.random() < 0.02:
+            rows[rng.randrange(m)].append(1.0)  # one row too long
+        innovations = [value() for _ in range(m)]
+        for call, args in (
+            (rows_updated, (state, cov, rows, innovations, variances)),
+            (spread, (cov, rows)),
+        ):
+            python, c = _both(monkeypatch, call, *args)
+            assert _same(python, c), (call.__name__, python[:2], c[:2])
+            outcomes[python[0]] += 1
+    assert outcomes["raised"] > 30  # the exceptions were reached, not only the numbers
+    assert outcomes["returned"] > 5000
 
 
 def _banks(kind: str, offset: bool, extra: bool):

@@ -10,12 +10,14 @@ filter over the body's pose:
   ``differential_drive``: ``[x, y, yaw, speed, turn rate]``, the body moving along its heading
   (the AlphaBot2), so its travel tells the heading too.
 * Each UWB frame (of any of the body's tags, each at its own stamp: tags on their own serial
-  links are not synchronised) predicts to its stamp and updates with all its ranges at once, after
-  a Mahalanobis gate on each range (NLoS, counted ``gated``). A frame up to ``max_late_s`` older
-  than the filter is applied at the filter's time (``applied_late``); older ones are dropped
-  (``out_of_order``). After ``restart_after_bad_frames`` frames in a row of each tag (that many
-  times the number of tags) in which most ranges fail the gate, the filter is taken to be wrong
-  and starts again (``restarts``).
+  links are not synchronised) predicts to its stamp and updates with all its ranges, after a
+  Mahalanobis gate on each range (NLoS, counted ``gated``) against the prediction. The ranges that
+  pass are applied one scalar update after another, each innovation carried forward linearly
+  from the prediction's: the joint update of them all, without its matrix inverse. A frame up
+  to ``max_late_s`` older than the filter is applied at the filter's time (``applied_late``);
+  older ones are dropped (``out_of_order``). After ``restart_after_bad_frames`` frames in a row
+  of each tag (that many times the number of tags) in which most ranges fail the gate, the
+  filter is taken to be wrong and starts again (``restarts``).
 * An IMU sample of the body (its ``tag_id`` the body's or one of its tags') predicts and, when it
   measures a turn rate, updates the turn rate with it. The micro:bit has no gyroscope (its rates
   are exactly zero): such samples are counted ``no_turn_rate`` and only predict.
@@ -34,26 +36,26 @@ import logging
 import math
 from collections import Counter
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Literal
 
-from augbot.core.lazy import lazy_module
 from augbot.core.settings import NonNegative, PositiveFloat
 from augbot.estimators import Common, Estimator, time_break
 from augbot.estimators.kalman.noise import RangeNoise
 from augbot.estimators.kalman.range_lever_arm import lever_arm_rows
 from augbot.estimators.kalman.settings import FilterSettings
-from augbot.estimators.kalman.update import RobustGate
+from augbot.estimators.kalman.update import (
+    Matrix,
+    RobustGate,
+    scalar_update,
+    spreads,
+    update_rows,
+)
 from augbot.estimators.least_squares import NAME as LEAST_SQUARES
 from augbot.estimators.least_squares import LeastSquares, LeastSquaresConfig
 from augbot.geometry.angles import wrap_angle
 from augbot.geometry.multilateration import corrected_range, dilution
 from augbot.messages import Estimate, ImuSample, Message, Point, UwbFrame
 from augbot.topics import IMU, UWB
-
-if TYPE_CHECKING:
-    import numpy as np
-else:
-    np = lazy_module("numpy")  # loaded when the estimator first computes
 
 log = logging.getLogger(__name__)
 
@@ -70,8 +72,6 @@ INITIAL_TURN_STD = 1.0
 #: The ranges' common offset (m): its start-up uncertainty, and its drift (m/√s).
 INITIAL_OFFSET_STD = 0.3
 OFFSET_DRIFT = 0.01
-if TYPE_CHECKING:
-    FloatArray = np.ndarray[Any, np.dtype[np.float64]]
 
 
 class RigidBodyConfig(FilterSettings):
@@ -104,11 +104,12 @@ class RigidBodyConfig(FilterSettings):
 
 
 class _Pose:
-    """The filter of one body: state, covariance, time, bad frames in a row."""
+    """The filter of one body: state, covariance (lists of floats, replaced by each step),
+    time, bad frames in a row."""
 
     __slots__ = ("bad", "cov", "stamp_ns", "state")
 
-    def __init__(self, state: FloatArray, cov: FloatArray, stamp_ns: int) -> None:
+    def __init__(self, state: list[float], cov: Matrix, stamp_ns: int) -> None:
         self.state = state
         self.cov = cov
         self.stamp_ns = stamp_ns
@@ -230,10 +231,10 @@ class RigidBody(Estimator):
                 log.info("%s: the IMU measures no turn rate (a micro:bit): heading from the "
                          "ranges alone", self.name)  # fmt: skip
             return
-        h = np.zeros((1, self.n))
-        h[0, self.turn] = 1.0
-        innovation = np.array([rate.z - pose.state[self.turn]])
-        self._correct(pose, h, innovation, np.array([self.gyro_var]))
+        t = self.turn
+        ph = [row[t] for row in pose.cov]
+        scalar_update(pose, ph, ph[t] + self.gyro_var, rate.z - pose.state[t])
+        pose.state[YAW] = wrap_angle(pose.state[YAW])
 
     def _uwb(self, frame: UwbFrame) -> list[Estimate]:
         arm = self.arms.get(frame.tag_id)
@@ -320,17 +321,17 @@ class RigidBody(Estimator):
         my = sum(a[1] for a in arms) / len(arms)
         spread = sum((a[0] - mx) ** 2 + (a[1] - my) ** 2 for a in arms)
         yaw_var = min(var / spread, math.pi**2) if spread > 0 else math.pi**2
-        state = np.zeros(self.n)
+        state = [0.0] * self.n
         state[:3] = (x, y, yaw)
-        cov = np.zeros((self.n, self.n))
+        cov = [[0.0] * self.n for _ in range(self.n)]
         lever = math.hypot(mx, my)
-        cov[X, X] = cov[Y, Y] = var / len(arms) + yaw_var * lever**2
-        cov[YAW, YAW] = yaw_var
+        cov[X][X] = cov[Y][Y] = var / len(arms) + yaw_var * lever**2
+        cov[YAW][YAW] = yaw_var
         for i in range(3, self.turn):
-            cov[i, i] = INITIAL_SPEED_STD**2
-        cov[self.turn, self.turn] = INITIAL_TURN_STD**2
+            cov[i][i] = INITIAL_SPEED_STD**2
+        cov[self.turn][self.turn] = INITIAL_TURN_STD**2
         if self.offset is not None:
-            cov[self.offset, self.offset] = INITIAL_OFFSET_STD**2
+            cov[self.offset][self.offset] = INITIAL_OFFSET_STD**2
         self._pose = pose = _Pose(state, cov, frame.stamp_ns)
         self._fixes.clear()
         return [self._estimate(pose, frame, tuple(r[0] for r in self._usable(frame)))]
@@ -352,105 +353,109 @@ class RigidBody(Estimator):
         return True
 
     def _predict(self, pose: _Pose, dt: float) -> None:
-        s = pose.state
-        n = self.n
-        f = np.eye(n)
-        q = np.zeros((n, n))
+        """x ← f(x) and P ← F P Fᵀ + Q, with F the identity but for the few entries of each
+        motion model's step (``moves``: a state, and the others it takes in with their factors)
+        and Q's few entries (``noise``: row, column, value)."""
+        s = list(pose.state)
         qa, qt = self.accel_q, self.turn_q
-        if self.offset is not None:
-            q[self.offset, self.offset] = OFFSET_DRIFT**2 * dt
+        t = self.turn
+        moves: tuple[tuple[int, tuple[tuple[int, float], ...]], ...]
+        noise: list[tuple[int, int, float]] = []
         if self.holonomic:
-            f[X, 3] = f[Y, 4] = dt
+            moves = ((X, ((3, dt),)), (Y, ((4, dt),)), (YAW, ((t, dt),)))
             s[X] += s[3] * dt
             s[Y] += s[4] * dt
-            for p, v in ((X, 3), (Y, 4)):
-                q[p, p] = qa * dt**3 / 3
-                q[p, v] = q[v, p] = qa * dt**2 / 2
-                q[v, v] = qa * dt
+            for at, vel in ((X, 3), (Y, 4)):
+                noise += [(at, at, qa * dt**3 / 3), (at, vel, qa * dt**2 / 2),
+                          (vel, at, qa * dt**2 / 2), (vel, vel, qa * dt)]  # fmt: skip
         else:
             c, si, speed = math.cos(s[YAW]), math.sin(s[YAW]), s[3]
-            f[X, YAW], f[X, 3] = -speed * si * dt, c * dt
-            f[Y, YAW], f[Y, 3] = speed * c * dt, si * dt
+            moves = (
+                (X, ((YAW, -speed * si * dt), (3, c * dt))),
+                (Y, ((YAW, speed * c * dt), (3, si * dt))),
+                (YAW, ((t, dt),)),
+            )
             s[X] += speed * c * dt
             s[Y] += speed * si * dt
-            q[X, X] = q[Y, Y] = SLIP * qa * dt**3 / 3
-            q[3, 3] = qa * dt
-        t = self.turn
-        f[YAW, t] = dt
+            noise += [(X, X, SLIP * qa * dt**3 / 3), (Y, Y, SLIP * qa * dt**3 / 3),
+                      (3, 3, qa * dt)]  # fmt: skip
         s[YAW] = wrap_angle(s[YAW] + s[t] * dt)
-        q[YAW, YAW] = qt * dt**3 / 3
-        q[YAW, t] = q[t, YAW] = qt * dt**2 / 2
-        q[t, t] = qt * dt
-        pose.cov = f @ pose.cov @ f.T + q
+        noise += [(YAW, YAW, qt * dt**3 / 3), (YAW, t, qt * dt**2 / 2), (t, YAW, qt * dt**2 / 2),
+                  (t, t, qt * dt)]  # fmt: skip
+        if self.offset is not None:
+            noise.append((self.offset, self.offset, OFFSET_DRIFT**2 * dt))
+        pose.state = s
+        p = pose.cov
+        fp = list(p)  # F P: each moving row takes in the others' (new lists; the rest shared)
+        for i, terms in moves:
+            row = p[i]
+            for j, factor in terms:
+                row = [a + factor * b for a, b in zip(row, p[j], strict=True)]
+            fp[i] = row
+        cov = []
+        for row in fp:  # (F P) Fᵀ: the same on the columns, in a new row each
+            new = list(row)
+            for i, terms in moves:
+                new[i] = row[i] + sum(factor * row[j] for j, factor in terms)
+            cov.append(new)
+        for i, j, v in noise:
+            cov[i][j] += v
+        pose.cov = cov
 
     def _ranges(
         self, pose: _Pose, arm: tuple[float, float], ranges: list[tuple[str, Point, float]]
     ) -> tuple[str, ...] | None:
         """Update with one tag's ranges (anchor, its position, range less bias); the anchors
         used, or None when the frame is one too many in which most failed the gate."""
+        prior = pose.state
         rows, innovations = lever_arm_rows(
-            pose.state.tolist(),
-            arm,
-            [(a, m) for _, a, m in ranges],
-            height=self.height,
-            size=self.n,
+            prior, arm, [(a, m) for _, a, m in ranges], height=self.height, size=self.n
         )
-        h = np.array(rows)
-        nu = np.array(innovations)
         if self.offset is not None:  # every range is its distance plus the common offset
-            h[:, self.offset] = 1.0
-            nu -= pose.state[self.offset]
-        spread = np.einsum("ij,jk,ik->i", h, pose.cov, h)
+            k = self.offset
+            for row in rows:
+                row[k] = 1.0
+            innovations = [v - prior[k] for v in innovations]
+        spread = spreads(pose.cov, rows)
         noise = self.range_var
         learnt = self.noises
         if learnt is not None:
             noise = learnt.var  # the body's learnt noise, as the frame found it
-            for v, w in zip(nu.tolist(), spread.tolist(), strict=True):
+            for v, w in zip(innovations, spread, strict=True):
                 learnt.observe(v, w)
-        noises = [
-            self.gate.noise(v, w, noise) for v, w in zip(nu.tolist(), spread.tolist(), strict=True)
-        ]
-        keep = np.array([n is not None for n in noises])
-        gated = int(keep.size - keep.sum())
-        if 2 * gated > keep.size:
+        noises = [self.gate.noise(v, w, noise) for v, w in zip(innovations, spread, strict=True)]
+        gated = noises.count(None)
+        if 2 * gated > len(noises):
             pose.bad += 1
             if pose.bad >= self.restart_after:
                 return None
         else:
             pose.bad = 0
-        if not keep.any():
+        if gated == len(noises):
             return ()
-        self._correct(pose, h[keep], nu[keep], np.array([n for n in noises if n is not None]))
-        return tuple(r[0] for r, k in zip(ranges, keep, strict=True) if k)
-
-    @staticmethod
-    def _correct(pose: _Pose, h: FloatArray, innovation: FloatArray, variance: FloatArray) -> None:
-        """The Kalman update with rows ``h``, in Joseph form (the covariance stays symmetric and
-        positive however large the gain)."""
-        p = pose.cov
-        ph = p @ h.T
-        s = h @ ph + np.diag(variance)
-        gain = np.linalg.solve(s, ph.T).T
-        pose.state = pose.state + gain @ innovation
+        kept: tuple[list[list[float]], list[float], list[float]] = ([], [], [])
+        for row, v, r in zip(rows, innovations, noises, strict=True):
+            if r is not None:
+                kept[0].append(row)
+                kept[1].append(v)
+                kept[2].append(r)
+        update_rows(pose, *kept)
         pose.state[YAW] = wrap_angle(pose.state[YAW])
-        a = np.eye(p.shape[0]) - gain @ h
-        pose.cov = a @ p @ a.T + (gain * variance) @ gain.T
+        return tuple(r[0] for r, n in zip(ranges, noises, strict=True) if n is not None)
 
     def _estimate(
         self, pose: _Pose, frame: UwbFrame, anchors: tuple[str, ...], gdop: float | None = None
     ) -> Estimate:
         p = pose.cov
         s = pose.state
-        covariance = (p[X, X], p[X, Y], 0.0, p[Y, X], p[Y, Y], 0.0, 0.0, 0.0, 0.0)
-        block = p[:3, :3]
         return Estimate(
             frame.stamp_ns,
             self.body_id,
             NAME,
-            Point(float(s[X]), float(s[Y]), self.height),
-            tuple(float(v) for v in covariance),
-            wrap_angle(float(s[YAW])),
+            Point(s[X], s[Y], self.height),
+            (p[X][X], p[X][Y], 0.0, p[Y][X], p[Y][Y], 0.0, 0.0, 0.0, 0.0),
+            wrap_angle(s[YAW]),
             anchors,
             gdop,
-            tuple(float(v) for v in block.ravel()),
+            tuple(v for row in p[:3] for v in row[:3]),
         )

@@ -433,6 +433,110 @@ static PyObject *scalar_update(PyObject *self, PyObject *args) {
     return Py_BuildValue("(NN)", state_out, cov_out);
 }
 
+/* H P Hᵀ of row h, with P Hᵀ left in ph: each sum added from 0.0 in order over the row's
+ * entries other than zero (update.py's _spread; their places in nz, *count of them). */
+static double spread_of(double p[][MAX_STATES], const double *h, double *ph, Py_ssize_t n,
+                        Py_ssize_t *nz, Py_ssize_t *count) {
+    *count = 0;
+    for (Py_ssize_t j = 0; j < n; j++)
+        if (h[j] != 0.0)
+            nz[(*count)++] = j;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double total = 0.0;
+        for (Py_ssize_t k = 0; k < *count; k++)
+            total += p[i][nz[k]] * h[nz[k]];
+        ph[i] = total;
+    }
+    double spread = 0.0;
+    for (Py_ssize_t k = 0; k < *count; k++)
+        spread += h[nz[k]] * ph[nz[k]];
+    return spread;
+}
+
+static int read_row(PyObject *row, double *h, Py_ssize_t n) {
+    if (!PyList_Check(row) || PyList_GET_SIZE(row) != n) {
+        PyErr_SetString(PyExc_ValueError, "a row is not the state's length");
+        return -1;
+    }
+    return read_vector(row, h, n);
+}
+
+/* spreads(cov, rows) -> [H P Hᵀ of each row]: update.py's spreads_python. */
+static PyObject *spreads(PyObject *self, PyObject *args) {
+    PyObject *cov_in, *rows;
+    if (!PyArg_ParseTuple(args, "O!O!", &PyList_Type, &cov_in, &PyList_Type, &rows))
+        return NULL;
+    Py_ssize_t n = PyList_GET_SIZE(cov_in);
+    if (n < 1 || n > MAX_STATES) {
+        PyErr_SetString(PyExc_ValueError, "too many states for the compiled kernel");
+        return NULL;
+    }
+    double p[MAX_STATES][MAX_STATES], h[MAX_STATES], ph[MAX_STATES];
+    Py_ssize_t nz[MAX_STATES], count;
+    if (read_matrix(cov_in, p, n) < 0)
+        return NULL;
+    Py_ssize_t m = PyList_GET_SIZE(rows);
+    PyObject *out = PyList_New(m);
+    if (out == NULL)
+        return NULL;
+    for (Py_ssize_t k = 0; k < m; k++) {
+        PyObject *v;
+        if (read_row(PyList_GET_ITEM(rows, k), h, n) < 0 ||
+            (v = PyFloat_FromDouble(spread_of(p, h, ph, n, nz, &count))) == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyList_SET_ITEM(out, k, v);
+    }
+    return out;
+}
+
+/* update_rows(state, cov, rows, innovations, variances) -> (state, cov)
+ * update.py's update_rows_python: one scalar update per row, its P Hᵀ at the covariance the last
+ * left and its innovation less H (x − x₀); each sum added from 0.0 in order, as new lists. */
+static PyObject *update_rows(PyObject *self, PyObject *args) {
+    PyObject *state_in, *cov_in, *rows, *innovations, *variances;
+    Py_ssize_t n;
+    if (!PyArg_ParseTuple(args, "O!OO!O!O!", &PyList_Type, &state_in, &cov_in, &PyList_Type,
+                          &rows, &PyList_Type, &innovations, &PyList_Type, &variances))
+        return NULL;
+    double s0[MAX_STATES], s[MAX_STATES], p[MAX_STATES][MAX_STATES], h[MAX_STATES], ph[MAX_STATES];
+    Py_ssize_t nz[MAX_STATES], count;
+    if (read_state(state_in, s0, &n) < 0 || read_matrix(cov_in, p, n) < 0)
+        return NULL;
+    Py_ssize_t m = PyList_GET_SIZE(rows);
+    if (PyList_GET_SIZE(innovations) != m || PyList_GET_SIZE(variances) != m) {
+        PyErr_SetString(PyExc_ValueError, "update_rows: as many innovations and variances as rows");
+        return NULL;
+    }
+    memcpy(s, s0, sizeof(double) * (size_t)n);
+    for (Py_ssize_t k = 0; k < m; k++) {
+        double innovation = PyFloat_AsDouble(PyList_GET_ITEM(innovations, k));
+        if (innovation == -1.0 && PyErr_Occurred())
+            return NULL;
+        double noise = PyFloat_AsDouble(PyList_GET_ITEM(variances, k));
+        if (noise == -1.0 && PyErr_Occurred())
+            return NULL;
+        if (read_row(PyList_GET_ITEM(rows, k), h, n) < 0)
+            return NULL;
+        double variance = spread_of(p, h, ph, n, nz, &count) + noise;
+        double moved = 0.0;
+        for (Py_ssize_t q = 0; q < count; q++)
+            moved += h[nz[q]] * (s[nz[q]] - s0[nz[q]]);
+        if (update(s, p, ph, n, variance, innovation - moved) < 0)
+            return NULL;
+    }
+    PyObject *state_out = float_list(s, n);
+    if (state_out == NULL)
+        return NULL;
+    PyObject *cov_out = matrix_list(p, n);
+    if (cov_out == NULL) {
+        Py_DECREF(state_out);
+        return NULL;
+    }
+    return Py_BuildValue("(NN)", state_out, cov_out);
+}
+
 /* drive_jacobian(c, s, speed, dt, n) -> the differential-drive transition Jacobian, n by n
  * (differential_drive.py's _jacobian: the same products; floats where it has the ints 0 and 1,
  * which are the same values to the smoother that reads it). */
@@ -637,6 +741,8 @@ static PyMethodDef methods[] = {
     {"predict_holonomic", predict_holonomic, METH_VARARGS, "holonomic.py's prediction."},
     {"predict_drive", predict_drive, METH_VARARGS, "differential_drive.py's prediction."},
     {"scalar_update", scalar_update, METH_VARARGS, "update.py's scalar_update."},
+    {"spreads", spreads, METH_VARARGS, "update.py's spreads_python."},
+    {"update_rows", update_rows, METH_VARARGS, "update.py's update_rows_python."},
     {"drive_jacobian", drive_jacobian, METH_VARARGS, "differential_drive.py's _jacobian."},
     {"pack", pack, METH_VARARGS, "A matrix's rows as native doubles."},
     {"set_blas", set_blas, METH_VARARGS, "The BLAS routines numpy's matmul calls."},

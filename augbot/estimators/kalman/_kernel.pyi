@@ -61,6 +61,15 @@ def scalar_update(
     innovation: float,
     /,
 ) -> tuple[list[float], list[list[float]]]: ...
+def spreads(cov: list[list[float]], rows: list[list[float]], /) -> list[float]: ...
+def update_rows(
+    state: list[float],
+    cov: list[list[float]],
+    rows: list[list[float]],
+    innovations: list[float],
+    variances: list[float],
+    /,
+) -> tuple[list[float], list[list[float]]]: ...
 def set_blas(gemv: int, gemm: int, /) -> None: ...
 def smooth_backward(
     gains: object,

@@ -35,6 +35,82 @@ def scalar_update(f: State, ph: list[float], variance: float, innovation: float)
     f.state, f.cov = _UNROLLED.get(len(ph), updated)(f.state, f.cov, gain, ph, innovation)
 
 
+def spreads(cov: Matrix, rows: list[list[float]]) -> list[float]:
+    """Each row's H P Hᵀ (the state's length each); compiled where the kernel runs, the same
+    arithmetic as :func:`spreads_python`."""
+    kernel = compiled.kernel
+    if compiled.KERNEL == "c" and kernel is not None and len(cov) <= compiled.MAX_STATES:
+        return kernel.spreads(cov, rows)
+    return spreads_python(cov, rows)
+
+
+def spreads_python(cov: Matrix, rows: list[list[float]]) -> list[float]:
+    """:func:`spreads`' arithmetic (:func:`_spread`)."""
+    return [_spread(cov, _nonzero(h, len(cov)))[0] for h in rows]
+
+
+def update_rows(
+    f: State, rows: list[list[float]], innovations: list[float], variances: list[float]
+) -> None:
+    """Measurements with Jacobian rows ``rows`` (each the state's length), ``innovations`` at
+    the state as it is now and noise ``variances``, applied one scalar update after another:
+    each row's P Hᵀ at the covariance the last update left, its innovation less H times how
+    far the updates before have moved the state. Together, the joint update with them all
+    (independent noises) without its matrix inverse; the compiled kernel, where it runs, the same
+    arithmetic in C (:func:`update_rows_python`)."""
+    kernel = compiled.kernel
+    if compiled.KERNEL == "c" and kernel is not None and len(f.state) <= compiled.MAX_STATES:
+        f.state, f.cov = kernel.update_rows(f.state, f.cov, rows, innovations, variances)
+        return
+    f.state, f.cov = update_rows_python(f.state, f.cov, rows, innovations, variances)
+
+
+def update_rows_python(
+    state: list[float],
+    cov: Matrix,
+    rows: list[list[float]],
+    innovations: list[float],
+    variances: list[float],
+) -> tuple[list[float], Matrix]:
+    """:func:`update_rows`' arithmetic: the new state and covariance (the given ones unchanged)."""
+    if not len(rows) == len(innovations) == len(variances):
+        raise ValueError("update_rows: as many innovations and variances as rows")
+    s, p = state, cov
+    for h, innovation, noise in zip(rows, innovations, variances, strict=True):
+        terms = _nonzero(h, len(s))
+        spread, ph = _spread(p, terms)
+        moved = 0.0
+        for j, a in terms:
+            moved += a * (s[j] - state[j])
+        variance = spread + noise
+        gain = [v / variance for v in ph]
+        s, p = _UNROLLED.get(len(s), updated)(s, p, gain, ph, innovation - moved)
+    return s, p
+
+
+def _nonzero(h: list[float], n: int) -> list[tuple[int, float]]:
+    """A row's entries other than zero, with their places (a range's row is zero but on the
+    few states it measures: a zero's product adds nothing, so it is not taken)."""
+    if len(h) != n:
+        raise ValueError("a row is not the state's length")
+    return [(j, a) for j, a in enumerate(h) if a != 0.0]
+
+
+def _spread(cov: Matrix, terms: list[tuple[int, float]]) -> tuple[float, list[float]]:
+    """H P Hᵀ and P Hᵀ for the row of ``terms``: each sum added from 0.0 in the row's order,
+    one rounding at a time, as the C adds it."""
+    ph = []
+    for row in cov:
+        total = 0.0
+        for j, a in terms:
+            total += row[j] * a
+        ph.append(total)
+    spread = 0.0
+    for j, a in terms:
+        spread += a * ph[j]
+    return spread, ph
+
+
 def updated(
     s: list[float], cov: Matrix, gain: list[float], ph: list[float], innovation: float
 ) -> tuple[list[float], Matrix]:
