@@ -1,5 +1,6 @@
-/* The EKF's hot path, compiled: the range loop (augbot.estimators.kalman.range.apply_ranges)
- * and the two motion models' predictions (holonomic.py's and differential_drive.py's _predict).
+/* The EKF's hot path, compiled: the range loop (augbot.estimators.kalman.range.apply_ranges),
+ * the two motion models' predictions (holonomic.py's and differential_drive.py's _predict), and
+ * the rigid body's rows of ranges (update.py's spreads and update_rows).
  *
  * The same operations in the same order as the Python code (apply_ranges_python, and each
  * model's _predict_python),

@@ -1,5 +1,6 @@
 """The EKF's hot path compiled (``_kernel.c``): the range loop and both motion models'
-predictions, the smoother's backward pass, where ``pip install`` found a C compiler to build it.
+predictions, the smoother's backward pass, the rigid body's rows of ranges, where ``pip install``
+found a C compiler to build it.
 
 Each compiled function does the same operations in the same order as the Python it stands for,
 on IEEE doubles rounded one operation at a time, with the same libm functions: the same results
