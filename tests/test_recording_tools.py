@@ -267,7 +267,11 @@ def test_calibrate_recovers_biases_and_heading_offset_and_helps(
     # what calibration is checked with: least squares and dead reckoning; the EKFs left out
     light = ["--set", "estimators.ekf_smoothed.enabled=false", "--set",
              "estimators.ekf.enabled=false"]  # fmt: skip
-    assert run("--seed", "4", *noise, *sets, *light, "--record", str(biased)) == 0
+    # two laps of the square (1,357 frames), not sim.toml's five (two and a half times the
+    # CPU): each bias within 5 mm of the injected one (within 12 mm with seeds 5 and 6), and
+    # the heading offset within 0.03 degrees
+    laps = ["--set", "sim.laps=2"]
+    assert run("--seed", "4", *noise, *sets, *light, *laps, "--record", str(biased)) == 0
     fragment = tmp_path / "cal.toml"
     capsys.readouterr()
     assert main(["calibrate", str(biased), "--out", str(fragment)]) == 0
