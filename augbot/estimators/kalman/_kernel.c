@@ -141,6 +141,19 @@ static PyObject *matrix_list(double p[MAX_STATES][MAX_STATES], Py_ssize_t n) {
     return out;
 }
 
+/* (state, cov) as new lists. */
+static PyObject *state_and_cov(const double *s, double p[MAX_STATES][MAX_STATES], Py_ssize_t n) {
+    PyObject *state_out = float_list(s, n);
+    if (state_out == NULL)
+        return NULL;
+    PyObject *cov_out = matrix_list(p, n);
+    if (cov_out == NULL) {
+        Py_DECREF(state_out);
+        return NULL;
+    }
+    return Py_BuildValue("(NN)", state_out, cov_out);
+}
+
 /* The state back into its list, in place (as the Python prediction changes it). */
 static int write_vector(PyObject *list, const double *values, Py_ssize_t n) {
     for (Py_ssize_t i = 0; i < n; i++) {
@@ -423,15 +436,7 @@ static PyObject *scalar_update(PyObject *self, PyObject *args) {
         return NULL;
     if (update(s, p, ph, n, variance, innovation) < 0)
         return NULL;
-    PyObject *state_out = float_list(s, n);
-    if (state_out == NULL)
-        return NULL;
-    PyObject *cov_out = matrix_list(p, n);
-    if (cov_out == NULL) {
-        Py_DECREF(state_out);
-        return NULL;
-    }
-    return Py_BuildValue("(NN)", state_out, cov_out);
+    return state_and_cov(s, p, n);
 }
 
 /* H P Hᵀ of row h, with P Hᵀ left in ph: each sum added from 0.0 in order over the row's
@@ -527,15 +532,7 @@ static PyObject *update_rows(PyObject *self, PyObject *args) {
         if (update(s, p, ph, n, variance, innovation - moved) < 0)
             return NULL;
     }
-    PyObject *state_out = float_list(s, n);
-    if (state_out == NULL)
-        return NULL;
-    PyObject *cov_out = matrix_list(p, n);
-    if (cov_out == NULL) {
-        Py_DECREF(state_out);
-        return NULL;
-    }
-    return Py_BuildValue("(NN)", state_out, cov_out);
+    return state_and_cov(s, p, n);
 }
 
 /* drive_jacobian(c, s, speed, dt, n) -> the differential-drive transition Jacobian, n by n
