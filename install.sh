@@ -46,9 +46,7 @@ venv_flags=""
 if [ "$runtime" = true ]; then
     .venv/bin/python -m pip install -q '.[live]'
 else
-    # no byte-compiling of every installed file (a minute of CPU, most of it for modules the
-    # tests never import): Python compiles and caches each module on its first import
-    .venv/bin/python -m pip install -q --no-compile -e '.[dev]'
+    .venv/bin/python -m pip install -q -e '.[dev]'
 fi
 if [ "$(.venv/bin/python -c 'from augbot.estimators.kalman import compiled; print(compiled.KERNEL)')" = c ]; then
     echo "install.sh: the EKF's compiled hot path is built"
