@@ -47,6 +47,11 @@ if [ "$runtime" = true ]; then
     .venv/bin/python -m pip install -q '.[live]'
 else
     .venv/bin/python -m pip install -q -e '.[dev]'
+    # augbot's own modules compiled to bytecode, as pip compiles what it installs (an editable
+    # install points at this checkout, which it leaves alone): where PYTHONDONTWRITEBYTECODE is
+    # set, as on many containers and CI machines, nothing else caches them, and every process
+    # of the suite would compile each module it imports anew (a third of a second of CPU each)
+    .venv/bin/python -m compileall -q -j 0 augbot >/dev/null
 fi
 if [ "$(.venv/bin/python -c 'from augbot.estimators.kalman import compiled; print(compiled.KERNEL)')" = c ]; then
     echo "install.sh: the EKF's compiled hot path is built"
