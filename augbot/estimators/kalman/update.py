@@ -31,8 +31,15 @@ def scalar_update(f: State, ph: list[float], variance: float, innovation: float)
     if compiled.KERNEL == "c" and kernel is not None and len(ph) <= compiled.MAX_STATES:
         f.state, f.cov = kernel.scalar_update(f.state, f.cov, ph, variance, innovation)
         return
+    f.state, f.cov = scalar_updated(f.state, f.cov, ph, variance, innovation)
+
+
+def scalar_updated(
+    s: list[float], cov: Matrix, ph: list[float], variance: float, innovation: float
+) -> tuple[list[float], Matrix]:
+    """:func:`scalar_update`'s Python: the new state and covariance."""
     gain = [v / variance for v in ph]
-    f.state, f.cov = _UNROLLED.get(len(ph), updated)(f.state, f.cov, gain, ph, innovation)
+    return _UNROLLED.get(len(ph), updated)(s, cov, gain, ph, innovation)
 
 
 def spreads(cov: Matrix, rows: list[list[float]]) -> list[float]:
@@ -82,9 +89,7 @@ def update_rows_python(
         moved = 0.0
         for j, a in terms:
             moved += a * (s[j] - state[j])
-        variance = spread + noise
-        gain = [v / variance for v in ph]
-        s, p = _UNROLLED.get(len(s), updated)(s, p, gain, ph, innovation - moved)
+        s, p = scalar_updated(s, p, ph, spread + noise, innovation - moved)
     return s, p
 
 
