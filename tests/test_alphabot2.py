@@ -17,6 +17,7 @@ from augbot.drive.control import MotorPower
 from augbot.sinks.line_follow import LineFollower
 from augbot.sources.control_points import ControlPointSource
 from tests.devices import FakeDwm1001, FakeMicrobit
+from tests.test_mqtt import until
 
 PINS = Pins()
 
@@ -246,12 +247,25 @@ def test_calibration_turns_on_the_spot_and_learns_min_max(
 
 
 def test_a_control_point_is_reported_once_with_a_beep(factory: tuple[MockFactory, Tlc1543]) -> None:
+    """The hold-off is judged on the source's clock, which the test sets (it used to be wall
+    time, and a loaded machine stretched the test's sleeps past the hold-off: a second point
+    where none was); each step waits for the poller to have looked, not for a fixed time."""
     mock, _ = factory
+    now_ns, looks = [0], [0]
+
+    def clock() -> int:  # called once each time the source polls the sensors
+        looks[0] += 1
+        return now_ns[0]
+
     with AlphaBot2(pin_factory=mock) as robot:
         settings = load_config(None, ["drive.control_point_holdoff_s=0.2", "drive.beep_s=0.1"])
         source = ControlPointSource(
-            settings.drive, robot, points=[c.name for c in settings.control_points]
+            settings.drive, robot, points=[c.name for c in settings.control_points], clock=clock
         )
+
+        async def looked(times: int) -> None:
+            since = looks[0]
+            await until(lambda: looks[0] >= since + times, f"{times} polls")
 
         async def scenario() -> list[Any]:
             got: list[Any] = []
@@ -263,27 +277,32 @@ def test_a_control_point_is_reported_once_with_a_beep(factory: tuple[MockFactory
             async with source:
                 task = asyncio.create_task(consume())
                 mock.pin(PINS.obstacle_left).drive_low()  # a box in front of the left sensor
-                await asyncio.sleep(0.03)
-                assert len(got) == 1 and robot.buzzer.is_active
-                await asyncio.sleep(0.12)
-                assert not robot.buzzer.is_active  # the beep is short
+                await until(lambda: len(got) == 1, "the first point")
+                await until(lambda: not robot.buzzer.is_active, "the beep's end", 10.0)
                 mock.pin(PINS.obstacle_left).drive_high()
-                await asyncio.sleep(0.03)
-                mock.pin(PINS.obstacle_right).drive_low()  # within the hold-off: ignored
-                await asyncio.sleep(0.05)
+                await looked(2)
+                now_ns[0] = 180_000_000  # 0.18 s on: within the hold-off, ignored
+                mock.pin(PINS.obstacle_right).drive_low()
+                await looked(3)
                 mock.pin(PINS.obstacle_right).drive_high()
-                await asyncio.sleep(0.2)
+                await looked(3)
                 assert len(got) == 1
-                mock.pin(PINS.obstacle_right).drive_low()  # after it: the next point
-                await asyncio.sleep(0.05)
+                now_ns[0] = 430_000_000  # after it: the next point
+                mock.pin(PINS.obstacle_right).drive_low()
+                await until(lambda: len(got) == 2, "the second point")
                 task.cancel()
             return got
 
         first, second = asyncio.run(scenario())
         assert (first.index, first.name, first.since_previous_s) == (0, "P1", None)
         assert (second.index, second.name) == (1, "P2")
-        assert second.since_previous_s > 0.2
-        assert [bool(s.state) for s in mock.pin(PINS.buzzer).states].count(True) == 2
+        assert second.since_previous_s == pytest.approx(0.43)
+        states = mock.pin(PINS.buzzer).states
+        assert [bool(s.state) for s in states].count(True) == 2
+        # the first beep lasted its beep_s (the event loop's timers fire a few ms early at
+        # most; late only by the load, which the test no longer depends on)
+        first_on = next(k for k, s in enumerate(states) if s.state)
+        assert states[first_on + 1].timestamp - states[first_on].timestamp >= 0.09
 
 
 def test_robot_mode_stops_the_motors_first_on_sigterm(
