@@ -4,6 +4,11 @@ output the replay of that file alone; a file that fails is named and stops nothi
 from __future__ import annotations
 
 import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -12,7 +17,7 @@ import pytest
 from augbot.cli import main
 from augbot.core import once
 from augbot.runtime import batch
-from tests.conftest import estimates_by_topic
+from tests.conftest import REPO, augbot_process, estimates_by_topic
 
 
 def sim(path: Path, seed: int, seconds: int = 8) -> Path:
@@ -105,3 +110,85 @@ def test_a_temporary_directory_too_long_for_the_forkserver_spawns_the_workers(
     assert len(said) == 1 and str(deep) in said[0]
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path.anchor) + "tmp")
     assert batch.pool_context().get_start_method() == "forkserver"
+
+
+def worker_pid() -> int:
+    return os.getpid()
+
+
+def worker_stopping() -> bool:
+    return batch._worker["stopping"]
+
+
+def interruptible_work() -> str:
+    with batch.interruptible():
+        return "ran"
+
+
+#: In a process of its own (its pool's forkserver and workers report to its stderr): a pool's
+#: worker, idle between two jobs, takes a Ctrl-C, then is handed a job.
+IDLE_CTRL_C = """
+import os, signal, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from augbot.runtime import batch
+from tests.test_replay_many import interruptible_work, worker_pid, worker_stopping
+
+context = batch.pool_context(("tests.test_replay_many",))
+with ProcessPoolExecutor(1, mp_context=context, initializer=batch.pool_worker) as pool:
+    pid = pool.submit(worker_pid).result(timeout=60)
+    os.kill(pid, signal.SIGINT)  # the worker waits on its queue for the next job
+    deadline = time.monotonic() + 60
+    while not pool.submit(worker_stopping).result(timeout=60):
+        assert time.monotonic() < deadline, "the worker never saw its Ctrl-C"
+    refused = pool.submit(interruptible_work).exception(timeout=60)
+    print(type(refused).__name__, pool.submit(worker_pid).result(timeout=60) == pid)
+"""
+
+
+def test_a_ctrl_c_between_two_jobs_stops_the_worker_s_next_job_and_nothing_else() -> None:
+    """Before: the idle worker died of a KeyboardInterrupt inside multiprocessing's read of its
+    queue, its traceback printed (and the pool broken; two workers share that queue, which a
+    read cut short can leave mid-message for the other)."""
+    done = subprocess.run([sys.executable, "-c", IDLE_CTRL_C], capture_output=True, text=True,
+                          cwd=REPO, timeout=120, check=False)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["KeyboardInterrupt", "True"]  # refused, and still there
+    assert "Traceback" not in done.stderr, done.stderr
+
+
+def test_ctrl_c_stops_the_replays_under_way_keeps_no_part_of_them_and_starts_no_more(
+    tmp_path: Path,
+) -> None:
+    """Before: Ctrl-C went on to replay every file still waiting, and left each replay it cut
+    short at its output's name, a whole-looking recording of part of the file."""
+    first = sim(tmp_path / "run1.mcap", 1, seconds=60)
+    sources = [first] + [tmp_path / f"run{k}.mcap" for k in (2, 3, 4)]
+    for copy in sources[1:]:  # the same file four times: each whole replay the same
+        shutil.copyfile(first, copy)
+    folder = tmp_path / "out"
+    folder.mkdir()
+    # its own session: the signal goes to its process group, workers included, as Ctrl-C does
+    process = augbot_process("replay", *map(str, sources), "--out-dir", str(folder),
+                             "--workers", "1", "--no-progress", start_new_session=True,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    assert process.stderr is not None
+    said = []
+    for line in process.stderr:  # until the first is done: the second is then under way
+        said.append(line)
+        if "replay 1/4 files" in line:
+            break
+    os.killpg(process.pid, signal.SIGINT)
+    _, rest = process.communicate(timeout=120)
+    err = "".join(said) + rest
+    assert process.returncode == 130, err
+    # the second is stopped mid-way, unless a loaded machine let it end before the signal came
+    kept = sorted(p.name for p in folder.iterdir())
+    assert kept in (["run1.mcap"], ["run1.mcap", "run2.mcap"]), err
+    names = [source.name for source in sources]
+    assert f"{len(kept)} of 4 recordings replayed" in err, err
+    assert f"none of {', '.join(names[len(kept) :])} (" in err, err
+    whole = estimates_by_topic(folder / "run1.mcap")
+    assert sum(map(len, whole.values())) > 2000
+    for name in kept[1:]:  # each file there is a whole replay: the first's
+        assert estimates_by_topic(folder / name) == whole
+    assert "Traceback" not in err, err

@@ -7,7 +7,9 @@ import argparse
 import asyncio
 import datetime
 import math
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from augbot.cli.common import (
     config_arguments,
@@ -164,7 +166,7 @@ def replay_many(args: argparse.Namespace) -> int:
     code of them (each failure named)."""
     from augbot.core.progress import Progress  # noqa: PLC0415
     from augbot.recording import RecordingReader  # noqa: PLC0415
-    from augbot.runtime.batch import ReplayDone, ReplayJob, replay_all  # noqa: PLC0415
+    from augbot.runtime.batch import INTERRUPTED, ReplayDone, ReplayJob, replay_all  # noqa: PLC0415
 
     folder = args.out_dir
     if folder is None:
@@ -195,14 +197,21 @@ def replay_many(args: argparse.Namespace) -> int:
     def finished(result: ReplayDone, count: int) -> None:
         nonlocal done_s
         done_s += span_of[result.job.recording]
-        state = "done" if result.code == 0 else f"FAILED (exit {result.code}): {result.error}"
+        state = ("done" if result.code == 0 else result.error if result.code == INTERRUPTED
+                 else f"FAILED (exit {result.code}): {result.error}")  # fmt: skip
         share = 100 * done_s / max(total, 1e-9)
         log.info("replay %d/%d files, %.0f%% of %.0f s: %s %s", count, len(jobs), share, total,
                  result.job.recording.name, state)  # fmt: skip
         if progress is not None:
             progress.update(done_s, detail=f"{count}/{len(jobs)} files")
 
-    results = replay_all(jobs, workers=args.workers, on_done=finished)
+    try:
+        results = replay_all(jobs, workers=args.workers, on_done=finished)
+    except KeyboardInterrupt as stop:
+        if progress is not None:
+            progress.close()
+        _said_interrupted(jobs, stop.args[0] if stop.args else [], folder)
+        return INTERRUPTED
     if progress is not None:
         progress.close()
     failed = [r for r in results if r.code != 0]
@@ -211,6 +220,18 @@ def replay_many(args: argparse.Namespace) -> int:
     log.info("replayed %d of %d recordings into %s", len(results) - len(failed), len(results),
              folder)  # fmt: skip
     return max((r.code for r in results), default=0)
+
+
+def _said_interrupted(jobs: Sequence[Any], results: Sequence[Any], folder: Path) -> None:
+    """What Ctrl-C left of ``replay --out-dir``: the replays done, and the files with none."""
+    done = {r.job.recording for r in results if r.code == 0}
+    missing = [job.recording.name for job in jobs if job.recording not in done]
+    shown = ", ".join(missing[:10])
+    if len(missing) > 10:
+        shown += f" and {len(missing) - 10} more"
+    log.warning("replay interrupted (Ctrl-C): %d of %d recordings replayed into %s; none of %s "
+                "(a replay under way is stopped and its file removed: it would hold less than "
+                "the whole replay)", len(done), len(jobs), folder, shown)  # fmt: skip
 
 
 def with_live(args: argparse.Namespace) -> list[str]:

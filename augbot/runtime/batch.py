@@ -6,20 +6,29 @@ running exactly what ``augbot replay FILE --record OUT`` runs, from the same con
 recording's own, with the command's ``--config`` and ``--set`` over it), so each output is the
 one a replay of that file alone writes. A replay that fails is reported with its error and does
 not stop the others.
+
+Ctrl-C (SIGINT to the terminal's process group: the pool's workers too) stops the replays under
+way, starts none of those waiting, and keeps no output of a replay it cut short: a recording of
+less than the whole file would look like its replay. A worker between two jobs takes the signal
+as a note to start no more (:func:`pool_worker`), not as an error: a KeyboardInterrupt there
+would print multiprocessing's traceback, and could cut the queue the workers share mid-message.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import math
 import multiprocessing
 import multiprocessing.context
 import os
+import signal
 import tempfile
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +39,7 @@ from augbot.core.once import info_once
 from augbot.core.parts import Options
 from augbot.errors import AugbotError, RecordingError
 from augbot.recording import RecordingReader
+from augbot.recording.files import rotated_parts
 from augbot.runtime.assembly import run
 from augbot.topics import GROUND_TRUTH, IMU, SYNC_POINT, UWB
 
@@ -51,8 +61,8 @@ class ReplayJob:
 
 @dataclass(frozen=True, slots=True)
 class ReplayDone:
-    """How one replay ended: its exit code (0 done, 1 failed while running, 2 refused), and the
-    error when it did not finish."""
+    """How one replay ended: its exit code (0 done, 1 failed while running, 2 refused, 130
+    stopped by Ctrl-C, mid-way or before it began), and the error when it did not finish."""
 
     job: ReplayJob
     code: int
@@ -92,15 +102,23 @@ def replay_config(job: ReplayJob) -> Config:
     return config
 
 
+#: The exit code of a replay stopped by Ctrl-C (the shell's for SIGINT).
+INTERRUPTED = 130
+
+
 def replay_one(job: ReplayJob, *, progress: bool = False) -> ReplayDone:
-    """Replay ``job`` in this process; what :class:`ReplayDone` says, never an exception."""
+    """Replay ``job`` in this process; what :class:`ReplayDone` says, never an exception. A
+    replay cut short by Ctrl-C leaves no output (its file and rotated parts are removed)."""
     try:
-        require_replayable(job.recording)
-        config = replay_config(job)
-        options = Options(mode="replay", record=job.out, speed=job.speed,
-                          replay=job.recording, progress=progress,
-                          stop_on_signals=False)  # fmt: skip
-        code = asyncio.run(run(config, options))
+        with interruptible():
+            require_replayable(job.recording)
+            config = replay_config(job)
+            options = Options(mode="replay", record=job.out, speed=job.speed,
+                              replay=job.recording, progress=progress,
+                              stop_on_signals=False)  # fmt: skip
+            code = asyncio.run(run(config, options))
+    except KeyboardInterrupt:
+        return ReplayDone(job, INTERRUPTED, _discard(job.out))
     except AugbotError as exc:
         return ReplayDone(job, 2, str(exc))
     except Exception as exc:
@@ -136,8 +154,58 @@ def pool_context(preload: Sequence[str] = ("augbot.runtime.batch",)
     return multiprocessing.get_context("spawn")
 
 
+def _discard(out: Path | None) -> str:
+    """Remove what a replay cut short wrote to ``out`` (its rotated parts too); what was done."""
+    if out is None:
+        return "stopped by Ctrl-C before it ended"
+    removed = [p for p in (out, *rotated_parts(out)) if p.exists()]
+    for path in removed:
+        path.unlink(missing_ok=True)
+    if not removed:
+        return "stopped by Ctrl-C before it began"
+    return f"stopped by Ctrl-C before it ended: {out} (less than the whole replay) removed"
+
+
+#: In a pool's worker: whether Ctrl-C has reached it (it then starts no more work).
+_worker = {"pooled": False, "stopping": False}
+
+
+def pool_worker() -> None:
+    """A pool worker's start: Ctrl-C stops the work it is doing (:func:`interruptible`) and
+    keeps it from starting more, but never raises between two pieces of work, in
+    multiprocessing's own reading of its queue."""
+    _worker["pooled"] = True
+    signal.signal(signal.SIGINT, _ctrl_c_between_work)
+
+
+def _ctrl_c_between_work(signum: int, frame: object) -> None:
+    _worker["stopping"] = True
+
+
+@contextlib.contextmanager
+def interruptible() -> Iterator[None]:
+    """Work that Ctrl-C stops (KeyboardInterrupt, which ``asyncio.run`` turns into a clean stop
+    of a run). In a pool's worker that Ctrl-C has reached already, the work does not start; in
+    a thread (a Dask worker's), signals are not this thread's to take: the work just runs."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    if _worker["stopping"]:
+        raise KeyboardInterrupt
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    except KeyboardInterrupt:
+        _worker["stopping"] = _worker["pooled"]
+        raise
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def quiet_worker(level: int = logging.WARNING) -> None:
-    """A worker logs what goes wrong, not each run's closing lines (the parent says those)."""
+    """A replay's worker (:func:`pool_worker`) that logs what goes wrong, not each run's
+    closing lines (the parent says those)."""
+    pool_worker()
     logging.getLogger("augbot").setLevel(max(level, logging.WARNING))
 
 
@@ -148,7 +216,12 @@ def replay_all(
     on_done: Callable[[ReplayDone, int], None] | None = None,
 ) -> list[ReplayDone]:
     """Every job, ``workers`` at a time (default: every core), each in a process of its own;
-    ``on_done(result, finished)`` as each ends. The results in the jobs' order."""
+    ``on_done(result, finished)`` as each ends. The results in the jobs' order.
+
+    Ctrl-C: the jobs not begun are dropped, those under way end as their workers stop them
+    (their outputs removed; each of these :data:`INTERRUPTED`, not given to ``on_done``), and
+    then :class:`KeyboardInterrupt` is raised with every job's result so far in its ``args[0]``
+    (a second Ctrl-C: at once, without them)."""
     count = min(workers or os.cpu_count() or 1, len(jobs)) or 1
     results: dict[int, ReplayDone] = {}
     level = logging.getLogger("augbot").getEffectiveLevel()
@@ -157,16 +230,30 @@ def replay_all(
         pending: dict[Future[ReplayDone], int] = {
             pool.submit(replay_one, job): k for k, job in enumerate(jobs)
         }
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+
+        def collect(done: set[Future[ReplayDone]], *, say: bool = True) -> None:
             for future in done:
                 k = pending.pop(future)
+                if future.cancelled():
+                    results[k] = ReplayDone(jobs[k], INTERRUPTED, "not begun: Ctrl-C came first")
+                    continue
                 try:
                     results[k] = future.result()
                 except Exception as exc:  # noqa: BLE001 - a worker that died (killed, OOM)
                     results[k] = ReplayDone(jobs[k], 1, f"the worker died: {exc!r}")
-                if on_done is not None:
+                except KeyboardInterrupt:  # a worker stopped between reading a job and its run
+                    results[k] = ReplayDone(jobs[k], INTERRUPTED, _discard(jobs[k].out))
+                if on_done is not None and say:
                     on_done(results[k], len(results))
+
+        try:
+            while pending:
+                collect(wait(pending, return_when=FIRST_COMPLETED)[0])
+        except KeyboardInterrupt:
+            for future in pending:
+                future.cancel()  # those not begun; those under way end as their workers stop
+            collect(wait(pending)[0], say=False)  # the caller says what was done, in one go
+            raise KeyboardInterrupt([results[k] for k in sorted(results)]) from None
     return [results[k] for k in range(len(jobs))]
 
 

@@ -42,7 +42,7 @@ from augbot.config import load_config
 from augbot.core.parts import Options
 from augbot.errors import AugbotError, RecordingError
 from augbot.runtime.assembly import run
-from augbot.runtime.batch import ReplayJob, replay_config, require_replayable
+from augbot.runtime.batch import ReplayJob, interruptible, replay_config, require_replayable
 
 #: The points of each estimator's error CDF a case keeps (quantiles 0, 0.5 %, ..., 100 %).
 CDF_POINTS = 201
@@ -268,7 +268,8 @@ def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, 
                 stop_on_signals=False,
             )
         try:
-            code = asyncio.run(run(config, options))
+            with interruptible():  # in a pool's worker: Ctrl-C stops this, and nothing else
+                code = asyncio.run(run(config, options))
         except KeyboardInterrupt:
             _interrupted()
             raise

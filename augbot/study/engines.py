@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from augbot.errors import AugbotError, ConfigError
-from augbot.runtime.batch import pool_context
+from augbot.runtime.batch import pool_context, pool_worker
 from augbot.study.cases import CaseTask, run_case
 
 log = logging.getLogger(__name__)
@@ -87,7 +87,8 @@ class LocalEngine:
         """Run ``tasks`` in one pool; those a dead worker left unfinished."""
         count = min(self.workers, len(tasks)) or 1
         context = pool_context(["augbot.study.cases"])
-        pool = ProcessPoolExecutor(count, mp_context=context)  # run_case quiets its logging
+        # run_case quiets its logging; Ctrl-C stops a worker's case, never a worker between two
+        pool = ProcessPoolExecutor(count, mp_context=context, initializer=pool_worker)
         pending: dict[Future[dict[str, Any]], CaseTask] = {
             pool.submit(run_case, task): task for task in tasks
         }
