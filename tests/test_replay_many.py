@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -192,3 +193,63 @@ def test_ctrl_c_stops_the_replays_under_way_keeps_no_part_of_them_and_starts_no_
     for name in kept[1:]:  # each file there is a whole replay: the first's
         assert estimates_by_topic(folder / name) == whole
     assert "Traceback" not in err, err
+
+
+def children_of(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from ``/proc``)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # ended meanwhile
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def test_a_worker_killed_mid_replay_loses_no_replay(tmp_path: Path) -> None:
+    """Before: one worker killed (the OOM killer, say) broke the pool, and every replay in it
+    failed, those not begun included, each partial output left at its name."""
+    first = sim(tmp_path / "run1.mcap", 1, seconds=60)
+    sources = [first] + [tmp_path / f"run{k}.mcap" for k in (2, 3)]
+    for copy in sources[1:]:
+        shutil.copyfile(first, copy)
+    folder = tmp_path / "out"
+    folder.mkdir()
+    process = augbot_process("replay", *map(str, sources), "--out-dir", str(folder),
+                             "--workers", "1", "--no-progress",
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not (folder / "run1.mcap").exists():  # the first replay is under way
+        assert process.poll() is None and time.monotonic() < deadline
+        time.sleep(0.01)
+    # augbot's children: the forkserver (and multiprocessing's resource tracker); its: the worker
+    workers = [w for child in children_of(process.pid) for w in children_of(child)]
+    assert len(workers) == 1
+    os.kill(workers[0], signal.SIGKILL)
+    _, err = process.communicate(timeout=300)
+    assert process.returncode == 0, err
+    assert "a worker process died (killed, out of memory?)" in err
+    assert "replayed 3 of 3 recordings" in err
+    whole = estimates_by_topic(folder / "run1.mcap")
+    assert sum(map(len, whole.values())) > 2000
+    assert all(estimates_by_topic(folder / s.name) == whole for s in sources[1:])
+
+
+def test_a_replay_that_fails_mid_way_leaves_no_output(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    source = sim(tmp_path / "run.mcap", 1, seconds=1)
+    out = tmp_path / "out.mcap"
+
+    async def fails_mid_way(config: object, options: object) -> int:
+        out.write_bytes(b"\x89MCAP0\r\n part of a recording")  # what a run cut short leaves
+        raise RuntimeError("an estimator's bug")
+
+    monkeypatch.setattr(batch, "run", fails_mid_way)
+    done = batch.replay_one(batch.ReplayJob(source, out))
+    assert done.code == 1
+    assert done.error == ("RuntimeError: an estimator's bug (its output, less than the whole "
+                          "replay, removed)")  # fmt: skip
+    assert not out.exists()

@@ -30,6 +30,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -108,7 +109,8 @@ INTERRUPTED = 130
 
 def replay_one(job: ReplayJob, *, progress: bool = False) -> ReplayDone:
     """Replay ``job`` in this process; what :class:`ReplayDone` says, never an exception. A
-    replay cut short by Ctrl-C leaves no output (its file and rotated parts are removed)."""
+    replay that fails or that Ctrl-C cuts short leaves no output (its file and rotated parts
+    are removed): a recording of part of the file would look like its replay."""
     try:
         with interruptible():
             require_replayable(job.recording)
@@ -120,11 +122,11 @@ def replay_one(job: ReplayJob, *, progress: bool = False) -> ReplayDone:
     except KeyboardInterrupt:
         return ReplayDone(job, INTERRUPTED, _discard(job.out))
     except AugbotError as exc:
-        return ReplayDone(job, 2, str(exc))
+        return ReplayDone(job, 2, _failed(job.out, str(exc)))
     except Exception as exc:
         log.exception("replay of %s failed", job.recording)
-        return ReplayDone(job, 1, f"{type(exc).__name__}: {exc}")
-    return ReplayDone(job, code, "" if code == 0 else f"exit {code}")
+        return ReplayDone(job, 1, _failed(job.out, f"{type(exc).__name__}: {exc}"))
+    return ReplayDone(job, code, "" if code == 0 else _failed(job.out, f"exit {code}"))
 
 
 #: The forkserver listens on a Unix socket at ``$TMPDIR/pymp-XXXXXXXX/listener-XXXXXXXX``:
@@ -152,6 +154,14 @@ def pool_context(preload: Sequence[str] = ("augbot.runtime.batch",)
                        f"directory's path ({folder}, {size} bytes) is too long for the "
                        f"server's socket; a shorter TMPDIR starts them faster")  # fmt: skip
     return multiprocessing.get_context("spawn")
+
+
+def _failed(out: Path | None, error: str) -> str:
+    """``error``, the failed replay's output removed (and said): it is not the whole replay."""
+    if out is not None and [p for p in (out, *rotated_parts(out)) if p.exists()]:
+        _discard(out)
+        return f"{error} (its output, less than the whole replay, removed)"
+    return error
 
 
 def _discard(out: Path | None) -> str:
@@ -209,6 +219,11 @@ def quiet_worker(level: int = logging.WARNING) -> None:
     logging.getLogger("augbot").setLevel(max(level, logging.WARNING))
 
 
+#: A pool whose worker process died (killed, out of memory: every job in it then fails) is
+#: started again this many times for the jobs it left unfinished (a study's pool too).
+POOL_RESTARTS = 2
+
+
 def replay_all(
     jobs: Sequence[ReplayJob],
     *,
@@ -216,7 +231,9 @@ def replay_all(
     on_done: Callable[[ReplayDone, int], None] | None = None,
 ) -> list[ReplayDone]:
     """Every job, ``workers`` at a time (default: every core), each in a process of its own;
-    ``on_done(result, finished)`` as each ends. The results in the jobs' order.
+    ``on_done(result, finished)`` as each ends. The results in the jobs' order. A worker that
+    dies breaks its pool and every job in it: those it left unfinished run again in a new pool
+    (:data:`POOL_RESTARTS` times at most), their partial outputs removed first.
 
     Ctrl-C: the jobs not begun are dropped, those under way end as their workers stop them
     (their outputs removed; each of these :data:`INTERRUPTED`, not given to ``on_done``), and
@@ -224,11 +241,37 @@ def replay_all(
     (a second Ctrl-C: at once, without them)."""
     count = min(workers or os.cpu_count() or 1, len(jobs)) or 1
     results: dict[int, ReplayDone] = {}
+    left = list(range(len(jobs)))
+    for attempt in range(POOL_RESTARTS + 1):
+        left = _replay_in_pool(jobs, left, min(count, len(left)), results, on_done)
+        if not left:
+            break
+        if attempt < POOL_RESTARTS:
+            log.warning("a worker process died (killed, out of memory?); the %d replays it left "
+                        "unfinished run again in a new pool", len(left))  # fmt: skip
+    for k in left:
+        results[k] = ReplayDone(jobs[k], 1, f"its worker process died, {POOL_RESTARTS + 1} "
+                                "times: killed, or out of memory?")  # fmt: skip
+        if on_done is not None:
+            on_done(results[k], len(results))
+    return [results[k] for k in range(len(jobs))]
+
+
+def _replay_in_pool(
+    jobs: Sequence[ReplayJob],
+    indexes: Sequence[int],
+    count: int,
+    results: dict[int, ReplayDone],
+    on_done: Callable[[ReplayDone, int], None] | None,
+) -> list[int]:
+    """The jobs of ``indexes`` in one pool of ``count`` workers, each result put in ``results``
+    (and given to ``on_done``); the indexes of those a dead worker left unfinished, in order."""
+    died: list[int] = []
     level = logging.getLogger("augbot").getEffectiveLevel()
     with ProcessPoolExecutor(count, mp_context=pool_context(), initializer=quiet_worker,
                              initargs=(level,)) as pool:  # fmt: skip
         pending: dict[Future[ReplayDone], int] = {
-            pool.submit(replay_one, job): k for k, job in enumerate(jobs)
+            pool.submit(replay_one, jobs[k]): k for k in indexes
         }
 
         def collect(done: set[Future[ReplayDone]], *, say: bool = True) -> None:
@@ -239,8 +282,12 @@ def replay_all(
                     continue
                 try:
                     results[k] = future.result()
-                except Exception as exc:  # noqa: BLE001 - a worker that died (killed, OOM)
-                    results[k] = ReplayDone(jobs[k], 1, f"the worker died: {exc!r}")
+                except BrokenProcessPool:  # its worker, or another, died: it runs again
+                    _discard(jobs[k].out)
+                    died.append(k)
+                    continue
+                except Exception as exc:  # noqa: BLE001 - a job that could not reach its worker
+                    results[k] = ReplayDone(jobs[k], 1, f"{type(exc).__name__}: {exc}")
                 except KeyboardInterrupt:  # a worker stopped between reading a job and its run
                     results[k] = ReplayDone(jobs[k], INTERRUPTED, _discard(jobs[k].out))
                 if on_done is not None and say:
@@ -254,7 +301,7 @@ def replay_all(
                 future.cancel()  # those not begun; those under way end as their workers stop
             collect(wait(pending)[0], say=False)  # the caller says what was done, in one go
             raise KeyboardInterrupt([results[k] for k in sorted(results)]) from None
-    return [results[k] for k in range(len(jobs))]
+    return sorted(died)
 
 
 def timed_replay_all(jobs: Sequence[ReplayJob], workers: int | None = None) -> float:

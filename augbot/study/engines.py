@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from augbot.errors import AugbotError, ConfigError
-from augbot.runtime.batch import pool_context, pool_worker
+from augbot.runtime.batch import POOL_RESTARTS, pool_context, pool_worker
 from augbot.study.cases import CaseTask, run_case
 
 log = logging.getLogger(__name__)
@@ -52,10 +52,6 @@ class Engine(Protocol):
         """How many cases run at once."""
         ...
 
-
-#: A pool whose worker died (killed, out of memory) is started again for the cases left
-#: unfinished, this many times; then they are reported as failed.
-POOL_RESTARTS = 2
 
 
 class LocalEngine:
