@@ -540,6 +540,33 @@ def test_a_case_records_no_foxglove_scene_for_its_score_alone(
     assert not [t for t in topics if t.startswith("/foxglove")]
 
 
+def test_a_recording_other_than_the_study_s_is_refused_not_scored_as_it(tmp_path: Path) -> None:
+    """The key holds the recording's SHA-256; a worker that reads other bytes at its path (a
+    cluster machine's stale copy, a file replaced while the study runs) would have had its
+    score cached and tabled as the study's recording's. Before: scored."""
+    import importlib  # noqa: PLC0415
+
+    from augbot.errors import RecordingError  # noqa: PLC0415
+
+    case_module = importlib.import_module("augbot.study.cases")  # augbot.study.cases: a function
+
+    theirs, ours = tmp_path / "copy.mcap", tmp_path / "study.mcap"
+    for path, seed in ((theirs, 1), (ours, 2)):
+        assert main(["run", "--mode", "sim", "--speed", "max", "--duration", "2", "--seed",
+                     str(seed), "--record", str(path), "--no-progress"]) == 0  # fmt: skip
+    config = case_module.effective_config("recording", recording=theirs)
+    task = case_module.CaseTask("key", "r", "recording", config, case_module.ScoreSpec(),
+                                recording=theirs,
+                                recording_sha256=case_module.file_sha256(ours))  # fmt: skip
+    for sent in (None, theirs.read_bytes()):  # read at its path, or its bytes sent
+        with pytest.raises(RecordingError, match=r"copy\.mcap on .* is not the study's recording"):
+            case_module.run_case(task, sent)
+    fine = case_module.CaseTask("key", "r", "recording", config, case_module.ScoreSpec(),
+                                recording=theirs,
+                                recording_sha256=case_module.file_sha256(theirs))  # fmt: skip
+    assert case_module.run_case(fine)["eval"]["estimators"]["least_squares"]["n"] > 10
+
+
 INTERRUPTED_WORKER = """
 import asyncio, importlib, sys, types
 cases = importlib.import_module("augbot.study.cases")  # the package names a function so

@@ -89,6 +89,8 @@ class CaseTask:
     score: ScoreSpec
     #: The recording replayed (a path the worker can read, unless its bytes are sent).
     recording: Path | None = None
+    #: Its SHA-256, as the key has it: a worker that reads other bytes refuses the case.
+    recording_sha256: str = ""
     seed: int = 0
     duration_s: float | None = None
     #: The augbot the key was made with (:func:`fingerprint`); a worker running another refuses.
@@ -259,6 +261,7 @@ def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, 
                     f"{source}: no such recording on {socket.gethostname()} "
                     "(no shared filesystem? send the recordings as bytes)"
                 )
+            _check_recording(task, source)
             options = Options(
                 mode="replay",
                 record=out,
@@ -284,6 +287,18 @@ def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, 
         "seconds": time.perf_counter() - start,
         "host": f"{socket.gethostname()}:{os.getpid()}",
     }
+
+
+def _check_recording(task: CaseTask, source: Path) -> None:
+    """Refuse a recording whose bytes are not those the case's key was made from (a cluster
+    machine's own, stale copy at the same path; a file replaced while the study runs): its
+    result would be cached, and tabled, as that recording's."""
+    if task.recording_sha256 and (found := file_sha256(source)) != task.recording_sha256:
+        raise RecordingError(
+            f"{task.recording} on {socket.gethostname()} is not the study's recording (its "
+            f"sha256 {found[:12]}, the study's {task.recording_sha256[:12]}): a stale copy, "
+            "or changed since the study began? --send-recordings sends the study's own bytes"
+        )
 
 
 def _interrupted() -> None:

@@ -53,7 +53,6 @@ class Engine(Protocol):
         ...
 
 
-
 class LocalEngine:
     """A process pool on this machine: ``workers`` processes (default: one per core)."""
 
@@ -156,14 +155,16 @@ class DaskEngine:
             self._slots = max(1, sum(client.nthreads().values()))
             sent: dict[Path, Any] = {}
             if self.send_recordings:
-                for path in {t.recording for t in tasks if t.recording is not None}:
+                held = {t.recording: t.recording_sha256 for t in tasks if t.recording is not None}
+                for path, sha256 in held.items():
                     # a task that gives the bytes, not scattered data: the scheduler holds the
-                    # task, so when the workers holding its result die it runs again elsewhere
+                    # task, so when the workers holding its result die it runs again elsewhere;
+                    # keyed by the bytes themselves (another file at that path is another key)
                     sent[path] = client.submit(
                         _given,
                         path.read_bytes(),
                         pure=False,
-                        key=f"augbot-recording-{task_digest(path)}",
+                        key=f"augbot-recording-{sha256[:32] or task_digest(path)}",
                     )
             futures = {}
             for task in tasks:

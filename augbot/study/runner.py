@@ -250,7 +250,8 @@ def prepare(
             "recording", recording=path, configs=configs, overrides=case.overrides
         )
         key = case_key("recording", config, spec, recording_sha256=digest(path))
-        return CaseTask(key, case.label, "recording", config, spec, recording=path)
+        return CaseTask(key, case.label, "recording", config, spec, recording=path,
+                        recording_sha256=digest(path))  # fmt: skip
 
     outcomes = []
     for case in found:
