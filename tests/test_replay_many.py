@@ -253,3 +253,35 @@ def test_a_replay_that_fails_mid_way_leaves_no_output(
     assert done.error == ("RuntimeError: an estimator's bug (its output, less than the whole "
                           "replay, removed)")  # fmt: skip
     assert not out.exists()
+
+
+def test_the_workers_end_with_their_parent_killed_outright_and_leave_no_partial_file(
+    tmp_path: Path,
+) -> None:
+    """Before: the forkserver and the workers stayed, one waiting for the other, for good (the
+    workers went on with the replays queued before the parent died, too)."""
+    first = sim(tmp_path / "run1.mcap", 1, seconds=60)
+    sources = [first, tmp_path / "run2.mcap"]
+    shutil.copyfile(first, sources[1])
+    folder = tmp_path / "out"
+    folder.mkdir()
+    process = augbot_process("replay", *map(str, sources), "--out-dir", str(folder),
+                             "--workers", "1", "--no-progress",
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not (folder / "run1.mcap").exists():  # the first replay is under way
+        assert process.poll() is None and time.monotonic() < deadline
+        time.sleep(0.01)
+    left = children_of(process.pid)  # the forkserver, multiprocessing's resource tracker
+    left += [w for child in left for w in children_of(child)]  # the worker
+    assert len(left) == 3
+    process.kill()
+    process.wait()
+    deadline = time.monotonic() + 60
+    while alive := [pid for pid in left if Path(f"/proc/{pid}").exists()]:
+        if time.monotonic() > deadline:
+            for pid in alive:
+                os.kill(pid, signal.SIGKILL)
+            pytest.fail(f"processes left behind their killed parent: {alive}")
+        time.sleep(0.05)
+    assert list(folder.iterdir()) == []  # the replay cut short took its file with it

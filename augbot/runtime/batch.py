@@ -12,6 +12,7 @@ way, starts none of those waiting, and keeps no output of a replay it cut short:
 less than the whole file would look like its replay. A worker between two jobs takes the signal
 as a note to start no more (:func:`pool_worker`), not as an error: a KeyboardInterrupt there
 would print multiprocessing's traceback, and could cut the queue the workers share mid-message.
+A pool's workers end with the process that started them, however it ends (:func:`worker_pool`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -111,22 +113,23 @@ def replay_one(job: ReplayJob, *, progress: bool = False) -> ReplayDone:
     """Replay ``job`` in this process; what :class:`ReplayDone` says, never an exception. A
     replay that fails or that Ctrl-C cuts short leaves no output (its file and rotated parts
     are removed): a recording of part of the file would look like its replay."""
-    try:
-        with interruptible():
-            require_replayable(job.recording)
-            config = replay_config(job)
-            options = Options(mode="replay", record=job.out, speed=job.speed,
-                              replay=job.recording, progress=progress,
-                              stop_on_signals=False)  # fmt: skip
-            code = asyncio.run(run(config, options))
-    except KeyboardInterrupt:
-        return ReplayDone(job, INTERRUPTED, _discard(job.out))
-    except AugbotError as exc:
-        return ReplayDone(job, 2, _failed(job.out, str(exc)))
-    except Exception as exc:
-        log.exception("replay of %s failed", job.recording)
-        return ReplayDone(job, 1, _failed(job.out, f"{type(exc).__name__}: {exc}"))
-    return ReplayDone(job, code, "" if code == 0 else _failed(job.out, f"exit {code}"))
+    with at_work():  # in a pool's worker: its clean-up too, before an orphan ends
+        try:
+            with interruptible():
+                require_replayable(job.recording)
+                config = replay_config(job)
+                options = Options(mode="replay", record=job.out, speed=job.speed,
+                                  replay=job.recording, progress=progress,
+                                  stop_on_signals=False)  # fmt: skip
+                code = asyncio.run(run(config, options))
+        except KeyboardInterrupt:
+            return ReplayDone(job, INTERRUPTED, _discard(job.out))
+        except AugbotError as exc:
+            return ReplayDone(job, 2, _failed(job.out, str(exc)))
+        except Exception as exc:
+            log.exception("replay of %s failed", job.recording)
+            return ReplayDone(job, 1, _failed(job.out, f"{type(exc).__name__}: {exc}"))
+        return ReplayDone(job, code, "" if code == 0 else _failed(job.out, f"exit {code}"))
 
 
 #: The forkserver listens on a Unix socket at ``$TMPDIR/pymp-XXXXXXXX/listener-XXXXXXXX``:
@@ -176,16 +179,52 @@ def _discard(out: Path | None) -> str:
     return f"stopped by Ctrl-C before it ended: {out} (less than the whole replay) removed"
 
 
-#: In a pool's worker: whether Ctrl-C has reached it (it then starts no more work).
-_worker = {"pooled": False, "stopping": False}
+#: In a pool's worker: whether it is one, whether Ctrl-C (or its parent's end) has reached it
+#: (it then starts no more work), and whether it is at work.
+_worker = {"pooled": False, "stopping": False, "busy": False}
 
 
-def pool_worker() -> None:
+def worker_pool(
+    count: int, preload: Sequence[str] = ("augbot.runtime.batch",), *, level: int | None = None
+) -> tuple[ProcessPoolExecutor, Connection]:
+    """A pool of ``count`` workers (:func:`pool_context`, each started by :func:`pool_worker`,
+    logging at ``level`` or above WARNING when given), and this process's end of the pipe that
+    tells them it is there: keep it open until the pool is shut down. However this process
+    ends (killed outright too), that end closes with it, and each worker stops its work and
+    ends: none is left running, or waiting for work forever, behind it."""
+    context = pool_context(preload)
+    alive_r, alive_w = context.Pipe(duplex=False)
+    pool = ProcessPoolExecutor(count, mp_context=context, initializer=pool_worker,
+                               initargs=(alive_r, level))  # fmt: skip
+    return pool, alive_w
+
+
+def pool_worker(parent: Connection | None = None, level: int | None = None) -> None:
     """A pool worker's start: Ctrl-C stops the work it is doing (:func:`interruptible`) and
     keeps it from starting more, but never raises between two pieces of work, in
-    multiprocessing's own reading of its queue."""
+    multiprocessing's own reading of its queue; with ``parent`` (:func:`worker_pool`), the end
+    of its parent ends it too; with ``level``, it logs what goes wrong, not each run's closing
+    lines (the parent says those)."""
     _worker["pooled"] = True
     signal.signal(signal.SIGINT, _ctrl_c_between_work)
+    if level is not None:
+        logging.getLogger("augbot").setLevel(max(level, logging.WARNING))
+    if parent is not None:
+        threading.Thread(target=_orphaned, args=(parent,), name="augbot-pool-parent",
+                         daemon=True).start()  # fmt: skip
+
+
+def _orphaned(parent: Connection) -> None:
+    """Wait for the pool's parent to end (nothing is ever sent: its end closes with it); then
+    stop the work under way as Ctrl-C stops it (a replay's partial output is removed) and end
+    the worker, which nobody is left to give work or to hear from."""
+    with contextlib.suppress(EOFError, OSError):
+        parent.recv_bytes()
+    _worker["stopping"] = True
+    os.kill(os.getpid(), signal.SIGINT)
+    while _worker["busy"]:
+        time.sleep(0.05)
+    os._exit(INTERRUPTED)
 
 
 def _ctrl_c_between_work(signum: int, frame: object) -> None:
@@ -212,11 +251,15 @@ def interruptible() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
-def quiet_worker(level: int = logging.WARNING) -> None:
-    """A replay's worker (:func:`pool_worker`) that logs what goes wrong, not each run's
-    closing lines (the parent says those)."""
-    pool_worker()
-    logging.getLogger("augbot").setLevel(max(level, logging.WARNING))
+@contextlib.contextmanager
+def at_work() -> Iterator[None]:
+    """A pool's job, whole (its clean-up included): a worker whose parent has ended waits for
+    it to end before the worker does."""
+    _worker["busy"] = True
+    try:
+        yield
+    finally:
+        _worker["busy"] = False
 
 
 #: A pool whose worker process died (killed, out of memory: every job in it then fails) is
@@ -267,9 +310,8 @@ def _replay_in_pool(
     """The jobs of ``indexes`` in one pool of ``count`` workers, each result put in ``results``
     (and given to ``on_done``); the indexes of those a dead worker left unfinished, in order."""
     died: list[int] = []
-    level = logging.getLogger("augbot").getEffectiveLevel()
-    with ProcessPoolExecutor(count, mp_context=pool_context(), initializer=quiet_worker,
-                             initargs=(level,)) as pool:  # fmt: skip
+    pool, alive = worker_pool(count, level=logging.getLogger("augbot").getEffectiveLevel())
+    with alive, pool:
         pending: dict[Future[ReplayDone], int] = {
             pool.submit(replay_one, jobs[k]): k for k in indexes
         }
@@ -299,6 +341,7 @@ def _replay_in_pool(
         except KeyboardInterrupt:
             for future in pending:
                 future.cancel()  # those not begun; those under way end as their workers stop
+            alive.close()  # they stop also where the signal came to this process alone
             collect(wait(pending)[0], say=False)  # the caller says what was done, in one go
             raise KeyboardInterrupt([results[k] for k in sorted(results)]) from None
     return sorted(died)

@@ -14,14 +14,14 @@ import importlib
 import logging
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
 from augbot.errors import AugbotError, ConfigError
-from augbot.runtime.batch import POOL_RESTARTS, pool_context, pool_worker
+from augbot.runtime.batch import POOL_RESTARTS, worker_pool
 from augbot.study.cases import CaseTask, run_case
 
 log = logging.getLogger(__name__)
@@ -81,9 +81,9 @@ class LocalEngine:
     def _pool(self, tasks: Sequence[CaseTask], done: Callable[[Done], None]) -> list[CaseTask]:
         """Run ``tasks`` in one pool; those a dead worker left unfinished."""
         count = min(self.workers, len(tasks)) or 1
-        context = pool_context(["augbot.study.cases"])
-        # run_case quiets its logging; Ctrl-C stops a worker's case, never a worker between two
-        pool = ProcessPoolExecutor(count, mp_context=context, initializer=pool_worker)
+        # run_case quiets its logging; Ctrl-C stops a worker's case, never a worker between two;
+        # the workers end with this process, however it ends
+        pool, alive = worker_pool(count, ["augbot.study.cases"])
         pending: dict[Future[dict[str, Any]], CaseTask] = {
             pool.submit(run_case, task): task for task in tasks
         }
@@ -100,11 +100,14 @@ class LocalEngine:
                     except Exception as exc:  # noqa: BLE001 - reported, the rest go on
                         done(Done(task.key, task.label, error=_failure(exc)))
         except KeyboardInterrupt:
-            # Ctrl-C reaches the workers too (one process group): their cases end unfinished,
-            # and nothing of them is kept; the queued cases are dropped
+            # Ctrl-C reaches the workers too (one process group; and closing ``alive`` stops
+            # them where it came to this process alone): their cases end unfinished, and
+            # nothing of them is kept; the queued cases are dropped
+            alive.close()
             pool.shutdown(wait=False, cancel_futures=True)
             raise
         pool.shutdown()
+        alive.close()
         order = {task.key: k for k, task in enumerate(tasks)}
         return sorted(unfinished, key=lambda task: order[task.key])
 
