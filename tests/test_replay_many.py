@@ -162,10 +162,7 @@ def test_ctrl_c_stops_the_replays_under_way_keeps_no_part_of_them_and_starts_no_
 ) -> None:
     """Before: Ctrl-C went on to replay every file still waiting, and left each replay it cut
     short at its output's name, a whole-looking recording of part of the file."""
-    first = sim(tmp_path / "run1.mcap", 1, seconds=60)
-    sources = [first] + [tmp_path / f"run{k}.mcap" for k in (2, 3, 4)]
-    for copy in sources[1:]:  # the same file four times: each whole replay the same
-        shutil.copyfile(first, copy)
+    sources = copies(tmp_path, 4)
     folder = tmp_path / "out"
     folder.mkdir()
     # its own session: the signal goes to its process group, workers included, as Ctrl-C does
@@ -208,22 +205,38 @@ def children_of(pid: int) -> list[int]:
     return found
 
 
-def test_a_worker_killed_mid_replay_loses_no_replay(tmp_path: Path) -> None:
-    """Before: one worker killed (the OOM killer, say) broke the pool, and every replay in it
-    failed, those not begun included, each partial output left at its name."""
+def copies(tmp_path: Path, count: int) -> list[Path]:
+    """``run1.mcap`` (60 s of the square), and copies of it up to ``runCOUNT.mcap``: the same
+    file ``count`` times, each whole replay of them the same."""
     first = sim(tmp_path / "run1.mcap", 1, seconds=60)
-    sources = [first] + [tmp_path / f"run{k}.mcap" for k in (2, 3)]
+    sources = [first] + [tmp_path / f"run{k}.mcap" for k in range(2, count + 1)]
     for copy in sources[1:]:
         shutil.copyfile(first, copy)
+    return sources
+
+
+def first_under_way(
+    tmp_path: Path, count: int, stderr: int
+) -> tuple[subprocess.Popen[str], Path, list[Path]]:
+    """``augbot replay`` of :func:`copies` into ``out/`` on one worker, once the first replay's
+    file is there (it is under way); the process, the folder and the recordings."""
+    sources = copies(tmp_path, count)
     folder = tmp_path / "out"
     folder.mkdir()
     process = augbot_process("replay", *map(str, sources), "--out-dir", str(folder),
                              "--workers", "1", "--no-progress",
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+                             stdout=subprocess.DEVNULL, stderr=stderr)  # fmt: skip
     deadline = time.monotonic() + 120
-    while not (folder / "run1.mcap").exists():  # the first replay is under way
+    while not (folder / "run1.mcap").exists():
         assert process.poll() is None and time.monotonic() < deadline
         time.sleep(0.01)
+    return process, folder, sources
+
+
+def test_a_worker_killed_mid_replay_loses_no_replay(tmp_path: Path) -> None:
+    """Before: one worker killed (the OOM killer, say) broke the pool, and every replay in it
+    failed, those not begun included, each partial output left at its name."""
+    process, folder, sources = first_under_way(tmp_path, 3, subprocess.PIPE)
     # augbot's children: the forkserver (and multiprocessing's resource tracker); its: the worker
     workers = [w for child in children_of(process.pid) for w in children_of(child)]
     assert len(workers) == 1
@@ -260,18 +273,7 @@ def test_the_workers_end_with_their_parent_killed_outright_and_leave_no_partial_
 ) -> None:
     """Before: the forkserver and the workers stayed, one waiting for the other, for good (the
     workers went on with the replays queued before the parent died, too)."""
-    first = sim(tmp_path / "run1.mcap", 1, seconds=60)
-    sources = [first, tmp_path / "run2.mcap"]
-    shutil.copyfile(first, sources[1])
-    folder = tmp_path / "out"
-    folder.mkdir()
-    process = augbot_process("replay", *map(str, sources), "--out-dir", str(folder),
-                             "--workers", "1", "--no-progress",
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-    deadline = time.monotonic() + 120
-    while not (folder / "run1.mcap").exists():  # the first replay is under way
-        assert process.poll() is None and time.monotonic() < deadline
-        time.sleep(0.01)
+    process, folder, _ = first_under_way(tmp_path, 2, subprocess.DEVNULL)
     left = children_of(process.pid)  # the forkserver, multiprocessing's resource tracker
     left += [w for child in left for w in children_of(child)]  # the worker
     assert len(left) == 3

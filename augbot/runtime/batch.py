@@ -35,7 +35,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from augbot.config import Config, load_config
 from augbot.core.once import info_once
@@ -47,6 +47,8 @@ from augbot.runtime.assembly import run
 from augbot.topics import GROUND_TRUTH, IMU, SYNC_POINT, UWB
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True, slots=True)
@@ -267,6 +269,24 @@ def at_work() -> Iterator[None]:
 POOL_RESTARTS = 2
 
 
+#: What a job is said to have met when its pool died every time.
+DIED = f"its worker process died, {POOL_RESTARTS + 1} times: killed, or out of memory?"
+
+
+def restarting(items: list[T], one_pool: Callable[[list[T]], list[T]], what: str) -> list[T]:
+    """``one_pool(items)``, which gives back the items a dead worker left unfinished, then again
+    for those (:data:`POOL_RESTARTS` times at most, each said); the items still left."""
+    left = items
+    for attempt in range(POOL_RESTARTS + 1):
+        left = one_pool(left)
+        if not left:
+            break
+        if attempt < POOL_RESTARTS:
+            log.warning("a worker process died (killed, out of memory?); the %d %s it left "
+                        "unfinished run again in a new pool", len(left), what)  # fmt: skip
+    return left
+
+
 def replay_all(
     jobs: Sequence[ReplayJob],
     *,
@@ -284,17 +304,13 @@ def replay_all(
     (a second Ctrl-C: at once, without them)."""
     count = min(workers or os.cpu_count() or 1, len(jobs)) or 1
     results: dict[int, ReplayDone] = {}
-    left = list(range(len(jobs)))
-    for attempt in range(POOL_RESTARTS + 1):
-        left = _replay_in_pool(jobs, left, min(count, len(left)), results, on_done)
-        if not left:
-            break
-        if attempt < POOL_RESTARTS:
-            log.warning("a worker process died (killed, out of memory?); the %d replays it left "
-                        "unfinished run again in a new pool", len(left))  # fmt: skip
+    left = restarting(
+        list(range(len(jobs))),
+        lambda some: _replay_in_pool(jobs, some, min(count, len(some)), results, on_done),
+        "replays",
+    )
     for k in left:
-        results[k] = ReplayDone(jobs[k], 1, f"its worker process died, {POOL_RESTARTS + 1} "
-                                "times: killed, or out of memory?")  # fmt: skip
+        results[k] = ReplayDone(jobs[k], 1, DIED)
         if on_done is not None:
             on_done(results[k], len(results))
     return [results[k] for k in range(len(jobs))]

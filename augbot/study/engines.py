@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from augbot.errors import AugbotError, ConfigError
-from augbot.runtime.batch import POOL_RESTARTS, worker_pool
+from augbot.runtime.batch import DIED, restarting, worker_pool
 from augbot.study.cases import CaseTask, run_case
 
 log = logging.getLogger(__name__)
@@ -66,17 +66,8 @@ class LocalEngine:
         return self.workers
 
     def run(self, tasks: Sequence[CaseTask], done: Callable[[Done], None]) -> None:
-        left = list(tasks)
-        for attempt in range(POOL_RESTARTS + 1):
-            left = self._pool(left, done)
-            if not left:
-                return
-            if attempt < POOL_RESTARTS:
-                log.warning("a worker process died (killed, out of memory?); the %d cases it "
-                            "left unfinished run again in a new pool", len(left))  # fmt: skip
-        for task in left:
-            done(Done(task.key, task.label, error="its worker process died, "
-                      f"{POOL_RESTARTS + 1} times: killed, or out of memory?"))  # fmt: skip
+        for task in restarting(list(tasks), lambda some: self._pool(some, done), "cases"):
+            done(Done(task.key, task.label, error=DIED))
 
     def _pool(self, tasks: Sequence[CaseTask], done: Callable[[Done], None]) -> list[CaseTask]:
         """Run ``tasks`` in one pool; those a dead worker left unfinished."""
