@@ -158,11 +158,11 @@ def test_a_ctrl_c_between_two_jobs_stops_the_worker_s_next_job_and_nothing_else(
 
 
 def test_ctrl_c_stops_the_replays_under_way_keeps_no_part_of_them_and_starts_no_more(
-    tmp_path: Path,
+    tmp_path: Path, square_60s: Path
 ) -> None:
     """Before: Ctrl-C went on to replay every file still waiting, and left each replay it cut
     short at its output's name, a whole-looking recording of part of the file."""
-    sources = copies(tmp_path, 4)
+    sources = copies(tmp_path, 4, square_60s)
     folder = tmp_path / "out"
     folder.mkdir()
     # its own session: the signal goes to its process group, workers included, as Ctrl-C does
@@ -205,22 +205,27 @@ def children_of(pid: int) -> list[int]:
     return found
 
 
-def copies(tmp_path: Path, count: int) -> list[Path]:
-    """``run1.mcap`` (60 s of the square), and copies of it up to ``runCOUNT.mcap``: the same
-    file ``count`` times, each whole replay of them the same."""
-    first = sim(tmp_path / "run1.mcap", 1, seconds=60)
-    sources = [first] + [tmp_path / f"run{k}.mcap" for k in range(2, count + 1)]
-    for copy in sources[1:]:
-        shutil.copyfile(first, copy)
+@pytest.fixture(scope="module")
+def square_60s(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """60 s of the square, made once for the tests that replay copies of it."""
+    return sim(tmp_path_factory.mktemp("square") / "square.mcap", 1, seconds=60)
+
+
+def copies(tmp_path: Path, count: int, source: Path) -> list[Path]:
+    """``run1.mcap`` ... ``runCOUNT.mcap`` in ``tmp_path``, each a copy of ``source``: the
+    same file ``count`` times, each whole replay of them the same."""
+    sources = [tmp_path / f"run{k}.mcap" for k in range(1, count + 1)]
+    for copy in sources:
+        shutil.copyfile(source, copy)
     return sources
 
 
 def first_under_way(
-    tmp_path: Path, count: int, stderr: int
+    tmp_path: Path, count: int, source: Path, stderr: int
 ) -> tuple[subprocess.Popen[str], Path, list[Path]]:
     """``augbot replay`` of :func:`copies` into ``out/`` on one worker, once the first replay's
     file is there (it is under way); the process, the folder and the recordings."""
-    sources = copies(tmp_path, count)
+    sources = copies(tmp_path, count, source)
     folder = tmp_path / "out"
     folder.mkdir()
     process = augbot_process("replay", *map(str, sources), "--out-dir", str(folder),
@@ -233,10 +238,10 @@ def first_under_way(
     return process, folder, sources
 
 
-def test_a_worker_killed_mid_replay_loses_no_replay(tmp_path: Path) -> None:
+def test_a_worker_killed_mid_replay_loses_no_replay(tmp_path: Path, square_60s: Path) -> None:
     """Before: one worker killed (the OOM killer, say) broke the pool, and every replay in it
     failed, those not begun included, each partial output left at its name."""
-    process, folder, sources = first_under_way(tmp_path, 3, subprocess.PIPE)
+    process, folder, sources = first_under_way(tmp_path, 3, square_60s, subprocess.PIPE)
     # augbot's children: the forkserver (and multiprocessing's resource tracker); its: the worker
     workers = [w for child in children_of(process.pid) for w in children_of(child)]
     assert len(workers) == 1
@@ -269,11 +274,11 @@ def test_a_replay_that_fails_mid_way_leaves_no_output(
 
 
 def test_the_workers_end_with_their_parent_killed_outright_and_leave_no_partial_file(
-    tmp_path: Path,
+    tmp_path: Path, square_60s: Path
 ) -> None:
     """Before: the forkserver and the workers stayed, one waiting for the other, for good (the
     workers went on with the replays queued before the parent died, too)."""
-    process, folder, _ = first_under_way(tmp_path, 2, subprocess.DEVNULL)
+    process, folder, _ = first_under_way(tmp_path, 2, square_60s, subprocess.DEVNULL)
     left = children_of(process.pid)  # the forkserver, multiprocessing's resource tracker
     left += [w for child in left for w in children_of(child)]  # the worker
     assert len(left) == 3
