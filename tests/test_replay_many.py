@@ -157,11 +157,16 @@ def test_a_ctrl_c_between_two_jobs_stops_the_worker_s_next_job_and_nothing_else(
     assert "Traceback" not in done.stderr, done.stderr
 
 
+@pytest.mark.parametrize(("stop", "code", "said_as"), [
+    ("ctrl-c", 130, "Ctrl-C"),  # SIGINT to the process group, workers included
+    ("sigterm", 143, "SIGTERM"),  # to the command alone, as systemd or a batch scheduler stops it
+])  # fmt: skip
 def test_ctrl_c_stops_the_replays_under_way_keeps_no_part_of_them_and_starts_no_more(
-    tmp_path: Path, square_60s: Path
+    tmp_path: Path, square_60s: Path, stop: str, code: int, said_as: str
 ) -> None:
     """Before: Ctrl-C went on to replay every file still waiting, and left each replay it cut
-    short at its output's name, a whole-looking recording of part of the file."""
+    short at its output's name, a whole-looking recording of part of the file; SIGTERM killed
+    the command and left its workers running for good."""
     sources = copies(tmp_path, 4, square_60s)
     folder = tmp_path / "out"
     folder.mkdir()
@@ -175,10 +180,14 @@ def test_ctrl_c_stops_the_replays_under_way_keeps_no_part_of_them_and_starts_no_
         said.append(line)
         if "replay 1/4 files" in line:
             break
-    os.killpg(process.pid, signal.SIGINT)
-    _, rest = process.communicate(timeout=120)
+    if stop == "ctrl-c":
+        os.killpg(process.pid, signal.SIGINT)
+    else:
+        process.terminate()
+    _, rest = process.communicate(timeout=120)  # its stderr ends once every worker has ended
     err = "".join(said) + rest
-    assert process.returncode == 130, err
+    assert process.returncode == code, err
+    assert f"replay interrupted ({said_as})" in err, err
     # the second is stopped mid-way, unless a loaded machine let it end before the signal came
     kept = sorted(p.name for p in folder.iterdir())
     assert kept in (["run1.mcap"], ["run1.mcap", "run2.mcap"]), err

@@ -369,8 +369,12 @@ def test_study_errors_name_the_file_and_key(
         assert said in err and "augbot: error:" in err, (text, err)
 
 
+@pytest.mark.parametrize(("stop", "code"), [
+    ("ctrl-c", 130),  # SIGINT to the process group, workers included
+    ("sigterm", 143),  # to the study alone, as systemd or a batch scheduler stops it
+])  # fmt: skip
 def test_ctrl_c_keeps_what_was_done_and_a_rerun_finishes_the_rest(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], stop: str, code: int
 ) -> None:
     path = tmp_path / "s.toml"
     path.write_text(f'name = "s"\n[[scenarios]]\nconfig = "{SQUARE}"\n'
@@ -386,9 +390,12 @@ def test_ctrl_c_keeps_what_was_done_and_a_rerun_finishes_the_rest(
     while not (cases.is_dir() and any(cases.glob("*.json"))) and process.poll() is None:
         assert time.monotonic() < deadline, "no case finished in 2 minutes"
         time.sleep(0.05)
-    os.killpg(process.pid, signal.SIGINT)
-    _, err = process.communicate(timeout=120)
-    assert process.returncode == 130, err
+    if stop == "ctrl-c":
+        os.killpg(process.pid, signal.SIGINT)
+    else:
+        process.terminate()
+    _, err = process.communicate(timeout=120)  # its stderr ends once every worker has ended
+    assert process.returncode == code, err
     kept = len(list(cases.glob("*.json")))
     assert 1 <= kept < 8
     # what it says is what is on disk: the cached results a rerun takes

@@ -4,10 +4,13 @@ them with, the log."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
-from collections.abc import Callable
+import signal
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -22,8 +25,33 @@ EXIT_USAGE = 2
 #: Stopped by Ctrl-C (128 + SIGINT), as a shell reports a process killed by it.
 EXIT_INTERRUPTED = 130
 
+#: Stopped by SIGTERM (128 + 15): systemd's stop, a batch scheduler's or a user's ``kill``.
+EXIT_TERMINATED = 143
+
 #: The reader of stdout went away (128 + SIGPIPE).
 EXIT_BROKEN_PIPE = 141
+
+
+@contextlib.contextmanager
+def sigterm_like_ctrl_c() -> Iterator[list[int]]:
+    """Within: SIGTERM stops the command as Ctrl-C does (a KeyboardInterrupt in the main
+    thread), so that work in a pool stops the same way: what was done said, no partial file and
+    no worker left behind. Yields the SIGTERMs received (none: it was Ctrl-C, or neither)."""
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+
+    def stop(signum: int, frame: object) -> None:
+        received.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield received
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
 
 CONFIG_HELP = (
     "TOML config file (see configs/; default: the built-in defaults, which are configs/sim.toml); "

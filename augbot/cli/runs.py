@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from augbot.cli.common import (
+    EXIT_TERMINATED,
     config_arguments,
     duration,
     live_argument,
@@ -19,6 +20,7 @@ from augbot.cli.common import (
     overwrite_argument,
     progress_argument,
     seed,
+    sigterm_like_ctrl_c,
     speed,
 )
 from augbot.errors import ConfigError, RecordingError
@@ -206,12 +208,14 @@ def replay_many(args: argparse.Namespace) -> int:
             progress.update(done_s, detail=f"{count}/{len(jobs)} files")
 
     try:
-        results = replay_all(jobs, workers=args.workers, on_done=finished)
+        with sigterm_like_ctrl_c() as terminated:
+            results = replay_all(jobs, workers=args.workers, on_done=finished)
     except KeyboardInterrupt as stop:
         if progress is not None:
             progress.close()
-        _said_interrupted(jobs, stop.args[0] if stop.args else [], folder)
-        return INTERRUPTED
+        by = "SIGTERM" if terminated else "Ctrl-C"
+        _said_interrupted(jobs, stop.args[0] if stop.args else [], folder, by)
+        return EXIT_TERMINATED if terminated else INTERRUPTED
     if progress is not None:
         progress.close()
     failed = [r for r in results if r.code != 0]
@@ -222,16 +226,17 @@ def replay_many(args: argparse.Namespace) -> int:
     return max((r.code for r in results), default=0)
 
 
-def _said_interrupted(jobs: Sequence[Any], results: Sequence[Any], folder: Path) -> None:
-    """What Ctrl-C left of ``replay --out-dir``: the replays done, and the files with none."""
+def _said_interrupted(jobs: Sequence[Any], results: Sequence[Any], folder: Path, by: str) -> None:
+    """What Ctrl-C (or SIGTERM: ``by``) left of ``replay --out-dir``: the replays done, and the
+    files with none."""
     done = {r.job.recording for r in results if r.code == 0}
     missing = [job.recording.name for job in jobs if job.recording not in done]
     shown = ", ".join(missing[:10])
     if len(missing) > 10:
         shown += f" and {len(missing) - 10} more"
-    log.warning("replay interrupted (Ctrl-C): %d of %d recordings replayed into %s; none of %s "
+    log.warning("replay interrupted (%s): %d of %d recordings replayed into %s; none of %s "
                 "(a replay under way is stopped and its file removed: it would hold less than "
-                "the whole replay)", len(done), len(jobs), folder, shown)  # fmt: skip
+                "the whole replay)", by, len(done), len(jobs), folder, shown)  # fmt: skip
 
 
 def with_live(args: argparse.Namespace) -> list[str]:

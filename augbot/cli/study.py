@@ -7,7 +7,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from augbot.cli.common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, progress_argument
+from augbot.cli.common import (
+    EXIT_FAILURE,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_TERMINATED,
+    progress_argument,
+    sigterm_like_ctrl_c,
+)
 from augbot.errors import ConfigError
 
 
@@ -82,14 +89,15 @@ def study_command(args: argparse.Namespace) -> int:
         else LocalEngine(args.workers)
     )
     on_progress = _progress(study.study.name, engine) if args.progress else None
-    run = run_study(
-        study,
-        args.out,
-        engine,
-        extra=tuple(args.overrides),
-        only=args.only,
-        on_progress=on_progress,
-    )
+    with sigterm_like_ctrl_c() as terminated:  # a kill stops it as Ctrl-C does, said
+        run = run_study(
+            study,
+            args.out,
+            engine,
+            extra=tuple(args.overrides),
+            only=args.only,
+            on_progress=on_progress,
+        )
     if on_progress is not None:
         on_progress.close()
     written = write_outputs(run, args.out, draw=args.figures)
@@ -100,7 +108,7 @@ def study_command(args: argparse.Namespace) -> int:
         for path in written:
             print(path)
     if run.interrupted:
-        return EXIT_INTERRUPTED
+        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
     return EXIT_FAILURE if run.count("failed") else EXIT_OK
 
 
