@@ -127,12 +127,11 @@ def parallel_x(loops: int = PARALLEL_LOOPS) -> float:
     study): about the most any pool of processes can give here, measured with the same noise as
     every figure. On a shared virtual machine it is below the number of cores (1.5-2.0 measured
     on this one's two, 2026-12-18)."""
-    from concurrent.futures import ProcessPoolExecutor  # noqa: PLC0415
-
-    from augbot.runtime.batch import pool_context  # noqa: PLC0415
+    from augbot.runtime.batch import worker_pool  # noqa: PLC0415
 
     workers = os.cpu_count() or 1
-    with ProcessPoolExecutor(workers, mp_context=pool_context(("augbot.bench.runs",))) as pool:
+    pool, alive = worker_pool(workers, ("augbot.bench.runs",))  # as a replay's and a study's
+    with alive, pool:
         # every worker started first (each waits for the others), then one alone, then all
         list(pool.map(_arithmetic, [0] * workers, [time.time() + 0.5] * workers))
         alone, together = math.inf, math.inf
