@@ -2,8 +2,9 @@
 
 The commands are the table :data:`augbot.cli.commands.COMMANDS` (``augbot --help`` lists it), each
 in a module of its own. Exit codes: 0 success, 1 runtime failure, 2 usage, configuration or input
-error, 130 stopped by Ctrl-C (``eval``, ``report``, ``bench``, ...; ``run`` and ``replay`` stop
-cleanly with 0), 141 stdout closed by its reader.
+error, 130 stopped by Ctrl-C (``eval``, ``report``, ``bench``, ...; ``run`` and ``replay`` of one
+recording stop cleanly with 0), 143 ``study`` or ``replay --out-dir`` stopped by SIGTERM, 141
+stdout closed by its reader.
 """
 
 from __future__ import annotations

@@ -67,7 +67,8 @@ class ReplayJob:
 @dataclass(frozen=True, slots=True)
 class ReplayDone:
     """How one replay ended: its exit code (0 done, 1 failed while running, 2 refused, 130
-    stopped by Ctrl-C, mid-way or before it began), and the error when it did not finish."""
+    stopped by Ctrl-C or SIGTERM, mid-way or before it began), and the error when it did not
+    finish."""
 
     job: ReplayJob
     code: int
@@ -107,7 +108,8 @@ def replay_config(job: ReplayJob) -> Config:
     return config
 
 
-#: The exit code of a replay stopped by Ctrl-C (the shell's for SIGINT).
+#: The exit code of a replay stopped by Ctrl-C (the shell's for SIGINT), or by its command's
+#: stop (SIGTERM, its end).
 INTERRUPTED = 130
 
 
@@ -172,13 +174,13 @@ def _failed(out: Path | None, error: str) -> str:
 def _discard(out: Path | None) -> str:
     """Remove what a replay cut short wrote to ``out`` (its rotated parts too); what was done."""
     if out is None:
-        return "stopped by Ctrl-C before it ended"
+        return "stopped (Ctrl-C, SIGTERM) before it ended"
     removed = [p for p in (out, *rotated_parts(out)) if p.exists()]
     for path in removed:
         path.unlink(missing_ok=True)
     if not removed:
-        return "stopped by Ctrl-C before it began"
-    return f"stopped by Ctrl-C before it ended: {out} (less than the whole replay) removed"
+        return "stopped (Ctrl-C, SIGTERM) before it began"
+    return f"stopped (Ctrl-C, SIGTERM) before it ended: {out} (less than the whole replay) removed"
 
 
 #: In a pool's worker: whether it is one, whether Ctrl-C (or its parent's end) has reached it
