@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from augbot.cli.common import (
+    EXIT_INTERRUPTED,
     EXIT_TERMINATED,
     config_arguments,
     duration,
@@ -215,7 +216,7 @@ def replay_many(args: argparse.Namespace) -> int:
             progress.close()
         by = "SIGTERM" if terminated else "Ctrl-C"
         _said_interrupted(jobs, stop.args[0] if stop.args else [], folder, by)
-        return EXIT_TERMINATED if terminated else INTERRUPTED
+        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
     if progress is not None:
         progress.close()
     failed = [r for r in results if r.code != 0]

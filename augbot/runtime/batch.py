@@ -108,32 +108,48 @@ def replay_config(job: ReplayJob) -> Config:
     return config
 
 
+#: In a pool's worker: whether it is one, whether Ctrl-C (or its parent's end) has reached it
+#: (it then starts no more work), and whether it is at work.
+_worker = {"pooled": False, "stopping": False, "busy": False}
+
+
+@contextlib.contextmanager
+def at_work() -> Iterator[None]:
+    """A pool's job, whole (its clean-up included): a worker whose parent has ended waits for
+    it to end before the worker does (a decorator of the job's function)."""
+    _worker["busy"] = True
+    try:
+        yield
+    finally:
+        _worker["busy"] = False
+
+
 #: The exit code of a replay stopped by Ctrl-C (the shell's for SIGINT), or by its command's
 #: stop (SIGTERM, its end).
 INTERRUPTED = 130
 
 
+@at_work()  # in a pool's worker: its clean-up too, before an orphan ends
 def replay_one(job: ReplayJob, *, progress: bool = False) -> ReplayDone:
     """Replay ``job`` in this process; what :class:`ReplayDone` says, never an exception. A
     replay that fails or that Ctrl-C cuts short leaves no output (its file and rotated parts
     are removed): a recording of part of the file would look like its replay."""
-    with at_work():  # in a pool's worker: its clean-up too, before an orphan ends
-        try:
-            with interruptible():
-                require_replayable(job.recording)
-                config = replay_config(job)
-                options = Options(mode="replay", record=job.out, speed=job.speed,
-                                  replay=job.recording, progress=progress,
-                                  stop_on_signals=False)  # fmt: skip
-                code = asyncio.run(run(config, options))
-        except KeyboardInterrupt:
-            return ReplayDone(job, INTERRUPTED, _discard(job.out))
-        except AugbotError as exc:
-            return ReplayDone(job, 2, _failed(job.out, str(exc)))
-        except Exception as exc:
-            log.exception("replay of %s failed", job.recording)
-            return ReplayDone(job, 1, _failed(job.out, f"{type(exc).__name__}: {exc}"))
-        return ReplayDone(job, code, "" if code == 0 else _failed(job.out, f"exit {code}"))
+    try:
+        with interruptible():
+            require_replayable(job.recording)
+            config = replay_config(job)
+            options = Options(mode="replay", record=job.out, speed=job.speed,
+                              replay=job.recording, progress=progress,
+                              stop_on_signals=False)  # fmt: skip
+            code = asyncio.run(run(config, options))
+    except KeyboardInterrupt:
+        return ReplayDone(job, INTERRUPTED, _discard(job.out))
+    except AugbotError as exc:
+        return ReplayDone(job, 2, _failed(job.out, str(exc)))
+    except Exception as exc:
+        log.exception("replay of %s failed", job.recording)
+        return ReplayDone(job, 1, _failed(job.out, f"{type(exc).__name__}: {exc}"))
+    return ReplayDone(job, code, "" if code == 0 else _failed(job.out, f"exit {code}"))
 
 
 #: The forkserver listens on a Unix socket at ``$TMPDIR/pymp-XXXXXXXX/listener-XXXXXXXX``:
@@ -163,29 +179,30 @@ def pool_context(preload: Sequence[str] = ("augbot.runtime.batch",)
     return multiprocessing.get_context("spawn")
 
 
+def _removed(out: Path | None) -> bool:
+    """Whether a replay left anything at ``out`` (or its rotated parts), now removed."""
+    removed = [] if out is None else [p for p in (out, *rotated_parts(out)) if p.exists()]
+    for path in removed:
+        path.unlink(missing_ok=True)
+    return bool(removed)
+
+
 def _failed(out: Path | None, error: str) -> str:
     """``error``, the failed replay's output removed (and said): it is not the whole replay."""
-    if out is not None and [p for p in (out, *rotated_parts(out)) if p.exists()]:
-        _discard(out)
+    if _removed(out):
         return f"{error} (its output, less than the whole replay, removed)"
     return error
 
 
 def _discard(out: Path | None) -> str:
     """Remove what a replay cut short wrote to ``out`` (its rotated parts too); what was done."""
+    if _removed(out):
+        return (
+            f"stopped (Ctrl-C, SIGTERM) before it ended: {out} (less than the whole replay) removed"
+        )
     if out is None:
         return "stopped (Ctrl-C, SIGTERM) before it ended"
-    removed = [p for p in (out, *rotated_parts(out)) if p.exists()]
-    for path in removed:
-        path.unlink(missing_ok=True)
-    if not removed:
-        return "stopped (Ctrl-C, SIGTERM) before it began"
-    return f"stopped (Ctrl-C, SIGTERM) before it ended: {out} (less than the whole replay) removed"
-
-
-#: In a pool's worker: whether it is one, whether Ctrl-C (or its parent's end) has reached it
-#: (it then starts no more work), and whether it is at work.
-_worker = {"pooled": False, "stopping": False, "busy": False}
+    return "stopped (Ctrl-C, SIGTERM) before it began"
 
 
 def worker_pool(
@@ -253,17 +270,6 @@ def interruptible() -> Iterator[None]:
         raise
     finally:
         signal.signal(signal.SIGINT, previous)
-
-
-@contextlib.contextmanager
-def at_work() -> Iterator[None]:
-    """A pool's job, whole (its clean-up included): a worker whose parent has ended waits for
-    it to end before the worker does."""
-    _worker["busy"] = True
-    try:
-        yield
-    finally:
-        _worker["busy"] = False
 
 
 #: A pool whose worker process died (killed, out of memory: every job in it then fails) is
@@ -343,7 +349,7 @@ def _replay_in_pool(
                 try:
                     results[k] = future.result()
                 except BrokenProcessPool:  # its worker, or another, died: it runs again
-                    _discard(jobs[k].out)
+                    _removed(jobs[k].out)
                     died.append(k)
                     continue
                 except Exception as exc:  # noqa: BLE001 - a job that could not reach its worker

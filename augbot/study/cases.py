@@ -230,70 +230,70 @@ def _alive(pid: int) -> bool:
 SCRATCH_RECORDING = ("record.foxglove=false",)
 
 
+@at_work()  # in a pool's worker: its clean-up too, before an orphan ends
 def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, Any]:
     """Run ``task`` here and score it: ``{"eval": <eval --json, its estimators>, "cdf":
     {estimator: quantiles}, "seconds", "host"}``. An :class:`AugbotError` says why it could not."""
-    with at_work():  # in a pool's worker: its clean-up too, before an orphan ends
-        start = time.perf_counter()
-        if task.augbot != fingerprint():
-            raise AugbotError(
-                f"{socket.gethostname()} runs augbot {fingerprint()}, the study "
-                f"{task.augbot}: install the same augbot there and restart its "
-                "workers (a result of other code would be cached as this one's)"
-            )
-        # the case's recording is scratch, read once for its score: no Foxglove scene (a quarter
-        # of a simulation's time), which no one would open
-        config = load_config(
-            overrides=SCRATCH_RECORDING, base=task.config, base_origin=f"case {task.label}'s config"
+    start = time.perf_counter()
+    if task.augbot != fingerprint():
+        raise AugbotError(
+            f"{socket.gethostname()} runs augbot {fingerprint()}, the study "
+            f"{task.augbot}: install the same augbot there and restart its "
+            "workers (a result of other code would be cached as this one's)"
         )
-        with _case_folder() as folder, _quiet(task.label):
-            out = Path(folder) / "case.mcap"
-            if task.kind == "sim":
-                options = Options(
-                    mode="sim",
-                    record=out,
-                    duration_s=task.duration_s,
-                    speed=math.inf,
-                    seed=task.seed,
-                    progress=False,
-                    stop_on_signals=False,
+    # the case's recording is scratch, read once for its score: no Foxglove scene (a quarter
+    # of a simulation's time), which no one would open
+    config = load_config(
+        overrides=SCRATCH_RECORDING, base=task.config, base_origin=f"case {task.label}'s config"
+    )
+    with _case_folder() as folder, _quiet(task.label):
+        out = Path(folder) / "case.mcap"
+        if task.kind == "sim":
+            options = Options(
+                mode="sim",
+                record=out,
+                duration_s=task.duration_s,
+                speed=math.inf,
+                seed=task.seed,
+                progress=False,
+                stop_on_signals=False,
+            )
+        else:
+            source = task.recording
+            if recording_bytes is not None:
+                source = Path(folder) / "input.mcap"
+                source.write_bytes(recording_bytes)
+            if source is None or not source.is_file():
+                raise RecordingError(
+                    f"{source}: no such recording on {socket.gethostname()} "
+                    "(no shared filesystem? send the recordings as bytes)"
                 )
-            else:
-                source = task.recording
-                if recording_bytes is not None:
-                    source = Path(folder) / "input.mcap"
-                    source.write_bytes(recording_bytes)
-                if source is None or not source.is_file():
-                    raise RecordingError(
-                        f"{source}: no such recording on {socket.gethostname()} "
-                        "(no shared filesystem? send the recordings as bytes)"
-                    )
-                _check_recording(task, source)
-                options = Options(
-                    mode="replay",
-                    record=out,
-                    speed=math.inf,
-                    replay=source,
-                    progress=False,
-                    stop_on_signals=False,
-                )
-            try:
-                with interruptible():  # in a pool's worker: Ctrl-C stops this, and nothing else
-                    code = asyncio.run(run(config, options))
-            except KeyboardInterrupt:
-                _interrupted()
-                raise
-            if code != 0:
-                raise AugbotError(
-                    f"the {'simulation' if task.kind == 'sim' else 'replay'} "
-                    f"ended with exit code {code}"
-                )
-            scored = score(out, task.score)
-        return {
-            **scored,
-            "seconds": time.perf_counter() - start,
-            "host": f"{socket.gethostname()}:{os.getpid()}",
-        }
+            _check_recording(task, source)
+            options = Options(
+                mode="replay",
+                record=out,
+                speed=math.inf,
+                replay=source,
+                progress=False,
+                stop_on_signals=False,
+            )
+        try:
+            with interruptible():  # in a pool's worker: Ctrl-C stops this, and nothing else
+                code = asyncio.run(run(config, options))
+        except KeyboardInterrupt:
+            _interrupted()
+            raise
+        if code != 0:
+            raise AugbotError(
+                f"the {'simulation' if task.kind == 'sim' else 'replay'} "
+                f"ended with exit code {code}"
+            )
+        scored = score(out, task.score)
+    return {
+        **scored,
+        "seconds": time.perf_counter() - start,
+        "host": f"{socket.gethostname()}:{os.getpid()}",
+    }
 
 
 def _check_recording(task: CaseTask, source: Path) -> None:
