@@ -300,9 +300,11 @@ def test_a_control_point_is_reported_once_with_a_beep(factory: tuple[MockFactory
         states = mock.pin(PINS.buzzer).states
         assert [bool(s.state) for s in states].count(True) == 2
         # the first beep lasted its beep_s (the event loop's timers fire a few ms early at
-        # most; late only by the load, which the test no longer depends on)
+        # most; late only by the load, which the test no longer depends on). A mock pin's
+        # PinState.timestamp is the time since the pin's previous change, not a clock: the
+        # state after the beep's start holds how long the beep was on
         first_on = next(k for k, s in enumerate(states) if s.state)
-        assert states[first_on + 1].timestamp - states[first_on].timestamp >= 0.09
+        assert states[first_on + 1].timestamp >= 0.09
 
 
 def test_robot_mode_stops_the_motors_first_on_sigterm(

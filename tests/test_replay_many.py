@@ -3,6 +3,8 @@ output the replay of that file alone; a file that fails is named and stops nothi
 
 from __future__ import annotations
 
+import asyncio
+import gc
 import logging
 import os
 import shutil
@@ -11,6 +13,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -124,6 +127,75 @@ def worker_stopping() -> bool:
 def interruptible_work() -> str:
     with batch.interruptible():
         return "ran"
+
+
+class CtrlCInItsMaking(asyncio.SelectorEventLoop):
+    """An event loop that Ctrl-C reaches while it is being made."""
+
+    def __init__(self) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        super().__init__()
+
+
+class CtrlCPolicy(asyncio.DefaultEventLoopPolicy):
+    def new_event_loop(self) -> asyncio.AbstractEventLoop:
+        return CtrlCInItsMaking()
+
+
+def test_ctrl_c_as_the_event_loop_is_made_stops_the_run_and_leaves_no_half_made_loop(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Before (CI, a pool's worker): ``asyncio.run`` took the Ctrl-C as a KeyboardInterrupt in
+    the loop's making, and the half-made loop printed a traceback when it was collected
+    (``'_UnixSelectorEventLoop' object has no attribute '_thread_id'``), with a coroutine
+    never awaited."""
+    unraisable: list[object] = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    began = []
+
+    async def work() -> int:
+        began.append(True)
+        return 0
+
+    before = signal.getsignal(signal.SIGINT)
+    asyncio.set_event_loop_policy(CtrlCPolicy())
+    try:
+        with warnings.catch_warnings(record=True) as warned:
+            warnings.simplefilter("always")
+            with pytest.raises(KeyboardInterrupt):
+                batch.run_stopping_on_ctrl_c(work)
+            gc.collect()
+    finally:
+        asyncio.set_event_loop_policy(None)
+    assert unraisable == []
+    assert [str(w.message) for w in warned] == []
+    assert began == []  # cancelled before it began
+    assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_a_second_ctrl_c_lets_the_run_s_clean_up_finish() -> None:
+    """Before: the second Ctrl-C was a KeyboardInterrupt in the middle of the run's clean-up
+    (a recorder's last chunk, a partial output's removal)."""
+    cleaned = []
+
+    async def work() -> int:
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            await asyncio.sleep(60)
+        finally:
+            os.kill(os.getpid(), signal.SIGINT)  # impatient
+            await asyncio.sleep(0.01)
+            cleaned.append(True)
+        return 0
+
+    with pytest.raises(KeyboardInterrupt):
+        batch.run_stopping_on_ctrl_c(work)
+    assert cleaned == [True]
+
+    async def answer() -> int:
+        return 42
+
+    assert batch.run_stopping_on_ctrl_c(answer) == 42  # and a run not stopped is a run
 
 
 #: In a process of its own (its pool's forkserver and workers report to its stderr): a pool's

@@ -575,32 +575,32 @@ def test_a_recording_other_than_the_study_s_is_refused_not_scored_as_it(tmp_path
 
 
 INTERRUPTED_WORKER = """
-import asyncio, importlib, sys, types
+import importlib, os, signal, sys, threading
 cases = importlib.import_module("augbot.study.cases")  # the package names a function so
 
-def interrupted(coroutine):
-    # Ctrl-C landing in the run's loop: a task left pending, the run's coroutine not awaited
-    loop = asyncio.new_event_loop()
-    loop.create_task(asyncio.sleep(3600))
-    raise KeyboardInterrupt
-
-cases.asyncio = types.SimpleNamespace(run=interrupted)
 config = cases.effective_config("sim", configs=(sys.argv[1],))
-task = cases.CaseTask("key", "square", "sim", config, cases.ScoreSpec(), seed=1, duration_s=1.0)
-try:
-    cases.run_case(task)
-except KeyboardInterrupt:
-    print("interrupted")
+task = cases.CaseTask("key", "square", "sim", config, cases.ScoreSpec(), seed=1, duration_s=2.0)
+for delay_ms in map(int, sys.argv[2:]):  # Ctrl-C at its setting up, its loop's making, its run
+    timer = threading.Timer(delay_ms / 1000, os.kill, (os.getpid(), signal.SIGINT))
+    try:
+        timer.start()
+        cases.run_case(task)
+        print("finished")
+    except KeyboardInterrupt:
+        print("interrupted")
 """
 
 
-def test_a_worker_interrupted_mid_case_ends_without_a_word() -> None:
-    """Ctrl-C reaches a study's workers too: one interrupted with a task of its run pending
-    and the run's coroutine not yet awaited says nothing of them as it ends (asyncio would
-    say each was destroyed pending, or never awaited: seen once on a loaded machine in
-    ``test_ctrl_c_keeps_what_was_done_and_a_rerun_finishes_the_rest``)."""
-    command = [sys.executable, "-c", INTERRUPTED_WORKER, str(CONFIGS / "sim.toml")]
-    done = subprocess.run(command, capture_output=True, text=True, cwd=REPO, timeout=120,
+def test_a_case_interrupted_anywhere_ends_without_a_word() -> None:
+    """Ctrl-C reaches a study's workers too, at any point of a case. Before: landing in the
+    making of the run's event loop, it left a task of the run pending and its coroutine never
+    awaited, which asyncio said as the worker ended (seen on a loaded machine in
+    ``test_ctrl_c_keeps_what_was_done_and_a_rerun_finishes_the_rest``), or a half-made loop
+    that printed a traceback when collected (seen in ``augbot replay --out-dir``'s)."""
+    delays = ["0", "1", "2", "3", "5", "8", "13", "21", "34", "55", "89", "144", "233"]
+    command = [sys.executable, "-c", INTERRUPTED_WORKER, str(CONFIGS / "sim.toml"), *delays]
+    done = subprocess.run(command, capture_output=True, text=True, cwd=REPO, timeout=300,
                           check=False)  # fmt: skip
-    assert done.stdout.split() == ["interrupted"], done.stderr
-    assert "destroyed" not in done.stderr and "never awaited" not in done.stderr, done.stderr
+    assert done.stdout.split() == ["interrupted"] * len(delays), done.stderr
+    for word in ("destroyed", "never awaited", "Traceback", "Exception ignored"):
+        assert word not in done.stderr, done.stderr

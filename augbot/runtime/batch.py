@@ -29,7 +29,7 @@ import signal
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Coroutine, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -141,7 +141,7 @@ def replay_one(job: ReplayJob, *, progress: bool = False) -> ReplayDone:
             options = Options(mode="replay", record=job.out, speed=job.speed,
                               replay=job.recording, progress=progress,
                               stop_on_signals=False)  # fmt: skip
-            code = asyncio.run(run(config, options))
+            code = run_stopping_on_ctrl_c(lambda: run(config, options))
     except KeyboardInterrupt:
         return ReplayDone(job, INTERRUPTED, _discard(job.out))
     except AugbotError as exc:
@@ -270,6 +270,46 @@ def interruptible() -> Iterator[None]:
         raise
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def run_stopping_on_ctrl_c(main: Callable[[], Coroutine[Any, Any, T]]) -> T:
+    """``asyncio.run(main())``, but Ctrl-C (SIGINT) only ever cancels the run (its own clean-ups
+    then run), and KeyboardInterrupt is raised once the event loop is closed: Ctrl-C lands at no
+    bytecode of the loop's making or closing (``asyncio.run`` takes it as KeyboardInterrupt
+    until its loop runs, and a loop cut short in its making prints a traceback when collected).
+    A second Ctrl-C while the run stops is noted, not a harder stop: a worker's clean-up (its
+    recorder's last chunk, the removal of a partial output) must finish. Outside the main
+    thread (a Dask worker's), signals are not this thread's: plain ``asyncio.run``."""
+    if threading.current_thread() is not threading.main_thread():
+        return asyncio.run(main())
+    stopped = False
+    running: tuple[asyncio.AbstractEventLoop, asyncio.Task[T]] | None = None
+
+    def on_ctrl_c(signum: int, frame: object) -> None:
+        nonlocal stopped
+        if not stopped and running is not None:
+            loop, task = running
+            loop.call_soon_threadsafe(task.cancel)  # wakes the loop in its wait, too
+        stopped = True
+
+    previous = signal.signal(signal.SIGINT, on_ctrl_c)
+    try:
+        with asyncio.Runner() as runner:
+            loop = runner.get_loop()
+            task = loop.create_task(main())
+            running = (loop, task)
+            if stopped:  # before the task was there to cancel
+                task.cancel()
+            try:
+                result = loop.run_until_complete(task)
+            except asyncio.CancelledError:
+                if not stopped:  # cancelled by something else than Ctrl-C
+                    raise
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if stopped:  # cut short, whether the run ended by its cancellation or not
+        raise KeyboardInterrupt
+    return result
 
 
 #: A pool whose worker process died (killed, out of memory: every job in it then fails) is

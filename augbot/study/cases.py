@@ -11,7 +11,6 @@ filesystem) or as bytes.
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import dataclasses
 import functools
@@ -27,7 +26,6 @@ import sys
 import tempfile
 import threading
 import time
-import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +46,7 @@ from augbot.runtime.batch import (
     interruptible,
     replay_config,
     require_replayable,
+    run_stopping_on_ctrl_c,
 )
 
 #: The points of each estimator's error CDF a case keeps (quantiles 0, 0.5 %, ..., 100 %).
@@ -277,12 +276,8 @@ def run_case(task: CaseTask, recording_bytes: bytes | None = None) -> dict[str, 
                 progress=False,
                 stop_on_signals=False,
             )
-        try:
-            with interruptible():  # in a pool's worker: Ctrl-C stops this, and nothing else
-                code = asyncio.run(run(config, options))
-        except KeyboardInterrupt:
-            _interrupted()
-            raise
+        with interruptible():  # in a pool's worker: Ctrl-C stops this, and nothing else
+            code = run_stopping_on_ctrl_c(lambda: run(config, options))
         if code != 0:
             raise AugbotError(
                 f"the {'simulation' if task.kind == 'sim' else 'replay'} "
@@ -306,15 +301,6 @@ def _check_recording(task: CaseTask, source: Path) -> None:
             f"sha256 {found[:12]}, the study's {task.recording_sha256[:12]}): a stale copy, "
             "or changed since the study began? --send-recordings sends the study's own bytes"
         )
-
-
-def _interrupted() -> None:
-    """Ctrl-C reached this worker mid-case (it is in the study's process group): the study
-    stops its pool and keeps nothing of the case. What the interrupted run left behind, its
-    tasks still pending and a coroutine not yet started, goes without a word: asyncio would
-    otherwise say each was destroyed pending, or never awaited, as the worker ends."""
-    logging.getLogger("asyncio").disabled = True
-    warnings.filterwarnings("ignore", "coroutine .* was never awaited", RuntimeWarning)
 
 
 def score(path: Path, spec: ScoreSpec) -> dict[str, Any]:
