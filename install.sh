@@ -21,8 +21,8 @@ grep -qs "Raspberry Pi" /proc/device-tree/model && on_pi=true
 if [ "$on_pi" = true ] && ! python3 -c 'import lgpio' 2>/dev/null; then
     missing="$missing python3-lgpio"
 fi
-# a C compiler and Python's headers build the EKF's compiled hot path (optional: without them
-# augbot runs the same arithmetic in Python, to the same bits, a few times slower)
+# a C compiler and Python's headers build the EKF's compiled hot path and least squares' solver
+# (optional: without them augbot runs the same arithmetic in Python, to the same bits, slower)
 command -v cc >/dev/null 2>&1 || missing="$missing gcc libc6-dev"
 python3 -c 'import os, sys, sysconfig
 sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")))' \
@@ -53,10 +53,13 @@ else
     # of the suite would compile each module it imports anew (a third of a second of CPU each)
     .venv/bin/python -m compileall -q -j 0 augbot >/dev/null
 fi
-if [ "$(.venv/bin/python -c 'from augbot.estimators.kalman import compiled; print(compiled.KERNEL)')" = c ]; then
-    echo "install.sh: the EKF's compiled hot path is built"
+built="$(.venv/bin/python -c 'from augbot.estimators.kalman import compiled
+from augbot.geometry import multilateration
+print(compiled.KERNEL + multilateration.solver())')"
+if [ "$built" = cc ]; then
+    echo "install.sh: the EKF's compiled hot path and least squares' compiled solver are built"
 else
-    echo "install.sh: the EKF's compiled hot path did not build (no C compiler or Python headers?);" \
-        "augbot runs the same arithmetic in Python, slower" >&2
+    echo "install.sh: the EKF's compiled hot path or least squares' compiled solver did not build" \
+        "(no C compiler or Python headers?); augbot runs the same arithmetic in Python, slower" >&2
 fi
 echo "install.sh: done; the augbot command is .venv/bin/augbot"

@@ -1,8 +1,9 @@
-"""The one compiled part: the EKF's hot path (augbot/estimators/kalman/_kernel.c).
+"""The compiled parts: the EKF's hot path (augbot/estimators/kalman/_kernel.c) and the 2D range
+solver of least squares (augbot/geometry/_multilateration.c).
 
-It is optional: where no C compiler or Python headers are found, the build goes on without it
-and augbot runs the same loop in Python (the same results to the last bit, about ten times
-slower). ``augbot bench`` says which one ran (``ekf_kernel``).
+Both are optional: where no C compiler or Python headers are found, the build goes on without
+them and augbot runs the same loops in Python (the same results to the last bit, several times
+slower). ``augbot bench`` says which ran (``ekf_kernel_compiled``, ``ls_solver_compiled``).
 """
 
 from setuptools import Extension, setup
@@ -17,6 +18,12 @@ setup(
             # so that the results are Python's to the bit
             extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math", "-fno-builtin"],
             optional=True,
-        )
+        ),
+        Extension(
+            "augbot.geometry._multilateration",
+            ["augbot/geometry/_multilateration.c"],
+            extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math", "-fno-builtin"],
+            optional=True,
+        ),
     ]
 )

@@ -312,7 +312,8 @@ def test_bench_reports_every_figure_beside_its_baseline(capsys: pytest.CaptureFi
         "bus_msgs_per_s", "bus_baseline_asyncio_queue_msgs_per_s",
         "bus_baseline_batched_msgs_per_s",
         "sim_x_realtime", "sim_baseline_world_only_x_realtime", "sim_one_core_x_realtime",
-        "ls_solve_us_p50", "ls_baseline_us_p50", "ls_baseline_tuned_us_p50",
+        "ls_solver_compiled", "ls_solve_us_p50", "ls_baseline_python_solve_us_p50",
+        "ls_baseline_us_p50", "ls_baseline_tuned_us_p50",
         "ls_update_us_p50", "ls_baseline_tuned_update_us_p50",
         "ekf_kernel_compiled", "ekf_update_us_p50", "ekf_baseline_python_update_us_p50",
         "ekf_dd_update_us_p50", "ekf_baseline_python_dd_update_us_p50", "ekf3d_update_us_p50",
@@ -329,6 +330,7 @@ def test_bench_reports_every_figure_beside_its_baseline(capsys: pytest.CaptureFi
     }  # fmt: skip
     assert all(isinstance(v, float) and v > 0 for v in figures.values())  # mosquitto is installed
     assert figures["ekf_kernel_compiled"] == 1.0  # the development install builds it
+    assert figures["ls_solver_compiled"] == 1.0
 
 
 def test_epochs_without_a_fix_are_counted_on_diagnostics(tmp_path: Path) -> None:

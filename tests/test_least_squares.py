@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import random
+from collections import Counter
+from typing import Any
 
 import pytest
 from hypothesis import assume, given, settings
@@ -10,6 +13,8 @@ from hypothesis import strategies as st
 
 from augbot.config import load_config
 from augbot.estimators.least_squares import LeastSquares
+from augbot.geometry import multilateration
+from augbot.geometry.multilateration import NoFix
 from augbot.messages import AnchorRange, ImuSample, Point, Quaternion, UwbFrame, Vector3
 
 ANCHORS = [
@@ -266,3 +271,92 @@ def test_every_fix_names_its_anchors_and_their_dilution() -> None:
     # far outside the anchors, their directions nearly coincide: a poor figure, or a refusal
     far = ls.update(frame(400.0, 5.0, anchors))
     assert far == [] and ls.rejected["poor_geometry"] == 1
+
+
+#: Values at the edges of what a double holds, for the compiled solver's twin test.
+WEIRD = [0.0, -0.0, math.inf, -math.inf, math.nan, 1e308, -1e308, 5e-324, 1e154, 1e-154]
+
+
+def _same(a: object, b: object) -> bool:
+    """Equal to the bit: NaN as NaN, -0.0 apart from 0.0."""
+    if isinstance(a, float) and isinstance(b, float):
+        if math.isnan(a) or math.isnan(b):
+            return math.isnan(a) and math.isnan(b)
+        return a == b and math.copysign(1, a) == math.copysign(1, b)
+    if isinstance(a, (list, tuple)):
+        assert isinstance(b, (list, tuple))
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+def _outcome(solver: Any, *args: Any) -> tuple[Any, ...]:
+    try:
+        fix = solver(*args)
+    except NoFix as why:
+        return ("no_fix", why.reason)
+    except (ArithmeticError, ValueError) as exc:
+        return ("raised", type(exc).__name__, str(exc))
+    return ("fix", fix.x, fix.y, fix.z, fix.unit_covariance, fix.iterations, fix.cost)
+
+
+def test_the_development_install_built_the_compiled_solver() -> None:
+    """``./install.sh`` installs a C compiler and Python's headers; a build that failed
+    quietly (least squares then runs in Python, the same fixes, slower) fails here."""
+    assert multilateration.solver() == "c"
+
+
+def test_the_compiled_2d_solver_is_the_python_one_to_the_last_bit() -> None:
+    """Rooms of 3 to 8 anchors, noisy and outlying ranges, starts near and far, plain and Huber;
+    and frames no parser lets through (infinities, NaN, the largest and smallest doubles): the
+    same fix to the bit, the same NoFix reason, or the same exception with the same words."""
+    rng = random.Random(3)
+
+    def value() -> float:
+        return rng.choice(WEIRD) if rng.random() < 0.05 else rng.gauss(0, 10)
+
+    outcomes: Counter[str] = Counter()
+    for trial in range(2000):
+        wild = trial % 3 == 0
+        n = rng.randint(0 if wild else 3, 8)
+        x, y = rng.uniform(-10, 10), rng.uniform(-10, 10)
+        rows = []
+        for _ in range(n):
+            if wild:
+                rows.append((value(), value(), abs(value()), value()))
+                continue
+            ax, ay, dz = rng.uniform(-15, 15), rng.uniform(-15, 15), rng.uniform(-2, 2)
+            r = math.sqrt((ax - x) ** 2 + (ay - y) ** 2 + dz * dz) + rng.gauss(0, 0.1)
+            r += rng.choice([0.0] * 8 + [rng.uniform(0, 5)])  # now and then a delayed one
+            rows.append((ax, ay, dz * dz, r))
+        start = (value(), value()) if wild else (x + rng.gauss(0, 3), y + rng.gauss(0, 3))
+        robust = rng.choice([math.inf, 0.3, 1.0])
+        iterations = rng.choice([0, 1, 3, 20, 20, 20, 20, 50])
+        args = (rows, start, iterations, robust)
+        python = _outcome(multilateration.solve_2d_python, *args)
+        c = _outcome(multilateration.solve_2d, *args)
+        assert _same(python, c), (args, python, c)
+        outcomes[python[0] if python[0] != "no_fix" else python[1]] += 1
+    # each way out was reached, not only the fixes
+    assert outcomes["fix"] > 800
+    assert outcomes["singular"] > 50 and outcomes["no_convergence"] > 50
+    assert outcomes["raised"] > 20
+
+
+def test_without_the_compiled_solver_least_squares_gives_the_same_estimates(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A frame after another, each warm-started from the last fix (the path the EKF's start and
+    side checks take too), with the compiled solver and without: the same estimates."""
+    rng = random.Random(8)
+    frames = [
+        frame(rng.uniform(-11, 1), rng.uniform(-11, 1), stamp=k,
+              noise=[rng.gauss(0, 0.05) for _ in ANCHORS])
+        for k in range(1, 300)
+    ]  # fmt: skip
+    solver = estimator(0.05)
+    compiled = [e for f in frames for e in solver.update(f)]
+    monkeypatch.setattr(multilateration, "_compiled", None)
+    solver = estimator(0.05)
+    python = [e for f in frames for e in solver.update(f)]
+    assert len(compiled) == len(frames)
+    assert compiled == python

@@ -68,7 +68,9 @@ def steps(*, quick: bool = False) -> list[Step]:
     messages = int(bus.BUS_MESSAGES * scale)
     return [
         Step("least squares", with_frames(lambda f: {
+            "ls_solver_compiled": estimators.ls_solver_compiled(),
             "ls_solve_us_p50": estimators.ls_solve_us(f),
+            "ls_baseline_python_solve_us_p50": estimators.ls_solve_us(f, python=True),
             "ls_baseline_us_p50": estimators.ls_baseline_us(f[:500]),
             "ls_baseline_tuned_us_p50": estimators.ls_baseline_tuned_us(f[:500]),
             "ls_update_us_p50": estimators.ls_update_us(f),

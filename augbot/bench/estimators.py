@@ -28,9 +28,25 @@ def uwb_frames(count: int, seed: int = 1, tags: int = 1) -> list[Any]:
     ]
 
 
-def ls_solve_us(frames: list[Any]) -> float:
-    """One warm-started 2D solve, as least_squares does it per epoch (median, µs)."""
-    from augbot.geometry.multilateration import linearised_2d, solve_2d  # noqa: PLC0415
+def ls_solver_compiled() -> float:
+    """1 when least squares' compiled 2D solver runs, 0 when the Python one does (not built,
+    or ``AUGBOT_KERNEL=python``)."""
+    from augbot.estimators.kalman import compiled  # noqa: PLC0415, F401 - which solver runs
+    from augbot.geometry import multilateration  # noqa: PLC0415
+
+    return 1.0 if multilateration.solver() == "c" else 0.0
+
+
+def ls_solve_us(frames: list[Any], *, python: bool = False) -> float:
+    """One warm-started 2D solve, as least_squares does it per epoch (median, µs); with
+    ``python``, the Python solver the compiled one is to the bit."""
+    from augbot.geometry.multilateration import (  # noqa: PLC0415
+        linearised_2d,
+        solve_2d,
+        solve_2d_python,
+    )
+
+    solve = solve_2d_python if python else solve_2d
 
     z = 0.15
     rows = [
@@ -42,7 +58,7 @@ def ls_solve_us(frames: list[Any]) -> float:
     times = []
     for epoch in rows:
         start = clock()
-        fix = solve_2d(epoch, last, 20)
+        fix = solve(epoch, last, 20)
         times.append(clock() - start)
         last = (fix.x, fix.y)
     return p50_us(times)

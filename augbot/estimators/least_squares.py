@@ -25,6 +25,7 @@ from pydantic import Field
 from augbot.core.settings import RobustSettings
 from augbot.estimators import Common, Estimator
 from augbot.estimators.dimensions import prior_held
+from augbot.estimators.kalman import compiled  # noqa: F401 - AUGBOT_KERNEL chooses its solver too
 from augbot.geometry.multilateration import (
     FLAT_RATIO,
     MIN_RANGES,

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from augbot.messages import AnchorRange, UwbFrame
 
@@ -25,6 +26,28 @@ CONVERGED_STEP_M = 1e-5
 SMALL_STEP_M = 1e-3
 MAX_HALVINGS = 12
 NO_ROBUST = math.inf
+
+try:  # the 2D solver compiled (_multilateration.c), where pip found a C compiler to build it
+    from augbot.geometry import _multilateration
+except ImportError:
+    _multilateration = None  # type: ignore[assignment]
+_built: Any = _multilateration
+_compiled: Any = _built
+
+
+def compiled_solver(on: bool) -> str:
+    """Whether :func:`solve_2d` runs compiled (where it was built; ``AUGBOT_KERNEL=python``
+    turns it off with the EKF's hot path, :mod:`augbot.estimators.kalman.compiled`); which
+    runs: ``"c"`` or ``"python"``."""
+    global _compiled  # noqa: PLW0603 - the one switch, for the process
+    _compiled = _built if on else None
+    return solver()
+
+
+def solver() -> str:
+    """Which 2D solver runs in this process: ``"c"`` (compiled) or ``"python"``."""
+    return "python" if _compiled is None else "c"
+
 
 Row = tuple[float, float, float, float]  # anchor x, anchor y, then (2D) dz² or (3D) z, range
 
@@ -250,8 +273,23 @@ def solve_2d(
 
     ``robust`` is the Huber threshold in metres (``inf``: plain least squares). Converged when a
     step is shorter than :data:`CONVERGED_STEP_M`, or when no fraction of a step that short lowers
-    the cost (the minimum, to within rounding).
+    the cost (the minimum, to within rounding). Compiled where it was built (:func:`solver`):
+    :func:`solve_2d_python`'s results to the bit, its exceptions too.
     """
+    if _compiled is None:
+        return solve_2d_python(rows, start, max_iterations, robust)
+    x, y = start
+    got = _compiled.solve_2d(rows, x, y, max_iterations, robust, CONVERGED_STEP_M, SMALL_STEP_M,
+                             MAX_HALVINGS)  # fmt: skip
+    if isinstance(got, str):
+        raise NoFix(got)
+    return Fix(got[0], got[1], 0.0, got[2], got[3], got[4])
+
+
+def solve_2d_python(
+    rows: Sequence[Row], start: tuple[float, float], max_iterations: int, robust: float = NO_ROBUST
+) -> Fix:
+    """:func:`solve_2d` in Python: what the compiled solver does, operation for operation."""
     x, y = start
     cost = _cost_2d(rows, x, y, robust)
     for iteration in range(1, max_iterations + 1):

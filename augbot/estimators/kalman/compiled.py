@@ -20,6 +20,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, NamedTuple
 
 from augbot.core.once import info_once
+from augbot.geometry.multilateration import compiled_solver
 
 if TYPE_CHECKING:
     import numpy as np
@@ -40,8 +41,9 @@ def choice() -> str:
     return "c" if kernel is not None and os.environ.get("AUGBOT_KERNEL") != "python" else "python"
 
 
-#: Which runs in this process (:func:`choice` at import).
+#: Which runs in this process (:func:`choice` at import); least squares' 2D solver with it.
 KERNEL = choice()
+compiled_solver(KERNEL == "c")
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,15 @@
+# The 2D range solver compiled (_multilateration.c); see augbot/geometry/multilateration.py.
+
+from collections.abc import Sequence
+
+def solve_2d(
+    rows: Sequence[Sequence[float]],
+    x: float,
+    y: float,
+    max_iterations: int,
+    robust: float,
+    converged_step: float,
+    small_step: float,
+    max_halvings: int,
+    /,
+) -> tuple[float, float, tuple[float, ...], int, float] | str: ...
