@@ -305,6 +305,7 @@ def test_sigterm_during_a_recorded_run_exits_0_with_an_indexed_file(tmp_path: Pa
     assert not RecordingReader(record).truncated
 
 
+@pytest.mark.timeout(300)  # a minute alone; twice that beside the rest of the suite on 2 cores
 def test_bench_reports_every_figure_beside_its_baseline(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "--json", "--quick"]) == 0
     figures: dict[str, Any] = json.loads(capsys.readouterr().out)

@@ -342,6 +342,46 @@ def test_the_compiled_2d_solver_is_the_python_one_to_the_last_bit() -> None:
     assert outcomes["raised"] > 20
 
 
+def test_the_compiled_3d_solver_is_the_python_one_to_the_last_bit() -> None:
+    """As the 2D one: drone rooms of 4 to 8 anchors at two heights or in one plane, with the z
+    prior and without, and wild frames; the same fix, NoFix reason or exception."""
+    rng = random.Random(4)
+
+    def value() -> float:
+        return rng.choice(WEIRD) if rng.random() < 0.05 else rng.gauss(0, 10)
+
+    outcomes: Counter[str] = Counter()
+    for trial in range(2000):
+        wild = trial % 3 == 0
+        n = rng.randint(0 if wild else 4, 8)
+        x, y, z = rng.uniform(-10, 10), rng.uniform(-10, 10), rng.uniform(0, 3)
+        plane = rng.random() < 0.3
+        rows = []
+        for _ in range(n):
+            if wild:
+                rows.append((value(), value(), value(), value()))
+                continue
+            ax, ay = rng.uniform(-15, 15), rng.uniform(-15, 15)
+            az = 2.5 if plane else rng.choice([0.2, 2.8]) + rng.gauss(0, 0.1)
+            r = math.sqrt((ax - x) ** 2 + (ay - y) ** 2 + (az - z) ** 2) + rng.gauss(0, 0.1)
+            r += rng.choice([0.0] * 8 + [rng.uniform(0, 5)])
+            rows.append((ax, ay, az, r))
+        if wild:
+            start = (value(), value(), value())
+        else:
+            start = (x + rng.gauss(0, 3), y + rng.gauss(0, 3), z + rng.gauss(0, 1))
+        prior = rng.choice([None, (1.0, 0.5), (z, 25.0)] + ([(value(), value())] if wild else []))
+        robust = rng.choice([math.inf, 0.3, 1.0])
+        args = (rows, start, rng.choice([0, 1, 3, 20, 20, 20, 20, 50]), robust, prior)
+        python = _outcome(multilateration.solve_3d_python, *args)
+        c = _outcome(multilateration.solve_3d, *args)
+        assert _same(python, c), (args, python, c)
+        outcomes[python[0] if python[0] != "no_fix" else python[1]] += 1
+    assert outcomes["fix"] > 600
+    assert outcomes["singular"] > 50 and outcomes["no_convergence"] > 50
+    assert outcomes["raised"] > 20
+
+
 def test_without_the_compiled_solver_least_squares_gives_the_same_estimates(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

@@ -99,9 +99,9 @@ def steps(*, quick: bool = False) -> list[Step]:
                 max(runs.sim_x_realtime(sim_s, one_core=True) for _ in range(2)),
             "sim_baseline_world_only_x_realtime":
                 max(runs.world_x_realtime(sim_s) for _ in range(2))}),
-        # quick: a minute of recording (enough to see each replay run, a third of the time)
+        # quick: 20 s of recording (each replay runs every part, the smoother's lags included)
         Step("replay", lambda: dict(runs.replay_figures(
-            runs.REPLAY_SECONDS * scale if not quick else 60.0,
+            runs.REPLAY_SECONDS * scale if not quick else 20.0,
             loops=runs.PARALLEL_LOOPS if not quick else runs.PARALLEL_LOOPS // 4))),
         Step("recorder and scene", lambda: dict(runs.scene_figures(max(sim_s, 30.0)))),
         Step("serial latency", lambda: dict(

@@ -1,4 +1,5 @@
-/* multilateration.py's 2D range solver (solve_2d_python and its _cost_2d), compiled.
+/* multilateration.py's range solvers (solve_2d_python, solve_3d_python and their costs),
+ * compiled.
  *
  * The same operations in the same order as the Python, so the same result to the last bit:
  * IEEE doubles, each product and sum rounded on its own (built with -ffp-contract=off: no fused
@@ -10,6 +11,9 @@
  * solve_2d(rows, x, y, max_iterations, robust, converged_step, small_step, max_halvings):
  * rows a sequence of (ax, ay, dz2, r) sequences; returns (x, y, unit, iterations, cost), unit
  * the 9-tuple of the fix's covariance per unit range variance, or the NoFix reason.
+ * solve_3d(rows, x, y, z, max_iterations, robust, has_prior, height, weight, converged_step,
+ * small_step, max_halvings): rows of (ax, ay, az, r); returns (x, y, z, unit, iterations, cost)
+ * or the NoFix reason.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -33,15 +37,17 @@ static int checked_sqrt(double x, double *out) {
     return 0;
 }
 
-/* x ** 2.0 as Python's float ** computes it: libm's pow, OverflowError where it overflows. */
-static int squared(double x, double *out) {
-    *out = pow(x, 2.0);
+/* x ** y as Python's float ** computes it: libm's pow, OverflowError where it overflows. */
+static int power(double x, double y, double *out) {
+    *out = pow(x, y);
     if (isinf(*out) && isfinite(x)) {
         PyErr_SetString(PyExc_OverflowError, "(34, 'Numerical result out of range')");
         return -1;
     }
     return 0;
 }
+
+static int squared(double x, double *out) { return power(x, 2.0, out); }
 
 /* _loss: the Huber loss of residual e at threshold c. */
 static double loss(double e, double c) {
@@ -208,14 +214,157 @@ static PyObject *solve_2d(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* _cost_3d: the sum of squared (or Huber) residuals at (x, y, z), the z prior's term added. */
+static int cost_3d(const double *rows, Py_ssize_t n, double x, double y, double z, double c,
+                   int has_prior, double height, double weight_z, double *out) {
+    double total = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const double *row = rows + 4 * i;
+        double sx, sy, sz, d, e;
+        if (squared(x - row[0], &sx) < 0 || squared(y - row[1], &sy) < 0 ||
+            squared(z - row[2], &sz) < 0 || checked_sqrt(sx + sy + sz, &d) < 0)
+            return -1;
+        e = row[3] - d;
+        total += c == INFINITY ? e * e : loss(e, c);
+    }
+    if (has_prior) {
+        double sq;
+        if (squared(height - z, &sq) < 0)
+            return -1;
+        total += weight_z * sq;
+    }
+    *out = total;
+    return 0;
+}
+
+/* _det3 of the row-major 3×3 m. */
+static double det3(const double *m) {
+    return m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) +
+           m[2] * (m[3] * m[7] - m[4] * m[6]);
+}
+
+/* _inverse3: 0, or 1 for singular (NoFix), or -1 with an exception set. */
+static int inverse3(const double *m, double *out) {
+    double det = det3(m), scale = m[0] + m[4] + m[8], cube;
+    if (power(scale, 3.0, &cube) < 0)
+        return -1;
+    if (fabs(det) <= 1e-12 * cube)
+        return 1;
+    double a = m[0], b = m[1], c = m[2], d = m[3], e = m[4], f = m[5], g = m[6], h = m[7],
+           i = m[8];
+    if (divide(e * i - f * h, det, &out[0]) < 0 || divide(c * h - b * i, det, &out[1]) < 0 ||
+        divide(b * f - c * e, det, &out[2]) < 0 || divide(f * g - d * i, det, &out[3]) < 0 ||
+        divide(a * i - c * g, det, &out[4]) < 0 || divide(c * d - a * f, det, &out[5]) < 0 ||
+        divide(d * h - e * g, det, &out[6]) < 0 || divide(b * g - a * h, det, &out[7]) < 0 ||
+        divide(a * e - b * d, det, &out[8]) < 0)
+        return -1;
+    return 0;
+}
+
+static PyObject *fix3(double x, double y, double z, const double *unit, long iteration,
+                      double cost) {
+    return Py_BuildValue("ddd(ddddddddd)ld", x, y, z, unit[0], unit[1], unit[2], unit[3], unit[4],
+                         unit[5], unit[6], unit[7], unit[8], iteration, cost);
+}
+
+static PyObject *solve3(const double *rows, Py_ssize_t n, double x, double y, double z,
+                        long max_iterations, double robust, int has_prior, double height,
+                        double weight_z, double converged, double small, long max_halvings) {
+    double cost, new_cost = 0.0, nx = x, ny = y, nz = z;
+    if (cost_3d(rows, n, x, y, z, robust, has_prior, height, weight_z, &cost) < 0)
+        return NULL;
+    for (long iteration = 1; iteration <= max_iterations; iteration++) {
+        double m[9] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, g[3] = {0.0, 0.0, 0.0};
+        if (has_prior) {
+            m[8] = weight_z;
+            g[2] = weight_z * (height - z);
+        }
+        for (Py_ssize_t i = 0; i < n; i++) {
+            const double *row = rows + 4 * i;
+            double dx = x - row[0], dy = y - row[1], dz = z - row[2], d, j[3], e, w = 1.0;
+            if (checked_sqrt(dx * dx + dy * dy + dz * dz, &d) < 0)
+                return NULL;
+            d = 1e-9 > d ? 1e-9 : d; /* max(..., 1e-9) */
+            if (divide(dx, d, &j[0]) < 0 || divide(dy, d, &j[1]) < 0 || divide(dz, d, &j[2]) < 0)
+                return NULL;
+            e = row[3] - d;
+            if (robust != INFINITY && weight(e, robust, &w) < 0)
+                return NULL;
+            for (int p = 0; p < 3; p++) {
+                g[p] += w * j[p] * e;
+                for (int q = 0; q < 3; q++)
+                    m[3 * p + q] += w * j[p] * j[q];
+            }
+        }
+        double unit[9];
+        int singular = inverse3(m, unit);
+        if (singular < 0)
+            return NULL;
+        if (singular)
+            return PyUnicode_FromString("singular");
+        double sx = unit[0] * g[0] + unit[1] * g[1] + unit[2] * g[2];
+        double sy = unit[3] * g[0] + unit[4] * g[1] + unit[5] * g[2];
+        double sz = unit[6] * g[0] + unit[7] * g[1] + unit[8] * g[2];
+        double step2 = sx * sx + sy * sy + sz * sz;
+        if (step2 < converged * converged)
+            return fix3(x + sx, y + sy, z + sz, unit, iteration, cost);
+        long halving;
+        for (halving = 0; halving < max_halvings; halving++) {
+            nx = x + sx;
+            ny = y + sy;
+            nz = z + sz;
+            if (cost_3d(rows, n, nx, ny, nz, robust, has_prior, height, weight_z, &new_cost) < 0)
+                return NULL;
+            if (new_cost <= cost)
+                break;
+            sx = sx * 0.5;
+            sy = sy * 0.5;
+            sz = sz * 0.5;
+        }
+        if (halving == max_halvings) {
+            if (step2 < small * small)
+                return fix3(x, y, z, unit, iteration, cost);
+            return PyUnicode_FromString("no_convergence");
+        }
+        x = nx;
+        y = ny;
+        z = nz;
+        cost = new_cost;
+    }
+    return PyUnicode_FromString("no_convergence");
+}
+
+static PyObject *solve_3d(PyObject *self, PyObject *args) {
+    PyObject *rows_obj;
+    double x, y, z, robust, height, weight_z, converged, small;
+    long max_iterations, max_halvings;
+    int has_prior;
+    if (!PyArg_ParseTuple(args, "Odddldpddddl", &rows_obj, &x, &y, &z, &max_iterations, &robust,
+                          &has_prior, &height, &weight_z, &converged, &small, &max_halvings))
+        return NULL;
+    if (max_halvings < 1) {
+        PyErr_SetString(PyExc_ValueError, "max_halvings must be at least 1");
+        return NULL;
+    }
+    Py_ssize_t n;
+    double *rows = read_rows(rows_obj, &n);
+    if (rows == NULL)
+        return NULL;
+    PyObject *result = solve3(rows, n, x, y, z, max_iterations, robust, has_prior, height,
+                              weight_z, converged, small, max_halvings);
+    PyMem_Free(rows);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"solve_2d", solve_2d, METH_VARARGS, "multilateration.py's solve_2d_python, compiled."},
+    {"solve_3d", solve_3d, METH_VARARGS, "multilateration.py's solve_3d_python, compiled."},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "_multilateration",
-    "multilateration.py's 2D range solver, compiled (the same results to the bit).", -1, methods,
+    "multilateration.py's range solvers, compiled (the same results to the bit).", -1, methods,
 };
 
 PyMODINIT_FUNC PyInit__multilateration(void) { return PyModule_Create(&module); }

@@ -13,3 +13,18 @@ def solve_2d(
     max_halvings: int,
     /,
 ) -> tuple[float, float, tuple[float, ...], int, float] | str: ...
+def solve_3d(
+    rows: Sequence[Sequence[float]],
+    x: float,
+    y: float,
+    z: float,
+    max_iterations: int,
+    robust: float,
+    has_prior: bool,
+    height: float,
+    weight: float,
+    converged_step: float,
+    small_step: float,
+    max_halvings: int,
+    /,
+) -> tuple[float, float, float, tuple[float, ...], int, float] | str: ...

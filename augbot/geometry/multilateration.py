@@ -361,7 +361,7 @@ def linearised_3d(rows: Sequence[Row]) -> tuple[float, float, float]:
 
 def _inverse3(m: Sequence[Sequence[float]]) -> tuple[float, ...]:
     det = _det3(m)
-    scale = sum(m[i][i] for i in range(3))
+    scale = m[0][0] + m[1][1] + m[2][2]  # not sum(), which Python 3.12 compensates
     if abs(det) <= 1e-12 * scale**3:
         raise NoFix("singular")
     (a, b, c), (d, e, f), (g, h, i) = m
@@ -398,7 +398,26 @@ def solve_3d(
     """Gauss–Newton in 3D; as :func:`solve_2d`, with ``rows`` holding anchor z, not dz². With a
     ``prior`` (height, weight) z is also pulled to that height, as one more (pseudo-)range of
     that weight: anchors in one plane then still give a fix, and its covariance says how little
-    the ranges told about z."""
+    the ranges told about z. Compiled where it was built: :func:`solve_3d_python` to the bit."""
+    if _compiled is None:
+        return solve_3d_python(rows, start, max_iterations, robust, prior)
+    x, y, z = start
+    height, weight = (0.0, 0.0) if prior is None else prior
+    got = _compiled.solve_3d(rows, x, y, z, max_iterations, robust, prior is not None, height,
+                             weight, CONVERGED_STEP_M, SMALL_STEP_M, MAX_HALVINGS)  # fmt: skip
+    if isinstance(got, str):
+        raise NoFix(got)
+    return Fix(got[0], got[1], got[2], got[3], got[4], got[5])
+
+
+def solve_3d_python(
+    rows: Sequence[Row],
+    start: tuple[float, float, float],
+    max_iterations: int,
+    robust: float = NO_ROBUST,
+    prior: ZPrior | None = None,
+) -> Fix:
+    """:func:`solve_3d` in Python: what the compiled solver does, operation for operation."""
     x, y, z = start
     cost = _cost_3d(rows, x, y, z, robust, prior=prior)
     for iteration in range(1, max_iterations + 1):
