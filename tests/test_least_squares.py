@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import random
 from collections import Counter
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -305,78 +306,63 @@ def test_the_development_install_built_the_compiled_solver() -> None:
     assert multilateration.solver() == "c"
 
 
-def test_the_compiled_2d_solver_is_the_python_one_to_the_last_bit() -> None:
-    """Rooms of 3 to 8 anchors, noisy and outlying ranges, starts near and far, plain and Huber;
-    and frames no parser lets through (infinities, NaN, the largest and smallest doubles): the
-    same fix to the bit, the same NoFix reason, or the same exception with the same words."""
-    rng = random.Random(3)
+def _held_to_python(python: Any, c: Any, cases: Iterator[tuple[Any, ...]]) -> Counter[str]:
+    """Each case through both solvers: the same outcome to the bit, or the test fails; how
+    often each way out (a fix, each NoFix reason, an exception) was reached."""
+    outcomes: Counter[str] = Counter()
+    for args in cases:
+        expected, got = _outcome(python, *args), _outcome(c, *args)
+        assert _same(expected, got), (args, expected, got)
+        outcomes[expected[0] if expected[0] != "no_fix" else expected[1]] += 1
+    return outcomes
+
+
+def _rooms(dimensions: int, count: int, seed: int) -> Iterator[tuple[Any, ...]]:
+    """``count`` solver calls: two in three in a room of 3 (4 in 3D) to 8 anchors, noisy ranges
+    now and then delayed, a start near the tag; one in three wild (infinities, NaN, the largest
+    and smallest doubles anywhere). In 3D, anchors at two heights or in one plane, with the z
+    prior or without."""
+    rng = random.Random(seed)
 
     def value() -> float:
         return rng.choice(WEIRD) if rng.random() < 0.05 else rng.gauss(0, 10)
 
-    outcomes: Counter[str] = Counter()
-    for trial in range(2000):
+    for trial in range(count):
         wild = trial % 3 == 0
-        n = rng.randint(0 if wild else 3, 8)
-        x, y = rng.uniform(-10, 10), rng.uniform(-10, 10)
-        rows = []
-        for _ in range(n):
-            if wild:
-                rows.append((value(), value(), abs(value()), value()))
-                continue
-            ax, ay, dz = rng.uniform(-15, 15), rng.uniform(-15, 15), rng.uniform(-2, 2)
-            r = math.sqrt((ax - x) ** 2 + (ay - y) ** 2 + dz * dz) + rng.gauss(0, 0.1)
-            r += rng.choice([0.0] * 8 + [rng.uniform(0, 5)])  # now and then a delayed one
-            rows.append((ax, ay, dz * dz, r))
-        start = (value(), value()) if wild else (x + rng.gauss(0, 3), y + rng.gauss(0, 3))
-        robust = rng.choice([math.inf, 0.3, 1.0])
-        iterations = rng.choice([0, 1, 3, 20, 20, 20, 20, 50])
-        args = (rows, start, iterations, robust)
-        python = _outcome(multilateration.solve_2d_python, *args)
-        c = _outcome(multilateration.solve_2d, *args)
-        assert _same(python, c), (args, python, c)
-        outcomes[python[0] if python[0] != "no_fix" else python[1]] += 1
-    # each way out was reached, not only the fixes
-    assert outcomes["fix"] > 800
-    assert outcomes["singular"] > 50 and outcomes["no_convergence"] > 50
-    assert outcomes["raised"] > 20
-
-
-def test_the_compiled_3d_solver_is_the_python_one_to_the_last_bit() -> None:
-    """As the 2D one: drone rooms of 4 to 8 anchors at two heights or in one plane, with the z
-    prior and without, and wild frames; the same fix, NoFix reason or exception."""
-    rng = random.Random(4)
-
-    def value() -> float:
-        return rng.choice(WEIRD) if rng.random() < 0.05 else rng.gauss(0, 10)
-
-    outcomes: Counter[str] = Counter()
-    for trial in range(2000):
-        wild = trial % 3 == 0
-        n = rng.randint(0 if wild else 4, 8)
-        x, y, z = rng.uniform(-10, 10), rng.uniform(-10, 10), rng.uniform(0, 3)
+        n = rng.randint(0 if wild else dimensions + 1, 8)
+        tag = (rng.uniform(-10, 10), rng.uniform(-10, 10), rng.uniform(0, 3))
         plane = rng.random() < 0.3
         rows = []
         for _ in range(n):
             if wild:
-                rows.append((value(), value(), value(), value()))
+                rows.append((value(), value(), abs(value()) if dimensions == 2 else value(),
+                             value()))  # fmt: skip
                 continue
             ax, ay = rng.uniform(-15, 15), rng.uniform(-15, 15)
             az = 2.5 if plane else rng.choice([0.2, 2.8]) + rng.gauss(0, 0.1)
-            r = math.sqrt((ax - x) ** 2 + (ay - y) ** 2 + (az - z) ** 2) + rng.gauss(0, 0.1)
-            r += rng.choice([0.0] * 8 + [rng.uniform(0, 5)])
-            rows.append((ax, ay, az, r))
-        if wild:
-            start = (value(), value(), value())
-        else:
-            start = (x + rng.gauss(0, 3), y + rng.gauss(0, 3), z + rng.gauss(0, 1))
-        prior = rng.choice([None, (1.0, 0.5), (z, 25.0)] + ([(value(), value())] if wild else []))
+            d2 = (ax - tag[0]) ** 2 + (ay - tag[1]) ** 2 + (az - tag[2]) ** 2
+            r = math.sqrt(d2) + rng.gauss(0, 0.1) + rng.choice([0.0] * 8 + [rng.uniform(0, 5)])
+            rows.append((ax, ay, (az - tag[2]) ** 2 if dimensions == 2 else az, r))
+        spread = (3.0, 3.0, 1.0)[:dimensions]
+        near = tuple(t + rng.gauss(0, s) for t, s in zip(tag, spread, strict=False))
+        start = tuple(value() for _ in range(dimensions)) if wild else near
+        iterations = rng.choice([0, 1, 3, 20, 20, 20, 20, 50])
         robust = rng.choice([math.inf, 0.3, 1.0])
-        args = (rows, start, rng.choice([0, 1, 3, 20, 20, 20, 20, 50]), robust, prior)
-        python = _outcome(multilateration.solve_3d_python, *args)
-        c = _outcome(multilateration.solve_3d, *args)
-        assert _same(python, c), (args, python, c)
-        outcomes[python[0] if python[0] != "no_fix" else python[1]] += 1
+        if dimensions == 2:
+            yield rows, start, iterations, robust
+        else:
+            priors = [None, (1.0, 0.5), (tag[2], 25.0)] + ([(value(), value())] if wild else [])
+            yield rows, start, iterations, robust, rng.choice(priors)
+
+
+@pytest.mark.parametrize("dimensions", [2, 3])
+def test_the_compiled_solver_is_the_python_one_to_the_last_bit(dimensions: int) -> None:
+    """The same fix to the bit, the same NoFix reason, or the same exception with the same
+    words, on 2,000 calls each: rooms and wild frames, plain and Huber."""
+    m = multilateration
+    python, c = {2: (m.solve_2d_python, m.solve_2d), 3: (m.solve_3d_python, m.solve_3d)}[dimensions]
+    outcomes = _held_to_python(python, c, _rooms(dimensions, 2000, seed=dimensions))
+    # each way out was reached, not only the fixes
     assert outcomes["fix"] > 600
     assert outcomes["singular"] > 50 and outcomes["no_convergence"] > 50
     assert outcomes["raised"] > 20

@@ -19,35 +19,10 @@
 #include <Python.h>
 #include <math.h>
 
-static int divide(double num, double den, double *out) {
-    if (den == 0.0) {
-        PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
-        return -1;
-    }
-    *out = num / den;
-    return 0;
-}
+#include "_python_float.h"
 
-static int checked_sqrt(double x, double *out) {
-    if (x < 0.0) {
-        PyErr_SetString(PyExc_ValueError, "math domain error");
-        return -1;
-    }
-    *out = sqrt(x);
-    return 0;
-}
-
-/* x ** y as Python's float ** computes it: libm's pow, OverflowError where it overflows. */
-static int power(double x, double y, double *out) {
-    *out = pow(x, y);
-    if (isinf(*out) && isfinite(x)) {
-        PyErr_SetString(PyExc_OverflowError, "(34, 'Numerical result out of range')");
-        return -1;
-    }
-    return 0;
-}
-
-static int squared(double x, double *out) { return power(x, 2.0, out); }
+/* x ** 2 as Python computes it (libm's pow, not x * x). */
+static int squared(double x, double *out) { return checked_pow(x, 2.0, out); }
 
 /* _loss: the Huber loss of residual e at threshold c. */
 static double loss(double e, double c) {
@@ -246,7 +221,7 @@ static double det3(const double *m) {
 /* _inverse3: 0, or 1 for singular (NoFix), or -1 with an exception set. */
 static int inverse3(const double *m, double *out) {
     double det = det3(m), scale = m[0] + m[4] + m[8], cube;
-    if (power(scale, 3.0, &cube) < 0)
+    if (checked_pow(scale, 3.0, &cube) < 0)
         return -1;
     if (fabs(det) <= 1e-12 * cube)
         return 1;

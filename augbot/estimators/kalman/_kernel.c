@@ -20,6 +20,8 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "_python_float.h"
+
 #define MAX_STATES 16
 
 /* range.py's constants, set once by configure() so that they are written in one place. */
@@ -30,24 +32,6 @@ static PyObject *configure(PyObject *self, PyObject *args) {
                           &clip_times, &floor_var, &ceiling_var))
         return NULL;
     Py_RETURN_NONE;
-}
-
-static int divide(double num, double den, double *out) {
-    if (den == 0.0) {
-        PyErr_SetString(PyExc_ZeroDivisionError, "float division by zero");
-        return -1;
-    }
-    *out = num / den;
-    return 0;
-}
-
-static int checked_sqrt(double x, double *out) {
-    if (x < 0.0) {
-        PyErr_SetString(PyExc_ValueError, "math domain error");
-        return -1;
-    }
-    *out = sqrt(x);
-    return 0;
 }
 
 /* The scalar Kalman update (update.py's scalar_update): K = P Hᵀ / variance, x + K ν,
@@ -62,16 +46,6 @@ static int update(double *s, double p[][MAX_STATES], const double *ph, Py_ssize_
         s[i] = s[i] + gain[i] * innovation;
         for (Py_ssize_t j = 0; j < n; j++)
             p[i][j] = p[i][j] - gain[i] * ph[j];
-    }
-    return 0;
-}
-
-/* pow(x, y), raising OverflowError where Python's float ** overflows. */
-static int checked_pow(double x, double y, double *out) {
-    *out = pow(x, y);
-    if (isinf(*out) && isfinite(x)) {
-        PyErr_SetString(PyExc_OverflowError, "(34, 'Numerical result out of range')");
-        return -1;
     }
     return 0;
 }
