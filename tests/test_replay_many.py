@@ -173,6 +173,40 @@ def test_ctrl_c_as_the_event_loop_is_made_stops_the_run_and_leaves_no_half_made_
     assert signal.getsignal(signal.SIGINT) is before
 
 
+class CtrlCAsItCloses(asyncio.SelectorEventLoop):
+    """An event loop that Ctrl-C reaches as it closes."""
+
+    def close(self) -> None:
+        super().close()
+        os.kill(os.getpid(), signal.SIGINT)  # closed, not yet out of its close
+
+
+class CtrlCAtClosePolicy(asyncio.DefaultEventLoopPolicy):
+    def new_event_loop(self) -> asyncio.AbstractEventLoop:
+        return CtrlCAsItCloses()
+
+
+def test_ctrl_c_as_the_event_loop_closes_is_a_stop_not_an_error(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The run has ended, the loop is closing: the Ctrl-C still stops (the caller keeps no output
+    and starts no more), and is no RuntimeError of a closed loop raised inside its closing."""
+    unraisable: list[object] = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+
+    async def work() -> int:
+        return 0
+
+    asyncio.set_event_loop_policy(CtrlCAtClosePolicy())
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            batch.run_stopping_on_ctrl_c(work)
+        gc.collect()
+    finally:
+        asyncio.set_event_loop_policy(None)
+    assert unraisable == []
+
+
 def test_a_second_ctrl_c_lets_the_run_s_clean_up_finish() -> None:
     """Before: the second Ctrl-C was a KeyboardInterrupt in the middle of the run's clean-up
     (a recorder's last chunk, a partial output's removal)."""

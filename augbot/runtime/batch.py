@@ -287,9 +287,10 @@ def run_stopping_on_ctrl_c(main: Callable[[], Coroutine[Any, Any, T]]) -> T:
 
     def on_ctrl_c(signum: int, frame: object) -> None:
         nonlocal stopped
-        if not stopped and running is not None:
+        if not stopped and running is not None and not running[1].done():
             loop, task = running
-            loop.call_soon_threadsafe(task.cancel)  # wakes the loop in its wait, too
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                loop.call_soon_threadsafe(task.cancel)  # wakes the loop in its wait, too
         stopped = True
 
     previous = signal.signal(signal.SIGINT, on_ctrl_c)
