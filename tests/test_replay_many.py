@@ -116,6 +116,26 @@ def test_a_temporary_directory_too_long_for_the_forkserver_spawns_the_workers(
     assert batch.pool_context().get_start_method() == "forkserver"
 
 
+def test_what_a_worker_logs_reads_as_the_command_s_own_lines(tmp_path: Path) -> None:
+    """Before: a worker had no handler, so Python's last resort printed its warnings bare (no
+    level, no logger, no time): ``run1.mcap holds no config; replaying with ...``."""
+    from augbot.bench.runs import _sim_recording  # noqa: PLC0415 - a recording with no config
+
+    sources = [tmp_path / "run1.mcap", tmp_path / "run2.mcap"]
+    for source in sources:
+        _sim_recording(source, 2.0)
+    folder = tmp_path / "out"
+    folder.mkdir()
+    process = augbot_process("replay", *map(str, sources), "--out-dir", str(folder),
+                             "--workers", "2", "--no-progress",
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 0, err
+    said = [line for line in err.splitlines() if "holds no config" in line]
+    assert len(said) == 2, err
+    assert all(" WARNING augbot.runtime.batch: " in line for line in said), said
+
+
 def worker_pid() -> int:
     return os.getpid()
 

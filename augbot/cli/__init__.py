@@ -27,7 +27,7 @@ from augbot.cli.common import (
     EXIT_USAGE,
 )
 from augbot.cli.runs import expand_time
-from augbot.core.progress import LogHandler
+from augbot.core.progress import log_to_stderr
 from augbot.errors import AugbotError, ConfigError, RecordingError
 
 __all__ = [
@@ -98,19 +98,7 @@ def _log_level(args: argparse.Namespace) -> str:
 
 def setup_logging(level: str) -> None:
     """One stderr handler on the ``augbot`` logger; no timestamps under journald (it adds them)."""
-    under_journald = "JOURNAL_STREAM" in os.environ or "INVOCATION_ID" in os.environ
-    fmt = "%(levelname)s %(name)s: %(message)s"
-    if not under_journald:
-        fmt = "%(asctime)s " + fmt
-    root = logging.getLogger("augbot")
-    for handler in list(root.handlers):
-        if getattr(handler, "_augbot", False):
-            root.removeHandler(handler)
-    handler = LogHandler(sys.stderr)  # never over the progress line
-    handler.setFormatter(logging.Formatter(fmt))
-    handler._augbot = True  # type: ignore[attr-defined]
-    root.addHandler(handler)
-    root.setLevel(level.upper())
+    log_to_stderr(level)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -9,6 +9,7 @@ of the work, so journald is not flooded.
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -127,3 +128,22 @@ class LogHandler(logging.StreamHandler):  # type: ignore[type-arg]
         active.clear()
         super().emit(record)
         active.redraw()
+
+
+def log_to_stderr(level: str | int) -> None:
+    """One stderr handler (:class:`LogHandler`) on the ``augbot`` logger, at ``level``; no
+    timestamps under journald (it adds them). The command's, and a pool worker's (whose lines
+    then read as the command's own)."""
+    under_journald = "JOURNAL_STREAM" in os.environ or "INVOCATION_ID" in os.environ
+    fmt = "%(levelname)s %(name)s: %(message)s"
+    if not under_journald:
+        fmt = "%(asctime)s " + fmt
+    root = logging.getLogger("augbot")
+    for handler in list(root.handlers):
+        if getattr(handler, "_augbot", False):
+            root.removeHandler(handler)
+    handler = LogHandler(sys.stderr)  # never over the progress line
+    handler.setFormatter(logging.Formatter(fmt))
+    handler._augbot = True  # type: ignore[attr-defined]
+    root.addHandler(handler)
+    root.setLevel(level.upper() if isinstance(level, str) else level)

@@ -40,6 +40,7 @@ from typing import Any, TypeVar
 from augbot.config import Config, load_config
 from augbot.core.once import info_once
 from augbot.core.parts import Options
+from augbot.core.progress import log_to_stderr
 from augbot.errors import AugbotError, RecordingError
 from augbot.recording import RecordingReader
 from augbot.recording.files import rotated_parts
@@ -228,8 +229,9 @@ def pool_worker(parent: Connection | None = None, level: int | None = None) -> N
     lines (the parent says those)."""
     _worker["pooled"] = True
     signal.signal(signal.SIGINT, _ctrl_c_between_work)
-    if level is not None:
-        logging.getLogger("augbot").setLevel(max(level, logging.WARNING))
+    # its lines as the command's own (a started worker has no handler: Python's last resort
+    # would print each message bare, with no level, no logger and no time)
+    log_to_stderr(max(level or logging.WARNING, logging.WARNING))
     if parent is not None:
         threading.Thread(target=_orphaned, args=(parent,), name="augbot-pool-parent",
                          daemon=True).start()  # fmt: skip
