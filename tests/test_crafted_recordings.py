@@ -300,6 +300,7 @@ def crafted(base: Path, folder: Path) -> dict[str, Path]:
     return out
 
 
+@pytest.mark.timeout(300)  # 35-65 s beside the rest of the suite on 2 cores
 def test_every_crafted_recording_replays_evaluates_and_recovers_within_500_mb(
     base: Path, tmp_path: Path
 ) -> None:

@@ -278,6 +278,7 @@ async def stalled_client(port: int, connected: asyncio.Event, hold_s: float) -> 
         await asyncio.sleep(hold_s)
 
 
+@pytest.mark.timeout(300)  # 32 s of a paced run and its twin: about 50 s
 def test_a_client_that_stops_reading_changes_no_estimate_and_no_recording(
     tmp_path: Path,
 ) -> None:

@@ -423,6 +423,7 @@ def test_a_layout_that_fixes_nothing_is_refused(positions: list[list[float]], wh
 PROBE_BYTES = 12_345
 
 
+@pytest.mark.timeout(300)  # 25-85 s beside the rest of the suite on 2 cores
 def test_10000_hostile_layouts_are_each_answered_and_a_good_one_applied(
     broker: Mosquitto, tmp_path: Path
 ) -> None:

@@ -317,6 +317,7 @@ def test_the_shipped_platform_study_runs_and_writes_its_outputs(
         assert [float(row[k]) for k in STATS] == [expected[k] for k in STATS], row["estimator"]
 
 
+@pytest.mark.timeout(300)  # 35-50 s beside the rest of the suite on 2 cores
 def test_the_shipped_trolley_study_runs_on_a_window_and_calibration_helps(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -175,6 +175,7 @@ def test_an_anchor_moved_halfway_is_named(laps: tuple[Path, Path], tmp_path: Pat
     assert len(named) == 1 and named[0].startswith("A2 is inconsistent"), result["warnings"]
 
 
+@pytest.mark.timeout(300)  # 40-55 s beside the rest of the suite on 2 cores
 def test_the_trolley_s_anchors_within_15_cm_of_the_dataset_s_table(tmp_path: Path) -> None:
     """No ground truth used (there is none in the data): the frame fixed by three anchors'
     relations, each link's range bias solved for; compared after the best rigid alignment with
