@@ -4,6 +4,7 @@ output the replay of that file alone; a file that fails is named and stops nothi
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import gc
 import logging
 import os
@@ -14,6 +15,7 @@ import sys
 import tempfile
 import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -149,17 +151,41 @@ def interruptible_work() -> str:
         return "ran"
 
 
-class CtrlCInItsMaking(asyncio.SelectorEventLoop):
-    """An event loop that Ctrl-C reaches while it is being made."""
+class CtrlCLoop(asyncio.SelectorEventLoop):
+    """An event loop that Ctrl-C reaches while it is being made (``at = "making"``) or as it
+    closes (``"closing"``)."""
+
+    at = "making"
 
     def __init__(self) -> None:
-        os.kill(os.getpid(), signal.SIGINT)
+        if self.at == "making":
+            os.kill(os.getpid(), signal.SIGINT)
         super().__init__()
 
+    def close(self) -> None:
+        super().close()
+        if self.at == "closing":  # closed, not yet out of its close
+            os.kill(os.getpid(), signal.SIGINT)
 
-class CtrlCPolicy(asyncio.DefaultEventLoopPolicy):
-    def new_event_loop(self) -> asyncio.AbstractEventLoop:
-        return CtrlCInItsMaking()
+
+@contextlib.contextmanager
+def ctrl_c_in_the_loop(at: str, monkeypatch: pytest.MonkeyPatch) -> Iterator[list[object]]:
+    """Every event loop made meanwhile a :class:`CtrlCLoop`; what Python could only print as
+    unraisable (an exception in a ``__del__``), collected."""
+    unraisable: list[object] = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    monkeypatch.setattr(CtrlCLoop, "at", at)
+    policy = asyncio.DefaultEventLoopPolicy()
+    policy.new_event_loop = CtrlCLoop  # type: ignore[method-assign]
+    asyncio.set_event_loop_policy(policy)
+    try:
+        yield unraisable
+    finally:
+        asyncio.set_event_loop_policy(None)
+
+
+async def no_work() -> int:
+    return 0
 
 
 def test_ctrl_c_as_the_event_loop_is_made_stops_the_run_and_leaves_no_half_made_loop(
@@ -169,8 +195,6 @@ def test_ctrl_c_as_the_event_loop_is_made_stops_the_run_and_leaves_no_half_made_
     the loop's making, and the half-made loop printed a traceback when it was collected
     (``'_UnixSelectorEventLoop' object has no attribute '_thread_id'``), with a coroutine
     never awaited."""
-    unraisable: list[object] = []
-    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
     began = []
 
     async def work() -> int:
@@ -178,32 +202,18 @@ def test_ctrl_c_as_the_event_loop_is_made_stops_the_run_and_leaves_no_half_made_
         return 0
 
     before = signal.getsignal(signal.SIGINT)
-    asyncio.set_event_loop_policy(CtrlCPolicy())
-    try:
-        with warnings.catch_warnings(record=True) as warned:
-            warnings.simplefilter("always")
-            with pytest.raises(KeyboardInterrupt):
-                batch.run_stopping_on_ctrl_c(work)
-            gc.collect()
-    finally:
-        asyncio.set_event_loop_policy(None)
+    with (
+        ctrl_c_in_the_loop("making", monkeypatch) as unraisable,
+        warnings.catch_warnings(record=True) as warned,
+    ):
+        warnings.simplefilter("always")
+        with pytest.raises(KeyboardInterrupt):
+            batch.run_stopping_on_ctrl_c(work)
+        gc.collect()
     assert unraisable == []
     assert [str(w.message) for w in warned] == []
     assert began == []  # cancelled before it began
     assert signal.getsignal(signal.SIGINT) is before
-
-
-class CtrlCAsItCloses(asyncio.SelectorEventLoop):
-    """An event loop that Ctrl-C reaches as it closes."""
-
-    def close(self) -> None:
-        super().close()
-        os.kill(os.getpid(), signal.SIGINT)  # closed, not yet out of its close
-
-
-class CtrlCAtClosePolicy(asyncio.DefaultEventLoopPolicy):
-    def new_event_loop(self) -> asyncio.AbstractEventLoop:
-        return CtrlCAsItCloses()
 
 
 def test_ctrl_c_as_the_event_loop_closes_is_a_stop_not_an_error(
@@ -211,19 +221,10 @@ def test_ctrl_c_as_the_event_loop_closes_is_a_stop_not_an_error(
 ) -> None:
     """The run has ended, the loop is closing: the Ctrl-C still stops (the caller keeps no output
     and starts no more), and is no RuntimeError of a closed loop raised inside its closing."""
-    unraisable: list[object] = []
-    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
-
-    async def work() -> int:
-        return 0
-
-    asyncio.set_event_loop_policy(CtrlCAtClosePolicy())
-    try:
+    with ctrl_c_in_the_loop("closing", monkeypatch) as unraisable:
         with pytest.raises(KeyboardInterrupt):
-            batch.run_stopping_on_ctrl_c(work)
+            batch.run_stopping_on_ctrl_c(no_work)
         gc.collect()
-    finally:
-        asyncio.set_event_loop_policy(None)
     assert unraisable == []
 
 
