@@ -29,7 +29,7 @@ def uwb_frames(count: int, seed: int = 1, tags: int = 1) -> list[Any]:
 
 
 def ls_solver_compiled() -> float:
-    """1 when least squares' compiled 2D solver runs, 0 when the Python one does (not built,
+    """1 when least squares' compiled solvers run, 0 when the Python ones do (not built,
     or ``AUGBOT_KERNEL=python``)."""
     from augbot.estimators.kalman import compiled  # noqa: PLC0415, F401 - which solver runs
     from augbot.geometry import multilateration  # noqa: PLC0415

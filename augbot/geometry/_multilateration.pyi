@@ -1,4 +1,4 @@
-# The 2D range solver compiled (_multilateration.c); see augbot/geometry/multilateration.py.
+# The range solvers compiled (_multilateration.c); see augbot/geometry/multilateration.py.
 
 from collections.abc import Sequence
 
@@ -12,7 +12,7 @@ def solve_2d(
     small_step: float,
     max_halvings: int,
     /,
-) -> tuple[float, float, tuple[float, ...], int, float] | str: ...
+) -> tuple[float, float, float, tuple[float, ...], int, float] | str: ...
 def solve_3d(
     rows: Sequence[Sequence[float]],
     x: float,

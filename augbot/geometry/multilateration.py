@@ -27,7 +27,7 @@ SMALL_STEP_M = 1e-3
 MAX_HALVINGS = 12
 NO_ROBUST = math.inf
 
-try:  # the 2D solver compiled (_multilateration.c), where pip found a C compiler to build it
+try:  # the solvers compiled (_multilateration.c), where pip found a C compiler to build them
     from augbot.geometry import _multilateration
 except ImportError:
     _multilateration = None  # type: ignore[assignment]
@@ -36,16 +36,16 @@ _compiled: Any = _built
 
 
 def compiled_solver(on: bool) -> str:
-    """Whether :func:`solve_2d` runs compiled (where it was built; ``AUGBOT_KERNEL=python``
-    turns it off with the EKF's hot path, :mod:`augbot.estimators.kalman.compiled`); which
-    runs: ``"c"`` or ``"python"``."""
+    """Whether :func:`solve_2d` and :func:`solve_3d` run compiled (where they were built;
+    ``AUGBOT_KERNEL=python`` turns them off with the EKF's hot path,
+    :mod:`augbot.estimators.kalman.compiled`); which run: ``"c"`` or ``"python"``."""
     global _compiled  # noqa: PLW0603 - the one switch, for the process
     _compiled = _built if on else None
     return solver()
 
 
 def solver() -> str:
-    """Which 2D solver runs in this process: ``"c"`` (compiled) or ``"python"``."""
+    """Which solvers run in this process: ``"c"`` (compiled) or ``"python"``."""
     return "python" if _compiled is None else "c"
 
 
@@ -283,7 +283,7 @@ def solve_2d(
                              MAX_HALVINGS)  # fmt: skip
     if isinstance(got, str):
         raise NoFix(got)
-    return Fix(got[0], got[1], 0.0, got[2], got[3], got[4])
+    return Fix(*got)
 
 
 def solve_2d_python(
@@ -407,7 +407,7 @@ def solve_3d(
                              weight, CONVERGED_STEP_M, SMALL_STEP_M, MAX_HALVINGS)  # fmt: skip
     if isinstance(got, str):
         raise NoFix(got)
-    return Fix(got[0], got[1], got[2], got[3], got[4], got[5])
+    return Fix(*got)
 
 
 def solve_3d_python(

@@ -41,7 +41,7 @@ def choice() -> str:
     return "c" if kernel is not None and os.environ.get("AUGBOT_KERNEL") != "python" else "python"
 
 
-#: Which runs in this process (:func:`choice` at import); least squares' 2D solver with it.
+#: Which runs in this process (:func:`choice` at import); least squares' solvers with it.
 KERNEL = choice()
 compiled_solver(KERNEL == "c")
 
