@@ -42,18 +42,30 @@ venv_flags=""
 [ "$on_pi" = true ] && venv_flags="--system-site-packages"  # to see python3-lgpio
 # shellcheck disable=SC2086 # an empty flag list is wanted
 [ -x .venv/bin/python ] || python3 -m venv $venv_flags .venv
-.venv/bin/python -m pip install -q --upgrade pip
-if [ "$runtime" = true ]; then
-    .venv/bin/python -m pip install -q '.[live]'
+# uv (from PyPI, a wheel only: never built here) installs the same packages as pip, compiled to
+# bytecode as pip does them, in a fraction of the time: the development install 42 s against
+# 2 min on this 2-core machine, measured 2026-12-18; where it has no wheel (a 32-bit Pi Zero's
+# armv6), pip does the work
+if .venv/bin/python -m pip install -q --only-binary=:all: uv >/dev/null 2>&1; then
+    pip_install() { .venv/bin/uv pip install -q --compile-bytecode --python .venv/bin/python "$@"; }
 else
-    .venv/bin/python -m pip install -q -e '.[dev]'
+    .venv/bin/python -m pip install -q --upgrade pip
+    pip_install() { .venv/bin/python -m pip install -q "$@"; }
+fi
+if [ "$runtime" = true ]; then
+    pip_install '.[live]'
+    .venv/bin/python -m pip uninstall -q -y uv >/dev/null 2>&1 || true  # not the robot's
+else
+    pip_install -e '.[dev]'
     # augbot's own modules compiled to bytecode, as pip compiles what it installs (an editable
     # install points at this checkout, which it leaves alone): where PYTHONDONTWRITEBYTECODE is
     # set, as on many containers and CI machines, nothing else caches them, and every process
     # of the suite would compile each module it imports anew (a third of a second of CPU each)
     .venv/bin/python -m compileall -q -j 0 augbot >/dev/null
 fi
-built="$(.venv/bin/python -c 'from augbot.estimators.kalman import compiled
+# -P: the installed augbot, not this checkout's sources (which a --runtime install leaves as
+# they are, without the compiled parts it built into .venv)
+built="$(.venv/bin/python -P -c 'from augbot.estimators.kalman import compiled
 from augbot.geometry import multilateration
 print(compiled.KERNEL + multilateration.solver())')"
 if [ "$built" = cc ]; then
