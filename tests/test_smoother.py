@@ -15,6 +15,7 @@ from augbot.cli import main
 from augbot.config import load_config
 from augbot.estimators import enabled_estimators
 from augbot.estimators.ekf import Ekf
+from augbot.estimators.filter_bank import packed, packed_matrix
 from augbot.estimators.smoother import EkfSmoothed
 from augbot.messages import Estimate
 from tests.conftest import CONFIGS
@@ -170,3 +171,53 @@ def test_a_trace_that_cannot_be_smoothed_is_counted_not_dropped_quietly() -> Non
     trace[10].predicted_cov = bytes(len(trace[10].predicted_cov))
     assert smoother.finish() == []
     assert smoother.rejected["unsmoothed"] == 50  # every forward estimate, said
+
+
+def test_each_gain_is_computed_once_and_kept_gains_smooth_to_the_same_bits(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A step the fixed-lag smoother holds is in two passes; its gain needs no smoothed value,
+    so it is computed in the first and kept (before: inverted and multiplied in both)."""
+    import numpy as np  # noqa: PLC0415
+
+    config = holonomic()
+    smoother = EkfSmoothed.from_config(config)
+    frames = walk(5)[:150]  # 15 s: under two lags, all still held
+    for f, _ in frames[:100]:
+        assert smoother.update(f) == []
+    (part,) = smoother.smoothers.values()
+    (trace,) = (part.bank.traces or {})["t"]
+
+    def as_a_flush_has_it() -> None:  # the step being filtered: its values so far
+        live = part.bank.current("t")
+        assert live is not None
+        trace[-1].state, trace[-1].cov = packed(live.state), packed_matrix(live.cov)
+
+    as_a_flush_has_it()
+    inverted: list[int] = []
+    inverse = np.linalg.inv
+
+    def counted(a: np.ndarray) -> np.ndarray:
+        inverted.append(len(a))
+        return inverse(a)
+
+    monkeypatch.setattr(np.linalg, "inv", counted)
+    first = part._smoothed(list(trace))
+    assert inverted == [len(trace) - 1]
+    assert all(s.gain is not None for s in trace[:-1]) and trace[-1].gain is None
+    again = part._smoothed(list(trace))
+    assert inverted == [len(trace) - 1]  # nothing inverted anew
+    for s in trace:
+        s.gain = None
+    assert part._smoothed(list(trace)) == again == first  # the same estimates, exactly
+
+    held = len(trace)
+    trace[-1].state = trace[-1].cov = None
+    for f, _ in frames[100:]:
+        assert smoother.update(f) == []
+    as_a_flush_has_it()
+    later = part._smoothed(list(trace))
+    assert inverted[-1] == len(trace) - held  # only the steps traced since
+    for s in trace:
+        s.gain = None
+    assert part._smoothed(list(trace)) == later

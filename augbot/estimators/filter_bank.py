@@ -93,6 +93,10 @@ class Step:
     cov: bytes | None = None
     #: The estimates the forward filter published at this step.
     published: list[Estimate] | None = None
+    #: The smoother's gain ``C_k = P_k|k F_k+1ᵀ P_k+1|k⁻¹`` from this step to the next, packed,
+    #: once computed: it needs no smoothed value, so a step the fixed-lag smoother holds through
+    #: two passes has it computed once.
+    gain: bytes | None = None
 
 
 def robust_gate(settings: EkfConfig, rejected: Counter[str]) -> RobustGate:

@@ -295,40 +295,65 @@ class Smoother:
         p = _stacked([s.cov for s in steps if s.cov is not None], n, n)
         states, covariances = x, p
         if len(steps) > 1:
-            # the gains C_k = P_k|k F_k+1ᵀ P_k+1|k⁻¹ need no smoothed value: all at once
-            f = _stacked([s.transition for s in steps[1:] if s.transition is not None], n, n)
             pred_x = _stacked([s.predicted_state for s in steps[1:]], n)
             pred_p = _stacked([s.predicted_cov for s in steps[1:]], n, n)
             try:
-                gains = p[:-1] @ np.transpose(f, (0, 2, 1)) @ np.linalg.inv(pred_p)
+                gains = _gains(steps, p, pred_p, n)
             except np.linalg.LinAlgError:
                 return self._unsmoothed(trace, emit)
             backward = compiled.compiled_backward(backward_python) or backward_python
             states, covariances = backward(compiled.Trace(gains, x, p, pred_x, pred_p, angles))
+        return self._estimates(steps[:emit], states[:emit], covariances[:emit])
+
+    def _estimates(
+        self, steps: list[Step], states: np.ndarray, covariances: np.ndarray
+    ) -> list[tuple[Estimate, Estimate | None]]:
+        """Each step's published estimates beside their smoothed ones, from its smoothed state
+        and covariance (the numbers read out of the arrays all at once, exactly)."""
+        angles, index = self.bank.angles, self.bank.position_index
+        finite = np.isfinite(states).all(axis=1).tolist()
+        xy = states[:, :2].tolist()
+        z = states[:, index[2]].tolist() if len(index) == 3 else None
+        yaws = states[:, angles[0]].tolist() if angles else None
+        blocks = covariances[:, index][:, :, index].tolist()
         out: list[tuple[Estimate, Estimate | None]] = []
-        index = bank.position_index
-        for step, state, cov in zip(steps[:emit], states[:emit], covariances[:emit], strict=True):
+        for k, step in enumerate(steps):
             if not step.published:
                 continue
-            if not np.all(np.isfinite(state)):
+            if not finite[k]:
                 out += self._unsmoothed([step], None)
                 continue
-            block = [[float(cov[i, j]) for j in index] for i in index]
+            block = blocks[k]
             covariance: tuple[float, ...]
-            if len(index) == 3:
-                position = Point(float(state[0]), float(state[1]), float(state[index[2]]))
+            if z is not None:
+                position = Point(xy[k][0], xy[k][1], z[k])
                 covariance = tuple(v for row in block for v in row)
             else:
-                position = Point(float(state[0]), float(state[1]), self.height)
+                position = Point(xy[k][0], xy[k][1], self.height)
                 (a, b), (c, d) = block
                 covariance = (a, b, 0.0, c, d, 0.0, 0.0, 0.0, 0.0)
-            yaw = float(state[angles[0]]) if angles else None
+            yaw = yaws[k] if yaws is not None else None
             out.extend(
                 (f, replace(f, estimator=NAME, position=position, covariance=covariance,
                             yaw_rad=None if f.yaw_rad is None else yaw))
                 for f in step.published
             )  # fmt: skip
         return out
+
+
+def _gains(steps: list[Step], p: np.ndarray, pred_p: np.ndarray, n: int) -> np.ndarray:
+    """The gains C_k = P_k|k F_k+1ᵀ P_k+1|k⁻¹ of every step but the last (``p`` the steps'
+    filtered covariances, ``pred_p`` the predicted ones of all but the first). They need no
+    smoothed value, and neither changes once the next step is traced: each is computed once,
+    all those not yet computed at once, and kept on its step (a step is smoothed twice, in the
+    pass that emits the half before it and in the one that emits it)."""
+    first = next((k for k, s in enumerate(steps[:-1]) if s.gain is None), len(steps) - 1)
+    if first < len(steps) - 1:
+        f = _stacked([s.transition for s in steps[first + 1 :] if s.transition is not None], n, n)
+        new = p[first:-1] @ np.transpose(f, (0, 2, 1)) @ np.linalg.inv(pred_p[first:])
+        for step, gain in zip(steps[first:-1], new, strict=True):
+            step.gain = gain.tobytes()
+    return _stacked([s.gain for s in steps[:-1] if s.gain is not None], n, n)
 
 
 def backward_python(trace: compiled.Trace) -> tuple[np.ndarray, np.ndarray]:
