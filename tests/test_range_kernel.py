@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import math
 import random
+from array import array
 from collections import Counter
 from dataclasses import dataclass
 
@@ -24,15 +25,21 @@ from augbot.cli import main
 from augbot.config import load_config
 from augbot.core import once
 from augbot.estimators import Common, smoother
-from augbot.estimators.differential_drive import DifferentialDriveFilters, _jacobian
+from augbot.estimators.differential_drive import (
+    COMPASS_BIAS_MAX,
+    CompassCheck,
+    DifferentialDriveFilters,
+    _jacobian,
+)
 from augbot.estimators.ekf import Ekf, EkfConfig
 from augbot.estimators.filter_bank import Filter as BankFilter
-from augbot.estimators.filter_bank import packed_matrix
+from augbot.estimators.filter_bank import Step, packed_matrix
 from augbot.estimators.holonomic import HolonomicFilters
 from augbot.estimators.kalman import compiled
 from augbot.estimators.kalman import range as range_model
 from augbot.estimators.kalman.noise import RangeNoise
 from augbot.estimators.kalman.update import RobustGate, scalar_update, spreads, update_rows
+from augbot.messages import ImuSample, Quaternion, Vector3
 from tests.conftest import CONFIGS
 from tests.test_cli import estimates
 
@@ -543,3 +550,63 @@ def test_on_non_finite_and_extreme_values_the_compiled_kernel_is_the_python_one(
             outcomes[python[0]] += 1
     assert outcomes["raised"] > 100  # the exceptions were reached, not only the numbers
     assert outcomes["returned"] > 5000
+
+
+def _imu_step(bank, state, cov, trace, trusted, dt_ns, yaw, accel) -> tuple:
+    """One IMU sample through the differential-drive bank's ``_imu`` (the compass trusted or
+    not, the filter traced or not): the filter, its trace, the old state list (predicted in
+    place) and the counters after it."""
+    for kept in (bank._filters, bank._compass, bank._last_yaw, bank.rejected):
+        kept.clear()
+    f = BankFilter(list(state), [list(r) for r in cov], 10**9, trace=copy.deepcopy(trace))
+    bank._filters["t"] = f
+    check = CompassCheck()
+    check.trusted = trusted
+    bank._compass["t"] = check
+    old = f.state
+    turned = Quaternion(0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+    sample = ImuSample(10**9 + dt_ns, "t", turned, Vector3(0, 0, 0), Vector3(accel, 0, 0))
+    bank._imu(sample)
+    # the packed doubles as numbers (a NaN's sign is not arithmetic: C and Python may differ)
+    steps = [[s.stamp_ns, *(None if b is None else array("d", b).tolist() for b in (
+              s.transition, s.predicted_state, s.predicted_cov, s.state, s.cov))]
+             for s in f.trace or ()]  # fmt: skip
+    return f.state, f.cov, f.stamp_ns, steps, list(old), dict(bank.rejected)
+
+
+def test_the_compiled_imu_step_is_the_python_one_to_the_last_bit(monkeypatch):
+    """The differential-drive model's IMU sample in one compiled call (prediction, the smoother's
+    trace, the compass's update and its offset's bound) against the Python's steps: the same
+    filter, trace and counters, or the same exception, on ordinary and on extreme values."""
+    rng = random.Random(12)
+    banks = [_banks("drive", offset, extra) for offset in (False, True) for extra in (False, True)]
+    outcomes = Counter[str]()
+
+    def value(weird: float) -> float:
+        return rng.choice(WEIRD) if rng.random() < weird else rng.gauss(0, 2)
+
+    for trial in range(1200):
+        bank = banks[trial % len(banks)]
+        weird = 0.0 if trial % 3 else 0.03
+        start = random_filter(rng, bank.n)
+        state = [v if rng.random() >= weird else rng.choice(WEIRD) for v in start.state]
+        state[2] = rng.uniform(-10, 10) if rng.random() >= weird else rng.choice(WEIRD)
+        cov = [[v if rng.random() >= weird else rng.choice(WEIRD) for v in row]
+               for row in start.cov]  # fmt: skip
+        if bank.bias_index is not None and trial % 5 == 0:
+            state[bank.bias_index] = rng.choice([-1.0, 1.0]) * rng.uniform(0.3, 1.0)  # held
+        trace = rng.choice([None, [], [Step(b"", b"", b"", 10**9)]])
+        dt_ns = rng.choice([0, 1, 20_000_000, 100_000_000, 2_000_000_000, -1_000])
+        yaw = value(weird) if trial % 7 else rng.choice(WEIRD)
+        args = (bank, state, cov, trace, trial % 4 != 0, dt_ns, yaw, value(weird))
+        python, c = _both(monkeypatch, _imu_step, *args)
+        # repr: each float to the bit (-0.0 apart from 0.0), a NaN as NaN; and quick
+        assert repr(python) == repr(c), (trial, python[:4], c[:4])
+        outcomes[python[0]] += 1
+        if python[0] == "returned":
+            outcomes["traced"] += bool(python[4])
+            outcomes["held"] += any(abs(v) == COMPASS_BIAS_MAX for v in python[1][5:])
+    assert outcomes["raised"] > 15
+    assert outcomes["returned"] > 1000
+    assert outcomes["traced"] > 250
+    assert outcomes["held"] > 10

@@ -51,6 +51,7 @@ from augbot.estimators.filter_bank import (
     start_covariance,
     trace_predict,
     trace_predicted,
+    trace_stepped,
 )
 from augbot.estimators.holonomic import INITIAL_OFFSET_STD
 from augbot.estimators.kalman import compiled
@@ -245,7 +246,6 @@ class DifferentialDriveFilters(FilterBank):
         # travel and a body moving sideways look alike, and the offset learnt is kept small
         check.reading(yaw)
         f = self._filters.get(sample.tag_id)
-        b = self.bias_index
         if check.trusted:
             self._last_yaw[sample.tag_id] = yaw
         if f is None:
@@ -254,16 +254,55 @@ class DifferentialDriveFilters(FilterBank):
             self.rejected[why] += 1
             self.forget(sample.tag_id)  # the next UWB frame starts it afresh
             return
-        if not self._predict(f, sample.stamp_ns, sample.linear_acceleration.x):
-            return
-        if check.trusted:
-            heading_update(f, yaw, index=HEADING, noise=self.heading_var, bias=b)
-            if b is not None and abs(f.state[b]) > COMPASS_BIAS_MAX:
-                # beyond a mounting error: held at the bound (a body carried sideways is not a
-                # compass turned 90°, and this model is not to fit it by turning its compass)
-                f.state[b] = math.copysign(COMPASS_BIAS_MAX, f.state[b])
+        accel = sample.linear_acceleration.x
+        fused = yaw if check.trusted else None
+        if compiled.KERNEL == "c" and self.n <= compiled.MAX_STATES:
+            if not self._imu_compiled(f, sample.stamp_ns, accel, fused):
+                return
         else:
+            if not self._predict(f, sample.stamp_ns, accel):
+                return
+            if fused is not None:
+                self._fuse_compass(f, fused)
+        if fused is None:
             self.rejected["compass_unused"] += 1
+
+    def _fuse_compass(self, f: Filter, yaw: float) -> None:
+        """The compass's ``yaw`` applied to the heading (and its own offset, when a state)."""
+        b = self.bias_index
+        heading_update(f, yaw, index=HEADING, noise=self.heading_var, bias=b)
+        if b is not None and abs(f.state[b]) > COMPASS_BIAS_MAX:
+            # beyond a mounting error: held at the bound (a body carried sideways is not a
+            # compass turned 90°, and this model is not to fit it by turning its compass)
+            f.state[b] = math.copysign(COMPASS_BIAS_MAX, f.state[b])
+
+    def _imu_compiled(
+        self, f: Filter, stamp_ns: int, accel: float | None, yaw: float | None
+    ) -> bool:
+        """:meth:`_predict` and :meth:`_fuse_compass` (``yaw`` None: no compass) in one compiled
+        call, to the same bits; where they would raise, they run (and raise) themselves."""
+        kernel = compiled.kernel
+        assert kernel is not None
+        if stamp_ns < f.stamp_ns:
+            self.rejected["out_of_order"] += 1
+            return False
+        o, b = self.offset_index, self.bias_index
+        done = kernel.drive_imu(
+            f.state, f.cov, (stamp_ns - f.stamp_ns) / 1e9, self.use_accel and accel is not None,
+            accel or 0.0, self.accel_q, self.turn_q, -1 if o is None else o, OFFSET_DRIFT**2,
+            -1 if b is None else b, COMPASS_BIAS_DRIFT**2, f.trace is not None, yaw is not None,
+            yaw or 0.0, self.heading_var, COMPASS_BIAS_MAX,
+        )  # fmt: skip
+        if done is None:  # the Python raises here: let it, with what it changes first
+            self._predict(f, stamp_ns, accel)
+            if yaw is not None:
+                self._fuse_compass(f, yaw)
+            return True
+        f.stamp_ns = stamp_ns
+        f.state, f.cov, packs = done
+        if packs is not None:
+            trace_stepped(f, packs)
+        return True
 
     def _uwb(self, frame: UwbFrame) -> list[Estimate]:
         f = self._frame(frame)

@@ -372,6 +372,18 @@ def trace_predicted(f: Filter) -> None:
     step.predicted_cov = packed_matrix(f.cov)
 
 
+def trace_stepped(f: Filter, packs: tuple[bytes, bytes, bytes, bytes, bytes]) -> None:
+    """:func:`trace_predict` and :func:`trace_predicted` at once, from what they pack (the
+    compiled IMU step packs it in C): the closed step's state and covariance, the new step's
+    transition and predicted state and covariance; ``f`` is at the new step's time."""
+    assert f.trace is not None
+    closed_state, closed_cov, transition, predicted_state, predicted_cov = packs
+    if f.trace:
+        step = f.trace[-1]
+        step.state, step.cov = closed_state, closed_cov
+    f.trace.append(Step(transition, predicted_state, predicted_cov, f.stamp_ns))
+
+
 def close_step(f: Filter) -> None:
     """``f``'s present state and covariance as the filtered values of its latest step."""
     if f.trace:

@@ -1,5 +1,6 @@
 /* The EKF's hot path, compiled: the range loop (augbot.estimators.kalman.range.apply_ranges),
- * the two motion models' predictions (holonomic.py's and differential_drive.py's _predict), and
+ * the two motion models' predictions (holonomic.py's and differential_drive.py's _predict), the
+ * differential-drive model's whole IMU sample (its prediction, trace and compass update), and
  * the rigid body's rows of ranges (update.py's spreads and update_rows).
  *
  * The same operations in the same order as the Python code (apply_ranges_python, and each
@@ -326,31 +327,16 @@ static double wrap_angle(double angle) { /* augbot.geometry.angles.wrap_angle */
     return wrapped == -M_PI ? M_PI : wrapped;
 }
 
-/* predict_drive(state, cov, dt, use_accel, accel, qa, qt, offset_index, offset_q, bias_index,
- *               bias_q) -> cov
- * differential_drive.py's prediction of (x, y, heading, speed, turn rate[, the ranges' offset]
- * [, the compass's offset]): the unicycle, the speed taking the IMU's acceleration when
- * use_accel, white acceleration (qa) and angular acceleration (qt), the offsets drifting. The
- * state is changed in place; the covariance is a new one. */
-static PyObject *predict_drive(PyObject *self, PyObject *args) {
-    PyObject *state, *cov_in;
-    double dt, accel, qa, qt, offset_q, bias_q;
-    int use_accel;
-    Py_ssize_t o, b, n;
-    if (!PyArg_ParseTuple(args, "O!Odpdddndnd", &PyList_Type, &state, &cov_in, &dt, &use_accel,
-                          &accel, &qa, &qt, &o, &offset_q, &b, &bias_q))
-        return NULL;
-    double s[MAX_STATES], p[MAX_STATES][MAX_STATES], r[MAX_STATES][MAX_STATES];
-    if (read_state(state, s, &n) < 0 || read_matrix(cov_in, p, n) < 0)
-        return NULL;
-    if (n < 5 || o >= n || b >= n) {
-        PyErr_SetString(PyExc_ValueError, "predict_drive: not a differential-drive filter");
-        return NULL;
-    }
+/* differential_drive.py's _predict_python on C arrays: the state s predicted in place, the
+ * new covariance in r; -1, with Python's exception (the cosine of an infinite heading, dt ** 3
+ * overflowing) and nothing changed, where the Python raises. */
+static int drive_predict(double *s, double p[][MAX_STATES], double r[][MAX_STATES], Py_ssize_t n,
+                         double dt, int use_accel, double accel, double qa, double qt,
+                         Py_ssize_t o, double offset_q, Py_ssize_t b, double bias_q) {
     double heading = s[2], speed = s[3], cube, square;
     if (finite_angle(heading) < 0 || finite_angle(heading + s[4] * dt) < 0 ||
         checked_pow(dt, 3.0, &cube) < 0 || checked_pow(dt, 2.0, &square) < 0)
-        return NULL;
+        return -1;
     double c = cos(heading), si = sin(heading);
     s[0] += speed * c * dt;
     s[1] += speed * si * dt;
@@ -385,9 +371,159 @@ static PyObject *predict_drive(PyObject *self, PyObject *args) {
         r[o][o] += offset_q * dt;
     if (b >= 0)
         r[b][b] += bias_q * dt;
+    return 0;
+}
+
+/* predict_drive(state, cov, dt, use_accel, accel, qa, qt, offset_index, offset_q, bias_index,
+ *               bias_q) -> cov
+ * differential_drive.py's prediction of (x, y, heading, speed, turn rate[, the ranges' offset]
+ * [, the compass's offset]): the unicycle, the speed taking the IMU's acceleration when
+ * use_accel, white acceleration (qa) and angular acceleration (qt), the offsets drifting. The
+ * state is changed in place; the covariance is a new one. */
+static PyObject *predict_drive(PyObject *self, PyObject *args) {
+    PyObject *state, *cov_in;
+    double dt, accel, qa, qt, offset_q, bias_q;
+    int use_accel;
+    Py_ssize_t o, b, n;
+    if (!PyArg_ParseTuple(args, "O!Odpdddndnd", &PyList_Type, &state, &cov_in, &dt, &use_accel,
+                          &accel, &qa, &qt, &o, &offset_q, &b, &bias_q))
+        return NULL;
+    double s[MAX_STATES], p[MAX_STATES][MAX_STATES], r[MAX_STATES][MAX_STATES];
+    if (read_state(state, s, &n) < 0 || read_matrix(cov_in, p, n) < 0)
+        return NULL;
+    if (n < 5 || o >= n || b >= n) {
+        PyErr_SetString(PyExc_ValueError, "predict_drive: not a differential-drive filter");
+        return NULL;
+    }
+    if (drive_predict(s, p, r, n, dt, use_accel, accel, qa, qt, o, offset_q, b, bias_q) < 0)
+        return NULL;
     if (write_vector(state, s, n) < 0)
         return NULL;
     return matrix_list(r, n);
+}
+
+/* The doubles of a vector, and of an n-by-n matrix row by row, as bytes (filter_bank.packed and
+ * packed_matrix). */
+static PyObject *packed_vector(const double *v, Py_ssize_t n) {
+    return PyBytes_FromStringAndSize((const char *)v, n * (Py_ssize_t)sizeof(double));
+}
+
+static PyObject *packed_matrix(double m[][MAX_STATES], Py_ssize_t n) {
+    PyObject *out = PyBytes_FromStringAndSize(NULL, n * n * (Py_ssize_t)sizeof(double));
+    if (out == NULL)
+        return NULL;
+    double *v = (double *)PyBytes_AS_STRING(out);
+    for (Py_ssize_t i = 0; i < n; i++)
+        memcpy(v + i * n, m[i], n * sizeof(double));
+    return out;
+}
+
+/* drive_imu(state, cov, dt, use_accel, accel, qa, qt, offset_index, offset_q, bias_index,
+ *           bias_q, traced, fuse, yaw, heading_var, bias_max) -> (state, cov, packs) or None
+ * differential_drive.py's IMU sample once its times are checked, in one call: the prediction
+ * by dt (none for a dt of 0.0), then with fuse the compass's yaw (heading.py's heading_update,
+ * the compass's offset held within bias_max after it). As in the Python, the state list takes
+ * the predicted values in place, the update's are a new list, the covariance is a new one.
+ * packs, for a traced filter that was predicted: the step closed and the one opened, as
+ * filter_bank.trace_predict and trace_predicted pack them: (closed state, closed covariance,
+ * transition, predicted state, predicted covariance); None otherwise. None in place of it all,
+ * with nothing changed, where the Python raises (an infinite heading or innovation, dt ** 3
+ * overflowing, a zero variance): the caller then runs the Python, which raises there. */
+static PyObject *drive_imu(PyObject *self, PyObject *args) {
+    PyObject *state, *cov_in;
+    double dt, accel, qa, qt, offset_q, bias_q, yaw, noise, bias_max;
+    int use_accel, traced, fuse;
+    Py_ssize_t o, b, n;
+    if (!PyArg_ParseTuple(args, "O!Odpdddndndppddd", &PyList_Type, &state, &cov_in, &dt,
+                          &use_accel, &accel, &qa, &qt, &o, &offset_q, &b, &bias_q, &traced,
+                          &fuse, &yaw, &noise, &bias_max))
+        return NULL;
+    double s[MAX_STATES], p[MAX_STATES][MAX_STATES];
+    if (read_state(state, s, &n) < 0 || read_matrix(cov_in, p, n) < 0)
+        return NULL;
+    if (n < 5 || o >= n || b >= n) {
+        PyErr_SetString(PyExc_ValueError, "drive_imu: not a differential-drive filter");
+        return NULL;
+    }
+    int predicted = dt != 0.0, packing = traced && predicted;
+    double closed_s[MAX_STATES], closed_p[MAX_STATES][MAX_STATES];
+    double f[MAX_STATES][MAX_STATES] = {{0.0}}, r[MAX_STATES][MAX_STATES];
+    if (predicted) {
+        double heading = s[2], speed = s[3];
+        if (packing) {
+            memcpy(closed_s, s, sizeof s);
+            memcpy(closed_p, p, sizeof p);
+        }
+        if (drive_predict(s, p, r, n, dt, use_accel, accel, qa, qt, o, offset_q, b, bias_q) < 0) {
+            PyErr_Clear();
+            Py_RETURN_NONE;
+        }
+        memcpy(p, r, sizeof p);
+        if (packing) { /* differential_drive.py's _jacobian at the heading predicted from */
+            double c = cos(heading), si = sin(heading);
+            for (Py_ssize_t i = 0; i < n; i++)
+                f[i][i] = 1.0;
+            f[0][2] = -speed * si * dt;
+            f[0][3] = c * dt;
+            f[1][2] = speed * c * dt;
+            f[1][3] = si * dt;
+            f[2][4] = dt;
+        }
+    }
+    double us[MAX_STATES], up[MAX_STATES][MAX_STATES];
+    if (fuse) { /* heading_update: H = e_heading (+ e_bias), on copies until nothing can raise */
+        double ph[MAX_STATES];
+        for (Py_ssize_t i = 0; i < n; i++)
+            ph[i] = b >= 0 ? p[i][2] + p[i][b] : p[i][2];
+        double expected = b >= 0 ? s[2] + s[b] : s[2];
+        double variance = b >= 0 ? ph[2] + ph[b] + noise : ph[2] + noise;
+        double innovation = yaw - expected;
+        if (isinf(innovation) || variance == 0.0)
+            Py_RETURN_NONE;
+        memcpy(us, s, sizeof s);
+        memcpy(up, p, sizeof p);
+        if (update(us, up, ph, n, variance, wrap_angle(innovation)) < 0)
+            return NULL; /* not reached: the variance is not zero */
+        if (isinf(us[2]))
+            Py_RETURN_NONE;
+        us[2] = wrap_angle(us[2]);
+        if (b >= 0 && fabs(us[b]) > bias_max)
+            us[b] = copysign(bias_max, us[b]);
+    }
+    PyObject *packs = Py_None;
+    Py_INCREF(Py_None);
+    if (packing) {
+        Py_DECREF(Py_None);
+        packs = Py_BuildValue("(NNNNN)", packed_vector(closed_s, n), packed_matrix(closed_p, n),
+                              packed_matrix(f, n), packed_vector(s, n), packed_matrix(p, n));
+        if (packs == NULL)
+            return NULL;
+    }
+    if (predicted && write_vector(state, s, n) < 0) {
+        Py_DECREF(packs);
+        return NULL;
+    }
+    PyObject *state_out, *cov_out;
+    if (fuse) {
+        state_out = float_list(us, n);
+        cov_out = matrix_list(up, n);
+    } else {
+        Py_INCREF(state);
+        state_out = state;
+        if (predicted) {
+            cov_out = matrix_list(p, n);
+        } else {
+            Py_INCREF(cov_in);
+            cov_out = cov_in;
+        }
+    }
+    if (state_out == NULL || cov_out == NULL) {
+        Py_XDECREF(state_out);
+        Py_XDECREF(cov_out);
+        Py_DECREF(packs);
+        return NULL;
+    }
+    return Py_BuildValue("(NNN)", state_out, cov_out, packs);
 }
 
 /* scalar_update(state, cov, ph, variance, innovation) -> (state, cov)
@@ -712,6 +848,7 @@ static PyMethodDef methods[] = {
     {"apply_ranges", apply_ranges, METH_VARARGS, "range.py's apply_ranges loop, compiled."},
     {"predict_holonomic", predict_holonomic, METH_VARARGS, "holonomic.py's prediction."},
     {"predict_drive", predict_drive, METH_VARARGS, "differential_drive.py's prediction."},
+    {"drive_imu", drive_imu, METH_VARARGS, "differential_drive.py's IMU sample, in one call."},
     {"scalar_update", scalar_update, METH_VARARGS, "update.py's scalar_update."},
     {"spreads", spreads, METH_VARARGS, "update.py's spreads_python."},
     {"update_rows", update_rows, METH_VARARGS, "update.py's update_rows_python."},

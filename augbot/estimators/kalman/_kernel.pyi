@@ -51,6 +51,29 @@ def predict_drive(
     bias_q: float,
     /,
 ) -> list[list[float]]: ...
+
+#: A traced step's packs: closed state and covariance, transition, predicted state and covariance.
+Packs = tuple[bytes, bytes, bytes, bytes, bytes]
+
+def drive_imu(
+    state: list[float],
+    cov: list[list[float]],
+    dt: float,
+    use_accel: bool,
+    accel: float,
+    qa: float,
+    qt: float,
+    offset_index: int,
+    offset_q: float,
+    bias_index: int,
+    bias_q: float,
+    traced: bool,
+    fuse: bool,
+    yaw: float,
+    heading_var: float,
+    bias_max: float,
+    /,
+) -> tuple[list[float], list[list[float]], Packs | None] | None: ...
 def drive_jacobian(c: float, s: float, speed: float, dt: float, n: int, /) -> list[list[float]]: ...
 def pack(rows: list[list[float]], width: int, /) -> bytes: ...
 def scalar_update(
