@@ -254,3 +254,33 @@ def test_next_batch_every_s_gathers_what_comes_meanwhile_into_one_batch() -> Non
     batches, times = asyncio.run(scenario())
     assert batches == [[0], list(range(1, 10))]
     assert times[1] - times[0] >= 0.29  # the burst waited for its turn
+
+
+def test_a_publish_stopped_while_one_queue_is_full_still_reaches_every_subscriber() -> None:
+    """A source stopped (SIGTERM cancels it) while it waits for room in one full queue: the
+    subscribers before that one had the message already. Before, the rest never got it: under
+    load a recording held one more least-squares estimate than the UWB frames it recorded."""
+
+    async def scenario() -> tuple[list[int], list[int], list[int]]:
+        b = Bus()
+        publisher = b.publisher(A, name="source")
+        first = b.subscribe("/a", maxsize=8, policy=Overflow.BLOCK, name="estimator")
+        full = b.subscribe("/a", maxsize=1, policy=Overflow.BLOCK, name="recorder")
+        last = b.subscribe("/a", maxsize=8, policy=Overflow.BLOCK, name="bridge")
+        b.start()
+
+        async def source() -> None:
+            with publisher:
+                for i in range(3):
+                    await publisher.publish(A, truth(i))
+
+        task = asyncio.create_task(source())
+        while first.delivered < 2:  # the second message waits for room in the full queue
+            await asyncio.sleep(0)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        return await drain(first), await drain(full), await drain(last)
+
+    got = asyncio.run(scenario())
+    assert [[stamp for _, stamp in queue] for queue in got] == [[0, 1]] * 3

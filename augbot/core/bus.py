@@ -211,6 +211,15 @@ class Subscription:
         if waiter is not None and not waiter.done():
             waiter.set_result(None)
 
+    def _force(self, item: Delivery) -> None:
+        """``item`` delivered whatever the queue holds (a publish cut short: see
+        :meth:`Publisher.publish`); nothing for a closed subscription."""
+        if self._closed:
+            return
+        self._queue.append(item)
+        self.delivered += 1
+        self._wake_consumer()
+
     async def _put(self, item: Delivery) -> None:
         queue = self._queue
         while len(queue) >= self.maxsize:
@@ -255,6 +264,8 @@ class Publisher:
         """Deliver ``message`` to every matching subscription, in order.
 
         Never waits on ``drop_oldest`` subscribers; waits for room only in full ``block`` ones.
+        Cancelled while it waits, it delivers to the rest anyway (over their bound by one)
+        before the cancellation goes on: every subscription gets the message, or none does.
         """
         name = topic.name
         if self._closed:
@@ -273,7 +284,17 @@ class Publisher:
                 if waiter is not None and not waiter.done():
                     waiter.set_result(None)
             else:
-                await subscription._put(item)
+                try:
+                    await subscription._put(item)
+                except asyncio.CancelledError:
+                    # stopped while this one was full: those before it have the message, so it
+                    # and those after take it too, over their bound by one, and no part of the
+                    # run sees a message another never does (an estimate of a frame the
+                    # recording lacks: a source stopped by SIGTERM mid-publish)
+                    route = self.bus._route(name)
+                    for rest in route[route.index(subscription) :]:
+                        rest._force(item)
+                    raise
 
     def close(self) -> None:
         """Give up the topics; subscriptions left with no live publisher end. Idempotent."""
