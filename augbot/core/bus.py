@@ -7,7 +7,9 @@
     waits, and every discarded message is counted in :attr:`Subscription.dropped`. Live robot
     mode uses it, so a slow sink can never stall a sensor.
   - ``block``: a full queue makes :meth:`Publisher.publish` wait until the subscriber has taken a
-    message. Nothing is lost; simulation and replay use it, so every run computes the same.
+    message. Nothing is lost; simulation and replay use it, so every run computes the same. A
+    publish cancelled while it waits (a source stopped) still delivers to every subscription,
+    over its bound by one: each message reaches all of them or none.
 
 * Patterns: exact topic names, or shell-style patterns (``*`` for everything, the logger's
   choice; ``/estimate/*`` for every estimator); one subscription may take several.
