@@ -275,8 +275,9 @@ def test_a_publish_stopped_while_one_queue_is_full_still_reaches_every_subscribe
                     await publisher.publish(A, truth(i))
 
         task = asyncio.create_task(source())
-        while first.delivered < 2:  # the second message waits for room in the full queue
+        for _ in range(10):  # the second message then waits for room in the full queue
             await asyncio.sleep(0)
+        assert (first.delivered, full.delivered, last.delivered) == (2, 1, 1)
         task.cancel()
         with pytest.raises(asyncio.CancelledError):
             await task

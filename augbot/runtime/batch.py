@@ -386,13 +386,13 @@ def _replay_in_pool(
         def collect(done: set[Future[ReplayDone]], *, say: bool = True) -> None:
             for future in done:
                 k = pending.pop(future)
-                if future.cancelled():
-                    results[k] = ReplayDone(jobs[k], INTERRUPTED, "not begun: Ctrl-C came first")
-                    continue
                 try:
                     results[k] = future.result()
-                except BrokenProcessPool:  # its worker, or another, died: it runs again
-                    _removed(jobs[k].out)
+                except BrokenProcessPool:
+                    if not say:  # stopping: its worker ended before it began or ended it
+                        results[k] = ReplayDone(jobs[k], INTERRUPTED, _discard(jobs[k].out))
+                        continue
+                    _removed(jobs[k].out)  # its worker, or another, died: it runs again
                     died.append(k)
                     continue
                 except Exception as exc:  # noqa: BLE001 - a job that could not reach its worker
@@ -406,9 +406,12 @@ def _replay_in_pool(
             while pending:
                 collect(wait(pending, return_when=FIRST_COMPLETED)[0])
         except KeyboardInterrupt:
-            for future in pending:
-                future.cancel()  # those not begun; those under way end as their workers stop
-            alive.close()  # they stop also where the signal came to this process alone
+            # the workers stop (also where the signal came to this process alone): each ends
+            # the replay under way and begins no other, and the pool's end fails the jobs left.
+            # Cancelling those first raced the pool's own thread: a worker ending as it was
+            # given one, that thread died setting the cancelled future's exception, and this
+            # wait waited for good (Python 3.11; once in a few runs on a loaded machine)
+            alive.close()
             collect(wait(pending)[0], say=False)  # the caller says what was done, in one go
             raise KeyboardInterrupt([results[k] for k in sorted(results)]) from None
     return sorted(died)

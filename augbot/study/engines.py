@@ -93,9 +93,11 @@ class LocalEngine:
         except KeyboardInterrupt:
             # Ctrl-C reaches the workers too (one process group; and closing ``alive`` stops
             # them where it came to this process alone): their cases end unfinished, and
-            # nothing of them is kept; the queued cases are dropped
+            # nothing of them is kept; the queued cases are dropped as the workers end (not
+            # cancelled here: a worker ending as the pool's thread gave it one, that thread
+            # died setting a cancelled future's exception, a traceback on Python 3.11)
             alive.close()
-            pool.shutdown(wait=False, cancel_futures=True)
+            pool.shutdown(wait=False)
             raise
         pool.shutdown()
         alive.close()
