@@ -374,6 +374,19 @@ static int drive_predict(double *s, double p[][MAX_STATES], double r[][MAX_STATE
     return 0;
 }
 
+/* differential_drive.py's _jacobian into f (zeros): at heading (cos c, sin s) and speed, for a
+ * state of n, the offsets after the fifth carried as they are. */
+static void drive_transition(double f[][MAX_STATES], double c, double s, double speed, double dt,
+                             Py_ssize_t n) {
+    for (Py_ssize_t i = 0; i < n; i++)
+        f[i][i] = 1.0;
+    f[0][2] = -speed * s * dt;
+    f[0][3] = c * dt;
+    f[1][2] = speed * c * dt;
+    f[1][3] = s * dt;
+    f[2][4] = dt;
+}
+
 /* predict_drive(state, cov, dt, use_accel, accel, qa, qt, offset_index, offset_q, bias_index,
  *               bias_q) -> cov
  * differential_drive.py's prediction of (x, y, heading, speed, turn rate[, the ranges' offset]
@@ -459,16 +472,8 @@ static PyObject *drive_imu(PyObject *self, PyObject *args) {
             Py_RETURN_NONE;
         }
         memcpy(p, r, sizeof p);
-        if (packing) { /* differential_drive.py's _jacobian at the heading predicted from */
-            double c = cos(heading), si = sin(heading);
-            for (Py_ssize_t i = 0; i < n; i++)
-                f[i][i] = 1.0;
-            f[0][2] = -speed * si * dt;
-            f[0][3] = c * dt;
-            f[1][2] = speed * c * dt;
-            f[1][3] = si * dt;
-            f[2][4] = dt;
-        }
+        if (packing) /* the transition at the heading predicted from */
+            drive_transition(f, cos(heading), sin(heading), speed, dt, n);
     }
     double us[MAX_STATES], up[MAX_STATES][MAX_STATES];
     if (fuse) { /* heading_update: H = e_heading (+ e_bias), on copies until nothing can raise */
@@ -658,13 +663,7 @@ static PyObject *drive_jacobian(PyObject *self, PyObject *args) {
         return NULL;
     }
     double f[MAX_STATES][MAX_STATES] = {{0.0}};
-    for (Py_ssize_t i = 0; i < n; i++)
-        f[i][i] = 1.0;
-    f[0][2] = -speed * s * dt;
-    f[0][3] = c * dt;
-    f[1][2] = speed * c * dt;
-    f[1][3] = s * dt;
-    f[2][4] = dt;
+    drive_transition(f, c, s, speed, dt, n);
     return matrix_list(f, n);
 }
 
