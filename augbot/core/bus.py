@@ -213,9 +213,9 @@ class Subscription:
         if waiter is not None and not waiter.done():
             waiter.set_result(None)
 
-    def _force(self, item: Delivery) -> None:
-        """``item`` delivered whatever the queue holds (a publish cut short: see
-        :meth:`Publisher.publish`); nothing for a closed subscription."""
+    def _deliver(self, item: Delivery) -> None:
+        """``item`` delivered whatever the queue holds (once :meth:`_put` has made room, or a
+        publish cut short: see :meth:`Publisher.publish`); nothing for a closed subscription."""
         if self._closed:
             return
         self._queue.append(item)
@@ -240,11 +240,7 @@ class Subscription:
             waiter = asyncio.get_running_loop().create_future()
             self._space_waiters.append(waiter)
             await waiter
-        if self._closed:
-            return
-        queue.append(item)
-        self.delivered += 1
-        self._wake_consumer()
+        self._deliver(item)
 
 
 class Publisher:
@@ -295,7 +291,7 @@ class Publisher:
                     # recording lacks: a source stopped by SIGTERM mid-publish)
                     route = self.bus._route(name)
                     for rest in route[route.index(subscription) :]:
-                        rest._force(item)
+                        rest._deliver(item)
                     raise
 
     def close(self) -> None:
