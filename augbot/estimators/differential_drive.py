@@ -283,8 +283,7 @@ class DifferentialDriveFilters(FilterBank):
         call, to the same bits; where they would raise, they run (and raise) themselves."""
         kernel = compiled.kernel
         assert kernel is not None
-        if stamp_ns < f.stamp_ns:
-            self.rejected["out_of_order"] += 1
+        if not self._in_order(f, stamp_ns):
             return False
         o, b = self.offset_index, self.bias_index
         done = kernel.drive_imu(
@@ -389,10 +388,16 @@ class DifferentialDriveFilters(FilterBank):
 
     # -- the filter -----------------------------------------------------------------------
 
-    def _predict(self, f: Filter, stamp_ns: int, accel: float | None) -> bool:
-        """Advance ``f`` to ``stamp_ns``; False (and counted) for a message from its past."""
+    def _in_order(self, f: Filter, stamp_ns: int) -> bool:
+        """Whether ``stamp_ns`` is not in ``f``'s past (one that is, counted ``out_of_order``)."""
         if stamp_ns < f.stamp_ns:
             self.rejected["out_of_order"] += 1
+            return False
+        return True
+
+    def _predict(self, f: Filter, stamp_ns: int, accel: float | None) -> bool:
+        """Advance ``f`` to ``stamp_ns``; False (and counted) for a message from its past."""
+        if not self._in_order(f, stamp_ns):
             return False
         dt = (stamp_ns - f.stamp_ns) / 1e9
         f.stamp_ns = stamp_ns
