@@ -383,13 +383,13 @@ def _replay_in_pool(
             pool.submit(replay_one, jobs[k]): k for k in indexes
         }
 
-        def collect(done: set[Future[ReplayDone]], *, say: bool = True) -> None:
+        def collect(done: set[Future[ReplayDone]], *, stopping: bool = False) -> None:
             for future in done:
                 k = pending.pop(future)
                 try:
                     results[k] = future.result()
                 except BrokenProcessPool:
-                    if not say:  # stopping: its worker ended before it began or ended it
+                    if stopping:  # its worker ended before it began or ended it
                         results[k] = ReplayDone(jobs[k], INTERRUPTED, _discard(jobs[k].out))
                         continue
                     _removed(jobs[k].out)  # its worker, or another, died: it runs again
@@ -399,7 +399,7 @@ def _replay_in_pool(
                     results[k] = ReplayDone(jobs[k], 1, f"{type(exc).__name__}: {exc}")
                 except KeyboardInterrupt:  # a worker stopped between reading a job and its run
                     results[k] = ReplayDone(jobs[k], INTERRUPTED, _discard(jobs[k].out))
-                if on_done is not None and say:
+                if on_done is not None and not stopping:
                     on_done(results[k], len(results))
 
         try:
@@ -412,7 +412,7 @@ def _replay_in_pool(
             # given one, that thread died setting the cancelled future's exception, and this
             # wait waited for good (Python 3.11; once in a few runs on a loaded machine)
             alive.close()
-            collect(wait(pending)[0], say=False)  # the caller says what was done, in one go
+            collect(wait(pending)[0], stopping=True)  # the caller says what was done
             raise KeyboardInterrupt([results[k] for k in sorted(results)]) from None
     return sorted(died)
 
